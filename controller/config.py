@@ -1,0 +1,613 @@
+"""Typed, validated site configuration (the YAML schema of ARCHITECTURE.md section 5).
+
+The schema is a contract that every tool and test relies on:
+
+- unknown keys are errors, and so are missing required keys and wrong types;
+- cross references (a line's buses, a resource's bus, a device's resource) must resolve;
+- exactly one slack bus (the grid connection point, GCP), unique ids, positive ratings,
+  a connected network.
+
+All problems of a file are collected and reported at once by :class:`~controller.errors.ConfigError`,
+each as ``<yaml path>: <what is wrong> (got <value>; expected <what>)``, e.g.
+``grid.lines[3].to: unknown bus 'B99' (expected one of B01, B02, ...)``.
+
+Units are in the field names (``kv``, ``s_kva``, ``r_ohm_per_km``, ...). Sign convention
+for every power of the project: load convention, positive = consumption or charging.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import deque
+from datetime import time as dt_time
+from pathlib import Path
+from typing import Annotated, Any, Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
+
+from controller.errors import ConfigError
+
+__all__ = [
+    "SiteConfig",
+    "load_config",
+    "parse_config",
+    "ConfigError",
+]
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+Fraction = Annotated[float, Field(ge=0, le=1)]
+Ident = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-/]+$")]
+
+
+class _Model(BaseModel):
+    """Base of every config model: unknown keys are errors, values are not coerced silently."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, frozen=True)
+
+
+# --------------------------------------------------------------------------- site
+
+
+class Site(_Model):
+    id: Ident
+    timezone: str = "UTC"
+    latitude: Annotated[float, Field(ge=-90, le=90)]
+    longitude: Annotated[float, Field(ge=-180, le=180)]
+    altitude_m: float = 0.0
+
+    @field_validator("timezone")
+    @classmethod
+    def _known_timezone(cls, value: str) -> str:
+        try:
+            ZoneInfo(value)
+        except (ZoneInfoNotFoundError, ValueError) as exc:
+            raise ValueError("unknown IANA time zone (expected e.g. Europe/Zurich)") from exc
+        return value
+
+
+# --------------------------------------------------------------------------- grid
+
+
+class Limits(_Model):
+    v_min_pu: PositiveFloat = 0.95
+    v_max_pu: PositiveFloat = 1.05
+    gcp_s_max_kva: PositiveFloat
+    gcp_pf_min: Fraction = 0.0
+
+
+class Bus(_Model):
+    id: Ident
+    kv: PositiveFloat
+    slack: bool = False
+    v_pu: PositiveFloat = 1.0
+
+
+class Line(_Model):
+    id: Ident
+    from_bus: Ident = Field(alias="from")
+    to_bus: Ident = Field(alias="to")
+    r_ohm_per_km: PositiveFloat
+    x_ohm_per_km: NonNegFloat
+    b_us_per_km: NonNegFloat = 0.0
+    length_km: PositiveFloat
+    ampacity_a: PositiveFloat
+
+
+class Transformer(_Model):
+    id: Ident
+    hv: Ident
+    lv: Ident
+    s_kva: PositiveFloat
+    vk_pct: PositiveFloat
+    vkr_pct: PositiveFloat
+    ampacity_a: PositiveFloat | None = None  # default: rated current on the hv side
+
+
+class Grid(_Model):
+    base_kva: PositiveFloat = 1000.0
+    f_hz: PositiveFloat = 50.0
+    limits: Limits
+    buses: Annotated[list[Bus], Field(min_length=2)]
+    lines: list[Line] = []
+    transformers: list[Transformer] = []
+
+
+# --------------------------------------------------------------------------- resources
+
+
+class Load(_Model):
+    id: Ident
+    bus: Ident
+    p_peak_kw: PositiveFloat
+    q_peak_kvar: float | None = None
+    history: Annotated[str, Field(pattern=r"^simbench:[A-Za-z0-9\-]+$")] | None = None
+
+
+class PV(_Model):
+    id: Ident
+    bus: Ident
+    kwp: PositiveFloat
+    tilt_deg: Annotated[float, Field(ge=0, le=90)] = 20.0
+    azimuth_deg: Annotated[float, Field(ge=0, lt=360)] = 180.0
+    history: str | None = None
+
+
+class Bess(_Model):
+    id: Ident
+    bus: Ident
+    e_kwh: PositiveFloat
+    s_kva: PositiveFloat
+    soc_min: Fraction = 0.1
+    soc_max: Fraction = 0.9
+    soc_init: Fraction = 0.5
+    r_loss_ohm: NonNegFloat = 0.0
+
+
+class Plug(_Model):
+    id: Ident
+    p_max_kw: PositiveFloat
+
+
+class Evcs(_Model):
+    id: Ident
+    bus: Ident
+    max_active_plugs: Annotated[int, Field(ge=1)]
+    p_max_kw: PositiveFloat
+    plugs: Annotated[list[Plug], Field(min_length=1)]
+    history: Literal["desl-level3", "acn-caltech"] | None = None
+
+
+class Resources(_Model):
+    loads: list[Load] = []
+    pv: list[PV] = []
+    bess: list[Bess] = []
+    evcs: list[Evcs] = []
+
+
+# --------------------------------------------------------------------------- devices
+
+
+class _Device(_Model):
+    id: Ident
+    poll_s: PositiveFloat = 1.0
+    timeout_s: PositiveFloat = 1.0
+
+
+class BessModbusDevice(_Device):
+    driver: Literal["bess_modbus"]
+    host: str
+    port: Annotated[int, Field(ge=1, le=65535)] = 502
+    unit: Annotated[int, Field(ge=0, le=255)] = 1
+    registers: str = "registers/bess.yaml"
+    heartbeat_timeout_s: PositiveFloat = 5.0
+
+
+class EvcsCanDevice(_Device):
+    driver: Literal["evcs_can"]
+    interface: Literal["socketcan", "socketcand", "virtual"]
+    channel: str
+    host: str | None = None
+    port: Annotated[int, Field(ge=1, le=65535)] | None = None
+    dbc: str = "can/evcs.dbc"
+    node_id: Annotated[int, Field(ge=0, le=15)] = 0
+
+
+class PmuDevice(_Device):
+    driver: Literal["pmu_c37118"]
+    host: str
+    port: Annotated[int, Field(ge=1, le=65535)] = 4712
+    idcode: Annotated[int, Field(ge=1, le=65534)]
+    bus: Ident
+    publish_hz: PositiveFloat = 10.0
+    poll_s: PositiveFloat = 0.1
+
+
+Device = Annotated[BessModbusDevice | EvcsCanDevice | PmuDevice, Field(discriminator="driver")]
+
+
+# --------------------------------------------------------------------------- bus, stages
+
+
+class ZenohConfig(_Model):
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = []
+    connect: list[str] = []
+    multicast: bool = False
+
+
+class BusConfig(_Model):
+    prefix: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")] = "site"
+    zenoh: ZenohConfig = ZenohConfig()
+
+
+class ScenarioCounts(_Model):
+    ev: Annotated[int, Field(ge=1, le=100)] = 5
+    load: Annotated[int, Field(ge=1, le=100)] = 5
+    pv: Annotated[int, Field(ge=1, le=100)] = 3
+
+
+class Weights(_Model):
+    disp: NonNegFloat = 1.0
+    q: NonNegFloat = 0.01
+    evcs: NonNegFloat = 1.0
+    bess: NonNegFloat = 0.01
+
+
+class DayAhead(_Model):
+    scenarios: ScenarioCounts = ScenarioCounts()
+    dt_s: Literal[300, 600, 900, 1800, 3600] = 300
+    run_at: Annotated[str, Field(pattern=r"^([01]\d|2[0-3]):[0-5]\d$")] = "22:00"
+    solver: Literal["highs"] = "highs"
+    weights: Weights = Weights()
+    lopf_tol_pu: PositiveFloat = 1.0e-4
+    lopf_max_iter: Annotated[int, Field(ge=1, le=50)] = 10
+
+    @property
+    def run_at_time(self) -> dt_time:
+        hh, mm = self.run_at.split(":")
+        return dt_time(int(hh), int(mm))
+
+
+class RealTime(_Model):
+    period_s: PositiveFloat = 30.0
+    horizon_s: PositiveFloat = 3600.0
+    stale_after_s: PositiveFloat = 5.0
+    solver: Literal["osqp"] = "osqp"
+
+
+class SiteConfig(_Model):
+    """The whole site: network, resources, devices, bus and the two control stages."""
+
+    site: Site
+    grid: Grid
+    resources: Resources = Resources()
+    devices: list[Device] = []
+    bus: BusConfig = BusConfig()
+    dayahead: DayAhead = DayAhead()
+    realtime: RealTime = RealTime()
+
+    _path: Path | None = PrivateAttr(default=None)
+
+    @property
+    def path(self) -> Path | None:
+        """The YAML file this configuration was read from (None when built in memory)."""
+        return self._path
+
+    @property
+    def tz(self) -> ZoneInfo:
+        """The site's time zone (for day types and for "the day" of a plan)."""
+        return ZoneInfo(self.site.timezone)
+
+    @property
+    def slack_bus(self) -> Bus:
+        return next(b for b in self.grid.buses if b.slack)
+
+    def resolve(self, relpath: str | Path) -> Path:
+        """A path relative to the config file's folder (or absolute as given)."""
+        p = Path(relpath).expanduser()
+        if p.is_absolute() or self._path is None:
+            return p
+        return (self._path.parent / p).resolve()
+
+    def device(self, device_id: str):
+        """The device entry with this id; KeyError naming the known ids otherwise."""
+        for dev in self.devices:
+            if dev.id == device_id:
+                return dev
+        known = ", ".join(d.id for d in self.devices) or "none"
+        raise KeyError(f"no device {device_id!r} in the configuration (known: {known})")
+
+    def resource(self, resource_id: str):
+        """The load, PV, BESS or EVCS with this id; KeyError otherwise."""
+        for group in (self.resources.loads, self.resources.pv, self.resources.bess,
+                      self.resources.evcs):
+            for res in group:
+                if res.id == resource_id:
+                    return res
+        raise KeyError(f"no resource {resource_id!r} in the configuration")
+
+    def summary(self) -> str:
+        """One line: buses, lines, transformers, resources by kind, devices."""
+        r = self.resources
+        return (
+            f"site {self.site.id}: {len(self.grid.buses)} buses, {len(self.grid.lines)} lines, "
+            f"{len(self.grid.transformers)} transformers; resources: {len(r.loads)} loads, "
+            f"{len(r.pv)} pv, {len(r.bess)} bess, {len(r.evcs)} evcs; "
+            f"{len(self.devices)} devices"
+        )
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def load_config(path: str | Path) -> SiteConfig:
+    """Read and validate a site YAML file.
+
+    Raises
+    ------
+    ConfigError
+        With every problem found in the file (YAML syntax, schema, cross references,
+        topology), each naming its YAML path.
+    """
+    path = Path(path)
+    raw = _read_yaml(path, chain=())
+    cfg = parse_config(raw, source=str(path))
+    cfg._path = path.resolve()
+    return cfg
+
+
+def _read_yaml(path: Path, chain: tuple[Path, ...]) -> Any:
+    """Parse one YAML file, resolving ``extends: other.yaml`` (relative to the file).
+
+    The extending file is deep-merged over its base: mappings merge key by key, any other
+    value (lists included) replaces the base's value. So ``ell-sim.yaml`` can be the ELL site
+    with only its ``devices`` and ``bus`` sections changed.
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError([f"cannot read the file: {exc.strerror or exc}"], str(path)) from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError([f"{where}invalid YAML: {problem}"], str(path)) from None
+    if not (isinstance(raw, dict) and "extends" in raw):
+        return raw
+    base_name = raw.pop("extends")
+    if not isinstance(base_name, str):
+        raise ConfigError([f"extends: expected a file name (got {_show(base_name)})"], str(path))
+    base_path = (path.parent / base_name).resolve()
+    if base_path in chain or base_path == path.resolve():
+        raise ConfigError([f"extends: circular reference to {base_name!r}"], str(path))
+    if not base_path.exists():
+        raise ConfigError([f"extends: no such file {base_name!r} (looked in {path.parent})"],
+                          str(path))
+    base = _read_yaml(base_path, chain + (path.resolve(),))
+    return _deep_merge(base, raw)
+
+
+def _deep_merge(base: Any, over: Any) -> Any:
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for key, value in over.items():
+            out[key] = _deep_merge(base.get(key), value) if key in base else value
+        return out
+    return over
+
+
+def parse_config(raw: Any, source: str | None = None) -> SiteConfig:
+    """Validate an already parsed YAML document (a dict); see :func:`load_config`."""
+    if not isinstance(raw, dict):
+        raise ConfigError(
+            [f"<root>: expected a mapping with keys site, grid, ... (got {_show(raw)})"], source
+        )
+    problems: list[str] = []
+    cfg = None
+    try:
+        cfg = SiteConfig.model_validate(raw)
+    except ValidationError as exc:
+        problems.extend(_format_pydantic(exc))
+    problems.extend(_semantic_problems(raw))
+    if problems:
+        raise ConfigError(_dedupe(problems), source)
+    assert cfg is not None
+    return cfg
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def _yaml_path(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            # pydantic puts the discriminator value of a tagged union in the location
+            if part in ("bess_modbus", "evcs_can", "pmu_c37118"):
+                continue
+            out += ("." if out else "") + str(part)
+    return out or "<root>"
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _format_pydantic(exc: ValidationError) -> list[str]:
+    problems = []
+    for err in exc.errors(include_url=False):
+        loc = err["loc"]
+        path = _yaml_path(loc)
+        kind = err["type"]
+        value = err.get("input")
+        if kind == "extra_forbidden":
+            problems.append(f"{path}: unknown key (got {_show(value)}; check the spelling)")
+        elif kind == "missing":
+            problems.append(f"{path}: missing required key")
+        elif kind == "union_tag_invalid":
+            problems.append(
+                f"{path}: unknown driver {_show(err['ctx'].get('tag'))} "
+                f"(expected one of {err['ctx'].get('expected_tags')})"
+            )
+        elif kind == "union_tag_not_found":
+            problems.append(f"{path}.driver: missing required key "
+                            "(expected bess_modbus, evcs_can or pmu_c37118)")
+        else:
+            msg = err["msg"]
+            if msg.startswith("Value error, "):
+                msg = msg[len("Value error, "):]
+            problems.append(f"{path}: {msg[0].lower() + msg[1:]} (got {_show(value)})")
+    return problems
+
+
+def _dedupe(items: list[str]) -> list[str]:
+    seen, out = set(), []
+    for item in items:
+        if item not in seen:
+            seen.add(item)
+            out.append(item)
+    return out
+
+
+# --------------------------------------------------------------------------- semantics
+
+
+def _entries(raw: dict, *keys: str) -> list[tuple[str, dict]]:
+    """(yaml path, mapping) of the list at raw[k0][k1]..., skipping what is not a mapping."""
+    node: Any = raw
+    for key in keys:
+        if not isinstance(node, dict):
+            return []
+        node = node.get(key)
+    if not isinstance(node, list):
+        return []
+    base = ".".join(keys)
+    return [(f"{base}[{i}]", item) for i, item in enumerate(node) if isinstance(item, dict)]
+
+
+def _num(value: Any) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+def _semantic_problems(raw: dict) -> list[str]:
+    """Cross-reference and topology checks on the raw document (so they run even when the
+    schema check found problems elsewhere: all findings of a file are reported at once)."""
+    problems: list[str] = []
+    buses = _entries(raw, "grid", "buses")
+    bus_ids = list(dict.fromkeys(b.get("id") for _, b in buses if isinstance(b.get("id"), str)))
+    bus_kv = {b.get("id"): _num(b.get("kv")) for _, b in buses}
+    known = ", ".join(bus_ids[:12]) + (", ..." if len(bus_ids) > 12 else "")
+
+    def dup_check(items: list[tuple[str, dict]], what: str) -> None:
+        first: dict[str, str] = {}
+        for path, item in items:
+            ident = item.get("id")
+            if not isinstance(ident, str):
+                continue
+            if ident in first:
+                problems.append(f"{path}.id: duplicate {what} id {ident!r} "
+                                f"(already used at {first[ident]})")
+            else:
+                first[ident] = path
+
+    dup_check(buses, "bus")
+    branches = _entries(raw, "grid", "lines") + _entries(raw, "grid", "transformers")
+    dup_check(branches, "branch")
+    resources = [e for kind in ("loads", "pv", "bess", "evcs")
+                 for e in _entries(raw, "resources", kind)]
+    dup_check(resources, "resource")
+    devices = _entries(raw, "devices")
+    dup_check(devices, "device")
+
+    slack = [(p, b) for p, b in buses if b.get("slack") is True]
+    if buses and len(slack) != 1:
+        where = ", ".join(f"{p} ({b.get('id')})" for p, b in slack) or "none"
+        problems.append(f"grid.buses: exactly one slack bus (the GCP) is required "
+                        f"(got {len(slack)}: {where})")
+
+    def bus_ref(path: str, key: str, value: Any) -> bool:
+        if isinstance(value, str) and value not in bus_kv:
+            problems.append(f"{path}.{key}: unknown bus {value!r} (expected one of {known})")
+            return False
+        return isinstance(value, str)
+
+    edges: list[tuple[str, str]] = []
+    for path, line in _entries(raw, "grid", "lines"):
+        a, b = line.get("from"), line.get("to")
+        ok = bus_ref(path, "from", a) & bus_ref(path, "to", b)
+        if ok:
+            if a == b:
+                problems.append(f"{path}: line connects bus {a!r} to itself")
+            elif bus_kv.get(a) and bus_kv.get(b) and bus_kv[a] != bus_kv[b]:
+                problems.append(f"{path}: line joins buses of different voltage "
+                                f"({a} {bus_kv[a]} kV, {b} {bus_kv[b]} kV); use a transformer")
+            edges.append((a, b))
+    for path, trafo in _entries(raw, "grid", "transformers"):
+        hv, lv = trafo.get("hv"), trafo.get("lv")
+        ok = bus_ref(path, "hv", hv) & bus_ref(path, "lv", lv)
+        if ok:
+            if hv == lv:
+                problems.append(f"{path}: transformer connects bus {hv!r} to itself")
+            elif bus_kv.get(hv) and bus_kv.get(lv) and bus_kv[hv] < bus_kv[lv]:
+                problems.append(f"{path}: hv bus {hv!r} ({bus_kv[hv]} kV) is below lv bus "
+                                f"{lv!r} ({bus_kv[lv]} kV)")
+            edges.append((hv, lv))
+        vk, vkr = _num(trafo.get("vk_pct")), _num(trafo.get("vkr_pct"))
+        if vk is not None and vkr is not None and vk > 0 and vkr > vk:
+            problems.append(f"{path}.vkr_pct: must not exceed vk_pct (got {vkr} > {vk})")
+
+    n_branches = len(_entries(raw, "grid", "lines")) + len(_entries(raw, "grid", "transformers"))
+    # A branch with a bad bus reference already has its message; the islands it leaves
+    # would only repeat it.
+    if len(slack) == 1 and bus_ids and len(edges) == n_branches:
+        root = slack[0][1].get("id")
+        adj: dict[str, set[str]] = {b: set() for b in bus_ids}
+        for a, b in edges:
+            adj.setdefault(a, set()).add(b)
+            adj.setdefault(b, set()).add(a)
+        seen, todo = {root}, deque([root])
+        while todo:
+            for nxt in adj.get(todo.popleft(), ()):
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        islands = [b for b in bus_ids if b not in seen]
+        if islands:
+            problems.append(f"grid: network is not connected: no path from the slack bus "
+                            f"{root!r} to {', '.join(islands)}")
+
+    limits = raw.get("grid", {}).get("limits") if isinstance(raw.get("grid"), dict) else None
+    if isinstance(limits, dict):
+        lo, hi = _num(limits.get("v_min_pu")), _num(limits.get("v_max_pu"))
+        if lo is not None and hi is not None and lo >= hi:
+            problems.append(f"grid.limits: v_min_pu must be below v_max_pu (got {lo} >= {hi})")
+
+    for path, res in resources:
+        bus_ref(path, "bus", res.get("bus"))
+    for path, bess in _entries(raw, "resources", "bess"):
+        lo, hi = _num(bess.get("soc_min", 0.1)), _num(bess.get("soc_max", 0.9))
+        init = _num(bess.get("soc_init", 0.5))
+        if None not in (lo, hi, init) and not (lo <= init <= hi and lo < hi):
+            problems.append(f"{path}: need soc_min <= soc_init <= soc_max and soc_min < soc_max "
+                            f"(got {lo}, {init}, {hi})")
+    for path, evcs in _entries(raw, "resources", "evcs"):
+        plugs = _entries(evcs, "plugs")
+        dup_check([(f"{path}.{p}", d) for p, d in plugs], "plug")
+        n_active = evcs.get("max_active_plugs")
+        if isinstance(n_active, int) and plugs and n_active > len(plugs):
+            problems.append(f"{path}.max_active_plugs: more active plugs than plugs "
+                            f"(got {n_active}, {len(plugs)} plugs)")
+
+    kinds = {"bess_modbus": "bess", "evcs_can": "evcs"}
+    res_ids = {kind: {r.get("id") for _, r in _entries(raw, "resources", kind)}
+               for kind in ("bess", "evcs")}
+    for path, dev in devices:
+        drv = dev.get("driver")
+        if drv in kinds and isinstance(dev.get("id"), str):
+            kind = kinds[drv]
+            if dev["id"] not in res_ids[kind]:
+                choices = ", ".join(sorted(i for i in res_ids[kind] if isinstance(i, str)))
+                problems.append(f"{path}.id: {drv} device {dev['id']!r} has no resources.{kind} "
+                                f"entry of that id (expected one of {choices or 'none'})")
+        if drv == "pmu_c37118":
+            bus_ref(path, "bus", dev.get("bus"))
+        if drv == "evcs_can" and dev.get("interface") == "socketcand":
+            for key in ("host", "port"):
+                if dev.get(key) is None:
+                    problems.append(f"{path}.{key}: required for interface socketcand")
+    bus_cfg = raw.get("bus")
+    if isinstance(bus_cfg, dict) and isinstance(bus_cfg.get("zenoh"), dict):
+        for key in ("listen", "connect"):
+            for i, ep in enumerate(bus_cfg["zenoh"].get(key) or []):
+                if isinstance(ep, str) and not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/", ep):
+                    problems.append(f"bus.zenoh.{key}[{i}]: not a zenoh endpoint (got {ep!r}; "
+                                    "expected e.g. tcp/127.0.0.1:7447)")
+    return problems
