@@ -1,0 +1,175 @@
+"""Power-flow sensitivity coefficients (Christakou et al., IEEE Trans. Smart Grid 2013).
+
+Derivation
+----------
+For every PQ bus i, ``conj(S_i) = conj(E_i) sum_j Y_ij E_j`` with the injection
+``S_i = -(P_i + j Q_i)`` (load convention at the API). Differentiating with respect to the
+load ``X_l`` (``X = P`` or ``Q`` of PQ bus l) and writing ``E_j = |E_j| exp(j theta_j)``
+(so ``dE_j = E_j (j dtheta_j + d|E_j| / |E_j|)``) gives one real linear system per
+right-hand side::
+
+    J(E) [dtheta/dX_l; d|E|/dX_l] = -e_l / base      (P: first m rows, Q: last m rows)
+
+``J`` is the 2m x 2m polar load-flow Jacobian (m = number of PQ buses), the same matrix for
+every l: it is factorized ONCE per operating point and solved for all 2m right-hand sides
+(in this module: one batched LU of the stacked (K, 2m, 2m) Jacobians with the identity as
+right-hand side, i.e. one batched inverse; chunks bound the memory). This is the real 2N x 2N system of Christakou
+et al. written in polar instead of (E, conj E) coordinates; the two differ by the
+invertible change of variables ``dE = E (j dtheta + d|E|/|E|)``. The slack voltage is
+fixed, so its derivatives are 0.
+
+From the complex voltage derivatives:
+
+- branch current at the from end ``I_b = a_b E_f + c_b E_t`` (linear in E):
+  ``d|I_b|/dX = Re(conj(I_b) dI_b/dX) / |I_b|`` times the current base [A]
+  (0 where ``|I_b| = 0``, where the magnitude is not differentiable);
+- GCP power ``S_0 = E_0 conj(sum_j Y_0j E_j)`` (E_0 fixed): ``dS_0/dX = E_0 conj(sum_j Y_0j
+  dE_j/dX)``, times ``base_kva``. A load connected AT the slack bus enters the GCP power
+  one to one, so ``dpgcp_dp[slack] = dqgcp_dq[slack] = 1``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.grid.loadflow import _dense_jacobian, branch_currents_pu
+from controller.grid.network import Network
+
+__all__ = ["Sensitivities", "compute", "complex_voltage_sensitivities"]
+
+#: Upper bound on floats of one chunk of stacked Jacobians (bounds the memory to ~100 MB).
+_CHUNK_FLOATS = 12_000_000
+
+
+@dataclass(frozen=True)
+class Sensitivities:
+    """Sensitivity coefficients at one or many operating points (leading dims ``...``).
+
+    Derivatives are taken with respect to the LOAD-convention power of bus l (column axis
+    over all ``n_bus`` buses; the slack column is 0 except for the GCP power).
+
+    Attributes
+    ----------
+    dv_dp, dv_dq : ndarray, (..., n_bus, n_bus)
+        d|E_i|/dP_l [pu/kW], d|E_i|/dQ_l [pu/kvar].
+    di_dp, di_dq : ndarray, (..., n_branch, n_bus)
+        d|I_b|/dP_l [A/kW], d|I_b|/dQ_l [A/kvar] (from-end current).
+    dpgcp_dp, dpgcp_dq, dqgcp_dp, dqgcp_dq : ndarray, (..., n_bus)
+        dP_gcp/dP_l [kW/kW], dP_gcp/dQ_l [kW/kvar], dQ_gcp/dP_l, dQ_gcp/dQ_l.
+    """
+
+    dv_dp: np.ndarray
+    dv_dq: np.ndarray
+    di_dp: np.ndarray
+    di_dq: np.ndarray
+    dpgcp_dp: np.ndarray
+    dpgcp_dq: np.ndarray
+    dqgcp_dp: np.ndarray
+    dqgcp_dq: np.ndarray
+
+
+def _polar_solution(net: Network, v: np.ndarray):
+    """Yield (slice, dx, vp) per chunk: ``dx = d[theta; |E|]/d[P; Q]`` (c, 2m, 2m) [pu/kW]."""
+    y = net.ybus_dense()
+    pq = net.pq
+    m = len(pq)
+    y_pq = y[pq, :]
+    y_pp = y[np.ix_(pq, pq)]
+    chunk = max(1, _CHUNK_FLOATS // (4 * m * m * 6))
+    for s in range(0, v.shape[0], chunk):
+        vk = v[s : s + chunk]
+        vp = vk[:, pq]
+        jac = _dense_jacobian(y_pp, vp, vk @ y_pq.T)
+        dx = np.linalg.inv(jac)
+        dx *= -1.0 / net.base_kva
+        yield slice(s, s + vk.shape[0]), dx, vp
+
+
+def complex_voltage_sensitivities(net: Network, v) -> tuple[np.ndarray, np.ndarray]:
+    """dE/dP and dE/dQ of the PQ buses w.r.t. the PQ-bus loads at voltages ``v``.
+
+    Parameters
+    ----------
+    net : Network
+    v : array_like of complex, (K, n_bus)
+        Solved bus voltages [pu].
+
+    Returns
+    -------
+    de_dp, de_dq : ndarray of complex, (K, m, m)
+        [pu/kW], [pu/kvar]; rows and columns over ``net.pq``.
+    """
+    v = np.asarray(v, dtype=complex).reshape(-1, net.n_bus)
+    m = len(net.pq)
+    de = np.empty((v.shape[0], m, 2 * m), dtype=complex)
+    for sl, dx, vp in _polar_solution(net, v):
+        # dE = E (j dtheta + d|E|/|E|)
+        de[sl] = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
+    return de[:, :, :m], de[:, :, m:]
+
+
+def compute(net: Network, v) -> Sensitivities:
+    """Sensitivity coefficients of |E|, |I_branch| and GCP P/Q at solved voltages ``v``.
+
+    Parameters
+    ----------
+    net : Network
+    v : array_like of complex, (..., n_bus)
+        Converged load-flow voltages [pu] (e.g. ``LoadFlowResult.v``).
+
+    Returns
+    -------
+    Sensitivities
+        Batched over the leading dims of ``v``.
+    """
+    v = np.asarray(v, dtype=complex)
+    lead = v.shape[:-1]
+    n, nb = net.n_bus, net.n_branch
+    flat = v.reshape(-1, n)
+    k_pts = flat.shape[0]
+    pq = net.pq
+    m = len(pq)
+
+    # Branch-bus current incidence on the PQ columns: dI_b = C[b, pq] @ dE_pq.
+    c_inc = np.zeros((nb, n), dtype=complex)
+    c_inc[np.arange(nb), net.branch_from] += net.yf_from
+    c_inc[np.arange(nb), net.branch_to] += net.yf_to
+    c_pq = c_inc[:, pq]
+    y_slack_pq = np.asarray(net.ybus[net.slack, :].todense()).ravel()[pq]
+
+    dv = np.zeros((k_pts, n, 2, n))
+    di = np.zeros((k_pts, nb, 2, n))
+    ds0 = np.zeros((k_pts, 2, n), dtype=complex)
+    i_b = branch_currents_pu(net, flat)  # (K, nb)
+    i_abs = np.abs(i_b)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ihat = np.where(i_abs > 0, np.conj(i_b) / i_abs, 0.0) * net.i_base_a
+    pq_rows = pq[:, None, None]
+    for sl, dx, vp in _polar_solution(net, flat):
+        c = dx.shape[0]
+        dx4 = dx[:, m:, :].reshape(c, m, 2, m)
+        dv[sl, pq_rows, np.arange(2)[None, :, None], pq[None, None, :]] = dx4
+        de = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
+        d_i = (ihat[sl][:, :, None] * np.matmul(c_pq, de)).real  # (c, nb, 2m)
+        di[sl][:, :, :, pq] = d_i.reshape(c, nb, 2, m)
+        e0 = flat[sl, net.slack][:, None]
+        ds0[sl][:, :, pq] = (e0 * np.conj(de.transpose(0, 2, 1) @ y_slack_pq)).reshape(c, 2, m)
+    ds0 *= net.base_kva
+    ds0[:, 0, net.slack] += 1.0  # a load at the slack bus is drawn one to one at the GCP
+    ds0[:, 1, net.slack] += 1j
+
+    def rs(a, *tail):
+        return np.ascontiguousarray(a).reshape(lead + tail)
+
+    return Sensitivities(
+        dv_dp=rs(dv[:, :, 0, :], n, n),
+        dv_dq=rs(dv[:, :, 1, :], n, n),
+        di_dp=rs(di[:, :, 0, :], nb, n),
+        di_dq=rs(di[:, :, 1, :], nb, n),
+        dpgcp_dp=rs(ds0[:, 0].real, n),
+        dpgcp_dq=rs(ds0[:, 1].real, n),
+        dqgcp_dp=rs(ds0[:, 0].imag, n),
+        dqgcp_dq=rs(ds0[:, 1].imag, n),
+    )

@@ -1,0 +1,134 @@
+"""Sensitivity coefficients against central finite differences of our own load flow."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _grid_helpers import case33bw_cfg, meshed_cfg
+
+from controller.grid import sensitivity
+from controller.grid.loadflow import solve
+from controller.grid.network import build_network, nominal_injections
+
+REL_TOL = 1e-4
+
+
+def _fd_columns(net, p, q, h_kw):
+    """Central finite differences of |V|, |I|, P_gcp, Q_gcp w.r.t. P and Q of every bus."""
+    out = {}
+    for which in ("p", "q"):
+        cols_v, cols_i, cols_p, cols_q = [], [], [], []
+        for bus in range(net.n_bus):
+            dp = np.zeros(net.n_bus)
+            dp[bus] = h_kw
+            if which == "p":
+                a, b = solve(net, p + dp, q), solve(net, p - dp, q)
+            else:
+                a, b = solve(net, p, q + dp), solve(net, p, q - dp)
+            assert a.converged and b.converged
+            cols_v.append((a.v_pu - b.v_pu) / (2 * h_kw))
+            cols_i.append((a.i_a - b.i_a) / (2 * h_kw))
+            cols_p.append((a.p_gcp_kw - b.p_gcp_kw) / (2 * h_kw))
+            cols_q.append((a.q_gcp_kvar - b.q_gcp_kvar) / (2 * h_kw))
+        out[which] = (
+            np.array(cols_v).T,
+            np.array(cols_i).T,
+            np.array(cols_p),
+            np.array(cols_q),
+        )
+    return out
+
+
+def _assert_rel(analytic, fd, what):
+    scale = np.abs(fd).max()
+    assert scale > 0, f"{what}: finite differences are all zero"
+    err = np.abs(analytic - fd).max()
+    assert err <= REL_TOL * scale, f"{what}: max error {err:.3e} > {REL_TOL} x {scale:.3e}"
+
+
+def _check(net, p, q, h_kw):
+    res = solve(net, p, q)
+    assert res.converged
+    s = sensitivity.compute(net, res.v)
+    fd = _fd_columns(net, p, q, h_kw)
+    fv, fi, fp, fq = fd["p"]
+    _assert_rel(s.dv_dp, fv, "dv_dp")
+    _assert_rel(s.di_dp, fi, "di_dp")
+    _assert_rel(s.dpgcp_dp, fp, "dpgcp_dp")
+    _assert_rel(s.dqgcp_dp, fq, "dqgcp_dp")
+    fv, fi, fp, fq = fd["q"]
+    _assert_rel(s.dv_dq, fv, "dv_dq")
+    _assert_rel(s.di_dq, fi, "di_dq")
+    _assert_rel(s.dpgcp_dq, fp, "dpgcp_dq")
+    _assert_rel(s.dqgcp_dq, fq, "dqgcp_dq")
+    return s
+
+
+def test_ell_sensitivities_equal_finite_differences(ell_cfg, ell_net):
+    p, q = nominal_injections(ell_cfg, ell_net)
+    q = q + 0.2 * np.abs(p)  # some reactive load too
+    s = _check(ell_net, p, q, h_kw=1e-2)
+    # slack: voltage fixed, its columns are 0; a load at the slack is drawn 1:1 at the GCP
+    assert np.all(s.dv_dp[:, ell_net.slack] == 0) and np.all(s.dv_dp[ell_net.slack] == 0)
+    assert s.dpgcp_dp[ell_net.slack] == 1.0
+    # physics: more load lowers voltages; one kW more load is about one kW more import
+    pq = ell_net.pq
+    assert np.all(np.diag(s.dv_dp)[pq] < 0)
+    assert np.all(np.abs(s.dpgcp_dp[pq] - 1.0) < 0.1)
+
+
+def test_meshed_sensitivities_equal_finite_differences():
+    net = build_network(meshed_cfg())
+    rng = np.random.default_rng(7)
+    p = rng.uniform(200, 900, net.n_bus)
+    q = rng.uniform(-100, 300, net.n_bus)
+    p[net.slack] = q[net.slack] = 0.0
+    _check(net, p, q, h_kw=1e-1)
+
+
+def test_case33bw_sensitivities_equal_finite_differences():
+    cfg, p, q = case33bw_cfg()
+    _check(build_network(cfg), p, q, h_kw=1e-2)
+
+
+def test_batched_equals_one_point(ell_cfg, ell_net):
+    p0, q0 = nominal_injections(ell_cfg, ell_net)
+    rng = np.random.default_rng(8)
+    p = p0 * rng.uniform(0.2, 1.2, (4, 3, ell_net.n_bus))
+    q = rng.uniform(-20, 20, (4, 3, ell_net.n_bus))
+    res = solve(ell_net, p, q)
+    batch = sensitivity.compute(ell_net, res.v)
+    assert batch.dv_dp.shape == (4, 3, ell_net.n_bus, ell_net.n_bus)
+    assert batch.di_dq.shape == (4, 3, ell_net.n_branch, ell_net.n_bus)
+    assert batch.dpgcp_dp.shape == (4, 3, ell_net.n_bus)
+    for idx in [(0, 0), (3, 2), (1, 1)]:
+        one = sensitivity.compute(ell_net, res.v[idx])
+        for name in ("dv_dp", "dv_dq", "di_dp", "di_dq", "dpgcp_dp", "dpgcp_dq", "dqgcp_dp"):
+            np.testing.assert_allclose(
+                getattr(batch, name)[idx], getattr(one, name), rtol=1e-10, atol=1e-14
+            )
+
+
+def test_chunked_equals_unchunked(ell_net, monkeypatch):
+    rng = np.random.default_rng(9)
+    p = rng.uniform(-50, 150, (7, ell_net.n_bus))
+    v = solve(ell_net, p, 0 * p).v
+    whole = sensitivity.compute(ell_net, v)
+    monkeypatch.setattr(sensitivity, "_CHUNK_FLOATS", 1)  # one point per chunk
+    parts = sensitivity.compute(ell_net, v)
+    np.testing.assert_allclose(whole.dv_dp, parts.dv_dp, rtol=1e-12, atol=1e-16)
+    np.testing.assert_allclose(whole.di_dq, parts.di_dq, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("which", ["p", "q"])
+def test_complex_voltage_sensitivity_matches_magnitude(ell_net, which):
+    rng = np.random.default_rng(10)
+    p = rng.uniform(-50, 150, ell_net.n_bus)
+    v = solve(ell_net, p, 0 * p).v
+    de_dp, de_dq = sensitivity.complex_voltage_sensitivities(ell_net, v[None])
+    s = sensitivity.compute(ell_net, v)
+    pq = ell_net.pq
+    de = de_dp if which == "p" else de_dq
+    dv = (np.conj(v[pq] / np.abs(v[pq]))[:, None] * de[0]).real
+    ref = (s.dv_dp if which == "p" else s.dv_dq)[np.ix_(pq, pq)]
+    np.testing.assert_allclose(dv, ref, atol=1e-14)
