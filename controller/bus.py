@@ -1,0 +1,431 @@
+"""The message bus: an eclipse-zenoh session with the site's key space and the JSON codec.
+
+Key space (all under the site prefix, e.g. ``ell``)::
+
+    <prefix>/meas/<device>     measurements (BessMeasurement, EvcsMeasurement, PmuMeasurement)
+    <prefix>/cmd/<device>      set-points (BessSetpoint, EvcsSetpoint) with valid_until
+    <prefix>/health/<comp>     Health of a driver or controller component
+    <prefix>/alive/<comp>      liveliness token of a running component (presence)
+    <prefix>/plan/<yyyy-mm-dd> day-ahead dispatch plan (PlanMessage)
+    <prefix>/state/grid        estimated grid state (GridState)
+    <prefix>/mpc/solve         solver statistics (SolverStats)
+
+A :class:`Bus` is a zenoh peer (or client of routers) with explicit endpoints and multicast
+scouting off unless the config turns it on. Subscriber callbacks run on zenoh's threads; use
+:meth:`Bus.subscribe_queue` to receive into an asyncio loop. Malformed payloads are dropped,
+counted (``bus.counters["malformed"]``) and logged, never raised into the caller.
+Closing the bus undeclares every subscriber and token and closes the session: no callback
+runs after :meth:`Bus.close` returns.
+
+This module imports only :mod:`controller.messages` and :mod:`controller.errors`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import json
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import zenoh
+
+from controller.errors import EvDispatchError
+from controller.messages import MessageError, decode, encode
+
+log = logging.getLogger(__name__)
+
+
+class BusError(EvDispatchError):
+    """The bus could not be opened or used (bad endpoint, closed session, bad key)."""
+
+
+# --------------------------------------------------------------------------- keys
+
+
+class keys:  # noqa: N801 - a namespace of key builders, used as ``keys.meas(...)``
+    """Key expressions of the site's key space (see the module docstring)."""
+
+    _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
+
+    @classmethod
+    def _check(cls, part: str, what: str) -> str:
+        if not isinstance(part, str) or not cls._CHUNK.match(part):
+            raise BusError(f"invalid {what} {part!r} for a bus key (letters, digits, _ . - /)")
+        return part
+
+    @classmethod
+    def meas(cls, prefix: str, device: str) -> str:
+        return f"{cls._check(prefix, 'prefix')}/meas/{cls._check(device, 'device id')}"
+
+    @classmethod
+    def cmd(cls, prefix: str, device: str) -> str:
+        return f"{cls._check(prefix, 'prefix')}/cmd/{cls._check(device, 'device id')}"
+
+    @classmethod
+    def health(cls, prefix: str, component: str) -> str:
+        return f"{cls._check(prefix, 'prefix')}/health/{cls._check(component, 'component')}"
+
+    @classmethod
+    def alive(cls, prefix: str, component: str) -> str:
+        return f"{cls._check(prefix, 'prefix')}/alive/{cls._check(component, 'component')}"
+
+    @classmethod
+    def plan(cls, prefix: str, day: dt.date | str) -> str:
+        text = day.isoformat() if isinstance(day, dt.date) else str(day)
+        if not re.match(r"^\d{4}-\d{2}-\d{2}$", text):
+            raise BusError(f"invalid plan day {day!r}: expected yyyy-mm-dd")
+        return f"{cls._check(prefix, 'prefix')}/plan/{text}"
+
+    @classmethod
+    def grid_state(cls, prefix: str) -> str:
+        return f"{cls._check(prefix, 'prefix')}/state/grid"
+
+    @classmethod
+    def mpc_solve(cls, prefix: str) -> str:
+        return f"{cls._check(prefix, 'prefix')}/mpc/solve"
+
+    @classmethod
+    def all(cls, prefix: str, family: str) -> str:
+        """Wildcard over one family, e.g. ``all("ell", "meas")`` -> ``ell/meas/**``."""
+        return f"{cls._check(prefix, 'prefix')}/{cls._check(family, 'family')}/**"
+
+
+# --------------------------------------------------------------------------- config
+
+
+def _get(obj: Any, name: str, default: Any = None) -> Any:
+    if isinstance(obj, Mapping):
+        return obj.get(name, default)
+    return getattr(obj, name, default)
+
+
+def zenoh_config(zcfg: Any) -> zenoh.Config:
+    """Build a :class:`zenoh.Config` from the ``bus.zenoh`` section (model or mapping).
+
+    Parameters
+    ----------
+    zcfg : object or mapping
+        With ``mode`` ("peer" | "client"), ``listen`` and ``connect`` (lists of zenoh
+        endpoints such as ``tcp/127.0.0.1:7447``) and ``multicast`` (bool, default False).
+    """
+    mode = _get(zcfg, "mode", "peer") or "peer"
+    if mode not in ("peer", "client"):
+        raise BusError(f"bus.zenoh.mode must be 'peer' or 'client', got {mode!r}")
+    listen = list(_get(zcfg, "listen", []) or [])
+    connect = list(_get(zcfg, "connect", []) or [])
+    conf: dict[str, Any] = {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": bool(_get(zcfg, "multicast", False))}},
+        "connect": {
+            "endpoints": connect,
+            # Reconnect to a peer that is down quickly at first, then back off.
+            "retry": {"period_init_ms": 100, "period_max_ms": 2000, "period_increase_factor": 2},
+        },
+    }
+    if mode == "peer":
+        conf["listen"] = {"endpoints": listen}
+    try:
+        return zenoh.Config.from_json5(json.dumps(conf))
+    except zenoh.ZError as exc:
+        raise BusError(f"invalid zenoh configuration {conf}: {exc}") from None
+
+
+# --------------------------------------------------------------------------- bus
+
+
+class Subscription:
+    """A declared subscriber; ``close()`` undeclares it. ``received``/``malformed`` count."""
+
+    def __init__(self, bus: Bus, key_expr: str):
+        self.bus = bus
+        self.key_expr = key_expr
+        self.received = 0
+        self.malformed = 0
+        self._zsub = None
+        self._closed = False
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._zsub is not None:
+            try:
+                self._zsub.undeclare()
+            except zenoh.ZError:  # already gone with the session
+                pass
+        self.bus._forget(self)
+
+
+class QueueSubscription(Subscription):
+    """A subscription delivering ``(key, message)`` tuples into an asyncio queue.
+
+    ``overflow`` counts messages dropped because the queue was full (oldest dropped first).
+    """
+
+    def __init__(self, bus: Bus, key_expr: str, loop: asyncio.AbstractEventLoop, maxsize: int):
+        super().__init__(bus, key_expr)
+        self.loop = loop
+        self.queue: asyncio.Queue = asyncio.Queue(maxsize=maxsize)
+        self.overflow = 0
+
+    def _put(self, item) -> None:  # runs in the loop thread
+        if self._closed:
+            return
+        if self.queue.full():
+            self.queue.get_nowait()
+            self.overflow += 1
+        self.queue.put_nowait(item)
+
+    async def get(self):
+        """Next ``(key, message)``."""
+        return await self.queue.get()
+
+
+class Bus:
+    """A zenoh session speaking the evdispatch message codec.
+
+    Use :meth:`Bus.open` (also a context manager). ``counters`` holds ``published``,
+    ``received``, ``malformed`` and ``callback_errors``.
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str):
+        self._session = session
+        self.prefix = keys._check(prefix, "prefix")
+        self.counters = {"published": 0, "received": 0, "malformed": 0, "callback_errors": 0}
+        self._lock = threading.Lock()
+        self._subs: list[Subscription] = []
+        self._tokens: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        self._closed = False
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, bus_cfg: Any) -> Bus:
+        """Open a session from the ``bus`` config section (model or mapping).
+
+        Parameters
+        ----------
+        bus_cfg : object or mapping
+            ``prefix`` (str) and ``zenoh`` (see :func:`zenoh_config`).
+
+        Raises
+        ------
+        BusError
+            The endpoints are invalid or (in client mode) no router is reachable.
+        """
+        prefix = _get(bus_cfg, "prefix", "site")
+        conf = zenoh_config(_get(bus_cfg, "zenoh", {}) or {})
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot open the zenoh session: {exc}") from None
+        return cls(session, prefix)
+
+    def close(self) -> None:
+        """Undeclare every subscriber and token, then close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        for sub in list(self._subs):
+            sub.close()
+        for token in self._tokens:
+            try:
+                token.undeclare()
+            except zenoh.ZError:
+                pass
+        self._tokens.clear()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._publishers.clear()
+        self._session.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[name] = self.counters.get(name, 0) + n
+
+    def _forget(self, sub: Subscription) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError("the bus is closed")
+
+    # -- publish -----------------------------------------------------------------------------
+
+    def publish(self, key: str, msg) -> None:
+        """Encode a message and put it on ``key`` (express: not batched, lowest latency)."""
+        self.publish_raw(key, encode(msg))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        """Put raw bytes on ``key`` (tools and tests; normal code uses :meth:`publish`)."""
+        pub = self._publisher(key)
+        try:
+            pub.put(payload)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot publish on {key!r}: {exc}") from None
+        self._count("published")
+
+    def _publisher(self, key: str):
+        self._check_open()
+        with self._lock:
+            pub = self._publishers.get(key)
+        if pub is None:
+            try:
+                pub = self._session.declare_publisher(
+                    key, encoding="application/json", express=True
+                )
+            except zenoh.ZError as exc:
+                raise BusError(f"cannot publish on {key!r}: {exc}") from None
+            with self._lock:
+                if len(self._publishers) >= 1024:  # bound the cache (keys are few in practice)
+                    self._publishers.pop(next(iter(self._publishers))).undeclare()
+                self._publishers[key] = pub
+        return pub
+
+    def has_subscribers(self, key: str) -> bool:
+        """Whether a subscriber anywhere on the bus (this session included) matches ``key``."""
+        return bool(self._publisher(key).matching_status.matching)
+
+    def wait_subscribers(self, key: str, timeout_s: float = 5.0) -> bool:
+        """Block until :meth:`has_subscribers` (subscriptions propagate asynchronously)."""
+        deadline = time.monotonic() + timeout_s
+        while not self.has_subscribers(key):
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    async def await_subscribers(self, key: str, timeout_s: float = 5.0) -> bool:
+        """:meth:`wait_subscribers` for asyncio code (does not block the loop)."""
+        deadline = time.monotonic() + timeout_s
+        while not self.has_subscribers(key):
+            if time.monotonic() > deadline:
+                return False
+            await asyncio.sleep(0.005)
+        return True
+
+    # -- subscribe ---------------------------------------------------------------------------
+
+    def _declare(self, sub: Subscription, deliver: Callable[[str, Any], None], expected) -> None:
+        def handler(sample: zenoh.Sample) -> None:
+            if sub._closed or self._closed:
+                return
+            key = str(sample.key_expr)
+            try:
+                msg = decode(sample.payload.to_bytes(), expected)
+            except MessageError as exc:
+                sub.malformed += 1
+                self._count("malformed")
+                log.warning("dropped malformed message on %s: %s", key, exc)
+                return
+            sub.received += 1
+            self._count("received")
+            try:
+                deliver(key, msg)
+            except Exception:  # a consumer's bug must not kill zenoh's thread
+                self._count("callback_errors")
+                log.exception("subscriber callback for %s failed", key)
+
+        self._check_open()
+        try:
+            sub._zsub = self._session.declare_subscriber(sub.key_expr, handler)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot subscribe to {sub.key_expr!r}: {exc}") from None
+        with self._lock:
+            self._subs.append(sub)
+
+    def subscribe(
+        self, key_expr: str, callback: Callable[[str, Any], None], expected=None
+    ) -> Subscription:
+        """Call ``callback(key, message)`` for every valid message matching ``key_expr``.
+
+        Parameters
+        ----------
+        key_expr : str
+            Zenoh key expression (wildcards ``*`` and ``**`` allowed).
+        callback : callable
+            Runs on a zenoh thread; keep it short and thread-safe.
+        expected : type or tuple of types, optional
+            Message classes accepted; others count as malformed.
+        """
+        sub = Subscription(self, key_expr)
+        self._declare(sub, callback, expected)
+        return sub
+
+    def subscribe_queue(
+        self, key_expr: str, expected=None, maxsize: int = 1000
+    ) -> QueueSubscription:
+        """Like :meth:`subscribe`, delivering into an asyncio queue of the running loop."""
+        loop = asyncio.get_running_loop()
+        sub = QueueSubscription(self, key_expr, loop, maxsize)
+
+        def deliver(key, msg):
+            try:
+                loop.call_soon_threadsafe(sub._put, (key, msg))
+            except RuntimeError:  # loop already closed: the consumer is gone
+                pass
+
+        self._declare(sub, deliver, expected)
+        return sub
+
+    # -- liveliness --------------------------------------------------------------------------
+
+    def declare_token(self, key: str):
+        """Declare a liveliness token on ``key`` (undeclared on close or session loss)."""
+        self._check_open()
+        try:
+            token = self._session.liveliness().declare_token(key)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot declare liveliness token {key!r}: {exc}") from None
+        self._tokens.append(token)
+        return token
+
+    def subscribe_alive(
+        self, key_expr: str, callback: Callable[[str, bool], None], history: bool = True
+    ) -> Subscription:
+        """Call ``callback(key, alive)`` when a liveliness token appears (True) or goes (False).
+
+        With ``history`` the tokens already present are reported at once.
+        """
+        self._check_open()
+        sub = Subscription(self, key_expr)
+
+        def handler(sample: zenoh.Sample) -> None:
+            if sub._closed or self._closed:
+                return
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self._count("callback_errors")
+                log.exception("liveliness callback for %s failed", key_expr)
+
+        try:
+            sub._zsub = self._session.liveliness().declare_subscriber(
+                key_expr, handler, history=history
+            )
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot subscribe to liveliness {key_expr!r}: {exc}") from None
+        with self._lock:
+            self._subs.append(sub)
+        return sub

@@ -1,0 +1,213 @@
+"""The shared driver lifecycle (drivers/base.py) with a minimal in-memory device.
+
+The device here is a plain object standing in for hardware; the code under test (the base
+lifecycle, the bus, the codec) is the production code. Protocol drivers are tested against
+their simulators over real sockets in the other test modules.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import time
+
+from controller.bus import keys
+from controller.messages import BessMeasurement, BessSetpoint, Health
+from drivers.base import Driver
+
+
+class Device:
+    def __init__(self):
+        self.up = True
+        self.p_kw = 1.0
+        self.written: list = []
+
+
+class MemDriver(Driver):
+    kind = "mem"
+    measurement_type = BessMeasurement
+    setpoint_type = BessSetpoint
+
+    def __init__(self, device, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.device = device
+        self.connect_times: list[float] = []
+
+    async def connect(self):
+        self.connect_times.append(time.monotonic())
+        if not self.device.up:
+            raise ConnectionRefusedError("device down")
+
+    async def read(self):
+        if not self.device.up:
+            raise ConnectionResetError("lost")
+        return BessMeasurement(
+            device=self.device_id,
+            valid=True,
+            p_kw=self.device.p_kw,
+            p_charge_max_kw=10.0,
+            p_discharge_max_kw=5.0,
+            ts=self.now(),
+        )
+
+    async def write(self, sp):
+        self.device.written.append((sp.p_kw, sp.q_kvar))
+
+    async def close(self):
+        pass
+
+    def clamp(self, sp):
+        if self.last is None:
+            return None
+        p = min(max(sp.p_kw, -self.last.p_discharge_max_kw), self.last.p_charge_max_kw)
+        return sp if p == sp.p_kw else sp.model_copy(update={"p_kw": p})
+
+    async def on_expired(self, sp):
+        self.device.written.append("safe")
+
+
+def collector(bus, family):
+    sub = bus.subscribe_queue(keys.all(bus.prefix, family))
+    return sub
+
+
+async def drain(sub):
+    out = []
+    while not sub.queue.empty():
+        out.append(sub.queue.get_nowait()[1])
+    return out
+
+
+def until(cond, timeout_s=5.0):
+    async def wait():
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            assert time.monotonic() < deadline, "condition not reached"
+            await asyncio.sleep(0.01)
+
+    return wait()
+
+
+def test_polls_publishes_and_reconnects(bus_pair, arun):
+    a, b = bus_pair
+    dev = Device()
+    poll = 0.05
+
+    async def main():
+        meas = collector(a, "meas")
+        health = collector(a, "health")
+        alive = []
+        a.subscribe_alive(keys.all(a.prefix, "alive"), lambda k, up: alive.append(up))
+        drv = MemDriver(dev, {"id": "M1", "poll_s": poll, "timeout_s": 0.05}, b, backoff_max_s=0.2)
+        task = asyncio.create_task(drv.run())
+        try:
+            await until(lambda: meas.queue.qsize() >= 3 and alive == [True])
+            ms = await drain(meas)
+            assert all(m.valid and m.p_kw == 1.0 and m.device == "M1" for m in ms)
+            assert [m.seq for m in ms] == list(range(ms[0].seq, ms[0].seq + len(ms)))
+            hs = await drain(health)
+            assert hs and isinstance(hs[-1], Health) and hs[-1].status == "ok"
+
+            dev.up = False
+            t_down = time.monotonic()
+            item = await asyncio.wait_for(meas.get(), 1)
+            while item[1].valid:
+                item = await asyncio.wait_for(meas.get(), 1)
+            assert time.monotonic() - t_down < 2 * poll + 0.05  # invalid within 2 polls
+            bad = item[1]
+            assert bad.p_kw is None and bad.soc is None
+            await asyncio.sleep(0.8)
+            assert drv.counters["connect_errors"] >= 3
+            gaps = [
+                b - a for a, b in zip(drv.connect_times[1:], drv.connect_times[2:], strict=False)
+            ]
+            assert gaps[0] < gaps[-1] <= 0.2 + 2 * poll  # exponential, capped
+            hs = await drain(health)
+            assert hs[-1].status == "down" and "connect failed" in hs[-1].detail
+            await drain(meas)
+
+            dev.up = True
+            await until(lambda: drv.connected and drv.counters["reconnects"] == 1)
+            item = await asyncio.wait_for(meas.get(), 1)
+            while not item[1].valid:  # invalid ones still in flight
+                item = await asyncio.wait_for(meas.get(), 1)
+            assert item[1].p_kw == 1.0
+        finally:
+            drv.stop()
+            await asyncio.wait_for(task, 2)
+            meas.close()
+            health.close()
+        await until(lambda: alive[-1] is False)
+
+    arun(main())
+
+
+def test_setpoint_rules(bus_pair, arun):
+    a, b = bus_pair
+    dev = Device()
+
+    async def main():
+        drv = MemDriver(dev, {"id": "M2", "poll_s": 0.05}, b)
+        task = asyncio.create_task(drv.run())
+        key = keys.cmd(a.prefix, "M2")
+        now = dt.datetime.now(dt.UTC)
+        later = now + dt.timedelta(seconds=30)
+        try:
+            await until(lambda: drv.last is not None)
+            assert await a.await_subscribers(key)
+            a.publish(key, BessSetpoint(device="M2", p_kw=3.0, valid_until=now, ts=now))
+            a.publish(key, BessSetpoint(device="OTHER", p_kw=3.0, valid_until=later, ts=now))
+            a.publish_raw(key, b'{"v":1,"kind":"bess.cmd"}')
+            a.publish(key, BessSetpoint(device="M2", p_kw=50.0, valid_until=later, ts=now))
+            await until(lambda: len(dev.written) == 1)
+            assert dev.written == [(10.0, 0.0)]  # clamped to the live charge limit
+            old = now - dt.timedelta(seconds=1)
+            a.publish(key, BessSetpoint(device="M2", p_kw=-1.0, valid_until=later, ts=old))
+            soon = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=0.3)
+            a.publish(key, BessSetpoint(device="M2", p_kw=-2.0, valid_until=soon))
+            await until(lambda: len(dev.written) == 2)
+            assert dev.written[1] == (-2.0, 0.0)
+            await until(lambda: "safe" in dev.written)  # the set-point in force expired
+            c = drv.counters
+            assert (
+                c["setpoints_expired"],
+                c["setpoints_rejected"],
+                c["setpoints_stale"],
+                c["setpoints_clamped"],
+                c["setpoints_applied"],
+                c["setpoints_expired_active"],
+            ) == (1, 1, 1, 1, 2, 1)
+            assert b.counters["malformed"] == 1
+        finally:
+            drv.stop()
+            await asyncio.wait_for(task, 2)
+
+    arun(main())
+
+
+def test_setpoint_while_down_is_applied_on_reconnect(bus_pair, arun):
+    a, b = bus_pair
+    dev = Device()
+    dev.up = False
+
+    async def main():
+        drv = MemDriver(dev, {"id": "M3", "poll_s": 0.05}, b, backoff_max_s=0.1)
+        task = asyncio.create_task(drv.run())
+        key = keys.cmd(a.prefix, "M3")
+        try:
+            assert await a.await_subscribers(key)
+            later = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=30)
+            a.publish(key, BessSetpoint(device="M3", p_kw=0.5, valid_until=later))
+            await until(lambda: drv._pending is not None)
+            assert dev.written == []
+            # no live limits yet: the clamp rejects until the first valid read
+            dev.up = True
+            await until(lambda: drv.connected)
+            await until(lambda: drv.counters["setpoints_rejected"] == 1)
+            a.publish(key, BessSetpoint(device="M3", p_kw=0.5, valid_until=later))
+            await until(lambda: dev.written == [(0.5, 0.0)])
+        finally:
+            drv.stop()
+            await asyncio.wait_for(task, 2)
+
+    arun(main())
