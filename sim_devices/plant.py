@@ -1,0 +1,422 @@
+"""The ELL grid twin: realization profiles + simulated device powers -> load flow -> phasors.
+
+At every :meth:`Plant.step` the plant
+
+1. advances the device simulators' physics (``sim.step(dt_s)``; BESS converters, chargers),
+2. builds the per-bus injections in LOAD convention,
+   ``p_node = p_load - p_pv + p_evcs + p_bess`` (and likewise q), from the realization
+   profiles of the uncontrollable resources at ``clock.now()`` and the devices' ``p_kw`` /
+   ``q_kvar``,
+3. solves our Newton-Raphson load flow (:func:`controller.grid.loadflow.solve`, warm-started
+   from the previous step) and keeps the result as :attr:`Plant.state`,
+4. hands every attached PMU simulator the true phasors of its bus (voltage; for a PMU with a
+   current channel the GCP current at the slack bus, else the current entering the first
+   branch that starts at its bus).
+
+Profiles come from arrays (:class:`Profiles`) or, for a date of the data sets, from
+:func:`load_profiles`: SimBench load profiles (scaled to the loads' ``p_peak_kw``) and PV
+from the Payerne irradiance through the pvlib chain of :mod:`controller.forecast.pv` when the
+date is covered (June 2016), else the SimBench PV profiles (scaled to ``kwp``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from controller.errors import DataError
+from controller.grid import loadflow
+from controller.grid.network import Network, build_network
+
+log = logging.getLogger(__name__)
+
+SQRT3 = math.sqrt(3.0)
+
+#: SimBench 2016 profiles: local wall-clock time with DST (92 rows on 27 March, 100 on 30 Oct).
+_SIMBENCH_LOAD = Path("simbench-profiles") / "load_profiles_2016_15min.csv.gz"
+_SIMBENCH_PV = Path("simbench-profiles") / "pv_profiles_2016_15min.csv.gz"
+
+
+# --------------------------------------------------------------------------- profiles
+
+
+@dataclass
+class Profiles:
+    """Realization profiles of the uncontrollable resources (piecewise linear in time).
+
+    Attributes
+    ----------
+    times : DatetimeIndex
+        Sample instants, tz-aware UTC, increasing.
+    p_load_kw, q_load_kvar : dict of str to ndarray
+        Per load id, (T,) consumption [kW], [kvar] (load convention).
+    p_pv_kw : dict of str to ndarray
+        Per PV id, (T,) AC generation >= 0 [kW] (the plant applies the minus sign).
+
+    Before the first and after the last sample the edge values hold.
+    """
+
+    times: pd.DatetimeIndex
+    p_load_kw: dict[str, np.ndarray] = field(default_factory=dict)
+    q_load_kvar: dict[str, np.ndarray] = field(default_factory=dict)
+    p_pv_kw: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.times = pd.DatetimeIndex(self.times)
+        if self.times.tz is None:
+            raise DataError("Profiles.times must be tz-aware (UTC)")
+        self.times = self.times.tz_convert("UTC")
+        self._t_s = (self.times.asi8 / 1e9).astype(float)
+        n = len(self.times)
+        for name in ("p_load_kw", "q_load_kvar", "p_pv_kw"):
+            d = getattr(self, name)
+            for rid, arr in d.items():
+                a = np.asarray(arr, dtype=float)
+                if a.shape != (n,):
+                    raise DataError(f"Profiles.{name}[{rid}] has shape {a.shape}, times {n}")
+                d[rid] = a
+
+    def at(self, t: dt.datetime) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
+        """Values at instant ``t`` (aware): (p_load_kw, q_load_kvar, p_pv_kw) per id."""
+        x = t.timestamp()
+
+        def f(d):
+            return {k: float(np.interp(x, self._t_s, v)) for k, v in d.items()}
+
+        return f(self.p_load_kw), f(self.q_load_kvar), f(self.p_pv_kw)
+
+
+def _local_quarter_hours(day: dt.date, tz) -> pd.DatetimeIndex:
+    start = pd.Timestamp(day).tz_localize(tz)
+    end = pd.Timestamp(day + dt.timedelta(days=1)).tz_localize(tz)
+    return pd.date_range(start, end, freq="15min", inclusive="left")
+
+
+def _simbench_day(path: Path, columns: list[str], day: dt.date, tz) -> tuple[pd.DatetimeIndex,
+                                                                             pd.DataFrame]:
+    """Rows of SimBench columns for one local day, with their UTC instants."""
+    if not path.exists():
+        raise DataError(f"SimBench profiles not found: {path}")
+    df = pd.read_csv(path, usecols=["time", *columns])
+    stamp = pd.to_datetime(df["time"], format="%d.%m.%Y %H:%M")
+    mask = (stamp.dt.date == day).to_numpy()
+    if not mask.any():
+        raise DataError(f"{path}: no rows on {day} (the profiles cover 2016)")
+    local = pd.DatetimeIndex(stamp[mask])
+    expected = len(_local_quarter_hours(day, tz))
+    values = df.loc[mask, columns].to_numpy()
+    if len(local) == expected:
+        utc = local.tz_localize(tz, ambiguous="infer", nonexistent="shift_forward")
+    else:  # not the site's DST rule: map by wall-clock quarter of the local day
+        utc = _local_quarter_hours(day, tz)
+        by_quarter = dict(zip(local.hour * 4 + local.minute // 15, range(len(local)),
+                              strict=True))
+        rows = [by_quarter.get(h * 4 + m // 15, 0) for h, m in zip(utc.hour, utc.minute,
+                                                                   strict=True)]
+        values = values[rows]
+    return utc.tz_convert("UTC"), pd.DataFrame(values, columns=columns)
+
+
+def load_profiles(cfg, day: dt.date, data_dir: str | Path | None = None,
+                  pv_source: str = "auto") -> Profiles:
+    """Realization profiles of the site's loads and PV plants for one local day.
+
+    Parameters
+    ----------
+    cfg : SiteConfig
+    day : datetime.date
+        Local day of the site (SimBench covers 2016).
+    data_dir : path, optional
+        The data folder (default :func:`controller.paths.data_dir`).
+    pv_source : {"auto", "payerne", "simbench"}
+        "payerne": measured Payerne GHI and temperature through the pvlib chain (June 2016
+        only); "simbench": SimBench PV profiles (``history: simbench:PVk`` of the plant, else
+        PV1, PV2, ... in config order) times ``kwp``; "auto": Payerne when it covers the day.
+
+    Returns
+    -------
+    Profiles
+        15-min samples of the local day (UTC index; 92 / 100 on DST days), loads
+        ``p = p_pu * p_peak_kw``, ``q = q_pu * q_peak_kvar / max|q_pu|`` if ``q_peak_kvar``
+        is given else ``q_pu * p_peak_kw``.
+    """
+    from controller.paths import data_dir as _data_dir
+
+    root = Path(data_dir) if data_dir is not None else _data_dir()
+    tz = cfg.tz
+    res = cfg.resources
+    profiles = {}
+    for ld in res.loads:
+        hist = ld.history or ""
+        if not hist.startswith("simbench:"):
+            raise DataError(f"load {ld.id}: history {hist!r} is not 'simbench:<profile>'")
+        profiles[ld.id] = hist.split(":", 1)[1]
+    cols = sorted({f"{p}_{k}" for p in profiles.values() for k in ("pload", "qload")})
+    times, table = _simbench_day(root / _SIMBENCH_LOAD, cols, day, tz) if cols else \
+        (_local_quarter_hours(day, tz).tz_convert("UTC"), pd.DataFrame())
+    p_load, q_load = {}, {}
+    for ld in res.loads:
+        name = profiles[ld.id]
+        p_pu = table[f"{name}_pload"].to_numpy()
+        q_pu = table[f"{name}_qload"].to_numpy()
+        p_load[ld.id] = p_pu * float(ld.p_peak_kw)
+        if ld.q_peak_kvar is not None:
+            peak = float(np.max(np.abs(q_pu))) or 1.0
+            q_load[ld.id] = q_pu / peak * float(ld.q_peak_kvar)
+        else:
+            q_load[ld.id] = q_pu * float(ld.p_peak_kw)
+    p_pv = _pv_profiles(cfg, day, times, root, pv_source)
+    return Profiles(times, p_load, q_load, p_pv)
+
+
+def _pv_profiles(cfg, day, times, root: Path, source: str) -> dict[str, np.ndarray]:
+    plants = list(cfg.resources.pv)
+    if not plants:
+        return {}
+    if source not in ("auto", "payerne", "simbench"):
+        raise ValueError(f"pv_source must be auto, payerne or simbench, got {source!r}")
+    if source in ("auto", "payerne"):
+        try:
+            from controller.forecast import pv as pvmod
+
+            weather = pvmod.read_payerne(root)
+            site = cfg.site
+            got = pvmod.realized_pv_kw(weather, times, 900.0,
+                                       [pvmod.PvPlant.from_config(p) for p in plants],
+                                       site.latitude, site.longitude, site.altitude_m)
+        except (ImportError, DataError, AttributeError, TypeError, KeyError, ValueError) as exc:
+            if source == "payerne":
+                raise DataError(f"PV from Payerne unavailable: {exc}") from exc
+            got = None
+        if got is not None:
+            return {k: np.asarray(v, dtype=float) for k, v in got.items()}
+        if source == "payerne":
+            raise DataError(f"the Payerne weather does not cover {day}")
+    names = []
+    for k, p in enumerate(plants):
+        hist = getattr(p, "history", None) or ""
+        names.append(hist.split(":", 1)[1] if hist.startswith("simbench:") else f"PV{k % 8 + 1}")
+    _, table = _simbench_day(root / _SIMBENCH_PV, sorted(set(names)), day, cfg.tz)
+    return {p.id: np.clip(table[n].to_numpy(), 0.0, None) * float(p.kwp)
+            for p, n in zip(plants, names, strict=True)}
+
+
+# --------------------------------------------------------------------------- plant
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """The true state of the grid twin after one step.
+
+    Attributes
+    ----------
+    t : datetime
+        Simulated instant (aware UTC).
+    bus_ids : list of str
+    v : ndarray of complex, (n_bus,)
+        Bus voltages [pu].
+    p_kw, q_kvar : ndarray, (n_bus,)
+        Injections solved, load convention [kW], [kvar].
+    p_gcp_kw, q_gcp_kvar : float
+        GCP power, import > 0 [kW], [kvar].
+    losses_kw : float
+    i_a : ndarray, (n_branch,)
+        Branch current magnitudes [A].
+    converged : bool
+    parts_kw : dict of str to float
+        Active power per resource id, load convention (loads > 0, PV < 0, devices as read).
+    """
+
+    t: dt.datetime
+    bus_ids: list[str]
+    v: np.ndarray
+    p_kw: np.ndarray
+    q_kvar: np.ndarray
+    p_gcp_kw: float
+    q_gcp_kvar: float
+    losses_kw: float
+    i_a: np.ndarray
+    converged: bool
+    parts_kw: dict[str, float]
+
+
+class Plant:
+    """Grid twin of a site: profiles + device simulators -> load flow -> PMU phasors.
+
+    Parameters
+    ----------
+    cfg : SiteConfig
+    clock : SimClock
+    profiles : Profiles, optional
+        Realizations of the loads and PV (none: those resources at 0).
+    devices : mapping of str to simulator, optional
+        Resource id (``resources.bess`` / ``resources.evcs``) -> simulator with ``p_kw``,
+        ``q_kvar`` and ``step(dt_s)``.
+    pmus : iterable of PmuSimulator, optional
+        Simulators fed with the phasors of their bus (``bus_id``).
+    net : Network, optional
+        Default ``build_network(cfg)``.
+    f_hz : float, optional
+        System frequency streamed to the PMUs (default the config's nominal).
+
+    Attributes
+    ----------
+    state : PlantState or None
+        Result of the last step.
+    counters : dict
+        ``steps``, ``not_converged``.
+    """
+
+    def __init__(self, cfg, clock, profiles: Profiles | None = None, *,
+                 devices: Mapping[str, Any] | None = None, pmus=(), net: Network | None = None,
+                 f_hz: float | None = None):
+        self.cfg = cfg
+        self.clock = clock
+        self.profiles = profiles
+        self.net = net if net is not None else build_network(cfg)
+        self.f_hz = float(f_hz if f_hz is not None else cfg.grid.f_hz)
+        self.rocof_hz_s = 0.0
+        res = cfg.resources
+        self._load_bus = {ld.id: self.net.bus_index(ld.bus) for ld in res.loads}
+        self._pv_bus = {pv.id: self.net.bus_index(pv.bus) for pv in res.pv}
+        self._device_bus = {r.id: self.net.bus_index(r.bus) for r in [*res.bess, *res.evcs]}
+        self.devices: dict[str, Any] = {}
+        for rid, sim in (devices or {}).items():
+            self.attach(rid, sim)
+        self.pmus: list[Any] = []
+        for pmu in pmus:
+            self.attach_pmu(pmu)
+        self.state: PlantState | None = None
+        self.counters = {"steps": 0, "not_converged": 0}
+        self._v: np.ndarray | None = None
+        self._last_elapsed: float | None = None
+
+    def attach(self, resource_id: str, sim: Any) -> None:
+        """Add a device simulator for a BESS or EVCS resource of the config."""
+        if resource_id not in self._device_bus:
+            known = ", ".join(sorted(self._device_bus)) or "none"
+            raise KeyError(f"no bess/evcs resource {resource_id!r} (known: {known})")
+        self.devices[resource_id] = sim
+
+    def attach_pmu(self, pmu: Any) -> None:
+        """Add a PMU simulator (its ``bus_id`` must be a bus of the grid)."""
+        self.net.bus_index(pmu.bus_id)
+        self.pmus.append(pmu)
+
+    # ------------------------------------------------------------------ physics
+
+    def injections(self, t: dt.datetime) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """Per-bus injections at ``t`` (load convention) and the active power per resource.
+
+        Returns
+        -------
+        p_kw, q_kvar : ndarray, (n_bus,)
+        parts_kw : dict of str to float
+        """
+        n = self.net.n_bus
+        p, q = np.zeros(n), np.zeros(n)
+        parts: dict[str, float] = {}
+        if self.profiles is not None:
+            pl, ql, ppv = self.profiles.at(t)
+            for rid, i in self._load_bus.items():
+                p[i] += pl.get(rid, 0.0)
+                q[i] += ql.get(rid, 0.0)
+                parts[rid] = pl.get(rid, 0.0)
+            for rid, i in self._pv_bus.items():
+                p[i] -= ppv.get(rid, 0.0)
+                parts[rid] = -ppv.get(rid, 0.0)
+        for rid, sim in self.devices.items():
+            i = self._device_bus[rid]
+            pk, qk = float(sim.p_kw), float(sim.q_kvar)
+            p[i] += pk
+            q[i] += qk
+            parts[rid] = pk
+        return p, q, parts
+
+    def step(self, dt_s: float, step_devices: bool = True) -> PlantState:
+        """Advance the devices by ``dt_s`` simulated seconds, then solve the load flow at
+        ``clock.now()`` and update the PMUs.
+
+        Parameters
+        ----------
+        dt_s : float
+            Simulated time since the previous step [s].
+        step_devices : bool
+            Call ``step(dt_s)`` of every attached device simulator first.
+        """
+        if step_devices and dt_s > 0:
+            for sim in self.devices.values():
+                sim.step(dt_s)
+        t = self.clock.now()
+        p, q, parts = self.injections(t)
+        res = loadflow.solve(self.net, p, q, v0=self._v)
+        converged = bool(res.converged)
+        if converged:
+            self._v = res.v
+        else:
+            self.counters["not_converged"] += 1
+            log.warning("plant: load flow did not converge at %s (mismatch %.3g kVA)",
+                        t.isoformat(), float(res.max_mismatch_kva))
+        self.counters["steps"] += 1
+        self.state = PlantState(
+            t=t, bus_ids=list(self.net.bus_ids), v=np.asarray(res.v), p_kw=p, q_kvar=q,
+            p_gcp_kw=float(res.p_gcp_kw), q_gcp_kvar=float(res.q_gcp_kvar),
+            losses_kw=float(res.losses_kw), i_a=np.asarray(res.i_a), converged=converged,
+            parts_kw=parts,
+        )
+        if converged:
+            self._update_pmus(self.state)
+        return self.state
+
+    def gcp_current_a(self, state: PlantState) -> complex:
+        """Phase current drawn at the GCP from the upstream grid [A] (complex)."""
+        i = self.net.slack
+        v_ln = state.v[i] * self.net.bus_kv[i] * 1e3 / SQRT3
+        s_va = (state.p_gcp_kw + 1j * state.q_gcp_kvar) * 1e3
+        return complex(np.conj(s_va / (3.0 * v_ln)))
+
+    def branch_current_a(self, state: PlantState, bus_id: str) -> complex | None:
+        """Current entering the first branch starting at ``bus_id`` [A], or None."""
+        i = self.net.bus_index(bus_id)
+        hits = np.flatnonzero(self.net.branch_from == i)
+        if len(hits) == 0:
+            return None
+        b = int(hits[0])
+        i_pu = loadflow.branch_currents_pu(self.net, state.v)[b]
+        return complex(i_pu * self.net.i_base_a[b])
+
+    def _update_pmus(self, state: PlantState) -> None:
+        for pmu in self.pmus:
+            k = self.net.bus_index(pmu.bus_id)
+            v = state.v[k]
+            i_c = None
+            if len(pmu.config.pmus[0].phasors) > 1:
+                i_c = self.gcp_current_a(state) if k == self.net.slack else \
+                    self.branch_current_a(state, pmu.bus_id)
+            pmu.set_state(abs(v), float(np.angle(v)), f_hz=self.f_hz,
+                          rocof_hz_s=self.rocof_hz_s,
+                          i_a=abs(i_c) if i_c is not None else None,
+                          i_angle_rad=float(np.angle(i_c)) if i_c is not None else None)
+
+    async def run(self, period_s: float = 0.1) -> None:
+        """Step every ``period_s`` wall seconds with the simulated time elapsed, until
+        cancelled."""
+        last = self.clock.elapsed_s()
+        self.step(0.0, step_devices=False)
+        while True:
+            await asyncio.sleep(period_s)
+            now = self.clock.elapsed_s()
+            try:
+                self.step(now - last)
+            except Exception:  # a bad step must not end the simulation
+                log.exception("plant step failed")
+            last = now
