@@ -337,3 +337,68 @@ def test_simulator_answers_commands_of_several_clients(free_port, arun):
     assert data.pmus[0].phasors[0][0] == pytest.approx(20e3 / math.sqrt(3), rel=1e-6)
     assert "PMU-B02" in c.decode_frame(f1[0]).text
     assert sim.counters["clients"] == 2
+
+
+def test_driver_as_separate_process(arun, tmp_path, free_port):
+    """`evdispatch driver PMU-B03 --config FILE` in its own process against the simulator."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import yaml
+
+    from controller.bus import Bus
+    from controller.config import load_config
+    from controller.paths import CONFIG_DIR
+
+    pmu_port, z_port = free_port(), free_port()
+    prefix = f"pmu{os.getpid()}"
+    path = tmp_path / "site.yaml"
+    path.write_text(yaml.safe_dump({
+        "extends": str(CONFIG_DIR / "ell-sim.yaml"),
+        "devices": [{"id": "PMU-B03", "driver": "pmu_c37118", "host": "127.0.0.1",
+                     "port": pmu_port, "idcode": 3, "bus": "B03", "publish_hz": 10.0,
+                     "timeout_s": 0.5}],
+        "bus": {"prefix": prefix, "zenoh": {"mode": "peer",
+                                            "listen": [f"tcp/127.0.0.1:{z_port}"],
+                                            "multicast": False}},
+    }))
+    site = load_config(path)
+
+    async def main():
+        bus = Bus.open({"prefix": prefix, "zenoh": {"listen": [f"tcp/127.0.0.1:{z_port}"]}})
+        sim = PmuSimulator(site.device("PMU-B03"), SimClock(), kv=0.4)
+        sim.set_state(1.0123, 0.0456, f_hz=49.995)
+        await sim.start()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "controller.cli", "driver", "PMU-B03", "--config",
+             str(path)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        meas = bus.subscribe_queue(keys.meas(prefix, "PMU-B03"), expected=PmuMeasurement)
+        try:
+            _, m = await asyncio.wait_for(meas.get(), 20)
+            while not m.valid:
+                _, m = await asyncio.wait_for(meas.get(), 5)
+            first = m
+            sim.set_state(0.9876, -0.1)  # a device change reaches the bus
+            while not (m.valid and abs(m.v_pu - 0.9876) < 1e-6):
+                _, m = await asyncio.wait_for(meas.get(), 5)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                out, _ = await asyncio.to_thread(proc.communicate, timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, _ = proc.communicate()
+            meas.close()
+            bus.close()
+            await sim.stop()
+        assert proc.returncode == 0, out.decode(errors="replace")
+        return first, m
+
+    first, m = arun(main(), timeout=60)
+    assert first.device == "PMU-B03" and first.bus == "B03" and first.idcode == 3
+    assert first.v_pu == pytest.approx(1.0123, rel=1e-6)       # base from the site config
+    assert first.v_angle_rad == pytest.approx(0.0456, abs=1e-6)
+    assert first.f_hz == pytest.approx(49.995, abs=1e-5)
+    assert m.v_angle_rad == pytest.approx(-0.1, abs=1e-6)
