@@ -135,6 +135,37 @@ def zenoh_config(zcfg: Any) -> zenoh.Config:
         raise BusError(f"invalid zenoh configuration {conf}: {exc}") from None
 
 
+def joining_config(bus_cfg: Any, listen=None, connect=None) -> dict:
+    """Bus settings for a process that joins a running site (a driver or monitor process).
+
+    The site config's ``listen`` endpoints belong to the main process (daemon or simulator);
+    a second process on the same host cannot listen there too. So by default a joining
+    process listens nowhere and connects to the configured ``connect`` and ``listen``
+    endpoints (``0.0.0.0``/``[::]`` become loopback). ``listen``/``connect`` override.
+
+    Returns
+    -------
+    dict
+        ``{"prefix": ..., "zenoh": {...}}`` for :meth:`Bus.open`.
+    """
+    z = _get(bus_cfg, "zenoh", {}) or {}
+    if connect is None:
+        connect = []
+        for ep in list(_get(z, "connect", []) or []) + list(_get(z, "listen", []) or []):
+            ep = ep.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+            if ep not in connect:
+                connect.append(ep)
+    return {
+        "prefix": _get(bus_cfg, "prefix", "site"),
+        "zenoh": {
+            "mode": _get(z, "mode", "peer"),
+            "listen": list(listen or []),
+            "connect": list(connect),
+            "multicast": bool(_get(z, "multicast", False)),
+        },
+    }
+
+
 # --------------------------------------------------------------------------- bus
 
 

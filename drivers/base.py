@@ -59,10 +59,14 @@ COUNTERS = (
 )
 
 
-def _field(cfg: Any, name: str, default: Any = None) -> Any:
+def cfg_field(cfg: Any, name: str, default: Any = None) -> Any:
+    """Field ``name`` of a config entry given as a pydantic model, an object or a dict."""
     if isinstance(cfg, dict):
         return cfg.get(name, default)
     return getattr(cfg, name, default)
+
+
+_field = cfg_field
 
 
 class Driver(abc.ABC):
