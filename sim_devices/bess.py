@@ -138,6 +138,8 @@ class BessSim:
         self.heartbeat_lost = False
         #: Wall time (monotonic) when the last set-point write arrived.
         self.setpoint_at: float | None = None
+        #: Optional ``f(p_set_kw, q_set_kvar)`` called when a set-point write arrives.
+        self.on_setpoint = None
         self.counters = dict.fromkeys(
             (
                 "reads",
@@ -272,6 +274,8 @@ class BessSim:
             self.enabled = bool(values["enable"])
             self.setpoint_at = time.monotonic()
             self.counters["setpoint_writes"] += 1
+            if self.on_setpoint is not None:
+                self.on_setpoint(self.p_set_kw, self.q_set_kvar)
 
     # ------------------------------------------------------------------ state and physics
 

@@ -1,0 +1,226 @@
+"""Bus latency benchmark: device change -> measurement on zenoh, set-point on zenoh -> device.
+
+Per protocol, on loopback, median and p99 over N round trips (default 1000):
+
+- Modbus (BESS): driver and simulator over a real Modbus TCP socket, the driver on one zenoh
+  peer, the benchmark on another (TCP loopback between them), all in one process.
+  * set-point -> device: ``BessSetpoint`` published on ``cmd/BESS1`` until its write request
+    reaches the simulated converter (the driver writes on arrival, not at the next poll).
+  * device change -> zenoh: the simulated converter's power changes until the benchmark peer
+    receives a ``BessMeasurement`` showing it (bounded below by the poll period).
+- CAN (EVCS) and PMU (C37.118): ``benchmarks/_bus_can.py:run()`` and
+  ``benchmarks/_bus_pmu.py:run()`` when present (written with those drivers); each returns
+  rows (dicts); rows with ``median_ms``/``p99_ms`` join the latency table.
+
+Target: set-point -> device p99 < 50 ms.
+
+Run: ``python benchmarks/bus.py [--n 1000] [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime as dt
+import importlib.util
+import random
+import socket
+import statistics
+import sys
+import time
+import uuid
+from pathlib import Path
+
+from controller.bus import Bus, keys
+from controller.config import load_config
+from controller.messages import BessMeasurement, BessSetpoint
+from controller.paths import CONFIG_DIR
+from drivers import create
+from sim_devices.bess import BessSim
+from sim_devices.clock import SimClock
+
+TARGET_SETPOINT_P99_MS = 50.0
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stats(samples_s: list[float]) -> dict:
+    ms = sorted(1e3 * x for x in samples_s)
+    p99 = ms[min(len(ms) - 1, max(0, round(0.99 * len(ms)) - 1))]
+    return {
+        "n": len(ms),
+        "median_ms": round(statistics.median(ms), 3),
+        "p99_ms": round(p99, 3),
+        "max_ms": round(ms[-1], 3),
+    }
+
+
+def _peers(prefix: str) -> tuple[Bus, Bus]:
+    pa, pb = _port(), _port()
+    a = Bus.open({"prefix": prefix, "zenoh": {"listen": [f"tcp/127.0.0.1:{pa}"]}})
+    b = Bus.open(
+        {
+            "prefix": prefix,
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{pb}"], "connect": [f"tcp/127.0.0.1:{pa}"]},
+        }
+    )
+    return a, b
+
+
+async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
+    """The two Modbus latency rows."""
+    site = load_config(CONFIG_DIR / "ell-sim.yaml")
+    dev = site.device("BESS1").model_copy(
+        update={"port": _port(), "poll_s": poll_s, "timeout_s": 0.5}
+    )
+    prefix = f"bench{uuid.uuid4().hex[:6]}"
+    bench, drv_bus = _peers(prefix)
+    sim = BessSim(site.resource("BESS1"), dev, SimClock(), heartbeat_timeout_s=None)
+    await sim.start()
+    driver = create(dev, drv_bus, site_cfg=site)
+    task = asyncio.create_task(driver.run())
+    meas = bench.subscribe_queue(keys.meas(prefix, "BESS1"), expected=BessMeasurement)
+    cmd_key = keys.cmd(prefix, "BESS1")
+    loop = asyncio.get_running_loop()
+    rows = []
+    try:
+        while driver.last is None:
+            await asyncio.sleep(0.01)
+        if not await bench.await_subscribers(cmd_key, 10):
+            raise RuntimeError("the driver's cmd subscription did not reach the bench peer")
+
+        # set-point on zenoh -> device
+        arrived: asyncio.Future | None = None
+
+        def on_setpoint(p_kw, q_kvar):
+            if arrived is not None and not arrived.done() and p_kw == want:
+                arrived.set_result(time.monotonic())
+
+        sim.on_setpoint = on_setpoint
+        valid_until = dt.datetime.now(dt.UTC) + dt.timedelta(hours=1)
+        samples = []
+        for i in range(n):
+            want = float((i % 200) - 100) + 0.5
+            arrived = loop.create_future()
+            t0 = time.monotonic()
+            bench.publish(cmd_key, BessSetpoint(device="BESS1", p_kw=want, valid_until=valid_until))
+            samples.append(await asyncio.wait_for(arrived, 5) - t0)
+        sim.on_setpoint = None
+        rows.append(
+            {
+                "protocol": "Modbus TCP",
+                "path": "set-point zenoh -> device",
+                **_stats(samples),
+                "target_p99_ms": TARGET_SETPOINT_P99_MS,
+            }
+        )
+
+        # device change -> measurement on zenoh, at a random phase of the poll cycle
+        rng = random.Random(1)
+        samples = []
+        for i in range(n):
+            value = float((i % 200) - 100) + 0.25
+            await asyncio.sleep(rng.uniform(0.0, poll_s))
+            sim.p_kw = value  # the converter's power changes (no physics step running)
+            t0 = time.monotonic()
+            while True:
+                _, m = await asyncio.wait_for(meas.get(), 5)
+                if m.valid and m.p_kw is not None and abs(m.p_kw - value) < 1e-6:
+                    break
+            samples.append(time.monotonic() - t0)
+        rows.append(
+            {
+                "protocol": "Modbus TCP",
+                "path": f"device -> zenoh (poll {poll_s:g} s)",
+                **_stats(samples),
+            }
+        )
+    finally:
+        driver.stop()
+        await asyncio.wait_for(task, 5)
+        meas.close()
+        await sim.stop()
+        drv_bus.close()
+        bench.close()
+    return rows
+
+
+def _sibling(name: str):
+    path = Path(__file__).with_name(name)
+    if not path.exists():
+        return None
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def print_table(rows: list[dict]) -> None:
+    head = ("protocol", "path", "n", "median ms", "p99 ms", "max ms", "target")
+    table = [head]
+    for r in rows:
+        target = r.get("target_p99_ms")
+        verdict = (
+            ""
+            if target is None
+            else (f"p99<{target:g}: {'PASS' if r['p99_ms'] < target else 'FAIL'}")
+        )
+        path = r.get("path") or str(r.get("benchmark", ""))
+        if "publish_hz" in r:
+            path += f" (publish {r['publish_hz']:g} Hz)"
+        table.append(
+            (
+                str(r.get("protocol", "")),
+                path,
+                str(r.get("n", r.get("received", ""))),
+                f"{r['median_ms']:.2f}",
+                f"{r['p99_ms']:.2f}",
+                f"{r.get('max_ms', float('nan')):.2f}",
+                verdict,
+            )
+        )
+    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
+    for row in table:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1000, help="round trips per path (Modbus)")
+    ap.add_argument("--quick", action="store_true", help="fewer round trips everywhere")
+    ap.add_argument("--poll-s", type=float, default=0.01, help="Modbus driver poll period [s]")
+    args = ap.parse_args(argv)
+    n = 100 if args.quick else args.n
+    latency = asyncio.run(modbus(n, args.poll_s))
+    for name, label in (("_bus_can.py", "CAN"), ("_bus_pmu.py", "PMU")):
+        module = _sibling(name)
+        if module is None:
+            print(f"{label}: benchmarks/{name} not present, section skipped")
+            continue
+        rows = module.run(quick=args.quick)
+        for r in rows:
+            r.setdefault("protocol", label)
+        lat = [r for r in rows if "median_ms" in r and "p99_ms" in r]
+        other = [r for r in rows if r not in lat]
+        latency.extend(lat)
+        if other and hasattr(module, "_print"):
+            module._print(other)
+        else:
+            for r in other:
+                print(f"{label}: " + ", ".join(f"{k}={v}" for k, v in r.items()))
+    print()
+    print_table(latency)
+    bad = [
+        r
+        for r in latency
+        if r.get("target_p99_ms") is not None and not r["p99_ms"] < r["target_p99_ms"]
+    ]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
