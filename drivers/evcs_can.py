@@ -544,6 +544,23 @@ def open_can_bus(
     raise CanFrameError(f"unknown CAN interface {interface!r} (virtual, socketcand, socketcan)")
 
 
+async def wait_event(event: asyncio.Event, timeout_s: float) -> bool:
+    """Wait for ``event`` at most ``timeout_s`` [s]; True if it was set.
+
+    Unlike ``asyncio.wait_for`` on Python 3.11 this never swallows a cancellation that
+    coincides with the event being set.
+    """
+    if event.is_set():
+        return True
+    waiter = asyncio.ensure_future(event.wait())
+    try:
+        done, _ = await asyncio.wait({waiter}, timeout=timeout_s)
+    finally:
+        if not waiter.done():
+            waiter.cancel()
+    return bool(done)
+
+
 class CanReader:
     """Receive frames of a python-can bus into an asyncio loop, on one small thread.
 
@@ -900,7 +917,8 @@ class EvcsCanDriver(Driver):
                 ChargingLimitFrame(idx, round(limit, 1), round(valid_for_s, 3), self._request_id)
             )
             self.counters["limits_sent"] += 1
-        await asyncio.wait_for(self._ack.wait(), max(0.05, 0.8 * self.timeout_s))
+        if not await wait_event(self._ack, max(0.05, 0.8 * self.timeout_s)):
+            raise TimeoutError(f"the station did not confirm request {self._request_id}")
         self.counters["limits_confirmed"] += 1
 
     async def on_expired(self, setpoint) -> None:

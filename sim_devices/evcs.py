@@ -45,6 +45,7 @@ from drivers.evcs_can import (
     StationStatusFrame,
     open_can_bus,
     session_tag,
+    wait_event,
 )
 from sim_devices.socketcand import SocketcandServer
 
@@ -575,8 +576,7 @@ class EvcsSimulator:
         while True:
             self.transmit()
             self._wake.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), self.tx_period_s)
+            await wait_event(self._wake, self.tx_period_s)
 
     async def _step_loop(self) -> None:
         last = self.clock.elapsed_s()
