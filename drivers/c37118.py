@@ -35,6 +35,7 @@ import struct
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from enum import IntEnum
+from typing import NamedTuple
 
 from controller.errors import EvDispatchError
 
@@ -82,6 +83,7 @@ SYNC_BYTE = 0xAA
 VERSION_2005 = 1
 VERSION_2011 = 2
 _VERSIONS = (VERSION_2005, VERSION_2011)
+_DATA_SYNC2 = frozenset(_VERSIONS)  # second SYNC byte of a data frame: type 0 | version
 
 _HEADER = struct.Struct(">BBHHII")  # sync, type|version, framesize, idcode, soc, fracsec
 _HEADER_SIZE = _HEADER.size  # 14
@@ -459,9 +461,9 @@ class ConfigFrame:
         return _HEADER_SIZE + sum(p.data_bytes for p in self.pmus) + 2
 
 
-@dataclass(frozen=True, slots=True)
-class PmuData:
-    """The measurements of one PMU in a data frame.
+class PmuData(NamedTuple):
+    """The measurements of one PMU in a data frame (an immutable named tuple: cheap to build
+    at tens of thousands of frames per second).
 
     Attributes
     ----------
@@ -504,9 +506,8 @@ class PmuData:
         return tuple((math.hypot(re, im), math.atan2(im, re)) for re, im in self.phasors)
 
 
-@dataclass(frozen=True, slots=True)
-class DataFrame:
-    """A data frame: one time stamp, one block per PMU of the configuration."""
+class DataFrame(NamedTuple):
+    """A data frame: one time stamp, one block per PMU of the configuration (named tuple)."""
 
     idcode: int
     soc: int
@@ -772,6 +773,53 @@ class _PmuLayout:
         an = ("f" if self.an_float else "h") * self.n_an
         return "H" + ph + fr + an + "H" * self.n_dg
 
+    def builder(self, offset: int):
+        """A function ``v -> PmuData`` for the values tuple of the whole frame, where this
+        block starts at ``offset``: generated source with the indices and scalings as
+        constants (the way :func:`collections.namedtuple` builds its classes)."""
+        ns: dict = {"P": PmuData, "new": tuple.__new__}
+        o = offset
+        items = []
+        for j in range(self.n_ph):
+            a, b = f"v[{o + 1 + 2 * j}]", f"v[{o + 2 + 2 * j}]"
+            ns[f"s{j}"] = self.ph_scales[j]
+            if self.ph_float:
+                items.append(f"({a}, {b})")
+            elif self.polar:
+                items.append(f"({a} * s{j}, {b} * 1e-4)")
+            else:
+                items.append(f"({a} * s{j}, {b} * s{j})")
+        ph = _tuple_src(items)
+        k = o + 1 + 2 * self.n_ph
+        if self.freq_float:
+            fr, df = f"v[{k}]", f"v[{k + 1}]"
+        else:
+            ns["f_nom"] = self.f_nom
+            fr, df = f"f_nom + v[{k}] * 1e-3", f"v[{k + 1}] * 1e-2"
+        k += 2
+        if self.an_float or not self.n_an:
+            an = f"v[{k}:{k + self.n_an}]"
+        else:
+            for j, sc in enumerate(self.an_scales):
+                ns[f"a{j}"] = sc
+            an = _tuple_src([f"v[{k + j}] * a{j}" for j in range(self.n_an)])
+        k += self.n_an
+        dg = f"v[{k}:{k + self.n_dg}]"
+        # tuple.__new__ directly: the named tuple without its Python-level __new__
+        src = (f"def build(v):\n    return new(P, (v[{o}], {ph}, {fr}, {df}, {an}, {dg}, "
+               f"{self.polar}))\n")
+        exec(src, ns)  # noqa: S102 - numbers and names generated here only, nothing from input
+        return ns["build"]
+
+
+_new_tuple = tuple.__new__
+
+
+def _tuple_src(items: list[str]) -> str:
+    if not items:
+        return "()"
+    return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
+
 
 class DataCodec:
     """Encoder/decoder of the data frames of one configuration (compiled once).
@@ -802,6 +850,8 @@ class DataCodec:
         self.frame_size = _HEADER_SIZE + self._body.size + 2
         assert self.frame_size == config.data_frame_size
         self._whole = struct.Struct(">BBHHII" + self._body.format[1:] + "H")
+        # the body values follow the 6 header values in the unpacked tuple
+        self._builders = tuple(lay.builder(6 + lay.start) for lay in layouts)
 
     # -- decoding
     def decode(self, buf: bytes | bytearray | memoryview) -> DataFrame:
@@ -812,48 +862,21 @@ class DataCodec:
         TruncatedFrameError, FrameLengthError, CrcError, SyncError, UnknownFrameTypeError,
         ConfigMismatchError
         """
-        n = len(buf)
         size = self.frame_size
-        if n != size or buf[0] != SYNC_BYTE or (buf[1] >> 4) != FrameType.DATA or \
+        if len(buf) != size or buf[0] != SYNC_BYTE or buf[1] not in _DATA_SYNC2 or \
                 (buf[2] << 8 | buf[3]) != size:
             self._diagnose(buf)
-        if crc_ccitt(memoryview(buf)[: size - 2]) != (buf[size - 2] << 8 | buf[size - 1]):
-            raise CrcError("data frame CRC does not match")
         v = self._whole.unpack(buf)
+        if binascii.crc_hqx(memoryview(buf)[: size - 2], 0xFFFF) != v[-1]:
+            raise CrcError("data frame CRC does not match")
         idcode = v[3]
         if self.check_idcode and idcode != self.config.idcode:
             raise ConfigMismatchError(
                 f"data frame IDCODE {idcode} is not the configuration's {self.config.idcode}")
-        body = v[6:-1]
-        pmus = []
-        for lay in self._layouts:
-            s = lay.start
-            k = s + 1 + 2 * lay.n_ph
-            if lay.ph_float:
-                ph = tuple(zip(body[s + 1 : k : 2], body[s + 2 : k : 2], strict=True))
-            elif lay.polar:
-                ph = tuple((m * sc, a * 1e-4) for m, a, sc in
-                           zip(body[s + 1 : k : 2], body[s + 2 : k : 2], lay.ph_scales,
-                               strict=True))
-            else:
-                ph = tuple((re * sc, im * sc) for re, im, sc in
-                           zip(body[s + 1 : k : 2], body[s + 2 : k : 2], lay.ph_scales,
-                               strict=True))
-            if lay.freq_float:
-                freq, dfreq = body[k], body[k + 1]
-            else:
-                freq, dfreq = lay.f_nom + body[k] * 1e-3, body[k + 1] * 1e-2
-            k += 2
-            if lay.n_an:
-                raw = body[k : k + lay.n_an]
-                an = raw if lay.an_float else tuple(
-                    a * sc for a, sc in zip(raw, lay.an_scales, strict=True))
-            else:
-                an = ()
-            k += lay.n_an
-            pmus.append(PmuData(body[s], ph, freq, dfreq, an, body[k : k + lay.n_dg],
-                                lay.polar))
-        return DataFrame(idcode, v[4], v[5] & 0xFFFFFF, tuple(pmus), v[5] >> 24, v[1] & 0xF)
+        pmus = tuple([build(v) for build in self._builders])
+        frac = v[5]
+        return _new_tuple(DataFrame, (idcode, v[4], frac & 0xFFFFFF, pmus, frac >> 24,
+                                      v[1] & 0xF))
 
     def _diagnose(self, buf) -> None:
         ftype, version, size, idcode = peek(buf)
