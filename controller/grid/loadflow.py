@@ -18,6 +18,7 @@ Two numerical paths give the same answer:
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,7 @@ __all__ = [
     "bus_injections_pu",
     "mismatch_kva",
     "jacobian_polar",
+    "single_thread_blas",
     "DENSE_MAX_BUS",
 ]
 
@@ -41,6 +43,33 @@ DENSE_MAX_BUS = 40
 
 #: A Newton iterate with any |V| outside (0, this) [pu] is declared diverged.
 _V_DIVERGED_PU = 10.0
+
+#: Batches with more Jacobian entries than this run with single-threaded BLAS (see below).
+_SINGLE_THREAD_MIN_ENTRIES = 20_000
+
+_blas_controller = None
+
+
+def single_thread_blas(entries: int = 1 << 62):
+    """Context manager limiting BLAS to one thread for batched small dense linear algebra.
+
+    Stacked small LU/inverse/matmul calls gain nothing from BLAS threads and lose a lot when
+    the cores are shared (spinning OpenBLAS threads: up to 10x slower measured on 2 busy
+    cores). No-op below ``_SINGLE_THREAD_MIN_ENTRIES`` entries or without threadpoolctl.
+    """
+    global _blas_controller
+    if entries < _SINGLE_THREAD_MIN_ENTRIES:
+        return contextlib.nullcontext()
+    if _blas_controller is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
+            _blas_controller = False
+        else:
+            _blas_controller = ThreadpoolController()
+    if _blas_controller is False:
+        return contextlib.nullcontext()
+    return _blas_controller.limit(limits=1, user_api="blas")
 
 
 @dataclass(frozen=True)
@@ -165,12 +194,11 @@ def solve(
 
     if method == "auto":
         method = "dense" if n <= DENSE_MAX_BUS else "sparse"
-    if method == "dense":
-        v, conv, iters, mis = _nr_dense(net, v, s_spec, tol, max_iter)
-    elif method == "sparse":
-        v, conv, iters, mis = _nr_sparse(net, v, s_spec, tol, max_iter)
-    else:
+    if method not in ("dense", "sparse"):
         raise ValueError(f"unknown method {method!r}")
+    nr = _nr_dense if method == "dense" else _nr_sparse
+    with single_thread_blas(k_pts * (2 * len(net.pq)) ** 2):
+        v, conv, iters, mis = nr(net, v, s_spec, tol, max_iter)
 
     s_bus = bus_injections_pu(net, v)
     p_gcp = s_bus[:, net.slack].real * net.base_kva + p[:, net.slack]

@@ -58,7 +58,12 @@ import numpy as np
 
 from controller.errors import ConvergenceError
 from controller.grid import sensitivity
-from controller.grid.loadflow import LoadFlowResult, branch_currents_pu, solve
+from controller.grid.loadflow import (
+    LoadFlowResult,
+    branch_currents_pu,
+    single_thread_blas,
+    solve,
+)
 from controller.grid.network import Network
 
 __all__ = [
@@ -270,7 +275,8 @@ def _current_operator_inverse(net: Network, e0: np.ndarray) -> np.ndarray:
     nmat[:, d, d + m] += b.imag
     nmat[:, d + m, d] += b.imag
     nmat[:, d + m, d + m] += -b.real
-    return np.linalg.inv(nmat)
+    with single_thread_blas(nmat.size):
+        return np.linalg.inv(nmat)
 
 
 def _apply(minv: np.ndarray, w: np.ndarray) -> np.ndarray:

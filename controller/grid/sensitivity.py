@@ -33,8 +33,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
-from controller.grid.loadflow import _dense_jacobian, branch_currents_pu
+from controller.grid.loadflow import (
+    DENSE_MAX_BUS,
+    _dense_jacobian,
+    _jacobian_values,
+    _template,
+    branch_currents_pu,
+    single_thread_blas,
+)
 from controller.grid.network import Network
 
 __all__ = ["Sensitivities", "compute", "complex_voltage_sensitivities"]
@@ -71,19 +80,35 @@ class Sensitivities:
 
 
 def _polar_solution(net: Network, v: np.ndarray):
-    """Yield (slice, dx, vp) per chunk: ``dx = d[theta; |E|]/d[P; Q]`` (c, 2m, 2m) [pu/kW]."""
+    """Yield (slice, dx, vp) per chunk: ``dx = d[theta; |E|]/d[P; Q]`` (c, 2m, 2m) [pu/kW].
+
+    Small networks: one batched dense inverse of the stacked Jacobians per chunk. Large
+    networks (> ``DENSE_MAX_BUS`` buses): one sparse LU per point, solved for all 2m
+    right-hand sides.
+    """
     y = net.ybus_dense()
     pq = net.pq
     m = len(pq)
     y_pq = y[pq, :]
     y_pp = y[np.ix_(pq, pq)]
-    chunk = max(1, _CHUNK_FLOATS // (4 * m * m * 6))
+    dense = net.n_bus <= DENSE_MAX_BUS
+    chunk = max(1, _CHUNK_FLOATS // (4 * m * m * (6 if dense else 1)))
+    tpl = None if dense else _template(net)
+    rhs = -np.eye(2 * m) / net.base_kva
     for s in range(0, v.shape[0], chunk):
         vk = v[s : s + chunk]
         vp = vk[:, pq]
-        jac = _dense_jacobian(y_pp, vp, vk @ y_pq.T)
-        dx = np.linalg.inv(jac)
-        dx *= -1.0 / net.base_kva
+        i_pq = vk @ y_pq.T
+        if dense:
+            jac = _dense_jacobian(y_pp, vp, i_pq)
+            dx = np.linalg.inv(jac)
+            dx *= -1.0 / net.base_kva
+        else:
+            vals = _jacobian_values(tpl, vp, i_pq)
+            dx = np.empty((vk.shape[0], 2 * m, 2 * m))
+            for k in range(vk.shape[0]):
+                jac = sp.csc_matrix((vals[k], (tpl.rows, tpl.cols)), shape=(2 * m, 2 * m))
+                dx[k] = spla.splu(jac).solve(rhs)
         yield slice(s, s + vk.shape[0]), dx, vp
 
 
@@ -104,7 +129,9 @@ def complex_voltage_sensitivities(net: Network, v) -> tuple[np.ndarray, np.ndarr
     v = np.asarray(v, dtype=complex).reshape(-1, net.n_bus)
     m = len(net.pq)
     de = np.empty((v.shape[0], m, 2 * m), dtype=complex)
-    for sl, dx, vp in _polar_solution(net, v):
+    with single_thread_blas():
+        parts = list(_polar_solution(net, v))
+    for sl, dx, vp in parts:
         # dE = E (j dtheta + d|E|/|E|)
         de[sl] = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
     return de[:, :, :m], de[:, :, m:]
@@ -130,7 +157,6 @@ def compute(net: Network, v) -> Sensitivities:
     flat = v.reshape(-1, n)
     k_pts = flat.shape[0]
     pq = net.pq
-    m = len(pq)
 
     # Branch-bus current incidence on the PQ columns: dI_b = C[b, pq] @ dE_pq.
     c_inc = np.zeros((nb, n), dtype=complex)
@@ -147,15 +173,8 @@ def compute(net: Network, v) -> Sensitivities:
     with np.errstate(invalid="ignore", divide="ignore"):
         ihat = np.where(i_abs > 0, np.conj(i_b) / i_abs, 0.0) * net.i_base_a
     pq_rows = pq[:, None, None]
-    for sl, dx, vp in _polar_solution(net, flat):
-        c = dx.shape[0]
-        dx4 = dx[:, m:, :].reshape(c, m, 2, m)
-        dv[sl, pq_rows, np.arange(2)[None, :, None], pq[None, None, :]] = dx4
-        de = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
-        d_i = (ihat[sl][:, :, None] * np.matmul(c_pq, de)).real  # (c, nb, 2m)
-        di[sl][:, :, :, pq] = d_i.reshape(c, nb, 2, m)
-        e0 = flat[sl, net.slack][:, None]
-        ds0[sl][:, :, pq] = (e0 * np.conj(de.transpose(0, 2, 1) @ y_slack_pq)).reshape(c, 2, m)
+    with single_thread_blas():
+        _fill(net, flat, dv, di, ds0, ihat, c_pq, y_slack_pq, pq_rows)
     ds0 *= net.base_kva
     ds0[:, 0, net.slack] += 1.0  # a load at the slack bus is drawn one to one at the GCP
     ds0[:, 1, net.slack] += 1j
@@ -173,3 +192,18 @@ def compute(net: Network, v) -> Sensitivities:
         dqgcp_dp=rs(ds0[:, 0].imag, n),
         dqgcp_dq=rs(ds0[:, 1].imag, n),
     )
+
+
+def _fill(net, flat, dv, di, ds0, ihat, c_pq, y_slack_pq, pq_rows):
+    pq = net.pq
+    m = len(pq)
+    nb = net.n_branch
+    for sl, dx, vp in _polar_solution(net, flat):
+        c = dx.shape[0]
+        dx4 = dx[:, m:, :].reshape(c, m, 2, m)
+        dv[sl, pq_rows, np.arange(2)[None, :, None], pq[None, None, :]] = dx4
+        de = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
+        d_i = (ihat[sl][:, :, None] * np.matmul(c_pq, de)).real  # (c, nb, 2m)
+        di[sl][:, :, :, pq] = d_i.reshape(c, nb, 2, m)
+        e0 = flat[sl, net.slack][:, None]
+        ds0[sl][:, :, pq] = (e0 * np.conj(de.transpose(0, 2, 1) @ y_slack_pq)).reshape(c, 2, m)

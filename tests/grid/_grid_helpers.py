@@ -160,43 +160,72 @@ def meshed_cfg():
     return make_cfg(buses, lines, trafos, base_kva=1000.0)
 
 
-def case33bw_cfg():
-    """The Baran-Wu 33-bus feeder (pandapower.networks.case33bw) as a config + its loads.
+def cfg_from_pandapower(ref):
+    """Our config (+ per-bus loads p_kw, q_kvar) of a pandapower net with PQ loads only.
 
-    Returns (cfg, p_kw, q_kvar) with loads in bus order (load convention).
+    Lines keep r/x/c per km (``parallel`` folded in); transformers keep sn, vk, vkr (no
+    magnetizing branch, no shift, no taps: our model). Returns (cfg, p_kw, q_kvar).
     """
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import pandapower.networks as pn
-
-        ref = pn.case33bw()
     names = [f"b{i}" for i in ref.bus.index]
+    pos = {i: k for k, i in enumerate(ref.bus.index)}
     slack_bus = int(ref.ext_grid.bus.iloc[0])
+    vm_slack = float(ref.ext_grid.vm_pu.iloc[0])
     buses = [
-        (names[k], float(ref.bus.vn_kv.loc[i]), i == slack_bus, 1.0)
+        (names[k], float(ref.bus.vn_kv.loc[i]), i == slack_bus, vm_slack if i == slack_bus else 1.0)
         for k, i in enumerate(ref.bus.index)
     ]
-    pos = {i: k for k, i in enumerate(ref.bus.index)}
     lines = []
     for li, row in ref.line.iterrows():
         if not row.in_service:
             continue
+        par = float(row.get("parallel", 1) or 1)
         lines.append(
             dict(
                 id=f"l{li}",
                 from_bus=names[pos[row.from_bus]],
                 to_bus=names[pos[row.to_bus]],
-                r_ohm_per_km=float(row.r_ohm_per_km),
-                x_ohm_per_km=float(row.x_ohm_per_km),
-                b_us_per_km=float(row.c_nf_per_km) * 2 * math.pi * float(ref.f_hz) * 1e-3,
+                r_ohm_per_km=float(row.r_ohm_per_km) / par,
+                x_ohm_per_km=float(row.x_ohm_per_km) / par,
+                b_us_per_km=float(row.c_nf_per_km) * par * 2 * math.pi * float(ref.f_hz) * 1e-3,
                 length_km=float(row.length_km),
-                ampacity_a=float(row.max_i_ka) * 1000.0 if np.isfinite(row.max_i_ka) else 1e4,
+                ampacity_a=float(row.max_i_ka) * 1000.0 * par if np.isfinite(row.max_i_ka) else 1e4,
             )
         )
+    trafos = [
+        dict(
+            id=f"t{ti}",
+            hv=names[pos[row.hv_bus]],
+            lv=names[pos[row.lv_bus]],
+            s_kva=float(row.sn_mva) * 1000.0,
+            vk_pct=float(row.vk_percent),
+            vkr_pct=float(row.vkr_percent),
+        )
+        for ti, row in ref.trafo.iterrows()
+        if row.in_service
+    ]
     p = np.zeros(len(names))
     q = np.zeros(len(names))
     for _, row in ref.load.iterrows():
-        p[pos[row.bus]] += row.p_mw * 1e3 * row.scaling
-        q[pos[row.bus]] += row.q_mvar * 1e3 * row.scaling
-    cfg = make_cfg(buses, lines, (), base_kva=ref.sn_mva * 1000.0, f_hz=float(ref.f_hz))
+        if row.in_service:
+            p[pos[row.bus]] += row.p_mw * 1e3 * row.scaling
+            q[pos[row.bus]] += row.q_mvar * 1e3 * row.scaling
+    cfg = make_cfg(buses, lines, trafos, base_kva=ref.sn_mva * 1000.0, f_hz=float(ref.f_hz))
     return cfg, p, q
+
+
+def case33bw_cfg():
+    """The Baran-Wu 33-bus feeder (pandapower.networks.case33bw) as a config + its loads."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import pandapower.networks as pn
+
+        return cfg_from_pandapower(pn.case33bw())
+
+
+def kerber_dorfnetz_cfg():
+    """pandapower's Kerber 'Dorfnetz' LV network (116 buses, one 400 kVA trafo) + loads."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import pandapower.networks as pn
+
+        return cfg_from_pandapower(pn.create_kerber_dorfnetz())

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from _grid_helpers import (
     case33bw_cfg,
+    kerber_dorfnetz_cfg,
     meshed_cfg,
     radial_feeder_cfg,
     run_pandapower,
@@ -155,3 +156,11 @@ def test_sparse_path_on_large_network():
     vm, _, p_gcp, _ = run_pandapower(to_pandapower(cfg, p[0], 0.3 * p[0]))
     np.testing.assert_allclose(a.v_pu[0], vm, atol=V_TOL_PU)
     assert abs(a.p_gcp_kw[0] - p_gcp) < P_TOL_KW
+
+
+@pytest.mark.parametrize("load_scale", [1.0, 2.5])
+def test_kerber_dorfnetz_116_buses_equals_pandapower(load_scale):
+    cfg, p, q = kerber_dorfnetz_cfg()
+    assert len(cfg.grid.buses) >= 100
+    _, res = _compare(cfg, load_scale * p, load_scale * q + 0.3 * load_scale * p)
+    assert res.v_pu.min() < (0.99 if load_scale == 1 else 0.95)

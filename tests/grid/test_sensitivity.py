@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _grid_helpers import case33bw_cfg, meshed_cfg
+from _grid_helpers import case33bw_cfg, kerber_dorfnetz_cfg, meshed_cfg
 
 from controller.grid import sensitivity
 from controller.grid.loadflow import solve
@@ -132,3 +132,17 @@ def test_complex_voltage_sensitivity_matches_magnitude(ell_net, which):
     dv = (np.conj(v[pq] / np.abs(v[pq]))[:, None] * de[0]).real
     ref = (s.dv_dp if which == "p" else s.dv_dq)[np.ix_(pq, pq)]
     np.testing.assert_allclose(dv, ref, atol=1e-14)
+
+
+def test_large_network_sparse_path_equals_fd_and_dense(monkeypatch):
+    cfg, p, q = kerber_dorfnetz_cfg()
+    net = build_network(cfg)
+    assert net.n_bus > sensitivity.DENSE_MAX_BUS  # sparse LU path
+    q = q + 0.3 * p
+    s = _check(net, p, q, h_kw=1e-2)
+    v = solve(net, p, q).v
+    monkeypatch.setattr(sensitivity, "DENSE_MAX_BUS", 10_000)
+    dense = sensitivity.compute(net, v)
+    np.testing.assert_allclose(dense.dv_dp, s.dv_dp, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(dense.di_dq, s.di_dq, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(dense.dpgcp_dp, s.dpgcp_dp, rtol=1e-9)

@@ -1,0 +1,124 @@
+"""Load-flow and sensitivity benchmark: evdispatch's grid math against pandapower's runpp.
+
+Prints, for the ELL network (config/ell.yaml) and pandapower's 116-bus Kerber "Dorfnetz"
+(converted to our configuration model), the median wall time of ONE load flow of ours and
+of ``pandapower.runpp`` measured in the same run, and their ratio; the dense vs sparse
+batched paths; and the time to compute the sensitivity coefficients of 288 x 75 operating
+points (one day of 5-min slots x 75 scenarios). Targets: ours >= 10x faster than runpp on
+ELL; 288 x 75 sensitivity sets in < 2 s.
+
+Run: ``python benchmarks/loadflow.py [--quick]`` (needs pandapower: the ``bench`` extra).
+The pandapower network is built from the same configuration by the test helper
+``tests/grid/_grid_helpers.py`` (same element models: pi lines, trafos without
+magnetizing branch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "grid"))
+
+from _grid_helpers import kerber_dorfnetz_cfg, to_pandapower  # noqa: E402
+
+from controller.config import load_config  # noqa: E402
+from controller.grid import loadflow, sensitivity  # noqa: E402
+from controller.grid.network import build_network, nominal_injections  # noqa: E402
+
+
+def _median_s(fn, repeat: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _bench_network(name, cfg, p, q, repeat_ours, repeat_pp):
+    import pandapower as pp
+
+    net = build_network(cfg)
+    ppnet = to_pandapower(cfg, p, q)
+
+    def ours():
+        res = loadflow.solve(net, p, q)
+        assert res.converged
+
+    def theirs():
+        pp.runpp(ppnet, trafo_model="pi", init="flat", tolerance_mva=1e-8, numba=False)
+
+    t_ours = _median_s(ours, repeat_ours)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t_pp = _median_s(theirs, repeat_pp)
+    dv = np.abs(loadflow.solve(net, p, q).v_pu - ppnet.res_bus.vm_pu.to_numpy()).max()
+    print(
+        f"{name:<22} n_bus={net.n_bus:<4} one load flow: ours {t_ours * 1e3:8.3f} ms, "
+        f"pandapower runpp {t_pp * 1e3:8.2f} ms, ratio {t_pp / t_ours:6.1f}x "
+        f"(max |dV| {dv:.1e} pu)"
+    )
+    return net
+
+
+def _bench_batch(name, net, p, q, k):
+    rng = np.random.default_rng(0)
+    pb = p * rng.uniform(0.5, 1.2, (k, net.n_bus))
+    qb = q * rng.uniform(0.5, 1.2, (k, net.n_bus))
+    out = []
+    for method in ("dense", "sparse"):
+        t = _median_s(lambda m=method: loadflow.solve(net, pb, qb, method=m), 3)
+        out.append(f"{method} {t * 1e3:8.1f} ms ({t / k * 1e6:6.1f} us/point)")
+    print(f"{name:<22} batch of {k} load flows: " + ", ".join(out))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    args = ap.parse_args(argv)
+    rep_ours, rep_pp = (50, 5) if args.quick else (300, 30)
+    numba = importlib.util.find_spec("numba") is not None
+    print(f"pandapower runpp with numba={'on' if numba else 'off (not installed)'}")
+
+    ell_cfg = load_config(REPO / "config" / "ell.yaml")
+    ell = build_network(ell_cfg)
+    p_ell, q_ell = nominal_injections(ell_cfg, ell)
+    q_ell = q_ell + 0.2 * np.abs(p_ell)
+    _bench_network("ELL (config/ell.yaml)", ell_cfg, p_ell, q_ell, rep_ours, rep_pp)
+    k_cfg, p_k, q_k = kerber_dorfnetz_cfg()
+    kerber = _bench_network("Kerber Dorfnetz", k_cfg, p_k, q_k + 0.3 * p_k, rep_ours, rep_pp)
+
+    _bench_batch("ELL", ell, p_ell, q_ell, 1000)
+    _bench_batch("Kerber Dorfnetz", kerber, p_k, q_k + 0.3 * p_k, 200)
+
+    rng = np.random.default_rng(1)
+    shape = (288, 75, ell.n_bus)
+    pb = p_ell * rng.uniform(0.0, 1.2, shape)
+    qb = q_ell * rng.uniform(0.0, 1.2, shape)
+    t0 = time.perf_counter()
+    res = loadflow.solve(ell, pb, qb)
+    t1 = time.perf_counter()
+    assert res.converged.all()
+    t_sens = _median_s(lambda: sensitivity.compute(ell, res.v), 3)
+    print(
+        f"ELL 288 x 75 = {288 * 75} operating points: load flows {t1 - t0:.2f} s, "
+        f"sensitivity coefficients {t_sens:.2f} s (target < 2 s)"
+    )
+    vk = loadflow.solve(kerber, p_k * rng.uniform(0.0, 1.2, (288, kerber.n_bus)), q_k).v
+    t_k = _median_s(lambda: sensitivity.compute(kerber, vk), 1)
+    print(f"Kerber Dorfnetz 288 operating points: sensitivity coefficients {t_k:.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
