@@ -212,3 +212,113 @@ def test_pmu_driver_publishes_the_plant_phasors(cfg, bus_pair, free_port, arun):
     assert i1.name == "I1"
     assert i1.mag == pytest.approx(abs(plant.gcp_current_a(state)), rel=1e-6)
     assert abs(state.v[net.bus_index("B06")]) < 1.0   # the charging EV pulls B06 down
+
+
+def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, arun):
+    """`evdispatch sim` in its own process: all protocol servers up, the PMUs stream the
+    plant's phasors, SIGTERM stops it with exit code 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import yaml
+
+    from drivers import c37118 as c
+
+    ports = {k: free_port() for k in ("BESS1", "BESS2", "can", "PMU-B01", "PMU-B06")}
+    regs = str(CONFIG_DIR / "registers" / "bess.yaml")
+    dbc = str(CONFIG_DIR / "can" / "evcs.dbc")
+    path = tmp_path / "site.yaml"
+    path.write_text(yaml.safe_dump({
+        "extends": str(CONFIG_DIR / "ell-sim.yaml"),
+        "devices": [
+            {"id": "BESS1", "driver": "bess_modbus", "host": "127.0.0.1",
+             "port": ports["BESS1"], "unit": 1, "registers": regs},
+            {"id": "BESS2", "driver": "bess_modbus", "host": "127.0.0.1",
+             "port": ports["BESS2"], "unit": 1, "registers": regs},
+            {"id": "EVCS1", "driver": "evcs_can", "interface": "socketcand", "channel": "vcan0",
+             "host": "127.0.0.1", "port": ports["can"], "dbc": dbc},
+            {"id": "EVCS2", "driver": "evcs_can", "interface": "socketcand", "channel": "vcan1",
+             "host": "127.0.0.1", "port": ports["can"], "dbc": dbc},
+            {"id": "PMU-B01", "driver": "pmu_c37118", "host": "127.0.0.1",
+             "port": ports["PMU-B01"], "idcode": 1, "bus": "B01"},
+            {"id": "PMU-B06", "driver": "pmu_c37118", "host": "127.0.0.1",
+             "port": ports["PMU-B06"], "idcode": 6, "bus": "B06"},
+        ],
+        "bus": {"prefix": f"sim{os.getpid()}", "zenoh": {
+            "mode": "peer", "listen": [f"tcp/127.0.0.1:{free_port()}"], "multicast": False}},
+    }))
+
+    async def pmu_frames(port: int, idcode: int, n: int = 3):
+        r, w = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            w.write(c.encode_command(idcode, c.Command.SEND_CFG2))
+            w.write(c.encode_command(idcode, c.Command.DATA_ON))
+            await w.drain()
+            sp, cfg, data = c.FrameSplitter(), None, []
+            while len(data) < n:
+                for f in sp.feed(await asyncio.wait_for(r.read(4096), 5)):
+                    if c.peek(f)[0] == c.FrameType.CFG2:
+                        cfg = c.decode_frame(f)
+                    elif cfg is not None:
+                        data.append(c.decode_frame(f, cfg))
+            return cfg, data
+        finally:
+            w.close()
+            await w.wait_closed()
+
+    async def greeting(port: int) -> bytes:
+        r, w = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            return await asyncio.wait_for(r.readuntil(b">"), 5)
+        finally:
+            w.close()
+            await w.wait_closed()
+
+    async def main():
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "controller.cli", "sim", "--config", str(path), "--speed",
+             "60", "--date", "2016-06-16", "--start", "12:00"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        lines = []
+        try:
+            deadline = time.monotonic() + 60
+            while not any("ready" in ln for ln in lines):
+                line = await asyncio.wait_for(asyncio.to_thread(proc.stdout.readline),
+                                              max(1.0, deadline - time.monotonic()))
+                if not line:
+                    raise AssertionError("sim exited early:\n" + "".join(lines))
+                lines.append(line)
+            cfg1, frames1 = await pmu_frames(ports["PMU-B01"], 1)
+            cfg6, frames6 = await pmu_frames(ports["PMU-B06"], 6)
+            for p in ("BESS1", "BESS2"):
+                _, w = await asyncio.open_connection("127.0.0.1", ports[p])  # Modbus TCP up
+                w.close()
+                await w.wait_closed()
+            hello = await greeting(ports["can"])
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                out, _ = await asyncio.to_thread(proc.communicate, timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, _ = proc.communicate()
+        return proc.returncode, "".join(lines) + out, cfg1, frames1, cfg6, frames6, hello
+
+    rc, out, cfg1, frames1, cfg6, frames6, hello = arun(main(), timeout=90)
+    assert rc == 0, out
+    assert "stopped" in out
+    assert hello == b"< hi >"
+    assert [ch.name for ch in cfg1.pmus[0].phasors] == ["V1", "I1"]  # GCP current at the slack
+    assert [ch.name for ch in cfg6.pmus[0].phasors] == ["V1"]
+    v_base = {1: 20e3 / math.sqrt(3), 6: 400 / math.sqrt(3)}
+    for idcode, frames in ((1, frames1), (6, frames6)):
+        for f in frames:
+            mag, _ = f.pmus[0].phasors[0]
+            assert 0.9 < mag / v_base[idcode] < 1.1
+            t = c.frame_datetime(f.soc, f.fracsec, 1_000_000)
+            assert dt.datetime(2016, 6, 16, 10, tzinfo=dt.UTC) <= t < dt.datetime(
+                2016, 6, 16, 11, tzinfo=dt.UTC)      # 12:00 local at 60x
+    # the slack bus holds 1 pu (float32 on the wire)
+    assert frames1[0].pmus[0].phasors[0][0] / v_base[1] == pytest.approx(1.0, rel=1e-6)
