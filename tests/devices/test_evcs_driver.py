@@ -224,3 +224,123 @@ def test_socketcand_in_process_and_charger_restart(bus_pair, free_port, arun):
             assert rig.driver.counters["reconnects"] >= 1
 
     arun(main(), timeout=40)
+
+
+def test_driver_process_over_socketcand(free_port, tmp_path, arun):
+    """``evdispatch driver EVCS1`` in its own process reaches the charger simulated here
+    through the socketcand server (TCP) and this process's zenoh peer."""
+    import signal
+    import subprocess
+    import sys
+
+    from controller.bus import Bus
+    from drivers.evcs_can import DEFAULT_DBC
+
+    can_port, zenoh_port = free_port(), free_port()
+    prefix = f"t{uuid.uuid4().hex[:10]}"
+    channel = f"vc{uuid.uuid4().hex[:8]}"
+    cfg_file = tmp_path / "site.yaml"
+    cfg_file.write_text(
+        f"extends: {CONFIG_DIR / 'ell-sim.yaml'}\n"
+        "devices:\n"
+        f"  - {{id: EVCS1, driver: evcs_can, interface: socketcand, channel: {channel},\n"
+        f"     host: 127.0.0.1, port: {can_port}, dbc: '{DEFAULT_DBC}', poll_s: 0.1}}\n"
+        f"bus: {{prefix: {prefix}, zenoh: {{mode: peer, listen: ['tcp/127.0.0.1:{zenoh_port}'],"
+        " multicast: false}}\n"
+    )
+    site = load_config(cfg_file)
+    dev = site.device("EVCS1")
+
+    async def main():
+        clock = SimClock()
+        sim = EvcsSimulator(STATION, dev, clock, one_ev(clock), preparing_s=0.0,
+                            autostep_s=0.05)
+        await sim.start()
+        bus = Bus.open(site.bus)
+        meas: list[EvcsMeasurement] = []
+        sub = bus.subscribe(keys.meas(prefix, "EVCS1"), lambda k, m: meas.append(m),
+                            expected=EvcsMeasurement)
+        log = open(tmp_path / "driver.log", "w")  # noqa: SIM115 - closed in finally
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "controller.cli", "driver", "EVCS1", "--config",
+             str(cfg_file)], stdout=log, stderr=subprocess.STDOUT)
+        try:
+            def charging():
+                good = [m for m in meas if m.valid]
+                return good and plug(good[-1], "CCS2").status == "charging" \
+                    and plug(good[-1], "CCS2").p_kw == 120.0
+            await until(lambda: charging() or proc.poll() is not None, 30, "measurements")
+            assert proc.poll() is None, (tmp_path / "driver.log").read_text()
+            m = [m for m in meas if m.valid][-1]
+            assert plug(m, "CCS2").session_id == str(sim.plug("CCS2").session_id)
+            assert plug(m, "CCS1").status == "available"
+            cmd_key = keys.cmd(prefix, "EVCS1")
+            assert await bus.await_subscribers(cmd_key, 10)
+            bus.publish(cmd_key, EvcsSetpoint(
+                device="EVCS1", limits_kw={"CCS2": 33.3},
+                valid_until=clock.now() + dt.timedelta(seconds=30)))
+            await until(lambda: sim.plug("CCS2").limit_kw == 33.3, 5, "limit in the charger")
+            await until(lambda: [m for m in meas if m.valid
+                                 and plug(m, "CCS2").p_kw == 33.3], 5, "limited power")
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                code = await asyncio.to_thread(proc.wait, 15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                code = await asyncio.to_thread(proc.wait, 5)
+            log.close()
+            sub.close()
+            bus.close()
+            await sim.stop()
+        assert code == 0, (tmp_path / "driver.log").read_text()
+
+    arun(main(), timeout=60)
+
+
+def test_two_stations_share_one_socketcand_server(bus_pair, free_port, arun):
+    """As in ell-sim.yaml: EVCS1 and EVCS2 behind one socketcand port, one channel each."""
+    from sim_devices.socketcand import SocketcandServer
+
+    async def main():
+        a, b = bus_pair
+        port = free_port()
+        clock = SimClock()
+        devs = {
+            sid: CFG.device(sid).model_copy(update={
+                "channel": f"vc{uuid.uuid4().hex[:8]}", "port": port, "poll_s": 0.1})
+            for sid in ("EVCS1", "EVCS2")
+        }
+        plugs = {sid: CFG.resource(sid).plugs[0].id for sid in devs}
+        meas: dict[str, list] = {sid: [] for sid in devs}
+        subs = [b.subscribe(keys.meas(a.prefix, sid), lambda k, m, s=sid: meas[s].append(m),
+                            expected=EvcsMeasurement) for sid in devs]
+        async with SocketcandServer("127.0.0.1", port) as server:
+            sims = {sid: EvcsSimulator(CFG.resource(sid), devs[sid], clock,
+                                       one_ev(clock, plug=plugs[sid], p_max_kw=11.0),
+                                       server=server, preparing_s=0.0, autostep_s=0.05)
+                    for sid in devs}
+            drivers = [EvcsCanDriver(devs[sid], a, site_cfg=CFG) for sid in devs]
+            for s in sims.values():
+                await s.start()
+            tasks = [asyncio.create_task(d.run()) for d in drivers]
+            try:
+                for sid in devs:
+                    await until(lambda s=sid: [m for m in meas[s] if m.valid and
+                                               plug(m, plugs[s]).status == "charging"],
+                                5, f"{sid} charging")
+                    m = [m for m in meas[sid] if m.valid][-1]
+                    assert [p.plug for p in m.plugs] == [p.id for p in CFG.resource(sid).plugs]
+                    assert plug(m, plugs[sid]).p_kw == 11.0
+            finally:
+                for d in drivers:
+                    d.stop()
+                await asyncio.gather(*tasks)
+                for s in sims.values():
+                    await s.stop()
+            assert server.running and server.counters["clients"] == 2
+        for s in subs:
+            s.close()
+
+    arun(main())

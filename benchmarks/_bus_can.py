@@ -1,0 +1,203 @@
+"""CAN (EVCS) latency benchmark, called by ``benchmarks/bus.py``; also runnable alone.
+
+The production driver (:class:`drivers.evcs_can.EvcsCanDriver`) against the simulated charger
+(:class:`sim_devices.evcs.EvcsSimulator`) on two CAN transports -- a python-can ``virtual``
+channel in-process, and the socketcand server over TCP on 127.0.0.1 (the path between
+processes) -- with the driver on one zenoh peer and the benchmark on another (TCP loopback
+between them), all in one process:
+
+* set-point -> device: an ``EvcsSetpoint`` published on ``cmd/EVCS1`` until the charger
+  accepts the ``ChargingLimit`` frame carrying it (the driver writes on arrival);
+* device change -> zenoh: the charger's metered power changes (and it transmits at once)
+  until the benchmark peer receives an ``EvcsMeasurement`` showing it; bounded below by the
+  driver's poll period, the change lands at a random phase of the poll cycle.
+
+Median and p99 over N round trips (1000; 100 with ``quick``). Target: set-point p99 < 50 ms.
+
+    python benchmarks/_bus_can.py [--n 1000] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime as dt
+import random
+import socket
+import statistics
+import time
+import uuid
+
+from controller.bus import Bus, keys
+from controller.config import load_config
+from controller.messages import EvcsMeasurement, EvcsSetpoint
+from controller.paths import CONFIG_DIR
+from drivers import create
+from sim_devices.clock import SimClock
+from sim_devices.evcs import EvcsSimulator
+
+TARGET_SETPOINT_P99_MS = 50.0
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stats(samples_s: list[float]) -> dict:
+    ms = sorted(1e3 * x for x in samples_s)
+    p99 = ms[min(len(ms) - 1, max(0, round(0.99 * len(ms)) - 1))]
+    return {
+        "n": len(ms),
+        "median_ms": round(statistics.median(ms), 3),
+        "p99_ms": round(p99, 3),
+        "max_ms": round(ms[-1], 3),
+    }
+
+
+def _peers(prefix: str) -> tuple[Bus, Bus]:
+    pa, pb = _port(), _port()
+    a = Bus.open({"prefix": prefix, "zenoh": {"listen": [f"tcp/127.0.0.1:{pa}"]}})
+    b = Bus.open(
+        {
+            "prefix": prefix,
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{pb}"], "connect": [f"tcp/127.0.0.1:{pa}"]},
+        }
+    )
+    return a, b
+
+
+async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict]:
+    """The two latency rows of one CAN transport (``virtual`` or ``socketcand``)."""
+    site = load_config(CONFIG_DIR / "ell-sim.yaml")
+    update = {
+        "interface": interface,
+        "channel": f"vbench{uuid.uuid4().hex[:6]}",
+        "poll_s": poll_s,
+        "timeout_s": 0.5,
+    }
+    if interface == "socketcand":
+        update.update(host="127.0.0.1", port=_port())
+    dev = site.device("EVCS1").model_copy(update=update)
+    clock = SimClock()
+    now = clock.now()
+    ev = {
+        "arrival": now - dt.timedelta(seconds=1),
+        "departure": now + dt.timedelta(hours=8),
+        "e_kwh": 80.0,
+        "soc_arrival": 0.2,
+        "soc_target": 0.9,
+        "p_max_kw": 150.0,
+        "plug_id": "CCS2",
+    }
+    sim = EvcsSimulator(site.resource("EVCS1"), dev, clock, [ev], preparing_s=0.0)
+    await sim.start()
+    sim.step(0.0)  # the EV plugs in; no physics runs afterwards: the benchmark sets p_kw
+    prefix = f"bench{uuid.uuid4().hex[:6]}"
+    bench, drv_bus = _peers(prefix)
+    driver = create(dev, drv_bus, site_cfg=site)
+    task = asyncio.create_task(driver.run())
+    meas = bench.subscribe_queue(keys.meas(prefix, "EVCS1"), expected=EvcsMeasurement)
+    cmd_key = keys.cmd(prefix, "EVCS1")
+    label = f"CAN {interface}"
+    loop = asyncio.get_running_loop()
+    rows = []
+    try:
+        deadline = time.monotonic() + 15
+        while driver.last is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{label}: the driver did not connect: {driver.detail}")
+            await asyncio.sleep(0.01)
+        if not await bench.await_subscribers(cmd_key, 10):
+            raise RuntimeError("the driver's cmd subscription did not reach the bench peer")
+
+        # set-point on zenoh -> ChargingLimit accepted by the charger
+        arrived: asyncio.Future | None = None
+        want = 0.0
+
+        def on_limit(plug_id, limit_kw):
+            if (
+                arrived is not None
+                and not arrived.done()
+                and plug_id == "CCS2"
+                and limit_kw == want
+            ):
+                arrived.set_result(time.monotonic())
+
+        sim.on_limit.append(on_limit)
+        valid_until = dt.datetime.now(dt.UTC) + dt.timedelta(hours=1)
+        samples = []
+        for i in range(n):
+            want = round(10.0 + (i % 1000) * 0.1, 1)
+            arrived = loop.create_future()
+            t0 = time.monotonic()
+            bench.publish(
+                cmd_key,
+                EvcsSetpoint(device="EVCS1", limits_kw={"CCS2": want}, valid_until=valid_until),
+            )
+            samples.append(await asyncio.wait_for(arrived, 5) - t0)
+        sim.on_limit.remove(on_limit)
+        rows.append(
+            {
+                "protocol": label,
+                "path": "set-point zenoh -> device",
+                **_stats(samples),
+                "target_p99_ms": TARGET_SETPOINT_P99_MS,
+            }
+        )
+
+        # device change -> measurement on zenoh
+        rng = random.Random(1)
+        p2 = sim.plug("CCS2")
+        samples = []
+        for i in range(n):
+            value = round(1.0 + (i % 1000) * 0.13, 2)
+            await asyncio.sleep(rng.uniform(0.0, poll_s))
+            p2.p_kw = value  # the metered power changes ...
+            sim.kick()  # ... and the charger transmits at once
+            t0 = time.monotonic()
+            while True:
+                _, m = await asyncio.wait_for(meas.get(), 5)
+                if m.valid and abs((m.plugs[1].p_kw or -1.0) - value) < 1e-6:
+                    break
+            samples.append(time.monotonic() - t0)
+        rows.append(
+            {"protocol": label, "path": f"device -> zenoh (poll {poll_s:g} s)", **_stats(samples)}
+        )
+    finally:
+        driver.stop()
+        await asyncio.wait_for(task, 10)
+        meas.close()
+        await sim.stop()
+        drv_bus.close()
+        bench.close()
+    return rows
+
+
+def run(quick: bool = False, n: int | None = None) -> list[dict]:
+    """Latency rows for CAN over ``virtual`` and ``socketcand`` (see the module doc)."""
+    n = n or (100 if quick else 1000)
+    rows = []
+    for interface in ("virtual", "socketcand"):
+        rows.extend(asyncio.run(can_latency(interface, n)))
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=None, help="round trips per path")
+    ap.add_argument("--quick", action="store_true", help="100 round trips")
+    args = ap.parse_args(argv)
+    rows = run(args.quick, args.n)
+    for r in rows:
+        print(
+            f"{r['protocol']:15s} {r['path']:28s} n={r['n']:5d} median {r['median_ms']:7.2f} ms"
+            f"  p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.2f} ms"
+        )
+    bad = [r for r in rows if "target_p99_ms" in r and not r["p99_ms"] < r["target_p99_ms"]]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
