@@ -16,7 +16,7 @@ rest, once for all protocols:
   next poll): a set-point of the wrong device, older than the one in force, or already past
   ``valid_until`` is dropped and counted; a valid one is clamped to the live limits
   (:meth:`clamp`) and written. A set-point that arrives while the device is unreachable is
-  kept and written on reconnection if still valid. When the set-point in force expires,
+  kept and written after the first valid read on reconnection, if still valid. When the set-point in force expires,
   :meth:`on_expired` puts the device in its safe state.
 
 Every failure is counted in ``counters`` (published in Health) and logged; nothing raises out
@@ -261,6 +261,9 @@ class Driver(abc.ABC):
         self.status, self.detail = "ok", ""
         self._publish(meas)
         self._publish_health()
+        pending, self._pending = self._pending, None
+        if pending is not None:  # arrived while the device was unreachable
+            await self._apply(pending)
 
     async def _try_connect(self, mono: float) -> None:
         try:
@@ -284,9 +287,6 @@ class Driver(abc.ABC):
             log.info("%s: reconnected", self.device_id)
         self._ever_connected = True
         self._backoff_s = self.backoff_initial_s
-        pending, self._pending = self._pending, None
-        if pending is not None:
-            await self._apply(pending)
 
     async def _disconnect(self) -> None:
         self.connected = False
@@ -376,8 +376,8 @@ class Driver(abc.ABC):
         if newest is not None and sp.ts < newest.ts:
             self.counters["setpoints_stale"] += 1
             return
-        if not self.connected:
-            self._pending = sp
+        if not self.connected or self.last is None:
+            self._pending = sp  # written after the next valid read (live limits known)
             return
         await self._apply(sp)
 

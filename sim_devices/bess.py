@@ -10,8 +10,9 @@ watchdog, independent of the simulation speed) the converter ramps to 0 kW and r
 
 Registers are refreshed from the state on every read request, and set-points take effect
 the moment their write request arrives, so the protocol adds no latency of its own.
-Faults to inject: :meth:`stop` / :meth:`start` the server (a converter reboot or a cable
-pulled), :meth:`set_alarm` (an alarm that trips the converter to 0 kW).
+Faults to inject: :meth:`stop` / :meth:`start` the server (a cable pulled; set-points
+kept), :meth:`restart` with ``reboot=True`` (set-points lost), :meth:`set_alarm` (an alarm
+that trips the converter to 0 kW).
 
 Sign: load convention (p > 0 charges).
 """
@@ -164,17 +165,28 @@ class BessSim:
         return self._server is not None
 
     def _simdevice(self) -> SimDevice:
+        # Registers start from the current state, so that a stop/start (a link loss) keeps
+        # the set-points the converter holds; :meth:`reboot` clears them first.
+        state = {**self.registers_now(), **self.commands_now()}
         data = [
             SimData(
                 r.address,
-                count=r.count,
-                values=0,
+                values=r.encode(state.get(r.name, 0), self.map.word_order),
                 datatype=DataType.REGISTERS,
                 readonly=not r.writable,
             )
             for r in self.map.registers.values()
         ]
         return SimDevice(self.unit, simdata=data, action=self._action)
+
+    def commands_now(self) -> dict[str, float]:
+        """Engineering values of the command registers the converter holds."""
+        return {
+            "p_set_kw": self.p_set_kw,
+            "q_set_kvar": self.q_set_kvar,
+            "enable": int(self.enabled),
+            "heartbeat": self.heartbeat,
+        }
 
     async def start(self) -> None:
         """Start the Modbus server on ``host:port`` (and the autostep task, if configured)."""
@@ -184,7 +196,6 @@ class BessSim:
         await server.serve_forever(background=True)
         self._server = server
         self.counters["starts"] += 1
-        # The converter keeps its set-points across a link loss but not across a reboot:
         self.heartbeat_at = time.monotonic()
         if self.autostep_s and self._step_task is None:
             self._step_task = asyncio.create_task(self._autostep(), name=f"sim-{self.id}-step")
@@ -199,9 +210,16 @@ class BessSim:
         if server is not None:
             await server.shutdown()
 
-    async def restart(self, down_s: float = 0.0) -> None:
-        """Stop, stay down ``down_s`` wall seconds, start again (a converter reboot)."""
+    async def restart(self, down_s: float = 0.0, reboot: bool = False) -> None:
+        """Stop, stay down ``down_s`` wall seconds, start again.
+
+        With ``reboot`` the converter also forgets its set-points (disabled, 0 kW), as after
+        a power cycle; otherwise it is a link loss and the set-points stay.
+        """
         await self.stop()
+        if reboot:
+            self.p_set_kw = self.q_set_kvar = 0.0
+            self.enabled = False
         await asyncio.sleep(down_s)
         await self.start()
 

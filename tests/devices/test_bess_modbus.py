@@ -302,13 +302,23 @@ def test_simulator_restart_invalid_then_reconnect(arun, site, bus_pair, free_por
         while h.status == "ok":
             _, h = await asyncio.wait_for(rig.health.get(), 2)
         assert h.status in ("invalid", "down")
+        rig.send(-20.0)  # arrives while the device is unreachable: kept, not lost
         await asyncio.sleep(0.5)  # stays down a while: connect attempts fail, back off
         assert rig.driver.counters["connect_errors"] >= 1
+        assert rig.sim.p_set_kw == 30.0
         await rig.sim.start()
         await rig.next_meas(lambda m: m.valid, timeout_s=5)
         assert rig.driver.counters["reconnects"] == 1
+        await until(lambda: rig.sim.p_set_kw == -20.0, what="pending set-point written")
         rig.send(-10.0)  # and set-points flow again
         await until(lambda: rig.sim.p_set_kw == -10.0, what="set-point after reconnect")
+        assert rig.driver.counters["write_errors"] == 0
+        # a reboot loses the set-points: the driver's next one is written again
+        await rig.sim.restart(down_s=0.1, reboot=True)
+        assert rig.sim.p_set_kw == 0.0 and not rig.sim.enabled
+        await rig.next_meas(lambda m: m.valid and m.enabled is False, timeout_s=5)
+        rig.send(5.0)
+        await until(lambda: rig.sim.p_set_kw == 5.0 and rig.sim.enabled, what="after reboot")
 
     run_rig(arun, site, bus_pair, free_port, body)
 

@@ -176,3 +176,30 @@ def test_bad_config_is_a_clear_error(free_port):
                 "zenoh": {"mode": "client", "connect": [f"tcp/127.0.0.1:{free_port()}"]},
             }
         )
+
+
+def test_joining_config_connects_to_the_site_endpoints():
+    from controller.bus import joining_config
+
+    site = {
+        "prefix": "ell",
+        "zenoh": {
+            "mode": "peer",
+            "listen": ["tcp/0.0.0.0:7447"],
+            "connect": ["tcp/10.0.0.2:7447"],
+            "multicast": False,
+        },
+    }
+    got = joining_config(site)
+    assert got == {
+        "prefix": "ell",
+        "zenoh": {
+            "mode": "peer",
+            "listen": [],
+            "connect": ["tcp/10.0.0.2:7447", "tcp/127.0.0.1:7447"],
+            "multicast": False,
+        },
+    }
+    got = joining_config(site, listen=["tcp/127.0.0.1:7450"], connect=["tcp/127.0.0.1:1"])
+    assert got["zenoh"]["listen"] == ["tcp/127.0.0.1:7450"]
+    assert got["zenoh"]["connect"] == ["tcp/127.0.0.1:1"]

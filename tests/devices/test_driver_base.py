@@ -200,12 +200,10 @@ def test_setpoint_while_down_is_applied_on_reconnect(bus_pair, arun):
             a.publish(key, BessSetpoint(device="M3", p_kw=0.5, valid_until=later))
             await until(lambda: drv._pending is not None)
             assert dev.written == []
-            # no live limits yet: the clamp rejects until the first valid read
-            dev.up = True
-            await until(lambda: drv.connected)
-            await until(lambda: drv.counters["setpoints_rejected"] == 1)
-            a.publish(key, BessSetpoint(device="M3", p_kw=0.5, valid_until=later))
+            dev.up = True  # written after the first valid read gives the live limits
             await until(lambda: dev.written == [(0.5, 0.0)])
+            assert drv.counters["setpoints_rejected"] == 0
+            assert drv.counters["setpoints_applied"] == 1
         finally:
             drv.stop()
             await asyncio.wait_for(task, 2)
