@@ -697,6 +697,11 @@ class EvcsCanDriver(Driver):
     Counters added to the base ones: ``frames`` (decoded), ``bad_frames`` (undecodable
     frames of the station: wrong length, value out of range; skipped), ``limits_sent``,
     ``limits_confirmed``, ``heartbeats``.
+
+    A lost socketcand server is seen as silence: python-can's client does not report the
+    closed TCP connection, so the read fails after ``stale_s`` (or at the next heartbeat
+    send), the link is closed and re-opened with the base's backoff. ``ValidFor`` is
+    counted on the station's clock from receipt: driver and station need not share a clock.
     """
 
     kind = "evcs_can"

@@ -164,7 +164,7 @@ def test_expired_setpoint_not_applied(bus_pair, arun):
             assert rig.sim.counters["limits_received"] == received
             assert rig.sim.plug("CCS2").limit_kw is None and rig.sim.plug("CCS2").p_kw == 120.0
             # a short-lived limit applies, then the charger reverts to its default
-            rig.command({"CCS2": 20.0}, valid_s=0.6)
+            rig.command({"CCS2": 20.0}, valid_s=1.5)
             await until(lambda: rig.sim.plug("CCS2").limit_kw == 20.0)
             await rig.measurement(lambda m: plug(m, "CCS2").p_kw == 20.0)
             await until(lambda: rig.sim.plug("CCS2").limit_kw is None, what="expiry")

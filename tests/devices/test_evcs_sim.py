@@ -128,7 +128,7 @@ def test_zero_limit_suspends():
 
 
 def test_preparing_then_charging_then_departure():
-    s = sim([ev(plug="P1", arr_s=0.0, dep_s=0.6)], preparing_s=0.2)
+    s = sim([ev(plug="P1", arr_s=0.0, dep_s=1.5)], preparing_s=0.2)
     s.step(0.0)
     assert s.plug("P1").status == "preparing" and s.plug("P1").p_kw == 0.0
     time.sleep(0.25)
@@ -136,8 +136,8 @@ def test_preparing_then_charging_then_departure():
     assert s.plug("P1").status == "charging"
     sid = s.plug("P1").session_id
     assert sid is not None
-    time.sleep(0.4)
-    s.step(0.4)
+    time.sleep(1.3)
+    s.step(1.3)
     p = s.plug("P1")
     assert p.status == "available" and p.session is None and p.p_kw == 0.0
     assert s.counters["sessions_ended"] == 1
