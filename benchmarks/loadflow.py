@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import statistics
 import sys
 import time
@@ -43,6 +44,13 @@ def _median_s(fn, repeat: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def _wall_cpu(fn):
+    """((wall s, process cpu s), result) of one call; cpu < wall when the cores are shared."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return (time.perf_counter() - t0, time.process_time() - c0), out
 
 
 def _bench_network(name, cfg, p, q, repeat_ours, repeat_pp):
@@ -105,18 +113,22 @@ def main(argv=None) -> int:
     shape = (288, 75, ell.n_bus)
     pb = p_ell * rng.uniform(0.0, 1.2, shape)
     qb = q_ell * rng.uniform(0.0, 1.2, shape)
-    t0 = time.perf_counter()
-    res = loadflow.solve(ell, pb, qb)
-    t1 = time.perf_counter()
+    (t_lf, c_lf), res = _wall_cpu(lambda: loadflow.solve(ell, pb, qb))
     assert res.converged.all()
-    t_sens = _median_s(lambda: sensitivity.compute(ell, res.v), 3)
+    runs = [_wall_cpu(lambda: sensitivity.compute(ell, res.v))[0] for _ in range(3)]
+    t_sens, c_sens = sorted(runs)[1]
     print(
-        f"ELL 288 x 75 = {288 * 75} operating points: load flows {t1 - t0:.2f} s, "
-        f"sensitivity coefficients {t_sens:.2f} s (target < 2 s)"
+        f"ELL 288 x 75 = {288 * 75} operating points: load flows {t_lf:.2f} s "
+        f"(cpu {c_lf:.2f} s), sensitivity coefficients {t_sens:.2f} s (cpu {c_sens:.2f} s; "
+        "target < 2 s)"
     )
     vk = loadflow.solve(kerber, p_k * rng.uniform(0.0, 1.2, (288, kerber.n_bus)), q_k).v
-    t_k = _median_s(lambda: sensitivity.compute(kerber, vk), 1)
-    print(f"Kerber Dorfnetz 288 operating points: sensitivity coefficients {t_k:.2f} s")
+    (t_k, c_k), _ = _wall_cpu(lambda: sensitivity.compute(kerber, vk))
+    print(
+        f"Kerber Dorfnetz 288 operating points: sensitivity coefficients {t_k:.2f} s "
+        f"(cpu {c_k:.2f} s)"
+    )
+    print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     return 0
 
 

@@ -165,16 +165,19 @@ def compute(net: Network, v) -> Sensitivities:
     c_pq = c_inc[:, pq]
     y_slack_pq = np.asarray(net.ybus[net.slack, :].todense()).ravel()[pq]
 
-    dv = np.zeros((k_pts, n, 2, n))
-    di = np.zeros((k_pts, nb, 2, n))
+    out = {
+        "dv_dp": np.zeros((k_pts, n, n)),
+        "dv_dq": np.zeros((k_pts, n, n)),
+        "di_dp": np.zeros((k_pts, nb, n)),
+        "di_dq": np.zeros((k_pts, nb, n)),
+    }
     ds0 = np.zeros((k_pts, 2, n), dtype=complex)
     i_b = branch_currents_pu(net, flat)  # (K, nb)
     i_abs = np.abs(i_b)
     with np.errstate(invalid="ignore", divide="ignore"):
         ihat = np.where(i_abs > 0, np.conj(i_b) / i_abs, 0.0) * net.i_base_a
-    pq_rows = pq[:, None, None]
     with single_thread_blas():
-        _fill(net, flat, dv, di, ds0, ihat, c_pq, y_slack_pq, pq_rows)
+        _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq)
     ds0 *= net.base_kva
     ds0[:, 0, net.slack] += 1.0  # a load at the slack bus is drawn one to one at the GCP
     ds0[:, 1, net.slack] += 1j
@@ -183,10 +186,10 @@ def compute(net: Network, v) -> Sensitivities:
         return np.ascontiguousarray(a).reshape(lead + tail)
 
     return Sensitivities(
-        dv_dp=rs(dv[:, :, 0, :], n, n),
-        dv_dq=rs(dv[:, :, 1, :], n, n),
-        di_dp=rs(di[:, :, 0, :], nb, n),
-        di_dq=rs(di[:, :, 1, :], nb, n),
+        dv_dp=rs(out["dv_dp"], n, n),
+        dv_dq=rs(out["dv_dq"], n, n),
+        di_dp=rs(out["di_dp"], nb, n),
+        di_dq=rs(out["di_dq"], nb, n),
         dpgcp_dp=rs(ds0[:, 0].real, n),
         dpgcp_dq=rs(ds0[:, 1].real, n),
         dqgcp_dp=rs(ds0[:, 0].imag, n),
@@ -194,16 +197,26 @@ def compute(net: Network, v) -> Sensitivities:
     )
 
 
-def _fill(net, flat, dv, di, ds0, ihat, c_pq, y_slack_pq, pq_rows):
+def _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq):
+    """Fill the output arrays chunk by chunk (PQ rows/columns; slack ones stay 0)."""
     pq = net.pq
     m = len(pq)
-    nb = net.n_branch
+    if m and np.array_equal(pq, np.arange(pq[0], pq[0] + m)):  # slack first or last: slices
+        rows = cols = slice(int(pq[0]), int(pq[0]) + m)
+        cols_only = rows
+    else:
+        rows, cols = pq[:, None], pq[None, :]
+        cols_only = pq
     for sl, dx, vp in _polar_solution(net, flat):
-        c = dx.shape[0]
-        dx4 = dx[:, m:, :].reshape(c, m, 2, m)
-        dv[sl, pq_rows, np.arange(2)[None, :, None], pq[None, None, :]] = dx4
+        out["dv_dp"][sl][:, rows, cols] = dx[:, m:, :m]
+        out["dv_dq"][sl][:, rows, cols] = dx[:, m:, m:]
         de = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
-        d_i = (ihat[sl][:, :, None] * np.matmul(c_pq, de)).real  # (c, nb, 2m)
-        di[sl][:, :, :, pq] = d_i.reshape(c, nb, 2, m)
+        # one large GEMM instead of many small ones: (c, m, 2m) x (nb, m) -> (c, 2m, nb)
+        d_i = np.tensordot(de, c_pq, axes=([1], [1]))
+        d_i *= ihat[sl][:, None, :]
+        out["di_dp"][sl][:, :, cols_only] = d_i[:, :m, :].real.transpose(0, 2, 1)
+        out["di_dq"][sl][:, :, cols_only] = d_i[:, m:, :].real.transpose(0, 2, 1)
         e0 = flat[sl, net.slack][:, None]
-        ds0[sl][:, :, pq] = (e0 * np.conj(de.transpose(0, 2, 1) @ y_slack_pq)).reshape(c, 2, m)
+        d_s = e0 * np.conj(np.tensordot(de, y_slack_pq, axes=([1], [0])))  # (c, 2m)
+        ds0[sl, 0, pq] = d_s[:, :m]
+        ds0[sl, 1, pq] = d_s[:, m:]

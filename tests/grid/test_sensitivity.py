@@ -146,3 +146,16 @@ def test_large_network_sparse_path_equals_fd_and_dense(monkeypatch):
     np.testing.assert_allclose(dense.dv_dp, s.dv_dp, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(dense.di_dq, s.di_dq, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(dense.dpgcp_dp, s.dpgcp_dp, rtol=1e-9)
+
+
+def test_slack_not_first_bus():
+    cfg = meshed_cfg()
+    buses = cfg.grid.buses
+    buses.insert(5, buses.pop(0))  # slack in the middle of the bus order
+    net = build_network(cfg)
+    assert net.slack == 5
+    rng = np.random.default_rng(12)
+    p = rng.uniform(200, 900, net.n_bus)
+    q = rng.uniform(-100, 300, net.n_bus)
+    s = _check(net, p, q, h_kw=1e-1)
+    assert np.all(s.dv_dp[:, net.slack] == 0) and np.all(s.di_dp[:, net.slack] == 0)
