@@ -7,7 +7,9 @@
    Both parse the same bytes; their values are checked to agree before timing.
 2. Latency from a device change (the PMU simulator's phasor set) to the PmuMeasurement
    carrying it on zenoh, over the real path: simulator -> C37.118/TCP -> driver -> zenoh
-   (two peers on loopback) -> subscriber callback. Median and p99 [ms].
+   (two peers on loopback) -> subscriber callback. Median and p99 [ms]. Changes happen at a
+   random phase of the publish period, so the figure includes the wait for the next frame
+   (50 frames/s) and for the next publication (``publish_hz``, the decimation).
 
     python -m benchmarks._bus_pmu [--quick]
 """
@@ -19,6 +21,7 @@ import asyncio
 import collections
 import collections.abc
 import math
+import random
 import socket
 import statistics
 import threading
@@ -32,32 +35,83 @@ from drivers import c37118 as c
 
 def _frames() -> dict[str, tuple[c.ConfigFrame, bytes]]:
     """Representative streams: one PMU float-polar; four PMUs integer-rectangular."""
-    single = c.ConfigFrame(1, (c.PmuConfig(
-        "PMU-B01", 1,
-        (c.PhasorChannel("VA"), c.PhasorChannel("VB"), c.PhasorChannel("VC"),
-         c.PhasorChannel("V1"), c.PhasorChannel("IA", True), c.PhasorChannel("IB", True),
-         c.PhasorChannel("IC", True), c.PhasorChannel("I1", True)),
-        (c.AnalogChannel("P"), c.AnalogChannel("Q")), (c.DigitalWord(),),
-        # FREQ as int16: pyPMU range-checks a float FREQ to +-32.767 (a deviation), whereas
-        # C37.118.2-2011 sends the actual frequency in float; int16 is read alike by both
-        polar=True, phasor_float=True, analog_float=True, freq_float=False),), data_rate=50)
-    multi = c.ConfigFrame(10, tuple(c.PmuConfig(
-        f"PMU-B0{k}", k, (c.PhasorChannel("V1", False, 1000), c.PhasorChannel("I1", True, 10000),
-                          c.PhasorChannel("I2", True, 10000)), (), (c.DigitalWord(),),
-        polar=False, phasor_float=False, analog_float=False, freq_float=False)
-        for k in range(1, 5)), data_rate=50)
+    single = c.ConfigFrame(
+        1,
+        (
+            c.PmuConfig(
+                "PMU-B01",
+                1,
+                (
+                    c.PhasorChannel("VA"),
+                    c.PhasorChannel("VB"),
+                    c.PhasorChannel("VC"),
+                    c.PhasorChannel("V1"),
+                    c.PhasorChannel("IA", True),
+                    c.PhasorChannel("IB", True),
+                    c.PhasorChannel("IC", True),
+                    c.PhasorChannel("I1", True),
+                ),
+                (c.AnalogChannel("P"), c.AnalogChannel("Q")),
+                (c.DigitalWord(),),
+                # FREQ as int16: pyPMU range-checks a float FREQ to +-32.767 (a deviation), whereas
+                # C37.118.2-2011 sends the actual frequency in float; int16 is read alike by both
+                polar=True,
+                phasor_float=True,
+                analog_float=True,
+                freq_float=False,
+            ),
+        ),
+        data_rate=50,
+    )
+    multi = c.ConfigFrame(
+        10,
+        tuple(
+            c.PmuConfig(
+                f"PMU-B0{k}",
+                k,
+                (
+                    c.PhasorChannel("V1", False, 1000),
+                    c.PhasorChannel("I1", True, 10000),
+                    c.PhasorChannel("I2", True, 10000),
+                ),
+                (),
+                (c.DigitalWord(),),
+                polar=False,
+                phasor_float=False,
+                analog_float=False,
+                freq_float=False,
+            )
+            for k in range(1, 5)
+        ),
+        data_rate=50,
+    )
     out = {}
-    for name, cfg in (("1 PMU, 8 phasors float polar, 2 float analogs, 1 digital", single),
-                      ("4 PMUs x 3 phasors int16 rectangular, 1 digital", multi)):
+    for name, cfg in (
+        ("1 PMU, 8 phasors float polar, 2 float analogs, 1 digital", single),
+        ("4 PMUs x 3 phasors int16 rectangular, 1 digital", multi),
+    ):
         codec = c.DataCodec(cfg)
         pmus = []
         for p in cfg.pmus:
-            ph = tuple((230.0 + i, 0.1 * i) if p.polar else (200.0 + i, -50.0 + i)
-                       for i, _ in enumerate(p.phasors))
-            pmus.append(c.PmuData(0, ph, 50.01, 0.02, tuple(1.0 for _ in p.analogs),
-                                  tuple(1 for _ in p.digitals), polar=p.polar))
-        out[name] = (cfg, codec.encode(c.DataFrame(cfg.idcode, 1_765_000_000, 250_000,
-                                                   tuple(pmus))))
+            ph = tuple(
+                (230.0 + i, 0.1 * i) if p.polar else (200.0 + i, -50.0 + i)
+                for i, _ in enumerate(p.phasors)
+            )
+            pmus.append(
+                c.PmuData(
+                    0,
+                    ph,
+                    50.01,
+                    0.02,
+                    tuple(1.0 for _ in p.analogs),
+                    tuple(1 for _ in p.digitals),
+                    polar=p.polar,
+                )
+            )
+        out[name] = (
+            cfg,
+            codec.encode(c.DataFrame(cfg.idcode, 1_765_000_000, 250_000, tuple(pmus))),
+        )
     return out
 
 
@@ -101,15 +155,25 @@ def decode_throughput(n: int = 20000) -> list[dict]:
                 codec.decode(f)
 
         ours_stream = _rate(split_and_decode, max(1, n // 100)) * 100
-        row = {"benchmark": "c37118 decode", "frame": name, "frame_bytes": len(raw),
-               "ours_frames_s": round(ours), "ours_stream_frames_s": round(ours_stream),
-               "peer": peer_name, "peer_frames_s": None, "ratio": None, "agree": None}
+        row = {
+            "benchmark": "c37118 decode",
+            "frame": name,
+            "frame_bytes": len(raw),
+            "ours_frames_s": round(ours),
+            "ours_stream_frames_s": round(ours_stream),
+            "peer": peer_name,
+            "peer_frames_s": None,
+            "ratio": None,
+            "agree": None,
+        }
         if pypmu is not None:
             their_cfg = pypmu.CommonFrame.convert2frame(c.encode_frame(cfg))
             theirs = pypmu.CommonFrame.convert2frame(raw, their_cfg)
             row["agree"] = _agree(codec.decode(raw), theirs, cfg)
-            peer = _rate(lambda raw=raw, tc=their_cfg: pypmu.CommonFrame.convert2frame(raw, tc),
-                         max(1, n // 10))
+            peer = _rate(
+                lambda raw=raw, tc=their_cfg: pypmu.CommonFrame.convert2frame(raw, tc),
+                max(1, n // 10),
+            )
             row["peer_frames_s"] = round(peer)
             row["ratio"] = round(ours / peer, 1)
         rows.append(row)
@@ -151,13 +215,25 @@ async def _latency(n: int, publish_hz: float) -> dict:
     prefix = f"bench{uuid.uuid4().hex[:8]}"
     pa, pb, port = _free_port(), _free_port(), _free_port()
     observer = Bus.open({"prefix": prefix, "zenoh": {"listen": [f"tcp/127.0.0.1:{pa}"]}})
-    drv_bus = Bus.open({"prefix": prefix, "zenoh": {"listen": [f"tcp/127.0.0.1:{pb}"],
-                                                    "connect": [f"tcp/127.0.0.1:{pa}"]}})
-    dev = {"id": "PMU-BENCH", "host": "127.0.0.1", "port": port, "idcode": 7, "bus": "B01",
-           "publish_hz": publish_hz, "timeout_s": 1.0}
+    drv_bus = Bus.open(
+        {
+            "prefix": prefix,
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{pb}"], "connect": [f"tcp/127.0.0.1:{pa}"]},
+        }
+    )
+    dev = {
+        "id": "PMU-BENCH",
+        "host": "127.0.0.1",
+        "port": port,
+        "idcode": 7,
+        "bus": "B01",
+        "publish_hz": publish_hz,
+        "timeout_s": 1.0,
+    }
     sim = PmuSimulator(dev, SimClock(), kv=20.0)
     lock = threading.Lock()
     state = {"marker": None, "t0": 0.0, "done": threading.Event(), "lat": []}
+    rng = random.Random(1)
 
     def on_meas(_key, m):
         with lock:
@@ -188,8 +264,8 @@ async def _latency(n: int, publish_hz: float) -> dict:
             t_end = time.monotonic() + 2.0
             while not state["done"].is_set() and time.monotonic() < t_end:
                 await asyncio.sleep(0.0005)
-            # de-phase the next change from the frame/poll grid
-            await asyncio.sleep(0.003 * (k % 7))
+            # the next change at a uniformly random phase of the publish period
+            await asyncio.sleep(rng.uniform(0.0, 1.0 / publish_hz))
     finally:
         drv.stop()
         await asyncio.gather(task, return_exceptions=True)
@@ -200,8 +276,12 @@ async def _latency(n: int, publish_hz: float) -> dict:
     lat_ms = sorted(x * 1e3 for x in state["lat"])
     got = len(lat_ms)
     return {
-        "benchmark": "device change -> zenoh measurement", "protocol": "pmu_c37118",
-        "publish_hz": publish_hz, "frames_per_s": sim.data_rate, "n": n, "received": got,
+        "benchmark": "device change -> zenoh measurement",
+        "protocol": "pmu_c37118",
+        "publish_hz": publish_hz,
+        "frames_per_s": sim.data_rate,
+        "n": n,
+        "received": got,
         "median_ms": round(statistics.median(lat_ms), 2) if got else None,
         "p99_ms": round(lat_ms[min(got - 1, int(0.99 * got))], 2) if got else None,
         "max_ms": round(lat_ms[-1], 2) if got else None,
@@ -229,14 +309,18 @@ def _print(rows: list[dict]) -> None:
     for r in rows:
         if r["benchmark"] == "c37118 decode":
             ratio = f"{r['ratio']}x" if r["ratio"] is not None else "n/a"
-            print(f"C37.118 decode [{r['frame']}, {r['frame_bytes']} B]: ours "
-                  f"{r['ours_frames_s']:,} frames/s (stream {r['ours_stream_frames_s']:,}), "
-                  f"{r['peer']}: {r['peer_frames_s'] or 'n/a'} frames/s, ratio {ratio}, "
-                  f"values agree: {r['agree']}")
+            print(
+                f"C37.118 decode [{r['frame']}, {r['frame_bytes']} B]: ours "
+                f"{r['ours_frames_s']:,} frames/s (stream {r['ours_stream_frames_s']:,}), "
+                f"{r['peer']}: {r['peer_frames_s'] or 'n/a'} frames/s, ratio {ratio}, "
+                f"values agree: {r['agree']}"
+            )
         else:
-            print(f"PMU device change -> zenoh (publish {r['publish_hz']:g} Hz, "
-                  f"{r['frames_per_s']} frames/s): median {r['median_ms']} ms, p99 "
-                  f"{r['p99_ms']} ms, max {r['max_ms']} ms over {r['received']}/{r['n']}")
+            print(
+                f"PMU device change -> zenoh (publish {r['publish_hz']:g} Hz, "
+                f"{r['frames_per_s']} frames/s): median {r['median_ms']} ms, p99 "
+                f"{r['p99_ms']} ms, max {r['max_ms']} ms over {r['received']}/{r['n']}"
+            )
 
 
 if __name__ == "__main__":

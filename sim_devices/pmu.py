@@ -184,8 +184,9 @@ class PmuSimulator:
         return sum(1 for s in self._clients.values() if s["tx"])
 
     def data_frame(self) -> bytes:
-        """Bytes of the data frame for the current state and time."""
-        t = self.clock.now().timestamp()
+        """Bytes of the data frame for the current state and time (time tag on the grid of
+        the reporting rate, as a PMU reports at multiples of 1 / data_rate)."""
+        t = round(self.clock.now().timestamp() * self.data_rate) / self.data_rate
         soc, frac = c.split_time(t, self.config.time_base)
         phasors = [(self.v_pu * self.v_base_v, self.v_angle_rad)]
         if len(self.config.pmus[0].phasors) > 1:

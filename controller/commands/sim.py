@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from controller.config import load_config
 from controller.errors import ConfigError, DataError
@@ -88,7 +89,7 @@ def day_profiles(cfg, day: dt.date, data_dir=None):
         return None
     if src == day:
         return pr
-    times = pr.times + (np.datetime64(day) - np.datetime64(src))
+    times = pr.times + pd.Timedelta(days=(day - src).days)
     return Profiles(times, pr.p_load_kw, pr.q_load_kvar, pr.p_pv_kw)
 
 
