@@ -1,0 +1,42 @@
+"""``evdispatch train --config FILE [--data DIR] [--models DIR]``: fit every forecast model."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from controller.paths import MODELS_DIR
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "train",
+        help="fit the EV, load and PV forecast models of a site",
+        description="Fit every forecast model of the site (EV session mixtures per station, "
+        "day-type load Gaussians per load, the PV analog ensemble) from the data folder and "
+        "write small JSON parameter files to the models folder. Prints a summary table "
+        "(per model: variant, order, A, B, R, E, KS p-value).",
+    )
+    parser.add_argument("--config", required=True, help="site configuration YAML")
+    parser.add_argument("--data", default=None,
+                        help="data folder (default: $EVDISPATCH_DATA or ../shared/data)")
+    parser.add_argument("--models", default=str(MODELS_DIR),
+                        help=f"output folder of the model files (default: {MODELS_DIR})")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the fits (default 0)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args) -> int:
+    from controller.config import load_config
+    from controller.forecast.train import format_summary, train_all
+
+    cfg = load_config(args.config)
+    t0 = time.perf_counter()
+    rows = train_all(cfg, args.data, Path(args.models), progress=not args.no_progress,
+                     seed=args.seed)
+    print(format_summary(rows))
+    print(f"models written to {args.models} in {time.perf_counter() - t0:.1f} s")
+    return 0
