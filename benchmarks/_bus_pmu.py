@@ -115,6 +115,10 @@ def _frames() -> dict[str, tuple[c.ConfigFrame, bytes]]:
     return out
 
 
+#: Decode throughput target of the issue [frames/s].
+TARGET_FRAMES_S = 20000
+
+
 def _rate(fn, n: int) -> float:
     fn()  # warm up
     best = 0.0
@@ -165,6 +169,7 @@ def decode_throughput(n: int = 20000) -> list[dict]:
             "peer_frames_s": None,
             "ratio": None,
             "agree": None,
+            "target_frames_s": TARGET_FRAMES_S,
         }
         if pypmu is not None:
             their_cfg = pypmu.CommonFrame.convert2frame(c.encode_frame(cfg))
@@ -313,7 +318,8 @@ def _print(rows: list[dict]) -> None:
                 f"C37.118 decode [{r['frame']}, {r['frame_bytes']} B]: ours "
                 f"{r['ours_frames_s']:,} frames/s (stream {r['ours_stream_frames_s']:,}), "
                 f"{r['peer']}: {r['peer_frames_s'] or 'n/a'} frames/s, ratio {ratio}, "
-                f"values agree: {r['agree']}"
+                f"values agree: {r['agree']}; target {r['target_frames_s']:,}: "
+                f"{'PASS' if r['ours_stream_frames_s'] >= r['target_frames_s'] else 'FAIL'}"
             )
         else:
             print(
