@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from controller.config import load_config
-from controller.errors import ConfigError, DataError
+from controller.errors import ConfigError, DataError, EvDispatchError
 
 log = logging.getLogger(__name__)
 
@@ -261,7 +261,11 @@ async def _serve(args, cfg) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     try:
-        await sim.start()
+        try:
+            await sim.start()
+        except OSError as exc:  # typically a port already in use
+            raise EvDispatchError(f"cannot start the simulators: {exc} (is another "
+                                  "`evdispatch sim` running on these ports?)") from None
         n_ev = sum(len(s) for s in (sessions or {}).values())
         print(f"evdispatch sim: ready, {len(cfg.devices)} devices, speed {args.speed:g}x, "
               f"simulated day {day} from {start.isoformat()} ({n_ev} EV sessions, "

@@ -322,3 +322,14 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
                 2016, 6, 16, 11, tzinfo=dt.UTC)      # 12:00 local at 60x
     # the slack bus holds 1 pu (float32 on the wire)
     assert frames1[0].pmus[0].phasors[0][0] / v_base[1] == pytest.approx(1.0, rel=1e-6)
+
+
+def test_sim_profile_day_keeps_date_and_weekday():
+    from controller.commands.sim import profile_day
+
+    for day in (dt.date(2026, 12, 12), dt.date(2025, 1, 1), dt.date(2024, 2, 29),
+                dt.date(2026, 12, 31), dt.date(2016, 6, 16)):
+        p = profile_day(day)
+        assert p.year == 2016 and p.weekday() == day.weekday()
+        assert abs((p - dt.date(2016, day.month, day.day)).days) <= 7
+    assert profile_day(dt.date(2016, 6, 16)) == dt.date(2016, 6, 16)
