@@ -138,10 +138,12 @@ def zenoh_config(zcfg: Any) -> zenoh.Config:
 def joining_config(bus_cfg: Any, listen=None, connect=None) -> dict:
     """Bus settings for a process that joins a running site (a driver or monitor process).
 
-    The site config's ``listen`` endpoints belong to the main process (daemon or simulator);
-    a second process on the same host cannot listen there too. So by default a joining
-    process listens nowhere and connects to the configured ``connect`` and ``listen``
-    endpoints (``0.0.0.0``/``[::]`` become loopback). ``listen``/``connect`` override.
+    The site config's ``listen`` endpoints belong to the first process (daemon, simulator or
+    driver); another process on the same host cannot listen there too. So a joining process
+    connects to the configured ``connect`` and ``listen`` endpoints (``0.0.0.0``/``[::]``
+    become loopback) and listens on an ephemeral port of the same interface: zenoh peers do
+    not forward for each other, and gossip can only link two joiners into the full mesh if
+    each listens somewhere. ``listen``/``connect`` override.
 
     Returns
     -------
@@ -155,15 +157,40 @@ def joining_config(bus_cfg: Any, listen=None, connect=None) -> dict:
             ep = ep.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
             if ep not in connect:
                 connect.append(ep)
+    if listen is None:
+        listen = []
+        for ep in _get(z, "listen", []) or []:
+            ephemeral = re.sub(r":\d+$", ":0", ep)
+            if ephemeral not in listen:
+                listen.append(ephemeral)
     return {
         "prefix": _get(bus_cfg, "prefix", "site"),
         "zenoh": {
             "mode": _get(z, "mode", "peer"),
-            "listen": list(listen or []),
+            "listen": list(listen),
             "connect": list(connect),
             "multicast": bool(_get(z, "multicast", False)),
         },
     }
+
+
+def open_site_bus(bus_cfg: Any, listen=None, connect=None) -> Bus:
+    """Open the bus for a stand-alone process (``evdispatch driver``, ``monitor``).
+
+    With explicit ``listen``/``connect`` endpoints, exactly those. Otherwise the process
+    takes the site's configured ``listen`` endpoints when they are free (it is the first
+    process of the site on this host, so others can reach it there) and else joins the
+    process that holds them (:func:`joining_config`).
+    """
+    if listen is not None or connect is not None:
+        return Bus.open(joining_config(bus_cfg, listen=listen, connect=connect))
+    z = _get(bus_cfg, "zenoh", {}) or {}
+    if _get(z, "mode", "peer") == "peer" and _get(z, "listen", []):
+        try:
+            return Bus.open(bus_cfg)
+        except BusError as exc:
+            log.info("site endpoints taken (%s): joining the process that holds them", exc)
+    return Bus.open(joining_config(bus_cfg))
 
 
 # --------------------------------------------------------------------------- bus

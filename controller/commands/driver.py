@@ -13,7 +13,7 @@ import asyncio
 import logging
 import signal
 
-from controller.bus import Bus, joining_config
+from controller.bus import open_site_bus
 from controller.config import load_config
 from controller.errors import ConfigError
 
@@ -25,8 +25,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "driver",
         help="run one device driver as its own process",
         description="Run the driver of device ID (from the site config) until SIGINT/SIGTERM. "
-        "By default the process listens on no endpoint and connects to the config's bus "
-        "endpoints (where the daemon or simulator listens); --listen/--connect override.",
+        "The process listens on the config's bus endpoints when they are free and otherwise "
+        "connects to the process holding them (daemon, another driver); --listen/--connect "
+        "set the endpoints explicitly.",
     )
     parser.add_argument("device", metavar="ID", help="device id from the config's devices")
     parser.add_argument("--config", required=True, help="site configuration YAML")
@@ -49,11 +50,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return parser
 
 
-async def _serve(cfg, dev, bus_settings) -> int:
+async def _serve(cfg, dev, listen, connect) -> int:
     import drivers
 
     loop = asyncio.get_running_loop()
-    with Bus.open(bus_settings) as bus:
+    with open_site_bus(cfg.bus, listen=listen, connect=connect) as bus:
         drv = drivers.create(dev, bus, site_cfg=cfg)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, drv.stop)
@@ -77,5 +78,4 @@ def run(args) -> int:
         if not args.poll_s > 0:
             raise ConfigError([f"--poll-s must be > 0, got {args.poll_s}"])
         dev = dev.model_copy(update={"poll_s": args.poll_s})
-    settings = joining_config(cfg.bus, listen=args.listen, connect=args.connect)
-    return asyncio.run(_serve(cfg, dev, settings))
+    return asyncio.run(_serve(cfg, dev, args.listen, args.connect))

@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 
-from controller.bus import Bus, joining_config, keys
+from controller.bus import keys, open_site_bus
 from controller.config import load_config
 from controller.messages import (
     BessMeasurement,
@@ -32,8 +32,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "monitor",
         help="print live measurements and health from the bus",
         description="Print a table of the live measurements and health of every device on "
-        "the site's bus. Joins the bus like `evdispatch driver` (connects to the config's "
-        "endpoints; --listen/--connect override).",
+        "the site's bus. Joins the bus like `evdispatch driver` (the config's endpoints: "
+        "listens there when free, else connects; --listen/--connect override).",
     )
     parser.add_argument("--config", required=True, help="site configuration YAML")
     parser.add_argument(
@@ -129,8 +129,7 @@ class _State:
 
 def run(args) -> int:
     cfg = load_config(args.config)
-    settings = joining_config(cfg.bus, listen=args.listen, connect=args.connect)
-    prefix = settings["prefix"]
+    prefix = cfg.bus.prefix
     configured = [d.id for d in cfg.devices]
     state = _State()
     tail = len(prefix) + 1
@@ -145,7 +144,7 @@ def run(args) -> int:
         state.put(key[tail:].split("/", 1)[1], "alive", alive)
 
     duration = args.duration if args.duration is not None else (3.0 if args.once else None)
-    with Bus.open(settings) as bus:
+    with open_site_bus(cfg.bus, listen=args.listen, connect=args.connect) as bus:
         bus.subscribe(
             keys.all(prefix, "meas"),
             on_meas,

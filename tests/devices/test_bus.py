@@ -195,7 +195,7 @@ def test_joining_config_connects_to_the_site_endpoints():
         "prefix": "ell",
         "zenoh": {
             "mode": "peer",
-            "listen": [],
+            "listen": ["tcp/0.0.0.0:0"],
             "connect": ["tcp/10.0.0.2:7447", "tcp/127.0.0.1:7447"],
             "multicast": False,
         },

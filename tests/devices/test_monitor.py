@@ -164,3 +164,60 @@ def test_driver_unknown_device_is_a_clear_error(tmp_path, free_port):
     )
     assert proc.returncode == 2
     assert "no device 'NOPE'" in proc.stderr and "BESS1" in proc.stderr
+
+
+def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port, arun):
+    """The operator flow: simulator, `evdispatch driver` and `evdispatch monitor` from one
+    config; the first process takes the site endpoint, the other joins it."""
+    import asyncio
+    import signal
+
+    from controller.config import load_config
+    from sim_devices.bess import BessSim
+    from sim_devices.clock import SimClock
+
+    mb_port = free_port()
+    path = site_file(tmp_path, free_port(), "meet")
+    text = path.read_text().replace("port: 1502", f"port: {mb_port}")
+    path.write_text(text)
+    site = load_config(path)
+
+    async def main():
+        sim = BessSim(
+            site.resource("BESS1"), site.device("BESS1"), SimClock(), heartbeat_timeout_s=None
+        )
+        await sim.start()
+        drv = subprocess.Popen(
+            [sys.executable, "-m", "controller.cli", "driver", "BESS1", "--config", str(path)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            await asyncio.sleep(1.0)  # the driver takes the endpoint first
+            mon = await asyncio.to_thread(
+                subprocess.run,
+                [
+                    sys.executable,
+                    "-m",
+                    "controller.cli",
+                    "monitor",
+                    "--config",
+                    str(path),
+                    "--once",
+                    "--duration",
+                    "4",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+        finally:
+            drv.send_signal(signal.SIGTERM)
+            out, _ = await asyncio.to_thread(drv.communicate, timeout=15)
+            await sim.stop()
+        assert drv.returncode == 0, out
+        assert mon.returncode == 0, mon.stdout + mon.stderr
+        row = next(line for line in mon.stdout.splitlines() if line.startswith("BESS1"))
+        assert "yes" in row and "SoC 50.0 %" in row and " ok" in row
+
+    arun(main(), timeout=90)
