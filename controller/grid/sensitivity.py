@@ -13,7 +13,8 @@ right-hand side::
 ``J`` is the 2m x 2m polar load-flow Jacobian (m = number of PQ buses), the same matrix for
 every l: it is factorized ONCE per operating point and solved for all 2m right-hand sides
 (in this module: one batched LU of the stacked (K, 2m, 2m) Jacobians with the identity as
-right-hand side, i.e. one batched inverse; chunks bound the memory). This is the real 2N x 2N system of Christakou
+right-hand side, i.e. one batched inverse; chunks bound the memory and run on up to
+``_MAX_WORKERS`` threads; above ``DENSE_MAX_BUS`` buses one sparse LU per point instead). This is the real 2N x 2N system of Christakou
 et al. written in polar instead of (E, conj E) coordinates; the two differ by the
 invertible change of variables ``dE = E (j dtheta + d|E|/|E|)``. The slack voltage is
 fixed, so its derivatives are 0.
@@ -30,6 +31,8 @@ From the complex voltage derivatives:
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +53,10 @@ __all__ = ["Sensitivities", "compute", "complex_voltage_sensitivities"]
 
 #: Upper bound on floats of one chunk of stacked Jacobians (bounds the memory to ~100 MB).
 _CHUNK_FLOATS = 12_000_000
+
+#: Batches of at least this many points are split over up to ``_MAX_WORKERS`` threads.
+_PARALLEL_MIN_POINTS = 2000
+_MAX_WORKERS = 2
 
 
 @dataclass(frozen=True)
@@ -79,37 +86,57 @@ class Sensitivities:
     dqgcp_dq: np.ndarray
 
 
-def _polar_solution(net: Network, v: np.ndarray):
-    """Yield (slice, dx, vp) per chunk: ``dx = d[theta; |E|]/d[P; Q]`` (c, 2m, 2m) [pu/kW].
+def _chunks(net: Network, k_pts: int) -> list[slice]:
+    """Point slices: bounded memory per chunk, and at least one chunk per worker."""
+    m = len(net.pq)
+    dense = net.n_bus <= DENSE_MAX_BUS
+    chunk = max(1, _CHUNK_FLOATS // (4 * m * m * (6 if dense else 1)))
+    if k_pts >= _PARALLEL_MIN_POINTS:
+        chunk = min(chunk, -(-k_pts // _workers()))
+    return [slice(s, min(s + chunk, k_pts)) for s in range(0, k_pts, chunk)]
 
-    Small networks: one batched dense inverse of the stacked Jacobians per chunk. Large
-    networks (> ``DENSE_MAX_BUS`` buses): one sparse LU per point, solved for all 2m
-    right-hand sides.
+
+def _workers() -> int:
+    return max(1, min(_MAX_WORKERS, os.cpu_count() or 1))
+
+
+def _polar_chunk(net: Network, vk: np.ndarray):
+    """``dx = d[theta; |E|]/d[P; Q]`` (c, 2m, 2m) [pu/kW] and the PQ voltages of a chunk.
+
+    Small networks: one batched dense inverse of the stacked Jacobians. Large networks
+    (> ``DENSE_MAX_BUS`` buses): one sparse LU per point, solved for all 2m right-hand sides.
     """
     y = net.ybus_dense()
     pq = net.pq
     m = len(pq)
-    y_pq = y[pq, :]
-    y_pp = y[np.ix_(pq, pq)]
-    dense = net.n_bus <= DENSE_MAX_BUS
-    chunk = max(1, _CHUNK_FLOATS // (4 * m * m * (6 if dense else 1)))
-    tpl = None if dense else _template(net)
+    vp = vk[:, pq]
+    i_pq = vk @ y[pq, :].T
+    if net.n_bus <= DENSE_MAX_BUS:
+        jac = _dense_jacobian(y[np.ix_(pq, pq)], vp, i_pq)
+        dx = np.linalg.inv(jac)
+        dx *= -1.0 / net.base_kva
+        return dx, vp
+    tpl = _template(net)
+    vals = _jacobian_values(tpl, vp, i_pq)
     rhs = -np.eye(2 * m) / net.base_kva
-    for s in range(0, v.shape[0], chunk):
-        vk = v[s : s + chunk]
-        vp = vk[:, pq]
-        i_pq = vk @ y_pq.T
-        if dense:
-            jac = _dense_jacobian(y_pp, vp, i_pq)
-            dx = np.linalg.inv(jac)
-            dx *= -1.0 / net.base_kva
+    dx = np.empty((vk.shape[0], 2 * m, 2 * m))
+    for k in range(vk.shape[0]):
+        jac = sp.csc_matrix((vals[k], (tpl.rows, tpl.cols)), shape=(2 * m, 2 * m))
+        dx[k] = spla.splu(jac).solve(rhs)
+    return dx, vp
+
+
+def _run_chunks(work, slices: list[slice]) -> None:
+    """Run ``work(slice)`` over the chunks, on up to ``_workers()`` threads (numpy releases
+    the GIL in the batched linear algebra); single-threaded BLAS inside."""
+    with single_thread_blas():
+        if len(slices) > 1 and _workers() > 1:
+            with ThreadPoolExecutor(_workers(), thread_name_prefix="ThreadPoolExecutor-grid") as ex:
+                for _ in ex.map(work, slices):
+                    pass
         else:
-            vals = _jacobian_values(tpl, vp, i_pq)
-            dx = np.empty((vk.shape[0], 2 * m, 2 * m))
-            for k in range(vk.shape[0]):
-                jac = sp.csc_matrix((vals[k], (tpl.rows, tpl.cols)), shape=(2 * m, 2 * m))
-                dx[k] = spla.splu(jac).solve(rhs)
-        yield slice(s, s + vk.shape[0]), dx, vp
+            for sl in slices:
+                work(sl)
 
 
 def complex_voltage_sensitivities(net: Network, v) -> tuple[np.ndarray, np.ndarray]:
@@ -129,11 +156,13 @@ def complex_voltage_sensitivities(net: Network, v) -> tuple[np.ndarray, np.ndarr
     v = np.asarray(v, dtype=complex).reshape(-1, net.n_bus)
     m = len(net.pq)
     de = np.empty((v.shape[0], m, 2 * m), dtype=complex)
-    with single_thread_blas():
-        parts = list(_polar_solution(net, v))
-    for sl, dx, vp in parts:
+
+    def work(sl):
+        dx, vp = _polar_chunk(net, v[sl])
         # dE = E (j dtheta + d|E|/|E|)
         de[sl] = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
+
+    _run_chunks(work, _chunks(net, v.shape[0]))
     return de[:, :, :m], de[:, :, m:]
 
 
@@ -176,8 +205,7 @@ def compute(net: Network, v) -> Sensitivities:
     i_abs = np.abs(i_b)
     with np.errstate(invalid="ignore", divide="ignore"):
         ihat = np.where(i_abs > 0, np.conj(i_b) / i_abs, 0.0) * net.i_base_a
-    with single_thread_blas():
-        _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq)
+    _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq)
     ds0 *= net.base_kva
     ds0[:, 0, net.slack] += 1.0  # a load at the slack bus is drawn one to one at the GCP
     ds0[:, 1, net.slack] += 1j
@@ -207,7 +235,9 @@ def _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq):
     else:
         rows, cols = pq[:, None], pq[None, :]
         cols_only = pq
-    for sl, dx, vp in _polar_solution(net, flat):
+
+    def work(sl):
+        dx, vp = _polar_chunk(net, flat[sl])
         out["dv_dp"][sl][:, rows, cols] = dx[:, m:, :m]
         out["dv_dq"][sl][:, rows, cols] = dx[:, m:, m:]
         de = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
@@ -220,3 +250,5 @@ def _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq):
         d_s = e0 * np.conj(np.tensordot(de, y_slack_pq, axes=([1], [0])))  # (c, 2m)
         ds0[sl, 0, pq] = d_s[:, :m]
         ds0[sl, 1, pq] = d_s[:, m:]
+
+    _run_chunks(work, _chunks(net, flat.shape[0]))

@@ -109,15 +109,21 @@ def test_batched_equals_one_point(ell_cfg, ell_net):
             )
 
 
-def test_chunked_equals_unchunked(ell_net, monkeypatch):
+def test_chunked_and_threaded_equal_one_chunk(ell_net, monkeypatch):
     rng = np.random.default_rng(9)
-    p = rng.uniform(-50, 150, (7, ell_net.n_bus))
+    k = 2 * sensitivity._PARALLEL_MIN_POINTS  # split over worker threads
+    p = rng.uniform(-50, 150, (k, ell_net.n_bus))
     v = solve(ell_net, p, 0 * p).v
+    threaded = sensitivity.compute(ell_net, v)
+    monkeypatch.setattr(sensitivity, "_MAX_WORKERS", 1)
+    monkeypatch.setattr(sensitivity, "_CHUNK_FLOATS", 10**12)  # one chunk, one thread
     whole = sensitivity.compute(ell_net, v)
     monkeypatch.setattr(sensitivity, "_CHUNK_FLOATS", 1)  # one point per chunk
-    parts = sensitivity.compute(ell_net, v)
-    np.testing.assert_allclose(whole.dv_dp, parts.dv_dp, rtol=1e-12, atol=1e-16)
-    np.testing.assert_allclose(whole.di_dq, parts.di_dq, rtol=1e-12, atol=1e-12)
+    parts = sensitivity.compute(ell_net, v[:50])
+    for name in ("dv_dp", "dv_dq", "di_dp", "di_dq", "dpgcp_dp", "dqgcp_dq"):
+        a, b, c = getattr(threaded, name), getattr(whole, name), getattr(parts, name)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(c, b[:50], rtol=1e-9, atol=1e-15)
 
 
 @pytest.mark.parametrize("which", ["p", "q"])
