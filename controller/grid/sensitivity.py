@@ -12,11 +12,12 @@ right-hand side::
 
 ``J`` is the 2m x 2m polar load-flow Jacobian (m = number of PQ buses), the same matrix for
 every l: it is factorized ONCE per operating point and solved for all 2m right-hand sides
-(in this module: one batched LU of the stacked (K, 2m, 2m) Jacobians with the identity as
+(here: one batched LU of the stacked (K, 2m, 2m) Jacobians with the identity as
 right-hand side, i.e. one batched inverse; chunks bound the memory and run on up to
-``_MAX_WORKERS`` threads; above ``DENSE_MAX_BUS`` buses one sparse LU per point instead). This is the real 2N x 2N system of Christakou
-et al. written in polar instead of (E, conj E) coordinates; the two differ by the
-invertible change of variables ``dE = E (j dtheta + d|E|/|E|)``. The slack voltage is
+``_MAX_WORKERS`` threads; above ``DENSE_MAX_BUS`` buses one sparse LU per point instead).
+This is the real 2N x 2N system of Christakou et al. written in polar instead of
+(E, conj E) coordinates; the two differ by the invertible change of variables
+``dE = E (j dtheta + d|E|/|E|)``. The slack voltage is
 fixed, so its derivatives are 0.
 
 From the complex voltage derivatives:
