@@ -66,8 +66,6 @@ def cfg_field(cfg: Any, name: str, default: Any = None) -> Any:
     return getattr(cfg, name, default)
 
 
-_field = cfg_field
-
 
 class Driver(abc.ABC):
     """Base of every device driver (one asyncio task per device).
@@ -119,11 +117,11 @@ class Driver(abc.ABC):
     ):
         self.device_cfg = device_cfg
         self.site_cfg = site_cfg
-        self.device_id: str = _field(device_cfg, "id")
+        self.device_id: str = cfg_field(device_cfg, "id")
         self.bus = bus
         self.prefix = bus.prefix
-        self.poll_s = float(_field(device_cfg, "poll_s", 1.0))
-        self.timeout_s = float(_field(device_cfg, "timeout_s", 1.0) or 1.0)
+        self.poll_s = float(cfg_field(device_cfg, "poll_s", 1.0))
+        self.timeout_s = float(cfg_field(device_cfg, "timeout_s", 1.0) or 1.0)
         self.now = now or utcnow
         self.backoff_initial_s = float(backoff_initial_s or self.poll_s)
         self.backoff_max_s = max(float(backoff_max_s), self.backoff_initial_s)
@@ -146,8 +144,8 @@ class Driver(abc.ABC):
         self._backoff_s = self.backoff_initial_s
         self._next_attempt = 0.0
         self._ever_connected = False
-        self._io_lock: asyncio.Lock | None = None
-        self._stop: asyncio.Event | None = None
+        self._io_lock = asyncio.Lock()
+        self._stop = asyncio.Event()
 
     # ------------------------------------------------------------------ abstract surface
 
@@ -198,14 +196,15 @@ class Driver(abc.ABC):
     # ------------------------------------------------------------------ lifecycle
 
     def stop(self) -> None:
-        """Ask :meth:`run` to finish (safe from signal handlers in the loop thread)."""
-        if self._stop is not None:
-            self._stop.set()
+        """Ask :meth:`run` to finish (also before it started; call from the loop's thread,
+        e.g. a signal handler registered with ``loop.add_signal_handler``)."""
+        self._stop.set()
 
     async def run(self) -> None:
-        """Run until :meth:`stop` or cancellation; cleans up everything it declared."""
-        self._stop = asyncio.Event()
-        self._io_lock = asyncio.Lock()
+        """Run until :meth:`stop` or cancellation; cleans up everything it declared.
+
+        A driver object runs once: after :meth:`stop`, build a new one to run again.
+        """
         token = self.bus.declare_token(self.alive_key)
         sub = self.bus.subscribe_queue(self.cmd_key, expected=self.setpoint_type)
         sp_task = asyncio.create_task(self._setpoint_loop(sub), name=f"{self.device_id}-cmd")
