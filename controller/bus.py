@@ -277,7 +277,7 @@ class Bus:
         BusError
             The endpoints are invalid or (in client mode) no router is reachable.
         """
-        prefix = _get(bus_cfg, "prefix", "site")
+        prefix = keys._check(_get(bus_cfg, "prefix", "site"), "prefix")
         conf = zenoh_config(_get(bus_cfg, "zenoh", {}) or {})
         try:
             session = zenoh.open(conf)

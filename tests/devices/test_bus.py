@@ -164,6 +164,8 @@ def test_closed_bus_refuses_and_close_is_idempotent(free_port):
 
 
 def test_bad_config_is_a_clear_error(free_port):
+    with pytest.raises(BusError, match="prefix"):
+        Bus.open({"prefix": "a/*", "zenoh": {}})
     with pytest.raises(BusError, match="mode"):
         Bus.open({"prefix": "x", "zenoh": {"mode": "router"}})
     with pytest.raises(BusError):
