@@ -19,6 +19,8 @@ Two numerical paths give the same answer:
 from __future__ import annotations
 
 import contextlib
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +45,10 @@ DENSE_MAX_BUS = 40
 
 #: A Newton iterate with any |V| outside (0, this) [pu] is declared diverged.
 _V_DIVERGED_PU = 10.0
+
+#: Dense batches of at least this many points are split over up to ``_MAX_WORKERS`` threads.
+_PARALLEL_MIN_POINTS = 2000
+_MAX_WORKERS = 2
 
 #: Batches with more Jacobian entries than this run with single-threaded BLAS (see below).
 _SINGLE_THREAD_MIN_ENTRIES = 20_000
@@ -197,8 +203,17 @@ def solve(
     if method not in ("dense", "sparse"):
         raise ValueError(f"unknown method {method!r}")
     nr = _nr_dense if method == "dense" else _nr_sparse
+    workers = max(1, min(_MAX_WORKERS, os.cpu_count() or 1))
     with single_thread_blas(k_pts * (2 * len(net.pq)) ** 2):
-        v, conv, iters, mis = nr(net, v, s_spec, tol, max_iter)
+        if method == "dense" and k_pts >= _PARALLEL_MIN_POINTS and workers > 1:
+            # numpy releases the GIL in the batched kernels: split the points over threads
+            bounds = np.linspace(0, k_pts, workers + 1).astype(int)
+            slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+            with ThreadPoolExecutor(workers, thread_name_prefix="ThreadPoolExecutor-lf") as ex:
+                parts = list(ex.map(lambda sl: nr(net, v[sl], s_spec[sl], tol, max_iter), slices))
+            v, conv, iters, mis = (np.concatenate(x) for x in zip(*parts, strict=True))
+        else:
+            v, conv, iters, mis = nr(net, v, s_spec, tol, max_iter)
 
     s_bus = bus_injections_pu(net, v)
     p_gcp = s_bus[:, net.slack].real * net.base_kva + p[:, net.slack]

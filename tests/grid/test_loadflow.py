@@ -164,3 +164,21 @@ def test_kerber_dorfnetz_116_buses_equals_pandapower(load_scale):
     assert len(cfg.grid.buses) >= 100
     _, res = _compare(cfg, load_scale * p, load_scale * q + 0.3 * load_scale * p)
     assert res.v_pu.min() < (0.99 if load_scale == 1 else 0.95)
+
+
+def test_threaded_batch_equals_single_thread(ell_cfg, ell_net, monkeypatch):
+    from controller.grid import loadflow
+
+    p0, q0 = nominal_injections(ell_cfg, ell_net)
+    rng = np.random.default_rng(6)
+    k = 2 * loadflow._PARALLEL_MIN_POINTS
+    p = p0 * rng.uniform(0.0, 1.2, (k, ell_net.n_bus))
+    p[7] *= 40  # one point that does not converge must stay flagged in its chunk
+    threaded = solve(ell_net, p, q0)
+    monkeypatch.setattr(loadflow, "_MAX_WORKERS", 1)
+    single = solve(ell_net, p, q0)
+    np.testing.assert_array_equal(threaded.converged, single.converged)
+    assert not threaded.converged[7] and threaded.converged.sum() == k - 1
+    ok = single.converged
+    np.testing.assert_allclose(threaded.v[ok], single.v[ok], atol=1e-12)
+    np.testing.assert_array_equal(threaded.iterations, single.iterations)
