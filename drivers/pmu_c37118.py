@@ -7,7 +7,9 @@ transmission". A background task then receives the stream: a
 :class:`~drivers.c37118.FrameSplitter` cuts it into frames, resynchronising on the SYNC byte;
 every bad frame (bad CRC, truncated, wrong length field, undecodable) is counted in the
 driver's ``counters`` and skipped, never raised out of the driver. A configuration frame
-received later replaces the codec (the PMU's configuration changed).
+received later replaces the codec (the PMU's configuration changed); the driver asks for one
+when STAT bit 10 announces a change or when data frames stop matching the configuration's
+size.
 
 The base lifecycle (:class:`drivers.base.Driver`) polls :meth:`PmuDriver.read` at
 ``1 / publish_hz``: each read returns the newest data frame as a
@@ -41,7 +43,7 @@ log = logging.getLogger(__name__)
 #: Counters this driver adds to the base ones.
 PMU_COUNTERS = ("frames", "data_frames", "bad_frames", "bad_crc", "bad_length",
                 "unknown_type", "skipped_bytes", "decode_errors", "cfg_frames",
-                "stat_errors", "not_finite")
+                "cfg_requests", "stat_errors", "not_finite")
 
 
 def _field(cfg: Any, name: str, default: Any = None) -> Any:
@@ -131,6 +133,10 @@ class PmuDriver(Driver):
         before = dict(self._splitter.counters)
         frames = self._splitter.feed(data)
         self._count_splitter(before)
+        if self._splitter.counters["bad_length"] > before["bad_length"] and self._codec:
+            # data frames of another size than the configuration: the PMU may have been
+            # reconfigured; ask for its configuration again (at most once a second)
+            self._request_config(min_interval_s=1.0)
         self.counters["frames"] += len(frames)
         return frames
 
@@ -207,11 +213,17 @@ class PmuDriver(Driver):
         self._latest_n += 1
         self._new_frame.set()
         stat = frame.pmus[self._block].stat
-        if stat & 0x0400 and time.monotonic() - self._cfg_requested_at > 5.0:
-            # STAT bit 10: the configuration changes soon; ask for the new one
-            self._cfg_requested_at = time.monotonic()
-            with contextlib.suppress(Exception):
-                self._send(c.Command.SEND_CFG2)
+        if stat & 0x0400:  # STAT bit 10: the configuration changes (changed) soon
+            self._request_config(min_interval_s=5.0)
+
+    def _request_config(self, min_interval_s: float) -> None:
+        now = time.monotonic()
+        if now - self._cfg_requested_at < min_interval_s or self._writer is None:
+            return
+        self._cfg_requested_at = now
+        self.counters["cfg_requests"] += 1
+        with contextlib.suppress(Exception):
+            self._send(c.Command.SEND_CFG2)
 
     async def read(self) -> PmuMeasurement:
         while self._latest_n == self._read_n:

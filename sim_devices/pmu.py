@@ -110,23 +110,8 @@ class PmuSimulator:
         self.i_a, self.i_angle_rad = 0.0, 0.0
         self.f_hz, self.rocof_hz_s = self.f_nom_hz, 0.0
         self.stat = 0
-        # integer formats: 1.5 pu of the bus base fits in 16 bits (15 bits and a sign in
-        # rectangular coordinates); currents up to 6.5 kA (3.2 kA rectangular)
-        full = 65535 if polar else 32767
-        v_scale = max(1, math.ceil(1.5 * self.v_base_v / full * 1e5))
-        phasors = [c.PhasorChannel("V1", False, v_scale)]
-        if current_name:
-            phasors.append(c.PhasorChannel(current_name, True, 10000))
-        self.config = c.ConfigFrame(
-            idcode=self.idcode,
-            pmus=(c.PmuConfig(
-                station=self.device_id[:16], idcode=self.idcode, phasors=tuple(phasors),
-                polar=polar, phasor_float=phasor_float, analog_float=True,
-                freq_float=freq_float, f_nom_hz=self.f_nom_hz, cfgcnt=0,
-            ),),
-            time_base=1_000_000,
-            data_rate=self.data_rate,
-        )
+        self.current_name = current_name
+        self.config = self._make_config(polar, phasor_float, freq_float, cfgcnt=0)
         self.codec = c.DataCodec(self.config)
         self.counters = dict.fromkeys(
             ("frames_sent", "clients", "commands", "bad_frames", "dropped_slow", "faults_sent",
@@ -137,6 +122,39 @@ class PmuSimulator:
         self._tx_task: asyncio.Task | None = None
         self._clients: dict[asyncio.StreamWriter, dict] = {}
         self._client_tasks: set[asyncio.Task] = set()
+
+    def _make_config(self, polar: bool, phasor_float: bool, freq_float: bool,
+                     cfgcnt: int) -> c.ConfigFrame:
+        # integer formats: 1.5 pu of the bus base fits in 16 bits (15 bits and a sign in
+        # rectangular coordinates); currents up to 6.5 kA (3.2 kA rectangular)
+        full = 65535 if polar else 32767
+        v_scale = max(1, math.ceil(1.5 * self.v_base_v / full * 1e5))
+        phasors = [c.PhasorChannel("V1", False, v_scale)]
+        if self.current_name:
+            phasors.append(c.PhasorChannel(self.current_name, True, 10000))
+        return c.ConfigFrame(
+            idcode=self.idcode,
+            pmus=(c.PmuConfig(
+                station=self.device_id[:16], idcode=self.idcode, phasors=tuple(phasors),
+                polar=polar, phasor_float=phasor_float, analog_float=True,
+                freq_float=freq_float, f_nom_hz=self.f_nom_hz, cfgcnt=cfgcnt,
+            ),),
+            time_base=1_000_000,
+            data_rate=self.data_rate,
+        )
+
+    def reconfigure(self, *, polar: bool | None = None, phasor_float: bool | None = None,
+                    freq_float: bool | None = None) -> None:
+        """Change the stream's data format now (CFGCNT + 1), as a PMU reconfigured by its
+        operator: the data frames that follow use the new layout; clients must ask for the
+        new configuration frame."""
+        p = self.config.pmus[0]
+        self.config = self._make_config(
+            p.polar if polar is None else polar,
+            p.phasor_float if phasor_float is None else phasor_float,
+            p.freq_float if freq_float is None else freq_float,
+            cfgcnt=(p.cfgcnt + 1) & 0xFFFF)
+        self.codec = c.DataCodec(self.config)
 
     # ------------------------------------------------------------------ state
 

@@ -402,3 +402,38 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
     assert first.v_angle_rad == pytest.approx(0.0456, abs=1e-6)
     assert first.f_hz == pytest.approx(49.995, abs=1e-5)
     assert m.v_angle_rad == pytest.approx(-0.1, abs=1e-6)
+
+
+def test_pmu_reconfigured_mid_stream(bus_pair, free_port, arun):
+    """The PMU changes its data format: the driver notices the frame size, asks for the new
+    CFG-2 and goes on publishing without a reconnect."""
+    a, b = bus_pair
+    port = free_port()
+
+    async def main():
+        sim = PmuSimulator(pmu_cfg(port), SimClock(), kv=0.4)  # float polar
+        meas = Collector(a, keys.meas(a.prefix, "PMU-B02"), PmuMeasurement)
+        drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV)
+        async with sim:
+            task = await run_driver(drv)
+            try:
+                await meas.wait(lambda xs: any(m.valid for m in xs))
+                sim.reconfigure(polar=False, phasor_float=False, freq_float=False)
+                sim.set_state(1.031, 0.2)
+                await meas.wait(lambda xs: xs[-1].valid and abs(xs[-1].v_pu - 1.031) < 1e-3)
+            finally:
+                await stop_driver(drv, task)
+        meas.close()
+        return drv
+
+    drv = arun(main())
+    p = drv.config.pmus[0]
+    assert (p.polar, p.phasor_float, p.freq_float, p.cfgcnt) == (False, False, False, 1)
+    assert drv.counters["cfg_frames"] == 2 and drv.counters["cfg_requests"] >= 1
+    assert drv.counters["reconnects"] == 0
+
+
+def test_registry_finds_the_pmu_driver():
+    from drivers import driver_class
+
+    assert driver_class("pmu_c37118") is PmuDriver
