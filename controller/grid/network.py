@@ -18,8 +18,13 @@ Branch models
 Branch currents are the currents entering the branch at its ``from`` end:
 ``I_b = yf_from[b] * E[from] + yf_to[b] * E[to]`` (per unit), ``i_a = |I_b| * i_base_a[b]``.
 
-The resource "virtual loss resistance" (``bess[].r_loss_ohm``) is not modelled here: the
-battery losses belong to the device model, not to the network admittance (see the report).
+Converter losses (paper Part I, Sec. III: "virtual resistances ... a virtual line for each
+EVCS/BESS"): a resource with ``r_loss_ohm > 0`` (``resources.bess[]``; any resource that has
+the field) is connected through a virtual bus ``"<id>:conv"`` and a virtual resistive line
+``"<id>:r_loss"`` (R = r_loss_ohm, X = 0, ampacity = rated current ``s_kva / (sqrt(3) kv)``).
+Virtual buses and lines are appended AFTER the configured ones (so the configured buses keep
+their order and indices); the resource's power is then injected at the virtual bus:
+always use ``Network.resource_bus[resource_id]`` to place a resource's injection.
 """
 
 from __future__ import annotations
@@ -76,6 +81,9 @@ class Network:
         From-end current coefficients: ``I_b = yf_from * E_from + yf_to * E_to`` [pu].
     z_series_pu, b_shunt_pu : ndarray
         Series impedance [pu] (complex) and total shunt susceptance [pu] per branch.
+    resource_bus : dict of str to int
+        Bus index at which each resource (load, PV, BESS, EVCS id) injects; a virtual
+        converter bus for resources with a loss resistance.
     """
 
     bus_ids: list[str]
@@ -95,6 +103,7 @@ class Network:
     yf_to: np.ndarray
     z_series_pu: np.ndarray
     b_shunt_pu: np.ndarray
+    resource_bus: dict = field(default_factory=dict)
     _index: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -194,6 +203,7 @@ def network_from_arrays(
     ampacity_a,
     v_slack_pu: float = 1.0,
     branch_kind: Sequence[str] | None = None,
+    resource_bus: dict | None = None,
 ) -> Network:
     """Build a :class:`Network` from per-unit branch data (pure).
 
@@ -220,7 +230,9 @@ def network_from_arrays(
     v_slack_pu : float, default 1.0
         Slack voltage magnitude [pu].
     branch_kind : sequence of str, optional
-        ``"line"``/``"trafo"`` per branch (informative).
+        ``"line"``/``"trafo"``/``"r_loss"`` per branch (informative).
+    resource_bus : dict of str to int, optional
+        Bus index of each resource.
 
     Returns
     -------
@@ -272,6 +284,7 @@ def network_from_arrays(
         yf_to=-ys,
         z_series_pu=z,
         b_shunt_pu=b,
+        resource_bus=dict(resource_bus or {}),
     )
     net._index.update({bid: i for i, bid in enumerate(bus_ids)})
     return net
@@ -328,6 +341,30 @@ def build_network(cfg) -> Network:
         z = trafo_series_pu(tr.s_kva, tr.vk_pct, tr.vkr_pct, base_kva)
         ids.append(tr.id), fr.append(i), to.append(j), zs.append(complex(z)), bs.append(0.0)
         amp.append(float(tr.s_kva) / (SQRT3 * kv[i])), kinds.append("trafo")
+    # resources; converter loss resistances as virtual buses + lines (appended)
+    kv = list(kv)
+    resource_bus = {}
+    res = getattr(cfg, "resources", None)
+    for kind in ("loads", "pv", "bess", "evcs"):
+        for k, r in enumerate(getattr(res, kind, None) or []):
+            i = index.get(r.bus)
+            if i is None:
+                problems.append(f"resources.{kind}[{k}].bus: unknown bus {r.bus!r}")
+                continue
+            r_loss = float(getattr(r, "r_loss_ohm", 0.0) or 0.0)
+            if r_loss <= 0:
+                resource_bus[r.id] = i
+                continue
+            vb = f"{r.id}:conv"
+            bus_ids.append(vb)
+            kv.append(kv[i])
+            index[vb] = len(bus_ids) - 1
+            z_base = kv[i] ** 2 / (base_kva / 1000.0)
+            s_kva = getattr(r, "s_kva", None)
+            ids.append(f"{r.id}:r_loss"), fr.append(i), to.append(index[vb])
+            zs.append(complex(r_loss / z_base)), bs.append(0.0), kinds.append("r_loss")
+            amp.append(float(s_kva) / (SQRT3 * kv[i]) if s_kva else float("inf"))
+            resource_bus[r.id] = index[vb]
     if problems:
         raise ConfigError(problems)
     return network_from_arrays(
@@ -343,6 +380,7 @@ def build_network(cfg) -> Network:
         amp,
         v_slack_pu=v_slack,
         branch_kind=kinds,
+        resource_bus=resource_bus,
     )
 
 
@@ -360,12 +398,18 @@ def nominal_injections(cfg, net: Network) -> tuple[np.ndarray, np.ndarray]:
     p = np.zeros(net.n_bus)
     q = np.zeros(net.n_bus)
     res = cfg.resources
+
+    def at(r):
+        if r.id in net.resource_bus:
+            return net.resource_bus[r.id]
+        return net.bus_index(r.bus)
+
     for ld in res.loads:
-        i = net.bus_index(ld.bus)
+        i = at(ld)
         p[i] += ld.p_peak_kw
         q[i] += ld.q_peak_kvar or 0.0
     for pv in res.pv:
-        p[net.bus_index(pv.bus)] -= pv.kwp
+        p[at(pv)] -= pv.kwp
     for ev in res.evcs:
-        p[net.bus_index(ev.bus)] += ev.p_max_kw
+        p[at(ev)] += ev.p_max_kw
     return p, q
