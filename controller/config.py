@@ -172,11 +172,14 @@ class Resources(_Model):
 
 class _Device(_Model):
     id: Ident
-    poll_s: PositiveFloat = 1.0
     timeout_s: PositiveFloat = 1.0
 
 
-class BessModbusDevice(_Device):
+class _PolledDevice(_Device):
+    poll_s: PositiveFloat = 1.0
+
+
+class BessModbusDevice(_PolledDevice):
     driver: Literal["bess_modbus"]
     host: str
     port: Annotated[int, Field(ge=1, le=65535)] = 502
@@ -185,7 +188,7 @@ class BessModbusDevice(_Device):
     heartbeat_timeout_s: PositiveFloat = 5.0
 
 
-class EvcsCanDevice(_Device):
+class EvcsCanDevice(_PolledDevice):
     driver: Literal["evcs_can"]
     interface: Literal["socketcan", "socketcand", "virtual"]
     channel: str
@@ -201,8 +204,12 @@ class PmuDevice(_Device):
     port: Annotated[int, Field(ge=1, le=65535)] = 4712
     idcode: Annotated[int, Field(ge=1, le=65534)]
     bus: Ident
-    publish_hz: PositiveFloat = 10.0
-    poll_s: PositiveFloat = 0.1
+    publish_hz: PositiveFloat = 10.0  # rate of PmuMeasurement on the bus (the PMU streams faster)
+
+    @property
+    def poll_s(self) -> float:
+        """Publication period [s]: a PMU is read at ``publish_hz``, there is no other poll."""
+        return 1.0 / self.publish_hz
 
 
 Device = Annotated[BessModbusDevice | EvcsCanDevice | PmuDevice, Field(discriminator="driver")]
