@@ -332,7 +332,12 @@ class Bus:
     # -- publish -----------------------------------------------------------------------------
 
     def publish(self, key: str, msg) -> None:
-        """Encode a message and put it on ``key`` (express: not batched, lowest latency)."""
+        """Encode a message and put it on ``key``.
+
+        Express (not batched: lowest latency) and with blocking congestion control: under
+        load the sender waits for queue space rather than silently dropping a message (the
+        default DROP policy lost set-points on a busy host).
+        """
         self.publish_raw(key, encode(msg))
 
     def publish_raw(self, key: str, payload: bytes) -> None:
@@ -351,7 +356,10 @@ class Bus:
         if pub is None:
             try:
                 pub = self._session.declare_publisher(
-                    key, encoding="application/json", express=True
+                    key,
+                    encoding="application/json",
+                    express=True,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
                 )
             except zenoh.ZError as exc:
                 raise BusError(f"cannot publish on {key!r}: {exc}") from None
