@@ -68,9 +68,12 @@ def test_random_20pct_changes_within_rigorous_bound(cases, seed):
         assert np.all(np.abs(lf.i_a - pred.i_a) <= bound.i_a + 1e-9), name
         assert np.all(np.abs(lf.p_gcp_kw - pred.p_gcp_kw) <= bound.p_gcp_kw + 1e-9), name
         assert np.all(np.abs(lf.q_gcp_kvar - pred.q_gcp_kvar) <= bound.q_gcp_kvar + 1e-9), name
-        # the LOPF is much better than "no model": error << the first-order change itself
+        # the LOPF is much better than "no model": error << the first-order change itself,
+        # and the bound is informative (a small fraction of that change, <= 20x the error)
         change = np.abs(lf.v_pu - model.v0_pu).max()
         assert err_v.max() < 0.05 * change, name
+        assert bound.v_pu.max() < 0.1 * change, name
+        assert bound.v_pu.max() < 20 * err_v.max(), name
 
 
 @pytest.mark.parametrize("seed", [2, 3])
