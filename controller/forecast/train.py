@@ -18,6 +18,7 @@ columns of :data:`SUMMARY_COLUMNS`:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from pathlib import Path
@@ -32,6 +33,17 @@ from controller.forecast import pv as _pv
 from controller.paths import MODELS_DIR
 
 log = logging.getLogger(__name__)
+
+class _NullBar:
+    """Stand-in for a tqdm bar when no progress is shown (tqdm starts a monitor thread even
+    when disabled)."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def set_postfix_str(self, s: str = "") -> None:
+        pass
+
 
 SUMMARY_COLUMNS = ("kind", "id", "variant", "order", "A", "B", "R", "E", "KS p", "note")
 
@@ -145,7 +157,9 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
     stations = [st for st in cfg.resources.evcs if st.history]
     steps = len(loads) + (1 if cfg.resources.pv else 0) + (1 if stations else 0)
     rows: list[dict] = []
-    with tqdm(total=steps, desc="train", unit="model", disable=not progress) as bar:
+    bar_cm = (tqdm(total=steps, desc="train", unit="model") if progress
+              else contextlib.nullcontext(_NullBar()))
+    with bar_cm as bar:
         for ld in loads:
             t0 = time.perf_counter()
             bar.set_postfix_str(f"load {ld.id}")

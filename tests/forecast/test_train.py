@@ -1,0 +1,92 @@
+"""`evdispatch train` / `forecast` and controller.forecast.train."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from controller.cli import main
+from controller.config import load_config
+from controller.errors import DataError
+from controller.forecast import train as T
+from controller.paths import CONFIG_DIR
+
+ELL = CONFIG_DIR / "ell.yaml"
+
+
+def _no_ev(cfg):
+    return cfg.model_copy(update={"resources": cfg.resources.model_copy(update={"evcs": []})})
+
+
+def test_train_all_loads_and_pv(data_dir, tmp_path):
+    cfg = _no_ev(load_config(ELL))
+    rows = T.train_all(cfg, data_dir, tmp_path, progress=False)
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["load-L1-ELLA.json", "load-L2-ELLB.json", "pv-analog.json"]
+    assert T.models_exist(cfg, tmp_path)
+    kinds = [r["kind"] for r in rows]
+    assert kinds.count("load") == 8 and kinds.count("pv") == 1
+    for r in rows:
+        assert set(T.SUMMARY_COLUMNS) <= set(r)
+        assert np.isfinite(r["E"]) and r["E"] == pytest.approx(r["A"] + r["B"] + r["R"])
+    pv_row = next(r for r in rows if r["kind"] == "pv")
+    assert pv_row["order"] == 30 and "covers" in pv_row["note"]
+    cover = float(pv_row["note"].split("covers ")[1].split("%")[0])
+    assert cover >= 80.0
+    d = json.loads((tmp_path / "load-L1-ELLA.json").read_text())
+    assert d["kind"] == "load" and set(d["types"]) == {"mon-thu", "fri", "sat", "sun"}
+    # the shipped model files are small
+    assert all(p.stat().st_size < 400_000 for p in tmp_path.iterdir())
+    table = T.format_summary(rows)
+    assert "lowrank+ar1 mon-thu" in table and "analog-ensemble" in table
+
+
+def test_train_without_data_folder_is_a_clear_error(tmp_path, capsys):
+    cfg = load_config(ELL)
+    with pytest.raises(DataError, match="data folder not found"):
+        T.train_all(cfg, tmp_path / "nope", tmp_path, progress=False)
+    rc = main(["train", "--config", str(ELL), "--data", str(tmp_path / "nope"),
+               "--models", str(tmp_path / "m"), "--no-progress"])
+    assert rc == 2
+    assert "data folder not found" in capsys.readouterr().err
+
+
+def test_forecast_command_writes_csvs_and_plots(tmp_path, capsys):
+    out = tmp_path / "fc"
+    rc = main(["forecast", "--config", str(ELL), "--date", "2016-06-26", "--out", str(out),
+               "--scenarios", "2x2x3", "--seed", "3"])
+    assert rc == 0
+    for f in ("weights.csv", "bus_p_kw.csv", "bus_q_kvar.csv", "load_scenarios.csv",
+              "pv_scenarios.csv", "ev_sessions.csv", "ev.png", "pv.png", "load.png"):
+        assert (out / f).stat().st_size > 0, f
+    w = pd.read_csv(out / "weights.csv")
+    assert len(w) == 12 and w["weight"].sum() == pytest.approx(1.0)
+    p = pd.read_csv(out / "bus_p_kw.csv")
+    assert len(p) == 12 * 288 and list(p.columns[:3]) == ["scenario", "time", "B01"]
+    pvs = pd.read_csv(out / "pv_scenarios.csv")
+    assert set(pvs["plant"]) == {"PV1", "PV2", "PV3"}
+    assert {"q5", "q50", "q95", "band_q05", "band_q95"} <= set(pvs.columns)
+    ev = pd.read_csv(out / "ev_sessions.csv")
+    assert set(ev["ev_scenario"]) <= {0, 1} and set(ev["station"]) <= {"EVCS1", "EVCS2"}
+    assert "12 scenarios (2 EV x 2 load x 3 PV)" in capsys.readouterr().out
+
+
+def test_forecast_command_realizations(data_dir, tmp_path):
+    out = tmp_path / "fc"
+    assert main(["forecast", "--config", str(ELL), "--date", "2016-06-16", "--out", str(out),
+                 "--scenarios", "1x2x3", "--data", str(data_dir), "--loo"]) == 0
+    pvs = pd.read_csv(out / "pv_scenarios.csv")
+    loads = pd.read_csv(out / "load_scenarios.csv")
+    assert "realized" in pvs.columns and pvs["realized"].max() > 1.0
+    assert "realized" in loads.columns and loads["realized"].max() > 1.0
+
+
+def test_forecast_command_bad_arguments(tmp_path):
+    with pytest.raises(SystemExit):
+        main(["forecast", "--config", str(ELL), "--date", "16.06.2016", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        main(["forecast", "--config", str(ELL), "--date", "2016-06-16", "--out", str(tmp_path),
+              "--scenarios", "5by5"])
