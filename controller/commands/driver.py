@@ -77,5 +77,8 @@ def run(args) -> int:
     if args.poll_s is not None:
         if not args.poll_s > 0:
             raise ConfigError([f"--poll-s must be > 0, got {args.poll_s}"])
-        dev = dev.model_copy(update={"poll_s": args.poll_s})
+        # A PMU has no poll of its own: its period is that of publication.
+        field = "publish_hz" if "publish_hz" in type(dev).model_fields else "poll_s"
+        value = 1.0 / args.poll_s if field == "publish_hz" else args.poll_s
+        dev = dev.model_copy(update={field: value})
     return asyncio.run(_serve(cfg, dev, args.listen, args.connect))
