@@ -490,23 +490,19 @@ _IX = {f: i for i, f in enumerate(FEATURES)}
 
 #: Per-feature transform under which the GMMs are fitted: ``log`` for the positive, skewed
 #: features (so samples are positive and the right tails are fitted with few components),
-#: ``identity`` for the time of day and the SoC at arrival, and ``log_energy`` for the
-#: target SoC: it is represented by the log of the energy demand
-#: ``(soc_target - soc_arrival) e_kwh`` [kWh] (an equivalent parametrization given the SoC
-#: at arrival and the capacity), so the energy the dispatch must deliver is a fitted
-#: marginal of its own instead of a product of three fitted features, and
-#: ``soc_target >= soc_arrival`` holds by construction. The target is censored to 1 when
-#: sampling (a full battery; this also reproduces the point mass of sessions charged to
-#: 100 %).
+#: ``identity`` for the time of day and the SoCs (the SoCs are censored to [0, 1] when
+#: sampling: a sample above 1 is a full battery, which reproduces the point mass of
+#: sessions charged to 100 %). (Representing the target SoC by the log energy demand was
+#: tried: it fits a synthetic energy better but the DESL held-out energy KS worse, because
+#: the censoring at full battery then cuts the energy of too many samples.)
 TRANSFORMS: dict[str, str] = {
     "arrival_h": "identity",
     "stay_h": "log",
     "soc_arrival": "identity",
-    "soc_target": "log_energy",
+    "soc_target": "identity",
     "e_kwh": "log",
     "p_max_kw": "log",
 }
-_E_NEED_MIN_KWH = 1e-3
 _LOG_COLS = [i for i, f in enumerate(FEATURES) if TRANSFORMS[f] == "log"]
 
 
@@ -515,8 +511,6 @@ def to_model_space(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     z = x.copy()
     z[:, _LOG_COLS] = np.log(np.maximum(x[:, _LOG_COLS], 1e-9))
-    sa, st, e = _IX["soc_arrival"], _IX["soc_target"], _IX["e_kwh"]
-    z[:, st] = np.log(np.maximum((x[:, st] - x[:, sa]) * x[:, e], _E_NEED_MIN_KWH))
     return z
 
 
@@ -524,8 +518,6 @@ def from_model_space(z: np.ndarray) -> np.ndarray:
     """Inverse :data:`TRANSFORMS` (n, len(FEATURES)); the target SoC is not clipped here."""
     x = np.array(z, dtype=float, copy=True)
     x[:, _LOG_COLS] = np.exp(np.clip(x[:, _LOG_COLS], -50.0, 50.0))
-    sa, st, e = _IX["soc_arrival"], _IX["soc_target"], _IX["e_kwh"]
-    x[:, st] = x[:, sa] + np.exp(np.clip(z[:, st], -50.0, 50.0)) / x[:, e]
     return x
 
 
@@ -709,7 +701,7 @@ class GroupModel:
             list(d["day_types"]),
             VariantModel.from_dict(d["variant"]),
             vals,
-            probs / probs.sum(),
+            probs,
             int(d.get("n_sessions", 0)),
             int(d.get("n_days", 0)),
         )
@@ -923,7 +915,7 @@ class EvModel:
         """
         rng = np.random.default_rng(rng)
         grp = self.group_for(day_local)
-        counts = rng.choice(grp.count_values, size=n_days, p=grp.count_probs)
+        counts = rng.choice(grp.count_values, size=n_days, p=grp.count_probs / grp.count_probs.sum())
         total = int(counts.sum())
         feats = grp.variant.sample(total, rng) if total else np.empty((0, len(FEATURES)))
         arr_s, dep_s, start_utc, end_utc = _place_on_day(feats, day_local, tz)

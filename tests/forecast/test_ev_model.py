@@ -67,7 +67,9 @@ def synthetic_history(n_days=120, seed=0, types=None) -> EvHistory:
             soc_a = float(np.clip(rng.normal(0.3, 0.1), 0.02, 0.7))
             e_kwh = float(np.exp(rng.normal(np.log(70.0), 0.2)))
             p_max = float(np.exp(rng.normal(np.log(90.0), 0.3)))
-            soc_t = float(min(1.0, soc_a + 0.8 * stay * p_max / e_kwh * 0.6))
+            # target tied to the stay (longer stays charge more), censored at a full battery
+            dsoc = float(np.exp(np.log(0.45) + 0.8 * np.log(stay / 0.5) + rng.normal(0, 0.2)))
+            soc_t = float(min(1.0, soc_a + dsoc))
             start = pd.Timestamp(dt.datetime.combine(day, dt.time(0)), tz=TZ).tz_convert("UTC")
             a = start + pd.Timedelta(hours=arr)
             rows.append(
