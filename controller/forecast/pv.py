@@ -31,6 +31,14 @@ Forecast sources (one interface, :class:`ForecastSource`):
 Scenarios are comonotonic quantile paths (the same level at every time step and for every
 plant of the site): ``N`` levels spread over [0.05, 0.95]; the weight of a level is the
 probability mass between the mid-points to its neighbours (so 5/50/95 % get 0.275/0.45/0.275).
+Every path uses the median air temperature (see :func:`forecast_pv`); the generation band is
+the image of the 5-95 % GHI interval (min/max over 19 levels), because the chain is not
+monotone in GHI at low sun.
+
+Measured (tests): from clear-sky GHI alone our chain is within 1 % of pvlib's ModelChain fed
+with the full Ineichen clear sky (daily energy and peak, three ELL plants, three seasons);
+the analog band covers 83.9 % of the realized 5-min PV of PV1 over the 30 Payerne days
+(leave-one-day-out).
 """
 
 from __future__ import annotations
