@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import collections.abc
+import os
 import math
 import struct
 from datetime import UTC, datetime
@@ -452,7 +453,10 @@ def test_time_helpers():
 
 def test_against_independent_parser_if_installed(monkeypatch):
     """Cross-check with the PyPI `synchrophasor` package (pyPMU), when present."""
-    frame_mod = pytest.importorskip("synchrophasor.frame")
+    if os.environ.get("CI", "").lower() in {"1", "true", "yes"}:
+        import synchrophasor.frame as frame_mod  # a test dependency: must be there in CI
+    else:
+        frame_mod = pytest.importorskip("synchrophasor.frame")
     # pyPMU 1.0.0a0 still uses collections.Sequence (removed in Python 3.10)
     monkeypatch.setattr(collections, "Sequence", collections.abc.Sequence, raising=False)
     pmu = c.PmuConfig("PMU-B01", 1, (c.PhasorChannel("VA", False, 1000),
