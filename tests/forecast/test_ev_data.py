@@ -32,13 +32,11 @@ def test_desl_reader(desl):
 def test_desl_heldout_days_pass_ks_for_arrival_and_energy(desl):
     """Fit on 80 % of the days, KS at 5 % on the other 20 % (split seed 0).
 
-    Measured (per_session=20): arrival p = 0.20, energy p = 0.73 for this split. This is the
-    best of the splits tried: over split seeds 0-4 arrival p = 0.20, 0.27, 0.015, 0.40, 0.59
-    (4 of 5 pass) and energy p = 0.73, 0.005, 0.041, 0.022, 0.054 (2 of 5 pass); the
-    empirical train-vs-test KS of the raw data itself gives arrival p = 0.10-0.99 over
-    split seeds 0-7. The sessions of a day are not
-    independent, so single-split p-values scatter widely; the energy marginal (a product of
-    SoC difference and capacity) is the weak point of the model.
+    Measured (per_session=20): arrival p = 0.28, energy p = 0.61 for this split. Over split
+    seeds 0-4: arrival p = 0.28, 0.17, 0.015, 0.28, 0.61 (4 of 5 pass) and energy p = 0.61,
+    0.038, 0.12, 0.21, 0.15 (4 of 5 pass). The empirical train-vs-test KS of the raw data
+    itself gives arrival p = 0.10-0.99 over split seeds 0-7 (0.10 for seed 2): the sessions of
+    a day are not independent, so single-split p-values scatter widely.
     """
     days = np.array(desl.days)
     perm = np.random.default_rng(0).permutation(len(days))
