@@ -1,0 +1,1084 @@
+"""The day-ahead scenario dispatch LP (paper Sec. III-B) as sparse matrices, solved with HiGHS.
+
+Sign convention: LOAD convention everywhere. A positive BESS power charges the battery
+(``soc_t = soc_{t-1} + p_t dt / E``), EV plug powers are >= 0 (no V2G), the GCP power
+``p0 > 0`` is an import.
+
+Structure
+---------
+Only the dispatch plan ``p_disp[t]`` couples the scenarios. For a fixed plan every scenario is
+an independent LP (:func:`build_block`), so the problem is a two-stage stochastic LP with a
+288-dimensional first stage. Two solvers are offered:
+
+- :func:`solve_monolithic`: every scenario block stacked around the shared ``p_disp`` columns,
+  one HiGHS solve (for small instances, tests and the reference optimum);
+- :func:`solve_decomposed`: multi-cut Benders (L-shaped) decomposition. The master holds
+  ``p_disp`` and one epigraph variable per scenario; each scenario LP is a persistent HiGHS
+  model whose ``p_disp`` columns are fixed to the master's trial point. Their reduced costs are
+  exactly the subgradient of the scenario's recourse function, so each solve yields a cut.
+  Subproblems are re-solved warm (dual simplex from the previous basis).
+
+Equality-defined quantities are eliminated: the GCP powers ``p0, q0`` and the voltages and
+currents are affine in the decisions given the LOPF, so they are substituted, never variables.
+EV SoCs are eliminated too (charging is monotone, so only the departure SoC matters: one row).
+Rows of the families that rarely bind (BESS converter polygon, voltage and current limits,
+GCP transformer polygon and minimum power factor) are generated LAZILY: a solution is checked
+against every row of the full problem and only violated or nearly binding rows are added before
+re-solving warm. A returned solution satisfies every row of the full LP (within ``feas_tol``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import highspy
+import numpy as np
+import scipy.sparse as sp
+
+from controller.errors import SolverError
+
+#: Lazily generated constraint families, in the order used by the diagnostics.
+LAZY_FAMILIES = ("bess_polygon", "voltage", "current", "gcp_polygon", "gcp_pf")
+
+#: Relative feasibility tolerance of the lazy-row check (HiGHS' primal tolerance is 1e-7).
+FEAS_TOL = 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# Input data (pure arrays)
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BessParams:
+    """One battery. ``bus`` indexes the controllable-bus axis of :class:`GridModel`."""
+
+    id: str
+    bus: int
+    e_kwh: float
+    s_kva: float
+    soc_min: float
+    soc_max: float
+    soc_init: float
+
+
+@dataclass(frozen=True)
+class EvcsParams:
+    """One charging station: station power limit [kW] and the number of plugs ``n_plugs``."""
+
+    id: str
+    bus: int
+    p_max_kw: float
+    n_plugs: int
+    max_active_plugs: int
+
+
+@dataclass(frozen=True)
+class EvWindow:
+    """One EV session discretized on the plan's slots.
+
+    ``k0 .. k1-1`` are the slots it is connected in; ``p_max_kw`` (k1-k0,) is the slot-average
+    power cap [kW] (the EV/plug limit times the connected fraction of the slot).
+    """
+
+    station: int
+    plug: str
+    k0: int
+    k1: int
+    p_max_kw: np.ndarray
+    e_kwh: float
+    soc_arrival: float
+    soc_target: float
+    session_index: int = -1
+
+
+@dataclass
+class GridModel:
+    """Affine (LOPF) model of the grid quantities in the controllable injections.
+
+    For every (scenario s, slot t) a quantity X is ``X = X_c + dX_dp @ P_c + dX_dq @ Q_c``
+    where ``P_c, Q_c`` [kW, kvar] are the controllable injections (load convention) summed per
+    controllable bus (axis ``n_c``, buses ``ctrl_bus``). Constants are the value at zero
+    controllable injection. Shapes: ``p0_c`` (S, T) [kW], ``dp0_dp`` (S, T, n_c) [kW/kW],
+    ``v_c`` (S, T, n_v) [pu], ``dv_dp`` (S, T, n_v, n_c) [pu/kW], ``i_c`` (S, T, n_br) [A],
+    ``di_dp`` (S, T, n_br, n_c) [A/kW].
+    """
+
+    ctrl_bus: list[str]
+    p0_c: np.ndarray
+    q0_c: np.ndarray
+    dp0_dp: np.ndarray
+    dp0_dq: np.ndarray
+    dq0_dp: np.ndarray
+    dq0_dq: np.ndarray
+    v_c: np.ndarray | None = None
+    dv_dp: np.ndarray | None = None
+    dv_dq: np.ndarray | None = None
+    v_min_pu: np.ndarray | None = None
+    v_max_pu: np.ndarray | None = None
+    i_c: np.ndarray | None = None
+    di_dp: np.ndarray | None = None
+    di_dq: np.ndarray | None = None
+    i_max_a: np.ndarray | None = None
+    gcp_s_max_kva: float = np.inf
+    gcp_pf_min: float = 0.0
+    #: sign of p0 at the operating point (S, T), selects the PF wedge when gcp_pf_min > 0
+    p0_sign: np.ndarray | None = None
+
+    @classmethod
+    def lossless(cls, p_unc_kw, q_unc_kvar, n_c, gcp_s_max_kva=np.inf, gcp_pf_min=0.0):
+        """Copper-plate model: p0 = sum of all injections (no voltage/current rows)."""
+        p_unc_kw = np.asarray(p_unc_kw, float)
+        S, T = p_unc_kw.shape
+        one = np.ones((S, T, n_c))
+        zero = np.zeros((S, T, n_c))
+        return cls(
+            ctrl_bus=[str(c) for c in range(n_c)],
+            p0_c=p_unc_kw,
+            q0_c=np.asarray(q_unc_kvar, float),
+            dp0_dp=one,
+            dp0_dq=zero,
+            dq0_dp=zero.copy(),
+            dq0_dq=one.copy(),
+            gcp_s_max_kva=gcp_s_max_kva,
+            gcp_pf_min=gcp_pf_min,
+        )
+
+
+@dataclass(frozen=True)
+class Alphas:
+    """Objective weights (cfg.dayahead.weights)."""
+
+    disp: float = 1.0
+    q: float = 0.01
+    evcs: float = 1.0
+    bess: float = 0.01
+
+
+@dataclass
+class ProblemData:
+    """Everything the LP needs, as arrays. ``weights`` (S,) sum to one.
+
+    The objective is the scenario expectation of
+    ``alpha_disp sum_t |p_disp - p0| + alpha_q sum_t |q0| + alpha_bess sum_t |p_bess|
+    + alpha_evcs (sum_ev shortfall_kwh / dt_h + 1/((T-1) L) sum |delta p_ev|)``:
+    the SoC shortfall at departure is turned into an equivalent power (kWh per slot, the paper's
+    "terms of the same nature"), the charging-power variation carries the paper's
+    ``1/((T-1) L_i)`` factor.
+    """
+
+    dt_s: float
+    weights: np.ndarray
+    alphas: Alphas
+    bess: list[BessParams]
+    evcs: list[EvcsParams]
+    ev: list[list[EvWindow]]
+    grid: GridModel
+    p_disp_max_kw: float = 1e4
+    polygon_sides: int = 16
+    bess_soc_terminal: bool = True
+    #: constraint families switched off (used by the infeasibility diagnosis)
+    disabled: frozenset = frozenset()
+    #: optional fixed dispatch plan (T,) (e.g. evaluation of the "no control" DP)
+    p_disp_fixed: np.ndarray | None = None
+
+    @property
+    def n_scenarios(self) -> int:
+        return int(np.asarray(self.weights).shape[0])
+
+    @property
+    def n_slots(self) -> int:
+        return int(self.grid.p0_c.shape[1])
+
+    @property
+    def dt_h(self) -> float:
+        return self.dt_s / 3600.0
+
+
+# --------------------------------------------------------------------------------------------
+# One scenario block
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Block:
+    """The LP of one scenario with the shared ``p_disp`` as its first T columns.
+
+    ``a`` (CSR), ``row_lo``/``row_hi``, ``c``, ``col_lo``/``col_hi``; ``layout`` gives the column
+    slices; ``inj_*`` list the controllable injection columns (column, slot, bus, kind 0=p 1=q,
+    sign) used to build grid rows.
+    """
+
+    a: sp.csr_matrix
+    row_lo: np.ndarray
+    row_hi: np.ndarray
+    c: np.ndarray
+    col_lo: np.ndarray
+    col_hi: np.ndarray
+    layout: dict
+    inj_col: np.ndarray
+    inj_t: np.ndarray
+    inj_bus: np.ndarray
+    inj_kind: np.ndarray
+    inj_sign: np.ndarray
+    ev_cols: list = field(default_factory=list)
+
+
+def _polygon(n_sides: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Face normals (cos, sin) of the regular polygon INSCRIBED in the unit circle with a
+    vertex on the +p axis, and the face offset cos(pi/n) (so every point is inside the circle)."""
+    theta = (2 * np.arange(n_sides) + 1) * np.pi / n_sides
+    return np.cos(theta), np.sin(theta), float(np.cos(np.pi / n_sides))
+
+
+def build_block(data: ProblemData, s: int) -> Block:
+    """Assemble the base (always present) rows of scenario ``s`` as a sparse block."""
+    T = data.n_slots
+    dt_h = data.dt_h
+    w = float(data.weights[s])
+    al = data.alphas
+    g = data.grid
+    t_idx = np.arange(T)
+    rows, cols, vals = [], [], []
+    lo, hi = [], []
+    nrow = 0
+    ncol = 0
+    c = []
+    clo, chi = [], []
+    layout = {}
+
+    def add_cols(name, n, cost, lb, ub):
+        nonlocal ncol
+        sl = slice(ncol, ncol + n)
+        layout[name] = sl
+        c.append(np.broadcast_to(np.asarray(cost, float), (n,)).copy())
+        clo.append(np.broadcast_to(np.asarray(lb, float), (n,)).copy())
+        chi.append(np.broadcast_to(np.asarray(ub, float), (n,)).copy())
+        ncol += n
+        return np.arange(sl.start, sl.stop)
+
+    # first-stage columns (shared)
+    pm = data.p_disp_max_kw
+    pd_cols = add_cols("p_disp", T, 0.0, -pm, pm)
+    ep = add_cols("e_plus", T, w * al.disp, 0.0, np.inf)
+    em = add_cols("e_minus", T, w * al.disp, 0.0, np.inf)
+    fp = add_cols("q_plus", T, w * al.q, 0.0, np.inf)
+    fm = add_cols("q_minus", T, w * al.q, 0.0, np.inf)
+
+    inj_col, inj_t, inj_bus, inj_kind, inj_sign = [], [], [], [], []
+    soc_rows = []
+    for b, bp in enumerate(data.bess):
+        pp = add_cols(f"bess{b}_p_plus", T, w * al.bess, 0.0, bp.s_kva)
+        pn = add_cols(f"bess{b}_p_minus", T, w * al.bess, 0.0, bp.s_kva)
+        qq = add_cols(f"bess{b}_q", T, 0.0, -bp.s_kva, bp.s_kva)
+        soc_lo = np.full(T, bp.soc_min)
+        if data.bess_soc_terminal and "soc_terminal" not in data.disabled:
+            soc_lo[-1] = max(bp.soc_min, bp.soc_init)
+        if "soc_bounds" in data.disabled:
+            soc = add_cols(f"bess{b}_soc", T, 0.0, -np.inf, np.inf)
+        else:
+            soc = add_cols(f"bess{b}_soc", T, 0.0, soc_lo, bp.soc_max)
+        for cc, kind, sign in ((pp, 0, 1.0), (pn, 0, -1.0), (qq, 1, 1.0)):
+            inj_col.append(cc)
+            inj_t.append(t_idx)
+            inj_bus.append(np.full(T, bp.bus))
+            inj_kind.append(np.full(T, kind))
+            inj_sign.append(np.full(T, sign))
+        soc_rows.append((pp, pn, soc, bp))
+
+    ev_cols = []
+    ev_list = data.ev[s]
+    for j, evw in enumerate(ev_list):
+        n = evw.k1 - evw.k0
+        st = data.evcs[evw.station]
+        var_cost = w * al.evcs / ((T - 1) * max(st.n_plugs, 1))
+        cost = np.zeros(n)
+        cost[0] += var_cost  # ramp from 0 at arrival
+        cost[-1] += var_cost  # ramp to 0 at departure
+        pc = add_cols(f"ev{j}_p", n, cost, 0.0, np.asarray(evw.p_max_kw, float))
+        uc = add_cols(f"ev{j}_dp", max(n - 1, 0), var_cost, 0.0, np.inf)
+        e_short = max(evw.soc_target - evw.soc_arrival, 0.0)
+        sc = add_cols(f"ev{j}_short", 1, w * al.evcs * evw.e_kwh / dt_h, 0.0, e_short)
+        ev_cols.append((pc, uc, sc, evw))
+        inj_col.append(pc)
+        inj_t.append(np.arange(evw.k0, evw.k1))
+        inj_bus.append(np.full(n, st.bus))
+        inj_kind.append(np.zeros(n, int))
+        inj_sign.append(np.ones(n))
+
+    inj_col = np.concatenate(inj_col) if inj_col else np.zeros(0, int)
+    inj_t = np.concatenate(inj_t) if inj_t else np.zeros(0, int)
+    inj_bus = np.concatenate(inj_bus).astype(int) if inj_bus else np.zeros(0, int)
+    inj_kind = np.concatenate(inj_kind).astype(int) if inj_kind else np.zeros(0, int)
+    inj_sign = np.concatenate(inj_sign) if inj_sign else np.zeros(0)
+
+    def add_rows(r, cc, v, rlo, rhi):
+        nonlocal nrow
+        rows.append(np.asarray(r) + nrow)
+        cols.append(np.asarray(cc))
+        vals.append(np.asarray(v, float))
+        n = len(rlo)
+        lo.append(np.asarray(rlo, float))
+        hi.append(np.asarray(rhi, float))
+        nrow += n
+
+    # tracking rows: p_disp - e+ + e- - (dp0 @ x) = p0_c   (so p_disp - p0 = e+ - e-)
+    # q rows:        f+ - f- - (dq0 @ x) = q0_c           (so q0 = f+ - f-)
+    kp = np.where(inj_kind == 0, g.dp0_dp[s, inj_t, inj_bus], g.dp0_dq[s, inj_t, inj_bus])
+    kq = np.where(inj_kind == 0, g.dq0_dp[s, inj_t, inj_bus], g.dq0_dq[s, inj_t, inj_bus])
+    add_rows(
+        np.concatenate([t_idx, t_idx, t_idx, inj_t]),
+        np.concatenate([pd_cols, ep, em, inj_col]),
+        np.concatenate([np.ones(T), -np.ones(T), np.ones(T), -kp * inj_sign]),
+        g.p0_c[s],
+        g.p0_c[s],
+    )
+    add_rows(
+        np.concatenate([t_idx, t_idx, inj_t]),
+        np.concatenate([fp, fm, inj_col]),
+        np.concatenate([np.ones(T), -np.ones(T), -kq * inj_sign]),
+        g.q0_c[s],
+        g.q0_c[s],
+    )
+    # BESS SoC dynamics: soc_t - soc_{t-1} - dt/E (p+ - p-) = 0 (soc_{-1} = soc_init)
+    for pp, pn, soc, bp in soc_rows:
+        k = dt_h / bp.e_kwh
+        rhs = np.zeros(T)
+        rhs[0] = bp.soc_init
+        add_rows(
+            np.concatenate([t_idx, t_idx[1:], t_idx, t_idx]),
+            np.concatenate([soc, soc[:-1], pp, pn]),
+            np.concatenate([np.ones(T), -np.ones(T - 1), -k * np.ones(T), k * np.ones(T)]),
+            rhs,
+            rhs,
+        )
+    # EV: departure SoC (shortfall) and SoC <= 1, charging-power variation epigraph
+    for pc, uc, sc, evw in ev_cols:
+        n = len(pc)
+        k = dt_h / evw.e_kwh
+        need = max(evw.soc_target - evw.soc_arrival, 0.0)
+        add_rows(
+            np.concatenate([np.zeros(n, int), [0], np.ones(n, int)]),
+            np.concatenate([pc, sc, pc]),
+            np.concatenate([np.full(n, k), [1.0], np.full(n, k)]),
+            [need, -np.inf],
+            [np.inf, max(1.0 - evw.soc_arrival, 0.0)],
+        )
+        if n > 1:
+            m = n - 1
+            r = np.arange(m)
+            # u_k - (p_{k+1} - p_k) >= 0  and  u_k + (p_{k+1} - p_k) >= 0
+            add_rows(
+                np.concatenate([r, r, r, m + r, m + r, m + r]),
+                np.concatenate([uc, pc[1:], pc[:-1], uc, pc[1:], pc[:-1]]),
+                np.concatenate([np.ones(m), -np.ones(m), np.ones(m), np.ones(m), np.ones(m), -np.ones(m)]),
+                np.zeros(2 * m),
+                np.full(2 * m, np.inf),
+            )
+    # station power limit: sum of plug powers <= p_max (only slots where it can bind)
+    if "station_limit" not in data.disabled:
+        for si, st in enumerate(data.evcs):
+            cap = np.zeros(T)
+            for pc, _uc, _sc, evw in ev_cols:
+                if evw.station == si:
+                    cap[evw.k0 : evw.k1] += evw.p_max_kw
+            tt = np.flatnonzero(cap > st.p_max_kw + 1e-9)
+            if tt.size == 0:
+                continue
+            rmap = -np.ones(T, int)
+            rmap[tt] = np.arange(tt.size)
+            rr, cc_ = [], []
+            for pc, _uc, _sc, evw in ev_cols:
+                if evw.station != si:
+                    continue
+                ts = np.arange(evw.k0, evw.k1)
+                sel = rmap[ts] >= 0
+                rr.append(rmap[ts[sel]])
+                cc_.append(pc[sel])
+            rr = np.concatenate(rr)
+            add_rows(rr, np.concatenate(cc_), np.ones(rr.size), np.full(tt.size, -np.inf),
+                     np.full(tt.size, st.p_max_kw))
+
+    a = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(nrow, ncol)
+    )
+    col_lo = np.concatenate(clo)
+    col_hi = np.concatenate(chi)
+    if data.p_disp_fixed is not None:
+        col_lo[:T] = data.p_disp_fixed
+        col_hi[:T] = data.p_disp_fixed
+    return Block(a, np.concatenate(lo), np.concatenate(hi), np.concatenate(c), col_lo, col_hi,
+                 layout, inj_col, inj_t, inj_bus, inj_kind, inj_sign, ev_cols)
+
+
+# --------------------------------------------------------------------------------------------
+# Lazy rows: evaluate the full problem's rows at a solution, return the violated ones
+# --------------------------------------------------------------------------------------------
+@dataclass
+class RowBatch:
+    """Rows in the LOCAL columns of one block (CSR pieces) with their family names."""
+
+    a: sp.csr_matrix
+    lo: np.ndarray
+    hi: np.ndarray
+    family: np.ndarray  # (n_rows,) int index into LAZY_FAMILIES
+
+    @property
+    def n(self) -> int:
+        return int(self.lo.size)
+
+
+def _grid_rows(blk, s, t_sel, coef_p, coef_q, n_cols):
+    """Rows sum_j coef(t, bus_j, kind_j) * sign_j x_j for each requested slot ``t_sel``.
+
+    ``coef_p``/``coef_q`` (n_rows, n_c): coefficients per controllable bus of each row.
+    """
+    order = np.argsort(blk.inj_t, kind="stable")
+    it = blk.inj_t[order]
+    starts = np.searchsorted(it, t_sel, side="left")
+    ends = np.searchsorted(it, t_sel, side="right")
+    counts = ends - starts
+    r = np.repeat(np.arange(t_sel.size), counts)
+    pos = np.concatenate([np.arange(a, b) for a, b in zip(starts, ends)]) if r.size else np.zeros(0, int)
+    j = order[pos]
+    bus = blk.inj_bus[j]
+    v = np.where(blk.inj_kind[j] == 0, coef_p[r, bus], coef_q[r, bus]) * blk.inj_sign[j]
+    return sp.csr_matrix((v, (r, blk.inj_col[j])), shape=(t_sel.size, n_cols))
+
+
+def lazy_rows(data: ProblemData, s: int, blk: Block, x: np.ndarray, margin: float = 0.0,
+              families=LAZY_FAMILIES) -> RowBatch | None:
+    """Rows of the lazy families of scenario ``s`` violated by ``x`` (local columns).
+
+    ``margin`` (relative, e.g. 0.02) also returns rows within ``margin`` of binding, so that
+    the next solve does not just move to a neighbouring violated row.
+    """
+    T = data.n_slots
+    g = data.grid
+    L = blk.layout
+    nc = blk.c.size
+    out_a, out_lo, out_hi, out_f = [], [], [], []
+    cos, sin, off = _polygon(data.polygon_sides)
+    fam = [f for f in families if f not in data.disabled]
+
+    if "bess_polygon" in fam:
+        for b, bp in enumerate(data.bess):
+            p = x[L[f"bess{b}_p_plus"]] - x[L[f"bess{b}_p_minus"]]
+            q = x[L[f"bess{b}_q"]]
+            lhs = np.outer(p, cos) + np.outer(q, sin)  # (T, n_sides)
+            lim = bp.s_kva * off
+            tt, kk = np.nonzero(lhs > lim * (1 - margin) + FEAS_TOL * max(lim, 1.0))
+            if tt.size:
+                n = tt.size
+                r = np.repeat(np.arange(n), 3)
+                cc = np.stack([L[f"bess{b}_p_plus"].start + tt, L[f"bess{b}_p_minus"].start + tt,
+                               L[f"bess{b}_q"].start + tt], 1).ravel()
+                vv = np.stack([cos[kk], -cos[kk], sin[kk]], 1).ravel()
+                out_a.append(sp.csr_matrix((vv, (r, cc)), shape=(n, nc)))
+                out_lo.append(np.full(n, -np.inf))
+                out_hi.append(np.full(n, lim))
+                out_f.append(np.full(n, 0))
+
+    inj = np.zeros((T, max(len(g.ctrl_bus), 1), 2))
+    np.add.at(inj, (blk.inj_t, blk.inj_bus, blk.inj_kind), x[blk.inj_col] * blk.inj_sign)
+    P, Q = inj[..., 0], inj[..., 1]
+
+    for name, fi, xc, kp, kq, xlo, xhi in (
+        ("voltage", 1, g.v_c, g.dv_dp, g.dv_dq, g.v_min_pu, g.v_max_pu),
+        ("current", 2, g.i_c, g.di_dp, g.di_dq, None, g.i_max_a),
+    ):
+        if name not in fam or xc is None:
+            continue
+        val = xc[s] + np.einsum("tnc,tc->tn", kp[s], P) + np.einsum("tnc,tc->tn", kq[s], Q)
+        span = np.abs(xhi) if xlo is None else (xhi - xlo)
+        tol = FEAS_TOL * np.maximum(span, 1e-3)
+        viol = val > xhi - margin * span + tol
+        if xlo is not None:
+            viol |= val < xlo + margin * span - tol
+        tt, nn = np.nonzero(viol)
+        if tt.size:
+            a = _grid_rows(blk, s, tt, kp[s, tt, nn], kq[s, tt, nn], nc)
+            base = xc[s, tt, nn]
+            out_a.append(a)
+            out_lo.append(np.full(tt.size, -np.inf) if xlo is None else xlo[nn] - base)
+            out_hi.append(xhi[nn] - base)
+            out_f.append(np.full(tt.size, fi))
+
+    p_disp = x[L["p_disp"]]
+    p0 = p_disp - x[L["e_plus"]] + x[L["e_minus"]]
+    q0 = x[L["q_plus"]] - x[L["q_minus"]]
+    if "gcp_polygon" in fam and np.isfinite(g.gcp_s_max_kva):
+        lhs = np.outer(p0, cos) + np.outer(q0, sin)
+        lim = g.gcp_s_max_kva * off
+        tt, kk = np.nonzero(lhs > lim * (1 - margin) + FEAS_TOL * max(lim, 1.0))
+        if tt.size:
+            n = tt.size
+            r = np.repeat(np.arange(n), 5)
+            cc = np.stack([L["p_disp"].start + tt, L["e_plus"].start + tt, L["e_minus"].start + tt,
+                           L["q_plus"].start + tt, L["q_minus"].start + tt], 1).ravel()
+            vv = np.stack([cos[kk], -cos[kk], cos[kk], sin[kk], -sin[kk]], 1).ravel()
+            out_a.append(sp.csr_matrix((vv, (r, cc)), shape=(n, nc)))
+            out_lo.append(np.full(n, -np.inf))
+            out_hi.append(np.full(n, lim))
+            out_f.append(np.full(n, 3))
+    if "gcp_pf" in fam and g.gcp_pf_min > 0:
+        k = np.tan(np.arccos(g.gcp_pf_min))
+        sgn = np.sign(g.p0_sign[s]) if g.p0_sign is not None else np.sign(g.p0_c[s])
+        sgn = np.where(sgn == 0, 1.0, sgn)
+        rows_t, rows_sq = [], []
+        for sq in (1.0, -1.0):  # sq*q0 - k*sgn*p0 <= 0
+            scale = g.gcp_s_max_kva if np.isfinite(g.gcp_s_max_kva) else 1e4
+            viol = sq * q0 - k * sgn * p0 > -margin * scale + FEAS_TOL * scale
+            tt = np.flatnonzero(viol)
+            rows_t.append(tt)
+            rows_sq.append(np.full(tt.size, sq))
+        tt = np.concatenate(rows_t)
+        sq = np.concatenate(rows_sq)
+        if tt.size:
+            n = tt.size
+            ks = k * sgn[tt]
+            r = np.repeat(np.arange(n), 5)
+            cc = np.stack([L["p_disp"].start + tt, L["e_plus"].start + tt, L["e_minus"].start + tt,
+                           L["q_plus"].start + tt, L["q_minus"].start + tt], 1).ravel()
+            vv = np.stack([-ks, ks, -ks, sq, -sq], 1).ravel()
+            out_a.append(sp.csr_matrix((vv, (r, cc)), shape=(n, nc)))
+            out_lo.append(np.full(n, -np.inf))
+            out_hi.append(np.zeros(n))
+            out_f.append(np.full(n, 4))
+    if not out_a:
+        return None
+    return RowBatch(sp.vstack(out_a).tocsr(), np.concatenate(out_lo), np.concatenate(out_hi),
+                    np.concatenate(out_f))
+
+
+def all_lazy_rows(data: ProblemData, s: int, blk: Block) -> RowBatch | None:
+    """Every row of the lazy families (the full problem), e.g. for the reference solve."""
+    T = data.n_slots
+    # evaluate at a point where everything counts as binding: margin huge
+    x = np.zeros(blk.c.size)
+    return lazy_rows(data, s, blk, x, margin=1e9)
+
+
+def max_violation(data: ProblemData, s: int, blk: Block, x: np.ndarray) -> dict[str, float]:
+    """Largest violation per lazy family of scenario ``s`` at ``x`` (0 when satisfied)."""
+    rb = all_lazy_rows(data, s, blk)
+    out = {f: 0.0 for f in LAZY_FAMILIES}
+    if rb is None:
+        return out
+    ax = rb.a @ x
+    v = np.maximum(ax - rb.hi, rb.lo - ax)
+    for fi, f in enumerate(LAZY_FAMILIES):
+        sel = rb.family == fi
+        if sel.any():
+            out[f] = float(max(v[sel].max(), 0.0))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# HiGHS helpers
+# --------------------------------------------------------------------------------------------
+def _new_highs(options: dict | None = None) -> highspy.Highs:
+    h = highspy.Highs()
+    h.setOptionValue("output_flag", False)
+    for k, v in (options or {}).items():
+        h.setOptionValue(k, v)
+    return h
+
+
+def _pass_lp(h, a: sp.csr_matrix, row_lo, row_hi, c, col_lo, col_hi):
+    lp = highspy.HighsLp()
+    a = a.tocsc()
+    lp.num_col_ = a.shape[1]
+    lp.num_row_ = a.shape[0]
+    lp.col_cost_ = np.asarray(c, float)
+    lp.col_lower_ = np.asarray(col_lo, float)
+    lp.col_upper_ = np.asarray(col_hi, float)
+    lp.row_lower_ = np.asarray(row_lo, float)
+    lp.row_upper_ = np.asarray(row_hi, float)
+    lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+    lp.a_matrix_.start_ = a.indptr.astype(np.int32)
+    lp.a_matrix_.index_ = a.indices.astype(np.int32)
+    lp.a_matrix_.value_ = a.data.astype(float)
+    lp.a_matrix_.num_col_ = a.shape[1]
+    lp.a_matrix_.num_row_ = a.shape[0]
+    status = h.passModel(lp)
+    if status == highspy.HighsStatus.kError:
+        raise SolverError("HiGHS rejected the LP (passModel failed)", status="model_error")
+
+
+def _add_rows(h, rb: RowBatch, col_offset: int = 0, n_cols: int | None = None):
+    a = rb.a.tocsr()
+    idx = a.indices.astype(np.int32)
+    if col_offset:
+        idx = np.where(idx >= 0, idx, idx)  # placeholder, offsets applied by caller
+    h.addRows(rb.n, rb.lo, rb.hi, a.nnz, a.indptr[:-1].astype(np.int32), idx, a.data.astype(float))
+
+
+def _run(h) -> str:
+    h.run()
+    st = h.getModelStatus()
+    return h.modelStatusToString(st)
+
+
+@dataclass
+class SolveStats:
+    """Solver statistics of one LP solve (whatever the method)."""
+
+    method: str
+    status: str = ""
+    objective: float = np.nan
+    lower_bound: float = np.nan
+    gap_rel: float = np.nan
+    n_cols: int = 0
+    n_rows: int = 0
+    nnz: int = 0
+    lazy_rows: dict = field(default_factory=dict)
+    iterations: int = 0
+    n_subsolves: int = 0
+    build_s: float = 0.0
+    solve_s: float = 0.0
+    history: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {k: (float(v) if isinstance(v, np.floating) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class LpSolution:
+    """Solution of the dispatch LP: the plan and each scenario's local column values."""
+
+    p_disp_kw: np.ndarray
+    x: list[np.ndarray]
+    blocks: list[Block]
+    objective: float
+    stats: SolveStats
+
+    def column(self, s: int, name: str) -> np.ndarray:
+        return self.x[s][self.blocks[s].layout[name]]
+
+
+def _optimal(status: str) -> bool:
+    return status == "Optimal"
+
+
+def diagnose_infeasible(data: ProblemData, method: str = "monolithic") -> str | None:
+    """Find the constraint family whose removal makes the LP feasible (None if not found)."""
+    from dataclasses import replace
+
+    candidates = ("voltage", "current", "gcp_polygon", "gcp_pf", "soc_terminal", "station_limit",
+                  "soc_bounds", "bess_polygon")
+    for fam in candidates:
+        trial = replace(data, disabled=frozenset(set(data.disabled) | {fam}))
+        try:
+            _solve_monolithic_raw(trial, check=False)
+        except SolverError:
+            continue
+        return fam
+    return None
+
+
+def _raise_infeasible(data: ProblemData, status: str, where: str):
+    fam = diagnose_infeasible(data) if status in ("Infeasible", "Primal infeasible or unbounded") else None
+    hint = f"; the LP becomes feasible without the '{fam}' constraints" if fam else ""
+    raise SolverError(f"day-ahead LP {where}: HiGHS status '{status}'{hint}", family=fam,
+                      status=status)
+
+
+# --------------------------------------------------------------------------------------------
+# Monolithic solve
+# --------------------------------------------------------------------------------------------
+def _stack(blocks: list[Block], T: int, extra: list[RowBatch | None] | None = None):
+    """Stack scenario blocks around the shared first T columns."""
+    S = len(blocks)
+    offs = [T]
+    for b in blocks:
+        offs.append(offs[-1] + b.c.size - T)
+    n = offs[-1]
+    mats, lo, hi = [], [], []
+    c = np.zeros(n)
+    clo = np.zeros(n)
+    chi = np.zeros(n)
+    clo[:T] = blocks[0].col_lo[:T]
+    chi[:T] = blocks[0].col_hi[:T]
+
+    def remap(a: sp.csr_matrix, s):
+        a = a.tocoo()
+        nb = blocks[s].c.size
+        new = np.where(a.col < T, a.col, a.col - T + offs[s])
+        return sp.csr_matrix((a.data, (a.row, new)), shape=(a.shape[0], n)), nb
+
+    for s, b in enumerate(blocks):
+        m, _ = remap(b.a, s)
+        mats.append(m)
+        lo.append(b.row_lo)
+        hi.append(b.row_hi)
+        c[offs[s] : offs[s + 1]] = b.c[T:]
+        clo[offs[s] : offs[s + 1]] = b.col_lo[T:]
+        chi[offs[s] : offs[s + 1]] = b.col_hi[T:]
+        if extra is not None and extra[s] is not None:
+            m2, _ = remap(extra[s].a, s)
+            mats.append(m2)
+            lo.append(extra[s].lo)
+            hi.append(extra[s].hi)
+    return sp.vstack(mats).tocsr(), np.concatenate(lo), np.concatenate(hi), c, clo, chi, offs
+
+
+def _split(xfull, blocks, offs, T):
+    return [np.concatenate([xfull[:T], xfull[offs[s] : offs[s + 1]]]) for s in range(len(blocks))]
+
+
+def _solve_monolithic_raw(data, check=True, lazy=True, options=None, full_rows=False):
+    T = data.n_slots
+    S = data.n_scenarios
+    t0 = time.perf_counter()
+    blocks = [build_block(data, s) for s in range(S)]
+    extra = [all_lazy_rows(data, s, b) for s, b in enumerate(blocks)] if (full_rows or not lazy) else None
+    a, lo, hi, c, clo, chi, offs = _stack(blocks, T, extra)
+    stats = SolveStats(method="monolithic" + ("" if extra is not None else "+lazy"))
+    stats.build_s = time.perf_counter() - t0
+    h = _new_highs(options)
+    _pass_lp(h, a, lo, hi, c, clo, chi)
+    lazy_count = {f: 0 for f in LAZY_FAMILIES}
+    t1 = time.perf_counter()
+    for _round in range(50):
+        status = _run(h)
+        if not _optimal(status):
+            stats.status = status
+            if not check:
+                raise SolverError(status, status=status)
+            _raise_infeasible(data, status, "(monolithic)")
+        x = np.asarray(h.getSolution().col_value)
+        objective = float(h.getInfo().objective_function_value)
+        if extra is not None:
+            break
+        xs = _split(x, blocks, offs, T)
+        added = 0
+        for s, b in enumerate(blocks):
+            rb = lazy_rows(data, s, b, xs[s], margin=0.0)
+            if rb is None:
+                continue
+            rb2 = lazy_rows(data, s, b, xs[s], margin=0.02)
+            m = rb2.a.tocoo()
+            newc = np.where(m.col < T, m.col, m.col - T + offs[s])
+            mm = sp.csr_matrix((m.data, (m.row, newc)), shape=(m.shape[0], a.shape[1]))
+            h.addRows(rb2.n, rb2.lo, rb2.hi, mm.nnz, mm.indptr[:-1].astype(np.int32),
+                      mm.indices.astype(np.int32), mm.data)
+            for fi in np.unique(rb2.family):
+                lazy_count[LAZY_FAMILIES[fi]] += int((rb2.family == fi).sum())
+            added += rb2.n
+        stats.iterations += 1
+        if added == 0:
+            break
+    stats.solve_s = time.perf_counter() - t1
+    stats.status = status
+    stats.objective = objective
+    stats.lower_bound = stats.objective
+    stats.gap_rel = 0.0
+    stats.n_cols = int(h.getNumCol())
+    stats.n_rows = int(h.getNumRow())
+    stats.nnz = int(h.getNumNz())
+    stats.lazy_rows = lazy_count
+    xs = _split(x, blocks, offs, T)
+    return LpSolution(x[:T].copy(), xs, blocks, stats.objective, stats)
+
+
+def solve_monolithic(data: ProblemData, lazy: bool = True, options: dict | None = None) -> LpSolution:
+    """Solve the whole scenario LP at once (lazy rows by default, ``lazy=False``: all rows).
+
+    Raises
+    ------
+    SolverError
+        if HiGHS does not report an optimal solution; ``family`` names the constraint family
+        without which the problem becomes feasible (when one is found).
+    """
+    return _solve_monolithic_raw(data, check=True, lazy=lazy, options=options)
+
+
+# --------------------------------------------------------------------------------------------
+# Benders decomposition
+# --------------------------------------------------------------------------------------------
+class ScenarioSolver:
+    """Persistent HiGHS model of one scenario with the p_disp columns fixed (warm re-solves)."""
+
+    def __init__(self, data: ProblemData, s: int, options: dict | None = None):
+        self.data = data
+        self.s = s
+        self.T = data.n_slots
+        self.blk = build_block(data, s)
+        self.h = _new_highs({"solver": "simplex", "simplex_strategy": 1, "presolve": "off",
+                             **(options or {})})
+        _pass_lp(self.h, self.blk.a, self.blk.row_lo, self.blk.row_hi, self.blk.c,
+                 self.blk.col_lo, self.blk.col_hi)
+        self.idx = np.arange(self.T, dtype=np.int32)
+        self.lazy_count = {f: 0 for f in LAZY_FAMILIES}
+        self.x = None
+        self.n_solves = 0
+
+    def solve(self, p_disp: np.ndarray, margin: float = 0.02) -> tuple[str, float, np.ndarray]:
+        """Return (status, objective, subgradient w.r.t. p_disp) at the plan ``p_disp``."""
+        self.h.changeColsBounds(self.T, self.idx, p_disp, p_disp)
+        for _ in range(30):
+            status = _run(self.h)
+            self.n_solves += 1
+            if not _optimal(status):
+                return status, np.inf, np.zeros(self.T)
+            sol = self.h.getSolution()
+            obj = float(self.h.getInfo().objective_function_value)
+            x = np.asarray(sol.col_value)
+            rb = lazy_rows(self.data, self.s, self.blk, x, margin=0.0)
+            if rb is None:
+                break
+            rb = lazy_rows(self.data, self.s, self.blk, x, margin=margin)
+            a = rb.a.tocsr()
+            self.h.addRows(rb.n, rb.lo, rb.hi, a.nnz, a.indptr[:-1].astype(np.int32),
+                           a.indices.astype(np.int32), a.data)
+            for fi in np.unique(rb.family):
+                self.lazy_count[LAZY_FAMILIES[fi]] += int((rb.family == fi).sum())
+        self.x = x
+        g = np.asarray(sol.col_dual)[: self.T].copy()
+        return status, obj, g
+
+
+def _worker(conn, data, scen, options):
+    solvers = [ScenarioSolver(data, s, options) for s in scen]
+    while True:
+        msg = conn.recv()
+        if msg is None:
+            break
+        cmd, arg = msg
+        if cmd == "solve":
+            out = [sv.solve(arg) for sv in solvers]
+            conn.send(out)
+        elif cmd == "x":
+            conn.send([(sv.x, sv.lazy_count, sv.n_solves) for sv in solvers])
+    conn.close()
+
+
+class _Pool:
+    """Scenario solvers, in this process (n_workers=1) or split over worker processes."""
+
+    def __init__(self, data, n_workers, options):
+        S = data.n_scenarios
+        self.S = S
+        self.n_workers = max(1, min(n_workers, S))
+        if self.n_workers == 1:
+            self.local = [ScenarioSolver(data, s, options) for s in range(S)]
+            self.procs = []
+            return
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork")
+        self.parts = np.array_split(np.arange(S), self.n_workers)
+        self.conns, self.procs = [], []
+        for part in self.parts:
+            a, b = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(b, data, list(part), options), daemon=True)
+            p.start()
+            b.close()
+            self.conns.append(a)
+            self.procs.append(p)
+        self.local = None
+
+    def solve(self, p_disp):
+        if self.local is not None:
+            return [sv.solve(p_disp) for sv in self.local]
+        for c in self.conns:
+            c.send(("solve", p_disp))
+        out = []
+        for c in self.conns:
+            out.extend(c.recv())
+        return out
+
+    def results(self):
+        if self.local is not None:
+            return [(sv.x, sv.lazy_count, sv.n_solves) for sv in self.local]
+        for c in self.conns:
+            c.send(("x", None))
+        out = []
+        for c in self.conns:
+            out.extend(c.recv())
+        return out
+
+    def blocks(self, data):
+        if self.local is not None:
+            return [sv.blk for sv in self.local]
+        return [build_block(data, s) for s in range(self.S)]
+
+    def close(self):
+        for c in getattr(self, "conns", []):
+            try:
+                c.send(None)
+                c.close()
+            except OSError:
+                pass
+        for p in self.procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+        self.procs = []
+
+
+def p_disp_bounds(data: ProblemData) -> tuple[np.ndarray, np.ndarray]:
+    """Per-slot range [kW] that contains an optimal plan.
+
+    The tracking term is a weighted L1 distance, so an optimal ``p_disp[t]`` lies within the
+    range of the achievable GCP powers of the scenarios: no more than the uncontrolled power
+    plus every charger and battery at full power, no less than minus the batteries.
+    """
+    g = data.grid
+    up = sum(b.s_kva for b in data.bess) + sum(e.p_max_kw for e in data.evcs)
+    dn = sum(b.s_kva for b in data.bess)
+    slack = 1.1  # headroom for losses/sensitivities != 1
+    lo = g.p0_c.min(0) - slack * dn - 1.0
+    hi = g.p0_c.max(0) + slack * up + 1.0
+    pm = data.p_disp_max_kw
+    return np.maximum(lo, -pm), np.minimum(hi, pm)
+
+
+def solve_decomposed(
+    data: ProblemData,
+    p_disp0: np.ndarray | None = None,
+    tol_rel: float = 1e-4,
+    max_iter: int = 500,
+    n_workers: int = 1,
+    options: dict | None = None,
+    progress=None,
+) -> LpSolution:
+    """Multi-cut Benders decomposition over the scenarios (see module docstring).
+
+    Stabilized as a proximal bundle method: the trial plan minimizes the cutting-plane model
+    plus ``u/2 ||p_disp - center||^2`` (a small HiGHS QP); serious/null steps move the center.
+    The plain cutting-plane LP over the same cuts gives the certified lower bound.
+
+    Parameters
+    ----------
+    p_disp0 : (T,) initial plan [kW]; default the scenario-weighted mean of p0 without control.
+    tol_rel : stop when (upper - lower) <= tol_rel * max(upper, 1).
+    n_workers : processes over which the scenario LPs are split (1: in this process).
+
+    Returns
+    -------
+    LpSolution whose ``stats.gap_rel`` certifies the distance to the LP optimum; every row
+    of the full problem is satisfied at the returned point.
+    """
+    T = data.n_slots
+    S = data.n_scenarios
+    g = data.grid
+    t0 = time.perf_counter()
+    w = np.asarray(data.weights, float)
+    lo_b, hi_b = p_disp_bounds(data)
+    if p_disp0 is None:
+        p_disp0 = w @ g.p0_c
+    x = np.clip(np.asarray(p_disp0, float), lo_b, hi_b)
+    stats = SolveStats(method=f"benders(workers={n_workers})")
+    pool = _Pool(data, n_workers, options)
+    try:
+        stats.build_s = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        # masters over columns [p_disp (T), theta (S)]: a proximal QP (the bundle step) and
+        # the plain cutting-plane LP (its optimum is a certified lower bound)
+        mlo = np.concatenate([lo_b, np.zeros(S)])
+        mhi = np.concatenate([hi_b, np.full(S, np.inf)])
+        cost = np.concatenate([np.zeros(T), np.ones(S)])
+        qp = _new_highs()
+        _pass_lp(qp, sp.csr_matrix((0, T + S)), np.zeros(0), np.zeros(0), cost, mlo, mhi)
+        lpm = _new_highs({"solver": "simplex", "simplex_strategy": 1})
+        _pass_lp(lpm, sp.csr_matrix((0, T + S)), np.zeros(0), np.zeros(0), cost, mlo, mhi)
+        tidx = np.arange(T, dtype=np.int32)
+
+        def set_prox(u, center):
+            st = qp.passHessian(T + S, T, 1, np.concatenate([np.arange(T + 1), np.full(S, T)]).astype(np.int32),
+                           tidx, np.full(T, u))
+            if st == highspy.HighsStatus.kError:
+                raise SolverError("Benders master: HiGHS rejected the proximal Hessian")
+            qp.changeColsCost(T, tidx, -u * center)
+
+        def add_cuts(f, G, xk):
+            rows = np.repeat(np.arange(S), T + 1)
+            cols = np.tile(np.concatenate([tidx, [0]]), S)
+            cols[T :: T + 1] = T + np.arange(S)
+            vals = np.concatenate([-G, np.ones((S, 1))], axis=1).ravel()
+            a = sp.csr_matrix((vals, (rows, cols)), shape=(S, T + S))
+            rhs = f - G @ xk
+            for h in (qp, lpm):
+                h.addRows(S, rhs, np.full(S, np.inf), a.nnz, a.indptr[:-1].astype(np.int32),
+                          a.indices.astype(np.int32), a.data)
+
+        def evaluate(xk):
+            res = pool.solve(xk)
+            bad = [r[0] for r in res if not _optimal(r[0])]
+            if bad:
+                pool.close()
+                _raise_infeasible(data, bad[0], "(scenario subproblem)")
+            f = np.array([r[1] for r in res])
+            G = np.stack([r[2] for r in res])
+            add_cuts(f, G, xk)
+            return f, G
+
+        def lower_bound():
+            st = _run(lpm)
+            if not _optimal(st):
+                raise SolverError(f"Benders master: HiGHS status '{st}'", status=st)
+            return float(lpm.getInfo().objective_function_value)
+
+        f, G = evaluate(x)
+        center, f_center = x.copy(), float(f.sum())
+        gnorm = float(np.linalg.norm(G.sum(0)))
+        u = max(gnorm, 1e-3) / max(10.0 * np.sqrt(T), 1.0)
+        set_prox(u, center)
+        lb = 0.0
+        for it in range(max_iter):
+            stats.iterations = it + 1
+            status = _run(qp)
+            if not _optimal(status):
+                raise SolverError(f"Benders master QP: HiGHS status '{status}'", status=status)
+            sol = np.asarray(qp.getSolution().col_value)
+            x_new = sol[:T]
+            model = float(sol[T:].sum())
+            delta = f_center - model
+            scale = max(abs(f_center), 1.0)
+            if delta <= 0.5 * tol_rel * scale or it % 10 == 9:
+                lb = max(lb, lower_bound())
+                if (f_center - lb) <= tol_rel * scale:
+                    break
+            f, G = evaluate(x_new)
+            f_new = float(f.sum())
+            if f_new <= f_center - 0.1 * delta:
+                if f_new <= f_center - 0.5 * delta:
+                    u *= 0.5
+                center, f_center = x_new.copy(), f_new
+            else:
+                u *= 1.5
+            set_prox(u, center)
+            stats.history.append((it + 1, f_center, lb, u))
+            if progress is not None:
+                progress(it + 1, f_center, lb)
+        best_x, best_ub = center, f_center
+        # final: evaluate at the best point so that the returned columns belong to it
+        res = pool.solve(best_x)
+        f = np.array([r[1] for r in res])
+        best_ub = float(f.sum())
+        got = pool.results()
+        blocks = pool.blocks(data)
+    finally:
+        pool.close()
+    stats.solve_s = time.perf_counter() - t1
+    stats.status = "Optimal" if (best_ub - lb) <= tol_rel * max(abs(best_ub), 1.0) else "gap"
+    stats.objective = best_ub
+    stats.lower_bound = lb
+    stats.gap_rel = (best_ub - lb) / max(abs(best_ub), 1.0)
+    xs = [r[0] for r in got]
+    lazy = {f: sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
+    stats.lazy_rows = lazy
+    stats.n_subsolves = int(sum(r[2] for r in got))
+    stats.n_cols = int(sum(b.c.size - T for b in blocks) + T)
+    stats.n_rows = int(sum(b.a.shape[0] for b in blocks) + sum(lazy.values()))
+    stats.nnz = int(sum(b.a.nnz for b in blocks))
+    return LpSolution(best_x.copy(), xs, blocks, best_ub, stats)
+
+
+def solve(data: ProblemData, method: str = "auto", **kw) -> LpSolution:
+    """Solve the dispatch LP: ``monolithic``, ``decomposed`` or ``auto`` (by size)."""
+    if method == "auto":
+        method = "monolithic" if data.n_scenarios <= 4 else "decomposed"
+    if method == "monolithic":
+        return solve_monolithic(data, options=kw.get("options"))
+    return solve_decomposed(data, **kw)
