@@ -1,0 +1,215 @@
+"""The paper's Table IV: tracking metrics of a dispatch plan in three control cases.
+
+Cases, each on the same scenarios (load convention, GCP > 0 = import):
+
+- ``no_control``: BESS idle, every EV charges at its maximum power from arrival until its
+  target SoC (a station shares its power limit in proportion to the plugs' demands); the
+  dispatch plan is the probability-weighted scenario mean of the GCP power;
+- ``bess``: EVs as in ``no_control`` (uncontrollable), the LP (with LOPF iterations) over the
+  batteries only;
+- ``bess_evcs``: the LP over batteries and EV chargers (the plan itself).
+
+Metrics, with ``e[s, t] = p_gcp[s, t] - p_disp[t]`` and the slot length ``dt_h``:
+
+- ``uee_plus_kwh = sum_t max(max_s e[s, t], 0) dt_h`` and ``uee_minus_kwh = sum_t
+  min(min_s e[s, t], 0) dt_h`` (<= 0): the cumulative worst-case uncovered energy above / below
+  the plan over the day (the paper's UEE+ / UEE-, Fig. 7);
+- ``mae_kw = max |e|``, the largest power error; ``mpp_kw = max |p_gcp|``, the largest GCP power;
+- EV service: ``soc_target - soc_departure`` in percentage points per session (>= 0 when the
+  target is missed; a session charged beyond its target counts 0), mean and max over the
+  sessions of all scenarios weighted by scenario probability, also per 6-h period of departure.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from controller.dayahead import problem as lp
+from controller.dayahead.plan import (
+    DispatchPlan,
+    ProgressFn,
+    scenario_windows,
+    solve_dispatch,
+    uncontrolled_ev_kw,
+)
+from controller.grid import loadflow
+from controller.grid.network import Network, build_network
+
+log = logging.getLogger(__name__)
+
+CASES = ("no_control", "bess", "bess_evcs")
+COLUMNS = ("case", "uee_plus_kwh", "uee_minus_kwh", "mae_kw", "mpp_kw", "soc_shortfall_mean_pp",
+           "soc_shortfall_max_pp")
+
+
+def tracking_metrics(p_gcp_kw: np.ndarray, p_disp_kw: np.ndarray, dt_s: float) -> dict:
+    """UEE+, UEE- [kWh], MAE, MPP [kW] of GCP scenarios (S, T) against a plan (T,)."""
+    p_gcp_kw = np.atleast_2d(np.asarray(p_gcp_kw, float))
+    e = p_gcp_kw - np.asarray(p_disp_kw, float)[None, :]
+    dt_h = dt_s / 3600.0
+    return {
+        "uee_plus_kwh": float(np.maximum(e.max(0), 0.0).sum() * dt_h),
+        "uee_minus_kwh": float(np.minimum(e.min(0), 0.0).sum() * dt_h),
+        "mae_kw": float(np.abs(e).max()),
+        "mpp_kw": float(np.abs(p_gcp_kw).max()),
+    }
+
+
+def uee_curves(p_gcp_kw: np.ndarray, p_disp_kw: np.ndarray, dt_s: float):
+    """Cumulative UEE+ and UEE- over the day (T,) each [kWh] (for the figure)."""
+    e = np.atleast_2d(p_gcp_kw) - np.asarray(p_disp_kw)[None, :]
+    dt_h = dt_s / 3600.0
+    return np.cumsum(np.maximum(e.max(0), 0.0)) * dt_h, np.cumsum(np.minimum(e.min(0), 0.0)) * dt_h
+
+
+def shortfall_table(records: list[list[dict]], weights: np.ndarray, times: pd.DatetimeIndex,
+                    tz) -> pd.DataFrame:
+    """One row per (scenario, session): weight, station, departure period, shortfall [pp]."""
+    rows = []
+    T = len(times)
+    local = times.tz_convert(tz)
+    for s, recs in enumerate(records):
+        for r in recs:
+            k = min(max(r["k1"] - 1, 0), T - 1)
+            short = max(r["soc_target"] - r["soc_departure"], 0.0) * 100.0
+            rows.append({"scenario": s, "weight": float(weights[s]), "station": r["station"],
+                         "plug": r["plug"], "departure_period": f"{(local[k].hour // 6) * 6:02d}-"
+                         f"{(local[k].hour // 6) * 6 + 6:02d}h",
+                         "soc_target": r["soc_target"], "soc_departure": r["soc_departure"],
+                         "shortfall_pp": short})
+    return pd.DataFrame(rows, columns=["scenario", "weight", "station", "plug",
+                                       "departure_period", "soc_target", "soc_departure",
+                                       "shortfall_pp"])
+
+
+def _shortfall_stats(tab: pd.DataFrame) -> tuple[float, float]:
+    if tab.empty:
+        return 0.0, 0.0
+    w = tab["weight"].to_numpy()
+    x = tab["shortfall_pp"].to_numpy()
+    return float((w * x).sum() / w.sum()), float(x.max())
+
+
+@dataclass
+class CaseResult:
+    """GCP scenarios and plan of one case, with its metrics and EV service table."""
+
+    case: str
+    p_disp_kw: np.ndarray
+    p_gcp_kw: np.ndarray
+    metrics: dict
+    ev: pd.DataFrame
+    plan: DispatchPlan | None = None
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class Evaluation:
+    """The three cases of Table IV for one set of scenarios."""
+
+    cases: dict
+    dt_s: float
+    times: pd.DatetimeIndex
+
+    def table(self) -> pd.DataFrame:
+        """``evaluation.csv``: one row per case, the columns of :data:`COLUMNS`."""
+        rows = []
+        for name in CASES:
+            c = self.cases[name]
+            mean, mx = _shortfall_stats(c.ev)
+            rows.append({"case": name, **c.metrics, "soc_shortfall_mean_pp": mean,
+                         "soc_shortfall_max_pp": mx})
+        return pd.DataFrame(rows, columns=list(COLUMNS))
+
+    def reductions_pct(self, case: str = "bess_evcs") -> dict:
+        """Reduction of |UEE+|, |UEE-|, MAE, MPP of ``case`` versus ``no_control`` [%]."""
+        base = self.cases["no_control"].metrics
+        new = self.cases[case].metrics
+        out = {}
+        for k in ("uee_plus_kwh", "uee_minus_kwh", "mae_kw", "mpp_kw"):
+            b = abs(base[k])
+            out[k] = float(100.0 * (1.0 - abs(new[k]) / b)) if b > 0 else float("nan")
+        return out
+
+    def shortfall_by_period(self) -> pd.DataFrame:
+        """Shortfall [pp] per case and 6-h departure period (weighted mean, max, count)."""
+        frames = []
+        for name in CASES:
+            tab = self.cases[name].ev
+            if tab.empty:
+                continue
+            g = tab.groupby("departure_period")
+            frames.append(pd.DataFrame({
+                "case": name,
+                "mean_pp": g.apply(lambda d: float((d.weight * d.shortfall_pp).sum()
+                                                   / d.weight.sum()), include_groups=False),
+                "max_pp": g["shortfall_pp"].max(),
+                "sessions": g.size(),
+            }).reset_index())
+        return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def uncontrolled_injections(cfg, net: Network, scen, windows) -> tuple[np.ndarray, dict, list]:
+    """Uncontrollable injections plus uncontrolled EV charging (S, T, n_bus).
+
+    Returns (p_kw, per-station EV power {id: (S, T)}, EV records per scenario).
+    """
+    S, T = scen.n_scenarios, len(scen.times)
+    evcs = [lp.EvcsParams(e.id, 0, e.p_max_kw, len(e.plugs), e.max_active_plugs)
+            for e in cfg.resources.evcs]
+    p = scen.p_kw.copy()
+    p_st = {e.id: np.zeros((S, T)) for e in cfg.resources.evcs}
+    records = []
+    cache = {}
+    for s in range(S):
+        key = id(windows[s])
+        if key not in cache:
+            cache[key] = uncontrolled_ev_kw(windows[s], evcs, T, scen.dt_s)
+        pw, soc_dep = cache[key]
+        recs = []
+        for i, e in enumerate(cfg.resources.evcs):
+            p[s, :, net.resource_bus[e.id]] += pw[i]
+            p_st[e.id][s] = pw[i]
+        for j, w in enumerate(windows[s]):
+            recs.append({"station": cfg.resources.evcs[w.station].id, "plug": w.plug,
+                         "k0": w.k0, "k1": w.k1, "soc_target": w.soc_target,
+                         "soc_departure": float(soc_dep[j]), "ev": j})
+        records.append(recs)
+    return p, p_st, records
+
+
+def evaluate(cfg, scen, plan: DispatchPlan, net: Network | None = None, method: str = "auto",
+             progress: ProgressFn | None = None) -> Evaluation:
+    """Evaluate the three cases of Table IV on the plan's scenarios ``scen``."""
+    say = progress or (lambda _m: None)
+    net = net or build_network(cfg)
+    windows = scenario_windows(cfg, scen)
+    p_unc, p_st, recs_unc = uncontrolled_injections(cfg, net, scen, windows)
+    w = scen.weights
+    dt_s = scen.dt_s
+    ev_unc = shortfall_table(recs_unc, w, scen.times, cfg.tz)
+
+    say("evaluation: no control (BESS idle, EVs at full power on arrival)")
+    lf = loadflow.solve(net, p_unc, scen.q_kvar)
+    if not lf.all_converged:
+        raise RuntimeError("load flow of the uncontrolled case did not converge")
+    dp0 = w @ lf.p_gcp_kw
+    cases = {"no_control": CaseResult("no_control", dp0, lf.p_gcp_kw,
+                                      tracking_metrics(lf.p_gcp_kw, dp0, dt_s), ev_unc,
+                                      extra={"p_evcs_kw": p_st})}
+
+    say("evaluation: BESS only (EVs uncontrolled)")
+    plan_b = solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, w, None, net=net, method=method,
+                            progress=progress, meta={**plan.meta, "control": "bess"})
+    cases["bess"] = CaseResult("bess", plan_b.p_disp_kw, plan_b.p_gcp_kw,
+                               tracking_metrics(plan_b.p_gcp_kw, plan_b.p_disp_kw, dt_s), ev_unc,
+                               plan=plan_b, extra={"p_evcs_kw": p_st})
+    ev_ctl = shortfall_table(plan.ev, w, scen.times, cfg.tz)
+    cases["bess_evcs"] = CaseResult("bess_evcs", plan.p_disp_kw, plan.p_gcp_kw,
+                                    tracking_metrics(plan.p_gcp_kw, plan.p_disp_kw, dt_s), ev_ctl,
+                                    plan=plan, extra={"p_evcs_kw": plan.p_evcs_kw})
+    return Evaluation(cases, dt_s, scen.times)

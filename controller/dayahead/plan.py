@@ -1,0 +1,477 @@
+"""The day-ahead dispatch plan: forecast scenarios -> LOPF -> LP -> true load flow -> repeat.
+
+The paper's Sec. III-B: the power-flow sensitivity coefficients are first computed at the
+forecast operating point of every (slot, scenario) (uncontrollable injections only), the
+scenario LP (:mod:`controller.dayahead.problem`) is solved, the TRUE load flow of every scenario
+is run at the solution, and the coefficients are recomputed there, until the largest
+difference between the load-flow voltages and the LOPF voltages is below
+``cfg.dayahead.lopf_tol_pu`` or ``cfg.dayahead.lopf_max_iter`` is reached.
+
+Everything is in load convention (positive = consumption / charging, GCP > 0 = import).
+
+EV sessions are put on the plan's slots by :func:`ev_windows`: an EV plugged in during a part
+of a slot gets that fraction of its power cap as the slot-average cap. A session that departs
+after the end of the planned day keeps the share of its energy need proportional to the part of
+its stay inside the day (the rest is tomorrow's plan's business).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from controller.dayahead import problem as lp
+from controller.errors import ConvergenceError
+from controller.grid import loadflow
+from controller.grid.lopf import linearize
+from controller.grid.network import Network, build_network
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DispatchPlan", "ev_windows", "make_plan", "solve_dispatch", "uncontrolled_ev_kw"]
+
+
+# --------------------------------------------------------------------------------------------
+# EV sessions on the slots
+# --------------------------------------------------------------------------------------------
+def ev_windows(cfg, times: pd.DatetimeIndex, dt_s: float, sessions_by_station: dict
+               ) -> list[lp.EvWindow]:
+    """EV sessions of one scenario as :class:`~controller.dayahead.problem.EvWindow` objects.
+
+    Parameters
+    ----------
+    cfg : SiteConfig
+    times : DatetimeIndex (UTC), slot starts of the day (length T)
+    dt_s : slot length [s]
+    sessions_by_station : dict station id -> list of EvSession
+
+    Sessions that do not overlap the day are dropped. The order is the config's station order,
+    then the given session order; ``EvWindow.session_index`` is the index in the station's list.
+    """
+    T = len(times)
+    t0 = times[0]
+    out = []
+    for st_i, st in enumerate(cfg.resources.evcs):
+        for k, ses in enumerate(sessions_by_station.get(st.id, [])):
+            a = (ses.arrival - t0).total_seconds() / dt_s
+            d = (ses.departure - t0).total_seconds() / dt_s
+            a_c, d_c = max(a, 0.0), min(d, float(T))
+            if d_c - a_c <= 1e-9:
+                continue
+            k0 = int(np.floor(a_c))
+            k1 = int(np.ceil(d_c - 1e-9))
+            slots = np.arange(k0, k1)
+            frac = np.minimum(slots + 1, d_c) - np.maximum(slots, a_c)
+            need = max(ses.soc_target - ses.soc_arrival, 0.0)
+            share = (d_c - a_c) / max(d - a, 1e-9)  # part of the stay inside the day
+            out.append(lp.EvWindow(
+                station=st_i, plug=ses.plug_id, k0=k0, k1=k1,
+                p_max_kw=np.clip(frac, 0.0, 1.0) * float(ses.p_max_kw),
+                e_kwh=float(ses.e_kwh), soc_arrival=float(ses.soc_arrival),
+                soc_target=float(ses.soc_arrival + need * min(share, 1.0)),
+                session_index=k))
+    return out
+
+
+def uncontrolled_ev_kw(windows: list[lp.EvWindow], evcs: list[lp.EvcsParams], T: int,
+                       dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """EVs charging at their maximum power from arrival until their target SoC.
+
+    The station's power limit is shared in proportion to the plugs' demands (what a charger
+    without a schedule does). Returns (per-station power (n_st, T) [kW], SoC at departure per
+    window (n_win,)).
+    """
+    dt_h = dt_s / 3600.0
+    n_st = len(evcs)
+    p_st = np.zeros((n_st, T))
+    soc = np.array([w.soc_arrival for w in windows], float)
+    target = np.array([w.soc_target for w in windows], float)
+    if not windows:
+        return p_st, soc
+    for t in range(T):
+        demand = np.zeros(len(windows))
+        for j, w in enumerate(windows):
+            if w.k0 <= t < w.k1 and soc[j] < target[j] - 1e-12:
+                e_left = (target[j] - soc[j]) * w.e_kwh
+                demand[j] = min(w.p_max_kw[t - w.k0], e_left / dt_h)
+        if not demand.any():
+            continue
+        for si, st in enumerate(evcs):
+            sel = np.array([w.station == si for w in windows]) & (demand > 0)
+            tot = demand[sel].sum()
+            if tot > st.p_max_kw:
+                demand[sel] *= st.p_max_kw / tot
+        for j, w in enumerate(windows):
+            if demand[j] > 0:
+                soc[j] += demand[j] * dt_h / w.e_kwh
+                p_st[w.station, t] += demand[j]
+    return p_st, soc
+
+
+# --------------------------------------------------------------------------------------------
+# The plan
+# --------------------------------------------------------------------------------------------
+@dataclass
+class DispatchPlan:
+    """A day-ahead dispatch plan and the scenario trajectories behind it.
+
+    Attributes
+    ----------
+    times : DatetimeIndex (UTC), slot starts (T = 288, or 276 / 300 on DST change days)
+    tz : str, the site time zone
+    dt_s : slot length [s]
+    p_disp_kw : (T,) the dispatch plan at the GCP [kW] (> 0 = import)
+    weights : (S,) scenario probabilities
+    p_gcp_kw, q_gcp_kvar : (S, T) GCP power of each scenario by the TRUE load flow at the plan
+    p_bess_kw, q_bess_kvar, soc_bess : dict BESS id -> (S, T); SoC at the END of each slot
+    p_evcs_kw : dict EVCS id -> (S, T) station power
+    ev : list per scenario of EV session records (dicts: station, plug, session, k0, k1,
+        e_kwh, soc_arrival, soc_target, soc_departure, energy_kwh)
+    v_min_pu, v_max_pu : (S, T) extreme bus voltages by the true load flow
+    loading_max_pct : (S, T) largest branch loading by the true load flow
+    iterations : list of dicts (iteration, objective, v_mismatch_pu, p_gcp_mismatch_kw, times)
+    stats : dict of the last LP's solver statistics
+    timings_s : dict stage -> seconds (coefficients, lp_build, lp_solve, loadflow)
+    meta : dict (site, day, scenario counts, control case, ...)
+    """
+
+    times: pd.DatetimeIndex
+    tz: str
+    dt_s: float
+    p_disp_kw: np.ndarray
+    weights: np.ndarray
+    p_gcp_kw: np.ndarray
+    q_gcp_kvar: np.ndarray
+    p_bess_kw: dict
+    q_bess_kvar: dict
+    soc_bess: dict
+    p_evcs_kw: dict
+    ev: list
+    v_min_pu: np.ndarray
+    v_max_pu: np.ndarray
+    loading_max_pct: np.ndarray
+    iterations: list = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+    timings_s: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_slots(self) -> int:
+        return len(self.times)
+
+    @property
+    def n_scenarios(self) -> int:
+        return int(self.weights.size)
+
+    def plan_frame(self) -> pd.DataFrame:
+        """``slot, start_utc, start_local, p_disp_kw`` (the plan.csv table)."""
+        return pd.DataFrame({
+            "slot": np.arange(self.n_slots),
+            "start_utc": self.times.strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "start_local": self.times.tz_convert(self.tz).strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "p_disp_kw": np.round(self.p_disp_kw, 4),
+        })
+
+    def scenario_frame(self) -> pd.DataFrame:
+        """One row per (scenario, slot): weight, GCP p/q, each BESS p/q/SoC, each EVCS p."""
+        S, T = self.p_gcp_kw.shape
+        cols = {
+            "scenario": np.repeat(np.arange(S), T),
+            "slot": np.tile(np.arange(T), S),
+            "start_utc": np.tile(self.times.strftime("%Y-%m-%dT%H:%M:%SZ"), S),
+            "weight": np.repeat(self.weights, T),
+            "p_gcp_kw": self.p_gcp_kw.ravel(),
+            "q_gcp_kvar": self.q_gcp_kvar.ravel(),
+        }
+        for b in self.p_bess_kw:
+            cols[f"p_{b}_kw"] = self.p_bess_kw[b].ravel()
+            cols[f"q_{b}_kvar"] = self.q_bess_kvar[b].ravel()
+            cols[f"soc_{b}"] = self.soc_bess[b].ravel()
+        for e in self.p_evcs_kw:
+            cols[f"p_{e}_kw"] = self.p_evcs_kw[e].ravel()
+        cols["v_min_pu"] = self.v_min_pu.ravel()
+        cols["v_max_pu"] = self.v_max_pu.ravel()
+        cols["loading_max_pct"] = self.loading_max_pct.ravel()
+        return pd.DataFrame(cols).round(6)
+
+
+# --------------------------------------------------------------------------------------------
+# LOPF -> GridModel
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Layout:
+    """Where the controllable resources inject: ``ctrl`` bus indices (axis n_c)."""
+
+    ctrl: np.ndarray  # (n_c,) network bus index of each controllable bus
+    bess_c: list  # per BESS: index on the n_c axis
+    evcs_c: list  # per EVCS: index on the n_c axis
+    v_rows: np.ndarray  # buses whose voltage is limited (real, non-slack)
+
+
+def _layout(cfg, net: Network, control_ev: bool) -> _Layout:
+    buses = [net.resource_bus[b.id] for b in cfg.resources.bess]
+    ev_buses = [net.resource_bus[e.id] for e in cfg.resources.evcs] if control_ev else []
+    ctrl = sorted(set(buses) | set(ev_buses))
+    pos = {b: i for i, b in enumerate(ctrl)}
+    real = {b.id for b in cfg.grid.buses}
+    v_rows = np.array([i for i in net.pq if net.bus_ids[i] in real], int)
+    return _Layout(np.array(ctrl, int), [pos[b] for b in buses], [pos[b] for b in ev_buses],
+                   v_rows)
+
+
+def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q_op_kvar,
+               result=None) -> lp.GridModel:
+    """LOPF coefficients at the operating point ``p_op/q_op`` (S, T, n_bus) as a GridModel.
+
+    The constants are evaluated at zero controllable injection on top of the uncontrollable
+    ``p_unc/q_unc``: ``X = X_c + dX_dp @ P_c + dX_dq @ Q_c`` (load convention).
+    """
+    m = linearize(net, p_op_kw, q_op_kvar, result=result)
+    pq_pos = {int(b): i for i, b in enumerate(m.pq)}
+    n_pq = len(m.pq)
+    cp = np.array([pq_pos[int(b)] for b in lay.ctrl], int)
+    cq = cp + n_pq
+    x_unc = m.x(p_unc_kw, q_unc_kvar)
+    lim = cfg.grid.limits
+    nv = lay.v_rows.size
+
+    def const(a, b):
+        return np.einsum("...ij,...j->...i", a, x_unc) + b
+
+    v_c = const(m.a_v[..., lay.v_rows, :], m.b_v[..., lay.v_rows])
+    i_c = const(m.a_i, m.b_i)
+    p0_c = np.einsum("...j,...j->...", m.a_pgcp, x_unc) + m.b_pgcp
+    q0_c = np.einsum("...j,...j->...", m.a_qgcp, x_unc) + m.b_qgcp
+    return lp.GridModel(
+        ctrl_bus=[net.bus_ids[i] for i in lay.ctrl],
+        p0_c=p0_c, q0_c=q0_c,
+        dp0_dp=m.a_pgcp[..., cp], dp0_dq=m.a_pgcp[..., cq],
+        dq0_dp=m.a_qgcp[..., cp], dq0_dq=m.a_qgcp[..., cq],
+        v_c=v_c, dv_dp=m.a_v[..., lay.v_rows, :][..., cp], dv_dq=m.a_v[..., lay.v_rows, :][..., cq],
+        v_min_pu=np.full(nv, lim.v_min_pu), v_max_pu=np.full(nv, lim.v_max_pu),
+        i_c=i_c, di_dp=m.a_i[..., cp], di_dq=m.a_i[..., cq], i_max_a=np.asarray(net.ampacity_a),
+        gcp_s_max_kva=float(lim.gcp_s_max_kva), gcp_pf_min=float(lim.gcp_pf_min),
+        p0_sign=np.sign(m.p_gcp0_kw),
+    )
+
+
+def _injections(sol: lp.LpSolution, S: int, T: int, n_c: int) -> np.ndarray:
+    """Controllable injections (S, T, n_c, 2) [kW, kvar] of a solution (load convention)."""
+    out = np.zeros((S, T, max(n_c, 1), 2))
+    for s in range(S):
+        blk = sol.blocks[s]
+        np.add.at(out[s], (blk.inj_t, blk.inj_bus, blk.inj_kind),
+                  sol.x[s][blk.inj_col] * blk.inj_sign)
+    return out[:, :, :n_c]
+
+
+# --------------------------------------------------------------------------------------------
+# The LOPF iterations
+# --------------------------------------------------------------------------------------------
+ProgressFn = Callable[[str], None]
+
+
+def solve_dispatch(
+    cfg,
+    times: pd.DatetimeIndex,
+    p_unc_kw: np.ndarray,
+    q_unc_kvar: np.ndarray,
+    weights: np.ndarray,
+    windows: list[list[lp.EvWindow]] | None,
+    net: Network | None = None,
+    method: str = "auto",
+    progress: ProgressFn | None = None,
+    meta: dict | None = None,
+) -> DispatchPlan:
+    """Solve the grid-aware scenario LP with LOPF iterations (see the module docstring).
+
+    Parameters
+    ----------
+    cfg : SiteConfig
+    times : slot starts (UTC), length T
+    p_unc_kw, q_unc_kvar : (S, T, n_bus) uncontrollable injections (load convention), on the
+        network's bus axis; they include any EV power that is NOT controlled.
+    weights : (S,) scenario probabilities
+    windows : per scenario the controllable EV windows; None = EVs are not controlled
+    """
+    say = progress or (lambda _msg: None)
+    net = net or build_network(cfg)
+    da = cfg.dayahead
+    S, T, _ = p_unc_kw.shape
+    dt_s = float((times[1] - times[0]).total_seconds()) if T > 1 else float(da.dt_s)
+    control_ev = windows is not None
+    lay = _layout(cfg, net, control_ev)
+    n_c = lay.ctrl.size
+    bess = [lp.BessParams(b.id, lay.bess_c[i], b.e_kwh, b.s_kva,
+                          b.soc_min, b.soc_max, b.soc_init)
+            for i, b in enumerate(cfg.resources.bess)]
+    evcs = [lp.EvcsParams(e.id, lay.evcs_c[i] if control_ev else 0, e.p_max_kw, len(e.plugs),
+                          e.max_active_plugs) for i, e in enumerate(cfg.resources.evcs)]
+    w = da.weights
+    alphas = lp.Alphas(disp=w.disp, q=w.q, evcs=w.evcs, bess=w.bess)
+    timings = {"coefficients": 0.0, "lp_build": 0.0, "lp_solve": 0.0, "loadflow": 0.0}
+    iterations = []
+
+    p_op, q_op = p_unc_kw, q_unc_kvar
+    lf = None
+    p_disp0 = None
+    sol = None
+    for it in range(1, da.lopf_max_iter + 1):
+        t0 = time.perf_counter()
+        g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf)
+        timings["coefficients"] += time.perf_counter() - t0
+        data = lp.ProblemData(
+            dt_s=dt_s, weights=np.asarray(weights, float), alphas=alphas, bess=bess, evcs=evcs,
+            ev=windows if control_ev else [[] for _ in range(S)], grid=g,
+            )
+        t0 = time.perf_counter()
+        kw = {"p_disp0": p_disp0} if (p_disp0 is not None and method != "monolithic") else {}
+        sol = lp.solve(data, method=method, **kw)
+        timings["lp_build"] += sol.stats.build_s
+        timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
+        inj = _injections(sol, S, T, n_c)
+        p_tot = p_unc_kw.copy()
+        q_tot = q_unc_kvar.copy()
+        for c, b in enumerate(lay.ctrl):
+            p_tot[:, :, b] += inj[:, :, c, 0]
+            q_tot[:, :, b] += inj[:, :, c, 1]
+        t0 = time.perf_counter()
+        v0 = lf.v if lf is not None else None
+        lf = loadflow.solve(net, p_tot, q_tot, v0=v0)
+        timings["loadflow"] += time.perf_counter() - t0
+        if not lf.all_converged:
+            raise ConvergenceError(
+                f"true load flow at the LP solution did not converge in "
+                f"{int((~lf.converged).sum())} of {lf.converged.size} (scenario, slot) points")
+        # LOPF prediction of the voltages and GCP power at the solution
+        P, Q = inj[..., 0], inj[..., 1]
+        v_lopf = g.v_c + np.einsum("stnc,stc->stn", g.dv_dp, P) + np.einsum(
+            "stnc,stc->stn", g.dv_dq, Q)
+        p0_lopf = g.p0_c + np.einsum("stc,stc->st", g.dp0_dp, P) + np.einsum(
+            "stc,stc->st", g.dp0_dq, Q)
+        dv = float(np.max(np.abs(lf.v_pu[..., lay.v_rows] - v_lopf))) if lay.v_rows.size else 0.0
+        dp = float(np.max(np.abs(lf.p_gcp_kw - p0_lopf)))
+        iterations.append({"iteration": it, "objective": sol.objective, "v_mismatch_pu": dv,
+                           "p_gcp_mismatch_kw": dp, "lp_status": sol.stats.status,
+                           "lp_gap_rel": sol.stats.gap_rel})
+        say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
+            f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW")
+        if dv < da.lopf_tol_pu:
+            break
+        if _stalled(iterations):
+            log.info("LOPF iterations stalled at a voltage mismatch of %.2e pu (the LP moves "
+                     "between equivalent optima)", dv)
+            break
+        p_op, q_op = p_tot, q_tot
+        p_disp0 = sol.p_disp_kw
+    else:
+        log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
+                    da.lopf_max_iter, iterations[-1]["v_mismatch_pu"])
+
+    return _assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs,
+                     iterations, timings, meta or {})
+
+
+def _stalled(iterations: list, window: int = 3) -> bool:
+    """True when the voltage mismatch has not improved by 10 % over the last ``window`` steps.
+
+    A degenerate LP (e.g. EV energy that can move between slots at equal cost) can alternate
+    between equivalent optima whose linearization errors are the same size: more iterations
+    then change nothing, and the true load flow of the returned solution is what counts.
+    """
+    if len(iterations) <= window:
+        return False
+    best_before = min(r["v_mismatch_pu"] for r in iterations[:-window])
+    recent = min(r["v_mismatch_pu"] for r in iterations[-window:])
+    return recent > 0.9 * best_before
+
+
+def _assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs, iterations,
+              timings, meta) -> DispatchPlan:
+    S = len(sol.x)
+    T = len(times)
+    dt_h = dt_s / 3600.0
+    p_bess, q_bess, soc_bess = {}, {}, {}
+    for b, bp in enumerate(bess):
+        p = np.stack([sol.column(s, f"bess{b}_p_plus") - sol.column(s, f"bess{b}_p_minus")
+                      for s in range(S)])
+        p_bess[bp.id] = p
+        q_bess[bp.id] = np.stack([sol.column(s, f"bess{b}_q") for s in range(S)])
+        soc_bess[bp.id] = bp.soc_init + np.cumsum(p, axis=1) * dt_h / bp.e_kwh
+    p_evcs = {e.id: np.zeros((S, T)) for e in evcs}
+    ev_records = []
+    for s in range(S):
+        recs = []
+        for j, (pc, _uc, _sc, evw) in enumerate(sol.blocks[s].ev_cols):
+            p = sol.x[s][pc]
+            st = cfg.resources.evcs[evw.station].id
+            p_evcs[st][s, evw.k0:evw.k1] += p
+            e = float(p.sum() * dt_h)
+            recs.append({"station": st, "plug": evw.plug, "session": evw.session_index,
+                         "k0": evw.k0, "k1": evw.k1, "e_kwh": evw.e_kwh,
+                         "soc_arrival": evw.soc_arrival, "soc_target": evw.soc_target,
+                         "soc_departure": evw.soc_arrival + e / evw.e_kwh, "energy_kwh": e,
+                         "ev": j})
+        ev_records.append(recs)
+    v = lf.v_pu[..., lay.v_rows] if lay.v_rows.size else np.ones((S, T, 1))
+    loading = 100.0 * lf.i_a / np.asarray(net.ampacity_a)
+    meta = dict(meta)
+    meta.setdefault("control", "bess_evcs" if windows is not None else "bess")
+    meta["bess_soc_init"] = {bp.id: bp.soc_init for bp in bess}
+    lim = cfg.grid.limits
+    meta["true_loadflow_violations"] = {
+        "v_below_min": int((v.min(-1) < lim.v_min_pu - 1e-6).sum()),
+        "v_above_max": int((v.max(-1) > lim.v_max_pu + 1e-6).sum()),
+        "overloaded": int((loading.max(-1) > 100.0 + 1e-6).sum()),
+    }
+    return DispatchPlan(
+        times=times, tz=str(cfg.tz), dt_s=dt_s, p_disp_kw=np.asarray(sol.p_disp_kw, float),
+        weights=np.asarray(weights, float), p_gcp_kw=np.asarray(lf.p_gcp_kw),
+        q_gcp_kvar=np.asarray(lf.q_gcp_kvar), p_bess_kw=p_bess, q_bess_kvar=q_bess,
+        soc_bess=soc_bess, p_evcs_kw=p_evcs, ev=ev_records, v_min_pu=v.min(-1),
+        v_max_pu=v.max(-1), loading_max_pct=loading.max(-1), iterations=iterations,
+        stats=sol.stats.to_dict(), timings_s=timings, meta=meta)
+
+
+# --------------------------------------------------------------------------------------------
+# From the site config and a day
+# --------------------------------------------------------------------------------------------
+def scenario_windows(cfg, scen) -> list[list[lp.EvWindow]]:
+    """EV windows of every scenario of a ScenarioSet (computed once per EV scenario)."""
+    cache = {}
+    out = []
+    for s in range(scen.n_scenarios):
+        i_ev = int(scen.members[s, 0])
+        if i_ev not in cache:
+            cache[i_ev] = ev_windows(cfg, scen.times, scen.dt_s, scen.ev[s])
+        out.append(cache[i_ev])
+    return out
+
+
+def make_plan(cfg, scen, net: Network | None = None, method: str = "auto",
+              progress: ProgressFn | None = None) -> DispatchPlan:
+    """The BESS + EVCS dispatch plan of a ScenarioSet (the paper's controlled case)."""
+    net = net or build_network(cfg)
+    _check_axes(net, scen)
+    windows = scenario_windows(cfg, scen)
+    meta = {"site": cfg.site.id, "day": str(scen.day), "scenarios": list(scen.shape),
+            "n_scenarios": scen.n_scenarios, "control": "bess_evcs"}
+    return solve_dispatch(cfg, scen.times, scen.p_kw, scen.q_kvar, scen.weights, windows,
+                          net=net, method=method, progress=progress, meta=meta)
+
+
+def _check_axes(net: Network, scen) -> None:
+    if list(scen.bus_ids) != list(net.bus_ids):
+        raise ValueError("the scenario set's bus axis differs from the network's "
+                         f"({scen.bus_ids} vs {net.bus_ids})")
+
+
+def replace_meta(plan: DispatchPlan, **kw) -> DispatchPlan:
+    """A copy of ``plan`` with ``meta`` updated."""
+    return dataclasses.replace(plan, meta={**plan.meta, **kw})

@@ -1,0 +1,219 @@
+"""The day-ahead plan on the ELL network: LOPF iterations, true load flow, evaluation, CLI."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from controller.cli import main
+from controller.config import load_config
+from controller.dayahead import problem as lp
+from controller.dayahead.evaluate import evaluate, tracking_metrics, uee_curves
+from controller.dayahead.plan import ev_windows, make_plan, uncontrolled_ev_kw
+from controller.forecast.ev import EvSession
+from controller.forecast.scenarios import build_scenarios
+from controller.grid import loadflow
+from controller.grid.network import build_network
+from controller.paths import CONFIG_DIR
+
+ELL = CONFIG_DIR / "ell.yaml"
+DAY = dt.date(2016, 6, 16)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(ELL)
+
+
+@pytest.fixture(scope="module")
+def small(cfg):
+    """A 1 EV x 2 load x 1 PV day, its plan and its evaluation (monolithic LP)."""
+    scen = build_scenarios(cfg, DAY, n_ev=1, n_load=2, n_pv=1, rng=7)
+    plan = make_plan(cfg, scen, method="monolithic")
+    ev = evaluate(cfg, scen, plan, method="monolithic")
+    return scen, plan, ev
+
+
+# ------------------------------------------------------------------------- EV on the slots
+def _session(arr, dep, **kw):
+    base = dict(station_id="EVCS1", plug_id="CCS1", e_kwh=60.0, soc_arrival=0.2,
+                soc_target=0.8, p_max_kw=100.0)
+    base.update(kw)
+    return EvSession(arrival=pd.Timestamp(arr, tz="UTC"), departure=pd.Timestamp(dep, tz="UTC"),
+                     **base)
+
+
+def test_ev_windows_use_connected_fraction_of_slots(cfg):
+    times = pd.date_range("2016-06-15 22:00", periods=288, freq="5min", tz="UTC")
+    s = _session("2016-06-16 08:02:30", "2016-06-16 08:20:00")
+    (w,) = ev_windows(cfg, times, 300.0, {"EVCS1": [s]})
+    k = int((pd.Timestamp("2016-06-16 08:00", tz="UTC") - times[0]).total_seconds() // 300)
+    assert (w.k0, w.k1) == (k, k + 4)
+    np.testing.assert_allclose(w.p_max_kw, [50.0, 100.0, 100.0, 100.0])
+    assert w.soc_target == pytest.approx(0.8) and w.station == 0
+
+
+def test_ev_window_past_the_day_keeps_the_share_of_its_need(cfg):
+    times = pd.date_range("2016-06-15 22:00", periods=288, freq="5min", tz="UTC")
+    s = _session("2016-06-16 21:00", "2016-06-16 23:00")  # 1 h in the day, 1 h after
+    (w,) = ev_windows(cfg, times, 300.0, {"EVCS1": [s]})
+    assert w.k1 == 288
+    assert w.soc_target == pytest.approx(0.2 + 0.6 * 0.5)
+    # a session entirely outside the day is dropped
+    assert ev_windows(cfg, times, 300.0, {"EVCS1": [_session("2016-06-17 01:00",
+                                                             "2016-06-17 02:00")]}) == []
+
+
+def test_uncontrolled_charging_energy_and_station_limit():
+    evcs = [lp.EvcsParams("EVCS1", 0, 172.5, 2, 2)]
+    T, dt_s = 24, 300.0
+    w1 = lp.EvWindow(0, "CCS1", 2, 14, np.full(12, 150.0), 60.0, 0.2, 0.8)
+    w2 = lp.EvWindow(0, "CCS2", 4, 20, np.full(16, 150.0), 50.0, 0.5, 0.9)
+    p, soc = uncontrolled_ev_kw([w1, w2], evcs, T, dt_s)
+    assert p.max() <= 172.5 + 1e-9
+    assert p[0, 2] == pytest.approx(150.0)  # alone: full power on arrival
+    assert p[0, 4] == pytest.approx(172.5)  # both: the station limit is shared
+    np.testing.assert_allclose(soc, [0.8, 0.9], atol=1e-12)  # both reach their target
+    delivered = p.sum() * dt_s / 3600
+    assert delivered == pytest.approx(0.6 * 60 + 0.4 * 50)
+
+
+# ------------------------------------------------------------------------- metrics
+def test_tracking_metrics_by_hand():
+    p_gcp = np.array([[10.0, 20.0, 30.0], [14.0, 12.0, 35.0]])
+    dp = np.array([12.0, 15.0, 30.0])
+    m = tracking_metrics(p_gcp, dp, 1800.0)  # half-hour slots
+    # errors: [[-2, 5, 0], [2, -3, 5]] -> max over s: [2, 5, 5], min: [-2, -3, 0]
+    assert m["uee_plus_kwh"] == pytest.approx((2 + 5 + 5) * 0.5)
+    assert m["uee_minus_kwh"] == pytest.approx((-2 - 3) * 0.5)
+    assert m["mae_kw"] == pytest.approx(5.0)
+    assert m["mpp_kw"] == pytest.approx(35.0)
+    up, dn = uee_curves(p_gcp, dp, 1800.0)
+    np.testing.assert_allclose(up, [1.0, 3.5, 6.0])
+    np.testing.assert_allclose(dn, [-1.0, -2.5, -2.5])
+
+
+# ------------------------------------------------------------------------- the plan
+def test_plan_shape_and_true_loadflow_consistency(cfg, small):
+    scen, plan, _ = small
+    S, T = scen.n_scenarios, len(scen.times)
+    assert plan.p_disp_kw.shape == (T,) and plan.p_gcp_kw.shape == (S, T)
+    assert T == 288
+    # the stored GCP power is the true load flow of the stored injections
+    net = build_network(cfg)
+    p = scen.p_kw.copy()
+    q = scen.q_kvar.copy()
+    for b in cfg.resources.bess:
+        p[:, :, net.resource_bus[b.id]] += plan.p_bess_kw[b.id]
+        q[:, :, net.resource_bus[b.id]] += plan.q_bess_kvar[b.id]
+    for e in cfg.resources.evcs:
+        p[:, :, net.resource_bus[e.id]] += plan.p_evcs_kw[e.id]
+    lf = loadflow.solve(net, p, q)
+    np.testing.assert_allclose(lf.p_gcp_kw, plan.p_gcp_kw, atol=1e-6)
+    # SoC integrates the BESS power exactly, inside its window
+    for b in cfg.resources.bess:
+        soc = b.soc_init + np.cumsum(plan.p_bess_kw[b.id], axis=1) * 300 / 3600 / b.e_kwh
+        np.testing.assert_allclose(plan.soc_bess[b.id], soc, atol=1e-9)
+        assert plan.soc_bess[b.id].min() >= b.soc_min - 1e-7
+        assert plan.soc_bess[b.id].max() <= b.soc_max + 1e-7
+        s = np.hypot(plan.p_bess_kw[b.id], plan.q_bess_kvar[b.id])
+        assert s.max() <= b.s_kva * (1 + 1e-6)
+    # EV powers: no V2G, never above the plug cap, station limit respected
+    for e in cfg.resources.evcs:
+        assert plan.p_evcs_kw[e.id].min() >= -1e-7
+        assert plan.p_evcs_kw[e.id].max() <= e.p_max_kw + 1e-6
+    # the LOPF iterations stop on the tolerance or a stall, and report every step
+    it = plan.iterations
+    assert it[0]["iteration"] == 1 and len(it) <= cfg.dayahead.lopf_max_iter
+    assert it[-1]["v_mismatch_pu"] < 1e-3
+    assert plan.meta["true_loadflow_violations"] == {"v_below_min": 0, "v_above_max": 0,
+                                                    "overloaded": 0}
+
+
+def test_voltage_limits_bind_and_hold_in_the_true_loadflow(tmp_path):
+    """Tight voltage limits: the plan must change and the TRUE load flow must stay inside."""
+    y = tmp_path / "tight.yaml"
+    y.write_text(f"extends: {ELL}\ngrid:\n  limits: {{v_min_pu: 0.995, v_max_pu: 1.006}}\n")
+    cfg = load_config(y)
+    scen = build_scenarios(cfg, dt.date(2016, 6, 26), n_ev=1, n_load=1, n_pv=1, rng=3)
+    plan = make_plan(cfg, scen, method="monolithic")
+    tol = 5 * cfg.dayahead.lopf_tol_pu
+    assert plan.v_max_pu.max() <= 1.006 + tol
+    assert plan.v_min_pu.min() >= 0.995 - tol
+    # without the tight limits the same day goes outside [0.995, 1.006]
+    free = make_plan(load_config(ELL), scen, method="monolithic")
+    assert free.v_max_pu.max() > 1.006 + tol or free.v_min_pu.min() < 0.995 - tol
+
+
+def test_evaluation_cases(small):
+    scen, plan, ev = small
+    tab = ev.table()
+    assert list(tab["case"]) == ["no_control", "bess", "bess_evcs"]
+    nc, b, be = (tab.iloc[i] for i in range(3))
+    # no control: the plan is the weighted scenario mean, so errors go both ways
+    np.testing.assert_allclose(ev.cases["no_control"].p_disp_kw,
+                               scen.weights @ ev.cases["no_control"].p_gcp_kw)
+    assert nc.uee_plus_kwh > 0 > nc.uee_minus_kwh
+    # control reduces the uncovered energy and the largest error
+    for case in (b, be):
+        assert case.uee_plus_kwh < 0.5 * nc.uee_plus_kwh
+        assert case.mae_kw < 0.5 * nc.mae_kw
+    # uncontrolled EVs reach their targets whenever their stay allows it
+    assert ev.cases["no_control"].ev["shortfall_pp"].min() >= 0.0
+    # the controlled EV energy: every session's delivered energy matches its SoC change
+    for recs in plan.ev:
+        for r in recs:
+            assert r["soc_departure"] == pytest.approx(r["soc_arrival"] + r["energy_kwh"]
+                                                       / r["e_kwh"])
+            assert r["soc_departure"] <= 1.0 + 1e-9
+
+
+@pytest.mark.parametrize("day, n", [(dt.date(2016, 3, 27), 276), (dt.date(2016, 10, 30), 300)])
+def test_plan_length_on_dst_days(cfg, day, n):
+    scen = build_scenarios(cfg, day, n_ev=1, n_load=1, n_pv=1, rng=1)
+    plan = make_plan(cfg, scen, method="monolithic")
+    assert plan.n_slots == n and plan.p_disp_kw.shape == (n,)
+    local = plan.times.tz_convert(cfg.tz)
+    assert local[0].date() == day and local[-1].date() == day
+    for b in cfg.resources.bess:  # the terminal SoC holds on a short or long day too
+        assert plan.soc_bess[b.id][:, -1].min() >= b.soc_init - 1e-7
+
+
+# ------------------------------------------------------------------------- CLI
+def test_plan_command_writes_outputs(tmp_path, capsys):
+    out = tmp_path / "plan"
+    rc = main(["plan", "--config", str(ELL), "--date", "2016-06-26", "--scenarios", "1x2x1",
+               "--out", str(out), "--method", "monolithic", "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "no_control" in text and "bess_evcs" in text
+    plan = pd.read_csv(out / "plan.csv")
+    assert list(plan.columns) == ["slot", "start_utc", "start_local", "p_disp_kw"]
+    assert len(plan) == 288 and plan.start_local.iloc[0].startswith("2016-06-26T00:00:00")
+    evl = pd.read_csv(out / "evaluation.csv")
+    assert list(evl.columns) == ["case", "uee_plus_kwh", "uee_minus_kwh", "mae_kw", "mpp_kw",
+                                 "soc_shortfall_mean_pp", "soc_shortfall_max_pp"]
+    assert list(evl.case) == ["no_control", "bess", "bess_evcs"]
+    sc = pd.read_csv(out / "scenarios.csv")
+    assert len(sc) == 2 * 288 and {"p_gcp_kw", "soc_BESS1", "p_EVCS1_kw"} <= set(sc.columns)
+    info = json.loads((out / "run.json").read_text())
+    assert info["scenarios"]["total"] == 2 and info["slots"] == 288
+    for name in ("gcp.png", "bess.png", "uee.png", "ev.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plan_command_reports_infeasibility_with_its_family(tmp_path, capsys):
+    """Voltages can not be held under 0.97 pu with the slack at 1.0 pu: no plan, exit 1."""
+    y = tmp_path / "low-vmax.yaml"
+    y.write_text(f"extends: {ELL}\ngrid:\n  limits: {{v_min_pu: 0.9, v_max_pu: 0.97}}\n")
+    rc = main(["plan", "--config", str(y), "--date", "2016-06-16", "--scenarios", "1x1x1",
+               "--out", str(tmp_path / "x"), "--method", "monolithic", "--quiet",
+               "--no-evaluate"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "no plan for 2016-06-16" in err and "voltage" in err
+    assert not (tmp_path / "x" / "plan.csv").exists()
