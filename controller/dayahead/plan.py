@@ -160,6 +160,8 @@ class DispatchPlan:
     stats: dict = field(default_factory=dict)
     timings_s: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
+    #: the LP of the last LOPF iteration (for benchmarks and diagnosis; not written out)
+    problem: lp.ProblemData | None = field(default=None, repr=False)
 
     @property
     def n_slots(self) -> int:
@@ -374,8 +376,10 @@ def solve_dispatch(
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
                     da.lopf_max_iter, iterations[-1]["v_mismatch_pu"])
 
-    return _assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs,
+    plan = _assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs,
                      iterations, timings, meta or {})
+    plan.problem = data
+    return plan
 
 
 def _stalled(iterations: list, window: int = 3) -> bool:
