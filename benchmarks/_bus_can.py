@@ -23,12 +23,12 @@ import argparse
 import asyncio
 import datetime as dt
 import random
-import socket
-import statistics
+import sys
 import time
 import uuid
+from pathlib import Path
 
-from controller.bus import Bus, keys
+from controller.bus import keys
 from controller.config import load_config
 from controller.messages import EvcsMeasurement, EvcsSetpoint
 from controller.paths import CONFIG_DIR
@@ -36,36 +36,10 @@ from drivers import create
 from sim_devices.clock import SimClock
 from sim_devices.evcs import EvcsSimulator
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _latency import free_port, latency_stats, zenoh_peers  # noqa: E402
+
 TARGET_SETPOINT_P99_MS = 50.0
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stats(samples_s: list[float]) -> dict:
-    ms = sorted(1e3 * x for x in samples_s)
-    p99 = ms[min(len(ms) - 1, max(0, round(0.99 * len(ms)) - 1))]
-    return {
-        "n": len(ms),
-        "median_ms": round(statistics.median(ms), 3),
-        "p99_ms": round(p99, 3),
-        "max_ms": round(ms[-1], 3),
-    }
-
-
-def _peers(prefix: str) -> tuple[Bus, Bus]:
-    pa, pb = _port(), _port()
-    a = Bus.open({"prefix": prefix, "zenoh": {"listen": [f"tcp/127.0.0.1:{pa}"]}})
-    b = Bus.open(
-        {
-            "prefix": prefix,
-            "zenoh": {"listen": [f"tcp/127.0.0.1:{pb}"], "connect": [f"tcp/127.0.0.1:{pa}"]},
-        }
-    )
-    return a, b
 
 
 async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict]:
@@ -78,7 +52,7 @@ async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict
         "timeout_s": 0.5,
     }
     if interface == "socketcand":
-        update.update(host="127.0.0.1", port=_port())
+        update.update(host="127.0.0.1", port=free_port())
     dev = site.device("EVCS1").model_copy(update=update)
     clock = SimClock()
     now = clock.now()
@@ -95,7 +69,7 @@ async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict
     await sim.start()
     sim.step(0.0)  # the EV plugs in; no physics runs afterwards: the benchmark sets p_kw
     prefix = f"bench{uuid.uuid4().hex[:6]}"
-    bench, drv_bus = _peers(prefix)
+    bench, drv_bus = zenoh_peers(prefix)
     driver = create(dev, drv_bus, site_cfg=site)
     task = asyncio.create_task(driver.run())
     meas = bench.subscribe_queue(keys.meas(prefix, "EVCS1"), expected=EvcsMeasurement)
@@ -142,7 +116,7 @@ async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict
             {
                 "protocol": label,
                 "path": "set-point zenoh -> device",
-                **_stats(samples),
+                **latency_stats(samples),
                 "target_p99_ms": TARGET_SETPOINT_P99_MS,
             }
         )
@@ -163,7 +137,11 @@ async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict
                     break
             samples.append(time.monotonic() - t0)
         rows.append(
-            {"protocol": label, "path": f"device -> zenoh (poll {poll_s:g} s)", **_stats(samples)}
+            {
+                "protocol": label,
+                "path": f"device -> zenoh (poll {poll_s:g} s)",
+                **latency_stats(samples),
+            }
         )
     finally:
         driver.stop()

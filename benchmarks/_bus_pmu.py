@@ -22,13 +22,16 @@ import collections
 import collections.abc
 import math
 import random
-import socket
-import statistics
+import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 from drivers import c37118 as c
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _latency import free_port, latency_stats, zenoh_peers  # noqa: E402
 
 # --------------------------------------------------------------------------- frames
 
@@ -204,28 +207,16 @@ def _agree(ours: c.DataFrame, theirs, cfg: c.ConfigFrame) -> bool:
 # --------------------------------------------------------------------------- latency
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 async def _latency(n: int, publish_hz: float) -> dict:
-    from controller.bus import Bus, keys
+    from controller.bus import keys
     from controller.messages import PmuMeasurement
     from drivers.pmu_c37118 import PmuDriver
     from sim_devices.clock import SimClock
     from sim_devices.pmu import PmuSimulator
 
     prefix = f"bench{uuid.uuid4().hex[:8]}"
-    pa, pb, port = _free_port(), _free_port(), _free_port()
-    observer = Bus.open({"prefix": prefix, "zenoh": {"listen": [f"tcp/127.0.0.1:{pa}"]}})
-    drv_bus = Bus.open(
-        {
-            "prefix": prefix,
-            "zenoh": {"listen": [f"tcp/127.0.0.1:{pb}"], "connect": [f"tcp/127.0.0.1:{pa}"]},
-        }
-    )
+    port = free_port()
+    observer, drv_bus = zenoh_peers(prefix)
     dev = {
         "id": "PMU-BENCH",
         "host": "127.0.0.1",
@@ -278,18 +269,15 @@ async def _latency(n: int, publish_hz: float) -> dict:
         sub.close()
         drv_bus.close()
         observer.close()
-    lat_ms = sorted(x * 1e3 for x in state["lat"])
-    got = len(lat_ms)
+    stats = latency_stats(state["lat"])
     return {
         "benchmark": "device change -> zenoh measurement",
         "protocol": "pmu_c37118",
         "publish_hz": publish_hz,
         "frames_per_s": sim.data_rate,
+        **stats,
         "n": n,
-        "received": got,
-        "median_ms": round(statistics.median(lat_ms), 2) if got else None,
-        "p99_ms": round(lat_ms[min(got - 1, int(0.99 * got))], 2) if got else None,
-        "max_ms": round(lat_ms[-1], 2) if got else None,
+        "received": stats["n"],
         "bad_frames": drv.counters["bad_frames"],
     }
 

@@ -24,14 +24,12 @@ import asyncio
 import datetime as dt
 import importlib.util
 import random
-import socket
-import statistics
 import sys
 import time
 import uuid
 from pathlib import Path
 
-from controller.bus import Bus, keys
+from controller.bus import keys
 from controller.config import load_config
 from controller.messages import BessMeasurement, BessSetpoint
 from controller.paths import CONFIG_DIR
@@ -39,46 +37,20 @@ from drivers import create
 from sim_devices.bess import BessSim
 from sim_devices.clock import SimClock
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _latency import free_port, latency_stats, zenoh_peers  # noqa: E402
+
 TARGET_SETPOINT_P99_MS = 50.0
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stats(samples_s: list[float]) -> dict:
-    ms = sorted(1e3 * x for x in samples_s)
-    p99 = ms[min(len(ms) - 1, max(0, round(0.99 * len(ms)) - 1))]
-    return {
-        "n": len(ms),
-        "median_ms": round(statistics.median(ms), 3),
-        "p99_ms": round(p99, 3),
-        "max_ms": round(ms[-1], 3),
-    }
-
-
-def _peers(prefix: str) -> tuple[Bus, Bus]:
-    pa, pb = _port(), _port()
-    a = Bus.open({"prefix": prefix, "zenoh": {"listen": [f"tcp/127.0.0.1:{pa}"]}})
-    b = Bus.open(
-        {
-            "prefix": prefix,
-            "zenoh": {"listen": [f"tcp/127.0.0.1:{pb}"], "connect": [f"tcp/127.0.0.1:{pa}"]},
-        }
-    )
-    return a, b
 
 
 async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
     """The two Modbus latency rows."""
     site = load_config(CONFIG_DIR / "ell-sim.yaml")
     dev = site.device("BESS1").model_copy(
-        update={"port": _port(), "poll_s": poll_s, "timeout_s": 0.5}
+        update={"port": free_port(), "poll_s": poll_s, "timeout_s": 0.5}
     )
     prefix = f"bench{uuid.uuid4().hex[:6]}"
-    bench, drv_bus = _peers(prefix)
+    bench, drv_bus = zenoh_peers(prefix)
     sim = BessSim(site.resource("BESS1"), dev, SimClock(), heartbeat_timeout_s=None)
     await sim.start()
     driver = create(dev, drv_bus, site_cfg=site)
@@ -114,7 +86,7 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
             {
                 "protocol": "Modbus TCP",
                 "path": "set-point zenoh -> device",
-                **_stats(samples),
+                **latency_stats(samples),
                 "target_p99_ms": TARGET_SETPOINT_P99_MS,
             }
         )
@@ -136,7 +108,7 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
             {
                 "protocol": "Modbus TCP",
                 "path": f"device -> zenoh (poll {poll_s:g} s)",
-                **_stats(samples),
+                **latency_stats(samples),
             }
         )
     finally:
