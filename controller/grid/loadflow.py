@@ -238,12 +238,27 @@ def _max_mismatch(ds: np.ndarray) -> np.ndarray:
 
 
 def _nr_dense(net: Network, v, s_spec, tol, max_iter):
-    """Batched dense Newton-Raphson; all points advance together, converged ones freeze."""
+    """Batched dense Newton-Raphson (one batched LU of the dense Jacobians per iteration)."""
     y = net.ybus_dense()
     pq = net.pq
-    m = len(pq)
     y_pq = y[pq, :]  # (m, n)
     y_pp = y[np.ix_(pq, pq)]  # (m, m)
+
+    def step(vp, i_pq, rhs):
+        return _batched_solve(_dense_jacobian(y_pp, vp, i_pq), rhs)
+
+    return _newton(pq, v, s_spec, tol, max_iter, lambda va: va @ y_pq.T, step)
+
+
+def _newton(pq, v, s_spec, tol, max_iter, currents, step):
+    """Newton-Raphson on the PQ buses of K points; all advance together, converged ones freeze.
+
+    ``currents(va)`` gives the current injections at the PQ buses (K', m) of the voltages
+    ``va`` (K', n); ``step(vp, i_pq, rhs)`` solves the Newton systems J dx = rhs for the PQ
+    voltages ``vp`` (K', m) and returns ``(dx, ok)`` with dx = [dtheta; d|V|] (K', 2m).
+    ``v`` (K, n) is updated in place; returns ``(v, converged, iterations, max_mismatch_pu)``.
+    """
+    m = len(pq)
     k_pts = v.shape[0]
     conv = np.zeros(k_pts, dtype=bool)
     failed = np.zeros(k_pts, dtype=bool)
@@ -252,7 +267,7 @@ def _nr_dense(net: Network, v, s_spec, tol, max_iter):
     active = np.arange(k_pts)
     for it in range(max_iter + 1):
         va = v[active]
-        i_pq = va @ y_pq.T  # current injections at the PQ buses
+        i_pq = currents(va)
         vp = va[:, pq]
         ds = vp * np.conj(i_pq) - s_spec[active][:, pq]
         mm = _max_mismatch(ds)
@@ -266,15 +281,13 @@ def _nr_dense(net: Network, v, s_spec, tol, max_iter):
         active, vp, i_pq, ds = active[keep], vp[keep], i_pq[keep], ds[keep]
         if active.size == 0:
             break
-        vm = np.abs(vp)
-        jac = _dense_jacobian(y_pp, vp, i_pq)
         rhs = -np.concatenate([ds.real, ds.imag], axis=1)
-        dx, ok = _batched_solve(jac, rhs)
+        dx, ok = step(vp, i_pq, rhs)
         failed[active[~ok]] = True
         iters[active] += 1
-        active, vp, vm, dx = active[ok], vp[ok], vm[ok], dx[ok]
+        active, vp, dx = active[ok], vp[ok], dx[ok]
         va_new = np.angle(vp) + dx[:, :m]
-        vm_new = vm + dx[:, m:]
+        vm_new = np.abs(vp) + dx[:, m:]
         bad = ~np.all((vm_new > 0) & (vm_new < _V_DIVERGED_PU) & np.isfinite(va_new), axis=1)
         failed[active[bad]] = True
         active, va_new, vm_new = active[~bad], va_new[~bad], vm_new[~bad]
@@ -409,41 +422,8 @@ def _block_diag_solve(tpl: _SparseTemplate, vals: np.ndarray, rhs: np.ndarray):
 def _nr_sparse(net: Network, v, s_spec, tol, max_iter):
     """Sparse Newton-Raphson: one block-diagonal SuperLU solve per iteration for all points."""
     tpl = _template(net)
-    pq = net.pq
-    m = len(pq)
-    k_pts = v.shape[0]
-    conv = np.zeros(k_pts, dtype=bool)
-    failed = np.zeros(k_pts, dtype=bool)
-    iters = np.zeros(k_pts, dtype=np.int64)
-    mis = np.full(k_pts, np.inf)
-    active = np.arange(k_pts)
-    for it in range(max_iter + 1):
-        va = v[active]
-        i_pq = (tpl.y_pq @ va.T).T
-        vp = va[:, pq]
-        ds = vp * np.conj(i_pq) - s_spec[active][:, pq]
-        mm = _max_mismatch(ds)
-        mis[active] = mm
-        done = mm < tol
-        conv[active[done]] = True
-        keep = ~done & np.isfinite(mm)
-        failed[active[~np.isfinite(mm)]] = True
-        if it == max_iter:
-            break
-        active, vp, i_pq, ds = active[keep], vp[keep], i_pq[keep], ds[keep]
-        if active.size == 0:
-            break
-        vals = _jacobian_values(tpl, vp, i_pq)
-        rhs = -np.concatenate([ds.real, ds.imag], axis=1)
-        dx, ok = _block_diag_solve(tpl, vals, rhs)
-        failed[active[~ok]] = True
-        iters[active] += 1
-        active, vp, dx = active[ok], vp[ok], dx[ok]
-        va_new = np.angle(vp) + dx[:, :m]
-        vm_new = np.abs(vp) + dx[:, m:]
-        bad = ~np.all((vm_new > 0) & (vm_new < _V_DIVERGED_PU) & np.isfinite(va_new), axis=1)
-        failed[active[bad]] = True
-        active, va_new, vm_new = active[~bad], va_new[~bad], vm_new[~bad]
-        v[np.ix_(active, pq)] = vm_new * np.exp(1j * va_new)
-    conv &= ~failed
-    return v, conv, iters, mis
+
+    def step(vp, i_pq, rhs):
+        return _block_diag_solve(tpl, _jacobian_values(tpl, vp, i_pq), rhs)
+
+    return _newton(net.pq, v, s_spec, tol, max_iter, lambda va: (tpl.y_pq @ va.T).T, step)
