@@ -86,6 +86,26 @@ def site_file(tmp_path, z_port, prefix):
     return path
 
 
+def monitor_once(path, duration_s: float) -> subprocess.CompletedProcess:
+    """``evdispatch monitor --once`` on the site file ``path`` as a real process."""
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "controller.cli",
+            "monitor",
+            "--config",
+            str(path),
+            "--once",
+            "--duration",
+            f"{duration_s:g}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
 def test_monitor_once_prints_the_live_table(tmp_path, free_port):
     z_port = free_port()
     prefix = "mon"
@@ -106,22 +126,7 @@ def test_monitor_once_prints_the_live_table(tmp_path, free_port):
         thread = threading.Thread(target=publish, name="test-publisher")
         thread.start()
         try:
-            proc = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "controller.cli",
-                    "monitor",
-                    "--config",
-                    str(path),
-                    "--once",
-                    "--duration",
-                    "2.5",
-                ],
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
+            proc = monitor_once(path, 2.5)
         finally:
             stop.set()
             thread.join()
@@ -134,22 +139,7 @@ def test_monitor_once_prints_the_live_table(tmp_path, free_port):
 def test_monitor_once_exits_1_without_data(tmp_path, free_port):
     path = site_file(tmp_path, free_port(), "mon2")
     t0 = time.monotonic()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "controller.cli",
-            "monitor",
-            "--config",
-            str(path),
-            "--once",
-            "--duration",
-            "0.5",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = monitor_once(path, 0.5)
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "(no data)" in proc.stdout and time.monotonic() - t0 < 30
 
@@ -194,23 +184,7 @@ def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port,
         )
         try:
             await asyncio.sleep(1.0)  # the driver takes the endpoint first
-            mon = await asyncio.to_thread(
-                subprocess.run,
-                [
-                    sys.executable,
-                    "-m",
-                    "controller.cli",
-                    "monitor",
-                    "--config",
-                    str(path),
-                    "--once",
-                    "--duration",
-                    "4",
-                ],
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
+            mon = await asyncio.to_thread(monitor_once, path, 4)
         finally:
             drv.send_signal(signal.SIGTERM)
             out, _ = await asyncio.to_thread(drv.communicate, timeout=15)
