@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import datetime as dt
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from _device_helpers import terminate
 
 from controller.bus import keys
 from controller.config import load_config
@@ -427,12 +427,7 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
             while not (m.valid and m.p_kw == pytest.approx(-42.0, abs=0.01)):
                 _, m = await asyncio.wait_for(meas.get(), 5)
         finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                out, _ = await asyncio.to_thread(proc.communicate, timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, _ = proc.communicate()
+            out = await terminate(proc, 10)
             meas.close()
             bus.close()
             await sim.stop()

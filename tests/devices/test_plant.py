@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pandas as pd
 import pytest
+from _device_helpers import terminate
 
 from controller.bus import keys
 from controller.config import load_config
@@ -218,7 +219,6 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
     """`evdispatch sim` in its own process: all protocol servers up, the PMUs stream the
     plant's phasors, SIGTERM stops it with exit code 0."""
     import os
-    import signal
     import subprocess
     import sys
 
@@ -298,12 +298,7 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
                 await w.wait_closed()
             hello = await greeting(ports["can"])
         finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                out, _ = await asyncio.to_thread(proc.communicate, timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, _ = proc.communicate()
+            out = await terminate(proc, 15)
         return proc.returncode, "".join(lines) + out, cfg1, frames1, cfg6, frames6, hello
 
     rc, out, cfg1, frames1, cfg6, frames6, hello = arun(main(), timeout=90)

@@ -8,6 +8,7 @@ import math
 import time
 
 import pytest
+from _device_helpers import terminate
 
 from controller.bus import keys
 from controller.messages import BessSetpoint, Health, PmuMeasurement
@@ -342,7 +343,6 @@ def test_simulator_answers_commands_of_several_clients(free_port, arun):
 def test_driver_as_separate_process(arun, tmp_path, free_port):
     """`evdispatch driver PMU-B03 --config FILE` in its own process against the simulator."""
     import os
-    import signal
     import subprocess
     import sys
 
@@ -384,12 +384,7 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
             while not (m.valid and abs(m.v_pu - 0.9876) < 1e-6):
                 _, m = await asyncio.wait_for(meas.get(), 5)
         finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                out, _ = await asyncio.to_thread(proc.communicate, timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, _ = proc.communicate()
+            out = await terminate(proc, 10)
             meas.close()
             bus.close()
             await sim.stop()
