@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import datetime as dt
 import math
 import time
@@ -55,6 +56,16 @@ async def stop_driver(drv, task):
     await asyncio.wait_for(task, 5.0)
 
 
+@contextlib.asynccontextmanager
+async def driving(drv):
+    """The driver runs as a task inside the block; stopped and awaited on leaving it."""
+    task = await run_driver(drv)
+    try:
+        yield task
+    finally:
+        await stop_driver(drv, task)
+
+
 def test_driver_publishes_simulator_phasors(bus_pair, free_port, arun):
     a, b = bus_pair
     port = free_port()
@@ -68,18 +79,14 @@ def test_driver_publishes_simulator_phasors(bus_pair, free_port, arun):
         meas = Collector(a, keys.meas(a.prefix, "PMU-B02"), PmuMeasurement)
         health = Collector(a, keys.health(a.prefix, "PMU-B02"), Health)
         drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV, now=clock.now)
-        async with sim:
-            task = await run_driver(drv)
-            try:
-                await meas.wait(lambda xs: any(m.valid for m in xs))
-                t0, n0 = time.monotonic(), len(meas.items)
-                await asyncio.sleep(1.0)
-                rate = (len(meas.items) - n0) / (time.monotonic() - t0)
-                m = meas.items[-1]
-                sim_now = clock.now()
-                assert sim.streaming_clients == 1
-            finally:
-                await stop_driver(drv, task)
+        async with sim, driving(drv):
+            await meas.wait(lambda xs: any(m.valid for m in xs))
+            t0, n0 = time.monotonic(), len(meas.items)
+            await asyncio.sleep(1.0)
+            rate = (len(meas.items) - n0) / (time.monotonic() - t0)
+            m = meas.items[-1]
+            sim_now = clock.now()
+            assert sim.streaming_clients == 1
         meas.close()
         await health.wait(lambda xs: any(h.status == "down" for h in xs))
         health.close()
@@ -117,12 +124,8 @@ def test_integer_formats_over_tcp(bus_pair, free_port, arun, polar):
         sim.set_state(0.987, 0.25, f_hz=49.987, rocof_hz_s=0.12, i_a=123.4, i_angle_rad=2.9)
         meas = Collector(a, keys.meas(a.prefix, "PMU-B02"), PmuMeasurement)
         drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV)
-        async with sim:
-            task = await run_driver(drv)
-            try:
-                await meas.wait(lambda xs: any(m.valid for m in xs))
-            finally:
-                await stop_driver(drv, task)
+        async with sim, driving(drv):
+            await meas.wait(lambda xs: any(m.valid for m in xs))
         meas.close()
         return [m for m in meas.items if m.valid][-1], drv
 
@@ -148,20 +151,16 @@ def test_bad_frames_are_counted_and_skipped(bus_pair, free_port, arun):
         meas = Collector(a, keys.meas(a.prefix, "PMU-B02"), PmuMeasurement)
         health = Collector(a, keys.health(a.prefix, "PMU-B02"), Health)
         drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV)
-        async with sim:
-            task = await run_driver(drv)
-            try:
-                await meas.wait(lambda xs: any(m.valid for m in xs))
-                for kind in ("crc", "truncate", "length", "garbage", "false_sync", "crc"):
-                    sim.inject(kind)
-                    await asyncio.sleep(0.05)
-                sim.set_state(1.01, 0.1)
-                await meas.wait(lambda xs: xs[-1].valid and xs[-1].v_pu == pytest.approx(
-                    1.01, rel=1e-6))
-                await asyncio.sleep(0.3)
-                n_valid = len(meas.items)
-            finally:
-                await stop_driver(drv, task)
+        async with sim, driving(drv):
+            await meas.wait(lambda xs: any(m.valid for m in xs))
+            for kind in ("crc", "truncate", "length", "garbage", "false_sync", "crc"):
+                sim.inject(kind)
+                await asyncio.sleep(0.05)
+            sim.set_state(1.01, 0.1)
+            await meas.wait(lambda xs: xs[-1].valid and xs[-1].v_pu == pytest.approx(
+                1.01, rel=1e-6))
+            await asyncio.sleep(0.3)
+            n_valid = len(meas.items)
         meas.close()
         await health.wait(lambda xs: any(h.counters.get("bad_crc", 0) >= 2 for h in xs))
         health.close()
@@ -189,16 +188,12 @@ def test_stat_error_gives_invalid_measurement(bus_pair, free_port, arun):
         sim = PmuSimulator(pmu_cfg(port), SimClock(), kv=0.4)
         meas = Collector(a, keys.meas(a.prefix, "PMU-B02"), PmuMeasurement)
         drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV)
-        async with sim:
-            task = await run_driver(drv)
-            try:
-                await meas.wait(lambda xs: any(m.valid for m in xs))
-                sim.stat = c.make_stat(data_error=3)
-                await meas.wait(lambda xs: not xs[-1].valid)
-                sim.stat = 0
-                await meas.wait(lambda xs: xs[-1].valid)
-            finally:
-                await stop_driver(drv, task)
+        async with sim, driving(drv):
+            await meas.wait(lambda xs: any(m.valid for m in xs))
+            sim.stat = c.make_stat(data_error=3)
+            await meas.wait(lambda xs: not xs[-1].valid)
+            sim.stat = 0
+            await meas.wait(lambda xs: xs[-1].valid)
         meas.close()
         return meas.items, drv
 
@@ -277,20 +272,16 @@ def test_setpoint_to_a_pmu_is_rejected(bus_pair, free_port, arun):
         sim = PmuSimulator(pmu_cfg(port), SimClock(), kv=0.4)
         drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV)
         meas = Collector(a, keys.meas(a.prefix, "PMU-B02"), PmuMeasurement)
-        async with sim:
-            task = await run_driver(drv)
-            try:
-                await meas.wait(lambda xs: any(m.valid for m in xs))
-                key = keys.cmd(a.prefix, "PMU-B02")
-                await a.await_subscribers(key)
-                a.publish(key, BessSetpoint(device="PMU-B02", p_kw=1.0,
-                                            valid_until=dt.datetime.now(dt.UTC)
-                                            + dt.timedelta(seconds=10)))
-                deadline = time.monotonic() + 5
-                while drv.counters["setpoints_rejected"] == 0 and time.monotonic() < deadline:
-                    await asyncio.sleep(0.02)
-            finally:
-                await stop_driver(drv, task)
+        async with sim, driving(drv):
+            await meas.wait(lambda xs: any(m.valid for m in xs))
+            key = keys.cmd(a.prefix, "PMU-B02")
+            await a.await_subscribers(key)
+            a.publish(key, BessSetpoint(device="PMU-B02", p_kw=1.0,
+                                        valid_until=dt.datetime.now(dt.UTC)
+                                        + dt.timedelta(seconds=10)))
+            deadline = time.monotonic() + 5
+            while drv.counters["setpoints_rejected"] == 0 and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
         meas.close()
         return drv
 
@@ -409,15 +400,11 @@ def test_pmu_reconfigured_mid_stream(bus_pair, free_port, arun):
         sim = PmuSimulator(pmu_cfg(port), SimClock(), kv=0.4)  # float polar
         meas = Collector(a, keys.meas(a.prefix, "PMU-B02"), PmuMeasurement)
         drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV)
-        async with sim:
-            task = await run_driver(drv)
-            try:
-                await meas.wait(lambda xs: any(m.valid for m in xs))
-                sim.reconfigure(polar=False, phasor_float=False, freq_float=False)
-                sim.set_state(1.031, 0.2)
-                await meas.wait(lambda xs: xs[-1].valid and abs(xs[-1].v_pu - 1.031) < 1e-3)
-            finally:
-                await stop_driver(drv, task)
+        async with sim, driving(drv):
+            await meas.wait(lambda xs: any(m.valid for m in xs))
+            sim.reconfigure(polar=False, phasor_float=False, freq_float=False)
+            sim.set_state(1.031, 0.2)
+            await meas.wait(lambda xs: xs[-1].valid and abs(xs[-1].v_pu - 1.031) < 1e-3)
         meas.close()
         return drv
 
