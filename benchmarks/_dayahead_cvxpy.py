@@ -168,26 +168,36 @@ def build_cvxpy(data: ProblemData) -> tuple[cp.Problem, cp.Variable]:
     return cp.Problem(cp.Minimize(expected), cons), p_disp
 
 
-def solve_cvxpy(data: ProblemData, solver: str = "HIGHS") -> dict:
+def solve_cvxpy(data: ProblemData, solver: str = "HIGHS", solver_options: dict | None = None
+                ) -> dict:
     """Build and solve the LP with cvxpy.
+
+    Parameters
+    ----------
+    solver : a cvxpy solver name.
+    solver_options : options of the solver (for HiGHS its option names, e.g. ``time_limit``).
 
     Returns
     -------
-    dict with ``objective``, ``p_disp_kw`` (T,) [kW], ``build_s`` (expressions and cvxpy's
-    compilation to solver form) and ``solve_s`` (the solver call) [s], ``status``.
+    dict with ``objective`` (nan without a solution), ``p_disp_kw`` (T,) [kW], ``build_s``
+    (expressions and cvxpy's compilation to solver form) and ``solve_s`` (the solver call)
+    [s], and cvxpy's ``status`` ("optimal" when solved).
     """
+    opts = dict(solver_options or {})
+    if solver == "HIGHS" and opts:
+        opts = {"highs_options": opts}
     t0 = time.perf_counter()
     prob, p_disp = build_cvxpy(data)
     t1 = time.perf_counter()
-    prob.solve(solver=solver, canon_backend="SCIPY")
+    prob.solve(solver=solver, canon_backend="SCIPY", **opts)
     t2 = time.perf_counter()
     compile_s = float(prob.compilation_time or 0.0)
-    if prob.status != cp.OPTIMAL:
-        raise RuntimeError(f"cvxpy/{solver}: status {prob.status}")
+    solved = prob.value is not None and p_disp.value is not None
     return {
-        "objective": float(prob.value),
-        "p_disp_kw": np.asarray(p_disp.value, float).copy(),
+        "objective": float(prob.value) if solved else float("nan"),
+        "p_disp_kw": (np.asarray(p_disp.value, float).copy() if solved
+                      else np.full(data.n_slots, np.nan)),
         "build_s": (t1 - t0) + compile_s,
         "solve_s": (t2 - t1) - compile_s,
-        "status": prob.status,
+        "status": str(prob.status),
     }

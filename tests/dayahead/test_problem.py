@@ -192,7 +192,9 @@ def _assert_feasible(data: ProblemData, sol, tol: float = TOL) -> None:
             assert x["i"].max() <= g.i_max_a.max() + tol
 
 
-def _cvxpy_peer():
+@pytest.fixture(scope="module")
+def solve_cvxpy():
+    """The cvxpy peer (importing cvxpy alone takes seconds, once per module)."""
     if importlib.util.find_spec("cvxpy") is None:
         if os.environ.get("CI", "").lower() in {"1", "true", "yes"}:
             pytest.fail("cvxpy (test extra) is missing in CI")
@@ -530,12 +532,12 @@ def _grid_instance(relaxed: bool = False) -> ProblemData:
 
 
 @pytest.mark.parametrize("case", ["synthetic", "grid", "hand"])
-def test_cvxpy_formulation_agrees(case):
-    solve_cvxpy = _cvxpy_peer()
+def test_cvxpy_formulation_agrees(case, solve_cvxpy):
     data = {"synthetic": lambda: synthetic_data(S=2, T=48), "grid": _grid_instance,
             "hand": _hand_case}[case]()
     ours = solve_monolithic(data, lazy=False)
     peer = solve_cvxpy(data)
+    assert peer["status"] == "optimal"
     assert peer["objective"] == pytest.approx(ours.objective, rel=1e-6)
     assert peer["p_disp_kw"].shape == (data.n_slots,)
     if case == "grid":
