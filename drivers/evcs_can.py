@@ -383,6 +383,19 @@ class EvcsCodec:
 
     # ------------------------------------------------------------------ decode
 
+    def decode_message(self, msg: can.Message) -> Frame | None:
+        """Decode a received CAN message if it is one of this node's frames, else None.
+
+        Error and remote frames, extended ids and ids of other nodes are not this node's
+        frames (None). Raises :class:`CanFrameError` for a frame of this node whose data does
+        not decode.
+        """
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return None
+        if not self.knows(msg.arbitration_id):
+            return None
+        return self.decode(msg.arbitration_id, msg.data)
+
     def decode(self, arbitration_id: int, data: bytes | bytearray) -> Frame:
         """Decode a frame of this node.
 
@@ -835,16 +848,14 @@ class EvcsCanDriver(Driver):
     # ------------------------------------------------------------------ receive
 
     def _on_frame(self, msg) -> None:
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            return
-        if not self.codec.knows(msg.arbitration_id):
-            return  # another node's frame
         try:
-            frame = self.codec.decode(msg.arbitration_id, msg.data)
+            frame = self.codec.decode_message(msg)
         except CanFrameError as exc:
             self.counters["bad_frames"] += 1
             log.warning("%s: bad CAN frame skipped: %s", self.device_id, exc)
             return
+        if frame is None:
+            return  # another node's traffic
         mono = time.monotonic()
         if isinstance(frame, StationStatusFrame):
             self._station, self._station_at = frame, mono

@@ -509,16 +509,14 @@ class EvcsSimulator:
     # ------------------------------------------------------------------ CAN
 
     def _on_frame(self, msg) -> None:
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            return
-        if not self.codec.knows(msg.arbitration_id):
-            return
         try:
-            frame = self.codec.decode(msg.arbitration_id, msg.data)
+            frame = self.codec.decode_message(msg)
         except CanFrameError as exc:
             self.counters["bad_frames"] += 1
             log.warning("%s: bad CAN frame skipped: %s", self.id, exc)
             return
+        if frame is None:
+            return  # another node's traffic
         self.counters["frames_rx"] += 1
         if isinstance(frame, ChargingLimitFrame):
             self.apply_limit(frame)

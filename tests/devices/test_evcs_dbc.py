@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as dt
 
+import can
 import cantools
 import pytest
 from hypothesis import given, settings
@@ -156,3 +157,19 @@ def test_node_ids_do_not_collide():
     a, b = EvcsCodec(node_id=0), EvcsCodec(node_id=1)
     arb, data = a.encode(PlugStatusFrame(0, "charging", 5, 11.0))
     assert a.knows(arb) and not b.knows(arb)
+
+
+def test_decode_message_takes_only_this_nodes_frames():
+    a, b = EvcsCodec(node_id=0), EvcsCodec(node_id=1)
+    arb, data = a.encode(PlugStatusFrame(0, "charging", 5, 11.0))
+    own = can.Message(arbitration_id=arb, data=data, is_extended_id=False)
+    assert a.decode_message(own) == PlugStatusFrame(0, "charging", 5, 11.0)
+    assert b.decode_message(own) is None  # another node's id
+    for other in (
+        can.Message(arbitration_id=arb, data=data, is_extended_id=True),
+        can.Message(arbitration_id=arb, is_remote_frame=True, is_extended_id=False),
+        can.Message(arbitration_id=arb, data=data, is_error_frame=True, is_extended_id=False),
+    ):
+        assert a.decode_message(other) is None
+    with pytest.raises(CanFrameError, match="7 bytes"):
+        a.decode_message(can.Message(arbitration_id=arb, data=data[:7], is_extended_id=False))
