@@ -1,9 +1,9 @@
 """The ``evdispatch`` command line: a thin argparse root.
 
 Each subcommand lives in its own module ``controller.commands.<name>`` with
-``add_parser(subparsers)``; the module's ``run(args)`` returns the exit code. Together with
-``controller.daemon`` these modules are the composition roots: the only places where drivers,
-simulators and the controller are wired together.
+``add_parser(subparsers)``; the module's ``run(args)`` returns the exit code. These modules
+are the composition roots: the only places where drivers, simulators and the controller are
+wired together.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ COMMANDS = (
     "train",
     "forecast",
     "plan",
-    "evaluate",
     "sim",
     "driver",
     "monitor",
