@@ -391,15 +391,8 @@ class Driver(abc.ABC):
             return
         if clamped != sp:
             self.counters["setpoints_clamped"] += 1
-        try:
-            async with self._io_lock:
-                await asyncio.wait_for(self.write(clamped), self.timeout_s)
-        except asyncio.CancelledError:
-            raise
-        except Exception as exc:
-            self.counters["write_errors"] += 1
+        if not await self._write_locked(lambda: self.write(clamped), "write"):
             self._pending = sp  # write again after reconnection if still valid
-            log.warning("%s: write failed: %s: %s", self.device_id, type(exc).__name__, exc)
             return
         self.counters["setpoints_applied"] += 1
         self.active = clamped
@@ -409,11 +402,20 @@ class Driver(abc.ABC):
         if active is not None and active.valid_until <= self.now():
             self.active = None
             self.counters["setpoints_expired_active"] += 1
-            try:
-                async with self._io_lock:
-                    await asyncio.wait_for(self.on_expired(active), self.timeout_s)
-            except asyncio.CancelledError:
-                raise
-            except Exception as exc:
-                self.counters["write_errors"] += 1
-                log.warning("%s: safe state on expiry failed: %s", self.device_id, exc)
+            await self._write_locked(lambda: self.on_expired(active), "safe state on expiry")
+
+    async def _write_locked(self, write, what: str) -> bool:
+        """Run ``write()`` (a coroutine function) under the I/O lock within ``timeout_s``.
+
+        A failure counts in ``write_errors`` and is logged; returns whether it succeeded.
+        """
+        try:
+            async with self._io_lock:
+                await asyncio.wait_for(write(), self.timeout_s)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            self.counters["write_errors"] += 1
+            log.warning("%s: %s failed: %s: %s", self.device_id, what, type(exc).__name__, exc)
+            return False
+        return True

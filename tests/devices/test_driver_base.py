@@ -21,6 +21,7 @@ class Device:
         self.up = True
         self.p_kw = 1.0
         self.written: list = []
+        self.writes_fail = False
 
 
 class MemDriver(Driver):
@@ -51,6 +52,8 @@ class MemDriver(Driver):
         )
 
     async def write(self, sp):
+        if self.device.writes_fail:
+            raise OSError("write refused")
         self.device.written.append((sp.p_kw, sp.q_kvar))
 
     async def close(self):
@@ -63,6 +66,8 @@ class MemDriver(Driver):
         return sp if p == sp.p_kw else sp.model_copy(update={"p_kw": p})
 
     async def on_expired(self, sp):
+        if self.device.writes_fail:
+            raise OSError("write refused")
         self.device.written.append("safe")
 
 
@@ -204,6 +209,37 @@ def test_setpoint_while_down_is_applied_on_reconnect(bus_pair, arun):
             await until(lambda: dev.written == [(0.5, 0.0)])
             assert drv.counters["setpoints_rejected"] == 0
             assert drv.counters["setpoints_applied"] == 1
+        finally:
+            drv.stop()
+            await asyncio.wait_for(task, 2)
+
+    arun(main())
+
+
+def test_failed_writes_are_counted_and_kept_pending(bus_pair, arun):
+    a, b = bus_pair
+    dev = Device()
+
+    async def main():
+        drv = MemDriver(dev, {"id": "M4", "poll_s": 0.05}, b)
+        task = asyncio.create_task(drv.run())
+        key = keys.cmd(a.prefix, "M4")
+        try:
+            await until(lambda: drv.last is not None)
+            assert await a.await_subscribers(key)
+            soon = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=0.3)
+            a.publish(key, BessSetpoint(device="M4", p_kw=2.0, valid_until=soon))
+            await until(lambda: dev.written == [(2.0, 0.0)])
+            dev.writes_fail = True
+            # the set-point in force expires; its safe state cannot be written
+            await until(lambda: drv.counters["write_errors"] == 1)
+            assert drv.active is None and drv.counters["setpoints_expired_active"] == 1
+            later = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=30)
+            a.publish(key, BessSetpoint(device="M4", p_kw=3.0, valid_until=later))
+            await until(lambda: drv.counters["write_errors"] == 2)
+            assert drv._pending is not None and drv._pending.p_kw == 3.0
+            assert drv.active is None and drv.counters["setpoints_applied"] == 1
+            assert dev.written == [(2.0, 0.0)]
         finally:
             drv.stop()
             await asyncio.wait_for(task, 2)
