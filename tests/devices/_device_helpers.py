@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import signal
 import subprocess
 
@@ -20,3 +21,15 @@ async def terminate(proc: subprocess.Popen, timeout_s: float = 10.0):
         proc.kill()
         out, _ = proc.communicate()
     return out
+
+
+@contextlib.asynccontextmanager
+async def driving(drv, timeout_s: float = 5.0):
+    """Run ``drv.run()`` as a task inside the block; on leaving it, stop the driver and wait
+    (at most ``timeout_s``) for the task to end. Yields the task."""
+    task = asyncio.create_task(drv.run(), name=f"driver-{drv.device_id}")
+    try:
+        yield task
+    finally:
+        drv.stop()
+        await asyncio.wait_for(task, timeout_s)

@@ -11,6 +11,8 @@ import asyncio
 import datetime as dt
 import time
 
+from _device_helpers import driving
+
 from controller.bus import keys
 from controller.messages import BessMeasurement, BessSetpoint, Health
 from drivers.base import Driver
@@ -104,42 +106,41 @@ def test_polls_publishes_and_reconnects(bus_pair, arun):
         alive = []
         a.subscribe_alive(keys.all(a.prefix, "alive"), lambda k, up: alive.append(up))
         drv = MemDriver(dev, {"id": "M1", "poll_s": poll, "timeout_s": 0.05}, b, backoff_max_s=0.2)
-        task = asyncio.create_task(drv.run())
         try:
-            await until(lambda: meas.queue.qsize() >= 3 and alive == [True])
-            ms = await drain(meas)
-            assert all(m.valid and m.p_kw == 1.0 and m.device == "M1" for m in ms)
-            assert [m.seq for m in ms] == list(range(ms[0].seq, ms[0].seq + len(ms)))
-            hs = await drain(health)
-            assert hs and isinstance(hs[-1], Health) and hs[-1].status == "ok"
+            async with driving(drv, 2):
+                await until(lambda: meas.queue.qsize() >= 3 and alive == [True])
+                ms = await drain(meas)
+                assert all(m.valid and m.p_kw == 1.0 and m.device == "M1" for m in ms)
+                assert [m.seq for m in ms] == list(range(ms[0].seq, ms[0].seq + len(ms)))
+                hs = await drain(health)
+                assert hs and isinstance(hs[-1], Health) and hs[-1].status == "ok"
 
-            dev.up = False
-            t_down = time.monotonic()
-            item = await asyncio.wait_for(meas.get(), 1)
-            while item[1].valid:
+                dev.up = False
+                t_down = time.monotonic()
                 item = await asyncio.wait_for(meas.get(), 1)
-            assert time.monotonic() - t_down < 2 * poll + 0.05  # invalid within 2 polls
-            bad = item[1]
-            assert bad.p_kw is None and bad.soc is None
-            await asyncio.sleep(0.8)
-            assert drv.counters["connect_errors"] >= 3
-            gaps = [
-                b - a for a, b in zip(drv.connect_times[1:], drv.connect_times[2:], strict=False)
-            ]
-            assert gaps[0] < gaps[-1] <= 0.2 + 2 * poll  # exponential, capped
-            hs = await drain(health)
-            assert hs[-1].status == "down" and "connect failed" in hs[-1].detail
-            await drain(meas)
+                while item[1].valid:
+                    item = await asyncio.wait_for(meas.get(), 1)
+                assert time.monotonic() - t_down < 2 * poll + 0.05  # invalid within 2 polls
+                bad = item[1]
+                assert bad.p_kw is None and bad.soc is None
+                await asyncio.sleep(0.8)
+                assert drv.counters["connect_errors"] >= 3
+                gaps = [
+                    b - a
+                    for a, b in zip(drv.connect_times[1:], drv.connect_times[2:], strict=False)
+                ]
+                assert gaps[0] < gaps[-1] <= 0.2 + 2 * poll  # exponential, capped
+                hs = await drain(health)
+                assert hs[-1].status == "down" and "connect failed" in hs[-1].detail
+                await drain(meas)
 
-            dev.up = True
-            await until(lambda: drv.connected and drv.counters["reconnects"] == 1)
-            item = await asyncio.wait_for(meas.get(), 1)
-            while not item[1].valid:  # invalid ones still in flight
+                dev.up = True
+                await until(lambda: drv.connected and drv.counters["reconnects"] == 1)
                 item = await asyncio.wait_for(meas.get(), 1)
-            assert item[1].p_kw == 1.0
+                while not item[1].valid:  # invalid ones still in flight
+                    item = await asyncio.wait_for(meas.get(), 1)
+                assert item[1].p_kw == 1.0
         finally:
-            drv.stop()
-            await asyncio.wait_for(task, 2)
             meas.close()
             health.close()
         await until(lambda: alive[-1] is False)
@@ -153,11 +154,10 @@ def test_setpoint_rules(bus_pair, arun):
 
     async def main():
         drv = MemDriver(dev, {"id": "M2", "poll_s": 0.05}, b)
-        task = asyncio.create_task(drv.run())
         key = keys.cmd(a.prefix, "M2")
         now = dt.datetime.now(dt.UTC)
         later = now + dt.timedelta(seconds=30)
-        try:
+        async with driving(drv, 2):
             await until(lambda: drv.last is not None)
             assert await a.await_subscribers(key)
             a.publish(key, BessSetpoint(device="M2", p_kw=3.0, valid_until=now, ts=now))
@@ -183,9 +183,6 @@ def test_setpoint_rules(bus_pair, arun):
                 c["setpoints_expired_active"],
             ) == (1, 1, 1, 1, 2, 1)
             assert b.counters["malformed"] == 1
-        finally:
-            drv.stop()
-            await asyncio.wait_for(task, 2)
 
     arun(main())
 
@@ -197,9 +194,8 @@ def test_setpoint_while_down_is_applied_on_reconnect(bus_pair, arun):
 
     async def main():
         drv = MemDriver(dev, {"id": "M3", "poll_s": 0.05}, b, backoff_max_s=0.1)
-        task = asyncio.create_task(drv.run())
         key = keys.cmd(a.prefix, "M3")
-        try:
+        async with driving(drv, 2):
             assert await a.await_subscribers(key)
             later = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=30)
             a.publish(key, BessSetpoint(device="M3", p_kw=0.5, valid_until=later))
@@ -209,9 +205,6 @@ def test_setpoint_while_down_is_applied_on_reconnect(bus_pair, arun):
             await until(lambda: dev.written == [(0.5, 0.0)])
             assert drv.counters["setpoints_rejected"] == 0
             assert drv.counters["setpoints_applied"] == 1
-        finally:
-            drv.stop()
-            await asyncio.wait_for(task, 2)
 
     arun(main())
 
@@ -222,9 +215,8 @@ def test_failed_writes_are_counted_and_kept_pending(bus_pair, arun):
 
     async def main():
         drv = MemDriver(dev, {"id": "M4", "poll_s": 0.05}, b)
-        task = asyncio.create_task(drv.run())
         key = keys.cmd(a.prefix, "M4")
-        try:
+        async with driving(drv, 2):
             await until(lambda: drv.last is not None)
             assert await a.await_subscribers(key)
             soon = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=0.3)
@@ -240,8 +232,5 @@ def test_failed_writes_are_counted_and_kept_pending(bus_pair, arun):
             assert drv._pending is not None and drv._pending.p_kw == 3.0
             assert drv.active is None and drv.counters["setpoints_applied"] == 1
             assert dev.written == [(2.0, 0.0)]
-        finally:
-            drv.stop()
-            await asyncio.wait_for(task, 2)
 
     arun(main())

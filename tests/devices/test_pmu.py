@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import datetime as dt
 import math
 import time
 
 import pytest
-from _device_helpers import terminate
+from _device_helpers import driving, terminate
 
 from controller.bus import keys
 from controller.messages import BessSetpoint, Health, PmuMeasurement
@@ -44,26 +43,6 @@ class Collector:
 
     def close(self):
         self.sub.close()
-
-
-async def run_driver(drv):
-    task = asyncio.create_task(drv.run(), name="pmu-driver")
-    return task
-
-
-async def stop_driver(drv, task):
-    drv.stop()
-    await asyncio.wait_for(task, 5.0)
-
-
-@contextlib.asynccontextmanager
-async def driving(drv):
-    """The driver runs as a task inside the block; stopped and awaited on leaving it."""
-    task = await run_driver(drv)
-    try:
-        yield task
-    finally:
-        await stop_driver(drv, task)
 
 
 def test_driver_publishes_simulator_phasors(bus_pair, free_port, arun):
@@ -213,20 +192,20 @@ def test_simulator_restart_invalid_then_reconnect(bus_pair, free_port, arun):
         drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV, backoff_max_s=0.4)
         sim = PmuSimulator(pmu_cfg(port), clock, kv=0.4)
         await sim.start()
-        task = await run_driver(drv)
         try:
-            await meas.wait(lambda xs: any(m.valid for m in xs))
-            await sim.stop()
-            t_stop = time.monotonic()
-            await meas.wait(lambda xs: not xs[-1].valid)
-            t_invalid = time.monotonic() - t_stop
-            sim = PmuSimulator(pmu_cfg(port), clock, kv=0.4)
-            sim.set_state(0.99, 0.0)
-            await sim.start()
-            await meas.wait(lambda xs: xs[-1].valid and abs(xs[-1].v_pu - 0.99) < 1e-6,
-                            timeout_s=10.0)
+            async with driving(drv):
+                await meas.wait(lambda xs: any(m.valid for m in xs))
+                await sim.stop()
+                t_stop = time.monotonic()
+                await meas.wait(lambda xs: not xs[-1].valid)
+                t_invalid = time.monotonic() - t_stop
+                sim = PmuSimulator(pmu_cfg(port), clock, kv=0.4)
+                sim.set_state(0.99, 0.0)
+                await sim.start()
+                await meas.wait(
+                    lambda xs: xs[-1].valid and abs(xs[-1].v_pu - 0.99) < 1e-6, timeout_s=10.0
+                )
         finally:
-            await stop_driver(drv, task)
             await sim.stop()
         meas.close()
         return t_invalid, drv
@@ -249,11 +228,10 @@ def test_no_config_from_device_is_a_connect_error(bus_pair, free_port, arun):
         server = await asyncio.start_server(hang_up, "127.0.0.1", port)
         meas = Collector(a, keys.meas(a.prefix, "PMU-B02"), PmuMeasurement)
         drv = PmuDriver(pmu_cfg(port), b, v_base_v=V_BASE_LV)
-        task = await run_driver(drv)
         try:
-            await meas.wait(lambda xs: len(xs) >= 3)
+            async with driving(drv):
+                await meas.wait(lambda xs: len(xs) >= 3)
         finally:
-            await stop_driver(drv, task)
             server.close()
             await server.wait_closed()
         meas.close()
