@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime as dt
-import random
 import sys
 import time
 import uuid
@@ -37,7 +36,13 @@ from sim_devices.clock import SimClock
 from sim_devices.evcs import EvcsSimulator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _latency import free_port, latency_stats, zenoh_peers  # noqa: E402
+from _latency import (  # noqa: E402
+    SetpointArrivals,
+    change_samples,
+    free_port,
+    latency_stats,
+    zenoh_peers,
+)
 
 TARGET_SETPOINT_P99_MS = 50.0
 
@@ -75,7 +80,6 @@ async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict
     meas = bench.subscribe_queue(keys.meas(prefix, "EVCS1"), expected=EvcsMeasurement)
     cmd_key = keys.cmd(prefix, "EVCS1")
     label = f"CAN {interface}"
-    loop = asyncio.get_running_loop()
     rows = []
     try:
         deadline = time.monotonic() + 15
@@ -87,30 +91,22 @@ async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict
             raise RuntimeError("the driver's cmd subscription did not reach the bench peer")
 
         # set-point on zenoh -> ChargingLimit accepted by the charger
-        arrived: asyncio.Future | None = None
-        want = 0.0
+        arrivals = SetpointArrivals()
 
         def on_limit(plug_id, limit_kw):
-            if (
-                arrived is not None
-                and not arrived.done()
-                and plug_id == "CCS2"
-                and limit_kw == want
-            ):
-                arrived.set_result(time.monotonic())
+            if plug_id == "CCS2":
+                arrivals.seen(limit_kw)
 
         sim.on_limit.append(on_limit)
         valid_until = dt.datetime.now(dt.UTC) + dt.timedelta(hours=1)
-        samples = []
-        for i in range(n):
-            want = round(10.0 + (i % 1000) * 0.1, 1)
-            arrived = loop.create_future()
-            t0 = time.monotonic()
-            bench.publish(
+        samples = await arrivals.samples(
+            n,
+            lambda i: round(10.0 + (i % 1000) * 0.1, 1),
+            lambda want: bench.publish(
                 cmd_key,
                 EvcsSetpoint(device="EVCS1", limits_kw={"CCS2": want}, valid_until=valid_until),
-            )
-            samples.append(await asyncio.wait_for(arrived, 5) - t0)
+            ),
+        )
         sim.on_limit.remove(on_limit)
         rows.append(
             {
@@ -122,20 +118,20 @@ async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict
         )
 
         # device change -> measurement on zenoh
-        rng = random.Random(1)
         p2 = sim.plug("CCS2")
-        samples = []
-        for i in range(n):
-            value = round(1.0 + (i % 1000) * 0.13, 2)
-            await asyncio.sleep(rng.uniform(0.0, poll_s))
+
+        def change(value):
             p2.p_kw = value  # the metered power changes ...
             sim.kick()  # ... and the charger transmits at once
-            t0 = time.monotonic()
-            while True:
-                _, m = await asyncio.wait_for(meas.get(), 5)
-                if m.valid and abs((m.plugs[1].p_kw or -1.0) - value) < 1e-6:
-                    break
-            samples.append(time.monotonic() - t0)
+
+        samples = await change_samples(
+            meas,
+            n,
+            poll_s,
+            lambda i: round(1.0 + (i % 1000) * 0.13, 2),
+            change,
+            lambda m, value: m.valid and abs((m.plugs[1].p_kw or -1.0) - value) < 1e-6,
+        )
         rows.append(
             {
                 "protocol": label,

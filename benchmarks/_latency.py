@@ -1,13 +1,17 @@
 """Helpers shared by the bus latency benchmarks (``bus.py``, ``_bus_can.py``, ``_bus_pmu.py``).
 
-A free loopback port, two zenoh peers on loopback TCP, and the median/p99/max row of a list of
-latency samples: one definition of p99 for every row of the latency table.
+A free loopback port, two zenoh peers on loopback TCP, the two measurement loops (set-point
+on zenoh -> device, device change -> measurement on zenoh) and the median/p99/max row of a
+list of latency samples: one method and one definition of p99 for every row of the table.
 """
 
 from __future__ import annotations
 
+import asyncio
+import random
 import socket
 import statistics
+import time
 
 from controller.bus import Bus
 
@@ -47,3 +51,55 @@ def zenoh_peers(prefix: str) -> tuple[Bus, Bus]:
         }
     )
     return a, b
+
+
+class SetpointArrivals:
+    """Set-point -> device latency: the simulated device reports each value it receives.
+
+    Hook :meth:`seen` into the simulator's set-point callback (it runs in the event loop),
+    then :meth:`samples` publishes set-points one at a time and times their arrival.
+    """
+
+    def __init__(self):
+        self._want = None
+        self._arrived: asyncio.Future | None = None
+
+    def seen(self, value) -> None:
+        """The device received ``value`` (called from the simulator's callback)."""
+        if self._arrived is not None and not self._arrived.done() and value == self._want:
+            self._arrived.set_result(time.monotonic())
+
+    async def samples(self, n: int, value_of, publish) -> list[float]:
+        """Latencies [s] of ``n`` set-points: ``publish(value_of(i))`` until the device sees it."""
+        loop = asyncio.get_running_loop()
+        out = []
+        for i in range(n):
+            self._want = value_of(i)
+            self._arrived = loop.create_future()
+            t0 = time.monotonic()
+            publish(self._want)
+            out.append(await asyncio.wait_for(self._arrived, 5) - t0)
+        self._arrived = None
+        return out
+
+
+async def change_samples(meas, n: int, poll_s: float, value_of, change, shows) -> list[float]:
+    """Latencies [s] from a device change to the first measurement on zenoh showing it.
+
+    Each of the ``n`` changes, ``change(value_of(i))``, lands at a random phase (seeded) of
+    the driver's poll period ``poll_s``; ``meas`` is the bench peer's measurement queue and
+    ``shows(m, value)`` tells whether measurement ``m`` carries the changed value.
+    """
+    rng = random.Random(1)
+    out = []
+    for i in range(n):
+        value = value_of(i)
+        await asyncio.sleep(rng.uniform(0.0, poll_s))
+        change(value)
+        t0 = time.monotonic()
+        while True:
+            _, m = await asyncio.wait_for(meas.get(), 5)
+            if shows(m, value):
+                break
+        out.append(time.monotonic() - t0)
+    return out

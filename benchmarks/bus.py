@@ -23,9 +23,7 @@ import argparse
 import asyncio
 import datetime as dt
 import importlib.util
-import random
 import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -38,7 +36,13 @@ from sim_devices.bess import BessSim
 from sim_devices.clock import SimClock
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _latency import free_port, latency_stats, zenoh_peers  # noqa: E402
+from _latency import (  # noqa: E402
+    SetpointArrivals,
+    change_samples,
+    free_port,
+    latency_stats,
+    zenoh_peers,
+)
 
 TARGET_SETPOINT_P99_MS = 50.0
 
@@ -57,7 +61,6 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
     task = asyncio.create_task(driver.run())
     meas = bench.subscribe_queue(keys.meas(prefix, "BESS1"), expected=BessMeasurement)
     cmd_key = keys.cmd(prefix, "BESS1")
-    loop = asyncio.get_running_loop()
     rows = []
     try:
         while driver.last is None:
@@ -66,21 +69,16 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
             raise RuntimeError("the driver's cmd subscription did not reach the bench peer")
 
         # set-point on zenoh -> device
-        arrived: asyncio.Future | None = None
-
-        def on_setpoint(p_kw, q_kvar):
-            if arrived is not None and not arrived.done() and p_kw == want:
-                arrived.set_result(time.monotonic())
-
-        sim.on_setpoint = on_setpoint
+        arrivals = SetpointArrivals()
+        sim.on_setpoint = lambda p_kw, q_kvar: arrivals.seen(p_kw)
         valid_until = dt.datetime.now(dt.UTC) + dt.timedelta(hours=1)
-        samples = []
-        for i in range(n):
-            want = float((i % 200) - 100) + 0.5
-            arrived = loop.create_future()
-            t0 = time.monotonic()
-            bench.publish(cmd_key, BessSetpoint(device="BESS1", p_kw=want, valid_until=valid_until))
-            samples.append(await asyncio.wait_for(arrived, 5) - t0)
+        samples = await arrivals.samples(
+            n,
+            lambda i: float((i % 200) - 100) + 0.5,
+            lambda want: bench.publish(
+                cmd_key, BessSetpoint(device="BESS1", p_kw=want, valid_until=valid_until)
+            ),
+        )
         sim.on_setpoint = None
         rows.append(
             {
@@ -92,18 +90,17 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
         )
 
         # device change -> measurement on zenoh, at a random phase of the poll cycle
-        rng = random.Random(1)
-        samples = []
-        for i in range(n):
-            value = float((i % 200) - 100) + 0.25
-            await asyncio.sleep(rng.uniform(0.0, poll_s))
+        def change(value):
             sim.p_kw = value  # the converter's power changes (no physics step running)
-            t0 = time.monotonic()
-            while True:
-                _, m = await asyncio.wait_for(meas.get(), 5)
-                if m.valid and m.p_kw is not None and abs(m.p_kw - value) < 1e-6:
-                    break
-            samples.append(time.monotonic() - t0)
+
+        samples = await change_samples(
+            meas,
+            n,
+            poll_s,
+            lambda i: float((i % 200) - 100) + 0.25,
+            change,
+            lambda m, value: m.valid and m.p_kw is not None and abs(m.p_kw - value) < 1e-6,
+        )
         rows.append(
             {
                 "protocol": "Modbus TCP",
