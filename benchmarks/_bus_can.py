@@ -23,15 +23,12 @@ import argparse
 import asyncio
 import datetime as dt
 import sys
-import time
 import uuid
 from pathlib import Path
 
-from controller.bus import keys
 from controller.config import load_config
 from controller.messages import EvcsMeasurement, EvcsSetpoint
 from controller.paths import CONFIG_DIR
-from drivers import create
 from sim_devices.clock import SimClock
 from sim_devices.evcs import EvcsSimulator
 
@@ -39,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _latency import (  # noqa: E402
     SetpointArrivals,
     change_samples,
+    driver_on_bus,
     free_port,
     latency_stats,
-    zenoh_peers,
 )
 
 TARGET_SETPOINT_P99_MS = 50.0
@@ -71,81 +68,60 @@ async def can_latency(interface: str, n: int, poll_s: float = 0.01) -> list[dict
         "plug_id": "CCS2",
     }
     sim = EvcsSimulator(site.resource("EVCS1"), dev, clock, [ev], preparing_s=0.0)
-    await sim.start()
-    sim.step(0.0)  # the EV plugs in; no physics runs afterwards: the benchmark sets p_kw
-    prefix = f"bench{uuid.uuid4().hex[:6]}"
-    bench, drv_bus = zenoh_peers(prefix)
-    driver = create(dev, drv_bus, site_cfg=site)
-    task = asyncio.create_task(driver.run())
-    meas = bench.subscribe_queue(keys.meas(prefix, "EVCS1"), expected=EvcsMeasurement)
-    cmd_key = keys.cmd(prefix, "EVCS1")
     label = f"CAN {interface}"
     rows = []
-    try:
-        deadline = time.monotonic() + 15
-        while driver.last is None:
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{label}: the driver did not connect: {driver.detail}")
-            await asyncio.sleep(0.01)
-        if not await bench.await_subscribers(cmd_key, 10):
-            raise RuntimeError("the driver's cmd subscription did not reach the bench peer")
+    async with sim:
+        sim.step(0.0)  # the EV plugs in; no physics runs afterwards: the benchmark sets p_kw
+        async with driver_on_bus(site, dev, EvcsMeasurement, stop_timeout_s=10) as rig:
+            # set-point on zenoh -> ChargingLimit accepted by the charger
+            arrivals = SetpointArrivals()
 
-        # set-point on zenoh -> ChargingLimit accepted by the charger
-        arrivals = SetpointArrivals()
+            def on_limit(plug_id, limit_kw):
+                if plug_id == "CCS2":
+                    arrivals.seen(limit_kw)
 
-        def on_limit(plug_id, limit_kw):
-            if plug_id == "CCS2":
-                arrivals.seen(limit_kw)
+            sim.on_limit.append(on_limit)
+            valid_until = dt.datetime.now(dt.UTC) + dt.timedelta(hours=1)
+            samples = await arrivals.samples(
+                n,
+                lambda i: round(10.0 + (i % 1000) * 0.1, 1),
+                lambda want: rig.bench.publish(
+                    rig.cmd_key,
+                    EvcsSetpoint(device="EVCS1", limits_kw={"CCS2": want}, valid_until=valid_until),
+                ),
+            )
+            sim.on_limit.remove(on_limit)
+            rows.append(
+                {
+                    "protocol": label,
+                    "path": "set-point zenoh -> device",
+                    **latency_stats(samples),
+                    "target_p99_ms": TARGET_SETPOINT_P99_MS,
+                }
+            )
 
-        sim.on_limit.append(on_limit)
-        valid_until = dt.datetime.now(dt.UTC) + dt.timedelta(hours=1)
-        samples = await arrivals.samples(
-            n,
-            lambda i: round(10.0 + (i % 1000) * 0.1, 1),
-            lambda want: bench.publish(
-                cmd_key,
-                EvcsSetpoint(device="EVCS1", limits_kw={"CCS2": want}, valid_until=valid_until),
-            ),
-        )
-        sim.on_limit.remove(on_limit)
-        rows.append(
-            {
-                "protocol": label,
-                "path": "set-point zenoh -> device",
-                **latency_stats(samples),
-                "target_p99_ms": TARGET_SETPOINT_P99_MS,
-            }
-        )
+            # device change -> measurement on zenoh
+            p2 = sim.plug("CCS2")
 
-        # device change -> measurement on zenoh
-        p2 = sim.plug("CCS2")
+            def change(value):
+                p2.p_kw = value  # the metered power changes ...
+                sim.kick()  # ... and the charger transmits at once
 
-        def change(value):
-            p2.p_kw = value  # the metered power changes ...
-            sim.kick()  # ... and the charger transmits at once
-
-        samples = await change_samples(
-            meas,
-            n,
-            poll_s,
-            lambda i: round(1.0 + (i % 1000) * 0.13, 2),
-            change,
-            lambda m, value: m.valid and abs((m.plugs[1].p_kw or -1.0) - value) < 1e-6,
-        )
-        rows.append(
-            {
-                "protocol": label,
-                "path": f"device -> zenoh (poll {poll_s:g} s)",
-                **latency_stats(samples),
-            }
-        )
-    finally:
-        driver.stop()
-        await asyncio.wait_for(task, 10)
-        meas.close()
-        await sim.stop()
-        drv_bus.close()
-        bench.close()
+            samples = await change_samples(
+                rig.meas,
+                n,
+                poll_s,
+                lambda i: round(1.0 + (i % 1000) * 0.13, 2),
+                change,
+                lambda m, value: m.valid and abs((m.plugs[1].p_kw or -1.0) - value) < 1e-6,
+            )
+            rows.append(
+                {
+                    "protocol": label,
+                    "path": f"device -> zenoh (poll {poll_s:g} s)",
+                    **latency_stats(samples),
+                }
+            )
     return rows
 
 

@@ -8,12 +8,16 @@ list of latency samples: one method and one definition of p99 for every row of t
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import dataclasses
 import random
 import socket
 import statistics
 import time
+import uuid
 
-from controller.bus import Bus
+from controller.bus import Bus, keys
+from drivers import create
 
 
 def free_port() -> int:
@@ -103,3 +107,44 @@ async def change_samples(meas, n: int, poll_s: float, value_of, change, shows) -
                 break
         out.append(time.monotonic() - t0)
     return out
+
+
+@dataclasses.dataclass
+class DriverRig:
+    """A running production driver and the benchmark's peer (see :func:`driver_on_bus`)."""
+
+    bench: Bus
+    driver: object
+    meas: object  # the bench peer's queue of the device's measurements
+    cmd_key: str
+
+
+@contextlib.asynccontextmanager
+async def driver_on_bus(site, dev, meas_type, stop_timeout_s: float = 5.0):
+    """The production driver of ``dev`` on one zenoh peer, the benchmark on another.
+
+    Yields a :class:`DriverRig` once the driver has read the (already running) device and its
+    set-point subscription reaches the bench peer; stops the driver and closes both peers
+    on leaving.
+    """
+    prefix = f"bench{uuid.uuid4().hex[:6]}"
+    bench, drv_bus = zenoh_peers(prefix)
+    driver = create(dev, drv_bus, site_cfg=site)
+    task = asyncio.create_task(driver.run())
+    meas = bench.subscribe_queue(keys.meas(prefix, dev.id), expected=meas_type)
+    rig = DriverRig(bench, driver, meas, keys.cmd(prefix, dev.id))
+    try:
+        deadline = time.monotonic() + 15
+        while driver.last is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{dev.id}: the driver did not connect: {driver.detail}")
+            await asyncio.sleep(0.01)
+        if not await bench.await_subscribers(rig.cmd_key, 10):
+            raise RuntimeError("the driver's cmd subscription did not reach the bench peer")
+        yield rig
+    finally:
+        driver.stop()
+        await asyncio.wait_for(task, stop_timeout_s)
+        meas.close()
+        drv_bus.close()
+        bench.close()

@@ -24,14 +24,11 @@ import asyncio
 import datetime as dt
 import importlib.util
 import sys
-import uuid
 from pathlib import Path
 
-from controller.bus import keys
 from controller.config import load_config
 from controller.messages import BessMeasurement, BessSetpoint
 from controller.paths import CONFIG_DIR
-from drivers import create
 from sim_devices.bess import BessSim
 from sim_devices.clock import SimClock
 
@@ -39,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _latency import (  # noqa: E402
     SetpointArrivals,
     change_samples,
+    driver_on_bus,
     free_port,
     latency_stats,
-    zenoh_peers,
 )
 
 TARGET_SETPOINT_P99_MS = 50.0
@@ -53,21 +50,9 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
     dev = site.device("BESS1").model_copy(
         update={"port": free_port(), "poll_s": poll_s, "timeout_s": 0.5}
     )
-    prefix = f"bench{uuid.uuid4().hex[:6]}"
-    bench, drv_bus = zenoh_peers(prefix)
     sim = BessSim(site.resource("BESS1"), dev, SimClock(), heartbeat_timeout_s=None)
-    await sim.start()
-    driver = create(dev, drv_bus, site_cfg=site)
-    task = asyncio.create_task(driver.run())
-    meas = bench.subscribe_queue(keys.meas(prefix, "BESS1"), expected=BessMeasurement)
-    cmd_key = keys.cmd(prefix, "BESS1")
     rows = []
-    try:
-        while driver.last is None:
-            await asyncio.sleep(0.01)
-        if not await bench.await_subscribers(cmd_key, 10):
-            raise RuntimeError("the driver's cmd subscription did not reach the bench peer")
-
+    async with sim, driver_on_bus(site, dev, BessMeasurement) as rig:
         # set-point on zenoh -> device
         arrivals = SetpointArrivals()
         sim.on_setpoint = lambda p_kw, q_kvar: arrivals.seen(p_kw)
@@ -75,8 +60,8 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
         samples = await arrivals.samples(
             n,
             lambda i: float((i % 200) - 100) + 0.5,
-            lambda want: bench.publish(
-                cmd_key, BessSetpoint(device="BESS1", p_kw=want, valid_until=valid_until)
+            lambda want: rig.bench.publish(
+                rig.cmd_key, BessSetpoint(device="BESS1", p_kw=want, valid_until=valid_until)
             ),
         )
         sim.on_setpoint = None
@@ -94,7 +79,7 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
             sim.p_kw = value  # the converter's power changes (no physics step running)
 
         samples = await change_samples(
-            meas,
+            rig.meas,
             n,
             poll_s,
             lambda i: float((i % 200) - 100) + 0.25,
@@ -108,13 +93,6 @@ async def modbus(n: int, poll_s: float = 0.01) -> list[dict]:
                 **latency_stats(samples),
             }
         )
-    finally:
-        driver.stop()
-        await asyncio.wait_for(task, 5)
-        meas.close()
-        await sim.stop()
-        drv_bus.close()
-        bench.close()
     return rows
 
 
