@@ -557,3 +557,24 @@ def test_auto_solve_decomposes_many_scenarios_to_the_same_optimum():
     assert sol.stats.lower_bound <= ref.objective * (1 + 1e-9) + 1e-9
     _assert_feasible(data, sol)
     assert _expected_cost(data, sol) == pytest.approx(sol.objective, rel=1e-6)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "problem.py lazy_rows (~l.490): span = v_max - v_min is inf for v_max = inf, so "
+    "tol = inf and no voltage row is ever generated (v_min ignored, even with lazy=False); "
+    "v_max_pu = None raises TypeError. Fix: default a None limit to +-inf per n_x and use "
+    "span = np.where(np.isfinite(span), span, 1.0)"))
+@pytest.mark.parametrize("v_max", [np.inf, None])
+@pytest.mark.parametrize("lazy", [True, False])
+def test_one_sided_voltage_limit_is_kept(v_max, lazy):
+    """Only a lower voltage limit (upper limit infinite or None) must act exactly like a far
+    finite upper limit: v >= 0.95 binds in slot 0 of the feeder case."""
+    load, plan = [[40.0, -40.0]], [1.02 * 62.0, -80.0]
+    ref = solve_monolithic(_feeder_data(_feeder(load, v_min=0.95, v_max=2.0), plan), lazy=lazy)
+    grid = _feeder(load, v_min=0.95)
+    grid.v_max_pu = None if v_max is None else np.array([v_max])
+    data = _feeder_data(grid, plan)
+    sol = solve_monolithic(data, lazy=lazy)
+    v = _quantities(data, sol, 0)["v"][:, 0]
+    assert v.min() >= 0.95 - 1e-9
+    assert sol.objective == pytest.approx(ref.objective, rel=1e-7)
