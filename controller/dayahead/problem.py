@@ -792,10 +792,26 @@ def solve_monolithic(data: ProblemData, lazy: bool = True, options: dict | None 
 
 
 # --------------------------------------------------------------------------------------------
-# Benders decomposition
+# Scenario subproblems (HiGHS, persistent, warm re-solves), optionally in worker processes
 # --------------------------------------------------------------------------------------------
+def _scenario_data(data: ProblemData, s: int) -> ProblemData:
+    """The one-scenario instance of scenario ``s`` (weight one), e.g. for diagnostics."""
+    from dataclasses import replace
+
+    g = data.grid
+    sl = slice(s, s + 1)
+    arrays = {k: (v[sl] if isinstance(v, np.ndarray) and v.ndim >= 2 else v)
+              for k, v in g.__dict__.items() if k not in ("v_min_pu", "v_max_pu", "i_max_a")}
+    return replace(data, weights=np.ones(1), ev=[data.ev[s]], grid=replace(g, **arrays))
+
+
 class ScenarioSolver:
-    """Persistent HiGHS model of one scenario with the p_disp columns fixed (warm re-solves)."""
+    """Persistent HiGHS model of one scenario; its ``p_disp`` columns are fixed or priced.
+
+    :meth:`solve` evaluates the recourse at a fixed plan (an upper-bound piece and a point
+    feasible for every row of the full LP), :meth:`solve_priced` frees the plan columns and
+    prices them with ``mu`` (the scenario's Lagrangian term: a lower-bound piece).
+    """
 
     def __init__(self, data: ProblemData, s: int, options: dict | None = None):
         self.data = data
@@ -811,76 +827,116 @@ class ScenarioSolver:
         self.x = None
         self.n_solves = 0
 
-    def solve(self, p_disp: np.ndarray, margin: float = 0.02) -> tuple[str, float, np.ndarray]:
-        """Return (status, objective, subgradient w.r.t. p_disp) at the plan ``p_disp``."""
-        self.h.changeColsBounds(self.T, self.idx, p_disp, p_disp)
+    def _lazy_loop(self, margin):
         for _ in range(30):
             status = _run(self.h)
             self.n_solves += 1
             if not _optimal(status):
-                return status, np.inf, np.zeros(self.T)
-            sol = self.h.getSolution()
+                return status, np.inf, None
             obj = float(self.h.getInfo().objective_function_value)
-            x = np.asarray(sol.col_value)
-            rb = lazy_rows(self.data, self.s, self.blk, x, margin=0.0)
-            if rb is None:
-                break
+            x = np.asarray(self.h.getSolution().col_value)
+            if lazy_rows(self.data, self.s, self.blk, x, margin=0.0) is None:
+                return status, obj, x
             rb = lazy_rows(self.data, self.s, self.blk, x, margin=margin)
             a = rb.a.tocsr()
             self.h.addRows(rb.n, rb.lo, rb.hi, a.nnz, a.indptr[:-1].astype(np.int32),
                            a.indices.astype(np.int32), a.data)
             for fi in np.unique(rb.family):
                 self.lazy_count[LAZY_FAMILIES[fi]] += int((rb.family == fi).sum())
+        raise SolverError("scenario LP: lazy rows did not settle in 30 rounds", status="lazy")
+
+    def solve(self, p_disp: np.ndarray, margin: float = 0.02) -> tuple[str, float, np.ndarray]:
+        """Return (status, objective, subgradient w.r.t. p_disp) at the plan ``p_disp``."""
+        self.h.changeColsCost(self.T, self.idx, np.zeros(self.T))
+        self.h.changeColsBounds(self.T, self.idx, p_disp, p_disp)
+        status, obj, x = self._lazy_loop(margin)
+        if x is None:
+            return status, obj, np.zeros(self.T)
         self.x = x
-        g = np.asarray(sol.col_dual)[: self.T].copy()
-        return status, obj, g
+        return status, obj, np.asarray(self.h.getSolution().col_dual)[: self.T].copy()
+
+    def solve_priced(self, mu: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     margin: float = 0.02) -> tuple[str, float]:
+        """min (scenario cost + mu . p_disp) over p_disp in [lo, hi] (every row of the LP)."""
+        self.h.changeColsCost(self.T, self.idx, mu)
+        self.h.changeColsBounds(self.T, self.idx, lo, hi)
+        status, obj, _x = self._lazy_loop(margin)
+        return status, obj
+
+
+def _certify_part(solvers, p_disp, mu, lo, hi):
+    """Upper and Lagrangian lower pieces of the given scenario solvers."""
+    out = []
+    for k, sv in enumerate(solvers):
+        st_u, ub, _g = sv.solve(p_disp)
+        if not _optimal(st_u):
+            out.append((sv.s, st_u, np.inf, -np.inf))
+            continue
+        st_l, lb = sv.solve_priced(mu[k], lo, hi)
+        out.append((sv.s, st_l, ub, lb))
+    return out
 
 
 def _worker(conn, data, scen, options):
-    solvers = [ScenarioSolver(data, s, options) for s in scen]
-    while True:
-        msg = conn.recv()
-        if msg is None:
-            break
-        cmd, arg = msg
-        if cmd == "solve":
-            out = [sv.solve(arg) for sv in solvers]
-            conn.send(out)
-        elif cmd == "x":
-            conn.send([(sv.x, sv.lazy_count, sv.n_solves) for sv in solvers])
-    conn.close()
+    try:
+        solvers = [ScenarioSolver(data, s, options) for s in scen]
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                break
+            cmd, arg = msg
+            if cmd == "certify":
+                conn.send(_certify_part(solvers, *arg))
+            elif cmd == "x":
+                conn.send([(sv.x, sv.lazy_count, sv.n_solves) for sv in solvers])
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        conn.close()
 
 
 class _Pool:
-    """Scenario solvers, in this process (n_workers=1) or split over worker processes."""
+    """Scenario solvers, in this process (n_workers=1) or split over forked worker processes.
+
+    Always use as a context manager: the workers are joined (or terminated) on exit.
+    """
 
     def __init__(self, data, n_workers, options):
         S = data.n_scenarios
         self.S = S
         self.n_workers = max(1, min(n_workers, S))
+        self.procs, self.conns, self.local = [], [], None
+        self.parts = np.array_split(np.arange(S), self.n_workers)
         if self.n_workers == 1:
             self.local = [ScenarioSolver(data, s, options) for s in range(S)]
-            self.procs = []
             return
         import multiprocessing as mp
 
         ctx = mp.get_context("fork")
-        self.parts = np.array_split(np.arange(S), self.n_workers)
-        self.conns, self.procs = [], []
-        for part in self.parts:
-            a, b = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(b, data, list(part), options), daemon=True)
-            p.start()
-            b.close()
-            self.conns.append(a)
-            self.procs.append(p)
-        self.local = None
+        try:
+            for part in self.parts:
+                a, b = ctx.Pipe()
+                p = ctx.Process(target=_worker, args=(b, data, list(part), options), daemon=True)
+                p.start()
+                b.close()
+                self.conns.append(a)
+                self.procs.append(p)
+        except BaseException:
+            self.close()
+            raise
 
-    def solve(self, p_disp):
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def certify(self, p_disp, mu, lo, hi):
+        """[(s, status, upper piece, lower piece)] of every scenario, in scenario order."""
         if self.local is not None:
-            return [sv.solve(p_disp) for sv in self.local]
-        for c in self.conns:
-            c.send(("solve", p_disp))
+            return _certify_part(self.local, p_disp, mu, lo, hi)
+        for c, part in zip(self.conns, self.parts, strict=True):
+            c.send(("certify", (p_disp, mu[part], lo, hi)))
         out = []
         for c in self.conns:
             out.extend(c.recv())
@@ -896,24 +952,20 @@ class _Pool:
             out.extend(c.recv())
         return out
 
-    def blocks(self, data):
-        if self.local is not None:
-            return [sv.blk for sv in self.local]
-        return [build_block(data, s) for s in range(self.S)]
-
     def close(self):
-        for c in getattr(self, "conns", []):
+        for c in self.conns:
             try:
                 c.send(None)
-                c.close()
-            except OSError:
+            except (OSError, BrokenPipeError):
                 pass
         for p in self.procs:
-            p.join(timeout=10)
+            p.join(timeout=5)
             if p.is_alive():
                 p.terminate()
                 p.join()
-        self.procs = []
+        for c in self.conns:
+            c.close()
+        self.procs, self.conns = [], []
 
 
 def p_disp_bounds(data: ProblemData) -> tuple[np.ndarray, np.ndarray]:
@@ -933,152 +985,208 @@ def p_disp_bounds(data: ProblemData) -> tuple[np.ndarray, np.ndarray]:
     return np.maximum(lo, -pm), np.minimum(hi, pm)
 
 
+# --------------------------------------------------------------------------------------------
+# Interior point on the whole LP + exact certificate
+# --------------------------------------------------------------------------------------------
+def _clarabel_lp(a, lo, hi, c, clo, chi):
+    """Conic form (zero and nonnegative cones) of ``lo <= a x <= hi, clo <= x <= chi``.
+
+    Returns the solver inputs and, per row of ``a``, the position of its equality in the zero
+    cone (-1 for inequality rows).
+    """
+    n = a.shape[1]
+    eq = np.isfinite(lo) & (lo == hi)
+    ge = ~eq & np.isfinite(lo)
+    le = ~eq & np.isfinite(hi)
+    fix = np.isfinite(clo) & (clo == chi)
+    cge = np.isfinite(clo) & ~fix
+    cle = np.isfinite(chi) & ~fix
+    eye = sp.identity(n, format="csr")
+    az = sp.vstack([a[eq], eye[fix]])
+    an = sp.vstack([-a[ge], a[le], -eye[cge], eye[cle]])
+    big = sp.vstack([az, an]).tocsc()
+    b = np.concatenate([hi[eq], clo[fix], -lo[ge], hi[le], -clo[cge], chi[cle]])
+    eq_pos = np.where(eq, np.cumsum(eq) - 1, -1)
+    return big, b, az.shape[0], an.shape[0], eq_pos
+
+
+def _ipm(a, lo, hi, c, clo, chi, tol, settings=None):
+    """Solve the LP with Clarabel's interior point; return (status, x, row duals of ``a``).
+
+    The row duals use HiGHS' sign convention (reduced costs ``c - a^T y``) and are returned for
+    the equality rows only (zero elsewhere).
+    """
+    import clarabel
+
+    big, b, nz, nn, eq_pos = _clarabel_lp(a, lo, hi, c, clo, chi)
+    st = clarabel.DefaultSettings()
+    st.verbose = False
+    st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = tol
+    st.max_threads = 1
+    for k, v in (settings or {}).items():
+        setattr(st, k, v)
+    cones = [clarabel.ZeroConeT(nz), clarabel.NonnegativeConeT(nn)]
+    n = a.shape[1]
+    sol = clarabel.DefaultSolver(sp.csc_matrix((n, n)), np.asarray(c, float), big, b, cones,
+                                 st).solve()
+    status = str(sol.status)
+    z = np.asarray(sol.z)
+    y = np.where(eq_pos >= 0, -z[np.maximum(eq_pos, 0)], 0.0)
+    return status, np.asarray(sol.x), y, int(sol.iterations)
+
+
 def solve_decomposed(
     data: ProblemData,
-    p_disp0: np.ndarray | None = None,
     tol_rel: float = 1e-4,
-    max_iter: int = 500,
-    n_workers: int = 1,
+    max_rounds: int = 6,
+    n_workers: int = 2,
+    ipm_tol: float = 1e-6,
+    ipm_settings: dict | None = None,
     options: dict | None = None,
     progress=None,
 ) -> LpSolution:
-    """Multi-cut Benders decomposition over the scenarios (see module docstring).
+    """Interior point on the whole LP, then an exact certificate from the scenario LPs.
 
-    Stabilized as a proximal bundle method: the trial plan minimizes the cutting-plane model
-    plus ``u/2 ||p_disp - center||^2`` (a small HiGHS QP); serious/null steps move the center.
-    The plain cutting-plane LP over the same cuts gives the certified lower bound.
+    1. The stacked LP (base rows plus the lazy rows found so far) is solved by Clarabel's
+       interior point: a near-optimal plan ``p`` and the duals ``y_s`` of every scenario's
+       tracking rows.
+    2. Every scenario LP is solved exactly by HiGHS with the plan fixed at ``p`` (lazy rows
+       added until every row of the full LP holds): their sum is the objective of a feasible
+       point, the upper bound ``U``.
+    3. With ``mu_s = y_s`` the Lagrangian of the copies ``p_s = p`` gives the lower bound
+       ``L = sum_s min_{x_s, p_s} (f_s + mu_s . p_s) + min_p (-sum_s mu_s) . p`` over the
+       box of :func:`p_disp_bounds` (it contains an optimal plan), each scenario term solved exactly by HiGHS (warm, from step 2's basis).
+    Stop when ``(U - L) <= tol_rel * max(|U|, 1)``; otherwise the lazy rows violated by the
+    interior point are added and the tolerance tightened (at most ``max_rounds`` rounds).
 
     Parameters
     ----------
-    p_disp0 : (T,) initial plan [kW]; default the scenario-weighted mean of p0 without control.
-    tol_rel : stop when (upper - lower) <= tol_rel * max(upper, 1).
+    tol_rel : certified relative gap.
     n_workers : processes over which the scenario LPs are split (1: in this process).
+    ipm_tol : initial Clarabel tolerance (gap and feasibility).
+    ipm_settings : further ``clarabel.DefaultSettings`` attributes.
+    progress : callable(round, upper, lower), called after each round.
 
     Returns
     -------
-    LpSolution whose ``stats.gap_rel`` certifies the distance to the LP optimum; every row
-    of the full problem is satisfied at the returned point.
+    LpSolution at the plan ``p``; its columns satisfy every row of the full LP;
+    ``stats.gap_rel`` is the certified gap.
     """
     T = data.n_slots
     S = data.n_scenarios
-    g = data.grid
     t0 = time.perf_counter()
-    w = np.asarray(data.weights, float)
-    lo_b, hi_b = p_disp_bounds(data)
-    if p_disp0 is None:
-        p_disp0 = w @ g.p0_c
-    x = np.clip(np.asarray(p_disp0, float), lo_b, hi_b)
-    stats = SolveStats(method=f"benders(workers={n_workers})")
-    pool = _Pool(data, n_workers, options)
-    try:
-        stats.build_s = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        # masters over columns [p_disp (T), theta (S)]: a proximal QP (the bundle step) and
-        # the plain cutting-plane LP (its optimum is a certified lower bound)
-        mlo = np.concatenate([lo_b, np.zeros(S)])
-        mhi = np.concatenate([hi_b, np.full(S, np.inf)])
-        cost = np.concatenate([np.zeros(T), np.ones(S)])
-        qp = _new_highs()
-        _pass_lp(qp, sp.csr_matrix((0, T + S)), np.zeros(0), np.zeros(0), cost, mlo, mhi)
-        lpm = _new_highs({"solver": "simplex", "simplex_strategy": 1})
-        _pass_lp(lpm, sp.csr_matrix((0, T + S)), np.zeros(0), np.zeros(0), cost, mlo, mhi)
-        tidx = np.arange(T, dtype=np.int32)
-
-        def set_prox(u, center):
-            st = qp.passHessian(T + S, T, 1, np.concatenate([np.arange(T + 1), np.full(S, T)]).astype(np.int32),
-                           tidx, np.full(T, u))
-            if st == highspy.HighsStatus.kError:
-                raise SolverError("Benders master: HiGHS rejected the proximal Hessian")
-            qp.changeColsCost(T, tidx, -u * center)
-
-        def add_cuts(f, G, xk):
-            rows = np.repeat(np.arange(S), T + 1)
-            cols = np.tile(np.concatenate([tidx, [0]]), S)
-            cols[T :: T + 1] = T + np.arange(S)
-            vals = np.concatenate([-G, np.ones((S, 1))], axis=1).ravel()
-            a = sp.csr_matrix((vals, (rows, cols)), shape=(S, T + S))
-            rhs = f - G @ xk
-            for h in (qp, lpm):
-                h.addRows(S, rhs, np.full(S, np.inf), a.nnz, a.indptr[:-1].astype(np.int32),
-                          a.indices.astype(np.int32), a.data)
-
-        def evaluate(xk):
-            res = pool.solve(xk)
-            bad = [r[0] for r in res if not _optimal(r[0])]
+    blocks = [build_block(data, s) for s in range(S)]
+    a0, lo0, hi0, c, clo, chi, offs = _stack(blocks, T)
+    roff = np.concatenate([[0], np.cumsum([b.a.shape[0] for b in blocks])])
+    p_lo, p_hi = blocks[0].col_lo[:T].copy(), blocks[0].col_hi[:T].copy()
+    if data.p_disp_fixed is None:  # the plan's box that contains an optimum (IPM and bound)
+        p_lo, p_hi = p_disp_bounds(data)
+        clo[:T], chi[:T] = p_lo, p_hi
+    extra_a, extra_lo, extra_hi = [], [], []
+    w_disp = np.asarray(data.weights, float) * data.alphas.disp
+    stats = SolveStats(method=f"ipm+certificate(workers={n_workers})")
+    lazy_count = {f: 0 for f in LAZY_FAMILIES}
+    stats.build_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    best = None
+    with _Pool(data, n_workers, options) as pool:
+        tol = ipm_tol
+        for rnd in range(max_rounds):
+            a = sp.vstack([a0, *extra_a]).tocsr() if extra_a else a0
+            lo = np.concatenate([lo0, *extra_lo])
+            hi = np.concatenate([hi0, *extra_hi])
+            t_r = time.perf_counter()
+            status, x, y, n_it = _ipm(a, lo, hi, c, clo, chi, tol, ipm_settings)
+            t_ipm = time.perf_counter() - t_r
+            stats.iterations += n_it
+            if status not in ("Solved", "AlmostSolved"):
+                if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
+                    _raise_scenario_infeasible(data, pool)
+                raise SolverError(f"day-ahead LP (interior point): status '{status}'",
+                                  status=status)
+            p = np.clip(x[:T], p_lo, p_hi)
+            mu = np.stack([y[roff[s] : roff[s] + T] for s in range(S)])
+            mu = np.clip(mu, -w_disp[:, None], w_disp[:, None])
+            res = pool.certify(p, mu, p_lo, p_hi)
+            bad = [r for r in res if not _optimal(r[1])]
             if bad:
-                pool.close()
-                _raise_infeasible(data, bad[0], "(scenario subproblem)")
-            f = np.array([r[1] for r in res])
-            G = np.stack([r[2] for r in res])
-            add_cuts(f, G, xk)
-            return f, G
-
-        def lower_bound():
-            st = _run(lpm)
-            if not _optimal(st):
-                raise SolverError(f"Benders master: HiGHS status '{st}'", status=st)
-            return float(lpm.getInfo().objective_function_value)
-
-        f, G = evaluate(x)
-        center, f_center = x.copy(), float(f.sum())
-        gnorm = float(np.linalg.norm(G.sum(0)))
-        u = max(gnorm, 1e-3) / max(10.0 * np.sqrt(T), 1.0)
-        set_prox(u, center)
-        lb = 0.0
-        for it in range(max_iter):
-            stats.iterations = it + 1
-            status = _run(qp)
-            if not _optimal(status):
-                raise SolverError(f"Benders master QP: HiGHS status '{status}'", status=status)
-            sol = np.asarray(qp.getSolution().col_value)
-            x_new = sol[:T]
-            model = float(sol[T:].sum())
-            delta = f_center - model
-            scale = max(abs(f_center), 1.0)
-            if delta <= 0.5 * tol_rel * scale or it % 10 == 9:
-                lb = max(lb, lower_bound())
-                if (f_center - lb) <= tol_rel * scale:
-                    break
-            f, G = evaluate(x_new)
-            f_new = float(f.sum())
-            if f_new <= f_center - 0.1 * delta:
-                if f_new <= f_center - 0.5 * delta:
-                    u *= 0.5
-                center, f_center = x_new.copy(), f_new
-            else:
-                u *= 1.5
-            set_prox(u, center)
-            stats.history.append((it + 1, f_center, lb, u))
+                _raise_scenario_infeasible(data, pool, bad[0][0], bad[0][1])
+            ub = float(sum(r[2] for r in res))
+            r_sum = mu.sum(0)
+            lb = float(sum(r[3] for r in res)) - float(
+                np.sum(np.where(r_sum > 0, r_sum * p_hi, r_sum * p_lo)))
+            # (round, upper, lower, IPM iterations, IPM wall [s], certificate wall [s])
+            stats.history.append((rnd + 1, ub, lb, n_it, t_ipm, time.perf_counter() - t_r - t_ipm))
             if progress is not None:
-                progress(it + 1, f_center, lb)
-        best_x, best_ub = center, f_center
-        # final: evaluate at the best point so that the returned columns belong to it
-        res = pool.solve(best_x)
-        f = np.array([r[1] for r in res])
-        best_ub = float(f.sum())
+                progress(rnd + 1, ub, lb)
+            if best is None or ub < best[1]:
+                best = (p.copy(), ub)
+            stats.lower_bound = max(stats.lower_bound, lb) if rnd else lb
+            if best[1] - stats.lower_bound <= tol_rel * max(abs(best[1]), 1.0):
+                break
+            xs = _split(x, blocks, offs, T)
+            added = 0
+            for s, blk in enumerate(blocks):
+                rb = lazy_rows(data, s, blk, xs[s], margin=0.02)
+                if rb is None:
+                    continue
+                m = rb.a.tocoo()
+                newc = np.where(m.col < T, m.col, m.col - T + offs[s])
+                extra_a.append(sp.csr_matrix((m.data, (m.row, newc)), shape=(m.shape[0], c.size)))
+                extra_lo.append(rb.lo)
+                extra_hi.append(rb.hi)
+                for fi in np.unique(rb.family):
+                    lazy_count[LAZY_FAMILIES[fi]] += int((rb.family == fi).sum())
+                added += rb.n
+            if added == 0:
+                tol = max(tol * 0.01, 1e-12)
+        if best[0] is not p:  # the returned columns must belong to the best plan
+            pool.certify(best[0], np.zeros((S, T)), best[0], best[0])
         got = pool.results()
-        blocks = pool.blocks(data)
-    finally:
-        pool.close()
     stats.solve_s = time.perf_counter() - t1
-    stats.status = "Optimal" if (best_ub - lb) <= tol_rel * max(abs(best_ub), 1.0) else "gap"
-    stats.objective = best_ub
-    stats.lower_bound = lb
-    stats.gap_rel = (best_ub - lb) / max(abs(best_ub), 1.0)
-    xs = [r[0] for r in got]
-    lazy = {f: sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
-    stats.lazy_rows = lazy
+    ub = best[1]
+    stats.objective = ub
+    stats.gap_rel = (ub - stats.lower_bound) / max(abs(ub), 1.0)
+    stats.status = "Optimal" if stats.gap_rel <= tol_rel else "gap"
+    stats.lazy_rows = {f: lazy_count[f] + sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
     stats.n_subsolves = int(sum(r[2] for r in got))
-    stats.n_cols = int(sum(b.c.size - T for b in blocks) + T)
-    stats.n_rows = int(sum(b.a.shape[0] for b in blocks) + sum(lazy.values()))
-    stats.nnz = int(sum(b.a.nnz for b in blocks))
-    return LpSolution(best_x.copy(), xs, blocks, best_ub, stats)
+    stats.n_cols = int(c.size)
+    stats.n_rows = int(a.shape[0])
+    stats.nnz = int(a.nnz)
+    return LpSolution(best[0].copy(), [r[0] for r in got], blocks, ub, stats)
+
+
+def _raise_scenario_infeasible(data, pool, s=None, status="Infeasible"):
+    """Close the workers, find an infeasible scenario (if not given) and raise SolverError."""
+    pool.close()
+    if s is None:
+        for k in range(data.n_scenarios):
+            one = _scenario_data(data, k)
+            try:
+                _solve_monolithic_raw(one, check=False)
+            except SolverError:
+                s = k
+                break
+    if s is None:
+        raise SolverError("day-ahead LP infeasible (interior point) but no scenario alone is",
+                          status=status)
+    one = _scenario_data(data, s)
+    fam = diagnose_infeasible(one)
+    hint = f"; it becomes feasible without the '{fam}' constraints" if fam else ""
+    raise SolverError(f"day-ahead LP: scenario {s} is infeasible{hint}", family=fam,
+                      status=status)
+
+
+#: Scenario count from which ``solve(method="auto")`` uses :func:`solve_decomposed`.
+AUTO_DECOMPOSED_FROM = 4
 
 
 def solve(data: ProblemData, method: str = "auto", **kw) -> LpSolution:
     """Solve the dispatch LP: ``monolithic``, ``decomposed`` or ``auto`` (by size)."""
     if method == "auto":
-        method = "monolithic" if data.n_scenarios <= 4 else "decomposed"
+        method = "monolithic" if data.n_scenarios < AUTO_DECOMPOSED_FROM else "decomposed"
     if method == "monolithic":
         return solve_monolithic(data, options=kw.get("options"))
+    if method != "decomposed":
+        raise ValueError(f"unknown method '{method}'")
     return solve_decomposed(data, **kw)
