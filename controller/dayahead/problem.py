@@ -376,7 +376,7 @@ def build_block(data: ProblemData, s: int) -> Block:
     if "station_limit" not in data.disabled:
         for si, st in enumerate(data.evcs):
             cap = np.zeros(T)
-            for pc, _uc, _sc, evw in ev_cols:
+            for _pc, _uc, _sc, evw in ev_cols:
                 if evw.station == si:
                     cap[evw.k0 : evw.k1] += evw.p_max_kw
             tt = np.flatnonzero(cap > st.p_max_kw + 1e-9)
@@ -436,7 +436,7 @@ def _grid_rows(blk, s, t_sel, coef_p, coef_q, n_cols):
     ends = np.searchsorted(it, t_sel, side="right")
     counts = ends - starts
     r = np.repeat(np.arange(t_sel.size), counts)
-    pos = np.concatenate([np.arange(a, b) for a, b in zip(starts, ends)]) if r.size else np.zeros(0, int)
+    pos = np.concatenate([np.arange(a, b) for a, b in zip(starts, ends, strict=True)]) if r.size else np.zeros(0, int)
     j = order[pos]
     bus = blk.inj_bus[j]
     v = np.where(blk.inj_kind[j] == 0, coef_p[r, bus], coef_q[r, bus]) * blk.inj_sign[j]
@@ -550,7 +550,6 @@ def lazy_rows(data: ProblemData, s: int, blk: Block, x: np.ndarray, margin: floa
 
 def all_lazy_rows(data: ProblemData, s: int, blk: Block) -> RowBatch | None:
     """Every row of the lazy families (the full problem), e.g. for the reference solve."""
-    T = data.n_slots
     # evaluate at a point where everything counts as binding: margin huge
     x = np.zeros(blk.c.size)
     return lazy_rows(data, s, blk, x, margin=1e9)
@@ -686,7 +685,6 @@ def _raise_infeasible(data: ProblemData, status: str, where: str):
 # --------------------------------------------------------------------------------------------
 def _stack(blocks: list[Block], T: int, extra: list[RowBatch | None] | None = None):
     """Stack scenario blocks around the shared first T columns."""
-    S = len(blocks)
     offs = [T]
     for b in blocks:
         offs.append(offs[-1] + b.c.size - T)

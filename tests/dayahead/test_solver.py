@@ -1,0 +1,133 @@
+"""The fast day-ahead LP path (IPM + exact certificate) against the monolithic HiGHS optimum."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.dayahead.problem import (
+    BessParams,
+    EvcsParams,
+    max_violation,
+    solve,
+    solve_decomposed,
+    solve_monolithic,
+)
+from controller.errors import SolverError
+
+sys.path.insert(0, str(Path(__file__).parent))
+from synth import synthetic_data  # noqa: E402
+
+T = 48
+TOL = 1e-6  # feasibility of a returned point [kW, SoC]
+
+
+def tight_bess(**kw):
+    """Small batteries: the SoC bounds bind."""
+    bess = [BessParams("B1", 0, 30.0, 20.0, 0.1, 0.9, 0.5),
+            BessParams("B2", 1, 10.0, 10.0, 0.1, 0.9, 0.5)]
+    return synthetic_data(S=5, T=T, seed=3, bess=bess, **kw)
+
+
+def tight_station(**kw):
+    """Low station limits with 150 kW plugs: the station rows bind."""
+    evcs = [EvcsParams("EVCS1", 0, 40.0, 2, 2), EvcsParams("EVCS2", 1, 10.0, 2, 2)]
+    return synthetic_data(S=4, T=T, seed=5, evcs=evcs, **kw)
+
+
+INSTANCES = {
+    "base": lambda: synthetic_data(S=5, T=T, seed=1),
+    "tight_bess": tight_bess,
+    "tight_station": tight_station,
+    "fewer_ev_scenarios": lambda: synthetic_data(S=6, T=T, seed=2, n_ev_scen=2),
+}
+
+
+def _assert_feasible(data, sol):
+    """Every base row, column bound and lazy row of the full LP holds at the returned point."""
+    for s, (blk, x) in enumerate(zip(sol.blocks, sol.x, strict=True)):
+        ax = blk.a @ x
+        assert np.all(ax >= blk.row_lo - TOL) and np.all(ax <= blk.row_hi + TOL)
+        assert np.all(x >= blk.col_lo - TOL) and np.all(x <= blk.col_hi + TOL)
+        assert np.allclose(x[: data.n_slots], sol.p_disp_kw, atol=TOL)
+        assert max(max_violation(data, s, blk, x).values()) <= TOL
+
+
+@pytest.mark.parametrize("name", sorted(INSTANCES))
+def test_decomposed_matches_monolithic(name):
+    data = INSTANCES[name]()
+    ref = solve_monolithic(data)
+    sol = solve_decomposed(data, n_workers=2)
+    assert sol.objective == pytest.approx(ref.objective, rel=1e-5)
+    # certified: gap within tolerance and the lower bound is valid (<= the true optimum)
+    st = sol.stats
+    assert st.gap_rel <= 1e-4
+    assert st.lower_bound <= ref.objective * (1 + 1e-6) + 1e-6
+    assert st.objective - st.lower_bound <= 1e-4 * abs(st.objective) + 1e-6
+    _assert_feasible(data, sol)
+    # the returned plan achieves the objective when it is fixed
+    fixed = solve_monolithic(replace(data, p_disp_fixed=sol.p_disp_kw))
+    assert fixed.objective == pytest.approx(sol.objective, rel=1e-6)
+    assert not mp.active_children()
+
+
+def test_tight_instances_bind():
+    """The tight variants really exercise the SoC bounds and the station limit."""
+    data = tight_bess()
+    sol = solve_decomposed(data, n_workers=1)
+    soc = np.concatenate([sol.column(s, f"bess{b}_soc") for s in range(data.n_scenarios)
+                          for b in range(2)])
+    assert np.isclose(soc, 0.1, atol=1e-6).any() or np.isclose(soc, 0.9, atol=1e-6).any()
+
+    data = tight_station()
+    sol = solve_decomposed(data, n_workers=1)
+    hit = False
+    for s in range(data.n_scenarios):
+        tot = np.zeros(T)
+        for j, w in enumerate(data.ev[s]):
+            if w.station == 1:
+                tot[w.k0 : w.k1] += sol.column(s, f"ev{j}_p")
+        hit |= bool(np.isclose(tot, 10.0, atol=1e-6).any())
+        assert tot.max() <= 10.0 + TOL
+    assert hit
+
+
+def test_in_process_and_workers_agree():
+    data = synthetic_data(S=4, T=T, seed=7)
+    one = solve_decomposed(data, n_workers=1)
+    two = solve_decomposed(data, n_workers=2)
+    assert one.objective == pytest.approx(two.objective, rel=1e-6)
+    assert not mp.active_children()
+
+
+def test_fixed_plan_is_kept():
+    data = synthetic_data(S=4, T=T, seed=8)
+    plan = np.full(T, 15.0)
+    sol = solve_decomposed(replace(data, p_disp_fixed=plan))
+    assert np.allclose(sol.p_disp_kw, plan)
+    ref = solve_monolithic(replace(data, p_disp_fixed=plan))
+    assert sol.objective == pytest.approx(ref.objective, rel=1e-6)
+    assert sol.stats.gap_rel <= 1e-4
+
+
+def test_auto_picks_the_fast_path_by_size():
+    data = synthetic_data(S=5, T=T, seed=9)
+    assert solve(data).stats.method.startswith("ipm")
+    small = synthetic_data(S=2, T=T, seed=9)
+    assert solve(small).stats.method.startswith("monolithic")
+    assert not mp.active_children()
+
+
+def test_infeasible_raises_with_family_and_joins_workers():
+    bad = [BessParams("B1", 0, 300.0, 150.0, 0.1, 0.9, 0.95),  # terminal SoC >= 0.95 > max
+           BessParams("B2", 1, 25.0, 25.0, 0.1, 0.9, 0.5)]
+    data = synthetic_data(S=4, T=T, seed=4, bess=bad)
+    with pytest.raises(SolverError) as err:
+        solve_decomposed(data, n_workers=2)
+    assert err.value.family == "soc_terminal"
+    assert not mp.active_children()
