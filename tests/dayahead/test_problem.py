@@ -547,14 +547,16 @@ def test_cvxpy_formulation_agrees(case, solve_cvxpy):
 
 
 def test_auto_solve_decomposes_many_scenarios_to_the_same_optimum():
-    """S = 5 goes to the Benders solver: its certified gap holds against the monolithic LP."""
+    """S = 5 goes to the decomposed solver: its certified gap holds against the monolithic LP
+    and its point is feasible and costed as our own formula says."""
     data = synthetic_data(S=5, T=24, seed=2, weights=np.array([0.3, 0.25, 0.2, 0.15, 0.1]))
     ref = solve_monolithic(data, lazy=False)
     sol = solve(data)
-    assert sol.stats.method.startswith("benders")
+    assert not sol.stats.method.startswith("monolithic")
     assert sol.stats.gap_rel <= 1e-4
-    assert ref.objective * (1 - 1e-9) <= sol.objective <= ref.objective * (1 + 1e-4) + 1e-9
-    assert sol.stats.lower_bound <= ref.objective * (1 + 1e-9) + 1e-9
+    # both points are feasible within HiGHS' primal tolerance (1e-7): not below by more
+    assert ref.objective * (1 - 1e-7) <= sol.objective <= ref.objective * (1 + 1e-4)
+    assert sol.stats.lower_bound <= ref.objective * (1 + 1e-7)
     _assert_feasible(data, sol)
     assert _expected_cost(data, sol) == pytest.approx(sol.objective, rel=1e-6)
 
