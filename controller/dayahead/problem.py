@@ -12,11 +12,13 @@ an independent LP (:func:`build_block`), so the problem is a two-stage stochasti
 
 - :func:`solve_monolithic`: every scenario block stacked around the shared ``p_disp`` columns,
   one HiGHS solve (for small instances, tests and the reference optimum);
-- :func:`solve_decomposed`: multi-cut Benders (L-shaped) decomposition. The master holds
-  ``p_disp`` and one epigraph variable per scenario; each scenario LP is a persistent HiGHS
-  model whose ``p_disp`` columns are fixed to the master's trial point. Their reduced costs are
-  exactly the subgradient of the scenario's recourse function, so each solve yields a cut.
-  Subproblems are re-solved warm (dual simplex from the previous basis).
+- :func:`solve_decomposed`: Clarabel's interior point on the same stacked LP gives a
+  near-optimal plan and the duals of every scenario's tracking rows; an EXACT certificate
+  follows from the scenario LPs alone (persistent HiGHS models, split over forked workers):
+  their sum at the fixed plan is an upper bound, the Lagrangian of the plan copies priced
+  with the IPM duals a lower bound. (Multi-cut Benders was tried and dropped: with the L1
+  tracking term on a 288-dimensional first stage it had not converged after 300 iterations
+  on 10 scenarios.)
 
 Equality-defined quantities are eliminated: the GCP powers ``p0, q0`` and the voltages and
 currents are affine in the decisions given the LOPF, so they are substituted, never variables.
@@ -25,6 +27,10 @@ Rows of the families that rarely bind (BESS converter polygon, voltage and curre
 GCP transformer polygon and minimum power factor) are generated LAZILY: a solution is checked
 against every row of the full problem and only violated or nearly binding rows are added before
 re-solving warm. A returned solution satisfies every row of the full LP (within ``feas_tol``).
+
+Measured (2 shared cores, synthetic ELL-like days, T = 288): S = 10 monolithic 6.4 s,
+decomposed 6.4 s; S = 25 decomposed 16 s (IPM 11 s, certificate 3.4 s) vs monolithic simplex
+about 40 s; S = 75 decomposed 93 s (the IPM grows faster than linearly in S). Gap <= 1e-6.
 """
 
 from __future__ import annotations
