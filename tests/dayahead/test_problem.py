@@ -34,6 +34,7 @@ from synth import synthetic_data  # noqa: E402
 
 BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 TOL = 1e-6  # [kW, kvar, pu, A] feasibility tolerance of a returned point (HiGHS: 1e-7)
+SOC_TOL = 1e-7  # [-] SoC bounds: HiGHS' primal tolerance on the SoC columns
 
 
 # --------------------------------------------------------------------------------------------
@@ -170,9 +171,9 @@ def _assert_feasible(data: ProblemData, sol, tol: float = TOL) -> None:
             p, q, soc = x["p_bess"][b], x["q_bess"][b], x["soc"][b]
             assert np.abs(p).max() <= bp.s_kva + tol
             assert np.hypot(p, q).max() <= bp.s_kva * (1 + 1e-9) + tol
-            assert soc.min() >= bp.soc_min - 1e-9 and soc.max() <= bp.soc_max + 1e-9
+            assert soc.min() >= bp.soc_min - SOC_TOL and soc.max() <= bp.soc_max + SOC_TOL
             if data.bess_soc_terminal:
-                assert soc[-1] >= max(bp.soc_init, bp.soc_min) - 1e-9
+                assert soc[-1] >= max(bp.soc_init, bp.soc_min) - SOC_TOL
         for w, p, soc_dep in zip(data.ev[s], x["ev_p"], x["ev_soc_dep"], strict=True):
             assert p.min() >= -tol and (p - w.p_max_kw).max() <= tol
             assert soc_dep <= 1.0 + 1e-9
