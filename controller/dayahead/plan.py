@@ -278,6 +278,9 @@ def _injections(sol: lp.LpSolution, S: int, T: int, n_c: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 ProgressFn = Callable[[str], None]
 
+#: Certified relative LP gap accepted for a LOPF iteration warm-started from the previous one.
+WARM_GAP_REL = 1e-3
+
 
 def solve_dispatch(
     cfg,
@@ -322,7 +325,6 @@ def solve_dispatch(
 
     p_op, q_op = p_unc_kw, q_unc_kvar
     lf = None
-    p_disp0 = None
     sol = None
     for it in range(1, da.lopf_max_iter + 1):
         t0 = time.perf_counter()
@@ -333,7 +335,11 @@ def solve_dispatch(
             ev=windows if control_ev else [[] for _ in range(S)], grid=g,
             )
         t0 = time.perf_counter()
-        kw = {"p_disp0": p_disp0} if (p_disp0 is not None and method != "monolithic") else {}
+        kw = {}
+        if sol is not None and sol.duals is not None:
+            # the previous plan and multipliers: certified on the new coefficients first;
+            # the interior point only runs when their gap exceeds WARM_GAP_REL
+            kw = {"warm": (sol.p_disp_kw, sol.duals), "warm_tol_rel": WARM_GAP_REL}
         sol = lp.solve(data, method=method, **kw)
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
@@ -361,7 +367,8 @@ def solve_dispatch(
         dp = float(np.max(np.abs(lf.p_gcp_kw - p0_lopf)))
         iterations.append({"iteration": it, "objective": sol.objective, "v_mismatch_pu": dv,
                            "p_gcp_mismatch_kw": dp, "lp_status": sol.stats.status,
-                           "lp_gap_rel": sol.stats.gap_rel})
+                           "lp_gap_rel": sol.stats.gap_rel, "lp_method": sol.stats.method,
+                           "lp_s": sol.stats.build_s + sol.stats.solve_s})
         say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
             f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW")
         if dv < da.lopf_tol_pu:
@@ -371,7 +378,6 @@ def solve_dispatch(
                      "between equivalent optima)", dv)
             break
         p_op, q_op = p_tot, q_tot
-        p_disp0 = sol.p_disp_kw
     else:
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
                     da.lopf_max_iter, iterations[-1]["v_mismatch_pu"])

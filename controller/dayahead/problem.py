@@ -654,6 +654,8 @@ class LpSolution:
     blocks: list[Block]
     objective: float
     stats: SolveStats
+    #: multipliers (S, T) of the plan copies that certify the lower bound (decomposed solve)
+    duals: np.ndarray | None = None
 
     def column(self, s: int, name: str) -> np.ndarray:
         return self.x[s][self.blocks[s].layout[name]]
@@ -1048,6 +1050,8 @@ def solve_decomposed(
     ipm_settings: dict | None = None,
     options: dict | None = None,
     progress=None,
+    warm: tuple | None = None,
+    warm_tol_rel: float | None = None,
 ) -> LpSolution:
     """Interior point on the whole LP, then an exact certificate from the scenario LPs.
 
@@ -1070,6 +1074,9 @@ def solve_decomposed(
     ipm_tol : initial Clarabel tolerance (gap and feasibility).
     ipm_settings : further ``clarabel.DefaultSettings`` attributes.
     progress : callable(round, upper, lower), called after each round.
+    warm : (plan (T,), duals (S, T)) of a nearby LP (e.g. the previous LOPF iteration's
+        ``LpSolution.p_disp_kw`` and ``.duals``): they are certified first, and when their
+        gap is within ``warm_tol_rel`` (default ``tol_rel``) no interior point is run.
 
     Returns
     -------
@@ -1093,9 +1100,30 @@ def solve_decomposed(
     stats.build_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     best = None
+    best_mu = None
+    a = a0
+    stats.lower_bound = -np.inf
     with _Pool(data, n_workers, options) as pool:
         tol = ipm_tol
-        for rnd in range(max_rounds):
+        if warm is not None:
+            p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
+            mu = np.clip(np.asarray(warm[1], float), -w_disp[:, None], w_disp[:, None])
+            t_r = time.perf_counter()
+            res = pool.certify(p, mu, p_lo, p_hi)
+            bad = [r for r in res if not _optimal(r[1])]
+            if bad:
+                _raise_scenario_infeasible(data, pool, bad[0][0], bad[0][1])
+            ub = float(sum(r[2] for r in res))
+            r_sum = mu.sum(0)
+            lb = float(sum(r[3] for r in res)) - float(
+                np.sum(np.where(r_sum > 0, r_sum * p_hi, r_sum * p_lo)))
+            stats.history.append((0, ub, lb, 0, 0.0, time.perf_counter() - t_r))
+            best, best_mu, stats.lower_bound = (p.copy(), ub), mu, lb
+            if progress is not None:
+                progress(0, ub, lb)
+        wtol = tol_rel if warm_tol_rel is None else warm_tol_rel
+        warm_ok = best is not None and best[1] - stats.lower_bound <= wtol * max(abs(best[1]), 1)
+        for rnd in range(0 if warm_ok else max_rounds):
             a = sp.vstack([a0, *extra_a]).tocsr() if extra_a else a0
             lo = np.concatenate([lo0, *extra_lo])
             hi = np.concatenate([hi0, *extra_hi])
@@ -1124,8 +1152,8 @@ def solve_decomposed(
             if progress is not None:
                 progress(rnd + 1, ub, lb)
             if best is None or ub < best[1]:
-                best = (p.copy(), ub)
-            stats.lower_bound = max(stats.lower_bound, lb) if rnd else lb
+                best, best_mu = (p.copy(), ub), mu
+            stats.lower_bound = max(stats.lower_bound, lb)
             if best[1] - stats.lower_bound <= tol_rel * max(abs(best[1]), 1.0):
                 break
             xs = _split(x, blocks, offs, T)
@@ -1151,13 +1179,13 @@ def solve_decomposed(
     ub = best[1]
     stats.objective = ub
     stats.gap_rel = (ub - stats.lower_bound) / max(abs(ub), 1.0)
-    stats.status = "Optimal" if stats.gap_rel <= tol_rel else "gap"
+    stats.status = "Optimal" if stats.gap_rel <= max(tol_rel, warm_tol_rel or 0.0) else "gap"
     stats.lazy_rows = {f: lazy_count[f] + sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
     stats.n_subsolves = int(sum(r[2] for r in got))
     stats.n_cols = int(c.size)
     stats.n_rows = int(a.shape[0])
     stats.nnz = int(a.nnz)
-    return LpSolution(best[0].copy(), [r[0] for r in got], blocks, ub, stats)
+    return LpSolution(best[0].copy(), [r[0] for r in got], blocks, ub, stats, duals=best_mu)
 
 
 def _raise_scenario_infeasible(data, pool, s=None, status="Infeasible"):

@@ -131,3 +131,23 @@ def test_infeasible_raises_with_family_and_joins_workers():
         solve_decomposed(data, n_workers=2)
     assert err.value.family == "soc_terminal"
     assert not mp.active_children()
+
+
+def test_warm_start_certificate_is_valid_and_skips_the_ipm_when_tight():
+    """The previous plan and multipliers: on the same LP they certify it without an interior
+    point; on a changed LP (as between LOPF iterations) their bounds still bracket the optimum,
+    and when the gap is too wide the interior point runs and reaches the optimum."""
+    d = synthetic_data(S=5, T=T, seed=2)
+    first = solve_decomposed(d, n_workers=1)
+    assert first.duals is not None and first.duals.shape == (5, T)
+    same = solve_decomposed(d, n_workers=1, warm=(first.p_disp_kw, first.duals))
+    assert [h[0] for h in same.stats.history] == [0]  # certified, no interior point run
+    assert same.objective == pytest.approx(first.objective, rel=1e-6)
+    g = d.grid
+    d2 = replace(d, grid=replace(g, p0_c=g.p0_c * 1.002, dp0_dp=g.dp0_dp * 1.001))
+    ref = solve_monolithic(d2).objective
+    warm = solve_decomposed(d2, n_workers=1, warm=(first.p_disp_kw, first.duals))
+    ub0, lb0 = warm.stats.history[0][1:3]
+    assert lb0 <= ref + 1e-6 * abs(ref) and ub0 >= ref - 1e-6 * abs(ref)
+    assert len(warm.stats.history) >= 2  # the warm gap was too wide: the IPM ran
+    assert warm.objective == pytest.approx(ref, rel=1e-5)

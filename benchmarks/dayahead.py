@@ -1,0 +1,122 @@
+"""Benchmark: the day-ahead plan on ELL for 75, 125 and 250 scenarios, against cvxpy + HiGHS.
+
+Each size runs in a fresh subprocess (so that its peak memory is its own) and reports the
+wall time split into forecast, sensitivity coefficients, LP build, LP solve (HiGHS) and the
+true load-flow check, with the number of LOPF iterations and the peak resident memory.
+
+The peer: the LP of the last LOPF iteration built and solved through cvxpy (the same model
+written independently in ``benchmarks/_dayahead_cvxpy.py``, every row, HiGHS as solver),
+against our build + solve of that same LP, in the same run. The cvxpy solve gets a time limit
+(``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
+
+Run: ``python benchmarks/dayahead.py [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]``.
+Targets: 125 scenarios x 288 slots under 60 s and 4 GB; >= 3x faster than cvxpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+
+def one_size(spec: str, day: str, peer: bool, peer_limit_s: float) -> dict:
+    from controller.config import load_config
+    from controller.dayahead import problem as lp
+    from controller.dayahead.plan import make_plan
+    from controller.forecast.scenarios import build_scenarios
+    from controller.paths import CONFIG_DIR
+
+    n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
+    cfg = load_config(CONFIG_DIR / "ell.yaml")
+    t0 = time.perf_counter()
+    scen = build_scenarios(cfg, dt.date.fromisoformat(day), n_ev, n_load, n_pv)
+    t_fc = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    plan = make_plan(cfg, scen)
+    t_plan = time.perf_counter() - t1
+    out = {"spec": spec, "scenarios": scen.n_scenarios, "slots": len(scen.times),
+           "forecast_s": t_fc, **{f"{k}_s": v for k, v in plan.timings_s.items()},
+           "plan_s": t_plan, "total_s": t_fc + t_plan, "lopf_iterations": len(plan.iterations),
+           "lp_method": plan.stats.get("method"), "lp_gap": plan.stats.get("gap_rel"),
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if peer:
+        from _dayahead_cvxpy import solve_cvxpy
+
+        data = plan.problem
+        t2 = time.perf_counter()
+        ours = lp.solve(data)
+        out["ours_lp_s"] = time.perf_counter() - t2
+        out["ours_objective"] = ours.objective
+        try:
+            res = solve_cvxpy(data, solver_options={"time_limit": peer_limit_s})
+            out["cvxpy_s"] = res["build_s"] + res["solve_s"]
+            out["cvxpy_build_s"] = res["build_s"]
+            out["cvxpy_objective"] = res["objective"]
+            out["cvxpy_status"] = res.get("status", "")
+        except TypeError:  # older peer signature without solver options
+            res = solve_cvxpy(data)
+            out["cvxpy_s"] = res["build_s"] + res["solve_s"]
+            out["cvxpy_build_s"] = res["build_s"]
+            out["cvxpy_objective"] = res["objective"]
+            out["cvxpy_status"] = res.get("status", "")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="5x5x1,5x5x3,5x5x5,10x5x5")
+    ap.add_argument("--peer-sizes", default="5x5x1")
+    ap.add_argument("--peer-limit-s", type=float, default=600.0)
+    ap.add_argument("--day", default="2016-06-16")
+    ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s)))
+        return 0
+    peers = set(filter(None, args.peer_sizes.split(",")))
+    rows = []
+    for spec in args.sizes.split(","):
+        cmd = [sys.executable, __file__, "--one", spec, "--day", args.day,
+               "--peer-limit-s", str(args.peer_limit_s)] + (["--peer"] if spec in peers else [])
+        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if res.returncode != 0:
+            print(f"{spec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
+            return 1
+        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+        r = rows[-1]
+        print(f"{spec:>8} ({r['scenarios']:3d} scen x {r['slots']} slots): total "
+              f"{r['total_s']:6.1f} s = forecast {r['forecast_s']:.1f} + coefficients "
+              f"{r['coefficients_s']:.1f} + LP build {r['lp_build_s']:.1f} + HiGHS "
+              f"{r['lp_solve_s']:.1f} + load flow {r['loadflow_s']:.1f}; LOPF iterations "
+              f"{r['lopf_iterations']}; LP {r['lp_method']}; peak RSS {r['peak_rss_mb']:.0f} MB",
+              flush=True)
+        if "cvxpy_s" in r:
+            limited = r["cvxpy_s"] >= 0.98 * args.peer_limit_s or r.get("cvxpy_status") not in (
+                "optimal", "")
+            ratio = r["cvxpy_s"] / r["ours_lp_s"]
+            print(f"{'':>8} one LP: ours {r['ours_lp_s']:.1f} s (objective "
+                  f"{r['ours_objective']:.6f}) vs cvxpy+HiGHS {r['cvxpy_s']:.1f} s (build "
+                  f"{r['cvxpy_build_s']:.1f} s, status {r.get('cvxpy_status')}, objective "
+                  f"{r['cvxpy_objective']:.6f}): ratio {'>' if limited else ''}{ratio:.1f}x",
+                  flush=True)
+    for r in rows:
+        if r["scenarios"] == 125:
+            ok = r["total_s"] < 60 and r["peak_rss_mb"] < 4096
+            print(f"target 125 scenarios < 60 s and < 4 GB: {'met' if ok else 'NOT met'} "
+                  f"({r['total_s']:.1f} s, {r['peak_rss_mb']:.0f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
