@@ -493,7 +493,17 @@ def lazy_rows(data: ProblemData, s: int, blk: Block, x: np.ndarray, margin: floa
         if name not in fam or xc is None:
             continue
         val = xc[s] + np.einsum("tnc,tc->tn", kp[s], P) + np.einsum("tnc,tc->tn", kq[s], Q)
+        n_x = val.shape[1]
+        # a missing limit is an infinite one; the relative margin and tolerance need a
+        # finite scale: the range of the two limits, else the finite one, else 1
+        xhi = np.broadcast_to(np.inf if xhi is None else np.asarray(xhi, float), (n_x,))
+        if xlo is not None:
+            xlo = np.broadcast_to(np.asarray(xlo, float), (n_x,))
         span = np.abs(xhi) if xlo is None else (xhi - xlo)
+        if xlo is not None:
+            span = np.where(np.isfinite(span), span, np.where(np.isfinite(xhi), np.abs(xhi),
+                                                               np.abs(xlo)))
+        span = np.where(np.isfinite(span), span, 1.0)
         tol = FEAS_TOL * np.maximum(span, 1e-3)
         viol = val > xhi - margin * span + tol
         if xlo is not None:

@@ -562,11 +562,6 @@ def test_auto_solve_decomposes_many_scenarios_to_the_same_optimum():
     assert _expected_cost(data, sol) == pytest.approx(sol.objective, rel=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "problem.py lazy_rows (~l.490): span = v_max - v_min is inf for v_max = inf, so "
-    "tol = inf and no voltage row is ever generated (v_min ignored, even with lazy=False); "
-    "v_max_pu = None raises TypeError. Fix: default a None limit to +-inf per n_x and use "
-    "span = np.where(np.isfinite(span), span, 1.0)"))
 @pytest.mark.parametrize("v_max", [np.inf, None])
 @pytest.mark.parametrize("lazy", [True, False])
 def test_one_sided_voltage_limit_is_kept(v_max, lazy):
