@@ -1051,6 +1051,23 @@ def _ipm(a, lo, hi, c, clo, chi, tol, settings=None):
     return status, np.asarray(sol.x), y, int(sol.iterations)
 
 
+def _certificate(data, pool, p, mu, p_lo, p_hi) -> tuple[float, float]:
+    """Exact bounds at plan ``p`` with multipliers ``mu`` (S, T): (upper, lower).
+
+    Upper: the scenario LPs with the plan fixed. Lower: the Lagrangian of the plan copies,
+    ``sum_s min (f_s + mu_s . p_s) + min_p (-sum_s mu_s) . p`` over the box [p_lo, p_hi].
+    """
+    res = pool.certify(p, mu, p_lo, p_hi)
+    bad = [r for r in res if not _optimal(r[1])]
+    if bad:
+        _raise_scenario_infeasible(data, pool, bad[0][0], bad[0][1])
+    ub = float(sum(r[2] for r in res))
+    r_sum = mu.sum(0)
+    lb = float(sum(r[3] for r in res)) - float(np.sum(np.where(r_sum > 0, r_sum * p_hi,
+                                                               r_sum * p_lo)))
+    return ub, lb
+
+
 def solve_decomposed(
     data: ProblemData,
     tol_rel: float = 1e-4,
@@ -1119,14 +1136,7 @@ def solve_decomposed(
             p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
             mu = np.clip(np.asarray(warm[1], float), -w_disp[:, None], w_disp[:, None])
             t_r = time.perf_counter()
-            res = pool.certify(p, mu, p_lo, p_hi)
-            bad = [r for r in res if not _optimal(r[1])]
-            if bad:
-                _raise_scenario_infeasible(data, pool, bad[0][0], bad[0][1])
-            ub = float(sum(r[2] for r in res))
-            r_sum = mu.sum(0)
-            lb = float(sum(r[3] for r in res)) - float(
-                np.sum(np.where(r_sum > 0, r_sum * p_hi, r_sum * p_lo)))
+            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
             stats.history.append((0, ub, lb, 0, 0.0, time.perf_counter() - t_r))
             best, best_mu, stats.lower_bound = (p.copy(), ub), mu, lb
             if progress is not None:
@@ -1149,14 +1159,7 @@ def solve_decomposed(
             p = np.clip(x[:T], p_lo, p_hi)
             mu = np.stack([y[roff[s] : roff[s] + T] for s in range(S)])
             mu = np.clip(mu, -w_disp[:, None], w_disp[:, None])
-            res = pool.certify(p, mu, p_lo, p_hi)
-            bad = [r for r in res if not _optimal(r[1])]
-            if bad:
-                _raise_scenario_infeasible(data, pool, bad[0][0], bad[0][1])
-            ub = float(sum(r[2] for r in res))
-            r_sum = mu.sum(0)
-            lb = float(sum(r[3] for r in res)) - float(
-                np.sum(np.where(r_sum > 0, r_sum * p_hi, r_sum * p_lo)))
+            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
             # (round, upper, lower, IPM iterations, IPM wall [s], certificate wall [s])
             stats.history.append((rnd + 1, ub, lb, n_it, t_ipm, time.perf_counter() - t_r - t_ipm))
             if progress is not None:
