@@ -179,7 +179,7 @@ def solve_cvxpy(data: ProblemData, solver: str = "HIGHS", solver_options: dict |
 
     Returns
     -------
-    dict with ``objective`` (nan without a solution), ``p_disp_kw`` (T,) [kW], ``build_s``
+    dict with ``objective`` (nan unless cvxpy reports an optimum), ``p_disp_kw`` (T,) [kW], ``build_s``
     (expressions and cvxpy's compilation to solver form) and ``solve_s`` (the solver call)
     [s], and cvxpy's ``status`` ("optimal" when solved).
     """
@@ -192,7 +192,8 @@ def solve_cvxpy(data: ProblemData, solver: str = "HIGHS", solver_options: dict |
     prob.solve(solver=solver, canon_backend="SCIPY", **opts)
     t2 = time.perf_counter()
     compile_s = float(prob.compilation_time or 0.0)
-    solved = prob.value is not None and p_disp.value is not None
+    # a time-limited solve returns an iterate whose value is meaningless: no objective
+    solved = prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and p_disp.value is not None
     return {
         "objective": float(prob.value) if solved else float("nan"),
         "p_disp_kw": (np.asarray(p_disp.value, float).copy() if solved
