@@ -278,9 +278,6 @@ def _injections(sol: lp.LpSolution, S: int, T: int, n_c: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 ProgressFn = Callable[[str], None]
 
-#: Certified relative LP gap accepted for a LOPF iteration warm-started from the previous one.
-WARM_GAP_REL = 1e-3
-
 
 def solve_dispatch(
     cfg,
@@ -335,12 +332,11 @@ def solve_dispatch(
             ev=windows if control_ev else [[] for _ in range(S)], grid=g,
             )
         t0 = time.perf_counter()
-        kw = {}
-        if sol is not None and sol.duals is not None:
-            # the previous plan and multipliers: certified on the new coefficients first;
-            # the interior point only runs when their gap exceeds WARM_GAP_REL
-            kw = {"warm": (sol.p_disp_kw, sol.duals), "warm_tol_rel": WARM_GAP_REL}
-        sol = lp.solve(data, method=method, **kw)
+        # (the previous plan and multipliers could warm-start the decomposed solve, see
+        # problem.solve_decomposed(warm=...); on ELL the LP moves too much between LOPF
+        # iterations for their certificate to close (gap above 1e-3 in every iteration of both validation
+        # days), so every iteration solves cold)
+        sol = lp.solve(data, method=method)
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
         inj = _injections(sol, S, T, n_c)
