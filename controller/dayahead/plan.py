@@ -334,8 +334,8 @@ def solve_dispatch(
         t0 = time.perf_counter()
         # (the previous plan and multipliers could warm-start the decomposed solve, see
         # problem.solve_decomposed(warm=...); on ELL the LP moves too much between LOPF
-        # iterations for their certificate to close (gap above 1e-3 in every iteration of both validation
-        # days), so every iteration solves cold)
+        # iterations for their certificate to close (gap above 1e-3 in every iteration of
+        # both validation days), so every iteration solves cold)
         sol = lp.solve(data, method=method)
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
