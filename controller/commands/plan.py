@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from controller.commands.forecast import _counts, _date
 from controller.paths import MODELS_DIR
@@ -118,8 +119,6 @@ def write_outputs(out: Path, cfg, scen, plan, ev, timings, args) -> list[Path]:
     plan.scenario_frame().to_csv(p, index=False)
     paths.append(p)
     p = out / "iterations.csv"
-    import pandas as pd
-
     pd.DataFrame(plan.iterations).to_csv(p, index=False)
     paths.append(p)
     if ev is not None:

@@ -49,12 +49,11 @@ COLUMNS = ("case", "uee_plus_kwh", "uee_minus_kwh", "mae_kw", "mpp_kw", "soc_sho
 def tracking_metrics(p_gcp_kw: np.ndarray, p_disp_kw: np.ndarray, dt_s: float) -> dict:
     """UEE+, UEE- [kWh], MAE, MPP [kW] of GCP scenarios (S, T) against a plan (T,)."""
     p_gcp_kw = np.atleast_2d(np.asarray(p_gcp_kw, float))
-    e = p_gcp_kw - np.asarray(p_disp_kw, float)[None, :]
-    dt_h = dt_s / 3600.0
+    up, dn = uee_curves(p_gcp_kw, p_disp_kw, dt_s)
     return {
-        "uee_plus_kwh": float(np.maximum(e.max(0), 0.0).sum() * dt_h),
-        "uee_minus_kwh": float(np.minimum(e.min(0), 0.0).sum() * dt_h),
-        "mae_kw": float(np.abs(e).max()),
+        "uee_plus_kwh": float(up[-1]),
+        "uee_minus_kwh": float(dn[-1]),
+        "mae_kw": float(np.abs(p_gcp_kw - np.asarray(p_disp_kw, float)[None, :]).max()),
         "mpp_kw": float(np.abs(p_gcp_kw).max()),
     }
 

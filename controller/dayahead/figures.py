@@ -19,6 +19,13 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _hours(plan, tz):
     local = plan.times.tz_convert(tz)
     return (local - local[0].normalize()).total_seconds().to_numpy() / 3600.0
@@ -66,10 +73,7 @@ def gcp_figure(path: Path, plan, ev, tz) -> Path:
         a.grid(alpha=0.3)
     axes[-1].set_xlabel(f"local time [h] ({plan.times[0].tz_convert(tz):%Y-%m-%d})")
     axes[-1].set_xlim(0, h[-1] + plan.dt_s / 3600)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def bess_figure(path: Path, plan, tz) -> Path:
@@ -93,10 +97,7 @@ def bess_figure(path: Path, plan, tz) -> Path:
         axes[1, j].set_xlabel("local time [h]")
         for a in axes[:, j]:
             a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def uee_figure(path: Path, ev, plan, tz) -> Path:
@@ -118,10 +119,7 @@ def uee_figure(path: Path, ev, plan, tz) -> Path:
     ax.set_title("Uncovered energy error (worst case over the scenarios)")
     ax.legend(ncol=3, fontsize=8, loc="upper left")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def ev_figure(path: Path, ev, plan, tz) -> Path:
@@ -160,7 +158,4 @@ def ev_figure(path: Path, ev, plan, tz) -> Path:
         a.set_ylabel("P [kW]")
         a.legend(loc="upper right", fontsize=8)
         a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)

@@ -17,7 +17,6 @@ its stay inside the day (the rest is tomorrow's plan's business).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -476,8 +475,3 @@ def _check_axes(net: Network, scen) -> None:
     if list(scen.bus_ids) != list(net.bus_ids):
         raise ValueError("the scenario set's bus axis differs from the network's "
                          f"({scen.bus_ids} vs {net.bus_ids})")
-
-
-def replace_meta(plan: DispatchPlan, **kw) -> DispatchPlan:
-    """A copy of ``plan`` with ``meta`` updated."""
-    return dataclasses.replace(plan, meta={**plan.meta, **kw})

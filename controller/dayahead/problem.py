@@ -714,26 +714,26 @@ def _stack(blocks: list[Block], T: int, extra: list[RowBatch | None] | None = No
     clo[:T] = blocks[0].col_lo[:T]
     chi[:T] = blocks[0].col_hi[:T]
 
-    def remap(a: sp.csr_matrix, s):
-        a = a.tocoo()
-        nb = blocks[s].c.size
-        new = np.where(a.col < T, a.col, a.col - T + offs[s])
-        return sp.csr_matrix((a.data, (a.row, new)), shape=(a.shape[0], n)), nb
-
     for s, b in enumerate(blocks):
-        m, _ = remap(b.a, s)
-        mats.append(m)
+        mats.append(_to_stacked(b.a, T, offs[s], n))
         lo.append(b.row_lo)
         hi.append(b.row_hi)
         c[offs[s] : offs[s + 1]] = b.c[T:]
         clo[offs[s] : offs[s + 1]] = b.col_lo[T:]
         chi[offs[s] : offs[s + 1]] = b.col_hi[T:]
         if extra is not None and extra[s] is not None:
-            m2, _ = remap(extra[s].a, s)
-            mats.append(m2)
+            mats.append(_to_stacked(extra[s].a, T, offs[s], n))
             lo.append(extra[s].lo)
             hi.append(extra[s].hi)
     return sp.vstack(mats).tocsr(), np.concatenate(lo), np.concatenate(hi), c, clo, chi, offs
+
+
+def _to_stacked(a: sp.spmatrix, T: int, off: int, n: int) -> sp.csr_matrix:
+    """Rows in a block's local columns -> the stacked LP's columns (the first T are shared,
+    the block's own columns start at ``off``; ``n`` columns in all)."""
+    m = a.tocoo()
+    col = np.where(m.col < T, m.col, m.col - T + off)
+    return sp.csr_matrix((m.data, (m.row, col)), shape=(m.shape[0], n))
 
 
 def _split(xfull, blocks, offs, T):
@@ -771,9 +771,7 @@ def _solve_monolithic_raw(data, check=True, lazy=True, options=None, full_rows=F
             if rb is None:
                 continue
             rb2 = lazy_rows(data, s, b, xs[s], margin=0.02)
-            m = rb2.a.tocoo()
-            newc = np.where(m.col < T, m.col, m.col - T + offs[s])
-            mm = sp.csr_matrix((m.data, (m.row, newc)), shape=(m.shape[0], a.shape[1]))
+            mm = _to_stacked(rb2.a, T, offs[s], a.shape[1])
             h.addRows(rb2.n, rb2.lo, rb2.hi, mm.nnz, mm.indptr[:-1].astype(np.int32),
                       mm.indices.astype(np.int32), mm.data)
             for fi in np.unique(rb2.family):
@@ -1175,9 +1173,7 @@ def solve_decomposed(
                 rb = lazy_rows(data, s, blk, xs[s], margin=0.02)
                 if rb is None:
                     continue
-                m = rb.a.tocoo()
-                newc = np.where(m.col < T, m.col, m.col - T + offs[s])
-                extra_a.append(sp.csr_matrix((m.data, (m.row, newc)), shape=(m.shape[0], c.size)))
+                extra_a.append(_to_stacked(rb.a, T, offs[s], c.size))
                 extra_lo.append(rb.lo)
                 extra_hi.append(rb.hi)
                 for fi in np.unique(rb.family):
