@@ -108,7 +108,11 @@ def test_polls_publishes_and_reconnects(bus_pair, arun):
         drv = MemDriver(dev, {"id": "M1", "poll_s": poll, "timeout_s": 0.05}, b, backoff_max_s=0.2)
         try:
             async with driving(drv, 2):
-                await until(lambda: meas.queue.qsize() >= 3 and alive == [True])
+                # the first health message can precede the discovery of this subscriber by the peer;
+                # it is repeated every health_period_s, so wait for one to arrive
+                await until(
+                    lambda: meas.queue.qsize() >= 3 and not health.queue.empty() and alive == [True]
+                )
                 ms = await drain(meas)
                 assert all(m.valid and m.p_kw == 1.0 and m.device == "M1" for m in ms)
                 assert [m.seq for m in ms] == list(range(ms[0].seq, ms[0].seq + len(ms)))
