@@ -106,5 +106,6 @@ dayahead:
   weights: {disp: 1.0, q: 0.01, evcs: 1.0, bess: 0.01}
   lopf_tol_pu: 1.0e-4
   lopf_max_iter: 10
+  lopf_trust_frac: 0.5   # LOPF iterations >= 2: injections within 50 %, 25 %, ... of rating
 
 realtime: {period_s: 30, horizon_s: 3600, stale_after_s: 5, solver: osqp}

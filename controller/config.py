@@ -251,6 +251,10 @@ class DayAhead(_Model):
     weights: Weights = Weights()
     lopf_tol_pu: PositiveFloat = 1.0e-4
     lopf_max_iter: Annotated[int, Field(ge=1, le=50)] = 10
+    #: trust region of the LOPF iterations after the first: the injections stay within this
+    #: fraction of their rating of the previous solution, halved at every iteration;
+    #: null = no trust region
+    lopf_trust_frac: Annotated[float, Field(gt=0.0, le=1.0)] | None = 0.5
 
     @property
     def run_at_time(self) -> dt_time:

@@ -7,6 +7,14 @@ is run at the solution, and the coefficients are recomputed there, until the lar
 difference between the load-flow voltages and the LOPF voltages is below
 ``cfg.dayahead.lopf_tol_pu`` or ``cfg.dayahead.lopf_max_iter`` is reached.
 
+The LOPF error grows with the square of the distance from its operating point, and the LP is
+degenerate (EV energy and battery power can move between slots at equal cost): unbounded, the
+iterations jump between equivalent optima and the mismatch stalls. From the second iteration
+on, the injections therefore stay in a trust region around the previous solution
+(``cfg.dayahead.lopf_trust_frac`` of each device's rating, halved at every iteration), so
+the mismatch falls with the step; if the previous point is infeasible for the new
+linearization, that iteration is solved without the box.
+
 Everything is in load convention (positive = consumption / charging, GCP > 0 = import).
 
 EV sessions are put on the plan's slots by :func:`ev_windows`: an EV plugged in during a part
@@ -20,13 +28,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
 
 from controller.dayahead import problem as lp
-from controller.errors import ConvergenceError
+from controller.errors import ConvergenceError, SolverError
 from controller.grid import loadflow
 from controller.grid.lopf import linearize
 from controller.grid.network import Network, build_network
@@ -322,20 +330,28 @@ def solve_dispatch(
     p_op, q_op = p_unc_kw, q_unc_kvar
     lf = None
     sol = None
+    trust = None
     for it in range(1, da.lopf_max_iter + 1):
         t0 = time.perf_counter()
         g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf)
         timings["coefficients"] += time.perf_counter() - t0
         data = lp.ProblemData(
             dt_s=dt_s, weights=np.asarray(weights, float), alphas=alphas, bess=bess, evcs=evcs,
-            ev=windows if control_ev else [[] for _ in range(S)], grid=g,
+            ev=windows if control_ev else [[] for _ in range(S)], grid=g, trust=trust,
             )
         t0 = time.perf_counter()
-        # (the previous plan and multipliers could warm-start the decomposed solve, see
-        # problem.solve_decomposed(warm=...); on ELL the LP moves too much between LOPF
-        # iterations for their certificate to close (gap above 1e-3 in every iteration of
-        # both validation days), so every iteration solves cold)
-        sol = lp.solve(data, method=method)
+        # (a warm start of the decomposed solve from the previous plan and multipliers,
+        # problem.solve_decomposed(warm=...), does not pay here: even inside the trust
+        # region their certificate does not close, measured on Day 1 with 15 scenarios)
+        try:
+            sol = lp.solve(data, method=method)
+        except SolverError:
+            if trust is None:
+                raise
+            # the previous point violates a grid row of the new linearization: leave the box
+            log.info("LOPF iteration %d: infeasible inside the trust region, solved without", it)
+            data = replace(data, trust=None)
+            sol = lp.solve(data, method=method)
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
         inj = _injections(sol, S, T, n_c)
@@ -361,8 +377,10 @@ def solve_dispatch(
         dv = float(np.max(np.abs(lf.v_pu[..., lay.v_rows] - v_lopf))) if lay.v_rows.size else 0.0
         dp = float(np.max(np.abs(lf.p_gcp_kw - p0_lopf)))
         iterations.append({"iteration": it, "objective": sol.objective, "v_mismatch_pu": dv,
+                           "trust_frac": data.trust.frac if data.trust is not None else None,
                            "p_gcp_mismatch_kw": dp, "lp_status": sol.stats.status,
                            "lp_gap_rel": sol.stats.gap_rel, "lp_method": sol.stats.method,
+                           "lp_ipm_iterations": sol.stats.iterations,
                            "lp_s": sol.stats.build_s + sol.stats.solve_s})
         say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
             f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW")
@@ -373,6 +391,8 @@ def solve_dispatch(
                      "between equivalent optima)", dv)
             break
         p_op, q_op = p_tot, q_tot
+        if da.lopf_trust_frac is not None:
+            trust = lp.TrustRegion([x.copy() for x in sol.x], da.lopf_trust_frac / 2 ** (it - 1))
     else:
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
                     da.lopf_max_iter, iterations[-1]["v_mismatch_pu"])

@@ -35,6 +35,9 @@ about 40 s; S = 75 decomposed 93 s (the IPM grows faster than linearly in S). Ga
 
 from __future__ import annotations
 
+import ctypes
+import os
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -160,6 +163,22 @@ class Alphas:
     bess: float = 0.01
 
 
+@dataclass(frozen=True)
+class TrustRegion:
+    """A box around a previous solution on the controllable injection columns.
+
+    Sequential linear programming: the LOPF is exact at its operating point and its error grows
+    with the square of the distance from it, so the LOPF iterations bound how far the
+    injections may move from the previous LP solution. ``center[s]`` is that solution's
+    column vector of scenario ``s`` (the block layout does not change between LOPF
+    iterations); every injection column stays within ``frac`` of its device rating (BESS
+    ``s_kva``, the plug's ``p_max_kw``) of the center.
+    """
+
+    center: list
+    frac: float
+
+
 @dataclass
 class ProblemData:
     """Everything the LP needs, as arrays. ``weights`` (S,) sum to one.
@@ -186,6 +205,8 @@ class ProblemData:
     disabled: frozenset = frozenset()
     #: optional fixed dispatch plan (T,) (e.g. evaluation of the "no control" DP)
     p_disp_fixed: np.ndarray | None = None
+    #: optional trust region on the injections (LOPF iterations after the first)
+    trust: TrustRegion | None = None
 
     @property
     def n_scenarios(self) -> int:
@@ -269,6 +290,7 @@ def build_block(data: ProblemData, s: int) -> Block:
     fm = add_cols("q_minus", T, w * al.q, 0.0, np.inf)
 
     inj_col, inj_t, inj_bus, inj_kind, inj_sign = [], [], [], [], []
+    inj_rating = []
     soc_rows = []
     for b, bp in enumerate(data.bess):
         pp = add_cols(f"bess{b}_p_plus", T, w * al.bess, 0.0, bp.s_kva)
@@ -287,6 +309,7 @@ def build_block(data: ProblemData, s: int) -> Block:
             inj_bus.append(np.full(T, bp.bus))
             inj_kind.append(np.full(T, kind))
             inj_sign.append(np.full(T, sign))
+            inj_rating.append(np.full(T, bp.s_kva))
         soc_rows.append((pp, pn, soc, bp))
 
     ev_cols = []
@@ -308,6 +331,7 @@ def build_block(data: ProblemData, s: int) -> Block:
         inj_bus.append(np.full(n, st.bus))
         inj_kind.append(np.zeros(n, int))
         inj_sign.append(np.ones(n))
+        inj_rating.append(np.broadcast_to(np.asarray(evw.p_max_kw, float), (n,)))
 
     inj_col = np.concatenate(inj_col) if inj_col else np.zeros(0, int)
     inj_t = np.concatenate(inj_t) if inj_t else np.zeros(0, int)
@@ -410,6 +434,15 @@ def build_block(data: ProblemData, s: int) -> Block:
     if data.p_disp_fixed is not None:
         col_lo[:T] = data.p_disp_fixed
         col_hi[:T] = data.p_disp_fixed
+    if data.trust is not None and inj_col.size:
+        x0 = np.asarray(data.trust.center[s], float)
+        if x0.shape != col_lo.shape:
+            raise ValueError(f"trust region center of scenario {s} has {x0.size} columns, "
+                             f"the block {col_lo.size}")
+        ctr = np.clip(x0[inj_col], col_lo[inj_col], col_hi[inj_col])
+        r = data.trust.frac * np.concatenate(inj_rating)
+        col_lo[inj_col] = np.maximum(col_lo[inj_col], ctr - r)
+        col_hi[inj_col] = np.minimum(col_hi[inj_col], ctr + r)
     return Block(a, np.concatenate(lo), np.concatenate(hi), np.concatenate(c), col_lo, col_hi,
                  layout, inj_col, inj_t, inj_bus, inj_kind, inj_sign, ev_cols)
 
@@ -589,8 +622,34 @@ def max_violation(data: ProblemData, s: int, blk: Block, x: np.ndarray) -> dict[
 # --------------------------------------------------------------------------------------------
 # HiGHS helpers
 # --------------------------------------------------------------------------------------------
+_banner_shown = False
+
+
+def _first_highs() -> highspy.Highs:
+    """The first Highs object of a process, built with the C++ stdout muted: HiGHS prints its
+    banner on construction, before ``output_flag`` can be set, once per process (so once in
+    every worker), into the middle of the command's progress output."""
+    global _banner_shown
+    sys.stdout.flush()
+    saved = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        h = highspy.Highs()
+        try:
+            ctypes.CDLL(None).fflush(None)  # C stdio buffer, while it still goes to null
+        except (OSError, AttributeError):
+            pass
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
+    _banner_shown = True
+    return h
+
+
 def _new_highs(options: dict | None = None) -> highspy.Highs:
-    h = highspy.Highs()
+    h = highspy.Highs() if _banner_shown else _first_highs()
     h.setOptionValue("output_flag", False)
     for k, v in (options or {}).items():
         h.setOptionValue(k, v)
@@ -816,7 +875,10 @@ def _scenario_data(data: ProblemData, s: int) -> ProblemData:
     sl = slice(s, s + 1)
     arrays = {k: (v[sl] if isinstance(v, np.ndarray) and v.ndim >= 2 else v)
               for k, v in g.__dict__.items() if k not in ("v_min_pu", "v_max_pu", "i_max_a")}
-    return replace(data, weights=np.ones(1), ev=[data.ev[s]], grid=replace(g, **arrays))
+    trust = (None if data.trust is None
+             else TrustRegion([data.trust.center[s]], data.trust.frac))
+    return replace(data, weights=np.ones(1), ev=[data.ev[s]], grid=replace(g, **arrays),
+                   trust=trust)
 
 
 class ScenarioSolver:

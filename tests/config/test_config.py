@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pydantic
 import pytest
 import yaml
 
@@ -194,7 +195,7 @@ def test_extends_missing_base(tmp_path):
 
 def test_config_is_immutable(raw):
     cfg = parse_config(copy.deepcopy(raw))
-    with pytest.raises(Exception):
+    with pytest.raises(pydantic.ValidationError, match="frozen"):
         cfg.grid.base_kva = 5
 
 

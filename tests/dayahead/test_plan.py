@@ -126,10 +126,14 @@ def test_plan_shape_and_true_loadflow_consistency(cfg, small):
     for e in cfg.resources.evcs:
         assert plan.p_evcs_kw[e.id].min() >= -1e-7
         assert plan.p_evcs_kw[e.id].max() <= e.p_max_kw + 1e-6
-    # the LOPF iterations stop on the tolerance or a stall, and report every step
+    # the LOPF iterations converge (the trust region halves from the second on), and report
+    # every step
     it = plan.iterations
-    assert it[0]["iteration"] == 1 and len(it) <= cfg.dayahead.lopf_max_iter
-    assert it[-1]["v_mismatch_pu"] < 1e-3
+    assert it[0]["iteration"] == 1 and 2 <= len(it) <= cfg.dayahead.lopf_max_iter
+    assert it[-1]["v_mismatch_pu"] < cfg.dayahead.lopf_tol_pu
+    assert all(r["v_mismatch_pu"] >= cfg.dayahead.lopf_tol_pu for r in it[:-1])
+    frac = cfg.dayahead.lopf_trust_frac
+    assert [r["trust_frac"] for r in it] == [None] + [frac / 2**k for k in range(len(it) - 1)]
     assert plan.meta["true_loadflow_violations"] == {"v_below_min": 0, "v_above_max": 0,
                                                     "overloaded": 0}
 

@@ -24,6 +24,8 @@ from controller.dayahead.problem import (
     EvWindow,
     GridModel,
     ProblemData,
+    TrustRegion,
+    build_block,
     solve,
     solve_monolithic,
 )
@@ -576,3 +578,49 @@ def test_one_sided_voltage_limit_is_kept(v_max, lazy):
     v = _quantities(data, sol, 0)["v"][:, 0]
     assert v.min() >= 0.95 - 1e-9
     assert sol.objective == pytest.approx(ref.objective, rel=1e-7)
+
+
+def _rating(data: ProblemData, blk) -> np.ndarray:
+    """Per injection column of ``blk``: the device rating the trust region scales with."""
+    r = np.zeros(blk.inj_col.size)
+    k = 0
+    for bp in data.bess:
+        r[k : k + 3 * data.n_slots] = bp.s_kva
+        k += 3 * data.n_slots
+    for _pc, _uc, _sc, w in blk.ev_cols:
+        n = w.k1 - w.k0
+        r[k : k + n] = w.p_max_kw
+        k += n
+    assert k == r.size
+    return r
+
+
+def test_trust_region_bounds_the_injections_and_nothing_else():
+    """LOPF iterations >= 2 keep every injection within ``frac`` of its rating of the previous
+    solution; a box that covers the whole range changes nothing; the box propagates to the
+    scenario LPs of the decomposed solve."""
+    data = synthetic_data(S=4, T=36, seed=5)
+    free = solve_monolithic(data)
+    # centred on the optimum with a box over the whole range: the same optimum
+    wide = replace(data, trust=TrustRegion([x.copy() for x in free.x], 2.0))
+    assert solve_monolithic(wide).objective == pytest.approx(free.objective, rel=1e-9)
+    # centred on "everything idle" with 10 % of rating: the box binds and is respected
+    idle = [np.zeros_like(x) for x in free.x]
+    boxed = replace(data, trust=TrustRegion(idle, 0.1))
+    sol = solve_monolithic(boxed)
+    assert sol.objective > free.objective * (1 + 1e-3)
+    binding = 0
+    for s, blk in enumerate(sol.blocks):
+        r = 0.1 * _rating(data, blk)
+        x = sol.x[s][blk.inj_col]
+        assert np.all(np.abs(x) <= r + 1e-9)
+        binding += int(np.sum(np.abs(x) >= r - 1e-7))
+        ref = build_block(data, s)  # every other column keeps its bounds
+        other = np.setdiff1d(np.arange(ref.col_lo.size), blk.inj_col)
+        np.testing.assert_array_equal(blk.col_lo[other], ref.col_lo[other])
+        np.testing.assert_array_equal(blk.col_hi[other], ref.col_hi[other])
+    assert binding > 0
+    dec = solve(boxed, method="decomposed")
+    assert dec.objective == pytest.approx(sol.objective, rel=1e-4)
+    for s, blk in enumerate(dec.blocks):
+        assert np.all(np.abs(dec.x[s][blk.inj_col]) <= 0.1 * _rating(data, blk) + 1e-7)

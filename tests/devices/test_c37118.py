@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import collections
 import collections.abc
-import os
 import math
+import os
 import struct
 from datetime import UTC, datetime
 
