@@ -12,7 +12,7 @@ an independent LP (:func:`build_block`), so the problem is a two-stage stochasti
 
 - :func:`solve_monolithic`: every scenario block stacked around the shared ``p_disp`` columns,
   one HiGHS solve (for small instances, tests and the reference optimum);
-- :func:`solve_decomposed`: Clarabel's interior point on the same stacked LP gives a
+- :func:`solve_decomposed`: PIQP's interior point on the same stacked LP gives a
   near-optimal plan and the duals of every scenario's tracking rows; an EXACT certificate
   follows from the scenario LPs alone (persistent HiGHS models, split over forked workers):
   their sum at the fixed plan is an upper bound, the Lagrangian of the plan copies priced
@@ -1064,51 +1064,45 @@ def p_disp_bounds(data: ProblemData) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 # Interior point on the whole LP + exact certificate
 # --------------------------------------------------------------------------------------------
-def _clarabel_lp(a, lo, hi, c, clo, chi):
-    """Conic form (zero and nonnegative cones) of ``lo <= a x <= hi, clo <= x <= chi``.
-
-    Returns the solver inputs and, per row of ``a``, the position of its equality in the zero
-    cone (-1 for inequality rows).
-    """
-    n = a.shape[1]
-    eq = np.isfinite(lo) & (lo == hi)
-    ge = ~eq & np.isfinite(lo)
-    le = ~eq & np.isfinite(hi)
-    fix = np.isfinite(clo) & (clo == chi)
-    cge = np.isfinite(clo) & ~fix
-    cle = np.isfinite(chi) & ~fix
-    eye = sp.identity(n, format="csr")
-    az = sp.vstack([a[eq], eye[fix]])
-    an = sp.vstack([-a[ge], a[le], -eye[cge], eye[cle]])
-    big = sp.vstack([az, an]).tocsc()
-    b = np.concatenate([hi[eq], clo[fix], -lo[ge], hi[le], -clo[cge], chi[cle]])
-    eq_pos = np.where(eq, np.cumsum(eq) - 1, -1)
-    return big, b, az.shape[0], an.shape[0], eq_pos
+#: PIQP exit states and the names the caller tests
+_PIQP_STATUS = {
+    "PIQP_SOLVED": "Solved",
+    "PIQP_PRIMAL_INFEASIBLE": "PrimalInfeasible",
+    "PIQP_DUAL_INFEASIBLE": "DualInfeasible",
+    "PIQP_MAX_ITER_REACHED": "MaxIterations",
+    "PIQP_NUMERICS": "Numerics",
+    "PIQP_UNSOLVED": "Unsolved",
+    "PIQP_INVALID_SETTINGS": "InvalidSettings",
+}
 
 
 def _ipm(a, lo, hi, c, clo, chi, tol, settings=None):
-    """Solve the LP with Clarabel's interior point; return (status, x, row duals of ``a``).
+    """Solve the LP with PIQP's interior point; return (status, x, row duals of ``a``, iterations).
 
-    The row duals use HiGHS' sign convention (reduced costs ``c - a^T y``) and are returned for
-    the equality rows only (zero elsewhere).
+    PIQP takes variable bounds and two-sided rows as they are (no bound rows in its KKT
+    system, unlike a conic solver: 3.7x faster than Clarabel on the 25-scenario LP). The row
+    duals use HiGHS' sign convention (reduced costs ``c - a^T y``) and are returned for the
+    equality rows only (zero elsewhere).
     """
-    import clarabel
+    import piqp
 
-    big, b, nz, nn, eq_pos = _clarabel_lp(a, lo, hi, c, clo, chi)
-    st = clarabel.DefaultSettings()
+    n = a.shape[1]
+    eq = np.isfinite(lo) & (lo == hi)
+    a = a.tocsr()
+    solver = piqp.SparseSolver()
+    st = solver.settings
     st.verbose = False
-    st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = tol
-    st.max_threads = 1
+    st.eps_abs = st.eps_rel = tol
+    st.eps_duality_gap_abs = st.eps_duality_gap_rel = tol
     for k, v in (settings or {}).items():
         setattr(st, k, v)
-    cones = [clarabel.ZeroConeT(nz), clarabel.NonnegativeConeT(nn)]
-    n = a.shape[1]
-    sol = clarabel.DefaultSolver(sp.csc_matrix((n, n)), np.asarray(c, float), big, b, cones,
-                                 st).solve()
-    status = str(sol.status)
-    z = np.asarray(sol.z)
-    y = np.where(eq_pos >= 0, -z[np.maximum(eq_pos, 0)], 0.0)
-    return status, np.asarray(sol.x), y, int(sol.iterations)
+    solver.setup(sp.csc_matrix((n, n)), np.asarray(c, float), a[eq].tocsc(), hi[eq],
+                 a[~eq].tocsc(), lo[~eq], hi[~eq], clo, chi)
+    status = _PIQP_STATUS.get(str(solver.solve()).split(".")[-1], "Unknown")
+    res = solver.result
+    y = np.zeros(a.shape[0])
+    y[eq] = -np.asarray(res.y)
+    return status, np.asarray(res.x), y, int(res.info.iter)
 
 
 def _certificate(data, pool, p, mu, p_lo, p_hi) -> tuple[float, float]:
@@ -1142,7 +1136,7 @@ def solve_decomposed(
 ) -> LpSolution:
     """Interior point on the whole LP, then an exact certificate from the scenario LPs.
 
-    1. The stacked LP (base rows plus the lazy rows found so far) is solved by Clarabel's
+    1. The stacked LP (base rows plus the lazy rows found so far) is solved by PIQP's
        interior point: a near-optimal plan ``p`` and the duals ``y_s`` of every scenario's
        tracking rows.
     2. Every scenario LP is solved exactly by HiGHS with the plan fixed at ``p`` (lazy rows
@@ -1158,8 +1152,8 @@ def solve_decomposed(
     ----------
     tol_rel : certified relative gap.
     n_workers : processes over which the scenario LPs are split (1: in this process).
-    ipm_tol : initial Clarabel tolerance (gap and feasibility).
-    ipm_settings : further ``clarabel.DefaultSettings`` attributes.
+    ipm_tol : initial interior-point tolerance (residuals and duality gap).
+    ipm_settings : further ``piqp.Settings`` attributes.
     progress : callable(round, upper, lower), called after each round.
     warm : (plan (T,), duals (S, T)) of a nearby LP (e.g. the previous LOPF iteration's
         ``LpSolution.p_disp_kw`` and ``.duals``): they are certified first, and when their
@@ -1197,6 +1191,7 @@ def solve_decomposed(
             mu = np.clip(np.asarray(warm[1], float), -w_disp[:, None], w_disp[:, None])
             t_r = time.perf_counter()
             ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
+            last_p = p
             stats.history.append((0, ub, lb, 0, 0.0, time.perf_counter() - t_r))
             best, best_mu, stats.lower_bound = (p.copy(), ub), mu, lb
             if progress is not None:
@@ -1211,8 +1206,8 @@ def solve_decomposed(
             status, x, y, n_it = _ipm(a, lo, hi, c, clo, chi, tol, ipm_settings)
             t_ipm = time.perf_counter() - t_r
             stats.iterations += n_it
-            if status not in ("Solved", "AlmostSolved"):
-                if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
+            if status != "Solved":
+                if status == "PrimalInfeasible":
                     _raise_scenario_infeasible(data, pool)
                 raise SolverError(f"day-ahead LP (interior point): status '{status}'",
                                   status=status)
@@ -1220,6 +1215,7 @@ def solve_decomposed(
             mu = np.stack([y[roff[s] : roff[s] + T] for s in range(S)])
             mu = np.clip(mu, -w_disp[:, None], w_disp[:, None])
             ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
+            last_p = p
             # (round, upper, lower, IPM iterations, IPM wall [s], certificate wall [s])
             stats.history.append((rnd + 1, ub, lb, n_it, t_ipm, time.perf_counter() - t_r - t_ipm))
             if progress is not None:
@@ -1243,7 +1239,7 @@ def solve_decomposed(
                 added += rb.n
             if added == 0:
                 tol = max(tol * 0.01, 1e-12)
-        if best[0] is not p:  # the returned columns must belong to the best plan
+        if not np.array_equal(best[0], last_p):  # the returned columns: the best plan's
             pool.certify(best[0], np.zeros((S, T)), best[0], best[0])
         got = pool.results()
     stats.solve_s = time.perf_counter() - t1

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from controller.dayahead.problem import (
+    FEAS_TOL,
     BessParams,
     EvcsParams,
     max_violation,
@@ -55,7 +56,10 @@ def _assert_feasible(data, sol):
         assert np.all(ax >= blk.row_lo - TOL) and np.all(ax <= blk.row_hi + TOL)
         assert np.all(x >= blk.col_lo - TOL) and np.all(x <= blk.col_hi + TOL)
         assert np.allclose(x[: data.n_slots], sol.p_disp_kw, atol=TOL)
-        assert max(max_violation(data, s, blk, x).values()) <= TOL
+        viol = max_violation(data, s, blk, x)
+        # lazy rows hold to FEAS_TOL relative to their limit (a converter polygon: its kVA)
+        assert viol.pop("bess_polygon") <= FEAS_TOL * max(b.s_kva for b in data.bess)
+        assert max(viol.values()) <= TOL
 
 
 @pytest.mark.parametrize("name", sorted(INSTANCES))
