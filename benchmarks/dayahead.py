@@ -1,12 +1,13 @@
 """Benchmark: the day-ahead plan on ELL for 75, 125 and 250 scenarios, against cvxpy + HiGHS.
 
 Each size runs in a fresh subprocess (so that its peak memory is its own) and reports the
-wall time split into forecast, sensitivity coefficients, LP build, LP solve (HiGHS) and the
-true load-flow check, with the number of LOPF iterations and the peak resident memory.
+wall time split into forecast, sensitivity coefficients, LP build, LP solve (PIQP interior
+point + HiGHS certificate) and the true load-flow check, with the number of LOPF iterations
+and the peak resident memory of the process and of its largest LP worker.
 
-The peer: the LP of the last LOPF iteration built and solved through cvxpy (the same model
-written independently in ``benchmarks/_dayahead_cvxpy.py``, every row, HiGHS as solver),
-against our build + solve of that same LP, in the same run. The cvxpy solve gets a time limit
+The peer: the LP of the last LOPF iteration (without its trust region) built and solved
+through cvxpy (the same model written independently in ``benchmarks/_dayahead_cvxpy.py``,
+every row, HiGHS as solver), against our build + solve of that same LP, in the same run. The cvxpy solve gets a time limit
 (``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
 
 Run: ``python benchmarks/dayahead.py [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]``.
@@ -22,6 +23,7 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,27 +50,24 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float) -> dict:
            "forecast_s": t_fc, **{f"{k}_s": v for k, v in plan.timings_s.items()},
            "plan_s": t_plan, "total_s": t_fc + t_plan, "lopf_iterations": len(plan.iterations),
            "lp_method": plan.stats.get("method"), "lp_gap": plan.stats.get("gap_rel"),
-           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+           # the scenario LP workers (forked, joined after every LP): the largest of them
+           "peak_rss_worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
     if peer:
         from _dayahead_cvxpy import solve_cvxpy
 
-        data = plan.problem
+        # the last LOPF iteration's LP without its trust region (the peer's formulation has
+        # none): both sides solve exactly the same LP
+        data = replace(plan.problem, trust=None)
         t2 = time.perf_counter()
         ours = lp.solve(data)
         out["ours_lp_s"] = time.perf_counter() - t2
         out["ours_objective"] = ours.objective
-        try:
-            res = solve_cvxpy(data, solver_options={"time_limit": peer_limit_s})
-            out["cvxpy_s"] = res["build_s"] + res["solve_s"]
-            out["cvxpy_build_s"] = res["build_s"]
-            out["cvxpy_objective"] = res["objective"]
-            out["cvxpy_status"] = res.get("status", "")
-        except TypeError:  # older peer signature without solver options
-            res = solve_cvxpy(data)
-            out["cvxpy_s"] = res["build_s"] + res["solve_s"]
-            out["cvxpy_build_s"] = res["build_s"]
-            out["cvxpy_objective"] = res["objective"]
-            out["cvxpy_status"] = res.get("status", "")
+        res = solve_cvxpy(data, solver_options={"time_limit": peer_limit_s})
+        out["cvxpy_s"] = res["build_s"] + res["solve_s"]
+        out["cvxpy_build_s"] = res["build_s"]
+        out["cvxpy_objective"] = res["objective"]
+        out["cvxpy_status"] = res.get("status", "")
     return out
 
 
@@ -85,6 +84,7 @@ def main(argv=None) -> int:
         print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s)))
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
+    n_workers = 2  # solve_decomposed's default
     rows = []
     for spec in args.sizes.split(","):
         cmd = [sys.executable, __file__, "--one", spec, "--day", args.day,
@@ -97,10 +97,10 @@ def main(argv=None) -> int:
         r = rows[-1]
         print(f"{spec:>8} ({r['scenarios']:3d} scen x {r['slots']} slots): total "
               f"{r['total_s']:6.1f} s = forecast {r['forecast_s']:.1f} + coefficients "
-              f"{r['coefficients_s']:.1f} + LP build {r['lp_build_s']:.1f} + HiGHS "
+              f"{r['coefficients_s']:.1f} + LP build {r['lp_build_s']:.1f} + LP solve "
               f"{r['lp_solve_s']:.1f} + load flow {r['loadflow_s']:.1f}; LOPF iterations "
-              f"{r['lopf_iterations']}; LP {r['lp_method']}; peak RSS {r['peak_rss_mb']:.0f} MB",
-              flush=True)
+              f"{r['lopf_iterations']}; LP {r['lp_method']}; peak RSS {r['peak_rss_mb']:.0f} MB "
+              f"(+ {n_workers} workers of at most {r['peak_rss_worker_mb']:.0f} MB)", flush=True)
         if "cvxpy_s" in r:
             limited = r["cvxpy_s"] >= 0.98 * args.peer_limit_s or r.get("cvxpy_status") not in (
                 "optimal", "")
@@ -112,9 +112,10 @@ def main(argv=None) -> int:
                   flush=True)
     for r in rows:
         if r["scenarios"] == 125:
-            ok = r["total_s"] < 60 and r["peak_rss_mb"] < 4096
+            mem = r["peak_rss_mb"] + n_workers * r["peak_rss_worker_mb"]  # an upper bound
+            ok = r["total_s"] < 60 and mem < 4096
             print(f"target 125 scenarios < 60 s and < 4 GB: {'met' if ok else 'NOT met'} "
-                  f"({r['total_s']:.1f} s, {r['peak_rss_mb']:.0f} MB)")
+                  f"({r['total_s']:.1f} s, at most {mem:.0f} MB)")
     return 0
 
 

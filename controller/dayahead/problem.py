@@ -28,9 +28,11 @@ GCP transformer polygon and minimum power factor) are generated LAZILY: a soluti
 against every row of the full problem and only violated or nearly binding rows are added before
 re-solving warm. A returned solution satisfies every row of the full LP (within ``feas_tol``).
 
-Measured (2 shared cores, synthetic ELL-like days, T = 288): S = 10 monolithic 6.4 s,
-decomposed 6.4 s; S = 25 decomposed 16 s (IPM 11 s, certificate 3.4 s) vs monolithic simplex
-about 40 s; S = 75 decomposed 93 s (the IPM grows faster than linearly in S). Gap <= 1e-6.
+Measured (2 cores, synthetic ELL-like days, T = 288, ``benchmarks/dayahead_lp.py``): the
+decomposed solve takes 8.8 s for S = 25 (interior point 4.6 s, certificate 2.4 s), 24 s for
+S = 75 and 45 s for S = 125 (linear in S); HiGHS simplex on the whole LP takes about 40 s at
+S = 25, Clarabel's interior point (conic form, a bound row per variable) 3-4x longer than
+PIQP's. Certified gap <= 1e-4.
 """
 
 from __future__ import annotations
