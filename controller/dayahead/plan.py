@@ -343,15 +343,7 @@ def solve_dispatch(
         # (a warm start of the decomposed solve from the previous plan and multipliers,
         # problem.solve_decomposed(warm=...), does not pay here: even inside the trust
         # region their certificate does not close, measured on Day 1 with 15 scenarios)
-        try:
-            sol = lp.solve(data, method=method)
-        except SolverError:
-            if trust is None:
-                raise
-            # the previous point violates a grid row of the new linearization: leave the box
-            log.info("LOPF iteration %d: infeasible inside the trust region, solved without", it)
-            data = replace(data, trust=None)
-            sol = lp.solve(data, method=method)
+        data, sol = solve_in_trust_region(data, method)
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
         inj = _injections(sol, S, T, n_c)
@@ -401,6 +393,25 @@ def solve_dispatch(
                      iterations, timings, meta or {})
     plan.problem = data
     return plan
+
+
+def solve_in_trust_region(data: lp.ProblemData, method: str = "auto"):
+    """Solve the LP; if it is infeasible inside its trust region, solve it once more without.
+
+    The previous solution, the center of the box, can violate a grid row of the new
+    linearization (a limit that binds); the box is then dropped for that iteration. Returns
+    the data actually solved (``trust`` None after a fallback) and the solution; a problem
+    infeasible without the box raises the usual :class:`SolverError`.
+    """
+    try:
+        return data, lp.solve(data, method=method)
+    except SolverError:
+        if data.trust is None:
+            raise
+        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating); solved "
+                 "without it", data.trust.frac)
+        data = replace(data, trust=None)
+        return data, lp.solve(data, method=method)
 
 
 def _stalled(iterations: list, window: int = 3) -> bool:

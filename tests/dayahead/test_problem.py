@@ -624,3 +624,31 @@ def test_trust_region_bounds_the_injections_and_nothing_else():
     assert dec.objective == pytest.approx(sol.objective, rel=1e-4)
     for s, blk in enumerate(dec.blocks):
         assert np.all(np.abs(dec.x[s][blk.inj_col]) <= 0.1 * _rating(data, blk) + 1e-7)
+
+
+def test_trust_region_infeasible_falls_back_to_the_open_lp():
+    """A box around a point the LP cannot stay near (both batteries charging at full power
+    all day, far beyond their SoC window) is infeasible; the LOPF loop's solve then drops the
+    box and returns the open LP's optimum."""
+    from controller.dayahead.plan import solve_in_trust_region
+
+    data = synthetic_data(S=2, T=36, seed=5)
+    free = solve_monolithic(data)
+    centers = []
+    for blk, x in zip(free.blocks, free.x, strict=True):
+        c = x.copy()
+        for b, bp in enumerate(data.bess):
+            c[blk.layout[f"bess{b}_p_plus"]] = bp.s_kva
+            c[blk.layout[f"bess{b}_p_minus"]] = 0.0
+        centers.append(c)
+    boxed = replace(data, trust=TrustRegion(centers, 0.01))
+    with pytest.raises(SolverError):
+        solve_monolithic(boxed)
+    used, sol = solve_in_trust_region(boxed, method="monolithic")
+    assert used.trust is None
+    assert sol.objective == pytest.approx(free.objective, rel=1e-9)
+    # a feasible box is kept
+    near = replace(data, trust=TrustRegion([x.copy() for x in free.x], 0.5))
+    used, sol = solve_in_trust_region(near, method="monolithic")
+    assert used.trust is near.trust
+    assert sol.objective == pytest.approx(free.objective, rel=1e-9)
