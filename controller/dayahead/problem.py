@@ -38,6 +38,7 @@ PIQP's. Certified gap <= 1e-4.
 from __future__ import annotations
 
 import ctypes
+import logging
 import os
 import sys
 import time
@@ -48,6 +49,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from controller.errors import SolverError
+
+log = logging.getLogger(__name__)
 
 #: Lazily generated constraint families, in the order used by the diagnostics.
 LAZY_FAMILIES = ("bess_polygon", "voltage", "current", "gcp_polygon", "gcp_pf")
@@ -1186,6 +1189,7 @@ def solve_decomposed(
     best_mu = None
     a = a0
     stats.lower_bound = -np.inf
+    failed = None
     with _Pool(data, n_workers, options) as pool:
         tol = ipm_tol
         if warm is not None:
@@ -1211,8 +1215,8 @@ def solve_decomposed(
             if status != "Solved":
                 if status == "PrimalInfeasible":
                     _raise_scenario_infeasible(data, pool)
-                raise SolverError(f"day-ahead LP (interior point): status '{status}'",
-                                  status=status)
+                failed = status
+                break
             p = np.clip(x[:T], p_lo, p_hi)
             mu = np.stack([y[roff[s] : roff[s] + T] for s in range(S)])
             mu = np.clip(mu, -w_disp[:, None], w_disp[:, None])
@@ -1241,9 +1245,19 @@ def solve_decomposed(
                 added += rb.n
             if added == 0:
                 tol = max(tol * 0.01, 1e-12)
-        if not np.array_equal(best[0], last_p):  # the returned columns: the best plan's
-            pool.certify(best[0], np.zeros((S, T)), best[0], best[0])
-        got = pool.results()
+        got = None
+        if best is not None:
+            if not np.array_equal(best[0], last_p):  # the returned columns: the best plan's
+                pool.certify(best[0], np.zeros((S, T)), best[0], best[0])
+            got = pool.results()
+    if got is None:
+        # the interior point gave up (iteration limit, numerical trouble) before any plan was
+        # certified: the exact simplex on the whole LP, slower but never approximate
+        log.warning("day-ahead LP: interior point status '%s'; solving the whole LP with HiGHS "
+                    "simplex instead", failed)
+        sol = solve_monolithic(data, options=options)
+        sol.stats.method += f" (interior point: {failed})"
+        return sol
     stats.solve_s = time.perf_counter() - t1
     ub = best[1]
     stats.objective = ub

@@ -155,3 +155,17 @@ def test_warm_start_certificate_is_valid_and_skips_the_ipm_when_tight():
     assert lb0 <= ref + 1e-6 * abs(ref) and ub0 >= ref - 1e-6 * abs(ref)
     assert len(warm.stats.history) >= 2  # the warm gap was too wide: the IPM ran
     assert warm.objective == pytest.approx(ref, rel=1e-5)
+
+
+def test_interior_point_failure_falls_back_to_the_exact_simplex(caplog):
+    """An interior point that stops early (here: an iteration limit of 3) never returns an
+    uncertified plan: the whole LP is solved by HiGHS simplex instead, and the log says so."""
+    data = synthetic_data(S=4, T=T, seed=6)
+    ref = solve_monolithic(data)
+    with caplog.at_level("WARNING", logger="controller.dayahead.problem"):
+        sol = solve_decomposed(data, n_workers=2, ipm_settings={"max_iter": 3})
+    assert "MaxIterations" in sol.stats.method and sol.stats.method.startswith("monolithic")
+    assert "interior point status 'MaxIterations'" in caplog.text
+    assert sol.objective == pytest.approx(ref.objective, rel=1e-9)
+    _assert_feasible(data, sol)
+    assert not mp.active_children()
