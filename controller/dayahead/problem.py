@@ -29,10 +29,10 @@ against every row of the full problem and only violated or nearly binding rows a
 re-solving warm. A returned solution satisfies every row of the full LP (within ``feas_tol``).
 
 Measured (2 cores, synthetic ELL-like days, T = 288, ``benchmarks/dayahead_lp.py``): the
-decomposed solve takes 8.8 s for S = 25 (interior point 4.6 s, certificate 2.4 s), 24 s for
-S = 75 and 45 s for S = 125 (linear in S); HiGHS simplex on the whole LP takes about 40 s at
-S = 25, Clarabel's interior point (conic form, a bound row per variable) 3-4x longer than
-PIQP's. Certified gap <= 1e-4.
+decomposed solve takes 7.2 s for S = 25 (interior point 4.6 s, certificate 2.4 s), 23 s for
+S = 75, 41 s for S = 125 and 85 s for S = 250 (linear in S); HiGHS simplex on the whole LP
+takes 46 s at S = 25, Clarabel's interior point (conic form, a bound row per variable) 3-4x
+longer than PIQP's. Certified gap <= 1e-4.
 """
 
 from __future__ import annotations
