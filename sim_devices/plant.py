@@ -75,7 +75,7 @@ class Profiles:
         if self.times.tz is None:
             raise DataError("Profiles.times must be tz-aware (UTC)")
         self.times = self.times.tz_convert("UTC")
-        self._t_s = (self.times.asi8 / 1e9).astype(float)
+        self._t_s = (self.times.as_unit("ns").asi8 / 1e9).astype(float)
         n = len(self.times)
         for name in ("p_load_kw", "q_load_kvar", "p_pv_kw"):
             d = getattr(self, name)

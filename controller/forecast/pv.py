@@ -149,7 +149,8 @@ def decompose_ghi(ghi_wm2, geometry: pd.DataFrame) -> tuple[np.ndarray, np.ndarr
     shape = ghi.shape
     g2 = ghi.reshape(-1, shape[-1])
     n = g2.shape[0]
-    idx = pd.DatetimeIndex(np.tile(geometry.index.asi8, n)).tz_localize("UTC")
+    # (integers in ns: pandas 3 keeps times in microseconds or seconds as parsed)
+    idx = pd.DatetimeIndex(np.tile(geometry.index.as_unit("ns").asi8, n)).tz_localize("UTC")
     rep = {c: np.tile(geometry[c].to_numpy(), n) for c in ("ghi_clear", "dni_clear",
                                                            "apparent_zenith", "zenith")}
     dni = pvlib.irradiance.dirindex(
@@ -264,8 +265,8 @@ class WeatherQuantiles:
 
     def interpolate(self, times: pd.DatetimeIndex) -> WeatherQuantiles:
         """Linear interpolation in time to other instants (e.g. 15 min -> 5 min)."""
-        x = self.times.asi8.astype(float)
-        xi = pd.DatetimeIndex(times).asi8.astype(float)
+        x = self.times.as_unit("ns").asi8.astype(float)  # one unit for both (pandas 3)
+        xi = pd.DatetimeIndex(times).as_unit("ns").asi8.astype(float)
         if len(x) < 2 or xi.min() < x.min() - 9e11 or xi.max() > x.max() + 9e11:
             raise DataError(
                 f"PV forecast covers {self.times.min()}..{self.times.max()}, "
@@ -350,7 +351,7 @@ def apparent_solar_minutes(times: pd.DatetimeIndex, longitude: float) -> np.ndar
     """Apparent solar time of day [min in 0..1440) at a longitude (equation of time, Spencer)."""
     t = pd.DatetimeIndex(times).tz_convert("UTC")
     utc_min = t.hour.to_numpy() * 60.0 + t.minute.to_numpy() + t.second.to_numpy() / 60.0
-    eot = pvlib.solarposition.equation_of_time_spencer71(t.dayofyear.to_numpy())
+    eot = pvlib.solarposition.equation_of_time_spencer71(t.day_of_year.to_numpy())
     return np.mod(utc_min + 4.0 * longitude + np.asarray(eot), 1440.0)
 
 
@@ -499,7 +500,7 @@ def fit_analog_model(weather: pd.DataFrame, latitude: float, longitude: float,
     solar_min = apparent_solar_minutes(w.index, longitude)
     slot = np.floor(solar_min / 5.0).astype(int) % 288
     # the solar day of a sample is the date of its apparent solar time
-    eot = pvlib.solarposition.equation_of_time_spencer71(w.index.dayofyear.to_numpy())
+    eot = pvlib.solarposition.equation_of_time_spencer71(w.index.day_of_year.to_numpy())
     sday = (w.index + pd.to_timedelta(4.0 * longitude + np.asarray(eot), unit="min")).date
     frame = pd.DataFrame({"day": sday, "slot": slot, "k": kt, "t": w["temp_air"].to_numpy()})
     days = sorted(set(frame["day"]))

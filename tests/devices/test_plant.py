@@ -118,8 +118,9 @@ def test_plant_voltages_are_the_load_flow_and_power_balances(cfg):
     assert b02.i_a == pytest.approx(state.i_a[net.branch_index("L02-05")], rel=1e-9)
 
 
-def test_profiles_interpolate_and_hold_edges():
-    times = pd.date_range("2016-06-16 00:00", periods=3, freq="1h", tz="UTC")
+@pytest.mark.parametrize("unit", ["ns", "s"])  # pandas 3 parses times to s or us
+def test_profiles_interpolate_and_hold_edges(unit):
+    times = pd.date_range("2016-06-16 00:00", periods=3, freq="1h", tz="UTC").as_unit(unit)
     pr = Profiles(times, {"L": np.array([0.0, 10.0, 20.0])}, {"L": np.zeros(3)},
                   {"PV": np.array([0.0, 4.0, 0.0])})
     p, q, pv = pr.at(dt.datetime(2016, 6, 16, 0, 30, tzinfo=dt.UTC))

@@ -123,6 +123,27 @@ def test_csv_source_interpolates_linearly_to_5min(tmp_path):
     np.testing.assert_allclose(wi.temp_air_c[:, 0], [15.5, 20.0, 24.5])
 
 
+@pytest.mark.parametrize("unit", ["s", "ms", "us"])
+def test_time_resolution_of_the_index_does_not_matter(unit):
+    """pandas 3 keeps parsed times in seconds or microseconds, pandas 2 in nanoseconds: the
+    interpolation and the GHI decomposition (which go through integer times) must not care."""
+    t15 = pd.date_range("2016-06-16", periods=97, freq="15min", tz="UTC")
+    t5 = pd.date_range("2016-06-16", periods=288, freq="5min", tz="UTC")
+    rng = np.random.default_rng(0)
+    ghi = np.sort(rng.uniform(0, 900, (3, 97)), axis=0)
+    tmp = np.sort(rng.uniform(10, 25, (3, 97)), axis=0)
+    ref = pv.WeatherQuantiles(t15, np.array([0.05, 0.5, 0.95]), ghi, tmp).interpolate(t5)
+    got = pv.WeatherQuantiles(t15.as_unit(unit), np.array([0.05, 0.5, 0.95]), ghi,
+                              tmp).interpolate(t5.as_unit(unit if unit != "us" else "s"))
+    np.testing.assert_allclose(got.ghi_wm2, ref.ghi_wm2, rtol=0, atol=1e-9)
+    geo_ns = pv.solar_geometry(t5, LAT, LON, ALT)
+    geo_u = pv.solar_geometry(t5.as_unit(unit), LAT, LON, ALT)
+    d_ns = pv.decompose_ghi(ref.ghi_wm2, geo_ns)
+    d_u = pv.decompose_ghi(ref.ghi_wm2, geo_u)
+    for a, b in zip(d_ns, d_u, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-6)
+
+
 def test_csv_source_bad_data(tmp_path):
     t15 = pd.date_range("2026-06-01", periods=20, freq="15min", tz="UTC")
     _write_csv(tmp_path / "nan.csv", t15, nan_rows=(3, 4))

@@ -37,7 +37,7 @@ def test_shapes_weights_and_bus_order(cfg, sset):
     assert sset.weights.sum() == pytest.approx(1.0)
     assert len(sset.ev) == S and sset.members.shape == (S, 3)
     assert sset.times[0] == pd.Timestamp("2016-06-15T22:00Z") and len(sset.times) == 288
-    assert np.all(np.diff(sset.times.asi8) == 300 * 10**9)
+    assert np.all(np.diff(sset.times) == pd.Timedelta(minutes=5))
     assert sset.shape == (5, 5, 3)
 
 
