@@ -800,6 +800,29 @@ def _to_stacked(a: sp.spmatrix, T: int, off: int, n: int) -> sp.csr_matrix:
     return sp.csr_matrix((m.data, (m.row, col)), shape=(m.shape[0], n))
 
 
+def _count_families(counts: dict, rb: RowBatch) -> None:
+    for fi in np.unique(rb.family):
+        counts[LAZY_FAMILIES[fi]] += int((rb.family == fi).sum())
+
+
+def _stacked_lazy_rows(data, blocks, xs, offs, n_cols, counts, margin=0.02,
+                       only_if_violated=False):
+    """The lazy rows of every scenario at its columns ``xs`` (violated or within ``margin``
+    of binding), in the stacked LP's columns: [(matrix, lo, hi)]; ``counts`` per family are
+    increased. ``only_if_violated``: a scenario contributes only when a row is violated."""
+    T = data.n_slots
+    out = []
+    for s, blk in enumerate(blocks):
+        if only_if_violated and lazy_rows(data, s, blk, xs[s], margin=0.0) is None:
+            continue
+        rb = lazy_rows(data, s, blk, xs[s], margin=margin)
+        if rb is None:
+            continue
+        out.append((_to_stacked(rb.a, T, offs[s], n_cols), rb.lo, rb.hi))
+        _count_families(counts, rb)
+    return out
+
+
 def _split(xfull, blocks, offs, T):
     return [np.concatenate([xfull[:T], xfull[offs[s] : offs[s + 1]]]) for s in range(len(blocks))]
 
@@ -828,21 +851,13 @@ def _solve_monolithic_raw(data, check=True, lazy=True, options=None, full_rows=F
         objective = float(h.getInfo().objective_function_value)
         if extra is not None:
             break
-        xs = _split(x, blocks, offs, T)
-        added = 0
-        for s, b in enumerate(blocks):
-            rb = lazy_rows(data, s, b, xs[s], margin=0.0)
-            if rb is None:
-                continue
-            rb2 = lazy_rows(data, s, b, xs[s], margin=0.02)
-            mm = _to_stacked(rb2.a, T, offs[s], a.shape[1])
-            h.addRows(rb2.n, rb2.lo, rb2.hi, mm.nnz, mm.indptr[:-1].astype(np.int32),
+        new = _stacked_lazy_rows(data, blocks, _split(x, blocks, offs, T), offs, a.shape[1],
+                                 lazy_count, only_if_violated=True)
+        for mm, lo_, hi_ in new:
+            h.addRows(mm.shape[0], lo_, hi_, mm.nnz, mm.indptr[:-1].astype(np.int32),
                       mm.indices.astype(np.int32), mm.data)
-            for fi in np.unique(rb2.family):
-                lazy_count[LAZY_FAMILIES[fi]] += int((rb2.family == fi).sum())
-            added += rb2.n
         stats.iterations += 1
-        if added == 0:
+        if not new:
             break
     stats.solve_s = time.perf_counter() - t1
     stats.status = status
@@ -922,8 +937,7 @@ class ScenarioSolver:
             a = rb.a.tocsr()
             self.h.addRows(rb.n, rb.lo, rb.hi, a.nnz, a.indptr[:-1].astype(np.int32),
                            a.indices.astype(np.int32), a.data)
-            for fi in np.unique(rb.family):
-                self.lazy_count[LAZY_FAMILIES[fi]] += int((rb.family == fi).sum())
+            _count_families(self.lazy_count, rb)
         raise SolverError("scenario LP: lazy rows did not settle in 30 rounds", status="lazy")
 
     def solve(self, p_disp: np.ndarray, margin: float = 0.02) -> tuple[str, float, np.ndarray]:
@@ -1231,19 +1245,13 @@ def solve_decomposed(
             stats.lower_bound = max(stats.lower_bound, lb)
             if best[1] - stats.lower_bound <= tol_rel * max(abs(best[1]), 1.0):
                 break
-            xs = _split(x, blocks, offs, T)
-            added = 0
-            for s, blk in enumerate(blocks):
-                rb = lazy_rows(data, s, blk, xs[s], margin=0.02)
-                if rb is None:
-                    continue
-                extra_a.append(_to_stacked(rb.a, T, offs[s], c.size))
-                extra_lo.append(rb.lo)
-                extra_hi.append(rb.hi)
-                for fi in np.unique(rb.family):
-                    lazy_count[LAZY_FAMILIES[fi]] += int((rb.family == fi).sum())
-                added += rb.n
-            if added == 0:
+            new = _stacked_lazy_rows(data, blocks, _split(x, blocks, offs, T), offs, c.size,
+                                     lazy_count)
+            for mm, lo_, hi_ in new:
+                extra_a.append(mm)
+                extra_lo.append(lo_)
+                extra_hi.append(hi_)
+            if not new:
                 tol = max(tol * 0.01, 1e-12)
         got = None
         if best is not None:
