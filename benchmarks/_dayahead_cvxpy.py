@@ -94,7 +94,7 @@ def build_cvxpy(data: ProblemData) -> tuple[cp.Problem, cp.Variable]:
             if data.bess_soc_terminal:
                 cons.append(soc[T - 1, :] >= soc_init)
             cons += [_in_polygon(pb[:, b], qb[:, b], n_sides, s_kva[b]) for b in range(n_b)]
-            cost += al.bess * cp.sum(cp.abs(pb))
+            cost += al.bess * cp.sum(cp.abs(pb)) + al.bess_q * cp.sum(cp.abs(qb))
             p_vec = place_b @ cp.vec(pb, order="F") + p_vec
             q_vec = place_b @ cp.vec(qb, order="F") + q_vec
 

@@ -1,6 +1,7 @@
 """Wall time of the day-ahead scenario LP: monolithic HiGHS simplex vs IPM + exact certificate.
 
-Synthetic ELL-like copper-plate instances (``tests/dayahead/synth.py``, T = 288 slots).
+Synthetic ELL-like copper-plate instances (``tests/dayahead/synth.py``, T = 288 slots) with
+the objective weights of ``config/ell.yaml``.
 Run: ``python benchmarks/dayahead_lp.py [S ...]`` (default 25 75 125 250); the monolithic
 solve is only run where it is affordable (S <= 25).
 """
@@ -17,13 +18,17 @@ sys.path.insert(0, str(ROOT / "tests" / "dayahead"))
 
 from synth import synthetic_data  # noqa: E402
 
-from controller.dayahead.problem import solve  # noqa: E402
+from controller.config import load_config  # noqa: E402
+from controller.dayahead.problem import Alphas, solve  # noqa: E402
+from controller.paths import CONFIG_DIR  # noqa: E402
 
 MONOLITHIC_MAX_S = 25
 
 
 def run(S: int, method: str) -> dict:
-    data = synthetic_data(S=S, T=288, seed=0)
+    w = load_config(CONFIG_DIR / "ell.yaml").dayahead.weights  # the shipped weights
+    alphas = Alphas(disp=w.disp, q=w.q, evcs=w.evcs, bess=w.bess, bess_q=w.bess_q)
+    data = synthetic_data(S=S, T=288, seed=0, alphas=alphas)
     t0 = time.perf_counter()
     sol = solve(data, method=method)
     wall = time.perf_counter() - t0

@@ -103,7 +103,7 @@ dayahead:
   dt_s: 300
   run_at: "22:00"
   solver: highs
-  weights: {disp: 1.0, q: 0.01, evcs: 1.0, bess: 0.01}
+  weights: {disp: 1.0, q: 0.01, evcs: 1.0, bess: 0.01, bess_q: 0.001}
   lopf_tol_pu: 1.0e-4
   lopf_max_iter: 10
   lopf_trust_frac: 0.5   # LOPF iterations >= 2: injections within 50 %, 25 %, ... of rating

@@ -241,6 +241,7 @@ class Weights(_Model):
     q: NonNegFloat = 0.01
     evcs: NonNegFloat = 1.0
     bess: NonNegFloat = 0.01
+    bess_q: NonNegFloat = 0.001
 
 
 class DayAhead(_Model):

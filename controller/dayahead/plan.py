@@ -15,6 +15,14 @@ on, the injections therefore stay in a trust region around the previous solution
 the mismatch falls with the step; if the previous point is infeasible for the new
 linearization, that iteration is solved without the box.
 
+Only the last iteration's LP is certified (:func:`controller.dayahead.problem.solve_decomposed`:
+exact scenario LPs, certified gap); the earlier ones stop at the interior point
+(:func:`~controller.dayahead.problem.solve_interior`), whose solution serves only as the next
+operating point and trust-region center. The iteration whose interior point passes the
+mismatch test is certified from that point's plan and multipliers and its load flow is run
+again on the certified columns (they lie in the same trust region); that load flow decides.
+This saves the certificate (a quarter of each LP's time) in all but one iteration.
+
 Everything is in load convention (positive = consumption / charging, GCP > 0 = import).
 
 EV sessions are put on the plan's slots by :func:`ev_windows`: an EV plugged in during a part
@@ -316,14 +324,13 @@ def solve_dispatch(
     dt_s = float((times[1] - times[0]).total_seconds()) if T > 1 else float(da.dt_s)
     control_ev = windows is not None
     lay = _layout(cfg, net, control_ev)
-    n_c = lay.ctrl.size
     bess = [lp.BessParams(b.id, lay.bess_c[i], b.e_kwh, b.s_kva,
                           b.soc_min, b.soc_max, b.soc_init)
             for i, b in enumerate(cfg.resources.bess)]
     evcs = [lp.EvcsParams(e.id, lay.evcs_c[i] if control_ev else 0, e.p_max_kw, len(e.plugs),
                           e.max_active_plugs) for i, e in enumerate(cfg.resources.evcs)]
     w = da.weights
-    alphas = lp.Alphas(disp=w.disp, q=w.q, evcs=w.evcs, bess=w.bess)
+    alphas = lp.Alphas(disp=w.disp, q=w.q, evcs=w.evcs, bess=w.bess, bess_q=w.bess_q)
     timings = {"coefficients": 0.0, "lp_build": 0.0, "lp_solve": 0.0, "loadflow": 0.0}
     iterations = []
 
@@ -340,34 +347,24 @@ def solve_dispatch(
             ev=windows if control_ev else [[] for _ in range(S)], grid=g, trust=trust,
             )
         t0 = time.perf_counter()
-        # (a warm start of the decomposed solve from the previous plan and multipliers,
-        # problem.solve_decomposed(warm=...), does not pay here: even inside the trust
-        # region their certificate does not close, measured on Day 1 with 15 scenarios)
-        data, sol = solve_in_trust_region(data, method)
+        # an intermediate iteration's LP only gives the next linearization point and trust
+        # region: its interior point is not certified; the last one is (see the docstring).
+        # (A warm start of the decomposed solve from the previous plan and multipliers does
+        # not pay: even inside the trust region their certificate does not close, measured
+        # on Day 1 with 15 scenarios.)
+        data, sol = solve_in_trust_region(data, method, certify=False)
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
-        inj = _injections(sol, S, T, n_c)
-        p_tot = p_unc_kw.copy()
-        q_tot = q_unc_kvar.copy()
-        for c, b in enumerate(lay.ctrl):
-            p_tot[:, :, b] += inj[:, :, c, 0]
-            q_tot[:, :, b] += inj[:, :, c, 1]
-        t0 = time.perf_counter()
-        v0 = lf.v if lf is not None else None
-        lf = loadflow.solve(net, p_tot, q_tot, v0=v0)
-        timings["loadflow"] += time.perf_counter() - t0
-        if not lf.all_converged:
-            raise ConvergenceError(
-                f"true load flow at the LP solution did not converge in "
-                f"{int((~lf.converged).sum())} of {lf.converged.size} (scenario, slot) points")
-        # LOPF prediction of the voltages and GCP power at the solution
-        P, Q = inj[..., 0], inj[..., 1]
-        v_lopf = g.v_c + np.einsum("stnc,stc->stn", g.dv_dp, P) + np.einsum(
-            "stnc,stc->stn", g.dv_dq, Q)
-        p0_lopf = g.p0_c + np.einsum("stc,stc->st", g.dp0_dp, P) + np.einsum(
-            "stc,stc->st", g.dp0_dq, Q)
-        dv = float(np.max(np.abs(lf.v_pu[..., lay.v_rows] - v_lopf))) if lay.v_rows.size else 0.0
-        dp = float(np.max(np.abs(lf.p_gcp_kw - p0_lopf)))
+        lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+        stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
+        if stop and sol.stats.status == "Interior":
+            t0 = time.perf_counter()
+            sol = lp.certify(data, sol)
+            timings["lp_solve"] += time.perf_counter() - t0
+            # the certified columns differ from the interior point's (inside the same trust
+            # region): their own load flow decides
+            lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+            stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
         iterations.append({"iteration": it, "objective": sol.objective, "v_mismatch_pu": dv,
                            "trust_frac": data.trust.frac if data.trust is not None else None,
                            "p_gcp_mismatch_kw": dp, "lp_status": sol.stats.status,
@@ -375,19 +372,23 @@ def solve_dispatch(
                            "lp_ipm_iterations": sol.stats.iterations,
                            "lp_s": sol.stats.build_s + sol.stats.solve_s})
         say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
-            f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW")
-        if dv < da.lopf_tol_pu:
+            f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW"
+            + ("" if sol.stats.status != "Interior" else " (interior point)"))
+        if stop:
             break
         if _stalled(iterations):
             log.info("LOPF iterations stalled at a voltage mismatch of %.2e pu (the LP moves "
                      "between equivalent optima)", dv)
+            if sol.stats.status == "Interior":
+                sol = lp.certify(data, sol)
+                lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
             break
-        p_op, q_op = p_tot, q_tot
+        p_op, q_op = _operating_point(lay, sol, p_unc_kw, q_unc_kvar)
         if da.lopf_trust_frac is not None:
             trust = lp.TrustRegion([x.copy() for x in sol.x], da.lopf_trust_frac / 2 ** (it - 1))
-    else:
+    if dv >= da.lopf_tol_pu and not _stalled(iterations):
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
-                    da.lopf_max_iter, iterations[-1]["v_mismatch_pu"])
+                    da.lopf_max_iter, dv)
 
     plan = _assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs,
                      iterations, timings, meta or {})
@@ -395,7 +396,45 @@ def solve_dispatch(
     return plan
 
 
-def solve_in_trust_region(data: lp.ProblemData, method: str = "auto"):
+def _operating_point(lay: _Layout, sol: lp.LpSolution, p_unc_kw, q_unc_kvar):
+    """The per-bus injections (S, T, n_bus) of an LP solution: uncontrolled + controlled."""
+    S, T, _ = p_unc_kw.shape
+    inj = _injections(sol, S, T, lay.ctrl.size)
+    p_tot = p_unc_kw.copy()
+    q_tot = q_unc_kvar.copy()
+    for c, b in enumerate(lay.ctrl):
+        p_tot[:, :, b] += inj[:, :, c, 0]
+        q_tot[:, :, b] += inj[:, :, c, 1]
+    return p_tot, q_tot
+
+
+def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
+    """True load flow at an LP solution and its mismatch to the LOPF prediction.
+
+    Returns (load flow, max |v_lf - v_lopf| [pu] over the limited buses, max |p0_lf - p0_lopf|
+    [kW]); raises ConvergenceError when a load flow does not converge.
+    """
+    S, T, _ = p_unc_kw.shape
+    p_tot, q_tot = _operating_point(lay, sol, p_unc_kw, q_unc_kvar)
+    t0 = time.perf_counter()
+    lf = loadflow.solve(net, p_tot, q_tot, v0=lf_prev.v if lf_prev is not None else None)
+    timings["loadflow"] += time.perf_counter() - t0
+    if not lf.all_converged:
+        raise ConvergenceError(
+            f"true load flow at the LP solution did not converge in "
+            f"{int((~lf.converged).sum())} of {lf.converged.size} (scenario, slot) points")
+    inj = _injections(sol, S, T, lay.ctrl.size)
+    P, Q = inj[..., 0], inj[..., 1]
+    v_lopf = g.v_c + np.einsum("stnc,stc->stn", g.dv_dp, P) + np.einsum(
+        "stnc,stc->stn", g.dv_dq, Q)
+    p0_lopf = g.p0_c + np.einsum("stc,stc->st", g.dp0_dp, P) + np.einsum(
+        "stc,stc->st", g.dp0_dq, Q)
+    dv = float(np.max(np.abs(lf.v_pu[..., lay.v_rows] - v_lopf))) if lay.v_rows.size else 0.0
+    dp = float(np.max(np.abs(lf.p_gcp_kw - p0_lopf)))
+    return lf, dv, dp
+
+
+def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True):
     """Solve the LP; if it is infeasible inside its trust region, solve it once more without.
 
     The previous solution, the center of the box, can violate a grid row of the new
@@ -404,14 +443,14 @@ def solve_in_trust_region(data: lp.ProblemData, method: str = "auto"):
     infeasible without the box raises the usual :class:`SolverError`.
     """
     try:
-        return data, lp.solve(data, method=method)
+        return data, lp.solve(data, method=method, certify=certify)
     except SolverError:
         if data.trust is None:
             raise
         log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating); solved "
                  "without it", data.trust.frac)
         data = replace(data, trust=None)
-        return data, lp.solve(data, method=method)
+        return data, lp.solve(data, method=method, certify=certify)
 
 
 def _stalled(iterations: list, window: int = 3) -> bool:

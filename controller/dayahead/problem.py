@@ -54,6 +54,8 @@ log = logging.getLogger(__name__)
 
 #: Lazily generated constraint families, in the order used by the diagnostics.
 LAZY_FAMILIES = ("bess_polygon", "voltage", "current", "gcp_polygon", "gcp_pf")
+#: The lazy families of the grid (all but the converter polygons).
+GRID_FAMILIES = LAZY_FAMILIES[1:]
 
 #: Relative feasibility tolerance of the lazy-row check (HiGHS' primal tolerance is 1e-7).
 FEAS_TOL = 1e-6
@@ -166,6 +168,9 @@ class Alphas:
     q: float = 0.01
     evcs: float = 1.0
     bess: float = 0.01
+    #: per kvar of battery reactive power (ours, not the paper's): without it the batteries'
+    #: q is free and the LP degenerate (two batteries can exchange reactive power at no cost)
+    bess_q: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -190,7 +195,7 @@ class ProblemData:
 
     The objective is the scenario expectation of
     ``alpha_disp sum_t |p_disp - p0| + alpha_q sum_t |q0| + alpha_bess sum_t |p_bess|
-    + alpha_evcs (sum_ev shortfall_kwh / dt_h + 1/((T-1) L) sum |delta p_ev|)``:
+    + alpha_bess_q sum_t |q_bess| + alpha_evcs (sum_ev shortfall_kwh / dt_h + 1/((T-1) L) sum |delta p_ev|)``:
     the SoC shortfall at departure is turned into an equivalent power (kWh per slot, the paper's
     "terms of the same nature"), the charging-power variation carries the paper's
     ``1/((T-1) L_i)`` factor.
@@ -300,7 +305,8 @@ def build_block(data: ProblemData, s: int) -> Block:
     for b, bp in enumerate(data.bess):
         pp = add_cols(f"bess{b}_p_plus", T, w * al.bess, 0.0, bp.s_kva)
         pn = add_cols(f"bess{b}_p_minus", T, w * al.bess, 0.0, bp.s_kva)
-        qq = add_cols(f"bess{b}_q", T, 0.0, -bp.s_kva, bp.s_kva)
+        qp = add_cols(f"bess{b}_q_plus", T, w * al.bess_q, 0.0, bp.s_kva)
+        qn = add_cols(f"bess{b}_q_minus", T, w * al.bess_q, 0.0, bp.s_kva)
         soc_lo = np.full(T, bp.soc_min)
         if data.bess_soc_terminal and "soc_terminal" not in data.disabled:
             soc_lo[-1] = max(bp.soc_min, bp.soc_init)
@@ -308,7 +314,7 @@ def build_block(data: ProblemData, s: int) -> Block:
             soc = add_cols(f"bess{b}_soc", T, 0.0, -np.inf, np.inf)
         else:
             soc = add_cols(f"bess{b}_soc", T, 0.0, soc_lo, bp.soc_max)
-        for cc, kind, sign in ((pp, 0, 1.0), (pn, 0, -1.0), (qq, 1, 1.0)):
+        for cc, kind, sign in ((pp, 0, 1.0), (pn, 0, -1.0), (qp, 1, 1.0), (qn, 1, -1.0)):
             inj_col.append(cc)
             inj_t.append(t_idx)
             inj_bus.append(np.full(T, bp.bus))
@@ -505,16 +511,16 @@ def lazy_rows(data: ProblemData, s: int, blk: Block, x: np.ndarray, margin: floa
     if "bess_polygon" in fam:
         for b, bp in enumerate(data.bess):
             p = x[L[f"bess{b}_p_plus"]] - x[L[f"bess{b}_p_minus"]]
-            q = x[L[f"bess{b}_q"]]
+            q = x[L[f"bess{b}_q_plus"]] - x[L[f"bess{b}_q_minus"]]
             lhs = np.outer(p, cos) + np.outer(q, sin)  # (T, n_sides)
             lim = bp.s_kva * off
             tt, kk = np.nonzero(lhs > lim * (1 - margin) + FEAS_TOL * max(lim, 1.0))
             if tt.size:
                 n = tt.size
-                r = np.repeat(np.arange(n), 3)
-                cc = np.stack([L[f"bess{b}_p_plus"].start + tt, L[f"bess{b}_p_minus"].start + tt,
-                               L[f"bess{b}_q"].start + tt], 1).ravel()
-                vv = np.stack([cos[kk], -cos[kk], sin[kk]], 1).ravel()
+                r = np.repeat(np.arange(n), 4)
+                cc = np.stack([L[f"bess{b}_{v}"].start + tt
+                               for v in ("p_plus", "p_minus", "q_plus", "q_minus")], 1).ravel()
+                vv = np.stack([cos[kk], -cos[kk], sin[kk], -sin[kk]], 1).ravel()
                 out_a.append(sp.csr_matrix((vv, (r, cc)), shape=(n, nc)))
                 out_lo.append(np.full(n, -np.inf))
                 out_hi.append(np.full(n, lim))
@@ -732,7 +738,12 @@ class LpSolution:
     duals: np.ndarray | None = None
 
     def column(self, s: int, name: str) -> np.ndarray:
-        return self.x[s][self.blocks[s].layout[name]]
+        """Scenario ``s``'s values of column family ``name``; ``bess{b}_p`` / ``bess{b}_q``
+        are the net powers (``_plus`` minus ``_minus``)."""
+        lay = self.blocks[s].layout
+        if name not in lay and f"{name}_plus" in lay:
+            return self.x[s][lay[f"{name}_plus"]] - self.x[s][lay[f"{name}_minus"]]
+        return self.x[s][lay[name]]
 
 
 def _optimal(status: str) -> bool:
@@ -806,19 +817,20 @@ def _count_families(counts: dict, rb: RowBatch) -> None:
 
 
 def _stacked_lazy_rows(data, blocks, xs, offs, n_cols, counts, margin=0.02,
-                       only_if_violated=False):
+                       only_if_violated=False, families=LAZY_FAMILIES):
     """The lazy rows of every scenario at its columns ``xs`` (violated or within ``margin``
-    of binding), in the stacked LP's columns: [(matrix, lo, hi)]; ``counts`` per family are
-    increased. ``only_if_violated``: a scenario contributes only when a row is violated."""
+    of binding), in the stacked LP's columns: [(scenario, matrix, lo, hi)]; ``counts`` per
+    family are increased. ``only_if_violated``: a scenario contributes only when a row is
+    violated. ``families``: the lazy families considered."""
     T = data.n_slots
     out = []
     for s, blk in enumerate(blocks):
-        if only_if_violated and lazy_rows(data, s, blk, xs[s], margin=0.0) is None:
+        if only_if_violated and lazy_rows(data, s, blk, xs[s], 0.0, families) is None:
             continue
-        rb = lazy_rows(data, s, blk, xs[s], margin=margin)
+        rb = lazy_rows(data, s, blk, xs[s], margin, families)
         if rb is None:
             continue
-        out.append((_to_stacked(rb.a, T, offs[s], n_cols), rb.lo, rb.hi))
+        out.append((s, _to_stacked(rb.a, T, offs[s], n_cols), rb.lo, rb.hi))
         _count_families(counts, rb)
     return out
 
@@ -853,7 +865,7 @@ def _solve_monolithic_raw(data, check=True, lazy=True, options=None, full_rows=F
             break
         new = _stacked_lazy_rows(data, blocks, _split(x, blocks, offs, T), offs, a.shape[1],
                                  lazy_count, only_if_violated=True)
-        for mm, lo_, hi_ in new:
+        for _s, mm, lo_, hi_ in new:
             h.addRows(mm.shape[0], lo_, hi_, mm.nnz, mm.indptr[:-1].astype(np.int32),
                       mm.indices.astype(np.int32), mm.data)
         stats.iterations += 1
@@ -1099,9 +1111,8 @@ def _ipm(a, lo, hi, c, clo, chi, tol, settings=None):
     """Solve the LP with PIQP's interior point; return (status, x, row duals of ``a``, iterations).
 
     PIQP takes variable bounds and two-sided rows as they are (no bound rows in its KKT
-    system, unlike a conic solver: 3.7x faster than Clarabel on the 25-scenario LP). The row
-    duals use HiGHS' sign convention (reduced costs ``c - a^T y``) and are returned for the
-    equality rows only (zero elsewhere).
+    system, unlike a conic solver: 3.7x faster than Clarabel on the 25-scenario LP). The duals
+    of every row use HiGHS' sign convention (reduced costs ``c - a^T y``).
     """
     import piqp
 
@@ -1121,6 +1132,7 @@ def _ipm(a, lo, hi, c, clo, chi, tol, settings=None):
     res = solver.result
     y = np.zeros(a.shape[0])
     y[eq] = -np.asarray(res.y)
+    y[~eq] = np.asarray(res.z_l) - np.asarray(res.z_u)
     return status, np.asarray(res.x), y, int(res.info.iter)
 
 
@@ -1139,6 +1151,107 @@ def _certificate(data, pool, p, mu, p_lo, p_hi) -> tuple[float, float]:
     lb = float(sum(r[3] for r in res)) - float(np.sum(np.where(r_sum > 0, r_sum * p_hi,
                                                                r_sum * p_lo)))
     return ub, lb
+
+
+def _stacked_problem(data: ProblemData):
+    """The stacked LP of the base rows for the interior point.
+
+    Returns (blocks, a, row_lo, row_hi, c, col_lo, col_hi, offs, row_scenario, p_lo, p_hi);
+    the plan's columns are boxed to [p_lo, p_hi] (:func:`p_disp_bounds`, an optimum lies
+    inside).
+    """
+    T = data.n_slots
+    blocks = [build_block(data, s) for s in range(data.n_scenarios)]
+    a, lo, hi, c, clo, chi, offs = _stack(blocks, T)
+    row_scen = np.repeat(np.arange(len(blocks)), [b.a.shape[0] for b in blocks])
+    p_lo, p_hi = blocks[0].col_lo[:T].copy(), blocks[0].col_hi[:T].copy()
+    if data.p_disp_fixed is None:
+        p_lo, p_hi = p_disp_bounds(data)
+        clo[:T], chi[:T] = p_lo, p_hi
+    return blocks, a, lo, hi, c, clo, chi, offs, row_scen, p_lo, p_hi
+
+
+def _add_stacked(a, lo, hi, row_scen, new):
+    """Append the rows of :func:`_stacked_lazy_rows` to the stacked LP."""
+    if not new:
+        return a, lo, hi, row_scen
+    return (sp.vstack([a, *(m for _, m, _, _ in new)]).tocsr(),
+            np.concatenate([lo, *(r for _, _, r, _ in new)]),
+            np.concatenate([hi, *(r for _, _, _, r in new)]),
+            np.concatenate([row_scen, *(np.full(m.shape[0], s) for s, m, _, _ in new)]))
+
+
+def _plan_and_multipliers(data, a, row_scen, x, y, p_lo, p_hi):
+    """The plan of an interior point (inside its box) and the multipliers (S, T) of the plan
+    copies.
+
+    Scenario s's multiplier of ``p_disp[t]`` is the sum over its rows of row dual times the
+    row's coefficient of ``p_disp[t]``: the tracking row, and the GCP polygon and power-factor
+    rows where they are in the LP. It is clipped to [-w_s alpha_disp, w_s alpha_disp], the
+    range of an optimal multiplier (a plan change can always be absorbed by the tracking
+    error at that price).
+    """
+    T = data.n_slots
+    S = data.n_scenarios
+    pick = sp.csr_matrix((y, (row_scen, np.arange(y.size))), shape=(S, y.size))
+    mu = (pick @ a[:, :T]).toarray()
+    w_disp = np.asarray(data.weights, float) * data.alphas.disp
+    return np.clip(x[:T], p_lo, p_hi), np.clip(mu, -w_disp[:, None], w_disp[:, None])
+
+
+def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6,
+                   ipm_settings: dict | None = None) -> LpSolution:
+    """PIQP's interior point on the stacked LP alone: a near-optimal, UNCERTIFIED solution.
+
+    For LOPF iterations whose solution only serves as the next linearization point and
+    trust-region center (:func:`controller.dayahead.plan.solve_dispatch` certifies the last
+    one with :func:`solve_decomposed`, warm from this plan and these multipliers). Lazy rows
+    of the GRID families (voltage, current, GCP polygon and power factor) that the interior
+    point violates are added and the LP solved again (at most ``max_rounds`` times). The
+    converter polygons are left to the certificate: the battery reactive power is free in
+    the LP, so an interior point (the centre of the optimal face) spreads it and crosses
+    some polygon faces, and every such round would cost a whole interior point (measured on
+    Day 1, 10 scenarios: 3-4 rounds per LOPF iteration, for an operating point whose
+    active powers, SoC and grid rows are right). The columns satisfy the base rows and the
+    grid rows within the interior point's tolerance ``ipm_tol``, not exactly.
+    ``stats.status`` is "Interior", ``stats.gap_rel`` NaN; ``duals`` are the multipliers of
+    the plan copies.
+    """
+    T = data.n_slots
+    t0 = time.perf_counter()
+    blocks, a, lo, hi, c, clo, chi, offs, row_scen, p_lo, p_hi = _stacked_problem(data)
+    stats = SolveStats(method="ipm (uncertified)", status="Interior")
+    stats.lazy_rows = {f: 0 for f in LAZY_FAMILIES}
+    stats.build_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    for rnd in range(max_rounds):
+        t_r = time.perf_counter()
+        status, x, y, n_it = _ipm(a, lo, hi, c, clo, chi, ipm_tol, ipm_settings)
+        stats.iterations += n_it
+        stats.history.append((rnd + 1, np.nan, np.nan, n_it, time.perf_counter() - t_r, 0.0))
+        if status == "PrimalInfeasible":
+            _raise_scenario_infeasible(data, None)
+        if status != "Solved":
+            log.warning("day-ahead LP: interior point status '%s'; solving the LP with the "
+                        "certificate instead", status)
+            return solve_decomposed(data)
+        new = _stacked_lazy_rows(data, blocks, _split(x, blocks, offs, T), offs, c.size,
+                                 stats.lazy_rows, only_if_violated=True,
+                                 families=GRID_FAMILIES)
+        if not new:
+            break
+        a, lo, hi, row_scen = _add_stacked(a, lo, hi, row_scen, new)
+    else:
+        log.warning("day-ahead LP: lazy rows still violated after %d interior-point rounds",
+                    max_rounds)
+    p, mu = _plan_and_multipliers(data, a, row_scen, x, y, p_lo, p_hi)
+    x = x.copy()
+    x[:T] = p
+    stats.solve_s = time.perf_counter() - t1
+    stats.objective = float(c @ x)
+    stats.n_cols, stats.n_rows, stats.nnz = int(c.size), int(a.shape[0]), int(a.nnz)
+    return LpSolution(p.copy(), _split(x, blocks, offs, T), blocks, stats.objective, stats,
+                      duals=mu)
 
 
 def solve_decomposed(
@@ -1186,14 +1299,7 @@ def solve_decomposed(
     T = data.n_slots
     S = data.n_scenarios
     t0 = time.perf_counter()
-    blocks = [build_block(data, s) for s in range(S)]
-    a0, lo0, hi0, c, clo, chi, offs = _stack(blocks, T)
-    roff = np.concatenate([[0], np.cumsum([b.a.shape[0] for b in blocks])])
-    p_lo, p_hi = blocks[0].col_lo[:T].copy(), blocks[0].col_hi[:T].copy()
-    if data.p_disp_fixed is None:  # the plan's box that contains an optimum (IPM and bound)
-        p_lo, p_hi = p_disp_bounds(data)
-        clo[:T], chi[:T] = p_lo, p_hi
-    extra_a, extra_lo, extra_hi = [], [], []
+    blocks, a, lo, hi, c, clo, chi, offs, row_scen, p_lo, p_hi = _stacked_problem(data)
     w_disp = np.asarray(data.weights, float) * data.alphas.disp
     stats = SolveStats(method=f"ipm+certificate(workers={n_workers})")
     lazy_count = {f: 0 for f in LAZY_FAMILIES}
@@ -1201,7 +1307,6 @@ def solve_decomposed(
     t1 = time.perf_counter()
     best = None
     best_mu = None
-    a = a0
     stats.lower_bound = -np.inf
     failed = None
     with _Pool(data, n_workers, options) as pool:
@@ -1219,9 +1324,6 @@ def solve_decomposed(
         wtol = tol_rel if warm_tol_rel is None else warm_tol_rel
         warm_ok = best is not None and best[1] - stats.lower_bound <= wtol * max(abs(best[1]), 1)
         for rnd in range(0 if warm_ok else max_rounds):
-            a = sp.vstack([a0, *extra_a]).tocsr() if extra_a else a0
-            lo = np.concatenate([lo0, *extra_lo])
-            hi = np.concatenate([hi0, *extra_hi])
             t_r = time.perf_counter()
             status, x, y, n_it = _ipm(a, lo, hi, c, clo, chi, tol, ipm_settings)
             t_ipm = time.perf_counter() - t_r
@@ -1231,9 +1333,7 @@ def solve_decomposed(
                     _raise_scenario_infeasible(data, pool)
                 failed = status
                 break
-            p = np.clip(x[:T], p_lo, p_hi)
-            mu = np.stack([y[roff[s] : roff[s] + T] for s in range(S)])
-            mu = np.clip(mu, -w_disp[:, None], w_disp[:, None])
+            p, mu = _plan_and_multipliers(data, a, row_scen, x, y, p_lo, p_hi)
             ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
             last_p = p
             # (round, upper, lower, IPM iterations, IPM wall [s], certificate wall [s])
@@ -1247,10 +1347,7 @@ def solve_decomposed(
                 break
             new = _stacked_lazy_rows(data, blocks, _split(x, blocks, offs, T), offs, c.size,
                                      lazy_count)
-            for mm, lo_, hi_ in new:
-                extra_a.append(mm)
-                extra_lo.append(lo_)
-                extra_hi.append(hi_)
+            a, lo, hi, row_scen = _add_stacked(a, lo, hi, row_scen, new)
             if not new:
                 tol = max(tol * 0.01, 1e-12)
         got = None
@@ -1280,8 +1377,10 @@ def solve_decomposed(
 
 
 def _raise_scenario_infeasible(data, pool, s=None, status="Infeasible"):
-    """Close the workers, find an infeasible scenario (if not given) and raise SolverError."""
-    pool.close()
+    """Close the workers (if any), find an infeasible scenario (if not given) and raise
+    SolverError."""
+    if pool is not None:
+        pool.close()
     if s is None:
         for k in range(data.n_scenarios):
             one = _scenario_data(data, k)
@@ -1304,12 +1403,28 @@ def _raise_scenario_infeasible(data, pool, s=None, status="Infeasible"):
 AUTO_DECOMPOSED_FROM = 4
 
 
-def solve(data: ProblemData, method: str = "auto", **kw) -> LpSolution:
-    """Solve the dispatch LP: ``monolithic``, ``decomposed`` or ``auto`` (by size)."""
+def solve(data: ProblemData, method: str = "auto", certify: bool = True, **kw) -> LpSolution:
+    """Solve the dispatch LP: ``monolithic``, ``decomposed`` or ``auto`` (by size).
+
+    ``certify=False`` lets the decomposed method stop at the interior point
+    (:func:`solve_interior`); the monolithic solve is exact anyway.
+    """
     if method == "auto":
         method = "monolithic" if data.n_scenarios < AUTO_DECOMPOSED_FROM else "decomposed"
     if method == "monolithic":
         return solve_monolithic(data, options=kw.get("options"))
     if method != "decomposed":
         raise ValueError(f"unknown method '{method}'")
+    if not certify:
+        return solve_interior(data, **{k: v for k, v in kw.items()
+                                       if k in ("ipm_tol", "max_rounds", "ipm_settings")})
     return solve_decomposed(data, **kw)
+
+
+def certify(data: ProblemData, sol: LpSolution, **kw) -> LpSolution:
+    """The certified solution of ``data`` from an uncertified one (:func:`solve_interior`):
+    the certificate at its plan and multipliers; if that gap does not close, the full
+    :func:`solve_decomposed`. Certified solutions are returned as they are."""
+    if sol.stats.status != "Interior":
+        return sol
+    return solve_decomposed(data, warm=(sol.p_disp_kw, sol.duals), **kw)

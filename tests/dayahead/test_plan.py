@@ -138,6 +138,34 @@ def test_plan_shape_and_true_loadflow_consistency(cfg, small):
                                                     "overloaded": 0}
 
 
+def test_decomposed_plan_certifies_only_its_last_iteration(cfg):
+    """With the decomposed LP (4 scenarios) the intermediate LOPF iterations stop at the
+    interior point and the last one is certified; the plan's stored GCP power is the true
+    load flow of the CERTIFIED columns, and the LP objective is the monolithic optimum of the
+    last iteration's LP."""
+    scen = build_scenarios(cfg, DAY, n_ev=2, n_load=2, n_pv=1, rng=3)
+    plan = make_plan(cfg, scen)
+    it = plan.iterations
+    assert len(it) >= 2
+    assert [r["lp_status"] for r in it] == ["Interior"] * (len(it) - 1) + ["Optimal"]
+    assert it[-1]["lp_gap_rel"] <= 1e-4 and it[-1]["v_mismatch_pu"] < cfg.dayahead.lopf_tol_pu
+    net = build_network(cfg)
+    p, q = scen.p_kw.copy(), scen.q_kvar.copy()
+    for b in cfg.resources.bess:
+        p[:, :, net.resource_bus[b.id]] += plan.p_bess_kw[b.id]
+        q[:, :, net.resource_bus[b.id]] += plan.q_bess_kvar[b.id]
+    for e in cfg.resources.evcs:
+        p[:, :, net.resource_bus[e.id]] += plan.p_evcs_kw[e.id]
+    np.testing.assert_allclose(loadflow.solve(net, p, q).p_gcp_kw, plan.p_gcp_kw, atol=1e-6)
+    ref = lp.solve_monolithic(plan.problem)
+    assert plan.stats["objective"] == pytest.approx(ref.objective, rel=1e-4)
+    # weights.bess_q > 0: no reactive power circulates between the two batteries (with q
+    # free, the LP had them exchange up to ~20 kvar at night)
+    q1, q2 = plan.q_bess_kvar["BESS1"], plan.q_bess_kvar["BESS2"]
+    assert cfg.dayahead.weights.bess_q > 0
+    assert np.all(np.minimum(np.abs(q1), np.abs(q2))[q1 * q2 < 0] < 0.5)
+
+
 def test_voltage_limits_bind_and_hold_in_the_true_loadflow(tmp_path):
     """Tight voltage limits: the plan must change and the TRUE load flow must stay inside."""
     y = tmp_path / "tight.yaml"

@@ -584,9 +584,9 @@ def _rating(data: ProblemData, blk) -> np.ndarray:
     """Per injection column of ``blk``: the device rating the trust region scales with."""
     r = np.zeros(blk.inj_col.size)
     k = 0
-    for bp in data.bess:
-        r[k : k + 3 * data.n_slots] = bp.s_kva
-        k += 3 * data.n_slots
+    for bp in data.bess:  # p+, p-, q+, q-
+        r[k : k + 4 * data.n_slots] = bp.s_kva
+        k += 4 * data.n_slots
     for _pc, _uc, _sc, w in blk.ev_cols:
         n = w.k1 - w.k0
         r[k : k + n] = w.p_max_kw

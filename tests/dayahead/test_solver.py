@@ -12,6 +12,7 @@ import pytest
 
 from controller.dayahead.problem import (
     FEAS_TOL,
+    certify,
     BessParams,
     EvcsParams,
     max_violation,
@@ -169,3 +170,49 @@ def test_interior_point_failure_falls_back_to_the_exact_simplex(caplog):
     assert sol.objective == pytest.approx(ref.objective, rel=1e-9)
     _assert_feasible(data, sol)
     assert not mp.active_children()
+
+
+def _gcp_limited(S=4, seed=1, s_max_kva=30.0):
+    """A GCP transformer that the EV charging would overload: its lazy polygon rows bind."""
+    data = synthetic_data(S=S, T=T, seed=seed)
+    return replace(data, grid=replace(data.grid, gcp_s_max_kva=s_max_kva))
+
+
+@pytest.mark.parametrize("name", ["base", "gcp_limited"])
+def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name):
+    """``certify=False`` stops at the interior point (the intermediate LOPF iterations): its
+    objective is within the interior-point tolerance of the optimum and the lazy rows it
+    violated were added; certifying it needs no further interior point and returns the
+    exact, feasible optimum."""
+    data = INSTANCES["base"]() if name == "base" else _gcp_limited()
+    ref = solve_monolithic(data)
+    sol = solve(data, method="decomposed", certify=False)
+    assert sol.stats.status == "Interior" and np.isnan(sol.stats.gap_rel)
+    assert sol.duals.shape == (data.n_scenarios, T)
+    assert sol.objective == pytest.approx(ref.objective, rel=1e-4)
+    for s, (blk, x) in enumerate(zip(sol.blocks, sol.x, strict=True)):
+        viol = max_violation(data, s, blk, x)
+        assert max(viol.values()) <= 1e-4 * 150.0  # the interior point's tolerance, in kVA
+    if name == "gcp_limited":
+        assert sol.stats.lazy_rows["gcp_polygon"] > 0
+        assert [h[0] for h in sol.stats.history] == [1, 2]  # re-solved with those rows
+    exact = certify(data, sol, n_workers=2)
+    assert [h[0] for h in exact.stats.history] == [0]  # the interior point's plan certified
+    assert exact.stats.status == "Optimal" and exact.stats.gap_rel <= 1e-4
+    assert exact.objective == pytest.approx(ref.objective, rel=1e-4)
+    _assert_feasible(data, exact)
+    assert certify(data, exact) is exact  # a certified solution is returned as it is
+    assert not mp.active_children()
+
+
+def test_binding_gcp_rows_enter_the_plan_multipliers():
+    """The GCP polygon rows contain the plan's columns: their duals are part of the plan
+    copies' multipliers. With them the certificate closes in two rounds (with the tracking
+    rows' duals alone its lower bound stalled 9 % below the optimum)."""
+    data = _gcp_limited()
+    ref = solve_monolithic(data)
+    sol = solve_decomposed(data, n_workers=1)
+    assert sol.stats.status == "Optimal" and sol.stats.gap_rel <= 1e-4
+    assert len(sol.stats.history) <= 3
+    assert sol.stats.lower_bound == pytest.approx(ref.objective, rel=1e-4)
+    _assert_feasible(data, sol)
