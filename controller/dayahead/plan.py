@@ -11,8 +11,9 @@ The LOPF error grows with the square of the distance from its operating point, a
 degenerate (EV energy and battery power can move between slots at equal cost): unbounded, the
 iterations jump between equivalent optima and the mismatch stalls. From the second iteration
 on, the injections therefore stay in a trust region around the previous solution
-(``cfg.dayahead.lopf_trust_frac`` of each device's rating, halved at every iteration), so
-the mismatch falls with the step; if the previous point is infeasible for the new
+(``cfg.dayahead.lopf_trust_frac`` of each device's rating, halved at every iteration, and
+smaller where the last step's mismatch predicts it: :func:`trust_radius`), so the mismatch
+falls with the step; if the previous point is infeasible for the new
 linearization, that iteration is solved without the box.
 
 Only the last iteration's LP is certified (:func:`controller.dayahead.problem.solve_decomposed`:
@@ -338,6 +339,7 @@ def solve_dispatch(
     lf = None
     sol = None
     trust = None
+    prev_x = None  # the previous solution's columns (None: the first operating point, idle)
     for it in range(1, da.lopf_max_iter + 1):
         t0 = time.perf_counter()
         g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf)
@@ -385,7 +387,10 @@ def solve_dispatch(
             break
         p_op, q_op = _operating_point(lay, sol, p_unc_kw, q_unc_kvar)
         if da.lopf_trust_frac is not None:
-            trust = lp.TrustRegion([x.copy() for x in sol.x], da.lopf_trust_frac / 2 ** (it - 1))
+            radius = trust_radius(sol, prev_x, dv, da.lopf_tol_pu,
+                                  da.lopf_trust_frac / 2 ** (it - 1))
+            trust = lp.TrustRegion([x.copy() for x in sol.x], radius)
+        prev_x = sol.x
     if dv >= da.lopf_tol_pu and not _stalled(iterations):
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
                     da.lopf_max_iter, dv)
@@ -394,6 +399,29 @@ def solve_dispatch(
                      iterations, timings, meta or {})
     plan.problem = data
     return plan
+
+
+def trust_radius(sol: lp.LpSolution, prev_x, mismatch_pu: float, tol_pu: float,
+                 cap: float, target: float = 0.25) -> float:
+    """The next LOPF trust-region radius [fraction of rating].
+
+    The LOPF error grows with the square of the step from the linearization point: the step
+    just taken, ``d`` (the largest injection change from ``prev_x``, None = all idle, relative
+    to its rating), produced ``mismatch_pu``; a step of ``d sqrt(target tol / mismatch)``
+    should then give ``target`` times the tolerance. The radius is that, at most ``cap`` (the
+    halving schedule, which bounds the iterations whatever the model).
+    """
+    step = 0.0
+    for s, blk in enumerate(sol.blocks):
+        if blk.inj_col.size == 0:
+            continue
+        x = sol.x[s][blk.inj_col]
+        x0 = 0.0 if prev_x is None else prev_x[s][blk.inj_col]
+        ok = blk.inj_rating > 0
+        step = max(step, float(np.max(np.abs(x - x0)[ok] / blk.inj_rating[ok], initial=0.0)))
+    if mismatch_pu <= 0 or step <= 0:
+        return cap
+    return float(min(cap, step * np.sqrt(target * tol_pu / mismatch_pu)))
 
 
 def _operating_point(lay: _Layout, sol: lp.LpSolution, p_unc_kw, q_unc_kvar):

@@ -256,6 +256,8 @@ class Block:
     inj_kind: np.ndarray
     inj_sign: np.ndarray
     ev_cols: list = field(default_factory=list)
+    #: per injection column: the device rating [kVA, kW] that the trust region scales with
+    inj_rating: np.ndarray | None = None
 
 
 def _polygon(n_sides: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -349,6 +351,7 @@ def build_block(data: ProblemData, s: int) -> Block:
     inj_bus = np.concatenate(inj_bus).astype(int) if inj_bus else np.zeros(0, int)
     inj_kind = np.concatenate(inj_kind).astype(int) if inj_kind else np.zeros(0, int)
     inj_sign = np.concatenate(inj_sign) if inj_sign else np.zeros(0)
+    inj_rating = np.concatenate(inj_rating) if inj_rating else np.zeros(0)
 
     def add_rows(r, cc, v, rlo, rhi):
         nonlocal nrow
@@ -451,11 +454,11 @@ def build_block(data: ProblemData, s: int) -> Block:
             raise ValueError(f"trust region center of scenario {s} has {x0.size} columns, "
                              f"the block {col_lo.size}")
         ctr = np.clip(x0[inj_col], col_lo[inj_col], col_hi[inj_col])
-        r = data.trust.frac * np.concatenate(inj_rating)
+        r = data.trust.frac * inj_rating
         col_lo[inj_col] = np.maximum(col_lo[inj_col], ctr - r)
         col_hi[inj_col] = np.minimum(col_hi[inj_col], ctr + r)
     return Block(a, np.concatenate(lo), np.concatenate(hi), np.concatenate(c), col_lo, col_hi,
-                 layout, inj_col, inj_t, inj_bus, inj_kind, inj_sign, ev_cols)
+                 layout, inj_col, inj_t, inj_bus, inj_kind, inj_sign, ev_cols, inj_rating)
 
 
 # --------------------------------------------------------------------------------------------

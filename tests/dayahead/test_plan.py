@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -13,12 +15,20 @@ from controller.cli import main
 from controller.config import load_config
 from controller.dayahead import problem as lp
 from controller.dayahead.evaluate import evaluate, tracking_metrics, uee_curves
-from controller.dayahead.plan import ev_windows, make_plan, uncontrolled_ev_kw
+from controller.dayahead.plan import (
+    ev_windows,
+    make_plan,
+    trust_radius,
+    uncontrolled_ev_kw,
+)
 from controller.forecast.ev import EvSession
 from controller.forecast.scenarios import build_scenarios
 from controller.grid import loadflow
 from controller.grid.network import build_network
 from controller.paths import CONFIG_DIR
+
+sys.path.insert(0, str(Path(__file__).parent))
+from synth import synthetic_data  # noqa: E402
 
 ELL = CONFIG_DIR / "ell.yaml"
 DAY = dt.date(2016, 6, 16)
@@ -126,16 +136,34 @@ def test_plan_shape_and_true_loadflow_consistency(cfg, small):
     for e in cfg.resources.evcs:
         assert plan.p_evcs_kw[e.id].min() >= -1e-7
         assert plan.p_evcs_kw[e.id].max() <= e.p_max_kw + 1e-6
-    # the LOPF iterations converge (the trust region halves from the second on), and report
-    # every step
+    # the LOPF iterations converge (the trust region from the second on, at most the halving
+    # schedule), and report every step
     it = plan.iterations
     assert it[0]["iteration"] == 1 and 2 <= len(it) <= cfg.dayahead.lopf_max_iter
     assert it[-1]["v_mismatch_pu"] < cfg.dayahead.lopf_tol_pu
     assert all(r["v_mismatch_pu"] >= cfg.dayahead.lopf_tol_pu for r in it[:-1])
     frac = cfg.dayahead.lopf_trust_frac
-    assert [r["trust_frac"] for r in it] == [None] + [frac / 2**k for k in range(len(it) - 1)]
+    assert it[0]["trust_frac"] is None
+    assert all(0 < r["trust_frac"] <= frac / 2**k + 1e-12 for k, r in enumerate(it[1:]))
     assert plan.meta["true_loadflow_violations"] == {"v_below_min": 0, "v_above_max": 0,
                                                     "overloaded": 0}
+
+
+def test_trust_radius_follows_the_quadratic_error_model():
+    """The next radius: the step just taken times sqrt(target tol / mismatch), at most the cap
+    (the halving schedule); idle (None) previous columns count as zero."""
+    data = synthetic_data(S=2, T=12, seed=0)
+    sol = lp.solve_monolithic(data)
+    step = max(float(np.max(np.abs(x[b.inj_col]) / b.inj_rating))
+               for b, x in zip(sol.blocks, sol.x, strict=True))
+    assert 0 < step <= 1 + 1e-9
+    # a mismatch 16x the tolerance: a quarter of the step gives target = 1 (1/16 of it)
+    assert trust_radius(sol, None, 16e-4, 1e-4, cap=1.0, target=1.0) == pytest.approx(step / 4)
+    assert trust_radius(sol, None, 16e-4, 1e-4, cap=0.01, target=1.0) == 0.01
+    # the same columns as before: no step, the cap
+    assert trust_radius(sol, sol.x, 16e-4, 1e-4, cap=0.3) == 0.3
+    half = [x * 0.5 for x in sol.x]
+    assert trust_radius(sol, half, 4e-4, 1e-4, cap=1.0, target=1.0) == pytest.approx(step / 4)
 
 
 def test_decomposed_plan_certifies_only_its_last_iteration(cfg):

@@ -12,9 +12,9 @@ import pytest
 
 from controller.dayahead.problem import (
     FEAS_TOL,
-    certify,
     BessParams,
     EvcsParams,
+    certify,
     max_violation,
     solve,
     solve_decomposed,
