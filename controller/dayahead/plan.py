@@ -359,31 +359,24 @@ def solve_dispatch(
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
         lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
         stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
-        if stop and sol.stats.status == "Interior":
+        stalled = not stop and _stalled([*iterations, _iteration_row(it, data, sol, dv, dp)])
+        if (stop or stalled) and sol.stats.status == "Interior":
             t0 = time.perf_counter()
-            sol = lp.certify(data, sol)
+            data, sol = certify_in_trust_region(data, sol, method)
             timings["lp_solve"] += time.perf_counter() - t0
             # the certified columns differ from the interior point's (inside the same trust
             # region): their own load flow decides
             lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
             stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
-        iterations.append({"iteration": it, "objective": sol.objective, "v_mismatch_pu": dv,
-                           "trust_frac": data.trust.frac if data.trust is not None else None,
-                           "p_gcp_mismatch_kw": dp, "lp_status": sol.stats.status,
-                           "lp_gap_rel": sol.stats.gap_rel, "lp_method": sol.stats.method,
-                           "lp_ipm_iterations": sol.stats.iterations,
-                           "lp_s": sol.stats.build_s + sol.stats.solve_s})
+        iterations.append(_iteration_row(it, data, sol, dv, dp))
         say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
             f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW"
             + ("" if sol.stats.status != "Interior" else " (interior point)"))
         if stop:
             break
-        if _stalled(iterations):
+        if stalled:
             log.info("LOPF iterations stalled at a voltage mismatch of %.2e pu (the LP moves "
                      "between equivalent optima)", dv)
-            if sol.stats.status == "Interior":
-                sol = lp.certify(data, sol)
-                lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
             break
         p_op, q_op = _operating_point(lay, sol, p_unc_kw, q_unc_kvar)
         if da.lopf_trust_frac is not None:
@@ -391,7 +384,7 @@ def solve_dispatch(
                                   da.lopf_trust_frac / 2 ** (it - 1))
             trust = lp.TrustRegion([x.copy() for x in sol.x], radius)
         prev_x = sol.x
-    if dv >= da.lopf_tol_pu and not _stalled(iterations):
+    if dv >= da.lopf_tol_pu and not stalled:
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
                     da.lopf_max_iter, dv)
 
@@ -479,6 +472,32 @@ def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: b
                  "without it", data.trust.frac)
         data = replace(data, trust=None)
         return data, lp.solve(data, method=method, certify=certify)
+
+
+def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
+                   dp: float) -> dict:
+    """One row of ``iterations.csv``."""
+    return {"iteration": it, "objective": sol.objective, "v_mismatch_pu": dv,
+            "trust_frac": data.trust.frac if data.trust is not None else None,
+            "p_gcp_mismatch_kw": dp, "lp_status": sol.stats.status,
+            "lp_gap_rel": sol.stats.gap_rel, "lp_method": sol.stats.method,
+            "lp_ipm_iterations": sol.stats.iterations,
+            "lp_s": sol.stats.build_s + sol.stats.solve_s}
+
+
+def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: str = "auto"):
+    """Certify an interior-point solution (:func:`controller.dayahead.problem.certify`); if
+    the full LP (with the converter polygons that the interior point left out) is infeasible
+    inside the trust region, solve it certified without the box. Returns (data, solution)."""
+    try:
+        return data, lp.certify(data, sol)
+    except SolverError:
+        if data.trust is None:
+            raise
+        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating) once the "
+                 "converter polygons are in; solved without it", data.trust.frac)
+        data = replace(data, trust=None)
+        return data, lp.solve(data, method=method)
 
 
 def _stalled(iterations: list, window: int = 3) -> bool:

@@ -267,6 +267,33 @@ def _polygon(n_sides: int) -> tuple[np.ndarray, np.ndarray, float]:
     return np.cos(theta), np.sin(theta), float(np.cos(np.pi / n_sides))
 
 
+def q_max_in_polygon(p_kw: np.ndarray, s_kva: float, n_sides: int) -> np.ndarray:
+    """The largest |q| [kvar] at active power ``p_kw`` inside the converter polygon (the
+    inscribed regular polygon of :func:`_polygon`, symmetric about the p axis)."""
+    cos, sin, off = _polygon(n_sides)
+    up = sin > 1e-12
+    p = np.asarray(p_kw, float)[..., None]
+    q = (s_kva * off - cos[up] * p) / sin[up]
+    return np.maximum(q.min(-1), 0.0)
+
+
+def _center_in_polygons(data: ProblemData, layout: dict, x0: np.ndarray) -> np.ndarray:
+    """A trust-region center with each battery's reactive power scaled into its converter
+    polygon (active power, hence SoC, kept). An interior point of the LP without the polygon
+    rows (:func:`solve_interior`) can lie outside; a small box around it could then miss the
+    polygon and make the next LP infeasible."""
+    x0 = x0.copy()
+    for b, bp in enumerate(data.bess):
+        qp, qn = layout[f"bess{b}_q_plus"], layout[f"bess{b}_q_minus"]
+        p = x0[layout[f"bess{b}_p_plus"]] - x0[layout[f"bess{b}_p_minus"]]
+        q = np.abs(x0[qp] - x0[qn])
+        q_max = q_max_in_polygon(np.clip(p, -bp.s_kva, bp.s_kva), bp.s_kva, data.polygon_sides)
+        k = np.where(q > q_max, q_max / np.maximum(q, 1e-300), 1.0)
+        x0[qp] *= k
+        x0[qn] *= k
+    return x0
+
+
 def build_block(data: ProblemData, s: int) -> Block:
     """Assemble the base (always present) rows of scenario ``s`` as a sparse block."""
     T = data.n_slots
@@ -453,6 +480,7 @@ def build_block(data: ProblemData, s: int) -> Block:
         if x0.shape != col_lo.shape:
             raise ValueError(f"trust region center of scenario {s} has {x0.size} columns, "
                              f"the block {col_lo.size}")
+        x0 = _center_in_polygons(data, layout, x0)
         ctr = np.clip(x0[inj_col], col_lo[inj_col], col_hi[inj_col])
         r = data.trust.frac * inj_rating
         col_lo[inj_col] = np.maximum(col_lo[inj_col], ctr - r)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from controller.config import load_config
 from controller.dayahead import problem as lp
 from controller.dayahead.evaluate import evaluate, tracking_metrics, uee_curves
 from controller.dayahead.plan import (
+    certify_in_trust_region,
     ev_windows,
     make_plan,
     trust_radius,
@@ -194,6 +196,20 @@ def test_decomposed_plan_certifies_only_its_last_iteration(cfg):
     assert np.all(np.minimum(np.abs(q1), np.abs(q2))[q1 * q2 < 0] < 0.5)
 
 
+def test_iteration_cap_certifies_the_last_iteration(tmp_path, caplog):
+    """Stopped by lopf_max_iter (a tolerance no LOPF reaches), the plan is still certified:
+    the last iteration's LP, and the log says where it stopped."""
+    path = tmp_path / "cap.yaml"
+    path.write_text(f"extends: {ELL}\ndayahead: {{lopf_tol_pu: 1.0e-12, lopf_max_iter: 2}}\n")
+    cfg_cap = load_config(path)
+    scen = build_scenarios(cfg_cap, DAY, n_ev=2, n_load=2, n_pv=1, rng=3)
+    with caplog.at_level("WARNING", logger="controller.dayahead.plan"):
+        plan = make_plan(cfg_cap, scen)
+    assert [r["lp_status"] for r in plan.iterations] == ["Interior", "Optimal"]
+    assert plan.iterations[-1]["lp_gap_rel"] <= 1e-4
+    assert "stopped at the cap (2)" in caplog.text
+
+
 def test_voltage_limits_bind_and_hold_in_the_true_loadflow(tmp_path):
     """Tight voltage limits: the plan must change and the TRUE load flow must stay inside."""
     y = tmp_path / "tight.yaml"
@@ -277,3 +293,21 @@ def test_plan_command_reports_infeasibility_with_its_family(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no plan for 2016-06-16" in err and "voltage" in err
     assert not (tmp_path / "x" / "plan.csv").exists()
+
+
+def test_certification_infeasible_in_the_box_falls_back_to_the_open_lp():
+    """When the full LP has no point inside the trust region (here a box of 0.1 % of rating
+    around batteries charging at full power all day, beyond their SoC window), the interior
+    point's LP is certified without the box: the open LP's certified optimum."""
+    data = synthetic_data(S=4, T=24, seed=2)
+    interior = lp.solve(data, method="decomposed", certify=False)
+    centers = []
+    for blk, x in zip(interior.blocks, interior.x, strict=True):
+        c = x.copy()
+        for b, bp in enumerate(data.bess):
+            c[blk.layout[f"bess{b}_p_plus"]] = bp.s_kva
+        centers.append(c)
+    boxed = replace(data, trust=lp.TrustRegion(centers, 1e-3))
+    used, sol = certify_in_trust_region(boxed, interior, method="decomposed")
+    assert used.trust is None and sol.stats.status == "Optimal"
+    assert sol.objective == pytest.approx(lp.solve_monolithic(data).objective, rel=1e-4)

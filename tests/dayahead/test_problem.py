@@ -25,7 +25,9 @@ from controller.dayahead.problem import (
     GridModel,
     ProblemData,
     TrustRegion,
+    _polygon,
     build_block,
+    q_max_in_polygon,
     solve,
     solve_monolithic,
 )
@@ -652,3 +654,43 @@ def test_trust_region_infeasible_falls_back_to_the_open_lp():
     used, sol = solve_in_trust_region(near, method="monolithic")
     assert used.trust is near.trust
     assert sol.objective == pytest.approx(free.objective, rel=1e-9)
+
+
+def test_q_max_in_polygon_is_on_the_polygon_boundary():
+    """(p, q_max(p)) lies on the inscribed 16-gon: the largest face value equals the face
+    offset; q_max(0) is the vertex (0, s), q_max(+-s) the vertices (+-s, 0)."""
+    s_kva, n = 150.0, 16
+    cos, sin, off = _polygon(n)
+    p = np.linspace(-s_kva, s_kva, 41)
+    q = q_max_in_polygon(p, s_kva, n)
+    faces = np.outer(p, cos) + np.outer(q, sin)
+    np.testing.assert_allclose(faces.max(1), s_kva * off, rtol=1e-12)
+    assert q[20] == pytest.approx(s_kva, rel=1e-12)
+    assert abs(q[0]) < 1e-9 and abs(q[-1]) < 1e-9
+
+
+def test_trust_region_center_outside_the_polygon_keeps_the_lp_feasible():
+    """A center with full reactive power at 20 % active power in the first two slots (outside
+    the converter polygon, as an interior point without the polygon rows can be) and a box of
+    0.1 % of rating: the center's q is scaled into the polygon, so the LP stays feasible, its
+    active powers inside the box."""
+    data = synthetic_data(S=2, T=24, seed=4)
+    free = solve_monolithic(data)
+    centers = []
+    for s, blk in enumerate(free.blocks):
+        x = np.zeros_like(free.x[s])
+        L = blk.layout
+        for b, bp in enumerate(data.bess):
+            x[L[f"bess{b}_p_plus"].start] = 0.2 * bp.s_kva  # charge, then give it back
+            x[L[f"bess{b}_p_minus"].start + 1] = 0.2 * bp.s_kva
+            x[L[f"bess{b}_q_plus"]] = bp.s_kva
+        centers.append(x)
+    sol = solve_monolithic(replace(data, trust=TrustRegion(centers, 1e-3)))
+    for s in range(data.n_scenarios):
+        for b, bp in enumerate(data.bess):
+            p = sol.column(s, f"bess{b}_p")
+            q = sol.column(s, f"bess{b}_q")
+            want = np.zeros(data.n_slots)
+            want[:2] = [0.2 * bp.s_kva, -0.2 * bp.s_kva]
+            assert np.all(np.abs(p - want) <= 2e-3 * bp.s_kva + 1e-9)
+            assert np.all(np.abs(q) <= q_max_in_polygon(p, bp.s_kva, data.polygon_sides) + 1e-6)
