@@ -28,11 +28,14 @@ GCP transformer polygon and minimum power factor) are generated LAZILY: a soluti
 against every row of the full problem and only violated or nearly binding rows are added before
 re-solving warm. A returned solution satisfies every row of the full LP (within ``feas_tol``).
 
-Measured (2 cores, synthetic ELL-like days, T = 288, ``benchmarks/dayahead_lp.py``): the
-decomposed solve takes 7.2 s for S = 25 (interior point 4.6 s, certificate 2.4 s), 23 s for
-S = 75, 41 s for S = 125 and 85 s for S = 250 (linear in S); HiGHS simplex on the whole LP
-takes 46 s at S = 25, Clarabel's interior point (conic form, a bound row per variable) 3-4x
-longer than PIQP's. Certified gap <= 1e-4.
+:func:`solve_interior` stops at the interior point (no certificate): the LOPF iterations that
+only need an operating point (:mod:`controller.dayahead.plan`) use it, and :func:`certify`
+turns its plan and multipliers into the certified solution.
+
+Measured (2 cores, synthetic ELL-like days, T = 288, ``benchmarks/dayahead_lp.py``, 2026-12-16):
+the decomposed solve takes 6.9 s for S = 25, 21 s for S = 75, 39 s for S = 125 and 83 s for
+S = 250 (linear in S); HiGHS simplex on the whole LP takes 34 s at S = 25, Clarabel's interior
+point (conic form, a bound row per variable) 3-4x longer than PIQP's. Certified gap <= 1e-4.
 """
 
 from __future__ import annotations
