@@ -355,6 +355,7 @@ def solve_dispatch(
         # not pay: even inside the trust region their certificate does not close, measured
         # on Day 1 with 15 scenarios.)
         data, sol = solve_in_trust_region(data, method, certify=False)
+        interior = sol
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
         lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
@@ -368,7 +369,8 @@ def solve_dispatch(
             # region): their own load flow decides
             lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
             stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
-        iterations.append(_iteration_row(it, data, sol, dv, dp))
+        iterations.append(_iteration_row(it, data, sol, dv, dp,
+                                         None if sol is interior else interior))
         say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
             f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW"
             + ("" if sol.stats.status != "Interior" else " (interior point)"))
@@ -475,14 +477,16 @@ def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: b
 
 
 def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
-                   dp: float) -> dict:
-    """One row of ``iterations.csv``."""
+                   dp: float, interior: lp.LpSolution | None = None) -> dict:
+    """One row of ``iterations.csv``; ``interior``: the interior point that ``sol``
+    certifies (its iterations and time are the iteration's too)."""
+    before = [] if interior is None else [interior.stats]
     return {"iteration": it, "objective": sol.objective, "v_mismatch_pu": dv,
             "trust_frac": data.trust.frac if data.trust is not None else None,
             "p_gcp_mismatch_kw": dp, "lp_status": sol.stats.status,
             "lp_gap_rel": sol.stats.gap_rel, "lp_method": sol.stats.method,
-            "lp_ipm_iterations": sol.stats.iterations,
-            "lp_s": sol.stats.build_s + sol.stats.solve_s}
+            "lp_ipm_iterations": sum(st.iterations for st in [*before, sol.stats]),
+            "lp_s": sum(st.build_s + st.solve_s for st in [*before, sol.stats])}
 
 
 def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: str = "auto"):

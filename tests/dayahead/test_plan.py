@@ -179,6 +179,7 @@ def test_decomposed_plan_certifies_only_its_last_iteration(cfg):
     assert len(it) >= 2
     assert [r["lp_status"] for r in it] == ["Interior"] * (len(it) - 1) + ["Optimal"]
     assert it[-1]["lp_gap_rel"] <= 1e-4 and it[-1]["v_mismatch_pu"] < cfg.dayahead.lopf_tol_pu
+    assert all(r["lp_ipm_iterations"] > 0 and r["lp_s"] > 0 for r in it)  # the last one's too
     net = build_network(cfg)
     p, q = scen.p_kw.copy(), scen.q_kvar.copy()
     for b in cfg.resources.bess:
