@@ -216,3 +216,15 @@ def test_binding_gcp_rows_enter_the_plan_multipliers():
     assert len(sol.stats.history) <= 3
     assert sol.stats.lower_bound == pytest.approx(ref.objective, rel=1e-4)
     _assert_feasible(data, sol)
+
+
+def test_interior_solve_that_fails_returns_a_certified_solution(caplog):
+    """An interior point that stops early in an uncertified solve (iteration limit 3) is not
+    used as an operating point: the LP is solved with the certificate instead, logged."""
+    data = synthetic_data(S=4, T=T, seed=6)
+    with caplog.at_level("WARNING", logger="controller.dayahead.problem"):
+        sol = solve(data, method="decomposed", certify=False, ipm_settings={"max_iter": 3})
+    assert "interior point status 'MaxIterations'" in caplog.text
+    assert sol.stats.status == "Optimal"
+    assert sol.objective == pytest.approx(solve_monolithic(data).objective, rel=1e-4)
+    assert not mp.active_children()
