@@ -14,7 +14,13 @@ on, the injections therefore stay in a trust region around the previous solution
 (``cfg.dayahead.lopf_trust_frac`` of each device's rating, halved at every iteration, and
 smaller where the last step's mismatch predicts it: :func:`trust_radius`), so the mismatch
 falls with the step; if the previous point is infeasible for the new
-linearization, that iteration is solved without the box.
+linearization, that iteration is solved without the box. With the trust region, the voltage
+band, the ampacities and the GCP circle of each iteration's LP are tightened by the LOPF error
+expected of its step: the previous iteration's error (measured by its true load flow) scaled
+by the same square law, (radius / previous step)^2. So the TRUE load flow of the final
+solution keeps the limits, not only its linearization. (The first iteration's error can be
+as large as a whole branch current, where the operating point carries none: |I| has no
+derivative at zero, so its linearization there is flat.)
 
 Only the last iteration's LP is certified (:func:`controller.dayahead.problem.solve_decomposed`:
 exact scenario LPs, certified gap); the earlier ones stop at the interior point
@@ -244,11 +250,14 @@ def _layout(cfg, net: Network, control_ev: bool) -> _Layout:
 
 
 def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q_op_kvar,
-               result=None) -> lp.GridModel:
+               result=None, margins: dict | None = None) -> lp.GridModel:
     """LOPF coefficients at the operating point ``p_op/q_op`` (S, T, n_bus) as a GridModel.
 
     The constants are evaluated at zero controllable injection on top of the uncontrollable
     ``p_unc/q_unc``: ``X = X_c + dX_dp @ P_c + dX_dq @ Q_c`` (load convention).
+    ``margins`` (LOPF errors ``v_pu``, ``i_a``, ``s_kva`` expected at the solution) tighten
+    the voltage band, the ampacities and the GCP circle by that much, so that the TRUE load
+    flow of the solution keeps the limits, not only the LOPF.
     """
     m = linearize(net, p_op_kw, q_op_kvar, result=result)
     pq_pos = {int(b): i for i, b in enumerate(m.pq)}
@@ -258,6 +267,7 @@ def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q
     x_unc = m.x(p_unc_kw, q_unc_kvar)
     lim = cfg.grid.limits
     nv = lay.v_rows.size
+    mg = {"v_pu": 0.0, "i_a": 0.0, "s_kva": 0.0, **(margins or {})}
 
     def const(a, b):
         return np.einsum("...ij,...j->...i", a, x_unc) + b
@@ -272,9 +282,12 @@ def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q
         dp0_dp=m.a_pgcp[..., cp], dp0_dq=m.a_pgcp[..., cq],
         dq0_dp=m.a_qgcp[..., cp], dq0_dq=m.a_qgcp[..., cq],
         v_c=v_c, dv_dp=m.a_v[..., lay.v_rows, :][..., cp], dv_dq=m.a_v[..., lay.v_rows, :][..., cq],
-        v_min_pu=np.full(nv, lim.v_min_pu), v_max_pu=np.full(nv, lim.v_max_pu),
-        i_c=i_c, di_dp=m.a_i[..., cp], di_dq=m.a_i[..., cq], i_max_a=np.asarray(net.ampacity_a),
-        gcp_s_max_kva=float(lim.gcp_s_max_kva), gcp_pf_min=float(lim.gcp_pf_min),
+        v_min_pu=np.full(nv, lim.v_min_pu + mg["v_pu"]),
+        v_max_pu=np.full(nv, lim.v_max_pu - mg["v_pu"]),
+        i_c=i_c, di_dp=m.a_i[..., cp], di_dq=m.a_i[..., cq],
+        i_max_a=np.maximum(np.asarray(net.ampacity_a, float) - mg["i_a"], 0.0),
+        gcp_s_max_kva=max(float(lim.gcp_s_max_kva) - mg["s_kva"], 0.0),
+        gcp_pf_min=float(lim.gcp_pf_min),
         p0_sign=np.sign(m.p_gcp0_kw),
     )
 
@@ -340,9 +353,11 @@ def solve_dispatch(
     sol = None
     trust = None
     prev_x = None  # the previous solution's columns (None: the first operating point, idle)
+    margins = None  # the grid limits' back-off, the LOPF error predicted for the next step
     for it in range(1, da.lopf_max_iter + 1):
         t0 = time.perf_counter()
-        g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf)
+        g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf,
+                       margins=margins)
         timings["coefficients"] += time.perf_counter() - t0
         data = lp.ProblemData(
             dt_s=dt_s, weights=np.asarray(weights, float), alphas=alphas, bess=bess, evcs=evcs,
@@ -358,7 +373,8 @@ def solve_dispatch(
         interior = sol
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
-        lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+        lf, mm = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+        dv, dp = mm["v_pu"], mm["p_kw"]
         stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
         stalled = not stop and _stalled([*iterations, _iteration_row(it, data, sol, dv, dp)])
         if (stop or stalled) and sol.stats.status == "Interior":
@@ -367,7 +383,8 @@ def solve_dispatch(
             timings["lp_solve"] += time.perf_counter() - t0
             # the certified columns differ from the interior point's (inside the same trust
             # region): their own load flow decides
-            lf, dv, dp = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+            lf, mm = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+            dv, dp = mm["v_pu"], mm["p_kw"]
             stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
         iterations.append(_iteration_row(it, data, sol, dv, dp,
                                          None if sol is interior else interior))
@@ -385,6 +402,11 @@ def solve_dispatch(
             radius = trust_radius(sol, prev_x, dv, da.lopf_tol_pu,
                                   da.lopf_trust_frac / 2 ** (it - 1))
             trust = lp.TrustRegion([x.copy() for x in sol.x], radius)
+            # the limits' back-off: the LOPF error that the same square law predicts for a
+            # step of at most that radius
+            step = max_step(sol, prev_x)
+            scale = min(1.0, (radius / step) ** 2) if step > 0 else 1.0
+            margins = {k: v * scale for k, v in mm.items()}
         prev_x = sol.x
     if dv >= da.lopf_tol_pu and not stalled:
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
@@ -406,6 +428,15 @@ def trust_radius(sol: lp.LpSolution, prev_x, mismatch_pu: float, tol_pu: float,
     should then give ``target`` times the tolerance. The radius is that, at most ``cap`` (the
     halving schedule, which bounds the iterations whatever the model).
     """
+    step = max_step(sol, prev_x)
+    if mismatch_pu <= 0 or step <= 0:
+        return cap
+    return float(min(cap, step * np.sqrt(target * tol_pu / mismatch_pu)))
+
+
+def max_step(sol: lp.LpSolution, prev_x) -> float:
+    """The largest injection change of ``sol`` from ``prev_x`` (None = all idle), relative
+    to the injection's rating."""
     step = 0.0
     for s, blk in enumerate(sol.blocks):
         if blk.inj_col.size == 0:
@@ -414,9 +445,7 @@ def trust_radius(sol: lp.LpSolution, prev_x, mismatch_pu: float, tol_pu: float,
         x0 = 0.0 if prev_x is None else prev_x[s][blk.inj_col]
         ok = blk.inj_rating > 0
         step = max(step, float(np.max(np.abs(x - x0)[ok] / blk.inj_rating[ok], initial=0.0)))
-    if mismatch_pu <= 0 or step <= 0:
-        return cap
-    return float(min(cap, step * np.sqrt(target * tol_pu / mismatch_pu)))
+    return step
 
 
 def _operating_point(lay: _Layout, sol: lp.LpSolution, p_unc_kw, q_unc_kvar):
@@ -434,8 +463,10 @@ def _operating_point(lay: _Layout, sol: lp.LpSolution, p_unc_kw, q_unc_kvar):
 def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
     """True load flow at an LP solution and its mismatch to the LOPF prediction.
 
-    Returns (load flow, max |v_lf - v_lopf| [pu] over the limited buses, max |p0_lf - p0_lopf|
-    [kW]); raises ConvergenceError when a load flow does not converge.
+    Returns (load flow, mismatches): the largest |true - LOPF| of the limited bus voltages
+    ``v_pu``, of each branch current ``i_a`` [A] (per branch), of the GCP active power ``p_kw``
+    and apparent power ``s_kva`` (of the (p, q) error vector); raises ConvergenceError when a
+    load flow does not converge.
     """
     S, T, _ = p_unc_kw.shape
     p_tot, q_tot = _operating_point(lay, sol, p_unc_kw, q_unc_kvar)
@@ -452,9 +483,18 @@ def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
         "stnc,stc->stn", g.dv_dq, Q)
     p0_lopf = g.p0_c + np.einsum("stc,stc->st", g.dp0_dp, P) + np.einsum(
         "stc,stc->st", g.dp0_dq, Q)
-    dv = float(np.max(np.abs(lf.v_pu[..., lay.v_rows] - v_lopf))) if lay.v_rows.size else 0.0
-    dp = float(np.max(np.abs(lf.p_gcp_kw - p0_lopf)))
-    return lf, dv, dp
+    q0_lopf = g.q0_c + np.einsum("stc,stc->st", g.dq0_dp, P) + np.einsum(
+        "stc,stc->st", g.dq0_dq, Q)
+    i_lopf = g.i_c + np.einsum("stbc,stc->stb", g.di_dp, P) + np.einsum(
+        "stbc,stc->stb", g.di_dq, Q)
+    mm = {
+        "v_pu": float(np.max(np.abs(lf.v_pu[..., lay.v_rows] - v_lopf))) if lay.v_rows.size
+        else 0.0,
+        "i_a": np.abs(lf.i_a - i_lopf).reshape(-1, lf.i_a.shape[-1]).max(0),  # per branch
+        "p_kw": float(np.max(np.abs(lf.p_gcp_kw - p0_lopf))),
+        "s_kva": float(np.max(np.hypot(lf.p_gcp_kw - p0_lopf, lf.q_gcp_kvar - q0_lopf))),
+    }
+    return lf, mm
 
 
 def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True):
@@ -555,6 +595,8 @@ def _assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs,
         "v_below_min": int((v.min(-1) < lim.v_min_pu - 1e-6).sum()),
         "v_above_max": int((v.max(-1) > lim.v_max_pu + 1e-6).sum()),
         "overloaded": int((loading.max(-1) > 100.0 + 1e-6).sum()),
+        "gcp_over_limit": int((np.hypot(lf.p_gcp_kw, lf.q_gcp_kvar)
+                               > lim.gcp_s_max_kva * (1 + 1e-9) + 1e-6).sum()),
     }
     return DispatchPlan(
         times=times, tz=str(cfg.tz), dt_s=dt_s, p_disp_kw=np.asarray(sol.p_disp_kw, float),

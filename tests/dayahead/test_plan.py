@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 
 from controller.cli import main
 from controller.config import load_config
@@ -148,7 +149,7 @@ def test_plan_shape_and_true_loadflow_consistency(cfg, small):
     assert it[0]["trust_frac"] is None
     assert all(0 < r["trust_frac"] <= frac / 2**k + 1e-12 for k, r in enumerate(it[1:]))
     assert plan.meta["true_loadflow_violations"] == {"v_below_min": 0, "v_above_max": 0,
-                                                    "overloaded": 0}
+                                                    "overloaded": 0, "gcp_over_limit": 0}
 
 
 def test_trust_radius_follows_the_quadratic_error_model():
@@ -218,12 +219,61 @@ def test_voltage_limits_bind_and_hold_in_the_true_loadflow(tmp_path):
     cfg = load_config(y)
     scen = build_scenarios(cfg, dt.date(2016, 6, 26), n_ev=1, n_load=1, n_pv=1, rng=3)
     plan = make_plan(cfg, scen, method="monolithic")
-    tol = 5 * cfg.dayahead.lopf_tol_pu
-    assert plan.v_max_pu.max() <= 1.006 + tol
-    assert plan.v_min_pu.min() >= 0.995 - tol
+    # the limits hold in the true load flow exactly (the LP's band is tightened by the LOPF
+    # error of the previous iteration), not only in the LOPF
+    assert plan.v_max_pu.max() <= 1.006 + 1e-9
+    assert plan.v_min_pu.min() >= 0.995 - 1e-9
+    assert plan.meta["true_loadflow_violations"]["v_above_max"] == 0
     # without the tight limits the same day goes outside [0.995, 1.006]
     free = make_plan(load_config(ELL), scen, method="monolithic")
+    tol = 5 * cfg.dayahead.lopf_tol_pu
     assert free.v_max_pu.max() > 1.006 + tol or free.v_min_pu.min() < 0.995 - tol
+
+
+def test_gcp_limit_binds_and_holds_in_the_true_loadflow(tmp_path):
+    """An 80 kVA GCP transformer: the plan's true GCP apparent power stays inside the circle
+    in every scenario and slot (without the limit the same day draws more)."""
+    y = tmp_path / "cap.yaml"
+    y.write_text(f"extends: {ELL}\ngrid:\n  limits: {{gcp_s_max_kva: 80.0}}\n")
+    cfg = load_config(y)
+    scen = build_scenarios(cfg, DAY, n_ev=2, n_load=1, n_pv=1, rng=5)
+    plan = make_plan(cfg, scen, method="monolithic")
+    assert np.hypot(plan.p_gcp_kw, plan.q_gcp_kvar).max() <= 80.0 + 1e-9
+    assert plan.meta["true_loadflow_violations"]["gcp_over_limit"] == 0
+    free = make_plan(load_config(ELL), scen, method="monolithic")
+    assert np.hypot(free.p_gcp_kw, free.q_gcp_kvar).max() > 85.0
+
+
+def _true_loadflow(cfg, scen, plan):
+    """The true load flow of a plan's injections (uncontrolled + BESS + EVCS)."""
+    net = build_network(cfg)
+    p, q = scen.p_kw.copy(), scen.q_kvar.copy()
+    for b in cfg.resources.bess:
+        p[:, :, net.resource_bus[b.id]] += plan.p_bess_kw[b.id]
+        q[:, :, net.resource_bus[b.id]] += plan.q_bess_kvar[b.id]
+    for e in cfg.resources.evcs:
+        p[:, :, net.resource_bus[e.id]] += plan.p_evcs_kw[e.id]
+    return net, loadflow.solve(net, p, q)
+
+
+def test_current_limit_binds_and_holds_in_the_true_loadflow(tmp_path):
+    """A 150 A cable to the level-3 station: the plan's true current on it stays within its
+    ampacity (without the limit the same day draws more)."""
+    raw = yaml.safe_load(ELL.read_text())
+    lines = [dict(ln, ampacity_a=150.0) if ln["id"] == "L05-06" else ln
+             for ln in raw["grid"]["lines"]]
+    y = tmp_path / "thin.yaml"
+    y.write_text(f"extends: {ELL}\n" + yaml.safe_dump({"grid": {"lines": lines}}))
+    cfg = load_config(y)
+    scen = build_scenarios(cfg, DAY, n_ev=2, n_load=1, n_pv=1, rng=5)
+    plan = make_plan(cfg, scen, method="monolithic")
+    net, lf = _true_loadflow(cfg, scen, plan)
+    k = list(net.branch_ids).index("L05-06")
+    assert lf.i_a[..., k].max() <= 150.0 + 1e-9
+    assert plan.meta["true_loadflow_violations"]["overloaded"] == 0
+    free = make_plan(load_config(ELL), scen, method="monolithic")
+    _, lf_free = _true_loadflow(cfg, scen, free)
+    assert lf_free.i_a[..., k].max() > 160.0
 
 
 def test_evaluation_cases(small):
