@@ -373,7 +373,7 @@ def solve_dispatch(
         interior = sol
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
-        lf, mm = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+        lf, mm, op = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
         dv, dp = mm["v_pu"], mm["p_kw"]
         stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
         stalled = not stop and _stalled([*iterations, _iteration_row(it, data, sol, dv, dp)])
@@ -383,7 +383,7 @@ def solve_dispatch(
             timings["lp_solve"] += time.perf_counter() - t0
             # the certified columns differ from the interior point's (inside the same trust
             # region): their own load flow decides
-            lf, mm = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+            lf, mm, op = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
             dv, dp = mm["v_pu"], mm["p_kw"]
             stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
         iterations.append(_iteration_row(it, data, sol, dv, dp,
@@ -397,7 +397,7 @@ def solve_dispatch(
             log.info("LOPF iterations stalled at a voltage mismatch of %.2e pu (the LP moves "
                      "between equivalent optima)", dv)
             break
-        p_op, q_op = _operating_point(lay, sol, p_unc_kw, q_unc_kvar)
+        p_op, q_op = op
         if da.lopf_trust_frac is not None:
             radius = trust_radius(sol, prev_x, dv, da.lopf_tol_pu,
                                   da.lopf_trust_frac / 2 ** (it - 1))
@@ -448,10 +448,9 @@ def max_step(sol: lp.LpSolution, prev_x) -> float:
     return step
 
 
-def _operating_point(lay: _Layout, sol: lp.LpSolution, p_unc_kw, q_unc_kvar):
-    """The per-bus injections (S, T, n_bus) of an LP solution: uncontrolled + controlled."""
-    S, T, _ = p_unc_kw.shape
-    inj = _injections(sol, S, T, lay.ctrl.size)
+def _operating_point(lay: _Layout, inj: np.ndarray, p_unc_kw, q_unc_kvar):
+    """The per-bus injections (S, T, n_bus): uncontrolled + the controlled ``inj``
+    (:func:`_injections`)."""
     p_tot = p_unc_kw.copy()
     q_tot = q_unc_kvar.copy()
     for c, b in enumerate(lay.ctrl):
@@ -463,13 +462,14 @@ def _operating_point(lay: _Layout, sol: lp.LpSolution, p_unc_kw, q_unc_kvar):
 def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
     """True load flow at an LP solution and its mismatch to the LOPF prediction.
 
-    Returns (load flow, mismatches): the largest |true - LOPF| of the limited bus voltages
+    Returns (load flow, mismatches, (p, q) per-bus injections of the solution): the largest |true - LOPF| of the limited bus voltages
     ``v_pu``, of each branch current ``i_a`` [A] (per branch), of the GCP active power ``p_kw``
     and apparent power ``s_kva`` (of the (p, q) error vector); raises ConvergenceError when a
     load flow does not converge.
     """
     S, T, _ = p_unc_kw.shape
-    p_tot, q_tot = _operating_point(lay, sol, p_unc_kw, q_unc_kvar)
+    inj = _injections(sol, S, T, lay.ctrl.size)
+    p_tot, q_tot = _operating_point(lay, inj, p_unc_kw, q_unc_kvar)
     t0 = time.perf_counter()
     lf = loadflow.solve(net, p_tot, q_tot, v0=lf_prev.v if lf_prev is not None else None)
     timings["loadflow"] += time.perf_counter() - t0
@@ -477,7 +477,6 @@ def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
         raise ConvergenceError(
             f"true load flow at the LP solution did not converge in "
             f"{int((~lf.converged).sum())} of {lf.converged.size} (scenario, slot) points")
-    inj = _injections(sol, S, T, lay.ctrl.size)
     P, Q = inj[..., 0], inj[..., 1]
     v_lopf = g.v_c + np.einsum("stnc,stc->stn", g.dv_dp, P) + np.einsum(
         "stnc,stc->stn", g.dv_dq, Q)
@@ -494,7 +493,7 @@ def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
         "p_kw": float(np.max(np.abs(lf.p_gcp_kw - p0_lopf))),
         "s_kva": float(np.max(np.hypot(lf.p_gcp_kw - p0_lopf, lf.q_gcp_kvar - q0_lopf))),
     }
-    return lf, mm
+    return lf, mm, (p_tot, q_tot)
 
 
 def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True):
@@ -505,15 +504,24 @@ def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: b
     the data actually solved (``trust`` None after a fallback) and the solution; a problem
     infeasible without the box raises the usual :class:`SolverError`.
     """
+    def again(d):
+        return lp.solve(d, method=method, certify=certify)
+
+    return _without_box_if_infeasible(data, again, again, "")
+
+
+def _without_box_if_infeasible(data: lp.ProblemData, first, retry, why: str):
+    """(data, first(data)); if that raises SolverError inside a trust region, (the data
+    without the box, retry(that data)), logged with ``why``."""
     try:
-        return data, lp.solve(data, method=method, certify=certify)
+        return data, first(data)
     except SolverError:
         if data.trust is None:
             raise
-        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating); solved "
-                 "without it", data.trust.frac)
+        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating)%s; solved "
+                 "without it", data.trust.frac, why)
         data = replace(data, trust=None)
-        return data, lp.solve(data, method=method, certify=certify)
+        return data, retry(data)
 
 
 def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
@@ -533,15 +541,9 @@ def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: st
     """Certify an interior-point solution (:func:`controller.dayahead.problem.certify`); if
     the full LP (with the converter polygons that the interior point left out) is infeasible
     inside the trust region, solve it certified without the box. Returns (data, solution)."""
-    try:
-        return data, lp.certify(data, sol)
-    except SolverError:
-        if data.trust is None:
-            raise
-        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating) once the "
-                 "converter polygons are in; solved without it", data.trust.frac)
-        data = replace(data, trust=None)
-        return data, lp.solve(data, method=method)
+    return _without_box_if_infeasible(data, lambda d: lp.certify(d, sol),
+                                      lambda d: lp.solve(d, method=method),
+                                      " once the converter polygons are in")
 
 
 def _stalled(iterations: list, window: int = 3) -> bool:

@@ -1228,9 +1228,13 @@ def _plan_and_multipliers(data, a, row_scen, x, y, p_lo, p_hi):
     T = data.n_slots
     S = data.n_scenarios
     pick = sp.csr_matrix((y, (row_scen, np.arange(y.size))), shape=(S, y.size))
-    mu = (pick @ a[:, :T]).toarray()
-    w_disp = np.asarray(data.weights, float) * data.alphas.disp
-    return np.clip(x[:T], p_lo, p_hi), np.clip(mu, -w_disp[:, None], w_disp[:, None])
+    return np.clip(x[:T], p_lo, p_hi), _clip_multipliers(data, (pick @ a[:, :T]).toarray())
+
+
+def _clip_multipliers(data: ProblemData, mu) -> np.ndarray:
+    """Plan-copy multipliers (S, T) clipped to [-w_s alpha_disp, w_s alpha_disp]."""
+    w_disp = np.asarray(data.weights, float)[:, None] * data.alphas.disp
+    return np.clip(np.asarray(mu, float), -w_disp, w_disp)
 
 
 def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6,
@@ -1334,7 +1338,6 @@ def solve_decomposed(
     S = data.n_scenarios
     t0 = time.perf_counter()
     blocks, a, lo, hi, c, clo, chi, offs, row_scen, p_lo, p_hi = _stacked_problem(data)
-    w_disp = np.asarray(data.weights, float) * data.alphas.disp
     stats = SolveStats(method=f"ipm+certificate(workers={n_workers})")
     lazy_count = {f: 0 for f in LAZY_FAMILIES}
     stats.build_s = time.perf_counter() - t0
@@ -1347,7 +1350,7 @@ def solve_decomposed(
         tol = ipm_tol
         if warm is not None:
             p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
-            mu = np.clip(np.asarray(warm[1], float), -w_disp[:, None], w_disp[:, None])
+            mu = _clip_multipliers(data, warm[1])
             t_r = time.perf_counter()
             ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
             last_p = p

@@ -51,6 +51,18 @@ def small(cfg):
     return scen, plan, ev
 
 
+def _true_loadflow(cfg, scen, plan):
+    """The true load flow of a plan's injections (uncontrolled + BESS + EVCS)."""
+    net = build_network(cfg)
+    p, q = scen.p_kw.copy(), scen.q_kvar.copy()
+    for b in cfg.resources.bess:
+        p[:, :, net.resource_bus[b.id]] += plan.p_bess_kw[b.id]
+        q[:, :, net.resource_bus[b.id]] += plan.q_bess_kvar[b.id]
+    for e in cfg.resources.evcs:
+        p[:, :, net.resource_bus[e.id]] += plan.p_evcs_kw[e.id]
+    return net, loadflow.solve(net, p, q)
+
+
 # ------------------------------------------------------------------------- EV on the slots
 def _session(arr, dep, **kw):
     base = dict(station_id="EVCS1", plug_id="CCS1", e_kwh=60.0, soc_arrival=0.2,
@@ -117,15 +129,7 @@ def test_plan_shape_and_true_loadflow_consistency(cfg, small):
     assert plan.p_disp_kw.shape == (T,) and plan.p_gcp_kw.shape == (S, T)
     assert T == 288
     # the stored GCP power is the true load flow of the stored injections
-    net = build_network(cfg)
-    p = scen.p_kw.copy()
-    q = scen.q_kvar.copy()
-    for b in cfg.resources.bess:
-        p[:, :, net.resource_bus[b.id]] += plan.p_bess_kw[b.id]
-        q[:, :, net.resource_bus[b.id]] += plan.q_bess_kvar[b.id]
-    for e in cfg.resources.evcs:
-        p[:, :, net.resource_bus[e.id]] += plan.p_evcs_kw[e.id]
-    lf = loadflow.solve(net, p, q)
+    _, lf = _true_loadflow(cfg, scen, plan)
     np.testing.assert_allclose(lf.p_gcp_kw, plan.p_gcp_kw, atol=1e-6)
     # SoC integrates the BESS power exactly, inside its window
     for b in cfg.resources.bess:
@@ -181,14 +185,8 @@ def test_decomposed_plan_certifies_only_its_last_iteration(cfg):
     assert [r["lp_status"] for r in it] == ["Interior"] * (len(it) - 1) + ["Optimal"]
     assert it[-1]["lp_gap_rel"] <= 1e-4 and it[-1]["v_mismatch_pu"] < cfg.dayahead.lopf_tol_pu
     assert all(r["lp_ipm_iterations"] > 0 and r["lp_s"] > 0 for r in it)  # the last one's too
-    net = build_network(cfg)
-    p, q = scen.p_kw.copy(), scen.q_kvar.copy()
-    for b in cfg.resources.bess:
-        p[:, :, net.resource_bus[b.id]] += plan.p_bess_kw[b.id]
-        q[:, :, net.resource_bus[b.id]] += plan.q_bess_kvar[b.id]
-    for e in cfg.resources.evcs:
-        p[:, :, net.resource_bus[e.id]] += plan.p_evcs_kw[e.id]
-    np.testing.assert_allclose(loadflow.solve(net, p, q).p_gcp_kw, plan.p_gcp_kw, atol=1e-6)
+    np.testing.assert_allclose(_true_loadflow(cfg, scen, plan)[1].p_gcp_kw, plan.p_gcp_kw,
+                               atol=1e-6)
     ref = lp.solve_monolithic(plan.problem)
     assert plan.stats["objective"] == pytest.approx(ref.objective, rel=1e-4)
     # weights.bess_q > 0: no reactive power circulates between the two batteries (with q
@@ -242,18 +240,6 @@ def test_gcp_limit_binds_and_holds_in_the_true_loadflow(tmp_path):
     assert plan.meta["true_loadflow_violations"]["gcp_over_limit"] == 0
     free = make_plan(load_config(ELL), scen, method="monolithic")
     assert np.hypot(free.p_gcp_kw, free.q_gcp_kvar).max() > 85.0
-
-
-def _true_loadflow(cfg, scen, plan):
-    """The true load flow of a plan's injections (uncontrolled + BESS + EVCS)."""
-    net = build_network(cfg)
-    p, q = scen.p_kw.copy(), scen.q_kvar.copy()
-    for b in cfg.resources.bess:
-        p[:, :, net.resource_bus[b.id]] += plan.p_bess_kw[b.id]
-        q[:, :, net.resource_bus[b.id]] += plan.q_bess_kvar[b.id]
-    for e in cfg.resources.evcs:
-        p[:, :, net.resource_bus[e.id]] += plan.p_evcs_kw[e.id]
-    return net, loadflow.solve(net, p, q)
 
 
 def test_current_limit_binds_and_holds_in_the_true_loadflow(tmp_path):
