@@ -30,6 +30,14 @@ mismatch test is certified from that point's plan and multipliers and its load f
 again on the certified columns (they lie in the same trust region); that load flow decides.
 This saves the certificate (a quarter of each LP's time) in all but one iteration.
 
+The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
+interior point on this LP is long (at 125 scenarios, 59 iterations to 1e-6 against 33 to
+1e-3), and the first iteration, linearized at the idle operating point, is never the last;
+from the second on, an interior point may be certified, and 1e-4 leaves its certificate a gap
+well inside the certified tolerance (2.5e-6 against 1e-4 at 125 scenarios; a gap that does
+not close falls back to a tighter interior point in
+:func:`~controller.dayahead.problem.solve_decomposed`).
+
 Everything is in load convention (positive = consumption / charging, GCP > 0 = import).
 
 EV sessions are put on the plan's slots by :func:`ev_windows`: an EV plugged in during a part
@@ -50,11 +58,15 @@ import pandas as pd
 
 from controller.dayahead import problem as lp
 from controller.errors import ConvergenceError, SolverError
-from controller.grid import loadflow
-from controller.grid.lopf import linearize
+from controller.grid import loadflow, sensitivity
 from controller.grid.network import Network, build_network
 
 log = logging.getLogger(__name__)
+
+#: Interior-point tolerance of the first LOPF iteration (only a linearization point).
+IPM_TOL_FIRST = 1e-3
+#: Interior-point tolerance of the later iterations (their point may be certified).
+IPM_TOL = 1e-4
 
 __all__ = ["DispatchPlan", "ev_windows", "make_plan", "solve_dispatch", "uncontrolled_ev_kw"]
 
@@ -257,38 +269,49 @@ def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q
     ``p_unc/q_unc``: ``X = X_c + dX_dp @ P_c + dX_dq @ Q_c`` (load convention).
     ``margins`` (LOPF errors ``v_pu``, ``i_a``, ``s_kva`` expected at the solution) tighten
     the voltage band, the ampacities and the GCP circle by that much, so that the TRUE load
-    flow of the solution keeps the limits, not only the LOPF.
+    flow of the solution keeps the limits, not only the LOPF. ``result``: the load flow of
+    exactly ``p_op/q_op`` if already solved. Only the controllable buses' columns of the
+    sensitivities are kept (the operating point differs from ``p_unc/q_unc`` only there).
     """
-    m = linearize(net, p_op_kw, q_op_kvar, result=result)
-    pq_pos = {int(b): i for i, b in enumerate(m.pq)}
-    n_pq = len(m.pq)
-    cp = np.array([pq_pos[int(b)] for b in lay.ctrl], int)
-    cq = cp + n_pq
-    x_unc = m.x(p_unc_kw, q_unc_kvar)
+    res = result if result is not None else loadflow.solve(net, p_op_kw, q_op_kvar)
+    if not res.all_converged:
+        raise ConvergenceError(
+            f"load flow did not converge at {int((~res.converged).sum())} of "
+            f"{res.converged.size} operating points")
+    sens = sensitivity.compute(net, res.v)
+    cb = lay.ctrl
+    rows = lay.v_rows[:, None]
+    # the constants are the load flow minus the controllable injections' linear part: the
+    # operating point differs from the uncontrollable injections only at those buses
+    dp = p_op_kw[..., cb] - p_unc_kw[..., cb]
+    dq = q_op_kvar[..., cb] - q_unc_kvar[..., cb]
+    dv_dp, dv_dq = sens.dv_dp[..., rows, cb], sens.dv_dq[..., rows, cb]
+    di_dp, di_dq = sens.di_dp[..., cb], sens.di_dq[..., cb]
+    dp0_dp, dp0_dq = sens.dpgcp_dp[..., cb], sens.dpgcp_dq[..., cb]
+    dq0_dp, dq0_dq = sens.dqgcp_dp[..., cb], sens.dqgcp_dq[..., cb]
+
+    def const(x0, d_p, d_q):
+        return x0 - np.einsum("...ij,...j->...i", d_p, dp) - np.einsum(
+            "...ij,...j->...i", d_q, dq)
+
     lim = cfg.grid.limits
     nv = lay.v_rows.size
     mg = {"v_pu": 0.0, "i_a": 0.0, "s_kva": 0.0, **(margins or {})}
-
-    def const(a, b):
-        return np.einsum("...ij,...j->...i", a, x_unc) + b
-
-    v_c = const(m.a_v[..., lay.v_rows, :], m.b_v[..., lay.v_rows])
-    i_c = const(m.a_i, m.b_i)
-    p0_c = np.einsum("...j,...j->...", m.a_pgcp, x_unc) + m.b_pgcp
-    q0_c = np.einsum("...j,...j->...", m.a_qgcp, x_unc) + m.b_qgcp
     return lp.GridModel(
-        ctrl_bus=[net.bus_ids[i] for i in lay.ctrl],
-        p0_c=p0_c, q0_c=q0_c,
-        dp0_dp=m.a_pgcp[..., cp], dp0_dq=m.a_pgcp[..., cq],
-        dq0_dp=m.a_qgcp[..., cp], dq0_dq=m.a_qgcp[..., cq],
-        v_c=v_c, dv_dp=m.a_v[..., lay.v_rows, :][..., cp], dv_dq=m.a_v[..., lay.v_rows, :][..., cq],
+        ctrl_bus=[net.bus_ids[i] for i in cb],
+        p0_c=res.p_gcp_kw - np.einsum("...j,...j->...", dp0_dp, dp)
+        - np.einsum("...j,...j->...", dp0_dq, dq),
+        q0_c=res.q_gcp_kvar - np.einsum("...j,...j->...", dq0_dp, dp)
+        - np.einsum("...j,...j->...", dq0_dq, dq),
+        dp0_dp=dp0_dp, dp0_dq=dp0_dq, dq0_dp=dq0_dp, dq0_dq=dq0_dq,
+        v_c=const(res.v_pu[..., lay.v_rows], dv_dp, dv_dq), dv_dp=dv_dp, dv_dq=dv_dq,
         v_min_pu=np.full(nv, lim.v_min_pu + mg["v_pu"]),
         v_max_pu=np.full(nv, lim.v_max_pu - mg["v_pu"]),
-        i_c=i_c, di_dp=m.a_i[..., cp], di_dq=m.a_i[..., cq],
+        i_c=const(res.i_a, di_dp, di_dq), di_dp=di_dp, di_dq=di_dq,
         i_max_a=np.maximum(np.asarray(net.ampacity_a, float) - mg["i_a"], 0.0),
         gcp_s_max_kva=max(float(lim.gcp_s_max_kva) - mg["s_kva"], 0.0),
         gcp_pf_min=float(lim.gcp_pf_min),
-        p0_sign=np.sign(m.p_gcp0_kw),
+        p0_sign=np.sign(res.p_gcp_kw),
     )
 
 
@@ -369,7 +392,8 @@ def solve_dispatch(
         # (A warm start of the decomposed solve from the previous plan and multipliers does
         # not pay: even inside the trust region their certificate does not close, measured
         # on Day 1 with 15 scenarios.)
-        data, sol = solve_in_trust_region(data, method, certify=False)
+        data, sol = solve_in_trust_region(data, method, certify=False,
+                                          ipm_tol=IPM_TOL_FIRST if it == 1 else IPM_TOL)
         interior = sol
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
@@ -496,16 +520,20 @@ def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
     return lf, mm, (p_tot, q_tot)
 
 
-def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True):
+def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True,
+                          ipm_tol: float | None = None):
     """Solve the LP; if it is infeasible inside its trust region, solve it once more without.
 
     The previous solution, the center of the box, can violate a grid row of the new
     linearization (a limit that binds); the box is then dropped for that iteration. Returns
     the data actually solved (``trust`` None after a fallback) and the solution; a problem
-    infeasible without the box raises the usual :class:`SolverError`.
+    infeasible without the box raises the usual :class:`SolverError`. ``ipm_tol``: the
+    interior point's tolerance (decomposed method; None = its default).
     """
+    kw = {} if ipm_tol is None else {"ipm_tol": ipm_tol}
+
     def again(d):
-        return lp.solve(d, method=method, certify=certify)
+        return lp.solve(d, method=method, certify=certify, **kw)
 
     return _without_box_if_infeasible(data, again, again, "")
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.dayahead.plan import IPM_TOL
 from controller.dayahead.problem import (
     FEAS_TOL,
     BessParams,
@@ -179,20 +180,22 @@ def _gcp_limited(S=4, seed=1, s_max_kva=30.0):
 
 
 @pytest.mark.parametrize("name", ["base", "gcp_limited"])
-def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name):
+@pytest.mark.parametrize("ipm_tol", [1e-6, IPM_TOL])
+def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name, ipm_tol):
     """``certify=False`` stops at the interior point (the intermediate LOPF iterations): its
     objective is within the interior-point tolerance of the optimum and the lazy rows it
     violated were added; certifying it needs no further interior point and returns the
-    exact, feasible optimum."""
+    exact, feasible optimum, also from the looser tolerance of the LOPF loop's interior
+    points that may be certified (``plan.IPM_TOL``)."""
     data = INSTANCES["base"]() if name == "base" else _gcp_limited()
     ref = solve_monolithic(data)
-    sol = solve(data, method="decomposed", certify=False)
+    sol = solve(data, method="decomposed", certify=False, ipm_tol=ipm_tol)
     assert sol.stats.status == "Interior" and np.isnan(sol.stats.gap_rel)
     assert sol.duals.shape == (data.n_scenarios, T)
-    assert sol.objective == pytest.approx(ref.objective, rel=1e-4)
+    assert sol.objective == pytest.approx(ref.objective, rel=max(1e-4, 10 * ipm_tol))
     for s, (blk, x) in enumerate(zip(sol.blocks, sol.x, strict=True)):
         viol = max_violation(data, s, blk, x)
-        assert max(viol.values()) <= 1e-4 * 150.0  # the interior point's tolerance, in kVA
+        assert max(viol.values()) <= max(1e-4, ipm_tol) * 150.0  # the tolerance, in kVA
     if name == "gcp_limited":
         assert sol.stats.lazy_rows["gcp_polygon"] > 0
         assert [h[0] for h in sol.stats.history] == [1, 2]  # re-solved with those rows
