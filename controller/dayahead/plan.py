@@ -31,12 +31,13 @@ again on the certified columns (they lie in the same trust region); that load fl
 This saves the certificate (a quarter of each LP's time) in all but one iteration.
 
 The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
-interior point on this LP is long (at 125 scenarios, 59 iterations to 1e-6 against 33 to
-1e-3), and the first iteration, linearized at the idle operating point, is never the last;
-from the second on, an interior point may be certified, and 1e-4 leaves its certificate a gap
-well inside the certified tolerance (2.5e-6 against 1e-4 at 125 scenarios; a gap that does
-not close falls back to a tighter interior point in
-:func:`~controller.dayahead.problem.solve_decomposed`).
+interior point on this LP is long (at 125 scenarios, 59 iterations to 1e-6 against 39 to
+1e-3), and the first iteration, linearized at the idle operating point, is rarely the last;
+from the second on, an interior point is likely to be certified, and 1e-4 leaves its
+certificate a gap well inside the certified tolerance (2.5e-6 against 1e-4 at 125
+scenarios). Whenever a certificate's gap does not close, a tighter interior point follows
+(:func:`~controller.dayahead.problem.solve_decomposed`): looser tolerances cost time, never
+exactness.
 
 Everything is in load convention (positive = consumption / charging, GCP > 0 = import).
 
