@@ -208,6 +208,23 @@ def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name,
     assert not mp.active_children()
 
 
+def test_certificate_of_a_loose_interior_point_falls_back_to_a_tighter_one():
+    """An interior point stopped far too early (tolerance 0.1): its certificate does not
+    close, so certifying it runs a tighter interior point and still returns the exact
+    optimum (a loose tolerance costs time, never exactness)."""
+    data = INSTANCES["base"]()
+    ref = solve_monolithic(data)
+    sol = solve(data, method="decomposed", certify=False, ipm_tol=0.1)
+    exact = certify(data, sol, n_workers=2)
+    rounds = [h[0] for h in exact.stats.history]
+    assert rounds[0] == 0 and len(rounds) >= 2  # the warm certificate, then interior points
+    assert exact.stats.history[0][1] - exact.stats.history[0][2] > 1e-4 * abs(ref.objective)
+    assert exact.stats.status == "Optimal" and exact.stats.gap_rel <= 1e-4
+    assert exact.objective == pytest.approx(ref.objective, rel=1e-4)
+    _assert_feasible(data, exact)
+    assert not mp.active_children()
+
+
 def test_binding_gcp_rows_enter_the_plan_multipliers():
     """The GCP polygon rows contain the plan's columns: their duals are part of the plan
     copies' multipliers. With them the certificate closes in two rounds (with the tracking
