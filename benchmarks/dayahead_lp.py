@@ -26,8 +26,7 @@ MONOLITHIC_MAX_S = 25
 
 
 def run(S: int, method: str) -> dict:
-    w = load_config(CONFIG_DIR / "ell.yaml").dayahead.weights  # the shipped weights
-    alphas = Alphas(disp=w.disp, q=w.q, evcs=w.evcs, bess=w.bess, bess_q=w.bess_q)
+    alphas = Alphas.of(load_config(CONFIG_DIR / "ell.yaml").dayahead.weights)  # the shipped
     data = synthetic_data(S=S, T=288, seed=0, alphas=alphas)
     t0 = time.perf_counter()
     sol = solve(data, method=method)

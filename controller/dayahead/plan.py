@@ -274,11 +274,8 @@ def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q
     exactly ``p_op/q_op`` if already solved. Only the controllable buses' columns of the
     sensitivities are kept (the operating point differs from ``p_unc/q_unc`` only there).
     """
-    res = result if result is not None else loadflow.solve(net, p_op_kw, q_op_kvar)
-    if not res.all_converged:
-        raise ConvergenceError(
-            f"load flow did not converge at {int((~res.converged).sum())} of "
-            f"{res.converged.size} operating points")
+    res = result if result is not None else _loadflow(net, p_op_kw, q_op_kvar, None,
+                                                      "the operating point")
     sens = sensitivity.compute(net, res.v)
     cb = lay.ctrl
     rows = lay.v_rows[:, None]
@@ -292,18 +289,14 @@ def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q
     dq0_dp, dq0_dq = sens.dqgcp_dp[..., cb], sens.dqgcp_dq[..., cb]
 
     def const(x0, d_p, d_q):
-        return x0 - np.einsum("...ij,...j->...i", d_p, dp) - np.einsum(
-            "...ij,...j->...i", d_q, dq)
+        return _affine(x0, d_p, d_q, dp, dq, -1.0)
 
     lim = cfg.grid.limits
     nv = lay.v_rows.size
     mg = {"v_pu": 0.0, "i_a": 0.0, "s_kva": 0.0, **(margins or {})}
     return lp.GridModel(
         ctrl_bus=[net.bus_ids[i] for i in cb],
-        p0_c=res.p_gcp_kw - np.einsum("...j,...j->...", dp0_dp, dp)
-        - np.einsum("...j,...j->...", dp0_dq, dq),
-        q0_c=res.q_gcp_kvar - np.einsum("...j,...j->...", dq0_dp, dp)
-        - np.einsum("...j,...j->...", dq0_dq, dq),
+        p0_c=const(res.p_gcp_kw, dp0_dp, dp0_dq), q0_c=const(res.q_gcp_kvar, dq0_dp, dq0_dq),
         dp0_dp=dp0_dp, dp0_dq=dp0_dq, dq0_dp=dq0_dp, dq0_dq=dq0_dq,
         v_c=const(res.v_pu[..., lay.v_rows], dv_dp, dv_dq), dv_dp=dv_dp, dv_dq=dv_dq,
         v_min_pu=np.full(nv, lim.v_min_pu + mg["v_pu"]),
@@ -314,6 +307,24 @@ def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q
         gcp_pf_min=float(lim.gcp_pf_min),
         p0_sign=np.sign(res.p_gcp_kw),
     )
+
+
+def _loadflow(net: Network, p_kw, q_kvar, v0, where: str):
+    """The load flow of per-bus injections; ConvergenceError naming ``where`` if any
+    (scenario, slot) point does not converge."""
+    lf = loadflow.solve(net, p_kw, q_kvar, v0=v0)
+    if not lf.all_converged:
+        raise ConvergenceError(
+            f"load flow at {where} did not converge in {int((~lf.converged).sum())} of "
+            f"{lf.converged.size} (scenario, slot) points")
+    return lf
+
+
+def _affine(x0, d_p, d_q, p, q, sign: float = 1.0):
+    """``x0 + sign (d_p @ p) + sign (d_q @ q)`` over the controllable axis (the last of ``p``,
+    ``q``): matrix coefficients (..., n, c) give (..., n), vector ones (..., c) give (...)."""
+    sub = "...ij,...j->...i" if d_p.ndim > p.ndim else "...j,...j->..."
+    return x0 + sign * np.einsum(sub, d_p, p) + sign * np.einsum(sub, d_q, q)
 
 
 def _injections(sol: lp.LpSolution, S: int, T: int, n_c: int) -> np.ndarray:
@@ -367,8 +378,7 @@ def solve_dispatch(
             for i, b in enumerate(cfg.resources.bess)]
     evcs = [lp.EvcsParams(e.id, lay.evcs_c[i] if control_ev else 0, e.p_max_kw, len(e.plugs),
                           e.max_active_plugs) for i, e in enumerate(cfg.resources.evcs)]
-    w = da.weights
-    alphas = lp.Alphas(disp=w.disp, q=w.q, evcs=w.evcs, bess=w.bess, bess_q=w.bess_q)
+    alphas = lp.Alphas.of(da.weights)
     timings = {"coefficients": 0.0, "lp_build": 0.0, "lp_solve": 0.0, "loadflow": 0.0}
     iterations = []
 
@@ -496,21 +506,14 @@ def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
     inj = _injections(sol, S, T, lay.ctrl.size)
     p_tot, q_tot = _operating_point(lay, inj, p_unc_kw, q_unc_kvar)
     t0 = time.perf_counter()
-    lf = loadflow.solve(net, p_tot, q_tot, v0=lf_prev.v if lf_prev is not None else None)
+    lf = _loadflow(net, p_tot, q_tot, lf_prev.v if lf_prev is not None else None,
+                   "the LP solution (true load flow)")
     timings["loadflow"] += time.perf_counter() - t0
-    if not lf.all_converged:
-        raise ConvergenceError(
-            f"true load flow at the LP solution did not converge in "
-            f"{int((~lf.converged).sum())} of {lf.converged.size} (scenario, slot) points")
     P, Q = inj[..., 0], inj[..., 1]
-    v_lopf = g.v_c + np.einsum("stnc,stc->stn", g.dv_dp, P) + np.einsum(
-        "stnc,stc->stn", g.dv_dq, Q)
-    p0_lopf = g.p0_c + np.einsum("stc,stc->st", g.dp0_dp, P) + np.einsum(
-        "stc,stc->st", g.dp0_dq, Q)
-    q0_lopf = g.q0_c + np.einsum("stc,stc->st", g.dq0_dp, P) + np.einsum(
-        "stc,stc->st", g.dq0_dq, Q)
-    i_lopf = g.i_c + np.einsum("stbc,stc->stb", g.di_dp, P) + np.einsum(
-        "stbc,stc->stb", g.di_dq, Q)
+    v_lopf = _affine(g.v_c, g.dv_dp, g.dv_dq, P, Q)
+    p0_lopf = _affine(g.p0_c, g.dp0_dp, g.dp0_dq, P, Q)
+    q0_lopf = _affine(g.q0_c, g.dq0_dp, g.dq0_dq, P, Q)
+    i_lopf = _affine(g.i_c, g.di_dp, g.di_dq, P, Q)
     mm = {
         "v_pu": float(np.max(np.abs(lf.v_pu[..., lay.v_rows] - v_lopf))) if lay.v_rows.size
         else 0.0,

@@ -45,7 +45,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import highspy
 import numpy as np
@@ -174,6 +174,11 @@ class Alphas:
     #: per kvar of battery reactive power (ours, not the paper's): without it the batteries'
     #: q is free and the LP degenerate (two batteries can exchange reactive power at no cost)
     bess_q: float = 0.0
+
+    @classmethod
+    def of(cls, weights) -> Alphas:
+        """The weights of an object with one attribute per field (``cfg.dayahead.weights``)."""
+        return cls(**{f.name: float(getattr(weights, f.name)) for f in fields(cls)})
 
 
 @dataclass(frozen=True)
@@ -1246,11 +1251,11 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
     one with :func:`solve_decomposed`, warm from this plan and these multipliers). Lazy rows
     of the GRID families (voltage, current, GCP polygon and power factor) that the interior
     point violates are added and the LP solved again (at most ``max_rounds`` times). The
-    converter polygons are left to the certificate: the battery reactive power is free in
-    the LP, so an interior point (the centre of the optimal face) spreads it and crosses
+    converter polygons are left to the certificate: where the battery reactive power is
+    (nearly) free, an interior point (the centre of the optimal face) spreads it and crosses
     some polygon faces, and every such round would cost a whole interior point (measured on
-    Day 1, 10 scenarios: 3-4 rounds per LOPF iteration, for an operating point whose
-    active powers, SoC and grid rows are right). The columns satisfy the base rows and the
+    Day 1, 10 scenarios, before ``Alphas.bess_q``: 3-4 rounds per LOPF iteration, for an
+    operating point whose active powers, SoC and grid rows are right). The columns satisfy the base rows and the
     grid rows within the interior point's tolerance ``ipm_tol``, not exactly.
     ``stats.status`` is "Interior", ``stats.gap_rel`` NaN; ``duals`` are the multipliers of
     the plan copies.
@@ -1307,12 +1312,12 @@ def solve_decomposed(
     """Interior point on the whole LP, then an exact certificate from the scenario LPs.
 
     1. The stacked LP (base rows plus the lazy rows found so far) is solved by PIQP's
-       interior point: a near-optimal plan ``p`` and the duals ``y_s`` of every scenario's
-       tracking rows.
+       interior point: a near-optimal plan ``p`` and the multipliers ``mu_s`` of the plan
+       copies (:func:`_plan_and_multipliers`: every row's dual times its plan coefficient).
     2. Every scenario LP is solved exactly by HiGHS with the plan fixed at ``p`` (lazy rows
        added until every row of the full LP holds): their sum is the objective of a feasible
        point, the upper bound ``U``.
-    3. With ``mu_s = y_s`` the Lagrangian of the copies ``p_s = p`` gives the lower bound
+    3. With these ``mu_s`` the Lagrangian of the copies ``p_s = p`` gives the lower bound
        ``L = sum_s min_{x_s, p_s} (f_s + mu_s . p_s) + min_p (-sum_s mu_s) . p`` over the
        box of :func:`p_disp_bounds` (it contains an optimal plan), each scenario term solved exactly by HiGHS (warm, from step 2's basis).
     Stop when ``(U - L) <= tol_rel * max(|U|, 1)``; otherwise the lazy rows violated by the
