@@ -694,3 +694,12 @@ def test_trust_region_center_outside_the_polygon_keeps_the_lp_feasible():
             want[:2] = [0.2 * bp.s_kva, -0.2 * bp.s_kva]
             assert np.all(np.abs(p - want) <= 2e-3 * bp.s_kva + 1e-9)
             assert np.all(np.abs(q) <= q_max_in_polygon(p, bp.s_kva, data.polygon_sides) + 1e-6)
+
+
+def test_alphas_take_every_configured_weight():
+    """``Alphas.of`` maps every objective weight of the config, the non-paper ``bess_q`` too
+    (a weight left out would silently fall back to its default)."""
+    from controller.config import Weights
+
+    w = Weights(disp=2.0, q=0.3, evcs=0.4, bess=0.05, bess_q=0.006)
+    assert Alphas.of(w) == Alphas(disp=2.0, q=0.3, evcs=0.4, bess=0.05, bess_q=0.006)
