@@ -775,6 +775,8 @@ class LpSolution:
     stats: SolveStats
     #: multipliers (S, T) of the plan copies that certify the lower bound (decomposed solve)
     duals: np.ndarray | None = None
+    #: the ProblemData that ``blocks`` were built from (lets :func:`certify` reuse them)
+    source: ProblemData | None = field(default=None, repr=False, compare=False)
 
     def column(self, s: int, name: str) -> np.ndarray:
         """Scenario ``s``'s values of column family ``name``; ``bess{b}_p`` / ``bess{b}_q``
@@ -960,11 +962,12 @@ class ScenarioSolver:
     prices them with ``mu`` (the scenario's Lagrangian term: a lower-bound piece).
     """
 
-    def __init__(self, data: ProblemData, s: int, options: dict | None = None):
+    def __init__(self, data: ProblemData, s: int, options: dict | None = None,
+                 block: Block | None = None):
         self.data = data
         self.s = s
         self.T = data.n_slots
-        self.blk = build_block(data, s)
+        self.blk = block if block is not None else build_block(data, s)
         self.h = _new_highs({"solver": "simplex", "simplex_strategy": 1, "presolve": "off",
                              **(options or {})})
         _pass_lp(self.h, self.blk.a, self.blk.row_lo, self.blk.row_hi, self.blk.c,
@@ -1023,9 +1026,10 @@ def _certify_part(solvers, p_disp, mu, lo, hi):
     return out
 
 
-def _worker(conn, data, scen, options):
+def _worker(conn, data, scen, options, blocks):
     try:
-        solvers = [ScenarioSolver(data, s, options) for s in scen]
+        solvers = [ScenarioSolver(data, s, options, None if blocks is None else blocks[s])
+                   for s in scen]
         while True:
             msg = conn.recv()
             if msg is None:
@@ -1045,16 +1049,19 @@ class _Pool:
     """Scenario solvers, in this process (n_workers=1) or split over forked worker processes.
 
     Always use as a context manager: the workers are joined (or terminated) on exit.
+    ``blocks``: the scenario blocks of ``data`` if already built (the forked workers inherit
+    them).
     """
 
-    def __init__(self, data, n_workers, options):
+    def __init__(self, data, n_workers, options, blocks=None):
         S = data.n_scenarios
         self.S = S
         self.n_workers = max(1, min(n_workers, S))
         self.procs, self.conns, self.local = [], [], None
         self.parts = np.array_split(np.arange(S), self.n_workers)
         if self.n_workers == 1:
-            self.local = [ScenarioSolver(data, s, options) for s in range(S)]
+            self.local = [ScenarioSolver(data, s, options, None if blocks is None else blocks[s])
+                          for s in range(S)]
             return
         import multiprocessing as mp
 
@@ -1062,7 +1069,8 @@ class _Pool:
         try:
             for part in self.parts:
                 a, b = ctx.Pipe()
-                p = ctx.Process(target=_worker, args=(b, data, list(part), options), daemon=True)
+                p = ctx.Process(target=_worker, args=(b, data, list(part), options, blocks),
+                                daemon=True)
                 p.start()
                 b.close()
                 self.conns.append(a)
@@ -1192,21 +1200,29 @@ def _certificate(data, pool, p, mu, p_lo, p_hi) -> tuple[float, float]:
     return ub, lb
 
 
-def _stacked_problem(data: ProblemData):
+def _plan_box(data: ProblemData, blocks: list[Block]) -> tuple[np.ndarray, np.ndarray]:
+    """The plan's box [p_lo, p_hi]: :func:`p_disp_bounds` (an optimum lies inside), or the
+    fixed plan's bounds."""
+    T = data.n_slots
+    if data.p_disp_fixed is None:
+        return p_disp_bounds(data)
+    return blocks[0].col_lo[:T].copy(), blocks[0].col_hi[:T].copy()
+
+
+def _stacked_problem(data: ProblemData, blocks: list[Block] | None = None):
     """The stacked LP of the base rows for the interior point.
 
     Returns (blocks, a, row_lo, row_hi, c, col_lo, col_hi, offs, row_scenario, p_lo, p_hi);
-    the plan's columns are boxed to [p_lo, p_hi] (:func:`p_disp_bounds`, an optimum lies
-    inside).
+    the plan's columns are boxed to [p_lo, p_hi] (:func:`_plan_box`). ``blocks``: the
+    scenario blocks of ``data`` if already built.
     """
     T = data.n_slots
-    blocks = [build_block(data, s) for s in range(data.n_scenarios)]
+    if blocks is None:
+        blocks = [build_block(data, s) for s in range(data.n_scenarios)]
     a, lo, hi, c, clo, chi, offs = _stack(blocks, T)
     row_scen = np.repeat(np.arange(len(blocks)), [b.a.shape[0] for b in blocks])
-    p_lo, p_hi = blocks[0].col_lo[:T].copy(), blocks[0].col_hi[:T].copy()
-    if data.p_disp_fixed is None:
-        p_lo, p_hi = p_disp_bounds(data)
-        clo[:T], chi[:T] = p_lo, p_hi
+    p_lo, p_hi = _plan_box(data, blocks)
+    clo[:T], chi[:T] = p_lo, p_hi
     return blocks, a, lo, hi, c, clo, chi, offs, row_scen, p_lo, p_hi
 
 
@@ -1294,7 +1310,7 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
     stats.objective = float(c @ x)
     stats.n_cols, stats.n_rows, stats.nnz = int(c.size), int(a.shape[0]), int(a.nnz)
     return LpSolution(p.copy(), _split(x, blocks, offs, T), blocks, stats.objective, stats,
-                      duals=mu)
+                      duals=mu, source=data)
 
 
 def solve_decomposed(
@@ -1308,6 +1324,7 @@ def solve_decomposed(
     progress=None,
     warm: tuple | None = None,
     warm_tol_rel: float | None = None,
+    blocks: list[Block] | None = None,
 ) -> LpSolution:
     """Interior point on the whole LP, then an exact certificate from the scenario LPs.
 
@@ -1332,7 +1349,10 @@ def solve_decomposed(
     progress : callable(round, upper, lower), called after each round.
     warm : (plan (T,), duals (S, T)) of a nearby LP (e.g. the previous LOPF iteration's
         ``LpSolution.p_disp_kw`` and ``.duals``): they are certified first, and when their
-        gap is within ``warm_tol_rel`` (default ``tol_rel``) no interior point is run.
+        gap is within ``warm_tol_rel`` (default ``tol_rel``) no interior point is run (and
+        the stacked LP is not built).
+    blocks : the scenario blocks of ``data`` if already built (e.g. by the interior point
+        that gave ``warm``).
 
     Returns
     -------
@@ -1342,7 +1362,10 @@ def solve_decomposed(
     T = data.n_slots
     S = data.n_scenarios
     t0 = time.perf_counter()
-    blocks, a, lo, hi, c, clo, chi, offs, row_scen, p_lo, p_hi = _stacked_problem(data)
+    if blocks is None:
+        blocks = [build_block(data, s) for s in range(S)]
+    p_lo, p_hi = _plan_box(data, blocks)
+    stacked = None  # (a, lo, hi, c, clo, chi, offs, row_scen): built for the first IPM round
     stats = SolveStats(method=f"ipm+certificate(workers={n_workers})")
     lazy_count = {f: 0 for f in LAZY_FAMILIES}
     stats.build_s = time.perf_counter() - t0
@@ -1351,7 +1374,7 @@ def solve_decomposed(
     best_mu = None
     stats.lower_bound = -np.inf
     failed = None
-    with _Pool(data, n_workers, options) as pool:
+    with _Pool(data, n_workers, options, blocks) as pool:
         tol = ipm_tol
         if warm is not None:
             p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
@@ -1366,6 +1389,11 @@ def solve_decomposed(
         wtol = tol_rel if warm_tol_rel is None else warm_tol_rel
         warm_ok = best is not None and best[1] - stats.lower_bound <= wtol * max(abs(best[1]), 1)
         for rnd in range(0 if warm_ok else max_rounds):
+            if stacked is None:
+                t_b = time.perf_counter()
+                stacked = list(_stacked_problem(data, blocks)[1:9])
+                stats.build_s += time.perf_counter() - t_b
+            a, lo, hi, c, clo, chi, offs, row_scen = stacked
             t_r = time.perf_counter()
             status, x, y, n_it = _ipm(a, lo, hi, c, clo, chi, tol, ipm_settings)
             t_ipm = time.perf_counter() - t_r
@@ -1389,7 +1417,8 @@ def solve_decomposed(
                 break
             new = _stacked_lazy_rows(data, blocks, _split(x, blocks, offs, T), offs, c.size,
                                      lazy_count)
-            a, lo, hi, row_scen = _add_stacked(a, lo, hi, row_scen, new)
+            stacked[0], stacked[1], stacked[2], stacked[7] = _add_stacked(a, lo, hi, row_scen,
+                                                                         new)
             if not new:
                 tol = max(tol * 0.01, 1e-12)
         got = None
@@ -1412,10 +1441,15 @@ def solve_decomposed(
     stats.status = "Optimal" if stats.gap_rel <= max(tol_rel, warm_tol_rel or 0.0) else "gap"
     stats.lazy_rows = {f: lazy_count[f] + sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
     stats.n_subsolves = int(sum(r[2] for r in got))
-    stats.n_cols = int(c.size)
-    stats.n_rows = int(a.shape[0])
-    stats.nnz = int(a.nnz)
-    return LpSolution(best[0].copy(), [r[0] for r in got], blocks, ub, stats, duals=best_mu)
+    if stacked is not None:
+        stats.n_cols, stats.n_rows, stats.nnz = (int(stacked[3].size), int(stacked[0].shape[0]),
+                                                 int(stacked[0].nnz))
+    else:  # the stacked LP of the base rows, counted from its blocks
+        stats.n_cols = T + sum(b.c.size - T for b in blocks)
+        stats.n_rows = sum(b.a.shape[0] for b in blocks)
+        stats.nnz = sum(b.a.nnz for b in blocks)
+    return LpSolution(best[0].copy(), [r[0] for r in got], blocks, ub, stats, duals=best_mu,
+                      source=data)
 
 
 def _raise_scenario_infeasible(data, pool, s=None, status="Infeasible"):
@@ -1466,7 +1500,10 @@ def solve(data: ProblemData, method: str = "auto", certify: bool = True, **kw) -
 def certify(data: ProblemData, sol: LpSolution, **kw) -> LpSolution:
     """The certified solution of ``data`` from an uncertified one (:func:`solve_interior`):
     the certificate at its plan and multipliers; if that gap does not close, the full
-    :func:`solve_decomposed`. Certified solutions are returned as they are."""
+    :func:`solve_decomposed`. Certified solutions are returned as they are. The scenario
+    blocks of ``sol`` are reused when it was solved from this very ``data`` (identity), and
+    rebuilt otherwise."""
     if sol.stats.status != "Interior":
         return sol
-    return solve_decomposed(data, warm=(sol.p_disp_kw, sol.duals), **kw)
+    blocks = sol.blocks if sol.source is data else None  # built from this very data
+    return solve_decomposed(data, warm=(sol.p_disp_kw, sol.duals), blocks=blocks, **kw)
