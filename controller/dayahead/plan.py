@@ -272,21 +272,20 @@ def grid_model(cfg, net: Network, lay: _Layout, p_unc_kw, q_unc_kvar, p_op_kw, q
     the voltage band, the ampacities and the GCP circle by that much, so that the TRUE load
     flow of the solution keeps the limits, not only the LOPF. ``result``: the load flow of
     exactly ``p_op/q_op`` if already solved. Only the controllable buses' columns of the
-    sensitivities are kept (the operating point differs from ``p_unc/q_unc`` only there).
+    sensitivities are computed (the operating point differs from ``p_unc/q_unc`` only there).
     """
     res = result if result is not None else _loadflow(net, p_op_kw, q_op_kvar, None,
                                                       "the operating point")
-    sens = sensitivity.compute(net, res.v)
     cb = lay.ctrl
-    rows = lay.v_rows[:, None]
+    sens = sensitivity.compute(net, res.v, columns=cb)
     # the constants are the load flow minus the controllable injections' linear part: the
     # operating point differs from the uncontrollable injections only at those buses
     dp = p_op_kw[..., cb] - p_unc_kw[..., cb]
     dq = q_op_kvar[..., cb] - q_unc_kvar[..., cb]
-    dv_dp, dv_dq = sens.dv_dp[..., rows, cb], sens.dv_dq[..., rows, cb]
-    di_dp, di_dq = sens.di_dp[..., cb], sens.di_dq[..., cb]
-    dp0_dp, dp0_dq = sens.dpgcp_dp[..., cb], sens.dpgcp_dq[..., cb]
-    dq0_dp, dq0_dq = sens.dqgcp_dp[..., cb], sens.dqgcp_dq[..., cb]
+    dv_dp, dv_dq = sens.dv_dp[..., lay.v_rows, :], sens.dv_dq[..., lay.v_rows, :]
+    di_dp, di_dq = sens.di_dp, sens.di_dq
+    dp0_dp, dp0_dq = sens.dpgcp_dp, sens.dpgcp_dq
+    dq0_dp, dq0_dq = sens.dqgcp_dp, sens.dqgcp_dq
 
     def const(x0, d_p, d_q):
         return _affine(x0, d_p, d_q, dp, dq, -1.0)

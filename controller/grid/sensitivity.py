@@ -13,8 +13,9 @@ right-hand side::
 ``J`` is the 2m x 2m polar load-flow Jacobian (m = number of PQ buses), the same matrix for
 every l: it is factorized ONCE per operating point and solved for all 2m right-hand sides
 (here: one batched LU of the stacked (K, 2m, 2m) Jacobians with the identity as
-right-hand side, i.e. one batched inverse; chunks bound the memory and run on up to
-``_MAX_WORKERS`` threads; above ``DENSE_MAX_BUS`` buses one sparse LU per point instead).
+right-hand side, i.e. one batched inverse, or a batched solve for the right-hand sides of
+the ``columns`` asked for; chunks bound the memory and run on up to ``_MAX_WORKERS``
+threads; above ``DENSE_MAX_BUS`` buses one sparse LU per point instead).
 This is the real 2N x 2N system of Christakou et al. written in polar instead of
 (E, conj E) coordinates; the two differ by the invertible change of variables
 ``dE = E (j dtheta + d|E|/|E|)``. The slack voltage is
@@ -101,29 +102,36 @@ def _workers() -> int:
     return max(1, min(_MAX_WORKERS, os.cpu_count() or 1))
 
 
-def _polar_chunk(net: Network, vk: np.ndarray):
-    """``dx = d[theta; |E|]/d[P; Q]`` (c, 2m, 2m) [pu/kW] and the PQ voltages of a chunk.
+def _polar_chunk(net: Network, vk: np.ndarray, rhs: np.ndarray | None = None):
+    """``dx = d[theta; |E|]/d[P; Q]`` (c, 2m, r) [pu/kW] and the PQ voltages of a chunk.
 
-    Small networks: one batched dense inverse of the stacked Jacobians. Large networks
-    (> ``DENSE_MAX_BUS`` buses): one sparse LU per point, solved for all 2m right-hand sides.
+    ``rhs``: the derivatives wanted, as indices into [P; Q] of the PQ buses (None: all 2m,
+    r = 2m). Small networks: one batched dense inverse of the stacked Jacobians (all
+    columns) or one batched solve (some). Large networks (> ``DENSE_MAX_BUS`` buses): one
+    sparse LU per point, solved for the r right-hand sides.
     """
     y = net.ybus_dense()
     pq = net.pq
     m = len(pq)
     vp = vk[:, pq]
     i_pq = vk @ y[pq, :].T
+    unit = -np.eye(2 * m) / net.base_kva
+    if rhs is not None:
+        unit = np.ascontiguousarray(unit[:, rhs])
     if net.n_bus <= DENSE_MAX_BUS:
         jac = _dense_jacobian(y[np.ix_(pq, pq)], vp, i_pq)
-        dx = np.linalg.inv(jac)
-        dx *= -1.0 / net.base_kva
+        if rhs is None:
+            dx = np.linalg.inv(jac)
+            dx *= -1.0 / net.base_kva
+        else:
+            dx = np.linalg.solve(jac, np.broadcast_to(unit, (vk.shape[0],) + unit.shape))
         return dx, vp
     tpl = _template(net)
     vals = _jacobian_values(tpl, vp, i_pq)
-    rhs = -np.eye(2 * m) / net.base_kva
-    dx = np.empty((vk.shape[0], 2 * m, 2 * m))
+    dx = np.empty((vk.shape[0], 2 * m, unit.shape[1]))
     for k in range(vk.shape[0]):
         jac = sp.csc_matrix((vals[k], (tpl.rows, tpl.cols)), shape=(2 * m, 2 * m))
-        dx[k] = spla.splu(jac).solve(rhs)
+        dx[k] = spla.splu(jac).solve(unit)
     return dx, vp
 
 
@@ -167,7 +175,7 @@ def complex_voltage_sensitivities(net: Network, v) -> tuple[np.ndarray, np.ndarr
     return de[:, :, :m], de[:, :, m:]
 
 
-def compute(net: Network, v) -> Sensitivities:
+def compute(net: Network, v, columns=None) -> Sensitivities:
     """Sensitivity coefficients of |E|, |I_branch| and GCP P/Q at solved voltages ``v``.
 
     Parameters
@@ -175,6 +183,11 @@ def compute(net: Network, v) -> Sensitivities:
     net : Network
     v : array_like of complex, (..., n_bus)
         Converged load-flow voltages [pu] (e.g. ``LoadFlowResult.v``).
+    columns : array_like of int, optional
+        Bus indices whose injections the derivatives are taken with respect to; the column
+        axis of the result is over these buses, in this order (default: all ``n_bus``).
+        A few columns cost a batched solve for their right-hand sides instead of the whole
+        inverse of every Jacobian.
 
     Returns
     -------
@@ -187,6 +200,10 @@ def compute(net: Network, v) -> Sensitivities:
     flat = v.reshape(-1, n)
     k_pts = flat.shape[0]
     pq = net.pq
+    cols = None if columns is None else np.asarray(columns, dtype=int).ravel()
+    if cols is not None and cols.size and (cols.min() < 0 or cols.max() >= n):
+        raise ValueError(f"columns must be bus indices in [0, {n}), got {cols.tolist()}")
+    nc = n if cols is None else cols.size
 
     # Branch-bus current incidence on the PQ columns: dI_b = C[b, pq] @ dE_pq.
     c_inc = np.zeros((nb, n), dtype=complex)
@@ -196,60 +213,72 @@ def compute(net: Network, v) -> Sensitivities:
     y_slack_pq = np.asarray(net.ybus[net.slack, :].todense()).ravel()[pq]
 
     out = {
-        "dv_dp": np.zeros((k_pts, n, n)),
-        "dv_dq": np.zeros((k_pts, n, n)),
-        "di_dp": np.zeros((k_pts, nb, n)),
-        "di_dq": np.zeros((k_pts, nb, n)),
+        "dv_dp": np.zeros((k_pts, n, nc)),
+        "dv_dq": np.zeros((k_pts, n, nc)),
+        "di_dp": np.zeros((k_pts, nb, nc)),
+        "di_dq": np.zeros((k_pts, nb, nc)),
     }
-    ds0 = np.zeros((k_pts, 2, n), dtype=complex)
+    ds0 = np.zeros((k_pts, 2, nc), dtype=complex)
     i_b = branch_currents_pu(net, flat)  # (K, nb)
     i_abs = np.abs(i_b)
     with np.errstate(invalid="ignore", divide="ignore"):
         ihat = np.where(i_abs > 0, np.conj(i_b) / i_abs, 0.0) * net.i_base_a
-    _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq)
+    _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq, cols)
     ds0 *= net.base_kva
-    ds0[:, 0, net.slack] += 1.0  # a load at the slack bus is drawn one to one at the GCP
-    ds0[:, 1, net.slack] += 1j
+    # a load at the slack bus is drawn one to one at the GCP
+    at_slack = [net.slack] if cols is None else np.flatnonzero(cols == net.slack)
+    ds0[:, 0, at_slack] += 1.0
+    ds0[:, 1, at_slack] += 1j
 
     def rs(a, *tail):
         return np.ascontiguousarray(a).reshape(lead + tail)
 
     return Sensitivities(
-        dv_dp=rs(out["dv_dp"], n, n),
-        dv_dq=rs(out["dv_dq"], n, n),
-        di_dp=rs(out["di_dp"], nb, n),
-        di_dq=rs(out["di_dq"], nb, n),
-        dpgcp_dp=rs(ds0[:, 0].real, n),
-        dpgcp_dq=rs(ds0[:, 1].real, n),
-        dqgcp_dp=rs(ds0[:, 0].imag, n),
-        dqgcp_dq=rs(ds0[:, 1].imag, n),
+        dv_dp=rs(out["dv_dp"], n, nc),
+        dv_dq=rs(out["dv_dq"], n, nc),
+        di_dp=rs(out["di_dp"], nb, nc),
+        di_dq=rs(out["di_dq"], nb, nc),
+        dpgcp_dp=rs(ds0[:, 0].real, nc),
+        dpgcp_dq=rs(ds0[:, 1].real, nc),
+        dqgcp_dp=rs(ds0[:, 0].imag, nc),
+        dqgcp_dq=rs(ds0[:, 1].imag, nc),
     )
 
 
-def _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq):
-    """Fill the output arrays chunk by chunk (PQ rows/columns; slack ones stay 0)."""
+def _fill(net, flat, out, ds0, ihat, c_pq, y_slack_pq, cols=None):
+    """Fill the output arrays chunk by chunk (PQ rows; the columns of the PQ buses among
+    ``cols``, all if None; slack rows and columns stay 0)."""
     pq = net.pq
     m = len(pq)
-    if m and np.array_equal(pq, np.arange(pq[0], pq[0] + m)):  # slack first or last: slices
-        rows = cols = slice(int(pq[0]), int(pq[0]) + m)
+    rhs = None
+    if cols is not None:  # the PQ buses among the columns: their output and PQ positions
+        pos = np.full(net.n_bus, -1)
+        pos[pq] = np.arange(m)
+        tgt = np.flatnonzero(pos[cols] >= 0)
+        lpq = pos[cols[tgt]]
+        rhs = np.concatenate([lpq, m + lpq])
+        rows, cols_out, cols_only = pq[:, None], tgt[None, :], tgt
+    elif m and np.array_equal(pq, np.arange(pq[0], pq[0] + m)):  # slack first/last: slices
+        rows = cols_out = slice(int(pq[0]), int(pq[0]) + m)
         cols_only = rows
     else:
-        rows, cols = pq[:, None], pq[None, :]
+        rows, cols_out = pq[:, None], pq[None, :]
         cols_only = pq
+    r = m if rhs is None else rhs.size // 2
 
     def work(sl):
-        dx, vp = _polar_chunk(net, flat[sl])
-        out["dv_dp"][sl][:, rows, cols] = dx[:, m:, :m]
-        out["dv_dq"][sl][:, rows, cols] = dx[:, m:, m:]
+        dx, vp = _polar_chunk(net, flat[sl], rhs)
+        out["dv_dp"][sl][:, rows, cols_out] = dx[:, m:, :r]
+        out["dv_dq"][sl][:, rows, cols_out] = dx[:, m:, r:]
         de = vp[:, :, None] * (1j * dx[:, :m, :] + dx[:, m:, :] / np.abs(vp)[:, :, None])
-        # one large GEMM instead of many small ones: (c, m, 2m) x (nb, m) -> (c, 2m, nb)
+        # one large GEMM instead of many small ones: (c, m, 2r) x (nb, m) -> (c, 2r, nb)
         d_i = np.tensordot(de, c_pq, axes=([1], [1]))
         d_i *= ihat[sl][:, None, :]
-        out["di_dp"][sl][:, :, cols_only] = d_i[:, :m, :].real.transpose(0, 2, 1)
-        out["di_dq"][sl][:, :, cols_only] = d_i[:, m:, :].real.transpose(0, 2, 1)
+        out["di_dp"][sl][:, :, cols_only] = d_i[:, :r, :].real.transpose(0, 2, 1)
+        out["di_dq"][sl][:, :, cols_only] = d_i[:, r:, :].real.transpose(0, 2, 1)
         e0 = flat[sl, net.slack][:, None]
-        d_s = e0 * np.conj(np.tensordot(de, y_slack_pq, axes=([1], [0])))  # (c, 2m)
-        ds0[sl, 0, pq] = d_s[:, :m]
-        ds0[sl, 1, pq] = d_s[:, m:]
+        d_s = e0 * np.conj(np.tensordot(de, y_slack_pq, axes=([1], [0])))  # (c, 2r)
+        ds0[sl, 0, cols_only] = d_s[:, :r]
+        ds0[sl, 1, cols_only] = d_s[:, r:]
 
     _run_chunks(work, _chunks(net, flat.shape[0]))

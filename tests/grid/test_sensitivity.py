@@ -165,3 +165,28 @@ def test_slack_not_first_bus():
     q = rng.uniform(-100, 300, net.n_bus)
     s = _check(net, p, q, h_kw=1e-1)
     assert np.all(s.dv_dp[:, net.slack] == 0) and np.all(s.di_dp[:, net.slack] == 0)
+
+
+_FIELDS = ("dv_dp", "dv_dq", "di_dp", "di_dq", "dpgcp_dp", "dpgcp_dq", "dqgcp_dp", "dqgcp_dq")
+
+
+@pytest.mark.parametrize("path", ["dense", "sparse"])
+def test_selected_columns_equal_those_of_the_whole_matrix(ell_net, path, monkeypatch):
+    """``columns=``: the same numbers as the full columns, in the order asked, the slack's
+    column included (only its GCP entries are non-zero)."""
+    if path == "sparse":
+        monkeypatch.setattr(sensitivity, "DENSE_MAX_BUS", 0)
+    rng = np.random.default_rng(13)
+    p = rng.uniform(-50, 150, (2, 5, ell_net.n_bus))
+    q = rng.uniform(-20, 20, (2, 5, ell_net.n_bus))
+    v = solve(ell_net, p, q).v
+    cols = [7, ell_net.slack, 3, 10]
+    whole = sensitivity.compute(ell_net, v)
+    some = sensitivity.compute(ell_net, v, columns=cols)
+    for name in _FIELDS:
+        a, b = getattr(whole, name)[..., cols], getattr(some, name)
+        assert b.shape == a.shape, name
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-15, err_msg=name)
+    assert np.all(some.dv_dp[..., 1] == 0) and np.all(some.dpgcp_dp[..., 1] == 1.0)
+    with pytest.raises(ValueError, match="bus indices"):
+        sensitivity.compute(ell_net, v, columns=[ell_net.n_bus])
