@@ -28,7 +28,11 @@ exact scenario LPs, certified gap); the earlier ones stop at the interior point
 operating point and trust-region center. The iteration whose interior point passes the
 mismatch test is certified from that point's plan and multipliers and its load flow is run
 again on the certified columns (they lie in the same trust region); that load flow decides.
-This saves the certificate (a quarter of each LP's time) in all but one iteration.
+This saves the certificate (a quarter of each LP's time) in all but one iteration. When the
+square law predicts that an iteration converges (the last mismatch scaled to the new trust
+radius is below :data:`SPECULATE_BELOW` of the tolerance), its interior point is certified at
+once and only the certified columns' load flow is run; should it not converge after all, the
+certified point is the next operating point.
 
 The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
 interior point on this LP is long (at 125 scenarios, 59 iterations to 1e-6 against 39 to
@@ -65,9 +69,13 @@ from controller.grid.network import Network, build_network
 log = logging.getLogger(__name__)
 
 #: Interior-point tolerance of the first LOPF iteration (only a linearization point).
-IPM_TOL_FIRST = 1e-3
+IPM_TOL_FIRST = 1e-2
 #: Interior-point tolerance of the later iterations (their point may be certified).
 IPM_TOL = 1e-4
+#: An iteration whose predicted voltage mismatch (the last one's, scaled by the square law
+#: to the trust radius) is below this fraction of ``lopf_tol_pu`` is certified before its
+#: load flow.
+SPECULATE_BELOW = 0.5
 
 __all__ = ["DispatchPlan", "ev_windows", "make_plan", "solve_dispatch", "uncontrolled_ev_kw"]
 
@@ -387,6 +395,7 @@ def solve_dispatch(
     trust = None
     prev_x = None  # the previous solution's columns (None: the first operating point, idle)
     margins = None  # the grid limits' back-off, the LOPF error predicted for the next step
+    predicted = np.inf  # the voltage mismatch that the square law predicts for this step
     for it in range(1, da.lopf_max_iter + 1):
         t0 = time.perf_counter()
         g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf,
@@ -407,6 +416,14 @@ def solve_dispatch(
         interior = sol
         timings["lp_build"] += sol.stats.build_s
         timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
+        if (predicted < SPECULATE_BELOW * da.lopf_tol_pu and data.trust is not None
+                and sol.stats.status == "Interior"):
+            # the step is predicted to converge: certify first, and let the load flow of
+            # the certified columns decide (one load flow less; if it does not converge,
+            # the certified point is the next operating point)
+            t0 = time.perf_counter()
+            data, sol = certify_in_trust_region(data, sol, method)
+            timings["lp_solve"] += time.perf_counter() - t0
         lf, mm, op = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
         dv, dp = mm["v_pu"], mm["p_kw"]
         stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
@@ -441,6 +458,7 @@ def solve_dispatch(
             step = max_step(sol, prev_x)
             scale = min(1.0, (radius / step) ** 2) if step > 0 else 1.0
             margins = {k: v * scale for k, v in mm.items()}
+            predicted = dv * scale
         prev_x = sol.x
     if dv >= da.lopf_tol_pu and not stalled:
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",

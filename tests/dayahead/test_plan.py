@@ -15,6 +15,7 @@ import yaml
 
 from controller.cli import main
 from controller.config import load_config
+from controller.dayahead import plan as plan_mod
 from controller.dayahead import problem as lp
 from controller.dayahead.evaluate import evaluate, tracking_metrics, uee_curves
 from controller.dayahead.plan import (
@@ -208,6 +209,48 @@ def test_iteration_cap_certifies_the_last_iteration(tmp_path, caplog):
     assert [r["lp_status"] for r in plan.iterations] == ["Interior", "Optimal"]
     assert plan.iterations[-1]["lp_gap_rel"] <= 1e-4
     assert "stopped at the cap (2)" in caplog.text
+
+
+def test_predicted_convergence_certifies_before_the_load_flow(cfg, monkeypatch):
+    """From the second iteration, when the square law predicts convergence, the interior
+    point is certified at once: one load flow per iteration (plus the idle operating
+    point's), not two in the last."""
+    calls = []
+    real = plan_mod._loadflow
+    monkeypatch.setattr(plan_mod, "_loadflow",
+                        lambda *a, **k: calls.append(a[-1]) or real(*a, **k))
+    scen = build_scenarios(cfg, DAY, n_ev=2, n_load=2, n_pv=1, rng=3)
+    plan = make_plan(cfg, scen)
+    it = plan.iterations
+    assert [r["lp_status"] for r in it] == ["Interior"] * (len(it) - 1) + ["Optimal"]
+    assert it[-1]["v_mismatch_pu"] < cfg.dayahead.lopf_tol_pu
+    assert len(calls) == 1 + len(it)
+    np.testing.assert_allclose(_true_loadflow(cfg, scen, plan)[1].p_gcp_kw, plan.p_gcp_kw,
+                               atol=1e-6)
+
+
+def test_a_certified_step_that_does_not_converge_is_the_next_operating_point(tmp_path,
+                                                                             monkeypatch):
+    """Every iteration from the second certified before its load flow, none converging (a
+    tolerance no LOPF reaches): each certified point is the next trust-region center, the
+    iterations go on to the cap, and the plan is the last certified one, consistent with its
+    true load flow."""
+    monkeypatch.setattr(plan_mod, "SPECULATE_BELOW", np.inf)
+    path = tmp_path / "cap.yaml"
+    path.write_text(f"extends: {ELL}\ndayahead: {{lopf_tol_pu: 1.0e-12, lopf_max_iter: 3}}\n")
+    cfg_cap = load_config(path)
+    scen = build_scenarios(cfg_cap, DAY, n_ev=2, n_load=2, n_pv=1, rng=3)
+    plan = make_plan(cfg_cap, scen)
+    it = plan.iterations
+    assert [r["lp_status"] for r in it] == ["Interior", "Optimal", "Optimal"]
+    assert all(r["lp_gap_rel"] <= 1e-4 for r in it[1:])
+    # the third LP's box is centred on the second's certified columns: the mismatch falls
+    assert it[2]["v_mismatch_pu"] < it[1]["v_mismatch_pu"] < it[0]["v_mismatch_pu"]
+    assert it[2]["trust_frac"] < it[1]["trust_frac"]
+    np.testing.assert_allclose(_true_loadflow(cfg_cap, scen, plan)[1].p_gcp_kw, plan.p_gcp_kw,
+                               atol=1e-6)
+    ref = lp.solve_monolithic(plan.problem)
+    assert plan.stats["objective"] == pytest.approx(ref.objective, rel=1e-4)
 
 
 def test_voltage_limits_bind_and_hold_in_the_true_loadflow(tmp_path):
