@@ -10,7 +10,9 @@ through cvxpy (the same model written independently in ``benchmarks/_dayahead_cv
 every row, HiGHS as solver), against our build + solve of that same LP, in the same run. The cvxpy solve gets a time limit
 (``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
 
-Run: ``python benchmarks/dayahead.py [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]``.
+Run: ``python benchmarks/dayahead.py [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
+[--repeat 3]`` (the wall times of this 2-core machine vary by up to +-25 % between runs:
+``--repeat`` gives the median).
 Targets: 125 scenarios x 288 slots under 60 s and 4 GB; >= 3x faster than cvxpy.
 """
 
@@ -25,6 +27,8 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -77,6 +81,9 @@ def main(argv=None) -> int:
     ap.add_argument("--peer-sizes", default="5x5x1")
     ap.add_argument("--peer-limit-s", type=float, default=600.0)
     ap.add_argument("--day", default="2016-06-16")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="fresh runs per size (the peer in the first only); the target is "
+                         "judged on the median total")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -85,16 +92,19 @@ def main(argv=None) -> int:
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
     n_workers = 2  # solve_decomposed's default
-    rows = []
-    for spec in args.sizes.split(","):
+    rows = []  # per size: its runs
+    for spec, k in ((sp, k) for sp in args.sizes.split(",") for k in range(args.repeat)):
         cmd = [sys.executable, __file__, "--one", spec, "--day", args.day,
-               "--peer-limit-s", str(args.peer_limit_s)] + (["--peer"] if spec in peers else [])
+               "--peer-limit-s", str(args.peer_limit_s)]
+        cmd += ["--peer"] if spec in peers and k == 0 else []
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if res.returncode != 0:
             print(f"{spec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
             return 1
-        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
-        r = rows[-1]
+        r = json.loads(res.stdout.strip().splitlines()[-1])
+        if k == 0:
+            rows.append([])
+        rows[-1].append(r)
         print(f"{spec:>8} ({r['scenarios']:3d} scen x {r['slots']} slots): total "
               f"{r['total_s']:6.1f} s = forecast {r['forecast_s']:.1f} + coefficients "
               f"{r['coefficients_s']:.1f} + LP build {r['lp_build_s']:.1f} + LP solve "
@@ -110,12 +120,18 @@ def main(argv=None) -> int:
                   f"{r['cvxpy_build_s']:.1f} s, status {r.get('cvxpy_status')}, objective "
                   f"{r['cvxpy_objective']:.6f}): ratio {'>' if limited else ''}{ratio:.1f}x",
                   flush=True)
-    for r in rows:
-        if r["scenarios"] == 125:
-            mem = r["peak_rss_mb"] + n_workers * r["peak_rss_worker_mb"]  # an upper bound
-            ok = r["total_s"] < 60 and mem < 4096
+        if k == args.repeat - 1 and k > 0:
+            tot = [x["total_s"] for x in rows[-1]]
+            print(f"{spec:>8} median of {len(tot)} runs: total {np.median(tot):.1f} s (min "
+                  f"{min(tot):.1f}, max {max(tot):.1f})", flush=True)
+    for runs in rows:
+        if runs[0]["scenarios"] == 125:
+            total = float(np.median([x["total_s"] for x in runs]))
+            # an upper bound: the process plus its two LP workers, the largest of the runs
+            mem = max(x["peak_rss_mb"] + n_workers * x["peak_rss_worker_mb"] for x in runs)
+            ok = total < 60 and mem < 4096
             print(f"target 125 scenarios < 60 s and < 4 GB: {'met' if ok else 'NOT met'} "
-                  f"({r['total_s']:.1f} s, at most {mem:.0f} MB)")
+                  f"({'median ' if len(runs) > 1 else ''}{total:.1f} s, at most {mem:.0f} MB)")
     return 0
 
 

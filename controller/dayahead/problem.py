@@ -1323,15 +1323,17 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
             log.warning("day-ahead LP: interior point status '%s'; solving the LP with the "
                         "certificate instead", status)
             return solve_decomposed(data)
+        found = {f: 0 for f in LAZY_FAMILIES}
         new = _stacked_lazy_rows(data, blocks, _split(x, blocks, offs, T), offs, c.size,
-                                 stats.lazy_rows, only_if_violated=True,
-                                 families=GRID_FAMILIES)
+                                 found, only_if_violated=True, families=GRID_FAMILIES)
         if not new:
             break
+        if rnd == max_rounds - 1:  # the point and duals stay those of the rows solved
+            log.warning("day-ahead LP: lazy rows still violated after %d interior-point "
+                        "rounds (left to the certificate)", max_rounds)
+            break
+        stats.lazy_rows = {f: stats.lazy_rows[f] + found[f] for f in LAZY_FAMILIES}
         a, lo, hi, row_scen = _add_stacked(a, lo, hi, row_scen, new)
-    else:
-        log.warning("day-ahead LP: lazy rows still violated after %d interior-point rounds",
-                    max_rounds)
     p, mu = _plan_and_multipliers(data, a, row_scen, x, y, p_lo, p_hi)
     x = x.copy()
     x[:T] = p

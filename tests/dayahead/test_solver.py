@@ -248,3 +248,20 @@ def test_interior_solve_that_fails_returns_a_certified_solution(caplog):
     assert sol.stats.status == "Optimal"
     assert sol.objective == pytest.approx(solve_monolithic(data).objective, rel=1e-4)
     assert not mp.active_children()
+
+
+def test_interior_rounds_exhausted_keep_the_duals_of_the_rows_solved(caplog):
+    """When the interior point still violates grid rows after its last round, those rows are
+    left to the certificate (logged), the multipliers are those of the LP actually solved,
+    and the certificate still returns the exact optimum with every row."""
+    data = _gcp_limited()
+    with caplog.at_level("WARNING", logger="controller.dayahead.problem"):
+        sol = solve(data, method="decomposed", certify=False, max_rounds=1)
+    assert "lazy rows still violated after 1 interior-point rounds" in caplog.text
+    assert sol.stats.status == "Interior" and sol.stats.lazy_rows["gcp_polygon"] == 0
+    assert sol.duals.shape == (data.n_scenarios, T)
+    exact = certify(data, sol, n_workers=2)
+    assert exact.stats.status == "Optimal" and exact.stats.gap_rel <= 1e-4
+    assert exact.objective == pytest.approx(solve_monolithic(data).objective, rel=1e-4)
+    _assert_feasible(data, exact)
+    assert not mp.active_children()
