@@ -66,15 +66,16 @@ class Sensitivities:
     """Sensitivity coefficients at one or many operating points (leading dims ``...``).
 
     Derivatives are taken with respect to the LOAD-convention power of bus l (column axis
-    over all ``n_bus`` buses; the slack column is 0 except for the GCP power).
+    over all ``n_bus`` buses, or over the ``columns`` of :func:`compute`; the slack column is
+    0 except for the GCP power). Below, ``n_col`` stands for that axis.
 
     Attributes
     ----------
-    dv_dp, dv_dq : ndarray, (..., n_bus, n_bus)
+    dv_dp, dv_dq : ndarray, (..., n_bus, n_col)
         d|E_i|/dP_l [pu/kW], d|E_i|/dQ_l [pu/kvar].
-    di_dp, di_dq : ndarray, (..., n_branch, n_bus)
+    di_dp, di_dq : ndarray, (..., n_branch, n_col)
         d|I_b|/dP_l [A/kW], d|I_b|/dQ_l [A/kvar] (from-end current).
-    dpgcp_dp, dpgcp_dq, dqgcp_dp, dqgcp_dq : ndarray, (..., n_bus)
+    dpgcp_dp, dpgcp_dq, dqgcp_dp, dqgcp_dq : ndarray, (..., n_col)
         dP_gcp/dP_l [kW/kW], dP_gcp/dQ_l [kW/kvar], dQ_gcp/dP_l, dQ_gcp/dQ_l.
     """
 
