@@ -24,7 +24,9 @@ Equality-defined quantities are eliminated: the GCP powers ``p0, q0`` and the vo
 currents are affine in the decisions given the LOPF, so they are substituted, never variables.
 EV SoCs are eliminated too (charging is monotone, so only the departure SoC matters: one row).
 Rows of the families that rarely bind (BESS converter polygon, voltage and current limits,
-GCP transformer polygon and minimum power factor) are generated LAZILY: a solution is checked
+GCP transformer polygon and minimum power factor) are generated LAZILY (except the GCP
+polygon's faces at its import and export vertices, in the slots where the GCP power can reach
+them: :func:`gcp_vertex_faces`): a solution is checked
 against every row of the full problem and only violated or nearly binding rows are added before
 re-solving warm. A returned solution satisfies every row of the full LP (within ``feas_tol``).
 
@@ -268,6 +270,39 @@ class Block:
     inj_rating: np.ndarray | None = None
 
 
+def gcp_vertex_faces(data: ProblemData, s: int) -> list[tuple[int, np.ndarray]]:
+    """The GCP polygon faces that are base rows of scenario ``s``: [(face, slots)].
+
+    The two faces at the polygon's import vertex (+p axis) in the slots where the GCP import
+    can reach the limit (the uncontrolled power plus every battery and the scenario's plugged
+    EVs at full power, with 10 % headroom), and the two at its export vertex where the export
+    can (minus the batteries). Where a transformer limit binds, it binds there (q0 is small: it costs
+    ``alphas.q``), and the interior point needs them all at once: found lazily, each round
+    found the slots that the EV energy had just moved to (on Day 1 with a 45 kVA cap: 95 and
+    139 interior-point iterations in the two LOPF iterations with every face lazy, 25 and 31
+    with these). Empty without a finite limit or with the family disabled.
+    """
+    g = data.grid
+    if "gcp_polygon" in data.disabled or not np.isfinite(g.gcp_s_max_kva):
+        return []
+    cos, _sin, off = _polygon(data.polygon_sides)
+    lim = g.gcp_s_max_kva * off
+    dn = sum(b.s_kva for b in data.bess)
+    ev = np.zeros((len(data.evcs), data.n_slots))
+    for w in data.ev[s]:
+        ev[w.station, w.k0:w.k1] += w.p_max_kw
+    up = dn + np.minimum(ev, np.array([e.p_max_kw for e in data.evcs], float)[:, None]).sum(0)
+    near = 0.98 * lim  # within the lazy rows' margin (2 %) of the faces
+    reach_in = np.flatnonzero(g.p0_c[s] + 1.1 * up >= near)
+    reach_out = np.flatnonzero(g.p0_c[s] - 1.1 * dn <= -near)
+    order = np.argsort(cos)  # the faces nearest the -p axis first, the +p axis last
+    out = []
+    for faces, tt in ((order[-2:], reach_in), (order[:2], reach_out)):
+        if tt.size:
+            out.extend((int(k), tt) for k in sorted(faces))
+    return out
+
+
 def _polygon(n_sides: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Face normals (cos, sin) of the regular polygon INSCRIBED in the unit circle with a
     vertex on the +p axis, and the face offset cos(pi/n) (so every point is inside the circle)."""
@@ -458,6 +493,18 @@ def build_block(data: ProblemData, s: int) -> Block:
                 np.zeros(2 * m),
                 np.full(2 * m, np.inf),
             )
+    # GCP polygon: the two faces at its import (+p) and export (-p) vertices in every slot
+    # where the GCP active power can reach them; the other faces stay lazy
+    for k, tt in gcp_vertex_faces(data, s):
+        cos_, sin_, off_ = _polygon(data.polygon_sides)
+        n = tt.size
+        add_rows(
+            np.tile(np.arange(n), 5),
+            np.concatenate([pd_cols[tt], ep[tt], em[tt], fp[tt], fm[tt]]),
+            np.repeat([cos_[k], -cos_[k], cos_[k], sin_[k], -sin_[k]], n),
+            np.full(n, -np.inf),
+            np.full(n, g.gcp_s_max_kva * off_),
+        )
     # station power limit: sum of plug powers <= p_max (only slots where it can bind)
     if "station_limit" not in data.disabled:
         for si, st in enumerate(data.evcs):

@@ -703,3 +703,36 @@ def test_alphas_take_every_configured_weight():
 
     w = Weights(disp=2.0, q=0.3, evcs=0.4, bess=0.05, bess_q=0.006)
     assert Alphas.of(w) == Alphas(disp=2.0, q=0.3, evcs=0.4, bess=0.05, bess_q=0.006)
+
+
+def test_gcp_vertex_faces_are_base_rows_where_the_limit_can_bind():
+    """The two GCP polygon faces at the import vertex are base rows in exactly the slots where
+    the uncontrolled power plus the batteries and plugged EVs at full power (10 % headroom)
+    can reach the limit, the two at the export vertex where the export can; none without a
+    finite limit or with the family disabled."""
+    from controller.dayahead.problem import gcp_vertex_faces
+
+    data = synthetic_data(S=2, T=48, seed=1)
+    assert gcp_vertex_faces(data, 0) == []  # no transformer limit
+    capped = replace(data, grid=replace(data.grid, gcp_s_max_kva=240.0))
+    assert gcp_vertex_faces(replace(capped, disabled=frozenset({"gcp_polygon"})), 0) == []
+    cos, _sin, off = _polygon(capped.polygon_sides)
+    lim = 240.0 * off
+    for s in range(2):
+        faces = gcp_vertex_faces(capped, s)
+        ev = np.zeros((2, 48))
+        for w in capped.ev[s]:
+            ev[w.station, w.k0:w.k1] += w.p_max_kw
+        up = 175.0 + np.minimum(ev, [[172.5], [44.0]]).sum(0)
+        want_in = np.flatnonzero(capped.grid.p0_c[s] + 1.1 * up >= 0.98 * lim)
+        want_out = np.flatnonzero(capped.grid.p0_c[s] - 1.1 * 175.0 <= -0.98 * lim)
+        assert 0 < want_in.size < 48 and want_out.size == 0  # some slots, not all
+        assert [k for k, _ in faces] == sorted(np.argsort(cos)[-2:])  # the +p vertex
+        assert all(np.array_equal(tt, want_in) for _, tt in faces)
+        extra = build_block(capped, s).a.shape[0] - build_block(data, s).a.shape[0]
+        assert extra == 2 * want_in.size
+    small = replace(data, grid=replace(data.grid, gcp_s_max_kva=30.0))  # reachable both ways
+    faces = gcp_vertex_faces(small, 0)
+    assert [k for k, _ in faces] == sorted(np.argsort(cos)[-2:]) + sorted(np.argsort(cos)[:2])
+    assert all(tt.size == 48 for _, tt in faces)
+    assert build_block(small, 0).a.shape[0] - build_block(data, 0).a.shape[0] == 4 * 48

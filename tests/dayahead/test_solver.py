@@ -174,12 +174,18 @@ def test_interior_point_failure_falls_back_to_the_exact_simplex(caplog):
 
 
 def _gcp_limited(S=4, seed=1, s_max_kva=30.0):
-    """A GCP transformer that the EV charging would overload: its lazy polygon rows bind."""
+    """A GCP transformer that the EV charging would overload: its polygon rows bind."""
     data = synthetic_data(S=S, T=T, seed=seed)
     return replace(data, grid=replace(data.grid, gcp_s_max_kva=s_max_kva))
 
 
-@pytest.mark.parametrize("name", ["base", "gcp_limited"])
+def _pf_limited(S=4, seed=1, pf_min=0.98):
+    """A minimum GCP power factor that binds: its lazy rows are found by the interior point."""
+    data = synthetic_data(S=S, T=T, seed=seed)
+    return replace(data, grid=replace(data.grid, gcp_pf_min=pf_min))
+
+
+@pytest.mark.parametrize("name", ["base", "gcp_limited", "pf_limited"])
 @pytest.mark.parametrize("ipm_tol", [1e-6, IPM_TOL])
 def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name, ipm_tol):
     """``certify=False`` stops at the interior point (the intermediate LOPF iterations): its
@@ -187,7 +193,8 @@ def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name,
     violated were added; certifying it needs no further interior point and returns the
     exact, feasible optimum, also from the looser tolerance of the LOPF loop's interior
     points that may be certified (``plan.IPM_TOL``)."""
-    data = INSTANCES["base"]() if name == "base" else _gcp_limited()
+    data = {"base": INSTANCES["base"], "gcp_limited": _gcp_limited,
+            "pf_limited": _pf_limited}[name]()
     ref = solve_monolithic(data)
     sol = solve(data, method="decomposed", certify=False, ipm_tol=ipm_tol)
     assert sol.stats.status == "Interior" and np.isnan(sol.stats.gap_rel)
@@ -196,8 +203,10 @@ def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name,
     for s, (blk, x) in enumerate(zip(sol.blocks, sol.x, strict=True)):
         viol = max_violation(data, s, blk, x)
         assert max(viol.values()) <= max(1e-4, ipm_tol) * 150.0  # the tolerance, in kVA
-    if name == "gcp_limited":
-        assert sol.stats.lazy_rows["gcp_polygon"] > 0
+    if name == "gcp_limited":  # the polygon's vertex faces are base rows: one round
+        assert [h[0] for h in sol.stats.history] == [1]
+    if name == "pf_limited":
+        assert sol.stats.lazy_rows["gcp_pf"] > 0
         assert [h[0] for h in sol.stats.history] == [1, 2]  # re-solved with those rows
     exact = certify(data, sol, n_workers=2)
     assert [h[0] for h in exact.stats.history] == [0]  # the interior point's plan certified
@@ -254,11 +263,11 @@ def test_interior_rounds_exhausted_keep_the_duals_of_the_rows_solved(caplog):
     """When the interior point still violates grid rows after its last round, those rows are
     left to the certificate (logged), the multipliers are those of the LP actually solved,
     and the certificate still returns the exact optimum with every row."""
-    data = _gcp_limited()
+    data = _pf_limited()
     with caplog.at_level("WARNING", logger="controller.dayahead.problem"):
         sol = solve(data, method="decomposed", certify=False, max_rounds=1)
     assert "lazy rows still violated after 1 interior-point rounds" in caplog.text
-    assert sol.stats.status == "Interior" and sol.stats.lazy_rows["gcp_polygon"] == 0
+    assert sol.stats.status == "Interior" and sol.stats.lazy_rows["gcp_pf"] == 0
     assert sol.duals.shape == (data.n_scenarios, T)
     exact = certify(data, sol, n_workers=2)
     assert exact.stats.status == "Optimal" and exact.stats.gap_rel <= 1e-4
