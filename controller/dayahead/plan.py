@@ -36,7 +36,8 @@ certified point is the next operating point.
 
 The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
 interior point on this LP is long (at 125 scenarios, 59 iterations to 1e-6 against 39 to
-1e-3), and the first iteration, linearized at the idle operating point, is rarely the last;
+1e-3 and 32 to 1e-2), and the first iteration, linearized at the idle operating point, is
+rarely the last;
 from the second on, an interior point is likely to be certified, and 1e-4 leaves its
 certificate a gap well inside the certified tolerance (2.5e-6 against 1e-4 at 125
 scenarios). Whenever a certificate's gap does not close, a tighter interior point follows
@@ -396,6 +397,13 @@ def solve_dispatch(
     prev_x = None  # the previous solution's columns (None: the first operating point, idle)
     margins = None  # the grid limits' back-off, the LOPF error predicted for the next step
     predicted = np.inf  # the voltage mismatch that the square law predicts for this step
+
+    def certified(data, sol):
+        t0 = time.perf_counter()
+        data, sol = certify_in_trust_region(data, sol, method)
+        timings["lp_solve"] += time.perf_counter() - t0
+        return data, sol
+
     for it in range(1, da.lopf_max_iter + 1):
         t0 = time.perf_counter()
         g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf,
@@ -421,17 +429,13 @@ def solve_dispatch(
             # the step is predicted to converge: certify first, and let the load flow of
             # the certified columns decide (one load flow less; if it does not converge,
             # the certified point is the next operating point)
-            t0 = time.perf_counter()
-            data, sol = certify_in_trust_region(data, sol, method)
-            timings["lp_solve"] += time.perf_counter() - t0
+            data, sol = certified(data, sol)
         lf, mm, op = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
         dv, dp = mm["v_pu"], mm["p_kw"]
         stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
         stalled = not stop and _stalled([*iterations, _iteration_row(it, data, sol, dv, dp)])
         if (stop or stalled) and sol.stats.status == "Interior":
-            t0 = time.perf_counter()
-            data, sol = certify_in_trust_region(data, sol, method)
-            timings["lp_solve"] += time.perf_counter() - t0
+            data, sol = certified(data, sol)
             # the certified columns differ from the interior point's (inside the same trust
             # region): their own load flow decides
             lf, mm, op = _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
@@ -514,10 +518,11 @@ def _operating_point(lay: _Layout, inj: np.ndarray, p_unc_kw, q_unc_kvar):
 def _check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
     """True load flow at an LP solution and its mismatch to the LOPF prediction.
 
-    Returns (load flow, mismatches, (p, q) per-bus injections of the solution): the largest |true - LOPF| of the limited bus voltages
-    ``v_pu``, of each branch current ``i_a`` [A] (per branch), of the GCP active power ``p_kw``
-    and apparent power ``s_kva`` (of the (p, q) error vector); raises ConvergenceError when a
-    load flow does not converge.
+    Returns (load flow, mismatches, (p, q) per-bus injections of the solution); the
+    mismatches are the largest |true - LOPF| of the limited bus voltages ``v_pu``, of each
+    branch current ``i_a`` [A] (per branch), of the GCP active power ``p_kw`` and apparent
+    power ``s_kva`` (of the (p, q) error vector). Raises ConvergenceError when a load flow
+    does not converge.
     """
     S, T, _ = p_unc_kw.shape
     inj = _injections(sol, S, T, lay.ctrl.size)

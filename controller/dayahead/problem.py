@@ -270,17 +270,27 @@ class Block:
     inj_rating: np.ndarray | None = None
 
 
+def _plug_caps_kw(data: ProblemData, s: int) -> np.ndarray:
+    """The summed power caps of scenario ``s``'s plugged EVs per station and slot
+    (n_stations, T) [kW]."""
+    cap = np.zeros((len(data.evcs), data.n_slots))
+    for w in data.ev[s]:
+        cap[w.station, w.k0:w.k1] += w.p_max_kw
+    return cap
+
+
 def gcp_vertex_faces(data: ProblemData, s: int) -> list[tuple[int, np.ndarray]]:
     """The GCP polygon faces that are base rows of scenario ``s``: [(face, slots)].
 
     The two faces at the polygon's import vertex (+p axis) in the slots where the GCP import
     can reach the limit (the uncontrolled power plus every battery and the scenario's plugged
     EVs at full power, with 10 % headroom), and the two at its export vertex where the export
-    can (minus the batteries). Where a transformer limit binds, it binds there (q0 is small: it costs
-    ``alphas.q``), and the interior point needs them all at once: found lazily, each round
-    found the slots that the EV energy had just moved to (on Day 1 with a 45 kVA cap: 95 and
-    139 interior-point iterations in the two LOPF iterations with every face lazy, 25 and 31
-    with these). Empty without a finite limit or with the family disabled.
+    can (minus the batteries). Where a transformer limit binds, it binds there (q0 is small:
+    it costs ``alphas.q``), and the interior point needs them all at once: found lazily, each
+    round found the slots that the EV energy had just moved to (on Day 1 with a 45 kVA cap,
+    15 scenarios: 95 and 139 interior-point iterations in the two LOPF iterations with every
+    face lazy, 23 and 31 with these). Empty without a finite limit or with the family
+    disabled.
     """
     g = data.grid
     if "gcp_polygon" in data.disabled or not np.isfinite(g.gcp_s_max_kva):
@@ -288,10 +298,8 @@ def gcp_vertex_faces(data: ProblemData, s: int) -> list[tuple[int, np.ndarray]]:
     cos, _sin, off = _polygon(data.polygon_sides)
     lim = g.gcp_s_max_kva * off
     dn = sum(b.s_kva for b in data.bess)
-    ev = np.zeros((len(data.evcs), data.n_slots))
-    for w in data.ev[s]:
-        ev[w.station, w.k0:w.k1] += w.p_max_kw
-    up = dn + np.minimum(ev, np.array([e.p_max_kw for e in data.evcs], float)[:, None]).sum(0)
+    st_max = np.array([e.p_max_kw for e in data.evcs], float)[:, None]
+    up = dn + np.minimum(_plug_caps_kw(data, s), st_max).sum(0)
     near = 0.98 * lim  # within the lazy rows' margin (2 %) of the faces
     reach_in = np.flatnonzero(g.p0_c[s] + 1.1 * up >= near)
     reach_out = np.flatnonzero(g.p0_c[s] - 1.1 * dn <= -near)
@@ -495,8 +503,10 @@ def build_block(data: ProblemData, s: int) -> Block:
             )
     # GCP polygon: the two faces at its import (+p) and export (-p) vertices in every slot
     # where the GCP active power can reach them; the other faces stay lazy
-    for k, tt in gcp_vertex_faces(data, s):
+    faces = gcp_vertex_faces(data, s)
+    if faces:
         cos_, sin_, off_ = _polygon(data.polygon_sides)
+    for k, tt in faces:
         n = tt.size
         add_rows(
             np.tile(np.arange(n), 5),
@@ -507,12 +517,9 @@ def build_block(data: ProblemData, s: int) -> Block:
         )
     # station power limit: sum of plug powers <= p_max (only slots where it can bind)
     if "station_limit" not in data.disabled:
+        plug_caps = _plug_caps_kw(data, s)
         for si, st in enumerate(data.evcs):
-            cap = np.zeros(T)
-            for _pc, _uc, _sc, evw in ev_cols:
-                if evw.station == si:
-                    cap[evw.k0 : evw.k1] += evw.p_max_kw
-            tt = np.flatnonzero(cap > st.p_max_kw + 1e-9)
+            tt = np.flatnonzero(plug_caps[si] > st.p_max_kw + 1e-9)
             if tt.size == 0:
                 continue
             rmap = -np.ones(T, int)
@@ -1347,8 +1354,9 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
     (nearly) free, an interior point (the centre of the optimal face) spreads it and crosses
     some polygon faces, and every such round would cost a whole interior point (measured on
     Day 1, 10 scenarios, before ``Alphas.bess_q``: 3-4 rounds per LOPF iteration, for an
-    operating point whose active powers, SoC and grid rows are right). The columns satisfy the base rows and the
-    grid rows within the interior point's tolerance ``ipm_tol``, not exactly.
+    operating point whose active powers, SoC and grid rows are right). The columns satisfy
+    the base rows and the grid rows within the interior point's tolerance ``ipm_tol``, not
+    exactly.
     ``stats.status`` is "Interior", ``stats.gap_rel`` NaN; ``duals`` are the multipliers of
     the plan copies.
     """
@@ -1443,7 +1451,7 @@ def solve_decomposed(
     if blocks is None:
         blocks = [build_block(data, s) for s in range(S)]
     p_lo, p_hi = _plan_box(data, blocks)
-    stacked = None  # (a, lo, hi, c, clo, chi, offs, row_scen): built for the first IPM round
+    a = None  # the stacked LP, built for the first interior-point round
     stats = SolveStats(method=f"ipm+certificate(workers={n_workers})")
     lazy_count = {f: 0 for f in LAZY_FAMILIES}
     stats.build_s = time.perf_counter() - t0
@@ -1467,11 +1475,10 @@ def solve_decomposed(
         wtol = tol_rel if warm_tol_rel is None else warm_tol_rel
         warm_ok = best is not None and best[1] - stats.lower_bound <= wtol * max(abs(best[1]), 1)
         for rnd in range(0 if warm_ok else max_rounds):
-            if stacked is None:
+            if a is None:
                 t_b = time.perf_counter()
-                stacked = list(_stacked_problem(data, blocks)[1:9])
+                _, a, lo, hi, c, clo, chi, offs, row_scen, _, _ = _stacked_problem(data, blocks)
                 stats.build_s += time.perf_counter() - t_b
-            a, lo, hi, c, clo, chi, offs, row_scen = stacked
             t_r = time.perf_counter()
             status, x, y, n_it = _ipm(a, lo, hi, c, clo, chi, tol, ipm_settings)
             t_ipm = time.perf_counter() - t_r
@@ -1495,8 +1502,7 @@ def solve_decomposed(
                 break
             new = _stacked_lazy_rows(data, blocks, _split(x, blocks, offs, T), offs, c.size,
                                      lazy_count)
-            stacked[0], stacked[1], stacked[2], stacked[7] = _add_stacked(a, lo, hi, row_scen,
-                                                                         new)
+            a, lo, hi, row_scen = _add_stacked(a, lo, hi, row_scen, new)
             if not new:
                 tol = max(tol * 0.01, 1e-12)
         got = None
@@ -1519,9 +1525,8 @@ def solve_decomposed(
     stats.status = "Optimal" if stats.gap_rel <= max(tol_rel, warm_tol_rel or 0.0) else "gap"
     stats.lazy_rows = {f: lazy_count[f] + sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
     stats.n_subsolves = int(sum(r[2] for r in got))
-    if stacked is not None:
-        stats.n_cols, stats.n_rows, stats.nnz = (int(stacked[3].size), int(stacked[0].shape[0]),
-                                                 int(stacked[0].nnz))
+    if a is not None:
+        stats.n_cols, stats.n_rows, stats.nnz = int(c.size), int(a.shape[0]), int(a.nnz)
     else:  # the stacked LP of the base rows, counted from its blocks
         stats.n_cols = T + sum(b.c.size - T for b in blocks)
         stats.n_rows = sum(b.a.shape[0] for b in blocks)
