@@ -274,3 +274,38 @@ def test_interior_rounds_exhausted_keep_the_duals_of_the_rows_solved(caplog):
     assert exact.objective == pytest.approx(solve_monolithic(data).objective, rel=1e-4)
     _assert_feasible(data, exact)
     assert not mp.active_children()
+
+
+def test_certificate_reuses_the_blocks_of_its_own_data_only():
+    """``certify`` reuses the interior point's scenario blocks when it was solved from the
+    very same data object, and rebuilds them for any other (an equal copy included); the
+    certified optimum is the same either way."""
+    data = INSTANCES["base"]()
+    sol = solve(data, method="decomposed", certify=False, ipm_tol=IPM_TOL)
+    same = certify(data, sol, n_workers=1)
+    other = certify(replace(data), sol, n_workers=1)
+    assert all(a is b for a, b in zip(same.blocks, sol.blocks, strict=True))
+    assert not any(a is b for a, b in zip(other.blocks, sol.blocks, strict=True))
+    assert same.objective == pytest.approx(other.objective, rel=1e-9)
+    assert same.stats.n_rows == other.stats.n_rows == sum(b.a.shape[0] for b in sol.blocks)
+
+
+def test_a_first_solve_starts_from_the_basis_of_a_scenario_of_the_same_structure():
+    """Scenarios with the same EV windows share their structure: the optimal basis of one's
+    first solve is accepted as the start of the next, which then needs fewer simplex
+    iterations than from scratch and reaches the same optimum."""
+    from controller.dayahead.problem import ScenarioSolver, p_disp_bounds
+
+    data = synthetic_data(S=3, T=T, seed=2, n_ev_scen=1)  # one EV scenario: same windows
+    p = 0.5 * np.add(*p_disp_bounds(data))
+    first = ScenarioSolver(data, 0)
+    first.solve(p)
+    cold, warm = ScenarioSolver(data, 1), ScenarioSolver(data, 1)
+    assert warm.structure == first.structure and first.first_basis is not None
+    assert warm.start_from(first.first_basis)
+    _, obj_cold, _ = cold.solve(p)
+    it_cold = cold.h.getInfo().simplex_iteration_count
+    _, obj_warm, _ = warm.solve(p)
+    assert warm.h.getInfo().simplex_iteration_count < it_cold
+    assert obj_warm == pytest.approx(obj_cold, rel=1e-9)
+    assert not warm.start_from(first.first_basis)  # only before the first solve
