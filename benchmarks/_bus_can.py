@@ -1,7 +1,7 @@
 """CAN (EVCS) latency benchmark, called by ``benchmarks/bus.py``; also runnable alone.
 
-The production driver (:class:`drivers.evcs_can.EvcsCanDriver`) against the simulated charger
-(:class:`sim_devices.evcs.EvcsSimulator`) on two CAN transports -- a python-can ``virtual``
+The production driver (:class:`evdispatch.drivers.evcs_can.EvcsCanDriver`) against the simulated charger
+(:class:`evdispatch.sim_devices.evcs.EvcsSimulator`) on two CAN transports -- a python-can ``virtual``
 channel in-process, and the socketcand server over TCP on 127.0.0.1 (the path between
 processes) -- with the driver on one zenoh peer and the benchmark on another (TCP loopback
 between them), all in one process:
@@ -14,7 +14,7 @@ between them), all in one process:
 
 Median and p99 over N round trips (1000; 100 with ``quick``). Target: set-point p99 < 50 ms.
 
-    python benchmarks/_bus_can.py [--n 1000] [--quick]
+    python -m benchmarks._bus_can [--n 1000] [--quick]
 """
 
 from __future__ import annotations
@@ -22,24 +22,21 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime as dt
-import sys
 import uuid
-from pathlib import Path
 
-from controller.config import load_config
-from controller.messages import EvcsMeasurement, EvcsSetpoint
-from controller.paths import CONFIG_DIR
-from sim_devices.clock import SimClock
-from sim_devices.evcs import EvcsSimulator
+from evdispatch.controller.config import load_config
+from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.sim_devices.clock import SimClock
+from evdispatch.sim_devices.evcs import EvcsSimulator
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _latency import (  # noqa: E402
+from benchmarks._latency import (
     SetpointArrivals,
     change_samples,
     driver_on_bus,
     free_port,
     latency_stats,
 )
+from evdispatch.messages import EvcsMeasurement, EvcsSetpoint
 
 TARGET_SETPOINT_P99_MS = 50.0
 

@@ -1,6 +1,6 @@
 """PMU path benchmarks (called by ``benchmarks/bus.py``; also runnable alone).
 
-1. C37.118.2 data-frame decode throughput [frames/s] of our codec (:mod:`drivers.c37118`),
+1. C37.118.2 data-frame decode throughput [frames/s] of our codec (:mod:`evdispatch.drivers.c37118`),
    on the bare frame and through the stream splitter (CRC + framing + decode, as the driver
    does), against an independent parser from PyPI measured in the same run: the
    ``synchrophasor`` package (pyPMU, ``pip install synchrophasor``) when it is installed.
@@ -22,16 +22,13 @@ import collections
 import collections.abc
 import math
 import random
-import sys
 import threading
 import time
 import uuid
-from pathlib import Path
 
-from drivers import c37118 as c
+from evdispatch.drivers import c37118 as c
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _latency import free_port, latency_stats, zenoh_peers  # noqa: E402
+from benchmarks._latency import free_port, latency_stats, zenoh_peers
 
 # --------------------------------------------------------------------------- frames
 
@@ -208,11 +205,12 @@ def _agree(ours: c.DataFrame, theirs, cfg: c.ConfigFrame) -> bool:
 
 
 async def _latency(n: int, publish_hz: float) -> dict:
-    from controller.bus import keys
-    from controller.messages import PmuMeasurement
-    from drivers.pmu_c37118 import PmuDriver
-    from sim_devices.clock import SimClock
-    from sim_devices.pmu import PmuSimulator
+    from evdispatch.drivers.pmu_c37118 import PmuDriver
+    from evdispatch.sim_devices.clock import SimClock
+    from evdispatch.sim_devices.pmu import PmuSimulator
+
+    from evdispatch.bus import keys
+    from evdispatch.messages import PmuMeasurement
 
     prefix = f"bench{uuid.uuid4().hex[:8]}"
     port = free_port()

@@ -16,8 +16,9 @@ import statistics
 import time
 import uuid
 
-from controller.bus import Bus, keys
-from drivers import create
+from evdispatch.drivers import create
+
+from evdispatch.bus import Bus, keys
 
 
 def free_port() -> int:

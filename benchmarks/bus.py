@@ -14,7 +14,7 @@ Per protocol, on loopback, median and p99 over N round trips (default 1000):
 
 Target: set-point -> device p99 < 50 ms.
 
-Run: ``python benchmarks/bus.py [--n 1000] [--quick]``.
+Run: ``python -m benchmarks.bus [--n 1000] [--quick]``.
 """
 
 from __future__ import annotations
@@ -26,20 +26,19 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from controller.config import load_config
-from controller.messages import BessMeasurement, BessSetpoint
-from controller.paths import CONFIG_DIR
-from sim_devices.bess import BessSim
-from sim_devices.clock import SimClock
+from evdispatch.controller.config import load_config
+from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.sim_devices.bess import BessSim
+from evdispatch.sim_devices.clock import SimClock
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _latency import (  # noqa: E402
+from benchmarks._latency import (
     SetpointArrivals,
     change_samples,
     driver_on_bus,
     free_port,
     latency_stats,
 )
+from evdispatch.messages import BessMeasurement, BessSetpoint
 
 TARGET_SETPOINT_P99_MS = 50.0
 

@@ -6,11 +6,11 @@ point + HiGHS certificate) and the true load-flow check, with the number of LOPF
 and the peak resident memory of the process and of its largest LP worker.
 
 The peer: the LP of the last LOPF iteration (without its trust region) built and solved
-through cvxpy (the same model written independently in ``benchmarks/_dayahead_cvxpy.py``,
+through cvxpy (the same model written independently in ``tests/support/dayahead_cvxpy.py``,
 every row, HiGHS as solver), against our build + solve of that same LP, in the same run. The cvxpy solve gets a time limit
 (``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
 
-Run: ``python benchmarks/dayahead.py [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
+Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
 [--repeat 3]`` (the wall times of this 2-core machine vary by up to +-25 % between runs:
 ``--repeat`` gives the median).
 Targets: 125 scenarios x 288 slots under 60 s and 4 GB; >= 3x faster than cvxpy.
@@ -26,21 +26,16 @@ import subprocess
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
 
 def one_size(spec: str, day: str, peer: bool, peer_limit_s: float) -> dict:
-    from controller.config import load_config
-    from controller.dayahead import problem as lp
-    from controller.dayahead.plan import make_plan
-    from controller.forecast.scenarios import build_scenarios
-    from controller.paths import CONFIG_DIR
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.dayahead import problem as lp
+    from evdispatch.controller.dayahead.plan import make_plan
+    from evdispatch.controller.forecast.scenarios import build_scenarios
+    from evdispatch.controller.paths import CONFIG_DIR
 
     n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
     cfg = load_config(CONFIG_DIR / "ell.yaml")
@@ -58,7 +53,7 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float) -> dict:
            # the scenario LP workers (forked, joined after every LP): the largest of them
            "peak_rss_worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
     if peer:
-        from _dayahead_cvxpy import solve_cvxpy
+        from tests.support.dayahead_cvxpy import solve_cvxpy
 
         # the last LOPF iteration's LP without its trust region (the peer's formulation has
         # none): both sides solve exactly the same LP

@@ -1,8 +1,8 @@
 """Wall time of the day-ahead scenario LP: monolithic HiGHS simplex vs IPM + exact certificate.
 
-Synthetic ELL-like copper-plate instances (``tests/dayahead/synth.py``, T = 288 slots) with
+Synthetic ELL-like copper-plate instances (``tests/support/synth.py``, T = 288 slots) with
 the objective weights of ``config/ell.yaml``.
-Run: ``python benchmarks/dayahead_lp.py [S ...]`` (default 25 75 125 250); the monolithic
+Run: ``python -m benchmarks.dayahead_lp [S ...]`` (default 25 75 125 250); the monolithic
 solve is only run where it is affordable (S <= 25).
 """
 
@@ -10,17 +10,12 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "dayahead"))
+from evdispatch.controller.config import load_config
+from evdispatch.controller.dayahead.problem import Alphas, solve
+from evdispatch.controller.paths import CONFIG_DIR
 
-from synth import synthetic_data  # noqa: E402
-
-from controller.config import load_config  # noqa: E402
-from controller.dayahead.problem import Alphas, solve  # noqa: E402
-from controller.paths import CONFIG_DIR  # noqa: E402
+from tests.support.synth import synthetic_data
 
 MONOLITHIC_MAX_S = 25
 

@@ -4,7 +4,7 @@ Targets (issue 3): train < 120 s, one day's scenarios < 5 s. Peers measured in t
 pvlib's ModelChain for the PV chain (same plants, same day) and scikit-learn's LedoitWolf for
 the load covariance fit (same day-type data).
 
-    python benchmarks/forecast.py [--config config/ell.yaml] [--runs 5] [--no-ev]
+    python -m benchmarks.forecast [--config config/ell.yaml] [--runs 5] [--no-ev]
 """
 
 from __future__ import annotations
@@ -21,16 +21,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pvlib
+from evdispatch.controller.config import load_config
+from evdispatch.controller.forecast import load as L
+from evdispatch.controller.forecast import pv
+from evdispatch.controller.forecast.scenarios import build_scenarios
+from evdispatch.controller.forecast.train import format_summary, train_all
+from evdispatch.controller.paths import data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from controller.config import load_config  # noqa: E402
-from controller.forecast import load as L  # noqa: E402
-from controller.forecast import pv  # noqa: E402
-from controller.forecast.scenarios import build_scenarios  # noqa: E402
-from controller.forecast.train import format_summary, train_all  # noqa: E402
-from controller.paths import data_dir  # noqa: E402
 
 
 def _median_time(fn, runs: int) -> float:

@@ -7,9 +7,9 @@ batched paths; and the time to compute the sensitivity coefficients of 288 x 75 
 points (one day of 5-min slots x 75 scenarios). Targets: ours >= 10x faster than runpp on
 ELL; 288 x 75 sensitivity sets in < 2 s.
 
-Run: ``python benchmarks/loadflow.py [--quick]`` (needs pandapower: the ``bench`` extra).
+Run: ``python -m benchmarks.loadflow [--quick]`` (needs pandapower: the ``bench`` extra).
 The pandapower network is built from the same configuration by the test helper
-``tests/grid/_grid_helpers.py`` (same element models: pi lines, trafos without
+``tests/support/grid.py`` (same element models: pi lines, trafos without
 magnetizing branch).
 """
 
@@ -25,15 +25,13 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from evdispatch.controller.config import load_config
+from evdispatch.controller.grid import loadflow, sensitivity
+from evdispatch.controller.grid.network import build_network, nominal_injections
+
+from tests.support.grid import kerber_dorfnetz_cfg, to_pandapower
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests" / "grid"))
-
-from _grid_helpers import kerber_dorfnetz_cfg, to_pandapower  # noqa: E402
-
-from controller.config import load_config  # noqa: E402
-from controller.grid import loadflow, sensitivity  # noqa: E402
-from controller.grid.network import build_network, nominal_injections  # noqa: E402
 
 
 def _median_s(fn, repeat: int) -> float:

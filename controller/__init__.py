@@ -1,8 +1,4 @@
-"""evdispatch controller: the site model, grid mathematics, forecasting, planning and control.
+"""The controller: site model, grid mathematics, forecasting, planning, control, command line.
 
-Sign convention (load convention, used everywhere): positive active power ``p`` is power
-drawn from the grid by a resource (a load consuming, a battery or an EV charging); PV
-production is negative. At the grid connection point (GCP), ``p0 > 0`` means import.
+Sign convention: see :mod:`evdispatch` (load convention; GCP power > 0 is import).
 """
-
-__version__ = "0.1.0"

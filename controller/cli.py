@@ -1,6 +1,6 @@
 """The ``evdispatch`` command line: a thin argparse root.
 
-Each subcommand lives in its own module ``controller.commands.<name>`` with
+Each subcommand lives in its own module ``evdispatch.controller.commands.<name>`` with
 ``add_parser(subparsers)``; the module's ``run(args)`` returns the exit code. These modules
 are the composition roots: the only places where drivers, simulators and the controller are
 wired together.
@@ -13,8 +13,8 @@ import importlib
 import logging
 import sys
 
-from controller import __version__
-from controller.errors import EvDispatchError
+from evdispatch import __version__
+from evdispatch.errors import EvDispatchError
 
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMANDS = (
@@ -41,11 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         try:
-            module = importlib.import_module(f"controller.commands.{name}")
+            module = importlib.import_module(f"evdispatch.controller.commands.{name}")
         except ModuleNotFoundError as exc:
             # Only a command whose own module is absent is left out; a missing dependency
             # inside an existing command is a real error and propagates.
-            if exc.name == f"controller.commands.{name}":
+            if exc.name == f"evdispatch.controller.commands.{name}":
                 continue
             raise
         module.add_parser(sub)

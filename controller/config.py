@@ -7,7 +7,7 @@ The schema is a contract that every tool and test relies on:
 - exactly one slack bus (the grid connection point, GCP), unique ids, positive ratings,
   a connected network.
 
-All problems of a file are collected and reported at once by :class:`~controller.errors.ConfigError`,
+All problems of a file are collected and reported at once by :class:`~evdispatch.errors.ConfigError`,
 each as ``<yaml path>: <what is wrong> (got <value>; expected <what>)``, e.g.
 ``grid.lines[3].to: unknown bus 'B99' (expected one of B01, B02, ...)``.
 
@@ -27,7 +27,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
-from controller.errors import ConfigError
+from evdispatch.errors import ConfigError
 
 __all__ = [
     "SiteConfig",
@@ -303,6 +303,11 @@ class SiteConfig(_Model):
         if p.is_absolute() or self._path is None:
             return p
         return (self._path.parent / p).resolve()
+
+    @property
+    def models_dir(self) -> Path:
+        """The fitted forecast models of this site: ``models/`` beside its YAML file."""
+        return self.resolve("models")
 
     def device(self, device_id: str):
         """The device entry with this id; KeyError naming the known ids otherwise."""

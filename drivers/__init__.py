@@ -3,7 +3,7 @@
 >>> cls = driver_class("bess_modbus")          # doctest: +SKIP
 >>> drv = create(cfg.device("BESS1"), bus, site_cfg=cfg)   # doctest: +SKIP
 
-A driver module defines one :class:`drivers.base.Driver` subclass whose ``kind`` is its
+A driver module defines one :class:`evdispatch.drivers.base.Driver` subclass whose ``kind`` is its
 registry name (or exposes it as the module attribute ``DRIVER``).
 """
 
@@ -13,13 +13,13 @@ import importlib
 import inspect
 from typing import Any
 
-from controller.errors import EvDispatchError
+from evdispatch.errors import EvDispatchError
 
 #: Registry name -> module implementing it.
 DRIVER_MODULES = {
-    "bess_modbus": "drivers.bess_modbus",
-    "evcs_can": "drivers.evcs_can",
-    "pmu_c37118": "drivers.pmu_c37118",
+    "bess_modbus": "evdispatch.drivers.bess_modbus",
+    "evcs_can": "evdispatch.drivers.evcs_can",
+    "pmu_c37118": "evdispatch.drivers.pmu_c37118",
 }
 
 
@@ -29,7 +29,7 @@ class DriverError(EvDispatchError):
 
 def driver_class(name: str) -> type:
     """The driver class registered under ``name`` (imports its module on first use)."""
-    from drivers.base import Driver
+    from evdispatch.drivers.base import Driver
 
     if name not in DRIVER_MODULES:
         raise DriverError(f"unknown driver {name!r} (known: {', '.join(DRIVER_MODULES)})")

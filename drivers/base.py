@@ -9,7 +9,7 @@ rest, once for all protocols:
   than piling them up) and publishes each measurement on ``<prefix>/meas/<device>``;
 - on a failed connect or read publishes an *invalid* measurement (``valid=False``, values
   ``None``) at every tick, closes the link and reconnects with capped exponential backoff;
-- publishes :class:`~controller.messages.Health` on ``<prefix>/health/<device>`` when the
+- publishes :class:`~evdispatch.messages.Health` on ``<prefix>/health/<device>`` when the
   status or its detail changes and at least every ``health_period_s``;
 - declares the liveliness token ``<prefix>/alive/<device>`` while running;
 - subscribes to ``<prefix>/cmd/<device>`` and writes each set-point *on arrival* (not at the
@@ -34,8 +34,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
-from controller.bus import Bus, BusError, keys
-from controller.messages import Health, utcnow
+from evdispatch.bus import Bus, BusError, keys
+from evdispatch.messages import Health, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class Driver(abc.ABC):
     device_cfg : object
         The device entry of the site config (``id``, ``poll_s``, ``timeout_s`` and the
         protocol's own fields); a pydantic model or any object/dict with those attributes.
-    bus : controller.bus.Bus
+    bus : evdispatch.bus.Bus
         Open bus; its ``prefix`` is the site prefix.
     site_cfg : SiteConfig, optional
         The whole site config (resources, ``resolve()`` for relative files).
@@ -188,7 +188,7 @@ class Driver(abc.ABC):
         or to the shipped ``config/`` folder when there is no site config."""
         if self.site_cfg is not None and hasattr(self.site_cfg, "resolve"):
             return Path(self.site_cfg.resolve(relpath))
-        from controller.paths import CONFIG_DIR
+        from evdispatch.controller.paths import CONFIG_DIR
 
         p = Path(relpath)
         return p if p.is_absolute() else CONFIG_DIR / p

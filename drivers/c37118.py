@@ -37,7 +37,7 @@ from datetime import UTC, datetime, timedelta
 from enum import IntEnum
 from typing import NamedTuple
 
-from controller.errors import EvDispatchError
+from evdispatch.errors import EvDispatchError
 
 __all__ = [
     "SYNC_BYTE",

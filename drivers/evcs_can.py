@@ -22,7 +22,7 @@ receipt, OCPP SetChargingProfile; "n/a" clears it) and ``ControllerHeartbeat``.
 A station configured with ``node_id`` N uses the DBC ids + N. Raw all-ones (or 0 for the
 departure and session id) values marked ``n/a`` in the DBC value tables decode to ``None``.
 The codec (:class:`EvcsCodec`, the ``*Frame`` dataclasses) is pure and shared with the
-simulator (:mod:`sim_devices.evcs`), so both ends of the wire use one definition.
+simulator (:mod:`evdispatch.sim_devices.evcs`), so both ends of the wire use one definition.
 """
 
 from __future__ import annotations
@@ -35,20 +35,22 @@ import logging
 import math
 import threading
 import time
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import can
 import cantools
+from evdispatch.drivers.base import Driver
 
-from controller.errors import EvDispatchError
-from controller.messages import EvcsMeasurement, EvcsSetpoint, PlugState
-from drivers.base import Driver
+from evdispatch.errors import EvDispatchError
+from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, PlugState
 
 log = logging.getLogger(__name__)
 
 #: The DBC shipped with the project (a device config's ``dbc`` overrides it).
-DEFAULT_DBC = Path(__file__).resolve().parent.parent / "config" / "can" / "evcs.dbc"
+#: The bundled DBC (package data of :mod:`evdispatch.sites`).
+DEFAULT_DBC = Path(str(resources.files("evdispatch.sites") / "can" / "evcs.dbc"))
 
 #: Plug status names, by their raw value in ``PlugStatus.Status``.
 PLUG_STATUSES = ("available", "preparing", "charging", "suspended", "faulted")
@@ -692,7 +694,7 @@ class EvcsCanDriver(Driver):
     device_cfg : EvcsCanDevice
         ``interface``, ``channel``, ``host``/``port`` (socketcand), ``dbc``, ``node_id``,
         ``poll_s``, ``timeout_s``.
-    bus : controller.bus.Bus
+    bus : evdispatch.bus.Bus
     site_cfg : SiteConfig
         Gives the station (``resources.evcs`` of the same id: plugs and their ratings).
     station : Evcs, optional
@@ -703,7 +705,7 @@ class EvcsCanDriver(Driver):
     heartbeat_s : float
         Period of the controller heartbeat [s].
     **kwargs
-        Passed to :class:`drivers.base.Driver` (``now``, backoff, health period).
+        Passed to :class:`evdispatch.drivers.base.Driver` (``now``, backoff, health period).
 
     Notes
     -----

@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-from controller.errors import EvDispatchError
+from evdispatch.errors import EvDispatchError
 
 
 class RegisterMapError(EvDispatchError):

@@ -2,18 +2,18 @@
 
 On :meth:`PmuDriver.connect` the driver opens the TCP stream, sends "turn off transmission"
 and "send CFG-2", waits for the configuration frame (data frames still in flight are
-skipped), compiles a :class:`~drivers.c37118.DataCodec` from it and sends "turn on
+skipped), compiles a :class:`~evdispatch.drivers.c37118.DataCodec` from it and sends "turn on
 transmission". A background task then receives the stream: a
-:class:`~drivers.c37118.FrameSplitter` cuts it into frames, resynchronising on the SYNC byte;
+:class:`~evdispatch.drivers.c37118.FrameSplitter` cuts it into frames, resynchronising on the SYNC byte;
 every bad frame (bad CRC, truncated, wrong length field, undecodable) is counted in the
 driver's ``counters`` and skipped, never raised out of the driver. A configuration frame
 received later replaces the codec (the PMU's configuration changed); the driver asks for one
 when STAT bit 10 announces a change or when data frames stop matching the configuration's
 size.
 
-The base lifecycle (:class:`drivers.base.Driver`) polls :meth:`PmuDriver.read` at
+The base lifecycle (:class:`evdispatch.drivers.base.Driver`) polls :meth:`PmuDriver.read` at
 ``1 / publish_hz``: each read returns the newest data frame as a
-:class:`~controller.messages.PmuMeasurement` (decimation by taking the latest frame; the
+:class:`~evdispatch.messages.PmuMeasurement` (decimation by taking the latest frame; the
 PMU's own filter has already band-limited it). A read fails -- invalid measurement, then
 reconnection with backoff -- when no new frame arrives within ``timeout_s`` or the stream
 closed.
@@ -34,9 +34,10 @@ import math
 import time
 from typing import Any
 
-from controller.messages import Phasor, PmuMeasurement
-from drivers import c37118 as c
-from drivers.base import Driver
+from evdispatch.drivers import c37118 as c
+from evdispatch.drivers.base import Driver
+
+from evdispatch.messages import Phasor, PmuMeasurement
 
 log = logging.getLogger(__name__)
 
@@ -69,13 +70,13 @@ class PmuDriver(Driver):
     device_cfg : object or dict
         ``id``, ``host``, ``port``, ``idcode``, ``bus``, ``publish_hz`` (default 10),
         ``timeout_s``.
-    bus : controller.bus.Bus
+    bus : evdispatch.bus.Bus
     site_cfg : SiteConfig, optional
         For the bus's nominal voltage (``v_pu``); without it ``v_pu`` is None.
     v_base_v : float, optional
         Phase-to-neutral base voltage [V], overriding the site config.
     **kwargs
-        Passed to :class:`drivers.base.Driver` (``now``, backoff, health period).
+        Passed to :class:`evdispatch.drivers.base.Driver` (``now``, backoff, health period).
 
     Attributes
     ----------

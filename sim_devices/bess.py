@@ -26,11 +26,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from evdispatch.drivers.modbus_map import RegisterMap, load_map
+from evdispatch.sim_devices.clock import SimClock
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
-
-from drivers.modbus_map import RegisterMap, load_map
-from sim_devices.clock import SimClock
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +119,7 @@ class BessSim:
         self.port = int(_get(device, "port"))
         self.unit = int(_get(device, "unit", 1))
         if regmap is None:
-            from controller.paths import CONFIG_DIR
+            from evdispatch.controller.paths import CONFIG_DIR
 
             rel = Path(_get(device, "registers", "registers/bess.yaml"))
             regmap = load_map(rel if rel.is_absolute() else Path(config_dir or CONFIG_DIR) / rel)

@@ -12,7 +12,7 @@ The station transmits ``StationStatus`` and, per plug, ``PlugStatus``, ``PlugSes
 ``PlugDeparture``, ``PlugMeter`` every ``tx_period_s`` (wall clock) and at once after a
 change (a step, an accepted limit). The CAN transport is a python-can ``virtual`` channel
 (``device.channel``) for the ``virtual`` and ``socketcand`` interfaces -- with
-``socketcand`` a :class:`sim_devices.socketcand.SocketcandServer` on ``device.host:port``
+``socketcand`` a :class:`evdispatch.sim_devices.socketcand.SocketcandServer` on ``device.host:port``
 bridges that channel to TCP clients -- or the real ``socketcan`` interface.
 
 Sign: load convention, ``p_kw >= 0`` is charging power drawn from the grid.
@@ -31,8 +31,7 @@ from typing import Any
 
 import can
 import numpy as np
-
-from drivers.evcs_can import (
+from evdispatch.drivers.evcs_can import (
     CanFrameError,
     CanReader,
     ChargingLimitFrame,
@@ -47,7 +46,7 @@ from drivers.evcs_can import (
     session_tag,
     wait_event,
 )
-from sim_devices.socketcand import SocketcandServer
+from evdispatch.sim_devices.socketcand import SocketcandServer
 
 log = logging.getLogger(__name__)
 
@@ -215,7 +214,7 @@ class EvcsSimulator:
     device : EvcsCanDevice
         The device config (``interface``, ``channel``, ``host``, ``port``, ``dbc``,
         ``node_id``).
-    clock : sim_devices.clock.SimClock
+    clock : evdispatch.sim_devices.clock.SimClock
     sessions : iterable, optional
         EV visits (``EvSession``-like or dicts), any order.
     server : SocketcandServer, optional
@@ -268,7 +267,7 @@ class EvcsSimulator:
         self.host = _get(device, "host") or "127.0.0.1"
         self.port = _get(device, "port")
         if dbc_path is None:
-            from controller.paths import CONFIG_DIR
+            from evdispatch.controller.paths import CONFIG_DIR
 
             base = Path(config_dir) if config_dir is not None else CONFIG_DIR
             rel = Path(_get(device, "dbc", "can/evcs.dbc") or "can/evcs.dbc")

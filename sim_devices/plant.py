@@ -7,7 +7,7 @@ At every :meth:`Plant.step` the plant
    ``p_node = p_load - p_pv + p_evcs + p_bess`` (and likewise q), from the realization
    profiles of the uncontrollable resources at ``clock.now()`` and the devices' ``p_kw`` /
    ``q_kvar``,
-3. solves our Newton-Raphson load flow (:func:`controller.grid.loadflow.solve`, warm-started
+3. solves our Newton-Raphson load flow (:func:`evdispatch.controller.grid.loadflow.solve`, warm-started
    from the previous step) and keeps the result as :attr:`Plant.state`,
 4. hands every attached PMU simulator the true phasors of its bus (voltage; for a PMU with a
    current channel the GCP current at the slack bus, else the current entering the first
@@ -15,7 +15,7 @@ At every :meth:`Plant.step` the plant
 
 Profiles come from arrays (:class:`Profiles`) or, for a date of the data sets, from
 :func:`load_profiles`: SimBench load profiles (scaled to the loads' ``p_peak_kw``) and PV
-from the Payerne irradiance through the pvlib chain of :mod:`controller.forecast.pv` when the
+from the Payerne irradiance through the pvlib chain of :mod:`evdispatch.controller.forecast.pv` when the
 date is covered (June 2016), else the SimBench PV profiles (scaled to ``kwp``).
 """
 
@@ -32,10 +32,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from evdispatch.controller.grid import loadflow
+from evdispatch.controller.grid.network import Network, build_network
 
-from controller.errors import DataError
-from controller.grid import loadflow
-from controller.grid.network import Network, build_network
+from evdispatch.errors import DataError
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +136,7 @@ def load_profiles(cfg, day: dt.date, data_dir: str | Path | None = None,
     day : datetime.date
         Local day of the site (SimBench covers 2016).
     data_dir : path, optional
-        The data folder (default :func:`controller.paths.data_dir`).
+        The data folder (default :func:`evdispatch.controller.paths.data_dir`).
     pv_source : {"auto", "payerne", "simbench"}
         "payerne": measured Payerne GHI and temperature through the pvlib chain (June 2016
         only); "simbench": SimBench PV profiles (``history: simbench:PVk`` of the plant, else
@@ -149,7 +149,7 @@ def load_profiles(cfg, day: dt.date, data_dir: str | Path | None = None,
         ``p = p_pu * p_peak_kw``, ``q = q_pu * q_peak_kvar / max|q_pu|`` if ``q_peak_kvar``
         is given else ``q_pu * p_peak_kw``.
     """
-    from controller.paths import data_dir as _data_dir
+    from evdispatch.controller.paths import data_dir as _data_dir
 
     root = Path(data_dir) if data_dir is not None else _data_dir()
     tz = cfg.tz
@@ -186,7 +186,7 @@ def _pv_profiles(cfg, day, times, root: Path, source: str) -> dict[str, np.ndarr
         raise ValueError(f"pv_source must be auto, payerne or simbench, got {source!r}")
     if source in ("auto", "payerne"):
         try:
-            from controller.forecast import pv as pvmod
+            from evdispatch.controller.forecast import pv as pvmod
 
             weather = pvmod.read_payerne(root)
             site = cfg.site

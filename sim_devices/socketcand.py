@@ -27,8 +27,7 @@ import re
 import socket
 
 import can
-
-from drivers.evcs_can import CanReader
+from evdispatch.drivers.evcs_can import CanReader
 
 log = logging.getLogger(__name__)
 

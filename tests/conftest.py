@@ -12,8 +12,7 @@ import threading
 import time
 
 import pytest
-
-from controller.paths import data_dir as _data_dir
+from evdispatch.controller.paths import data_dir as _data_dir
 
 
 def _in_ci() -> bool:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from controller.config import load_config
-from controller.errors import ConfigError
+from evdispatch.controller.config import load_config
+
+from evdispatch.errors import ConfigError
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -13,9 +13,10 @@ import asyncio
 import logging
 import signal
 
-from controller.bus import open_site_bus
-from controller.config import load_config
-from controller.errors import ConfigError
+from evdispatch.controller.config import load_config
+
+from evdispatch.bus import open_site_bus
+from evdispatch.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +52,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 async def _serve(cfg, dev, listen, connect) -> int:
-    import drivers
+    from evdispatch import drivers
 
     loop = asyncio.get_running_loop()
     with open_site_bus(cfg.bus, listen=listen, connect=connect) as bus:

@@ -25,8 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from controller.errors import DataError
-from controller.paths import MODELS_DIR
+from evdispatch.errors import DataError
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +56,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--scenarios", type=_counts, default=None,
                         help="N_EVxN_LOADxN_PV, e.g. 5x5x3 (default: the config's dayahead)")
-    parser.add_argument("--models", default=str(MODELS_DIR), help="fitted models folder")
+    parser.add_argument("--models", default=None, metavar="DIR",
+                        help="fitted models folder (default: models/ beside the site YAML)")
     parser.add_argument("--data", default=None,
                         help="data folder for realizations (default: $EVDISPATCH_DATA or "
                         "../shared/data; skipped when absent)")
@@ -77,7 +77,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def realized_load_kw(cfg, day: _dt.date, times: pd.DatetimeIndex, data_dir: Path) -> dict:
     """SimBench P of each load on ``day`` at the slots [kW]; {} when not in the history."""
-    from controller.forecast import load as _load
+    from evdispatch.controller.forecast import load as _load
 
     out = {}
     for ld in cfg.resources.loads:
@@ -98,7 +98,7 @@ def realized_load_kw(cfg, day: _dt.date, times: pd.DatetimeIndex, data_dir: Path
 
 def realized_pv(cfg, times: pd.DatetimeIndex, data_dir: Path) -> dict:
     """PV per plant from the Payerne measurements through our chain; {} when not covered."""
-    from controller.forecast import pv as _pv
+    from evdispatch.controller.forecast import pv as _pv
 
     try:
         weather = _pv.read_payerne(data_dir)
@@ -268,9 +268,9 @@ def write_plots(sset, out: Path, real_load: dict, real_pv: dict, tz) -> list[Pat
 
 
 def run(args) -> int:
-    from controller.config import load_config
-    from controller.forecast.scenarios import build_scenarios
-    from controller.paths import data_dir as _default_data_dir
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.forecast.scenarios import build_scenarios
+    from evdispatch.controller.paths import data_dir as _default_data_dir
 
     cfg = load_config(args.config)
     n_ev, n_load, n_pv = args.scenarios or (None, None, None)
@@ -278,7 +278,7 @@ def run(args) -> int:
     have_data = data.is_dir()
     if args.loo and not have_data:
         raise DataError(f"--loo needs the data folder, not found: {data}")
-    sset = build_scenarios(cfg, args.date, n_ev, n_load, n_pv, models_dir=Path(args.models),
+    sset = build_scenarios(cfg, args.date, n_ev, n_load, n_pv, models_dir=Path(args.models) if args.models else cfg.models_dir,
                            rng=args.seed, forecast_source=args.pv_csv,
                            history_dir=data if args.loo else None)
     real_load = realized_load_kw(cfg, args.date, sset.times, data) if have_data else {}

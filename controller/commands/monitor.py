@@ -16,9 +16,10 @@ import sys
 import threading
 import time
 
-from controller.bus import keys, open_site_bus
-from controller.config import load_config
-from controller.messages import (
+from evdispatch.controller.config import load_config
+
+from evdispatch.bus import keys, open_site_bus
+from evdispatch.messages import (
     BessMeasurement,
     EvcsMeasurement,
     Health,

@@ -25,9 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
-from controller.commands.forecast import _counts, _date
-from controller.paths import MODELS_DIR
+from evdispatch.controller.commands.forecast import _counts, _date
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -43,7 +41,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--out", default=None, help="output folder (default out/plan-<date>)")
     parser.add_argument("--scenarios", type=_counts, default=None,
                         help="N_EVxN_LOADxN_PV, e.g. 5x5x3 (default: the config's dayahead)")
-    parser.add_argument("--models", default=str(MODELS_DIR), help="fitted models folder")
+    parser.add_argument("--models", default=None, metavar="DIR",
+                        help="fitted models folder (default: models/ beside the site YAML)")
     parser.add_argument("--pv-csv", default=None,
                         help="provider PV forecast CSV instead of the built-in analog ensemble")
     parser.add_argument("--seed", type=int, default=None, help="seed (default: from the date)")
@@ -70,12 +69,13 @@ class _Progress:
 
 
 def run(args) -> int:
-    from controller.config import load_config
-    from controller.dayahead.evaluate import evaluate
-    from controller.dayahead.plan import make_plan
-    from controller.errors import SolverError
-    from controller.forecast.scenarios import build_scenarios
-    from controller.grid.network import build_network
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.dayahead.evaluate import evaluate
+    from evdispatch.controller.dayahead.plan import make_plan
+    from evdispatch.controller.forecast.scenarios import build_scenarios
+    from evdispatch.controller.grid.network import build_network
+
+    from evdispatch.errors import SolverError
 
     say = _Progress(args.quiet)
     cfg = load_config(args.config)
@@ -84,7 +84,7 @@ def run(args) -> int:
     timings = {}
     t = time.perf_counter()
     say(f"forecast: scenarios of {args.date} ({cfg.site.id})")
-    scen = build_scenarios(cfg, args.date, n_ev, n_load, n_pv, models_dir=Path(args.models),
+    scen = build_scenarios(cfg, args.date, n_ev, n_load, n_pv, models_dir=Path(args.models) if args.models else cfg.models_dir,
                            rng=args.seed, forecast_source=args.pv_csv)
     timings["forecast"] = time.perf_counter() - t
     ne, nl, npv = scen.shape
@@ -104,7 +104,7 @@ def run(args) -> int:
     paths = write_outputs(out, cfg, scen, plan, ev, timings, args)
     if not args.no_figures:
         say("figures")
-        from controller.dayahead import figures
+        from evdispatch.controller.dayahead import figures
         paths += figures.write_all(out, plan, ev, cfg.tz)
     _print_summary(plan, ev, paths)
     return 0
@@ -132,7 +132,7 @@ def write_outputs(out: Path, cfg, scen, plan, ev, timings, args) -> list[Path]:
         "site": cfg.site.id, "config": str(args.config), "date": str(args.date),
         "scenarios": {"ev": scen.shape[0], "load": scen.shape[1], "pv": scen.shape[2],
                       "total": scen.n_scenarios},
-        "slots": len(scen.times), "dt_s": scen.dt_s, "models": str(args.models),
+        "slots": len(scen.times), "dt_s": scen.dt_s, "models": str(args.models or cfg.models_dir),
         "pv_source": args.pv_csv or "analog-ensemble", "seed": args.seed,
         "method": args.method, "timings_s": timings, "lp": _jsonable(plan.stats),
         "lopf_iterations": plan.iterations, "true_loadflow": {

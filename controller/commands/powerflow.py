@@ -14,11 +14,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from evdispatch.controller.config import load_config
+from evdispatch.controller.grid import loadflow, sensitivity
+from evdispatch.controller.grid.network import Network, build_network, nominal_injections
 
-from controller.config import load_config
-from controller.errors import DataError
-from controller.grid import loadflow, sensitivity
-from controller.grid.network import Network, build_network, nominal_injections
+from evdispatch.errors import DataError
 
 NOMINAL_HELP = (
     "Without --injections every resource is at its nominal value: loads at p_peak_kw "

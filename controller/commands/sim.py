@@ -9,7 +9,7 @@ phasors. It runs until SIGINT or SIGTERM (or ``--duration``), then stops everyth
 exits 0. Drivers (``evdispatch driver ID``) or the daemon connect to it like to the site.
 
 Realizations for the day ``--date`` (local; default today): loads and PV from the data sets
-(:func:`sim_devices.plant.load_profiles`; a day outside 2016 takes the 2016 day of the same
+(:func:`evdispatch.sim_devices.plant.load_profiles`; a day outside 2016 takes the 2016 day of the same
 date and weekday), EV arrivals sampled from the fitted EV models (``config/models``). Without
 data or models the simulation runs with those resources at 0 and says so in the log.
 """
@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from evdispatch.controller.config import load_config
 
-from controller.config import load_config
-from controller.errors import ConfigError, DataError, EvDispatchError
+from evdispatch.errors import ConfigError, DataError, EvDispatchError
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,7 @@ def profile_day(day: dt.date) -> dt.date:
 
 def day_profiles(cfg, day: dt.date, data_dir=None):
     """Realization profiles of ``day`` (2016 stand-in shifted onto ``day``) or None."""
-    from sim_devices.plant import Profiles, load_profiles
+    from evdispatch.sim_devices.plant import Profiles, load_profiles
 
     src = profile_day(day)
     try:
@@ -96,10 +96,8 @@ def day_profiles(cfg, day: dt.date, data_dir=None):
 def ev_sessions(cfg, day: dt.date, seed: int = 0) -> dict[str, list]:
     """One sampled day of EV sessions per station from the fitted models ({} if none)."""
     try:
-        from controller.forecast.ev import load_ev_models
-        from controller.paths import MODELS_DIR
-
-        models = load_ev_models(MODELS_DIR)
+        from evdispatch.controller.forecast.ev import load_ev_models
+        models = load_ev_models(cfg.models_dir)
     except Exception as exc:  # models missing or unreadable: chargers stay idle
         log.warning("no EV models (%s): no EV arrivals", exc)
         return {}
@@ -142,11 +140,11 @@ class Simulation:
     @classmethod
     def build(cls, cfg, clock, profiles=None, sessions=None, step_s: float = 0.1) -> Simulation:
         """Create (not start) the simulators of every device of ``cfg``."""
-        from sim_devices.bess import BessSim
-        from sim_devices.evcs import EvcsSimulator
-        from sim_devices.plant import Plant
-        from sim_devices.pmu import PmuSimulator
-        from sim_devices.socketcand import SocketcandServer
+        from evdispatch.sim_devices.bess import BessSim
+        from evdispatch.sim_devices.evcs import EvcsSimulator
+        from evdispatch.sim_devices.plant import Plant
+        from evdispatch.sim_devices.pmu import PmuSimulator
+        from evdispatch.sim_devices.socketcand import SocketcandServer
 
         sessions = sessions or {}
         config_dir = cfg.path.parent if cfg.path is not None else None
@@ -246,7 +244,7 @@ def _start_time(cfg, day: dt.date | None, start: str | None) -> dt.datetime:
 
 
 async def _serve(args, cfg) -> int:
-    from sim_devices.clock import SimClock
+    from evdispatch.sim_devices.clock import SimClock
 
     start = _start_time(cfg, args.date, args.start)
     clock = SimClock(speed=args.speed, start=start)

@@ -6,8 +6,6 @@ import argparse
 import time
 from pathlib import Path
 
-from controller.paths import MODELS_DIR
-
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
@@ -21,8 +19,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--config", required=True, help="site configuration YAML")
     parser.add_argument("--data", default=None,
                         help="data folder (default: $EVDISPATCH_DATA or ../shared/data)")
-    parser.add_argument("--models", default=str(MODELS_DIR),
-                        help=f"output folder of the model files (default: {MODELS_DIR})")
+    parser.add_argument("--models", default=None, metavar="DIR",
+                        help="fitted models folder (default: models/ beside the site YAML)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the fits (default 0)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
@@ -30,13 +28,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from controller.config import load_config
-    from controller.forecast.train import format_summary, train_all
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.forecast.train import format_summary, train_all
 
     cfg = load_config(args.config)
     t0 = time.perf_counter()
-    rows = train_all(cfg, args.data, Path(args.models), progress=not args.no_progress,
+    rows = train_all(cfg, args.data, Path(args.models) if args.models else cfg.models_dir, progress=not args.no_progress,
                      seed=args.seed)
     print(format_summary(rows))
-    print(f"models written to {args.models} in {time.perf_counter() - t0:.1f} s")
+    print(f"models written to {args.models or cfg.models_dir} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -27,17 +27,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
-
-from controller.dayahead import problem as lp
-from controller.dayahead.plan import (
+from evdispatch.controller.dayahead import problem as lp
+from evdispatch.controller.dayahead.plan import (
     DispatchPlan,
     ProgressFn,
     scenario_windows,
     solve_dispatch,
     uncontrolled_ev_kw,
 )
-from controller.grid import loadflow
-from controller.grid.network import Network, build_network
+from evdispatch.controller.grid import loadflow
+from evdispatch.controller.grid.network import Network, build_network
 
 log = logging.getLogger(__name__)
 

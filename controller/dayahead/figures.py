@@ -102,7 +102,7 @@ def bess_figure(path: Path, plan, tz) -> Path:
 
 def uee_figure(path: Path, ev, plan, tz) -> Path:
     """Cumulative UEE+ and UEE- over the day for the three cases (the paper's Fig. 7)."""
-    from controller.dayahead.evaluate import CASES, uee_curves
+    from evdispatch.controller.dayahead.evaluate import CASES, uee_curves
 
     plt = _plt()
     h = _hours(plan, tz) + plan.dt_s / 3600

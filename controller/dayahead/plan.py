@@ -2,7 +2,7 @@
 
 The paper's Sec. III-B: the power-flow sensitivity coefficients are first computed at the
 forecast operating point of every (slot, scenario) (uncontrollable injections only), the
-scenario LP (:mod:`controller.dayahead.problem`) is solved, the TRUE load flow of every scenario
+scenario LP (:mod:`evdispatch.controller.dayahead.problem`) is solved, the TRUE load flow of every scenario
 is run at the solution, and the coefficients are recomputed there, until the largest
 difference between the load-flow voltages and the LOPF voltages is below
 ``cfg.dayahead.lopf_tol_pu`` or ``cfg.dayahead.lopf_max_iter`` is reached.
@@ -22,9 +22,9 @@ solution keeps the limits, not only its linearization. (The first iteration's er
 as large as a whole branch current, where the operating point carries none: |I| has no
 derivative at zero, so its linearization there is flat.)
 
-Only the last iteration's LP is certified (:func:`controller.dayahead.problem.solve_decomposed`:
+Only the last iteration's LP is certified (:func:`evdispatch.controller.dayahead.problem.solve_decomposed`:
 exact scenario LPs, certified gap); the earlier ones stop at the interior point
-(:func:`~controller.dayahead.problem.solve_interior`), whose solution serves only as the next
+(:func:`~evdispatch.controller.dayahead.problem.solve_interior`), whose solution serves only as the next
 operating point and trust-region center. The iteration whose interior point passes the
 mismatch test is certified from that point's plan and multipliers and its load flow is run
 again on the certified columns (they lie in the same trust region); that load flow decides.
@@ -41,7 +41,7 @@ rarely the last;
 from the second on, an interior point is likely to be certified, and 1e-4 leaves its
 certificate a gap well inside the certified tolerance (2.5e-6 against 1e-4 at 125
 scenarios). Whenever a certificate's gap does not close, a tighter interior point follows
-(:func:`~controller.dayahead.problem.solve_decomposed`): looser tolerances cost time, never
+(:func:`~evdispatch.controller.dayahead.problem.solve_decomposed`): looser tolerances cost time, never
 exactness.
 
 Everything is in load convention (positive = consumption / charging, GCP > 0 = import).
@@ -61,11 +61,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
+from evdispatch.controller.dayahead import problem as lp
+from evdispatch.controller.grid import loadflow, sensitivity
+from evdispatch.controller.grid.network import Network, build_network
 
-from controller.dayahead import problem as lp
-from controller.errors import ConvergenceError, SolverError
-from controller.grid import loadflow, sensitivity
-from controller.grid.network import Network, build_network
+from evdispatch.errors import ConvergenceError, SolverError
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ __all__ = ["DispatchPlan", "ev_windows", "make_plan", "solve_dispatch", "uncontr
 # --------------------------------------------------------------------------------------------
 def ev_windows(cfg, times: pd.DatetimeIndex, dt_s: float, sessions_by_station: dict
                ) -> list[lp.EvWindow]:
-    """EV sessions of one scenario as :class:`~controller.dayahead.problem.EvWindow` objects.
+    """EV sessions of one scenario as :class:`~evdispatch.controller.dayahead.problem.EvWindow` objects.
 
     Parameters
     ----------
@@ -592,7 +592,7 @@ def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
 
 
 def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: str = "auto"):
-    """Certify an interior-point solution (:func:`controller.dayahead.problem.certify`); if
+    """Certify an interior-point solution (:func:`evdispatch.controller.dayahead.problem.certify`); if
     the full LP (with the converter polygons that the interior point left out) is infeasible
     inside the trust region, solve it certified without the box. Returns (data, solution)."""
     return _without_box_if_infeasible(data, lambda d: lp.certify(d, sol),

@@ -31,7 +31,7 @@ against every row of the full problem and only violated or nearly binding rows a
 re-solving warm. A returned solution satisfies every row of the full LP (within ``feas_tol``).
 
 :func:`solve_interior` stops at the interior point (no certificate): the LOPF iterations that
-only need an operating point (:mod:`controller.dayahead.plan`) use it, and :func:`certify`
+only need an operating point (:mod:`evdispatch.controller.dayahead.plan`) use it, and :func:`certify`
 turns its plan and multipliers into the certified solution.
 
 Measured (2 cores, synthetic ELL-like days, T = 288, ``benchmarks/dayahead_lp.py``, 2026-12-16):
@@ -53,7 +53,7 @@ import highspy
 import numpy as np
 import scipy.sparse as sp
 
-from controller.errors import SolverError
+from evdispatch.errors import SolverError
 
 log = logging.getLogger(__name__)
 
@@ -1346,7 +1346,7 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
     """PIQP's interior point on the stacked LP alone: a near-optimal, UNCERTIFIED solution.
 
     For LOPF iterations whose solution only serves as the next linearization point and
-    trust-region center (:func:`controller.dayahead.plan.solve_dispatch` certifies the last
+    trust-region center (:func:`evdispatch.controller.dayahead.plan.solve_dispatch` certifies the last
     one with :func:`solve_decomposed`, warm from this plan and these multipliers). Lazy rows
     of the GRID families (voltage, current, GCP polygon and power factor) that the interior
     point violates are added and the LP solved again (at most ``max_rounds`` times). The

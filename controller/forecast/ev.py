@@ -1,6 +1,6 @@
 """EV-session forecasting: the Gaussian-mixture tool chain of the paper (Part I, Fig. 3).
 
-Steps, per station history (readers in :mod:`controller.forecast.ev_data`):
+Steps, per station history (readers in :mod:`evdispatch.controller.forecast.ev_data`):
 
 1. Pre-filter by day type: Mon-Thu, Fri, Sat, Sun (as the load model). A type with fewer
    than ``min_days`` observed days or ``min_sessions`` sessions is merged with its partner
@@ -60,12 +60,18 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pandas as pd
+from evdispatch.controller.forecast import metrics
+from evdispatch.controller.forecast.ev_data import (
+    DAY_TYPES,
+    E_KWH_RANGE,
+    FEATURES,
+    EvHistory,
+    day_type,
+)
+from evdispatch.controller.forecast.ev_data import read_history as _read_history
+from evdispatch.controller.paths import MODELS_DIR
 
-from controller.errors import DataError
-from controller.forecast import metrics
-from controller.forecast.ev_data import DAY_TYPES, E_KWH_RANGE, FEATURES, EvHistory, day_type
-from controller.forecast.ev_data import read_history as _read_history
-from controller.paths import MODELS_DIR
+from evdispatch.errors import DataError
 
 __all__ = [
     "EvSession",
@@ -1208,7 +1214,7 @@ def _fit_ev_model(
     Parameters
     ----------
     hist : EvHistory
-        Sessions and day counts (from :mod:`controller.forecast.ev_data`).
+        Sessions and day counts (from :mod:`evdispatch.controller.forecast.ev_data`).
     station_id : str
         EVCS id the model is for.
     orders : iterable of int, default 1..8
@@ -1304,7 +1310,7 @@ def train_ev_models(cfg, data_dir=None, progress=None, seed: int = 0) -> dict[st
     cfg : SiteConfig
         Site configuration; stations without ``history`` are skipped.
     data_dir : path, optional
-        Data folder (default :func:`controller.paths.data_dir`).
+        Data folder (default :func:`evdispatch.controller.paths.data_dir`).
     progress : callable(str) or tqdm-like, optional
         Called with a message per fitted group (a tqdm bar gets ``set_postfix_str``).
     seed : int
@@ -1315,7 +1321,7 @@ def train_ev_models(cfg, data_dir=None, progress=None, seed: int = 0) -> dict[st
     dict[str, EvModel]
         Station id -> fitted model.
     """
-    from controller.paths import data_dir as _default_data_dir
+    from evdispatch.controller.paths import data_dir as _default_data_dir
 
     data_dir = Path(data_dir) if data_dir is not None else _default_data_dir()
     if callable(progress):

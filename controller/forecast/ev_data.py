@@ -40,7 +40,7 @@ Two sources are supported (the ``history`` field of an EVCS in the site config):
 
 Bad rows (missing values, departure <= arrival, non-positive energy, implausible capacity,
 non-existent or ambiguous local times) are dropped and counted in ``EvHistory.dropped``;
-a missing file or column raises :class:`controller.errors.DataError`.
+a missing file or column raises :class:`evdispatch.errors.DataError`.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from controller.errors import DataError
+from evdispatch.errors import DataError
 
 __all__ = [
     "FEATURES",
@@ -137,7 +137,7 @@ class EvHistory:
         Number of dropped rows per reason.
     resolution : dict[str, float]
         Recording resolution of rounded features [feature units] (e.g. 1 min, 1 % SoC);
-        the fit dequantizes those values (see ``controller.forecast.ev.dequantize``).
+        the fit dequantizes those values (see ``evdispatch.controller.forecast.ev.dequantize``).
     """
 
     source: str

@@ -42,7 +42,7 @@ import numpy as np
 import pandas as pd
 from threadpoolctl import threadpool_limits
 
-from controller.errors import DataError
+from evdispatch.errors import DataError
 
 #: Day types of the paper: C1 Mon-Thu, C2 Fri, C3 Sat, C4 Sun.
 DAY_TYPES = ("mon-thu", "fri", "sat", "sun")

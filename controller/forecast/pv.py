@@ -54,7 +54,7 @@ import numpy as np
 import pandas as pd
 import pvlib
 
-from controller.errors import DataError
+from evdispatch.errors import DataError
 
 #: PVWatts temperature coefficient of the DC power [1/degC].
 GAMMA_PDC = -0.004

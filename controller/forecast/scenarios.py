@@ -3,15 +3,15 @@
 EV, load and PV are independent processes, so every combination of their scenarios is a
 scenario of the site, with the product of the three weights:
 
-- EV (``controller.forecast.ev``): each station gives ``n_ev`` weighted session lists sorted
+- EV (``evdispatch.controller.forecast.ev``): each station gives ``n_ev`` weighted session lists sorted
   by decreasing weight; EV scenario ``i`` takes scenario ``i`` of every station (a station
   with fewer distinct scenarios repeats them cyclically and splits their weight); its weight
   is the mean of the stations' weights. EV power is NOT in ``p_kw``: the charging powers are
   decisions of the dispatch problem, the sessions are in ``ev``.
-- Load (``controller.forecast.load``): ``n_load`` equally weighted draws per load; load
+- Load (``evdispatch.controller.forecast.load``): ``n_load`` equally weighted draws per load; load
   scenario ``j`` takes draw ``j`` of every load (independent loads).
-- PV (``controller.forecast.pv``): ``n_pv`` quantile levels shared by all plants of the site
-  (same weather), weights from :func:`controller.forecast.pv.scenario_levels`.
+- PV (``evdispatch.controller.forecast.pv``): ``n_pv`` quantile levels shared by all plants of the site
+  (same weather), weights from :func:`evdispatch.controller.forecast.pv.scenario_levels`.
 
 ``p_kw[s, t, b] = sum(load P at bus b) - sum(PV AC at bus b)`` (load convention) and
 ``q_kvar[s, t, b] = sum(load Q at bus b)`` (PV reactive power is zero day-ahead, as in the
@@ -28,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from evdispatch.controller.forecast import load as _load
+from evdispatch.controller.forecast import pv as _pv
+from evdispatch.controller.forecast.load import local_day_times
+from evdispatch.controller.paths import MODELS_DIR
 
-from controller.errors import DataError
-from controller.forecast import load as _load
-from controller.forecast import pv as _pv
-from controller.forecast.load import local_day_times
-from controller.paths import MODELS_DIR
+from evdispatch.errors import DataError
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +108,7 @@ class ScenarioSet:
 def bus_order(cfg) -> list[str]:
     """Bus ids in the grid network's order (``build_network(cfg).bus_ids``)."""
     try:
-        from controller.grid.network import build_network
+        from evdispatch.controller.grid.network import build_network
     except ImportError:  # pragma: no cover - grid package absent
         return [b.id for b in cfg.grid.buses]
     return list(build_network(cfg).bus_ids)
@@ -137,7 +137,7 @@ def _ev_scenarios(cfg, day, n_ev, models_dir, rng):
     stations = list(cfg.resources.evcs)
     if n_ev == 0 or not stations:
         return [{st.id: [] for st in stations}], np.array([1.0]), {}
-    from controller.forecast.ev import load_ev_models
+    from evdispatch.controller.forecast.ev import load_ev_models
 
     models = load_ev_models(models_dir)
     missing = [st.id for st in stations if st.id not in models]
@@ -192,7 +192,7 @@ def build_scenarios(
         Randomness; None seeds with the day (same day, same scenarios).
     forecast_source : None, path or ForecastSource
         PV weather forecast: None = built-in analog ensemble (leave-one-day-out when the day
-        is in its history), a path = a provider CSV (:class:`~controller.forecast.pv.CsvForecastSource`).
+        is in its history), a path = a provider CSV (:class:`~evdispatch.controller.forecast.pv.CsvForecastSource`).
     history_dir : path, optional
         Data folder: when given, the load models are refitted from their history WITHOUT the
         target day (leave-one-out validation) instead of read from ``models_dir``.

@@ -1,7 +1,7 @@
 """Fit every forecast model of a site and write the small parameter files (``evdispatch train``).
 
-- EV: :func:`controller.forecast.ev.train_ev_models` -> ``ev-<station>.json``.
-- Load: :func:`controller.forecast.load.train_load` per configured load -> ``load-<id>.json``.
+- EV: :func:`evdispatch.controller.forecast.ev.train_ev_models` -> ``ev-<station>.json``.
+- Load: :func:`evdispatch.controller.forecast.load.train_load` per configured load -> ``load-<id>.json``.
 - PV: the analog ensemble from the Payerne history -> ``pv-analog.json``.
 
 Each fit is scored; :func:`train_all` returns one summary row per model part with the
@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from evdispatch.controller.forecast import load as _load
+from evdispatch.controller.forecast import metrics
+from evdispatch.controller.forecast import pv as _pv
+from evdispatch.controller.paths import MODELS_DIR
 
-from controller.errors import DataError
-from controller.forecast import load as _load
-from controller.forecast import metrics
-from controller.forecast import pv as _pv
-from controller.paths import MODELS_DIR
+from evdispatch.errors import DataError
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +130,7 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
     ----------
     cfg : SiteConfig
     data_dir : path, optional
-        Data folder (default :func:`controller.paths.data_dir`).
+        Data folder (default :func:`evdispatch.controller.paths.data_dir`).
     models_dir : path
         Output folder of the JSON model files.
     progress : bool
@@ -143,9 +143,8 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
     list of dict
         Summary rows with the keys :data:`SUMMARY_COLUMNS` plus ``seconds``.
     """
+    from evdispatch.controller.paths import data_dir as _default_data_dir
     from tqdm import tqdm
-
-    from controller.paths import data_dir as _default_data_dir
 
     data_dir = Path(data_dir) if data_dir is not None else _default_data_dir()
     if not data_dir.is_dir():
@@ -194,7 +193,7 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
         if stations:
             t0 = time.perf_counter()
             bar.set_postfix_str("ev")
-            from controller.forecast.ev import save_ev_models, train_ev_models
+            from evdispatch.controller.forecast.ev import save_ev_models, train_ev_models
 
             ev_models = train_ev_models(cfg, data_dir, progress=bar, seed=seed)
             save_ev_models(ev_models, models_dir)

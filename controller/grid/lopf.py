@@ -7,7 +7,7 @@ the non-slack buses, in ``net.pq`` order. Injections at the slack bus (if any) a
 their operating-point values (they enter ``b_pgcp``/``b_qgcp``).
 
 For each quantity ``y`` in {|E| [pu] (n_bus), |I_b| [A] (n_branch), P_gcp [kW], Q_gcp [kvar]}
-the block is ``A = dy/dx`` from :mod:`controller.grid.sensitivity` and ``b = y0 - A x0``,
+the block is ``A = dy/dx`` from :mod:`evdispatch.controller.grid.sensitivity` and ``b = y0 - A x0``,
 batched over the leading axes of the operating points.
 
 Second-order error (derived here, tested in ``tests/grid/test_lopf.py``)
@@ -62,16 +62,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from controller.errors import ConvergenceError
-from controller.grid import sensitivity
-from controller.grid.loadflow import (
+from evdispatch.controller.grid import sensitivity
+from evdispatch.controller.grid.loadflow import (
     LoadFlowResult,
     branch_currents_pu,
     single_thread_blas,
     solve,
 )
-from controller.grid.network import Network
+from evdispatch.controller.grid.network import Network
+
+from evdispatch.errors import ConvergenceError
 
 __all__ = [
     "LopfModel",
@@ -196,7 +196,7 @@ def linearize(
     v0 : array_like of complex, optional
         Warm start of the load flow [pu].
     tol, max_iter
-        Load-flow settings (see :func:`controller.grid.loadflow.solve`).
+        Load-flow settings (see :func:`evdispatch.controller.grid.loadflow.solve`).
     result : LoadFlowResult, optional
         An already solved load flow of exactly these injections (skips the solve).
 

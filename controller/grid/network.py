@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from controller.errors import ConfigError
+from evdispatch.errors import ConfigError
 
 __all__ = [
     "Network",
@@ -296,7 +296,7 @@ def build_network(cfg) -> Network:
     Parameters
     ----------
     cfg : SiteConfig
-        Validated configuration (``controller.config.load_config``); only ``cfg.grid`` is
+        Validated configuration (``evdispatch.controller.config.load_config``); only ``cfg.grid`` is
         read (any object with the same attributes works, e.g. in tests).
 
     Returns

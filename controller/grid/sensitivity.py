@@ -40,8 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-
-from controller.grid.loadflow import (
+from evdispatch.controller.grid.loadflow import (
     DENSE_MAX_BUS,
     _dense_jacobian,
     _jacobian_values,
@@ -49,7 +48,7 @@ from controller.grid.loadflow import (
     branch_currents_pu,
     single_thread_blas,
 )
-from controller.grid.network import Network
+from evdispatch.controller.grid.network import Network
 
 __all__ = ["Sensitivities", "compute", "complex_voltage_sensitivities"]
 

@@ -11,10 +11,10 @@ from pathlib import Path
 import pydantic
 import pytest
 import yaml
+from evdispatch.controller.config import SiteConfig, load_config, parse_config
+from evdispatch.controller.paths import CONFIG_DIR
 
-from controller.config import SiteConfig, load_config, parse_config
-from controller.errors import ConfigError
-from controller.paths import CONFIG_DIR
+from evdispatch.errors import ConfigError
 
 ELL = CONFIG_DIR / "ell.yaml"
 
@@ -200,7 +200,7 @@ def test_config_is_immutable(raw):
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "controller.cli", *args],
+    return subprocess.run([sys.executable, "-m", "evdispatch.controller.cli", *args],
                           capture_output=True, text=True, timeout=60)
 
 

@@ -4,35 +4,31 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 import yaml
-
-from controller.cli import main
-from controller.config import load_config
-from controller.dayahead import plan as plan_mod
-from controller.dayahead import problem as lp
-from controller.dayahead.evaluate import evaluate, tracking_metrics, uee_curves
-from controller.dayahead.plan import (
+from evdispatch.controller.cli import main
+from evdispatch.controller.config import load_config
+from evdispatch.controller.dayahead import plan as plan_mod
+from evdispatch.controller.dayahead import problem as lp
+from evdispatch.controller.dayahead.evaluate import evaluate, tracking_metrics, uee_curves
+from evdispatch.controller.dayahead.plan import (
     certify_in_trust_region,
     ev_windows,
     make_plan,
     trust_radius,
     uncontrolled_ev_kw,
 )
-from controller.forecast.ev import EvSession
-from controller.forecast.scenarios import build_scenarios
-from controller.grid import loadflow
-from controller.grid.network import build_network
-from controller.paths import CONFIG_DIR
+from evdispatch.controller.forecast.ev import EvSession
+from evdispatch.controller.forecast.scenarios import build_scenarios
+from evdispatch.controller.grid import loadflow
+from evdispatch.controller.grid.network import build_network
+from evdispatch.controller.paths import CONFIG_DIR
 
-sys.path.insert(0, str(Path(__file__).parent))
-from synth import synthetic_data  # noqa: E402
+from tests.support.synth import synthetic_data
 
 ELL = CONFIG_DIR / "ell.yaml"
 DAY = dt.date(2016, 6, 16)
@@ -204,7 +200,7 @@ def test_iteration_cap_certifies_the_last_iteration(tmp_path, caplog):
     path.write_text(f"extends: {ELL}\ndayahead: {{lopf_tol_pu: 1.0e-12, lopf_max_iter: 2}}\n")
     cfg_cap = load_config(path)
     scen = build_scenarios(cfg_cap, DAY, n_ev=2, n_load=2, n_pv=1, rng=3)
-    with caplog.at_level("WARNING", logger="controller.dayahead.plan"):
+    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.plan"):
         plan = make_plan(cfg_cap, scen)
     assert [r["lp_status"] for r in plan.iterations] == ["Interior", "Optimal"]
     assert plan.iterations[-1]["lp_gap_rel"] <= 1e-4

@@ -2,7 +2,7 @@
 
 Small instances only. Every result is checked by formulas written here (SoC integration,
 grid quantities from the LOPF coefficients, the objective), not by the LP's own rows; the
-cvxpy model in benchmarks/_dayahead_cvxpy.py is an independent second formulation.
+cvxpy model in tests/support/dayahead_cvxpy.py is an independent second formulation.
 Load convention: positive = consuming/charging, GCP p0 > 0 = import.
 """
 
@@ -10,14 +10,11 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-from controller.dayahead.problem import (
+from evdispatch.controller.dayahead.problem import (
     Alphas,
     BessParams,
     EvcsParams,
@@ -31,12 +28,10 @@ from controller.dayahead.problem import (
     solve,
     solve_monolithic,
 )
-from controller.errors import SolverError
 
-sys.path.insert(0, str(Path(__file__).parent))
-from synth import synthetic_data  # noqa: E402
+from evdispatch.errors import SolverError
+from tests.support.synth import synthetic_data
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 TOL = 1e-6  # [kW, kvar, pu, A] feasibility tolerance of a returned point (HiGHS: 1e-7)
 SOC_TOL = 1e-7  # [-] SoC bounds: HiGHS' primal tolerance on the SoC columns
 
@@ -204,8 +199,7 @@ def solve_cvxpy():
         if os.environ.get("CI", "").lower() in {"1", "true", "yes"}:
             pytest.fail("cvxpy (test extra) is missing in CI")
         pytest.skip("cvxpy is not installed (pip install -e .[test])")
-    sys.path.insert(0, str(BENCH))
-    from _dayahead_cvxpy import solve_cvxpy
+    from tests.support.dayahead_cvxpy import solve_cvxpy
 
     return solve_cvxpy
 
@@ -632,7 +626,7 @@ def test_trust_region_infeasible_falls_back_to_the_open_lp():
     """A box around a point the LP cannot stay near (both batteries charging at full power
     all day, far beyond their SoC window) is infeasible; the LOPF loop's solve then drops the
     box and returns the open LP's optimum."""
-    from controller.dayahead.plan import solve_in_trust_region
+    from evdispatch.controller.dayahead.plan import solve_in_trust_region
 
     data = synthetic_data(S=2, T=36, seed=5)
     free = solve_monolithic(data)
@@ -699,7 +693,7 @@ def test_trust_region_center_outside_the_polygon_keeps_the_lp_feasible():
 def test_alphas_take_every_configured_weight():
     """``Alphas.of`` maps every objective weight of the config, the non-paper ``bess_q`` too
     (a weight left out would silently fall back to its default)."""
-    from controller.config import Weights
+    from evdispatch.controller.config import Weights
 
     w = Weights(disp=2.0, q=0.3, evcs=0.4, bess=0.05, bess_q=0.006)
     assert Alphas.of(w) == Alphas(disp=2.0, q=0.3, evcs=0.4, bess=0.05, bess_q=0.006)
@@ -710,7 +704,7 @@ def test_gcp_vertex_faces_are_base_rows_where_the_limit_can_bind():
     the uncontrolled power plus the batteries and plugged EVs at full power (10 % headroom)
     can reach the limit, the two at the export vertex where the export can; none without a
     finite limit or with the family disabled."""
-    from controller.dayahead.problem import gcp_vertex_faces
+    from evdispatch.controller.dayahead.problem import gcp_vertex_faces
 
     data = synthetic_data(S=2, T=48, seed=1)
     assert gcp_vertex_faces(data, 0) == []  # no transformer limit

@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import multiprocessing as mp
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-from controller.dayahead.plan import IPM_TOL
-from controller.dayahead.problem import (
+from evdispatch.controller.dayahead.plan import IPM_TOL
+from evdispatch.controller.dayahead.problem import (
     FEAS_TOL,
     BessParams,
     EvcsParams,
@@ -21,10 +18,9 @@ from controller.dayahead.problem import (
     solve_decomposed,
     solve_monolithic,
 )
-from controller.errors import SolverError
 
-sys.path.insert(0, str(Path(__file__).parent))
-from synth import synthetic_data  # noqa: E402
+from evdispatch.errors import SolverError
+from tests.support.synth import synthetic_data
 
 T = 48
 TOL = 1e-6  # feasibility of a returned point [kW, SoC]
@@ -164,7 +160,7 @@ def test_interior_point_failure_falls_back_to_the_exact_simplex(caplog):
     uncertified plan: the whole LP is solved by HiGHS simplex instead, and the log says so."""
     data = synthetic_data(S=4, T=T, seed=6)
     ref = solve_monolithic(data)
-    with caplog.at_level("WARNING", logger="controller.dayahead.problem"):
+    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.problem"):
         sol = solve_decomposed(data, n_workers=2, ipm_settings={"max_iter": 3})
     assert "MaxIterations" in sol.stats.method and sol.stats.method.startswith("monolithic")
     assert "interior point status 'MaxIterations'" in caplog.text
@@ -251,7 +247,7 @@ def test_interior_solve_that_fails_returns_a_certified_solution(caplog):
     """An interior point that stops early in an uncertified solve (iteration limit 3) is not
     used as an operating point: the LP is solved with the certificate instead, logged."""
     data = synthetic_data(S=4, T=T, seed=6)
-    with caplog.at_level("WARNING", logger="controller.dayahead.problem"):
+    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.problem"):
         sol = solve(data, method="decomposed", certify=False, ipm_settings={"max_iter": 3})
     assert "interior point status 'MaxIterations'" in caplog.text
     assert sol.stats.status == "Optimal"
@@ -264,7 +260,7 @@ def test_interior_rounds_exhausted_keep_the_duals_of_the_rows_solved(caplog):
     left to the certificate (logged), the multipliers are those of the LP actually solved,
     and the certificate still returns the exact optimum with every row."""
     data = _pf_limited()
-    with caplog.at_level("WARNING", logger="controller.dayahead.problem"):
+    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.problem"):
         sol = solve(data, method="decomposed", certify=False, max_rounds=1)
     assert "lazy rows still violated after 1 interior-point rounds" in caplog.text
     assert sol.stats.status == "Interior" and sol.stats.lazy_rows["gcp_pf"] == 0
@@ -294,7 +290,7 @@ def test_a_first_solve_starts_from_the_basis_of_a_scenario_of_the_same_structure
     """Scenarios with the same EV windows share their structure: the optimal basis of one's
     first solve is accepted as the start of the next, which then needs fewer simplex
     iterations than from scratch and reaches the same optimum."""
-    from controller.dayahead.problem import ScenarioSolver, p_disp_bounds
+    from evdispatch.controller.dayahead.problem import ScenarioSolver, p_disp_bounds
 
     data = synthetic_data(S=3, T=T, seed=2, n_ev_scen=1)  # one EV scenario: same windows
     p = 0.5 * np.add(*p_disp_bounds(data))

@@ -20,7 +20,7 @@ import uuid
 
 import pytest
 
-from controller.bus import Bus
+from evdispatch.bus import Bus
 
 _handed_out: set[int] = set()
 
@@ -53,7 +53,7 @@ def open_bus(prefix: str, listen: list[str], connect: list[str]) -> Bus:
 
 def wait_connected(a: Bus, b: Bus, timeout_s: float = 10.0) -> None:
     """Block until a message published by ``b`` reaches ``a`` and vice versa."""
-    from controller.messages import Health
+    from evdispatch.messages import Health
 
     for src, dst in ((b, a), (a, b)):
         got = []

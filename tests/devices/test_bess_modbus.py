@@ -16,17 +16,17 @@ from pathlib import Path
 
 import pytest
 import yaml
-from _device_helpers import terminate
+from evdispatch.controller.config import load_config
+from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.drivers import create, driver_class
+from evdispatch.drivers.bess_modbus import BessModbusDriver, clamp_pq
+from evdispatch.drivers.modbus_map import RegisterMapError, load_map, parse_map
+from evdispatch.sim_devices.bess import BessSim
+from evdispatch.sim_devices.clock import SimClock
 
-from controller.bus import keys
-from controller.config import load_config
-from controller.messages import BessMeasurement, BessSetpoint, EvcsSetpoint, Health
-from controller.paths import CONFIG_DIR
-from drivers import create, driver_class
-from drivers.bess_modbus import BessModbusDriver, clamp_pq
-from drivers.modbus_map import RegisterMapError, load_map, parse_map
-from sim_devices.bess import BessSim
-from sim_devices.clock import SimClock
+from evdispatch.bus import keys
+from evdispatch.messages import BessMeasurement, BessSetpoint, EvcsSetpoint, Health
+from tests.support.devices import terminate
 
 SIM_CFG = CONFIG_DIR / "ell-sim.yaml"
 POLL = 0.1
@@ -388,7 +388,7 @@ def write_site(tmp_path: Path, modbus_port: int, zenoh_port: int, prefix: str) -
 
 
 def test_driver_as_separate_process(arun, tmp_path, free_port):
-    from controller.bus import Bus
+    from evdispatch.bus import Bus
 
     mb_port, z_port = free_port(), free_port()
     prefix = f"p{os.getpid()}"
@@ -406,7 +406,7 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
         )
         await sim.start()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "controller.cli", "driver", "BESS1", "--config", str(cfg_path)],
+            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "BESS1", "--config", str(cfg_path)],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
         )

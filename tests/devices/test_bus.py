@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from controller.bus import Bus, BusError, keys
-from controller.messages import BessMeasurement, BessSetpoint, Health
+from evdispatch.bus import Bus, BusError, keys
+from evdispatch.messages import BessMeasurement, BessSetpoint, Health
 
 
 def wait_for(cond, timeout_s=5.0):
@@ -181,7 +181,7 @@ def test_bad_config_is_a_clear_error(free_port):
 
 
 def test_joining_config_connects_to_the_site_endpoints():
-    from controller.bus import joining_config
+    from evdispatch.bus import joining_config
 
     site = {
         "prefix": "ell",

@@ -11,11 +11,11 @@ import asyncio
 import datetime as dt
 import time
 
-from _device_helpers import driving
+from evdispatch.drivers.base import Driver
 
-from controller.bus import keys
-from controller.messages import BessMeasurement, BessSetpoint, Health
-from drivers.base import Driver
+from evdispatch.bus import keys
+from evdispatch.messages import BessMeasurement, BessSetpoint, Health
+from tests.support.devices import driving
 
 
 class Device:

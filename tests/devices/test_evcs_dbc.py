@@ -11,10 +11,7 @@ import datetime as dt
 import can
 import cantools
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from drivers.evcs_can import (
+from evdispatch.drivers.evcs_can import (
     DEFAULT_DBC,
     PLUG_STATUSES,
     CanFrameError,
@@ -27,6 +24,8 @@ from drivers.evcs_can import (
     PlugStatusFrame,
     StationStatusFrame,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 CODEC = EvcsCodec()
 DB = cantools.database.load_file(str(DEFAULT_DBC), strict=True)

@@ -12,19 +12,19 @@ import datetime as dt
 import uuid
 
 import can
-
-from controller.bus import keys
-from controller.config import load_config
-from controller.messages import EvcsMeasurement, EvcsSetpoint, Health
-from controller.paths import CONFIG_DIR
-from drivers.evcs_can import (
+from evdispatch.controller.config import load_config
+from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.drivers.evcs_can import (
     EvcsCanDriver,
     EvcsCodec,
     PlugSessionFrame,
     PlugStatusFrame,
 )
-from sim_devices.clock import SimClock
-from sim_devices.evcs import EvcsSimulator
+from evdispatch.sim_devices.clock import SimClock
+from evdispatch.sim_devices.evcs import EvcsSimulator
+
+from evdispatch.bus import keys
+from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health
 
 CFG = load_config(CONFIG_DIR / "ell-sim.yaml")
 STATION = CFG.resource("EVCS1")  # CCS1, CCS2 of 150 kW, station 172.5 kW
@@ -233,8 +233,9 @@ def test_driver_process_over_socketcand(free_port, tmp_path, arun):
     import subprocess
     import sys
 
-    from controller.bus import Bus
-    from drivers.evcs_can import DEFAULT_DBC
+    from evdispatch.drivers.evcs_can import DEFAULT_DBC
+
+    from evdispatch.bus import Bus
 
     can_port, zenoh_port = free_port(), free_port()
     prefix = f"t{uuid.uuid4().hex[:10]}"
@@ -262,7 +263,7 @@ def test_driver_process_over_socketcand(free_port, tmp_path, arun):
                             expected=EvcsMeasurement)
         log = open(tmp_path / "driver.log", "w")  # noqa: SIM115 - closed in finally
         proc = subprocess.Popen(
-            [sys.executable, "-m", "controller.cli", "driver", "EVCS1", "--config",
+            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "EVCS1", "--config",
              str(cfg_file)], stdout=log, stderr=subprocess.STDOUT)
         try:
             def charging():
@@ -301,7 +302,7 @@ def test_driver_process_over_socketcand(free_port, tmp_path, arun):
 
 def test_two_stations_share_one_socketcand_server(bus_pair, free_port, arun):
     """As in ell-sim.yaml: EVCS1 and EVCS2 behind one socketcand port, one channel each."""
-    from sim_devices.socketcand import SocketcandServer
+    from evdispatch.sim_devices.socketcand import SocketcandServer
 
     async def main():
         a, b = bus_pair

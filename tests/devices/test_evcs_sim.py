@@ -7,14 +7,13 @@ import time
 
 import numpy as np
 import pytest
+from evdispatch.controller.config import Evcs as EvcsCfg
+from evdispatch.controller.config import EvcsCanDevice
+from evdispatch.drivers.evcs_can import ChargingLimitFrame
+from evdispatch.sim_devices.clock import SimClock
+from evdispatch.sim_devices.evcs import EvcsSimulator, share_power, taper_kw
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from controller.config import Evcs as EvcsCfg
-from controller.config import EvcsCanDevice
-from drivers.evcs_can import ChargingLimitFrame
-from sim_devices.clock import SimClock
-from sim_devices.evcs import EvcsSimulator, share_power, taper_kw
 
 T0 = dt.datetime(2026, 6, 1, 8, 0, tzinfo=dt.UTC)
 

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller.errors import EvDispatchError
-from controller.messages import (
+from evdispatch.errors import EvDispatchError
+from evdispatch.messages import (
     KINDS,
     BessMeasurement,
     BessSetpoint,

@@ -9,17 +9,17 @@ import threading
 import time
 
 import yaml
+from evdispatch.controller.commands.monitor import format_table, summarize
+from evdispatch.controller.paths import CONFIG_DIR
 
-from controller.bus import Bus, keys
-from controller.commands.monitor import format_table, summarize
-from controller.messages import (
+from evdispatch.bus import Bus, keys
+from evdispatch.messages import (
     BessMeasurement,
     EvcsMeasurement,
     Health,
     PlugState,
     PmuMeasurement,
 )
-from controller.paths import CONFIG_DIR
 
 NOW = dt.datetime(2026, 6, 1, 12, 0, tzinfo=dt.UTC)
 
@@ -92,7 +92,7 @@ def monitor_once(path, duration_s: float) -> subprocess.CompletedProcess:
         [
             sys.executable,
             "-m",
-            "controller.cli",
+            "evdispatch.controller.cli",
             "monitor",
             "--config",
             str(path),
@@ -147,7 +147,7 @@ def test_monitor_once_exits_1_without_data(tmp_path, free_port):
 def test_driver_unknown_device_is_a_clear_error(tmp_path, free_port):
     path = site_file(tmp_path, free_port(), "drv")
     proc = subprocess.run(
-        [sys.executable, "-m", "controller.cli", "driver", "NOPE", "--config", str(path)],
+        [sys.executable, "-m", "evdispatch.controller.cli", "driver", "NOPE", "--config", str(path)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -162,9 +162,9 @@ def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port,
     import asyncio
     import signal
 
-    from controller.config import load_config
-    from sim_devices.bess import BessSim
-    from sim_devices.clock import SimClock
+    from evdispatch.controller.config import load_config
+    from evdispatch.sim_devices.bess import BessSim
+    from evdispatch.sim_devices.clock import SimClock
 
     mb_port = free_port()
     path = site_file(tmp_path, free_port(), "meet")
@@ -178,7 +178,7 @@ def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port,
         )
         await sim.start()
         drv = subprocess.Popen(
-            [sys.executable, "-m", "controller.cli", "driver", "BESS1", "--config", str(path)],
+            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "BESS1", "--config", str(path)],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
         )

@@ -10,20 +10,20 @@ import time
 import numpy as np
 import pandas as pd
 import pytest
-from _device_helpers import terminate
+from evdispatch.controller.config import load_config
+from evdispatch.controller.grid import loadflow
+from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.drivers.pmu_c37118 import PmuDriver
+from evdispatch.sim_devices.bess import BessSim
+from evdispatch.sim_devices.clock import SimClock
+from evdispatch.sim_devices.evcs import EvcsSimulator
+from evdispatch.sim_devices.plant import Plant, Profiles, load_profiles
+from evdispatch.sim_devices.pmu import PmuSimulator
 
-from controller.bus import keys
-from controller.config import load_config
-from controller.errors import DataError
-from controller.grid import loadflow
-from controller.messages import PmuMeasurement
-from controller.paths import CONFIG_DIR
-from drivers.pmu_c37118 import PmuDriver
-from sim_devices.bess import BessSim
-from sim_devices.clock import SimClock
-from sim_devices.evcs import EvcsSimulator
-from sim_devices.plant import Plant, Profiles, load_profiles
-from sim_devices.pmu import PmuSimulator
+from evdispatch.bus import keys
+from evdispatch.errors import DataError
+from evdispatch.messages import PmuMeasurement
+from tests.support.devices import terminate
 
 START = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)
 
@@ -224,8 +224,7 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
     import sys
 
     import yaml
-
-    from drivers import c37118 as c
+    from evdispatch.drivers import c37118 as c
 
     ports = {k: free_port() for k in ("BESS1", "BESS2", "can", "PMU-B01", "PMU-B06")}
     regs = str(CONFIG_DIR / "registers" / "bess.yaml")
@@ -279,7 +278,7 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
 
     async def main():
         proc = subprocess.Popen(
-            [sys.executable, "-m", "controller.cli", "sim", "--config", str(path), "--speed",
+            [sys.executable, "-m", "evdispatch.controller.cli", "sim", "--config", str(path), "--speed",
              "60", "--date", "2016-06-16", "--start", "12:00"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         lines = []
@@ -321,7 +320,7 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
 
 
 def test_sim_profile_day_keeps_date_and_weekday():
-    from controller.commands.sim import profile_day
+    from evdispatch.controller.commands.sim import profile_day
 
     for day in (dt.date(2026, 12, 12), dt.date(2025, 1, 1), dt.date(2024, 2, 29),
                 dt.date(2026, 12, 31), dt.date(2016, 6, 16)):

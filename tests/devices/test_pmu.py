@@ -8,14 +8,14 @@ import math
 import time
 
 import pytest
-from _device_helpers import driving, terminate
+from evdispatch.drivers import c37118 as c
+from evdispatch.drivers.pmu_c37118 import PmuDriver
+from evdispatch.sim_devices.clock import SimClock
+from evdispatch.sim_devices.pmu import PmuSimulator
 
-from controller.bus import keys
-from controller.messages import BessSetpoint, Health, PmuMeasurement
-from drivers import c37118 as c
-from drivers.pmu_c37118 import PmuDriver
-from sim_devices.clock import SimClock
-from sim_devices.pmu import PmuSimulator
+from evdispatch.bus import keys
+from evdispatch.messages import BessSetpoint, Health, PmuMeasurement
+from tests.support.devices import driving, terminate
 
 V_BASE_LV = 400.0 / math.sqrt(3.0)
 
@@ -316,10 +316,10 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
     import sys
 
     import yaml
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.paths import CONFIG_DIR
 
-    from controller.bus import Bus
-    from controller.config import load_config
-    from controller.paths import CONFIG_DIR
+    from evdispatch.bus import Bus
 
     pmu_port, z_port = free_port(), free_port()
     prefix = f"pmu{os.getpid()}"
@@ -341,7 +341,7 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
         sim.set_state(1.0123, 0.0456, f_hz=49.995)
         await sim.start()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "controller.cli", "driver", "PMU-B03", "--config",
+            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "PMU-B03", "--config",
              str(path)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         meas = bus.subscribe_queue(keys.meas(prefix, "PMU-B03"), expected=PmuMeasurement)
         try:
@@ -394,6 +394,6 @@ def test_pmu_reconfigured_mid_stream(bus_pair, free_port, arun):
 
 
 def test_registry_finds_the_pmu_driver():
-    from drivers import driver_class
+    from evdispatch.drivers import driver_class
 
     assert driver_class("pmu_c37118") is PmuDriver

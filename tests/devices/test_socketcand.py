@@ -8,8 +8,7 @@ import uuid
 
 import can
 import pytest
-
-from sim_devices.socketcand import SocketcandServer, format_frame, parse_send
+from evdispatch.sim_devices.socketcand import SocketcandServer, format_frame, parse_send
 
 
 def chan() -> str:

@@ -7,10 +7,9 @@ import time
 
 import numpy as np
 import pytest
-
-from controller.forecast import ev
-from controller.forecast.ev_data import read_acn_caltech, read_desl_level3
-from controller.paths import CONFIG_DIR, MODELS_DIR
+from evdispatch.controller.forecast import ev
+from evdispatch.controller.forecast.ev_data import read_acn_caltech, read_desl_level3
+from evdispatch.controller.paths import CONFIG_DIR, MODELS_DIR
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +60,7 @@ def test_acn_reader(data_dir):
 
 
 def test_shipped_ell_models_load_and_sample():
-    from controller.config import load_config
+    from evdispatch.controller.config import load_config
 
     cfg = load_config(CONFIG_DIR / "ell.yaml")
     models = ev.load_ev_models(MODELS_DIR)

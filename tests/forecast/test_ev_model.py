@@ -10,19 +10,19 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-from threadpoolctl import threadpool_limits
-
-from controller.errors import DataError
-from controller.forecast import ev
-from controller.forecast.ev_data import (
+from evdispatch.controller.forecast import ev
+from evdispatch.controller.forecast.ev_data import (
     FEATURES,
     EvHistory,
     day_type,
     read_acn_caltech,
     read_desl_level3,
 )
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from threadpoolctl import threadpool_limits
+
+from evdispatch.errors import DataError
 
 TZ = "Europe/Zurich"
 

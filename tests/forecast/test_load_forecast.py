@@ -1,4 +1,4 @@
-"""Day-type load model (controller.forecast.load)."""
+"""Day-type load model (evdispatch.controller.forecast.load)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import pandas as pd
 import pytest
+from evdispatch.controller.forecast import load as L
 
-from controller.errors import DataError
-from controller.forecast import load as L
+from evdispatch.errors import DataError
 
 TZ = ZoneInfo("Europe/Zurich")
 

@@ -4,8 +4,7 @@ import math
 
 import numpy as np
 import pytest
-
-from controller.forecast import metrics as m
+from evdispatch.controller.forecast import metrics as m
 
 # x = observation, y = forecast, eps = y - x = [1, 0, -2]
 X = [1.0, 2.0, 4.0]

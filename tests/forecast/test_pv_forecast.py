@@ -1,4 +1,4 @@
-"""PV chain, forecast sources and the analog ensemble (controller.forecast.pv)."""
+"""PV chain, forecast sources and the analog ensemble (evdispatch.controller.forecast.pv)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import numpy as np
 import pandas as pd
 import pvlib
 import pytest
+from evdispatch.controller.forecast import pv
+from evdispatch.controller.paths import MODELS_DIR
 
-from controller.errors import DataError
-from controller.forecast import pv
-from controller.paths import MODELS_DIR
+from evdispatch.errors import DataError
 
 LAT, LON, ALT = 46.518, 6.565, 400.0
 ELL_PLANTS = [pv.PvPlant("PV1", 13.0, 20, 180), pv.PvPlant("PV2", 16.0, 10, 150),
@@ -245,7 +245,7 @@ def test_shipped_model_forecasts_any_date():
 
 def test_analog_band_covers_80pct_of_realized_pv_payerne(data_dir):
     """Leave-one-day-out over the 30 Payerne days; realized PV = our chain on measurements."""
-    from controller.forecast.train import pv_loo_evaluation
+    from evdispatch.controller.forecast.train import pv_loo_evaluation
 
     weather = pv.read_payerne(data_dir)
     m = pv.fit_payerne(data_dir)

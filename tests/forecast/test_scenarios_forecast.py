@@ -1,4 +1,4 @@
-"""The combined scenario set (controller.forecast.scenarios) on the ELL site."""
+"""The combined scenario set (evdispatch.controller.forecast.scenarios) on the ELL site."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
+from evdispatch.controller.config import load_config
+from evdispatch.controller.forecast.scenarios import ScenarioSet, build_scenarios
+from evdispatch.controller.paths import CONFIG_DIR, MODELS_DIR
 
-from controller.config import load_config
-from controller.errors import DataError
-from controller.forecast.scenarios import ScenarioSet, build_scenarios
-from controller.paths import CONFIG_DIR, MODELS_DIR
+from evdispatch.errors import DataError
 
 DAY = dt.date(2016, 6, 16)
 
@@ -28,7 +28,7 @@ def sset(cfg) -> ScenarioSet:
 
 
 def test_shapes_weights_and_bus_order(cfg, sset):
-    from controller.grid.network import build_network
+    from evdispatch.controller.grid.network import build_network
 
     S = cfg.dayahead.scenarios.ev * cfg.dayahead.scenarios.load * cfg.dayahead.scenarios.pv
     assert sset.p_kw.shape == (S, 288, len(cfg.grid.buses)) == sset.q_kvar.shape

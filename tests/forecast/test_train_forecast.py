@@ -1,4 +1,4 @@
-"""`evdispatch train` / `forecast` and controller.forecast.train."""
+"""`evdispatch train` / `forecast` and evdispatch.controller.forecast.train."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from evdispatch.controller.cli import main
+from evdispatch.controller.config import load_config
+from evdispatch.controller.forecast import train as T
+from evdispatch.controller.paths import CONFIG_DIR
 
-from controller.cli import main
-from controller.config import load_config
-from controller.errors import DataError
-from controller.forecast import train as T
-from controller.paths import CONFIG_DIR
+from evdispatch.errors import DataError
 
 ELL = CONFIG_DIR / "ell.yaml"
 

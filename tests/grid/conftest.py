@@ -3,21 +3,20 @@
 from __future__ import annotations
 
 import pytest
-
-from controller.paths import CONFIG_DIR
+from evdispatch.controller.paths import CONFIG_DIR
 
 ELL_YAML = CONFIG_DIR / "ell.yaml"
 
 
 @pytest.fixture(scope="session")
 def ell_cfg():
-    from controller.config import load_config
+    from evdispatch.controller.config import load_config
 
     return load_config(ELL_YAML)
 
 
 @pytest.fixture(scope="session")
 def ell_net(ell_cfg):
-    from controller.grid.network import build_network
+    from evdispatch.controller.grid.network import build_network
 
     return build_network(ell_cfg)

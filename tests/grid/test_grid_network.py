@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _grid_helpers import make_cfg
+from evdispatch.controller.grid.loadflow import solve
+from evdispatch.controller.grid.network import build_network, nominal_injections, trafo_series_pu
 
-from controller.errors import ConfigError
-from controller.grid.loadflow import solve
-from controller.grid.network import build_network, nominal_injections, trafo_series_pu
+from evdispatch.errors import ConfigError
+from tests.support.grid import make_cfg
 
 
 def test_ell_network_structure(ell_cfg, ell_net):

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-from _grid_helpers import make_cfg
+from evdispatch.controller.grid.loadflow import solve
+from evdispatch.controller.grid.network import build_network
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from controller.grid.loadflow import solve
-from controller.grid.network import build_network
+from tests.support.grid import make_cfg
 
 
 @st.composite

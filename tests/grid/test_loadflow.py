@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _grid_helpers import (
+from evdispatch.controller.grid.loadflow import mismatch_kva, solve
+from evdispatch.controller.grid.network import build_network, nominal_injections
+
+from tests.support.grid import (
     case33bw_cfg,
     kerber_dorfnetz_cfg,
     meshed_cfg,
@@ -12,9 +15,6 @@ from _grid_helpers import (
     run_pandapower,
     to_pandapower,
 )
-
-from controller.grid.loadflow import mismatch_kva, solve
-from controller.grid.network import build_network, nominal_injections
 
 V_TOL_PU = 1e-6
 P_TOL_KW = 1e-3
@@ -167,7 +167,7 @@ def test_kerber_dorfnetz_116_buses_equals_pandapower(load_scale):
 
 
 def test_threaded_batch_equals_single_thread(ell_cfg, ell_net, monkeypatch):
-    from controller.grid import loadflow
+    from evdispatch.controller.grid import loadflow
 
     p0, q0 = nominal_injections(ell_cfg, ell_net)
     rng = np.random.default_rng(6)

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _grid_helpers import case33bw_cfg, meshed_cfg
+from evdispatch.controller.grid import lopf
+from evdispatch.controller.grid.loadflow import solve
+from evdispatch.controller.grid.network import build_network, nominal_injections
 
-from controller.errors import ConvergenceError
-from controller.grid import lopf
-from controller.grid.loadflow import solve
-from controller.grid.network import build_network, nominal_injections
+from evdispatch.errors import ConvergenceError
+from tests.support.grid import case33bw_cfg, meshed_cfg
 
 
 def _cases(ell_cfg):
@@ -27,8 +27,8 @@ def _cases(ell_cfg):
 
 @pytest.fixture(scope="module")
 def cases():
-    from controller.config import load_config
-    from controller.paths import CONFIG_DIR
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.paths import CONFIG_DIR
 
     return list(_cases(load_config(CONFIG_DIR / "ell.yaml")))
 

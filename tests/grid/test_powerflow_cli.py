@@ -6,12 +6,11 @@ import json
 
 import numpy as np
 import pytest
-
-from controller.cli import main
-from controller.grid import sensitivity
-from controller.grid.loadflow import solve
-from controller.grid.network import nominal_injections
-from controller.paths import CONFIG_DIR
+from evdispatch.controller.cli import main
+from evdispatch.controller.grid import sensitivity
+from evdispatch.controller.grid.loadflow import solve
+from evdispatch.controller.grid.network import nominal_injections
+from evdispatch.controller.paths import CONFIG_DIR
 
 ELL = str(CONFIG_DIR / "ell.yaml")
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _grid_helpers import case33bw_cfg, kerber_dorfnetz_cfg, meshed_cfg
+from evdispatch.controller.grid import sensitivity
+from evdispatch.controller.grid.loadflow import solve
+from evdispatch.controller.grid.network import build_network, nominal_injections
 
-from controller.grid import sensitivity
-from controller.grid.loadflow import solve
-from controller.grid.network import build_network, nominal_injections
+from tests.support.grid import case33bw_cfg, kerber_dorfnetz_cfg, meshed_cfg
 
 REL_TOL = 1e-4
 

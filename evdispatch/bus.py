@@ -17,7 +17,7 @@ counted (``bus.counters["malformed"]``) and logged, never raised into the caller
 Closing the bus undeclares every subscriber and token and closes the session: no callback
 runs after :meth:`Bus.close` returns.
 
-This module imports only :mod:`controller.messages` and :mod:`controller.errors`.
+This module imports only :mod:`evdispatch.messages` and :mod:`evdispatch.errors`.
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ from typing import Any
 
 import zenoh
 
-from controller.errors import EvDispatchError
-from controller.messages import MessageError, decode, encode
+from evdispatch.errors import EvDispatchError
+from evdispatch.messages import MessageError, decode, encode
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ A measurement that could not be read carries ``valid=False`` and ``None`` in its
 fields -- never 0 as a stand-in. A set-point is a request: the driver clamps it to the live
 limits of the device and drops it after ``valid_until``.
 
-This module imports nothing else of the project except :mod:`controller.errors`.
+This module imports nothing else of the project except :mod:`evdispatch.errors`.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from pydantic import (
     model_validator,
 )
 
-from controller.errors import EvDispatchError
+from evdispatch.errors import EvDispatchError
 
 #: Version of the message schema written by this module.
 SCHEMA_VERSION = 1

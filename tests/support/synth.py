@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from controller.dayahead.problem import (
+from evdispatch.controller.dayahead.problem import (
     Alphas,
     BessParams,
     EvcsParams,

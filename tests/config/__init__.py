@@ -1,0 +1,1 @@
+"""Test package (importable as ``tests`` from the repository root)."""

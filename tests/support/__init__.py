@@ -1,0 +1,1 @@
+"""Shared test helpers and independent oracles (pandapower, cvxpy, synthetic data)."""
