@@ -26,7 +26,7 @@ import uuid
 
 from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
-from evdispatch.sim_devices.clock import SimClock
+from evdispatch.clock import SimClock
 from evdispatch.sim_devices.evcs import EvcsSimulator
 
 from benchmarks._latency import (

@@ -206,7 +206,7 @@ def _agree(ours: c.DataFrame, theirs, cfg: c.ConfigFrame) -> bool:
 
 async def _latency(n: int, publish_hz: float) -> dict:
     from evdispatch.drivers.pmu_c37118 import PmuDriver
-    from evdispatch.sim_devices.clock import SimClock
+    from evdispatch.clock import SimClock
     from evdispatch.sim_devices.pmu import PmuSimulator
 
     from evdispatch.bus import keys

@@ -29,7 +29,7 @@ from pathlib import Path
 from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.sim_devices.bess import BessSim
-from evdispatch.sim_devices.clock import SimClock
+from evdispatch.clock import SimClock
 
 from benchmarks._latency import (
     SetpointArrivals,

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from evdispatch.drivers.modbus_map import RegisterMap, load_map
-from evdispatch.sim_devices.clock import SimClock
+from evdispatch.clock import SimClock
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 

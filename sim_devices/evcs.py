@@ -214,7 +214,7 @@ class EvcsSimulator:
     device : EvcsCanDevice
         The device config (``interface``, ``channel``, ``host``, ``port``, ``dbc``,
         ``node_id``).
-    clock : evdispatch.sim_devices.clock.SimClock
+    clock : evdispatch.clock.SimClock
     sessions : iterable, optional
         EV visits (``EvSession``-like or dicts), any order.
     server : SocketcandServer, optional

@@ -7,7 +7,7 @@ the CFG-2 layout), send header -- and, for every client that turned transmission
 by :meth:`PmuSimulator.set_state` (the plant calls it after each load flow): the bus voltage
 phasor ``V1`` [V, phase-to-neutral RMS, positive sequence] and optionally a current phasor
 ``I1`` [A], the frequency [Hz] and ROCOF [Hz/s]. Time tags (SOC/FRACSEC, TIME_BASE 1e6) come
-from the shared :class:`~evdispatch.sim_devices.clock.SimClock`, so an accelerated simulation streams
+from the shared :class:`~evdispatch.clock.SimClock`, so an accelerated simulation streams
 50 frames/s whose time tags advance ``speed`` times faster.
 
 For fault tests :meth:`PmuSimulator.inject` corrupts the next frames sent (bad CRC, truncated,

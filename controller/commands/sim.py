@@ -244,7 +244,7 @@ def _start_time(cfg, day: dt.date | None, start: str | None) -> dt.datetime:
 
 
 async def _serve(args, cfg) -> int:
-    from evdispatch.sim_devices.clock import SimClock
+    from evdispatch.clock import SimClock
 
     start = _start_time(cfg, args.date, args.start)
     clock = SimClock(speed=args.speed, start=start)

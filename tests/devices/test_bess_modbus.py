@@ -22,7 +22,7 @@ from evdispatch.drivers import create, driver_class
 from evdispatch.drivers.bess_modbus import BessModbusDriver, clamp_pq
 from evdispatch.drivers.modbus_map import RegisterMapError, load_map, parse_map
 from evdispatch.sim_devices.bess import BessSim
-from evdispatch.sim_devices.clock import SimClock
+from evdispatch.clock import SimClock
 
 from evdispatch.bus import keys
 from evdispatch.messages import BessMeasurement, BessSetpoint, EvcsSetpoint, Health

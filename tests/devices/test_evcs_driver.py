@@ -20,7 +20,7 @@ from evdispatch.drivers.evcs_can import (
     PlugSessionFrame,
     PlugStatusFrame,
 )
-from evdispatch.sim_devices.clock import SimClock
+from evdispatch.clock import SimClock
 from evdispatch.sim_devices.evcs import EvcsSimulator
 
 from evdispatch.bus import keys

@@ -10,7 +10,7 @@ import pytest
 from evdispatch.controller.config import Evcs as EvcsCfg
 from evdispatch.controller.config import EvcsCanDevice
 from evdispatch.drivers.evcs_can import ChargingLimitFrame
-from evdispatch.sim_devices.clock import SimClock
+from evdispatch.clock import SimClock
 from evdispatch.sim_devices.evcs import EvcsSimulator, share_power, taper_kw
 from hypothesis import given, settings
 from hypothesis import strategies as st

@@ -164,7 +164,7 @@ def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port,
 
     from evdispatch.controller.config import load_config
     from evdispatch.sim_devices.bess import BessSim
-    from evdispatch.sim_devices.clock import SimClock
+    from evdispatch.clock import SimClock
 
     mb_port = free_port()
     path = site_file(tmp_path, free_port(), "meet")

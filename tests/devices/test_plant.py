@@ -15,7 +15,7 @@ from evdispatch.controller.grid import loadflow
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers.pmu_c37118 import PmuDriver
 from evdispatch.sim_devices.bess import BessSim
-from evdispatch.sim_devices.clock import SimClock
+from evdispatch.clock import SimClock
 from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.plant import Plant, Profiles, load_profiles
 from evdispatch.sim_devices.pmu import PmuSimulator

@@ -10,7 +10,7 @@ import time
 import pytest
 from evdispatch.drivers import c37118 as c
 from evdispatch.drivers.pmu_c37118 import PmuDriver
-from evdispatch.sim_devices.clock import SimClock
+from evdispatch.clock import SimClock
 from evdispatch.sim_devices.pmu import PmuSimulator
 
 from evdispatch.bus import keys

@@ -1,0 +1,107 @@
+"""The one clock of a simulation: real time, accelerated, or manual (lock-step).
+
+Simulated time runs ``speed`` times faster than the monotonic wall clock, starting at
+``start`` (aware UTC; default: now). With ``speed=None`` the clock is manual: time moves
+only when :meth:`SimClock.advance` is called, and :meth:`SimClock.sleep` returns when the
+clock has been advanced past its deadline, so a test or a lock-step run does not depend on
+how loaded the machine is. Simulators, the plant and drivers read the same clock so that
+their states and validity times agree at any instant.
+
+It is part of the bus contract (it imports nothing else of the project), so drivers can take
+it as their time source without depending on the simulators.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import heapq
+import itertools
+import threading
+import time
+
+
+class SimClock:
+    """Simulation clock.
+
+    Parameters
+    ----------
+    speed : float or None
+        Simulated seconds per wall-clock second (> 0); 1.0 is real time. None makes a manual
+        clock that only :meth:`advance` moves.
+    start : datetime, optional
+        Simulated time at creation (aware; converted to UTC). Default: now.
+    """
+
+    def __init__(self, speed: float | None = 1.0, start: dt.datetime | None = None):
+        if speed is not None and not speed > 0:
+            raise ValueError(f"SimClock speed must be > 0 or None (manual), got {speed!r}")
+        if start is None:
+            start = dt.datetime.now(dt.UTC)
+        elif start.tzinfo is None or start.utcoffset() is None:
+            raise ValueError(f"SimClock start must be timezone-aware, got {start!r}")
+        self.speed = None if speed is None else float(speed)
+        self.start = start.astimezone(dt.UTC)
+        self._t0 = time.monotonic()
+        self._manual_s = 0.0
+        self._lock = threading.Lock()
+        # Sleepers of a manual clock: (deadline [sim s], tie-breaker, future).
+        self._sleepers: list[tuple[float, int, asyncio.Future]] = []
+        self._tie = itertools.count()
+
+    @property
+    def manual(self) -> bool:
+        """True when only :meth:`advance` moves the clock."""
+        return self.speed is None
+
+    def elapsed_s(self) -> float:
+        """Simulated seconds since the clock was created [s]."""
+        if self.speed is None:
+            return self._manual_s
+        return (time.monotonic() - self._t0) * self.speed
+
+    def now(self) -> dt.datetime:
+        """Current simulated time (aware UTC)."""
+        return self.start + dt.timedelta(seconds=self.elapsed_s())
+
+    def wall_s(self, sim_seconds: float) -> float:
+        """Wall-clock duration of ``sim_seconds`` simulated seconds [s] (0 when manual)."""
+        if self.speed is None:
+            return 0.0
+        return sim_seconds / self.speed
+
+    def advance(self, dt_s: float) -> None:
+        """Move a manual clock forward by ``dt_s`` simulated seconds and wake the sleepers
+        whose deadline has passed (callable from any thread)."""
+        if self.speed is not None:
+            raise RuntimeError("advance() is for a manual clock (SimClock(speed=None))")
+        if dt_s < 0:
+            raise ValueError(f"a clock cannot go back (dt_s={dt_s!r})")
+        with self._lock:
+            self._manual_s += float(dt_s)
+            due = []
+            while self._sleepers and self._sleepers[0][0] <= self._manual_s:
+                due.append(heapq.heappop(self._sleepers)[2])
+        for fut in due:
+            fut.get_loop().call_soon_threadsafe(_wake, fut)
+
+    async def sleep(self, sim_seconds: float) -> None:
+        """Sleep ``sim_seconds`` of simulated time."""
+        if self.speed is not None:
+            await asyncio.sleep(max(0.0, sim_seconds) / self.speed)
+            return
+        fut = asyncio.get_running_loop().create_future()
+        with self._lock:
+            deadline = self._manual_s + max(0.0, sim_seconds)
+            if deadline <= self._manual_s:
+                fut.set_result(None)
+            else:
+                heapq.heappush(self._sleepers, (deadline, next(self._tie), fut))
+        # Yield at least once, as asyncio.sleep(0) would, so a loop of sleeps cannot starve.
+        await asyncio.sleep(0)
+        await fut
+
+
+def _wake(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.set_result(None)
