@@ -24,11 +24,6 @@ import asyncio
 import datetime as dt
 import uuid
 
-from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
-from evdispatch.clock import SimClock
-from evdispatch.sim_devices.evcs import EvcsSimulator
-
 from benchmarks._latency import (
     SetpointArrivals,
     change_samples,
@@ -36,7 +31,11 @@ from benchmarks._latency import (
     free_port,
     latency_stats,
 )
+from evdispatch.clock import SimClock
+from evdispatch.controller.config import load_config
+from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint
+from evdispatch.sim_devices.evcs import EvcsSimulator
 
 TARGET_SETPOINT_P99_MS = 50.0
 

@@ -26,9 +26,8 @@ import threading
 import time
 import uuid
 
-from evdispatch.drivers import c37118 as c
-
 from benchmarks._latency import free_port, latency_stats, zenoh_peers
+from evdispatch.drivers import c37118 as c
 
 # --------------------------------------------------------------------------- frames
 
@@ -205,12 +204,11 @@ def _agree(ours: c.DataFrame, theirs, cfg: c.ConfigFrame) -> bool:
 
 
 async def _latency(n: int, publish_hz: float) -> dict:
-    from evdispatch.drivers.pmu_c37118 import PmuDriver
-    from evdispatch.clock import SimClock
-    from evdispatch.sim_devices.pmu import PmuSimulator
-
     from evdispatch.bus import keys
+    from evdispatch.clock import SimClock
+    from evdispatch.drivers.pmu_c37118 import PmuDriver
     from evdispatch.messages import PmuMeasurement
+    from evdispatch.sim_devices.pmu import PmuSimulator
 
     prefix = f"bench{uuid.uuid4().hex[:8]}"
     port = free_port()

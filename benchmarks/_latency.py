@@ -16,9 +16,8 @@ import statistics
 import time
 import uuid
 
-from evdispatch.drivers import create
-
 from evdispatch.bus import Bus, keys
+from evdispatch.drivers import create
 
 
 def free_port() -> int:

@@ -26,11 +26,6 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
-from evdispatch.sim_devices.bess import BessSim
-from evdispatch.clock import SimClock
-
 from benchmarks._latency import (
     SetpointArrivals,
     change_samples,
@@ -38,7 +33,11 @@ from benchmarks._latency import (
     free_port,
     latency_stats,
 )
+from evdispatch.clock import SimClock
+from evdispatch.controller.config import load_config
+from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import BessMeasurement, BessSetpoint
+from evdispatch.sim_devices.bess import BessSim
 
 TARGET_SETPOINT_P99_MS = 50.0
 

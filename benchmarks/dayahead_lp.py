@@ -14,7 +14,6 @@ import time
 from evdispatch.controller.config import load_config
 from evdispatch.controller.dayahead.problem import Alphas, solve
 from evdispatch.controller.paths import CONFIG_DIR
-
 from tests.support.synth import synthetic_data
 
 MONOLITHIC_MAX_S = 25

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pvlib
+
 from evdispatch.controller.config import load_config
 from evdispatch.controller.forecast import load as L
 from evdispatch.controller.forecast import pv

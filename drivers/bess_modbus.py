@@ -16,10 +16,10 @@ from __future__ import annotations
 import logging
 import math
 
-from evdispatch.drivers.base import Driver, cfg_field
-from evdispatch.drivers.modbus_map import RegisterMap, load_map
 from pymodbus.client import AsyncModbusTcpClient
 
+from evdispatch.drivers.base import Driver, cfg_field
+from evdispatch.drivers.modbus_map import RegisterMap, load_map
 from evdispatch.messages import BessMeasurement, BessSetpoint
 
 log = logging.getLogger(__name__)

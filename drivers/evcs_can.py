@@ -41,8 +41,8 @@ from typing import Any
 
 import can
 import cantools
-from evdispatch.drivers.base import Driver
 
+from evdispatch.drivers.base import Driver
 from evdispatch.errors import EvDispatchError
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, PlugState
 

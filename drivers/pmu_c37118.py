@@ -36,7 +36,6 @@ from typing import Any
 
 from evdispatch.drivers import c37118 as c
 from evdispatch.drivers.base import Driver
-
 from evdispatch.messages import Phasor, PmuMeasurement
 
 log = logging.getLogger(__name__)

@@ -26,10 +26,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from evdispatch.drivers.modbus_map import RegisterMap, load_map
-from evdispatch.clock import SimClock
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
+
+from evdispatch.clock import SimClock
+from evdispatch.drivers.modbus_map import RegisterMap, load_map
 
 log = logging.getLogger(__name__)
 

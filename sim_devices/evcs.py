@@ -31,6 +31,7 @@ from typing import Any
 
 import can
 import numpy as np
+
 from evdispatch.drivers.evcs_can import (
     CanFrameError,
     CanReader,

@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import Network, build_network
-
 from evdispatch.errors import DataError
 
 log = logging.getLogger(__name__)

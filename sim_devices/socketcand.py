@@ -27,6 +27,7 @@ import re
 import socket
 
 import can
+
 from evdispatch.drivers.evcs_can import CanReader
 
 log = logging.getLogger(__name__)

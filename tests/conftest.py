@@ -12,6 +12,7 @@ import threading
 import time
 
 import pytest
+
 from evdispatch.controller.paths import data_dir as _data_dir
 
 

@@ -6,7 +6,6 @@ import argparse
 import sys
 
 from evdispatch.controller.config import load_config
-
 from evdispatch.errors import ConfigError
 
 

@@ -13,9 +13,8 @@ import asyncio
 import logging
 import signal
 
-from evdispatch.controller.config import load_config
-
 from evdispatch.bus import open_site_bus
+from evdispatch.controller.config import load_config
 from evdispatch.errors import ConfigError
 
 log = logging.getLogger(__name__)

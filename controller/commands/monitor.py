@@ -16,9 +16,8 @@ import sys
 import threading
 import time
 
-from evdispatch.controller.config import load_config
-
 from evdispatch.bus import keys, open_site_bus
+from evdispatch.controller.config import load_config
 from evdispatch.messages import (
     BessMeasurement,
     EvcsMeasurement,

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
 from evdispatch.controller.commands.forecast import _counts, _date
 
 
@@ -74,7 +75,6 @@ def run(args) -> int:
     from evdispatch.controller.dayahead.plan import make_plan
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.grid.network import build_network
-
     from evdispatch.errors import SolverError
 
     say = _Progress(args.quiet)

@@ -14,10 +14,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
 from evdispatch.controller.config import load_config
 from evdispatch.controller.grid import loadflow, sensitivity
 from evdispatch.controller.grid.network import Network, build_network, nominal_injections
-
 from evdispatch.errors import DataError
 
 NOMINAL_HELP = (

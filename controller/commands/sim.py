@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from evdispatch.controller.config import load_config
 
+from evdispatch.controller.config import load_config
 from evdispatch.errors import ConfigError, DataError, EvDispatchError
 
 log = logging.getLogger(__name__)

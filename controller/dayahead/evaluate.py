@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
+
 from evdispatch.controller.dayahead import problem as lp
 from evdispatch.controller.dayahead.plan import (
     DispatchPlan,

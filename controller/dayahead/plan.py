@@ -61,10 +61,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
+
 from evdispatch.controller.dayahead import problem as lp
 from evdispatch.controller.grid import loadflow, sensitivity
 from evdispatch.controller.grid.network import Network, build_network
-
 from evdispatch.errors import ConvergenceError, SolverError
 
 log = logging.getLogger(__name__)

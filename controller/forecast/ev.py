@@ -60,6 +60,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pandas as pd
+
 from evdispatch.controller.forecast import metrics
 from evdispatch.controller.forecast.ev_data import (
     DAY_TYPES,
@@ -70,7 +71,6 @@ from evdispatch.controller.forecast.ev_data import (
 )
 from evdispatch.controller.forecast.ev_data import read_history as _read_history
 from evdispatch.controller.paths import MODELS_DIR
-
 from evdispatch.errors import DataError
 
 __all__ = [

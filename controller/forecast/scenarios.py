@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
 from evdispatch.controller.forecast import load as _load
 from evdispatch.controller.forecast import pv as _pv
 from evdispatch.controller.forecast.load import local_day_times
 from evdispatch.controller.paths import MODELS_DIR
-
 from evdispatch.errors import DataError
 
 log = logging.getLogger(__name__)

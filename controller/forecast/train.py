@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
 from evdispatch.controller.forecast import load as _load
 from evdispatch.controller.forecast import metrics
 from evdispatch.controller.forecast import pv as _pv
 from evdispatch.controller.paths import MODELS_DIR
-
 from evdispatch.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -143,8 +143,9 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
     list of dict
         Summary rows with the keys :data:`SUMMARY_COLUMNS` plus ``seconds``.
     """
-    from evdispatch.controller.paths import data_dir as _default_data_dir
     from tqdm import tqdm
+
+    from evdispatch.controller.paths import data_dir as _default_data_dir
 
     data_dir = Path(data_dir) if data_dir is not None else _default_data_dir()
     if not data_dir.is_dir():

@@ -62,6 +62,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from evdispatch.controller.grid import sensitivity
 from evdispatch.controller.grid.loadflow import (
     LoadFlowResult,
@@ -70,7 +71,6 @@ from evdispatch.controller.grid.loadflow import (
     solve,
 )
 from evdispatch.controller.grid.network import Network
-
 from evdispatch.errors import ConvergenceError
 
 __all__ = [

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+
 from evdispatch.controller.grid.loadflow import (
     DENSE_MAX_BUS,
     _dense_jacobian,

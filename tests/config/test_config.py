@@ -11,9 +11,9 @@ from pathlib import Path
 import pydantic
 import pytest
 import yaml
+
 from evdispatch.controller.config import SiteConfig, load_config, parse_config
 from evdispatch.controller.paths import CONFIG_DIR
-
 from evdispatch.errors import ConfigError
 
 ELL = CONFIG_DIR / "ell.yaml"

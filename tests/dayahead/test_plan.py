@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+
 from evdispatch.controller.cli import main
 from evdispatch.controller.config import load_config
 from evdispatch.controller.dayahead import plan as plan_mod
@@ -27,7 +28,6 @@ from evdispatch.controller.forecast.scenarios import build_scenarios
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import build_network
 from evdispatch.controller.paths import CONFIG_DIR
-
 from tests.support.synth import synthetic_data
 
 ELL = CONFIG_DIR / "ell.yaml"

@@ -14,6 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+
 from evdispatch.controller.dayahead.problem import (
     Alphas,
     BessParams,
@@ -28,7 +29,6 @@ from evdispatch.controller.dayahead.problem import (
     solve,
     solve_monolithic,
 )
-
 from evdispatch.errors import SolverError
 from tests.support.synth import synthetic_data
 

@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+
 from evdispatch.controller.dayahead.plan import IPM_TOL
 from evdispatch.controller.dayahead.problem import (
     FEAS_TOL,
@@ -18,7 +19,6 @@ from evdispatch.controller.dayahead.problem import (
     solve_decomposed,
     solve_monolithic,
 )
-
 from evdispatch.errors import SolverError
 from tests.support.synth import synthetic_data
 

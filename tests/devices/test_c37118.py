@@ -10,9 +10,10 @@ import struct
 from datetime import UTC, datetime
 
 import pytest
-from evdispatch.drivers import c37118 as c
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from evdispatch.drivers import c37118 as c
 
 # --------------------------------------------------------------------------- oracles
 

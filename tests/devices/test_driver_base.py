@@ -11,9 +11,8 @@ import asyncio
 import datetime as dt
 import time
 
-from evdispatch.drivers.base import Driver
-
 from evdispatch.bus import keys
+from evdispatch.drivers.base import Driver
 from evdispatch.messages import BessMeasurement, BessSetpoint, Health
 from tests.support.devices import driving
 

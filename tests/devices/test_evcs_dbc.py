@@ -11,6 +11,9 @@ import datetime as dt
 import can
 import cantools
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from evdispatch.drivers.evcs_can import (
     DEFAULT_DBC,
     PLUG_STATUSES,
@@ -24,8 +27,6 @@ from evdispatch.drivers.evcs_can import (
     PlugStatusFrame,
     StationStatusFrame,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 CODEC = EvcsCodec()
 DB = cantools.database.load_file(str(DEFAULT_DBC), strict=True)

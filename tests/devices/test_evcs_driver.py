@@ -12,6 +12,9 @@ import datetime as dt
 import uuid
 
 import can
+
+from evdispatch.bus import keys
+from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers.evcs_can import (
@@ -20,11 +23,8 @@ from evdispatch.drivers.evcs_can import (
     PlugSessionFrame,
     PlugStatusFrame,
 )
-from evdispatch.clock import SimClock
-from evdispatch.sim_devices.evcs import EvcsSimulator
-
-from evdispatch.bus import keys
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health
+from evdispatch.sim_devices.evcs import EvcsSimulator
 
 CFG = load_config(CONFIG_DIR / "ell-sim.yaml")
 STATION = CFG.resource("EVCS1")  # CCS1, CCS2 of 150 kW, station 172.5 kW
@@ -233,9 +233,8 @@ def test_driver_process_over_socketcand(free_port, tmp_path, arun):
     import subprocess
     import sys
 
-    from evdispatch.drivers.evcs_can import DEFAULT_DBC
-
     from evdispatch.bus import Bus
+    from evdispatch.drivers.evcs_can import DEFAULT_DBC
 
     can_port, zenoh_port = free_port(), free_port()
     prefix = f"t{uuid.uuid4().hex[:10]}"

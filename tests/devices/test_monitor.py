@@ -9,10 +9,10 @@ import threading
 import time
 
 import yaml
-from evdispatch.controller.commands.monitor import format_table, summarize
-from evdispatch.controller.paths import CONFIG_DIR
 
 from evdispatch.bus import Bus, keys
+from evdispatch.controller.commands.monitor import format_table, summarize
+from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import (
     BessMeasurement,
     EvcsMeasurement,
@@ -162,9 +162,9 @@ def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port,
     import asyncio
     import signal
 
+    from evdispatch.clock import SimClock
     from evdispatch.controller.config import load_config
     from evdispatch.sim_devices.bess import BessSim
-    from evdispatch.clock import SimClock
 
     mb_port = free_port()
     path = site_file(tmp_path, free_port(), "meet")

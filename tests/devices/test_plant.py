@@ -10,19 +10,19 @@ import time
 import numpy as np
 import pandas as pd
 import pytest
+
+from evdispatch.bus import keys
+from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers.pmu_c37118 import PmuDriver
+from evdispatch.errors import DataError
+from evdispatch.messages import PmuMeasurement
 from evdispatch.sim_devices.bess import BessSim
-from evdispatch.clock import SimClock
 from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.plant import Plant, Profiles, load_profiles
 from evdispatch.sim_devices.pmu import PmuSimulator
-
-from evdispatch.bus import keys
-from evdispatch.errors import DataError
-from evdispatch.messages import PmuMeasurement
 from tests.support.devices import terminate
 
 START = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)
@@ -224,6 +224,7 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
     import sys
 
     import yaml
+
     from evdispatch.drivers import c37118 as c
 
     ports = {k: free_port() for k in ("BESS1", "BESS2", "can", "PMU-B01", "PMU-B06")}

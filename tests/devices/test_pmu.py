@@ -8,13 +8,13 @@ import math
 import time
 
 import pytest
-from evdispatch.drivers import c37118 as c
-from evdispatch.drivers.pmu_c37118 import PmuDriver
-from evdispatch.clock import SimClock
-from evdispatch.sim_devices.pmu import PmuSimulator
 
 from evdispatch.bus import keys
+from evdispatch.clock import SimClock
+from evdispatch.drivers import c37118 as c
+from evdispatch.drivers.pmu_c37118 import PmuDriver
 from evdispatch.messages import BessSetpoint, Health, PmuMeasurement
+from evdispatch.sim_devices.pmu import PmuSimulator
 from tests.support.devices import driving, terminate
 
 V_BASE_LV = 400.0 / math.sqrt(3.0)
@@ -316,10 +316,10 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
     import sys
 
     import yaml
-    from evdispatch.controller.config import load_config
-    from evdispatch.controller.paths import CONFIG_DIR
 
     from evdispatch.bus import Bus
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.paths import CONFIG_DIR
 
     pmu_port, z_port = free_port(), free_port()
     prefix = f"pmu{os.getpid()}"

@@ -8,6 +8,7 @@ import uuid
 
 import can
 import pytest
+
 from evdispatch.sim_devices.socketcand import SocketcandServer, format_frame, parse_send
 
 

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+
 from evdispatch.controller.forecast import ev
 from evdispatch.controller.forecast.ev_data import read_acn_caltech, read_desl_level3
 from evdispatch.controller.paths import CONFIG_DIR, MODELS_DIR

@@ -10,6 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from threadpoolctl import threadpool_limits
+
 from evdispatch.controller.forecast import ev
 from evdispatch.controller.forecast.ev_data import (
     FEATURES,
@@ -18,10 +22,6 @@ from evdispatch.controller.forecast.ev_data import (
     read_acn_caltech,
     read_desl_level3,
 )
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-from threadpoolctl import threadpool_limits
-
 from evdispatch.errors import DataError
 
 TZ = "Europe/Zurich"

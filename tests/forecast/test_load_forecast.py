@@ -8,8 +8,8 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import pandas as pd
 import pytest
-from evdispatch.controller.forecast import load as L
 
+from evdispatch.controller.forecast import load as L
 from evdispatch.errors import DataError
 
 TZ = ZoneInfo("Europe/Zurich")

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from evdispatch.controller.forecast import metrics as m
 
 # x = observation, y = forecast, eps = y - x = [1, 0, -2]

@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pvlib
 import pytest
+
 from evdispatch.controller.forecast import pv
 from evdispatch.controller.paths import MODELS_DIR
-
 from evdispatch.errors import DataError
 
 LAT, LON, ALT = 46.518, 6.565, 400.0

@@ -8,10 +8,10 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
+
 from evdispatch.controller.config import load_config
 from evdispatch.controller.forecast.scenarios import ScenarioSet, build_scenarios
 from evdispatch.controller.paths import CONFIG_DIR, MODELS_DIR
-
 from evdispatch.errors import DataError
 
 DAY = dt.date(2016, 6, 16)

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+
 from evdispatch.controller.cli import main
 from evdispatch.controller.config import load_config
 from evdispatch.controller.forecast import train as T
 from evdispatch.controller.paths import CONFIG_DIR
-
 from evdispatch.errors import DataError
 
 ELL = CONFIG_DIR / "ell.yaml"

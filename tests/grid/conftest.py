@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from evdispatch.controller.paths import CONFIG_DIR
 
 ELL_YAML = CONFIG_DIR / "ell.yaml"

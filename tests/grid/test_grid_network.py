@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from evdispatch.controller.grid.loadflow import solve
 from evdispatch.controller.grid.network import build_network, nominal_injections, trafo_series_pu
-
 from evdispatch.errors import ConfigError
 from tests.support.grid import make_cfg
 

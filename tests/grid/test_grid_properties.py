@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
-from evdispatch.controller.grid.loadflow import solve
-from evdispatch.controller.grid.network import build_network
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from evdispatch.controller.grid.loadflow import solve
+from evdispatch.controller.grid.network import build_network
 from tests.support.grid import make_cfg
 
 

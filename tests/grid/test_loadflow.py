@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from evdispatch.controller.grid.loadflow import mismatch_kva, solve
 from evdispatch.controller.grid.network import build_network, nominal_injections
-
 from tests.support.grid import (
     case33bw_cfg,
     kerber_dorfnetz_cfg,

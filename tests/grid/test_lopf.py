@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from evdispatch.controller.grid import lopf
 from evdispatch.controller.grid.loadflow import solve
 from evdispatch.controller.grid.network import build_network, nominal_injections
-
 from evdispatch.errors import ConvergenceError
 from tests.support.grid import case33bw_cfg, meshed_cfg
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+
 from evdispatch.controller.cli import main
 from evdispatch.controller.grid import sensitivity
 from evdispatch.controller.grid.loadflow import solve

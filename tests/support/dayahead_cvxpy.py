@@ -17,6 +17,7 @@ import time
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
+
 from evdispatch.controller.dayahead.problem import ProblemData
 
 
