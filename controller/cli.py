@@ -26,6 +26,8 @@ COMMANDS = (
     "sim",
     "driver",
     "monitor",
+    "run",
+    "hil",
 )
 
 

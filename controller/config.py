@@ -268,6 +268,18 @@ class RealTime(_Model):
     horizon_s: PositiveFloat = 3600.0
     stale_after_s: PositiveFloat = 5.0
     solver: Literal["osqp"] = "osqp"
+    #: deadline of one MPC solve [s]; a later solve is replaced by the fallback
+    solve_timeout_s: PositiveFloat = 10.0
+    #: proportional gain of the fallback (BESS follows the residual tracking error) [-]
+    fallback_gain: Annotated[float, Field(gt=0.0, le=2.0)] = 1.0
+    #: drivers run inside the daemon ("in_process") or as their own processes ("attach")
+    drivers: Literal["in_process", "attach"] = "in_process"
+    #: the store (SQLite); null: $STATE_DIRECTORY/evdispatch.db, else ./evdispatch.db
+    db_path: str | None = None
+    #: rows of the store older than this are deleted [days]
+    retention_days: PositiveFloat = 30.0
+    #: READY=1 waits this long for every device to answer, then starts degraded [s]
+    ready_timeout_s: PositiveFloat = 60.0
 
 
 class SiteConfig(_Model):

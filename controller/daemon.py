@@ -1,0 +1,458 @@
+"""The edge controller daemon (``evdispatch run``): drivers, plan, the real-time cycle, systemd.
+
+:class:`Daemon` is an asyncio program:
+
+- opens the site bus, subscribes to every measurement (``meas/**``) into the cycle's
+  :class:`~evdispatch.controller.realtime.loop.MeasurementCache`, and starts the configured
+  drivers as tasks of its own loop (``realtime.drivers: in_process``) or relies on drivers
+  running as their own processes, on this host or others (``attach``);
+- loads today's plan from the store, or computes it in a separate process (``evdispatch
+  plan``), never blocking the cycle; computes tomorrow's plan at ``dayahead.run_at`` (local)
+  the same way; publishes each plan on ``plan/<date>``; without a plan for today it says so
+  and holds the GCP with the BESS only (the fallback);
+- runs the cycle every ``realtime.period_s`` on period boundaries of its clock;
+- speaks systemd's notify protocol by hand (one datagram to ``$NOTIFY_SOCKET`` per message):
+  ``READY=1`` once every device has answered (or ``realtime.ready_timeout_s`` passed) and the
+  plan is settled, ``WATCHDOG=1`` every cycle, ``STATUS=`` a one-line summary,
+  ``STOPPING=1`` on the way out;
+- SIGTERM/SIGINT: safe set-points (BESS 0 kW, EV limits 0 kW), then exit, within 5 s;
+  SIGHUP: re-read the config file; an invalid one is refused with its errors and the old one
+  kept; the ``realtime`` and ``dayahead`` sections apply at once, other changes need a
+  restart (logged).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import logging
+import os
+import shutil
+import signal
+import socket
+import sys
+import tempfile
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from evdispatch.bus import keys, open_site_bus
+from evdispatch.controller.config import load_config
+from evdispatch.controller.realtime.loop import Cycle, CycleResult, MeasurementCache
+from evdispatch.controller.store import Store
+from evdispatch.errors import ConfigError, EvDispatchError
+from evdispatch.messages import (
+    BessMeasurement,
+    EvcsMeasurement,
+    PlanMessage,
+    PmuMeasurement,
+)
+
+log = logging.getLogger(__name__)
+
+#: Longest shutdown after SIGTERM before the process exits regardless [s].
+STOP_DEADLINE_S = 5.0
+
+
+# --------------------------------------------------------------------------- sd_notify
+
+
+def sd_notify(message: str, sock_path: str | None = None) -> bool:
+    """Send one notify datagram to systemd (``$NOTIFY_SOCKET``); False when there is none.
+
+    A path starting with ``@`` is in the abstract namespace. Errors are logged, never raised:
+    a missing supervisor must not stop the controller.
+    """
+    path = sock_path if sock_path is not None else os.environ.get("NOTIFY_SOCKET")
+    if not path:
+        return False
+    addr = "\0" + path[1:] if path.startswith("@") else path
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+            s.connect(addr)
+            s.sendall(message.encode("utf-8"))
+    except OSError as exc:
+        log.warning("sd_notify %r failed: %s", message.split("\n")[0], exc)
+        return False
+    return True
+
+
+# --------------------------------------------------------------------------- plans
+
+
+def plan_from_outputs(folder: Path, cfg, day: dt.date) -> PlanMessage:
+    """The :class:`PlanMessage` of an ``evdispatch plan`` output folder.
+
+    ``p_dp_kw`` from ``plan.csv``; ``p_bess_kw`` / ``p_evcs_kw`` are the scenario-weighted
+    mean schedules of ``scenarios.csv`` when it is there.
+    """
+    import pandas as pd
+
+    plan = pd.read_csv(folder / "plan.csv")
+    t = pd.to_datetime(plan["start_utc"], utc=True)
+    dt_s = float((t.iloc[1] - t.iloc[0]).total_seconds()) if len(t) > 1 else \
+        float(cfg.dayahead.dt_s)
+    p_bess: dict[str, list[float]] = {}
+    p_evcs: dict[str, list[float]] = {}
+    scen_path = folder / "scenarios.csv"
+    if scen_path.exists():
+        sc = pd.read_csv(scen_path)
+        w = sc.groupby("slot")["weight"].sum()
+        for group, out in ((cfg.resources.bess, p_bess), (cfg.resources.evcs, p_evcs)):
+            for r in group:
+                col = f"p_{r.id}_kw"
+                if col in sc:
+                    mean = (sc[col] * sc["weight"]).groupby(sc["slot"]).sum() / w
+                    out[r.id] = [float(x) for x in mean.reindex(plan["slot"]).fillna(0.0)]
+    return PlanMessage(site=cfg.site.id, day=day, t0=t.iloc[0].to_pydatetime(), dt_s=dt_s,
+                       p_dp_kw=[float(x) for x in plan["p_disp_kw"]], p_bess_kw=p_bess,
+                       p_evcs_kw=p_evcs, status="ok")
+
+
+async def compute_plan(config_path: Path, cfg, day: dt.date) -> PlanMessage:
+    """Run ``evdispatch plan`` for ``day`` in a child process and read its plan.
+
+    Raises
+    ------
+    EvDispatchError
+        The planner failed (its last lines of stderr in the message).
+    """
+    out = Path(tempfile.mkdtemp(prefix=f"evdispatch-plan-{day}-"))
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "evdispatch", "plan", "--config", str(config_path),
+            "--date", day.isoformat(), "--out", str(out), "--no-evaluate", "--no-figures",
+            "--quiet", stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+        try:
+            _, err = await proc.communicate()
+        except asyncio.CancelledError:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            await proc.wait()
+            raise
+        if proc.returncode != 0:
+            tail = " | ".join(err.decode(errors="replace").strip().splitlines()[-3:])
+            raise EvDispatchError(f"planner exited {proc.returncode}: {tail}")
+        return plan_from_outputs(out, cfg, day)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- daemon
+
+
+class Daemon:
+    """The controller process (see the module docstring).
+
+    Parameters
+    ----------
+    cfg : SiteConfig
+        As loaded from ``config_path`` (SIGHUP re-reads that file).
+    clock : object
+        ``now()`` (aware UTC) and ``async sleep(s)``: a real-time ``SimClock`` in operation,
+        the simulation's clock in HIL runs.
+    db_path : Path
+        The store.
+    compute_plans : bool
+        Compute a missing plan of today and tomorrow's at ``dayahead.run_at``.
+    controller_factory : callable, optional
+        ``factory(cfg) -> Controller`` (the MPC); None: the fallback only.
+    solve_timeout_s : float or None
+        Override of ``realtime.solve_timeout_s`` (None in lock-step: wait for the solve).
+    on_cycle : callable, optional
+        Awaited after every cycle with its result (lock-step runs).
+    notify_socket : str, optional
+        Override of ``$NOTIFY_SOCKET``.
+    """
+
+    def __init__(self, cfg, clock, db_path: Path, *, compute_plans: bool = True,
+                 controller_factory: Callable[[Any], Any] | None = None,
+                 solve_timeout_s: float | None | str = "config",
+                 on_cycle=None, notify_socket: str | None = None, bus=None):
+        self.cfg = cfg
+        self.clock = clock
+        self.db_path = Path(db_path)
+        self.compute_plans = compute_plans
+        self.controller_factory = controller_factory
+        self._solve_timeout = solve_timeout_s
+        self.on_cycle = on_cycle
+        self.notify_socket = notify_socket
+        self._bus_given = bus
+        self.stop_event = asyncio.Event()
+        self.ready = False
+        self.plan_state = "none"  # none | computing | loaded | failed
+        self.plan_note = ""
+        self.tasks: list[asyncio.Task] = []
+        self.drivers: list[Any] = []
+        self.cycle: Cycle | None = None
+        self.store: Store | None = None
+        self.bus = None
+        self._planner: asyncio.Task | None = None
+        self._tomorrow_done: dt.date | None = None
+        self._day: dt.date | None = None
+
+    # -- helpers ------------------------------------------------------------------------------
+
+    def notify(self, message: str) -> None:
+        sd_notify(message, self.notify_socket)
+
+    def local_day(self, t: dt.datetime | None = None) -> dt.date:
+        return (t or self.clock.now()).astimezone(self.cfg.tz).date()
+
+    def _timeout(self):
+        return self.cfg.realtime.solve_timeout_s if self._solve_timeout == "config" \
+            else self._solve_timeout
+
+    # -- plan ----------------------------------------------------------------------------------
+
+    def set_plan(self, plan: PlanMessage, store: bool = True) -> None:
+        """Use ``plan`` when it is today's, keep it, publish it on ``plan/<day>``."""
+        if store and self.store is not None:
+            self.store.put_plan(plan)
+        with contextlib.suppress(Exception):
+            self.bus.publish(keys.plan(self.bus.prefix, plan.day), plan)
+        if plan.day == self.local_day() and self.cycle is not None:
+            self.cycle.plan = plan
+            self.plan_state, self.plan_note = "loaded", f"plan {plan.day}"
+            self._event("plan", "planner", f"plan of {plan.day} in force "
+                        f"({len(plan.p_dp_kw)} slots)")
+
+    def _load_today(self) -> None:
+        day = self.local_day()
+        self._day = day
+        plan = self.store.plan(day)
+        if plan is not None:
+            self.set_plan(plan, store=False)
+            return
+        self.cycle.plan = None
+        msg = f"no dispatch plan for {day}: holding the GCP with the BESS only"
+        log.warning(msg)
+        self._event("plan", "planner", msg)
+        self.plan_state, self.plan_note = "none", f"no plan for {day}"
+        if self.compute_plans:
+            self._start_planner(day)
+
+    def _start_planner(self, day: dt.date) -> None:
+        if self._planner is not None and not self._planner.done():
+            return
+        if self.cfg.path is None:
+            return
+        if day == self.local_day():
+            self.plan_state = "computing"
+        self._planner = asyncio.create_task(self._plan_job(day), name=f"planner-{day}")
+
+    async def _plan_job(self, day: dt.date) -> None:
+        log.info("computing the plan of %s in a separate process", day)
+        try:
+            plan = await compute_plan(self.cfg.path, self.cfg, day)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            log.error("no plan for %s: %s", day, exc)
+            self._event("plan", "planner", f"planning {day} failed: {exc}")
+            if day == self.local_day():
+                self.plan_state, self.plan_note = "failed", f"no plan for {day} ({exc})"
+            return
+        self.set_plan(plan)
+
+    def _plan_schedule(self) -> None:
+        """Day change and tomorrow's plan at ``dayahead.run_at`` (called every cycle)."""
+        now = self.clock.now()
+        if self.local_day(now) != self._day:
+            self._load_today()
+        if not self.compute_plans:
+            return
+        local = now.astimezone(self.cfg.tz)
+        tomorrow = local.date() + dt.timedelta(days=1)
+        if local.time() >= self.cfg.dayahead.run_at_time and self._tomorrow_done != tomorrow:
+            self._tomorrow_done = tomorrow
+            if self.store.plan(tomorrow) is None:
+                self._start_planner(tomorrow)
+
+    def _event(self, kind: str, component: str, reason: str) -> None:
+        if self.store is not None:
+            self.store.put_event(self.clock.now(), kind, component, reason)
+
+    # -- record ----------------------------------------------------------------------------------
+
+    def _record(self, res: CycleResult) -> None:
+        st = self.store
+        for sp in res.setpoints:
+            st.put_setpoint(sp)
+        st.put_stats(self.cycle.last_stats)
+        for ev in res.events:
+            st.put_event(ev.ts, ev.kind, ev.component, ev.reason)
+
+    def status_line(self, res: CycleResult | None) -> str:
+        if res is None:
+            return f"starting; {self.plan_note or 'plan pending'}"
+        mode = "mpc" if res.fallback_reason is None else f"fallback ({res.fallback_reason})"
+        gcp = res.snapshot.p_gcp_kw
+        ref = res.inputs.p_ref_kw
+        text = (f"cycle {self.cycle.counters['cycles']}: {mode}; "
+                f"GCP {'n/a' if gcp is None else f'{gcp:.1f}'} kW, ref "
+                f"{'n/a' if ref is None else f'{ref:.1f}'} kW; {self.plan_note}")
+        if res.snapshot.excluded:
+            text += f"; excluded {', '.join(sorted(res.snapshot.excluded))}"
+        return text
+
+    # -- signals ---------------------------------------------------------------------------------
+
+    def reload(self) -> bool:
+        """SIGHUP: re-read the config file; refuse an invalid one (keep the old)."""
+        path = self.cfg.path
+        if path is None:
+            log.error("reload: the configuration was not read from a file")
+            return False
+        try:
+            new = load_config(path)
+        except ConfigError as exc:
+            log.error("reload refused, keeping the running configuration: %s", exc)
+            self._event("config", "daemon", f"reload refused: {exc}")
+            self.notify(f"STATUS=reload refused: {len(exc.problems)} problem(s) in {path}")
+            return False
+        changed = [k for k in ("site", "grid", "resources", "devices", "bus")
+                   if getattr(new, k) != getattr(self.cfg, k)]
+        if changed:
+            log.warning("reload: %s changed; those take effect after a restart",
+                        ", ".join(changed))
+        self.cfg = new
+        self.cycle.reconfigure(new)
+        self._event("config", "daemon", "configuration reloaded"
+                    + (f" ({', '.join(changed)} need a restart)" if changed else ""))
+        log.info("configuration reloaded from %s", path)
+        self.notify(f"STATUS=configuration reloaded from {path}")
+        return True
+
+    # -- run -------------------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self.stop_event.set)
+        loop.add_signal_handler(signal.SIGHUP, self.reload)
+        try:
+            await self._main()
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+                loop.remove_signal_handler(sig)
+        return 0
+
+    async def _main(self) -> None:
+        cfg = self.cfg
+        self.store = Store(self.db_path, cfg.realtime.retention_days, now=self.clock.now)
+        self.bus = self._bus_given or open_site_bus(cfg.bus)
+        try:
+            cache = MeasurementCache(cfg, self.clock.now, float(cfg.dayahead.dt_s),
+                                     on_measurement=self.store.put_measurement)
+            controller = self.controller_factory(cfg) if self.controller_factory else None
+            self.cycle = Cycle(cfg, self.bus, cache, self.clock.now, controller,
+                               solve_timeout_s=self._timeout(), record=self._record)
+            sub = self.bus.subscribe(keys.all(self.bus.prefix, "meas"), cache.put,
+                                     expected=(BessMeasurement, EvcsMeasurement,
+                                               PmuMeasurement))
+            try:
+                self._start_drivers()
+                self._load_today()
+                await self._loop(cache)
+            finally:
+                await self._shutdown(sub)
+        finally:
+            if self._bus_given is None:
+                self.bus.close()
+            self.store.close()
+
+    def _start_drivers(self) -> None:
+        if self.cfg.realtime.drivers != "in_process":
+            log.info("attaching to drivers running as their own processes")
+            return
+        from evdispatch import drivers
+
+        for dev in self.cfg.devices:
+            drv = drivers.create(dev, self.bus, site_cfg=self.cfg, now=self.clock.now)
+            self.drivers.append(drv)
+            self.tasks.append(asyncio.create_task(drv.run(), name=f"driver-{dev.id}"))
+
+    async def _loop(self, cache: MeasurementCache) -> None:
+        t_start = self.clock.now()
+        self.notify(f"STATUS={self.status_line(None)}")
+        while not self.stop_event.is_set():
+            period = self.cfg.realtime.period_s
+            now = self.clock.now()
+            wait = period - (now.timestamp() % period)
+            if await self._sleep_or_stop(wait):
+                break
+            self._plan_schedule()
+            res = await self.cycle.run_once()
+            self._maybe_ready(res, t_start)
+            self.notify("WATCHDOG=1")
+            self.notify(f"STATUS={self.status_line(res)}")
+            if self.on_cycle is not None:
+                await self.on_cycle(res)
+
+    def _maybe_ready(self, res: CycleResult, t_start: dt.datetime) -> None:
+        if self.ready:
+            return
+        missing = [d for d in res.snapshot.excluded]
+        plan_settled = self.plan_state in ("loaded", "failed") or (
+            self.plan_state == "none" and not (self._planner and not self._planner.done()))
+        waited = (self.clock.now() - t_start).total_seconds()
+        if (not missing and plan_settled) or waited >= self.cfg.realtime.ready_timeout_s:
+            self.ready = True
+            if missing:
+                log.warning("ready without %s after %.0f s", ", ".join(missing), waited)
+            self.notify("READY=1")
+            self._event("daemon", "daemon", "ready" + (
+                f" (devices not answering: {', '.join(missing)})" if missing else ""))
+
+    async def _sleep_or_stop(self, seconds: float) -> bool:
+        """Sleep on the daemon's clock; True when a stop was asked meanwhile."""
+        sleeper = asyncio.ensure_future(self.clock.sleep(seconds))
+        stopper = asyncio.ensure_future(self.stop_event.wait())
+        try:
+            await asyncio.wait({sleeper, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in (sleeper, stopper):
+                t.cancel()
+            await asyncio.gather(sleeper, stopper, return_exceptions=True)
+        return self.stop_event.is_set()
+
+    async def _shutdown(self, sub) -> None:
+        """Safe set-points, then stop drivers, planner and subscriptions (hard limit 5 s)."""
+        self.notify("STOPPING=1")
+        killer = threading.Timer(STOP_DEADLINE_S, _hard_exit)
+        killer.daemon = True
+        killer.start()
+        try:
+            if self.cycle is not None:
+                snap = self.cycle.cache.snapshot(self.cfg.realtime.stale_after_s)
+                sent = self.cycle.envelope.safe_state(snap)
+                for sp in sent.setpoints:
+                    self.store.put_setpoint(sp)
+                self._event("daemon", "daemon", f"stopping: safe set-points sent to "
+                            f"{', '.join(sp.device for sp in sent.setpoints) or 'no device'}")
+                if self.drivers:  # let the in-process drivers write them before they stop
+                    await asyncio.sleep(0.3)
+            for drv in self.drivers:
+                drv.stop()
+            if self._planner is not None:
+                self._planner.cancel()
+            pending = self.tasks + ([self._planner] if self._planner else [])
+            if pending:
+                await asyncio.wait(pending, timeout=STOP_DEADLINE_S - 1.5)
+                for t in pending:
+                    t.cancel()
+                await asyncio.gather(*pending, return_exceptions=True)
+            sub.close()
+            if self.cycle is not None:
+                self.cycle.close()
+        finally:
+            killer.cancel()
+
+
+def _hard_exit() -> None:
+    log.error("shutdown took longer than %.0f s: exiting now", STOP_DEADLINE_S)
+    logging.shutdown()
+    os._exit(1)

@@ -1,0 +1,279 @@
+"""The safety envelope: the only path from a control decision to ``<prefix>/cmd/<device>``.
+
+The optimizer proposes; the envelope disposes. Every set-point is clamped, after the solver
+and before the bus, to what the device can and may do now:
+
+- BESS: the live charge/discharge limits of its last measurement, the converter's apparent
+  power (``s_kva`` of the config and the live ``s_max_kva``; active power first, reactive
+  power takes what is left), and its SoC window: the power is limited so that, held for the
+  whole validity of the set-point, the SoC stays inside ``[soc_min, soc_max]``.
+- EVCS: each plug's rating, 0 on a faulted plug, the station's total rating (all plugs
+  scaled down alike), no plug the config does not know.
+- A non-finite value becomes 0.
+- A device absent from the cycle's snapshot (stale, invalid, never seen) gets nothing: a
+  device is never written while it is failed; its own fail-safe takes over when the last
+  set-point lapses.
+
+Each set-point carries ``valid_until = now + validity_s`` (about two cycles) and is re-sent
+every cycle, so a dead controller leaves the devices at their fail-safe within a minute.
+Every clamp is reported as a :class:`Clamp` (the loop turns them into events).
+
+Sign convention: load convention (``p_kw > 0`` charges).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from evdispatch.bus import keys
+from evdispatch.messages import BessMeasurement, BessSetpoint, EvcsMeasurement, EvcsSetpoint
+
+#: Tolerance below which a clamp is not reported [kW].
+_EPS_KW = 1e-6
+
+
+@dataclass(frozen=True)
+class Clamp:
+    """One limit the envelope enforced on a proposed set-point.
+
+    Attributes
+    ----------
+    device : str
+        Device (and plug, ``EVCS1/CCS1``) whose value changed.
+    reason : str
+        The limit, e.g. ``"soc window (soc 0.899 >= soc_max 0.9)"``.
+    proposed, applied : float
+        Value before and after [kW] or [kvar].
+    """
+
+    device: str
+    reason: str
+    proposed: float
+    applied: float
+
+
+def _finite(x: Any) -> float | None:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def clamp_bess(p_kw: float, q_kvar: float, meas: BessMeasurement, res: Any,
+               horizon_s: float) -> tuple[float, float, list[Clamp]]:
+    """Limit a BESS set-point to the converter's live limits and SoC window.
+
+    Parameters
+    ----------
+    p_kw, q_kvar : float
+        Proposed active [kW] and reactive [kvar] power (load convention).
+    meas : BessMeasurement
+        The cycle's (valid) measurement of the converter.
+    res : config ``Bess``
+        ``e_kwh``, ``s_kva``, ``soc_min``, ``soc_max``.
+    horizon_s : float
+        Time the set-point may stay in force [s] (its validity): the SoC window must hold
+        over it.
+
+    Returns
+    -------
+    p_kw, q_kvar : float
+    clamps : list of Clamp
+    """
+    dev = res.id
+    clamps: list[Clamp] = []
+    p = _finite(p_kw)
+    q = _finite(q_kvar)
+    if p is None:
+        clamps.append(Clamp(dev, "non-finite active power", math.nan, 0.0))
+        p = 0.0
+    if q is None:
+        clamps.append(Clamp(f"{dev}/q", "non-finite reactive power", math.nan, 0.0))
+        q = 0.0
+    s_max = float(res.s_kva)
+    if meas.s_max_kva is not None:
+        s_max = min(s_max, float(meas.s_max_kva))
+    hi = s_max if meas.p_charge_max_kw is None else min(s_max, float(meas.p_charge_max_kw))
+    lo = -s_max if meas.p_discharge_max_kw is None else -min(s_max,
+                                                             float(meas.p_discharge_max_kw))
+    why_hi, why_lo = "live charge limit", "live discharge limit"
+    if meas.soc is not None and horizon_s > 0:
+        e_up_kwh = max(0.0, (res.soc_max - meas.soc) * res.e_kwh)
+        e_dn_kwh = max(0.0, (meas.soc - res.soc_min) * res.e_kwh)
+        p_up = e_up_kwh * 3600.0 / horizon_s
+        p_dn = e_dn_kwh * 3600.0 / horizon_s
+        if p_up < hi:
+            hi, why_hi = p_up, f"soc window (soc {meas.soc:.4f}, soc_max {res.soc_max})"
+        if -p_dn > lo:
+            lo, why_lo = -p_dn, f"soc window (soc {meas.soc:.4f}, soc_min {res.soc_min})"
+    if p > hi + _EPS_KW:
+        clamps.append(Clamp(dev, why_hi, p, hi))
+        p = hi
+    elif p < lo - _EPS_KW:
+        clamps.append(Clamp(dev, why_lo, p, lo))
+        p = lo
+    q_max = math.sqrt(max(0.0, s_max * s_max - p * p))
+    if abs(q) > q_max + _EPS_KW:
+        q_new = math.copysign(q_max, q)
+        clamps.append(Clamp(f"{dev}/q", "apparent power (active power first)", q, q_new))
+        q = q_new
+    return p, q, clamps
+
+
+def clamp_evcs(limits_kw: dict[str, float], meas: EvcsMeasurement,
+               station: Any) -> tuple[dict[str, float], list[Clamp]]:
+    """Limit the per-plug charging limits of one station.
+
+    Parameters
+    ----------
+    limits_kw : dict of str to float
+        Proposed limit per plug id [kW].
+    meas : EvcsMeasurement
+        The cycle's (valid) measurement of the station (plug states).
+    station : config ``Evcs``
+        ``plugs`` (ids, ``p_max_kw``) and the station's ``p_max_kw``.
+
+    Returns
+    -------
+    limits_kw : dict of str to float
+        One entry per configured plug that was proposed.
+    clamps : list of Clamp
+    """
+    rating = {p.id: float(p.p_max_kw) for p in station.plugs}
+    state = {p.plug: p for p in meas.plugs}
+    out: dict[str, float] = {}
+    clamps: list[Clamp] = []
+    for plug, value in limits_kw.items():
+        name = f"{station.id}/{plug}"
+        if plug not in rating:
+            clamps.append(Clamp(name, "unknown plug (not in the config)", _finite(value) or 0.0,
+                                0.0))
+            continue
+        v = _finite(value)
+        if v is None:
+            clamps.append(Clamp(name, "non-finite limit", math.nan, 0.0))
+            v = 0.0
+        st = state.get(plug)
+        if st is not None and st.status == "faulted" and v > 0:
+            clamps.append(Clamp(name, "plug faulted", v, 0.0))
+            v = 0.0
+        if v < 0:
+            clamps.append(Clamp(name, "negative limit", v, 0.0))
+            v = 0.0
+        if v > rating[plug] + _EPS_KW:
+            clamps.append(Clamp(name, f"plug rating {rating[plug]:g} kW", v, rating[plug]))
+            v = rating[plug]
+        out[plug] = v
+    total = sum(out.values())
+    if total > station.p_max_kw + _EPS_KW:
+        scale = station.p_max_kw / total
+        for plug in out:
+            new = out[plug] * scale
+            clamps.append(Clamp(f"{station.id}/{plug}",
+                                f"station rating {station.p_max_kw:g} kW", out[plug], new))
+            out[plug] = new
+    return out, clamps
+
+
+@dataclass
+class Sent:
+    """What the envelope put on the bus in one call."""
+
+    setpoints: list = field(default_factory=list)
+    clamps: list[Clamp] = field(default_factory=list)
+    skipped: dict[str, str] = field(default_factory=dict)
+
+
+class SafetyEnvelope:
+    """Clamp and publish set-points; nothing else in the controller writes ``cmd/``.
+
+    Parameters
+    ----------
+    cfg : SiteConfig
+    publish : callable
+        ``publish(key, message)`` (``Bus.publish``).
+    now : callable
+        Controller clock (aware UTC).
+    validity_s : float
+        Validity of each set-point [s] (about two cycles).
+    prefix : str
+        Site prefix of the bus keys.
+    """
+
+    def __init__(self, cfg, publish: Callable[[str, Any], None],
+                 now: Callable[[], dt.datetime], validity_s: float, prefix: str):
+        self.cfg = cfg
+        self._publish = publish
+        self.now = now
+        self.validity_s = float(validity_s)
+        self.prefix = prefix
+        self._bess = {b.id: b for b in cfg.resources.bess}
+        self._evcs = {e.id: e for e in cfg.resources.evcs}
+        self._seq = 0
+        #: Last set-point sent per device.
+        self.last: dict[str, Any] = {}
+
+    def send(self, bess_kw: dict[str, tuple[float, float]],
+             evcs_kw: dict[str, dict[str, float]], snapshot) -> Sent:
+        """Clamp and publish.
+
+        Parameters
+        ----------
+        bess_kw : dict of str to (float, float)
+            Proposed ``(p_kw, q_kvar)`` per BESS id.
+        evcs_kw : dict of str to dict
+            Proposed plug limits [kW] per station id.
+        snapshot : Snapshot
+            The cycle's frozen inputs; only its fresh devices are written.
+        """
+        out = Sent()
+        now = self.now()
+        until = now + dt.timedelta(seconds=self.validity_s)
+        for dev, (p, q) in bess_kw.items():
+            meas = snapshot.bess.get(dev)
+            res = self._bess.get(dev)
+            if res is None:
+                out.skipped[dev] = "not a BESS of the config"
+                continue
+            if meas is None:
+                out.skipped[dev] = snapshot.excluded.get(dev, "no fresh measurement")
+                continue
+            p, q, clamps = clamp_bess(p, q, meas, res, self.validity_s)
+            out.clamps += clamps
+            self._put(out, BessSetpoint(device=dev, p_kw=p, q_kvar=q, valid_until=until,
+                                        ts=now, seq=self._next()))
+        for dev, limits in evcs_kw.items():
+            meas = snapshot.evcs.get(dev)
+            station = self._evcs.get(dev)
+            if station is None:
+                out.skipped[dev] = "not an EVCS of the config"
+                continue
+            if meas is None:
+                out.skipped[dev] = snapshot.excluded.get(dev, "no fresh measurement")
+                continue
+            limits, clamps = clamp_evcs(limits, meas, station)
+            out.clamps += clamps
+            if limits:
+                self._put(out, EvcsSetpoint(device=dev, limits_kw=limits, valid_until=until,
+                                            ts=now, seq=self._next()))
+        return out
+
+    def safe_state(self, snapshot) -> Sent:
+        """BESS at 0 kW / 0 kvar and every EV limit at 0 kW (shutdown), through the clamps."""
+        bess = {b: (0.0, 0.0) for b in self._bess}
+        evcs = {e.id: {p.id: 0.0 for p in e.plugs} for e in self._evcs.values()}
+        return self.send(bess, evcs, snapshot)
+
+    def _next(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def _put(self, out: Sent, sp) -> None:
+        self._publish(keys.cmd(self.prefix, sp.device), sp)
+        self.last[sp.device] = sp
+        out.setpoints.append(sp)
