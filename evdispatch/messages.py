@@ -331,6 +331,16 @@ class GridState(_Message):
         System frequency [Hz].
     measured_at : datetime or None
         Time of the measurements the estimate is built from (aware UTC).
+    residual : float or None
+        Weighted sum of squared residuals of the estimate [-].
+    dof : int or None
+        Its degrees of freedom (measurement rows minus states).
+    observable : bool or None
+        Whether the measurements kept determine every bus voltage.
+    removed : list of str
+        Channels removed as bad data (``"<device or bus>:<channel>"``).
+    detail : str
+        Why the estimate is not valid, or empty.
     """
 
     kind: Literal["grid.state"] = "grid.state"
@@ -342,6 +352,11 @@ class GridState(_Message):
     q_gcp_kvar: float | None = None
     f_hz: float | None = None
     measured_at: AwareDatetime | None = None
+    residual: NonNeg | None = None
+    dof: int | None = None
+    observable: bool | None = None
+    removed: list[str] = []
+    detail: str = ""
 
     @model_validator(mode="after")
     def _lengths(self):
