@@ -158,7 +158,7 @@ class Daemon:
     compute_plans : bool
         Compute a missing plan of today and tomorrow's at ``dayahead.run_at``.
     controller_factory : callable, optional
-        ``factory(cfg) -> Controller`` (the MPC); None: the fallback only.
+        ``factory(cfg, bus) -> Controller`` (the MPC); None: the fallback only.
     solve_timeout_s : float or None
         Override of ``realtime.solve_timeout_s`` (None in lock-step: wait for the solve).
     on_cycle : callable, optional
@@ -347,7 +347,8 @@ class Daemon:
         try:
             cache = MeasurementCache(cfg, self.clock.now, float(cfg.dayahead.dt_s),
                                      on_measurement=self.store.put_measurement)
-            controller = self.controller_factory(cfg) if self.controller_factory else None
+            controller = (self.controller_factory(cfg, self.bus) if self.controller_factory
+                          else None)
             self.cycle = Cycle(cfg, self.bus, cache, self.clock.now, controller,
                                solve_timeout_s=self._timeout(), record=self._record)
             sub = self.bus.subscribe(keys.all(self.bus.prefix, "meas"), cache.put,

@@ -94,7 +94,7 @@ def run(args) -> int:
 def _mpc_factory():
     """The MPC adapter when the real-time math is installed, else None (fallback only)."""
     try:
-        from evdispatch.controller.realtime.adapter import mpc_controller
+        from evdispatch.controller.realtime.loop import mpc_controller
     except ImportError:
         return None
     return mpc_controller

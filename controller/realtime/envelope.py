@@ -111,16 +111,20 @@ def clamp_bess(p_kw: float, q_kvar: float, meas: BessMeasurement, res: Any,
             hi, why_hi = p_up, f"soc window (soc {meas.soc:.4f}, soc_max {res.soc_max})"
         if -p_dn > lo:
             lo, why_lo = -p_dn, f"soc window (soc {meas.soc:.4f}, soc_min {res.soc_min})"
-    if p > hi + _EPS_KW:
-        clamps.append(Clamp(dev, why_hi, p, hi))
+    # Clamp exactly; report only changes above the tolerance.
+    if p > hi:
+        if p > hi + _EPS_KW:
+            clamps.append(Clamp(dev, why_hi, p, hi))
         p = hi
-    elif p < lo - _EPS_KW:
-        clamps.append(Clamp(dev, why_lo, p, lo))
+    elif p < lo:
+        if p < lo - _EPS_KW:
+            clamps.append(Clamp(dev, why_lo, p, lo))
         p = lo
     q_max = math.sqrt(max(0.0, s_max * s_max - p * p))
-    if abs(q) > q_max + _EPS_KW:
+    if abs(q) > q_max:
         q_new = math.copysign(q_max, q)
-        clamps.append(Clamp(f"{dev}/q", "apparent power (active power first)", q, q_new))
+        if abs(q) > q_max + _EPS_KW:
+            clamps.append(Clamp(f"{dev}/q", "apparent power (active power first)", q, q_new))
         q = q_new
     return p, q, clamps
 
@@ -165,12 +169,14 @@ def clamp_evcs(limits_kw: dict[str, float], meas: EvcsMeasurement,
         if v < 0:
             clamps.append(Clamp(name, "negative limit", v, 0.0))
             v = 0.0
-        if v > rating[plug] + _EPS_KW:
-            clamps.append(Clamp(name, f"plug rating {rating[plug]:g} kW", v, rating[plug]))
+        if v > rating[plug]:
+            if v > rating[plug] + _EPS_KW:
+                clamps.append(Clamp(name, f"plug rating {rating[plug]:g} kW", v,
+                                    rating[plug]))
             v = rating[plug]
         out[plug] = v
     total = sum(out.values())
-    if total > station.p_max_kw + _EPS_KW:
+    if total > station.p_max_kw:
         scale = station.p_max_kw / total
         for plug in out:
             new = out[plug] * scale

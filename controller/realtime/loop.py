@@ -414,6 +414,7 @@ class Cycle:
         self._seq = 0
         self.counters = {"cycles": 0, "fallbacks": 0, "clamps": 0}
         self.last: CycleResult | None = None
+        self._last_reason: str | None = None
 
     def reconfigure(self, cfg) -> None:
         """Take a reloaded configuration (period, staleness, gain, validity)."""
@@ -477,8 +478,14 @@ class Cycle:
         self.counters["cycles"] += 1
         self._publish_stats(snap.t, name, decision, solve_s, reason)
         for ev in events:
-            (log.warning if ev.kind == "fallback" else log.info)(
-                "%s %s: %s", ev.kind, ev.component, ev.reason)
+            # The log says when the fallback starts or its reason changes (the store has all).
+            if ev.kind == "fallback" and ev.reason != self._last_reason:
+                log.warning("%s %s: %s", ev.kind, ev.component, ev.reason)
+            elif ev.kind != "fallback":
+                log.info("%s %s: %s", ev.kind, ev.component, ev.reason)
+        if reason is None and self._last_reason is not None:
+            log.warning("MPC back in control")
+        self._last_reason = reason
         result = CycleResult(snap.t, snap, inputs, name, reason, decision, sent.setpoints,
                              events, solve_s)
         self.last = result
@@ -537,3 +544,121 @@ def _num(x) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) else None
+
+
+# --------------------------------------------------------------------------- the MPC adapter
+
+
+_CONNECTED = ("preparing", "charging", "suspended")
+
+
+class MpcController:
+    """The cycle's :class:`Controller` around :class:`~evdispatch.controller.realtime.mpc.Mpc`.
+
+    Builds :class:`~evdispatch.controller.realtime.types.MpcInputs` from the cycle's
+    snapshot (stale devices as None), the grid estimate of the PMUs when the estimator can
+    make one, and turns the :class:`MpcDecision` into a :class:`Decision`.
+
+    Parameters
+    ----------
+    cfg : SiteConfig
+    mpc : Mpc, optional
+        Built from ``cfg`` when not given.
+    estimator : GridEstimator or None, optional
+        Built from ``cfg`` when not given; an estimate that fails leaves ``grid`` None.
+    publish_state : callable, optional
+        ``publish_state(GridState)`` for every estimate (``state/grid``).
+    """
+
+    name = "mpc"
+
+    def __init__(self, cfg, mpc=None, estimator: Any = "default", publish_state=None):
+        from evdispatch.controller.realtime.mpc import Mpc
+
+        self.cfg = cfg
+        self.mpc = mpc if mpc is not None else Mpc(cfg)
+        if estimator == "default":
+            from evdispatch.controller.realtime.estimator import GridEstimator
+
+            estimator = GridEstimator(cfg)
+        self.estimator = estimator
+        self.publish_state = publish_state
+        self._bus_of_pmu = {d.id: d.bus for d in cfg.devices if d.driver == "pmu_c37118"}
+        self._seq = 0
+
+    def mpc_inputs(self, inputs: CycleInputs):
+        """The :class:`MpcInputs` of one cycle."""
+        from evdispatch.controller.realtime.types import (
+            BessInput,
+            MpcInputs,
+            PlanView,
+            PlugInput,
+            plug_key,
+        )
+
+        snap = inputs.snapshot
+        bess = {}
+        for b in self.cfg.resources.bess:
+            m = snap.bess.get(b.id)
+            bess[b.id] = None if m is None or m.soc is None else BessInput(
+                soc=m.soc, p_kw=m.p_kw or 0.0, q_kvar=m.q_kvar or 0.0,
+                p_charge_max_kw=m.p_charge_max_kw, p_discharge_max_kw=m.p_discharge_max_kw,
+                s_max_kva=m.s_max_kva)
+        plugs = {}
+        for st in self.cfg.resources.evcs:
+            m = snap.evcs.get(st.id)
+            states = {} if m is None else {p.plug: p for p in m.plugs}
+            for p in st.plugs:
+                key = plug_key(st.id, p.id)
+                s = states.get(p.id)
+                if m is None:
+                    plugs[key] = None
+                elif s is None:
+                    plugs[key] = PlugInput(connected=False)
+                else:
+                    plugs[key] = PlugInput(
+                        connected=s.status in _CONNECTED, p_kw=max(0.0, s.p_kw or 0.0),
+                        limit_kw=s.limit_kw, departure=s.departure, e_ev_kwh=s.e_ev_kwh,
+                        soc=s.soc, soc_target=s.soc_target, p_ev_max_kw=s.p_ev_max_kw)
+        grid = None
+        if self.estimator is not None and snap.pmu:
+            pmu = {self._bus_of_pmu[d]: m for d, m in snap.pmu.items() if d in self._bus_of_pmu}
+            try:
+                est = self.estimator.estimate(pmu, t=snap.t)
+            except Exception as exc:  # no estimate: the MPC linearizes without it
+                log.debug("state estimate failed: %s", exc)
+                est = None
+            if est is not None:
+                self._seq += 1
+                if self.publish_state is not None:
+                    self.publish_state(est.to_message(seq=self._seq, ts=snap.t))
+                grid = est if est.valid else None
+        return MpcInputs(t=snap.t, plan=PlanView.from_message(inputs.plan),
+                         e_slot_kwh=inputs.e_slot_kwh, bess=bess, plugs=plugs, grid=grid)
+
+    def solve(self, inputs: CycleInputs) -> Decision:
+        dec = self.mpc.step(self.mpc_inputs(inputs))
+        s = dec.stats
+        stats = {"solver": s.solver, "iterations": s.iterations, "objective": s.objective,
+                 "n_var": s.n_var, "n_con": s.n_con, "solve_s": s.solve_ms / 1000.0,
+                 "detail": dec.detail + (f"; softened: {','.join(s.softened)}"
+                                         if s.softened else "")}
+        if not dec.ok:
+            return Decision(status=f"{dec.status}:{s.status} {dec.detail}".strip(),
+                            stats=stats)
+        bess = {b: (float(p), float(q)) for b, (p, q) in dec.bess.items()}
+        evcs = {st: {p: float(v) for p, v in lim.items()} for st, lim in dec.limits_kw.items()}
+        return Decision(bess, evcs, "ok", stats)
+
+
+def mpc_controller(cfg, bus=None) -> MpcController:
+    """Factory of the daemon's controller: the MPC with the state estimator, publishing each
+    estimate on ``state/grid`` when a bus is given."""
+    publish = None
+    if bus is not None:
+        key = keys.grid_state(bus.prefix)
+
+        def publish(msg):
+            bus.publish(key, msg)
+
+    return MpcController(cfg, publish_state=publish)

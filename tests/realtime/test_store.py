@@ -1,0 +1,110 @@
+"""The SQLite store: WAL mode, what it keeps, retention, and a SIGKILL in the middle."""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from evdispatch.controller.store import Store
+from evdispatch.messages import BessMeasurement, BessSetpoint, PlanMessage, SolverStats
+
+T0 = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)
+
+
+def test_plan_roundtrip_and_wal_mode(tmp_path):
+    path = tmp_path / "s.db"
+    plan = PlanMessage(site="t", day=dt.date(2016, 6, 16), t0=T0, dt_s=300,
+                       p_dp_kw=[1.0, 2.5, -3.0], p_bess_kw={"BESS1": [0.0, 1.0, 2.0]})
+    with Store(path) as st:
+        assert st.plan(plan.day) is None
+        st.put_plan(plan)
+        st.put_plan(plan.model_copy(update={"p_dp_kw": [4.0, 5.0, 6.0]}))  # replaces
+        assert st.flush()
+        got = st.plan(plan.day)
+    assert got.p_dp_kw == [4.0, 5.0, 6.0] and got.p_bess_kw == plan.p_bess_kw
+    con = sqlite3.connect(path)
+    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert con.execute("SELECT count(*) FROM plans").fetchone()[0] == 1
+    con.close()
+
+
+def test_measurements_once_per_second_and_everything_else_kept(tmp_path):
+    with Store(tmp_path / "s.db", now=lambda: T0) as st:
+        for k in range(30):  # 10 Hz for 3 s
+            t = T0 + dt.timedelta(seconds=k / 10)
+            st.put_measurement(BessMeasurement(device="BESS1", valid=True, soc=0.5, ts=t))
+            st.put_measurement(BessMeasurement(device="BESS2", valid=False, ts=t))
+        st.put_setpoint(BessSetpoint(device="BESS1", p_kw=3.0, valid_until=T0, ts=T0))
+        st.put_stats(SolverStats(component="mpc", solver="osqp", status="ok", solve_s=0.01,
+                                 ts=T0))
+        st.put_event(T0, "fallback", "mpc", "solve late")
+        assert st.flush()
+        meas = st.rows("measurements")
+        assert sorted((r[2], r[0] - T0.timestamp()) for r in meas) == [
+            ("BESS1", 0.0), ("BESS1", 1.0), ("BESS1", 2.0),
+            ("BESS2", 0.0), ("BESS2", 1.0), ("BESS2", 2.0)]
+        assert len(st.rows("setpoints")) == 1
+        assert st.rows("solver_stats")[0][3:6] == ("ok", 0.01, 0)
+        assert st.rows("events")[0][2:] == ("fallback", "mpc", "solve late")
+        with pytest.raises(ValueError):
+            st.rows("sqlite_master")
+
+
+def test_retention_prunes_old_rows_on_the_store_clock(tmp_path):
+    now = T0 + dt.timedelta(days=10)
+    path = tmp_path / "s.db"
+    with Store(path, retention_days=7, now=lambda: T0) as st:  # nothing old yet
+        for days in (0, 5, 9):
+            st.put_event(T0 + dt.timedelta(days=days), "x", "c", str(days))
+        assert st.flush()
+    with Store(path, retention_days=7, now=lambda: now) as st:  # the writer prunes at start
+        st.put_event(now, "x", "c", "10")
+        assert st.flush()
+        assert sorted(r[4] for r in st.rows("events")) == ["10", "5", "9"]
+
+
+_WRITER = textwrap.dedent("""
+    import datetime as dt, sys
+    from evdispatch.controller.store import Store
+    st = Store(sys.argv[1])
+    t0 = dt.datetime.now(dt.UTC)
+    i = 0
+    while True:
+        st.put_event(t0 + dt.timedelta(seconds=i), "n", "writer", str(i))
+        if i == 500:
+            st.flush()
+            print("flushed", flush=True)
+        i += 1
+""")
+
+
+def test_sigkill_leaves_a_consistent_database(tmp_path):
+    path = tmp_path / "s.db"
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "flushed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(30)
+        proc.stdout.close()
+    assert proc.returncode == -signal.SIGKILL
+    con = sqlite3.connect(path)
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    values = sorted(int(r[0]) for r in con.execute("SELECT reason FROM events"))
+    con.close()
+    # Everything committed before the kill is there, as one unbroken prefix: a commit is
+    # atomic, nothing half-written.
+    assert len(values) >= 501
+    assert values == list(range(len(values)))
+    with Store(path) as st:  # the next start opens it and writes on
+        st.put_event(dt.datetime.now(dt.UTC), "restart", "writer", "again")
+        assert st.flush()
+        assert len(st.rows("events")) == len(values) + 1
