@@ -1,26 +1,82 @@
-"""Real-time MPC: tracks the dispatch plan's 5-min energy with the BESS and EV chargers.
+r"""Real-time MPC: tracks the dispatch plan's 5-min energy with the BESS and EV chargers.
 
-Interface (the implementation follows in this module):
+``Mpc(cfg)`` is built once per configuration: network, variable and constraint layout and
+the sparsity pattern of the QP. ``Mpc.step(MpcInputs) -> MpcDecision`` linearizes the grid
+at the estimated state, writes the new data into the same pattern (OSQP ``update``) and
+re-solves warm-started. ``step`` never raises on a solver failure: a failed, infeasible or
+timed-out solve comes back as ``status != "ok"`` with no set-points, so the loop can take
+its fallback.
 
-``Mpc(cfg, net=None, options=MpcOptions())`` is built once per configuration (network,
-sensitivities layout, OSQP problem); ``Mpc.step(MpcInputs) -> MpcDecision`` updates the
-problem data and re-solves warm-started. ``step`` never raises on a solver failure: a
-failed, infeasible or timed-out solve comes back as ``MpcDecision.status != "ok"`` so the
-loop can take its fallback.
+Time grid
+---------
+From now to the end of the current plan slot, fine steps of ``period_s`` (the last one
+shorter; unused fine steps have length 0 and carry no energy), then one coarse step per
+following plan slot until ``horizon_s`` is covered. With ``period_s = 30``, a 300-s plan
+and a 3600-s horizon: 10 fine + 12 coarse steps, a fixed layout for every cycle.
+
+Model (load convention; per step k of length ``dt_k``)
+-----------------------------------------------------
+- Decisions: BESS ``p_b,k``, ``q_b,k``; EV limits ``u_e,k`` (a plug's limit = the power the
+  EV draws once it follows it); GCP ``p_k``, ``q_k``; BESS SoC at the step end; per plan
+  slot j the tracking error ``d_j`` [kWh]; per plug the EV shortfalls [kWh].
+- Charger actuation lag (IEC 61851: PWM updated at most every 5 s, then the EV's own
+  response): in the first step the EV keeps its metered power for ``ev_lag_s``, so its mean
+  power is ``(lag p_meas + (dt_0 - lag) u_0) / dt_0``; a plug whose EV leaves inside a step
+  counts that step's fraction before departure.
+- LOPF at the estimated state (:func:`evdispatch.controller.grid.lopf.linearize` at the
+  estimated bus injections): ``y_k = y0 + A (x_k - x0)`` for the bus voltages, branch
+  currents and GCP power, with ``x_k`` the forecast uncontrollable injections (their change
+  from now, added to the estimated state) plus the controllable ones. Hard limits:
+  ``v_min <= |E| <= v_max``, ``|I| <= ampacity``, GCP and BESS apparent power inside
+  inscribed polygons of their circles.
+- Tracking: slot 0: ``e_slot + sum_fine p_k dt_k - E_dp,0 = d_0`` (what has already flowed
+  counts); later slots ``p_k dt - E_dp,j = d_j``.
+- BESS: ``soc_k = soc_{k-1} + p_k dt_k / E`` inside its window (widened to include the
+  present SoC so that a battery outside it is feasible and may only move back), live power
+  limits, and a soft terminal SoC toward the plan's trajectory at the horizon end.
+- EVs: energy need from the session (target SoC or energy; a default where the session
+  does not say) by the departure (a default dwell after arrival where unknown). Within the
+  horizon the EV must get what it could no longer get after the horizon ("must" shortfall)
+  and its pro-rata share of the need ("fair" shortfall, per unit of its need so that the
+  EVs share a shortage in proportion to their needs); the change of the limit from step to
+  step is penalized. Plug, EV and station ratings are bounds.
+
+Softening order
+---------------
+Grid limits are never softened (if they cannot be met the solve is infeasible and
+reported as failed). Everything else is a penalty, lightest first: the terminal SoC
+preference, the tracking error (``w_track``), the EVs' fair share (``w_ev_fair``), the
+EVs' must-have energy (``w_ev_must``), so tracking gives way first and EV service last.
 """
 
 from __future__ import annotations
 
+import datetime as dt
+import math
+import time
 from dataclasses import dataclass
 
-from evdispatch.controller.realtime.types import MpcDecision, MpcInputs
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from evdispatch.controller.grid import lopf
+from evdispatch.controller.grid.network import Network, build_network
+from evdispatch.controller.realtime.types import (
+    MpcDecision,
+    MpcInputs,
+    MpcStats,
+    PlugInput,
+    plug_key,
+)
+from evdispatch.errors import ConvergenceError
 
 __all__ = ["Mpc", "MpcOptions"]
 
 
 @dataclass(frozen=True)
 class MpcOptions:
-    """Settings of the MPC (defaults from the config's ``realtime`` block where given).
+    """Settings of the MPC.
 
     Attributes
     ----------
@@ -28,30 +84,650 @@ class MpcOptions:
         MPC period = length of the fine steps [s] (``realtime.period_s``).
     horizon_s : float
         Prediction horizon [s] (``realtime.horizon_s``).
+    slot_s : float
+        Plan slot length [s] (``dayahead.dt_s``).
     ev_lag_s : float
         Actuation lag of a charger: time before an EV follows a new limit [s] (IEC 61851
-        PWM update at most every 5 s plus the EV's own response).
+        PWM update at most every 5 s plus the EV's own response, ~5 s).
     default_dwell_s : float
         Assumed stay of an EV whose departure is unknown, from its arrival [s].
+    default_e_need_kwh : float
+        Energy assumed wanted by an EV whose session gives neither target SoC nor energy.
     time_limit_s : float
         OSQP time limit; a solve that hits it is reported as ``timeout`` [s].
+    w_track : float
+        Weight of the squared slot-energy tracking error [1/kWh^2].
+    w_terminal : float
+        Weight of the squared terminal BESS energy deviation from the plan [1/kWh^2].
+    w_ev_must, w_ev_fair : float
+        Weights of the squared EV shortfalls divided by the need [1/kWh].
+    w_ev_must_lin : float
+        Linear (exact-penalty) weight of the must-have shortfall [1/kWh]: EV service wins
+        over tracking while the tracking error is below ``w_ev_must_lin / (2 w_track)``
+        kWh, at no cost in solver conditioning (a large quadratic weight slows ADMM).
+    w_ev_var : float
+        Weight of the squared change of an EV limit between steps, per plug rating^2 [-].
+    w_bess_p, w_bess_q : float
+        Regularization of the BESS active / reactive energy [1/(kW^2 h)].
+    w_bess_var : float
+        Weight of the squared change of the BESS power between the fine steps of the
+        current slot [1/kW^2] (a steady set-point over the slot's remainder).
+    polygon_sides : int
+        Sides of the inscribed polygons of the apparent-power circles.
+    eps_abs, eps_rel : float
+        OSQP tolerances.
+    max_iter : int
+        OSQP iteration limit (reported as ``failed`` when hit).
     """
 
     period_s: float = 30.0
     horizon_s: float = 3600.0
+    slot_s: float = 300.0
     ev_lag_s: float = 10.0
     default_dwell_s: float = 4 * 3600.0
-    time_limit_s: float = 0.5
+    default_e_need_kwh: float = 20.0
+    time_limit_s: float = 1.0
+    w_track: float = 1.0
+    w_terminal: float = 0.01
+    w_ev_must: float = 10.0
+    w_ev_must_lin: float = 20.0
+    w_ev_fair: float = 0.3
+    w_ev_var: float = 0.02
+    w_bess_p: float = 1e-4
+    w_bess_var: float = 1e-2
+    w_bess_q: float = 1e-4
+    polygon_sides: int = 8
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
+    max_iter: int = 20000
+
+    @classmethod
+    def from_config(cls, cfg, **overrides) -> MpcOptions:
+        """Options from the config's ``realtime`` and ``dayahead`` blocks."""
+        base = {"period_s": float(cfg.realtime.period_s),
+                "horizon_s": float(cfg.realtime.horizon_s),
+                "slot_s": float(cfg.dayahead.dt_s)}
+        base.update(overrides)
+        return cls(**base)
+
+
+class _Entries:
+    """Sparse entries in a fixed emission order (the pattern), values refreshed per step."""
+
+    def __init__(self):
+        self.r: list[np.ndarray] = []
+        self.c: list[np.ndarray] = []
+        self.v: list[np.ndarray] = []
+
+    def add(self, rows, cols, vals):
+        rows, cols, vals = np.broadcast_arrays(np.atleast_1d(rows), np.atleast_1d(cols),
+                                               np.atleast_1d(np.asarray(vals, float)))
+        self.r.append(rows.ravel())
+        self.c.append(cols.ravel())
+        self.v.append(vals.ravel())
+
+    def arrays(self):
+        return (np.concatenate(self.r).astype(np.int64), np.concatenate(self.c).astype(np.int64),
+                np.concatenate(self.v))
+
+
+class _Pattern:
+    """CSC matrix with a fixed pattern; ``data(vals)`` orders new values as its ``data``."""
+
+    def __init__(self, rows, cols, shape):
+        key = rows * shape[1] + cols
+        if np.unique(key).size != key.size:
+            raise ValueError("duplicate entries in the QP pattern")
+        probe = sp.csc_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)),
+                              shape=shape)
+        probe.sort_indices()
+        self.perm = probe.data.astype(np.int64) - 1
+        self.shape = shape
+        self.indices = probe.indices.copy()
+        self.indptr = probe.indptr.copy()
+
+    def data(self, vals: np.ndarray) -> np.ndarray:
+        return np.asarray(vals, float)[self.perm]
+
+    def matrix(self, vals: np.ndarray) -> sp.csc_matrix:
+        return sp.csc_matrix((self.data(vals), self.indices.copy(), self.indptr.copy()),
+                             shape=self.shape)
 
 
 class Mpc:
-    """The real-time MPC of one site, built once and re-solved every cycle."""
+    """The real-time MPC of one site, built once and re-solved every cycle.
 
-    def __init__(self, cfg, net=None, options: MpcOptions | None = None):
+    Parameters
+    ----------
+    cfg : SiteConfig
+    net : Network, optional
+        Default ``build_network(cfg)``.
+    options : MpcOptions, optional
+        Default :meth:`MpcOptions.from_config`.
+    """
+
+    def __init__(self, cfg, net: Network | None = None, options: MpcOptions | None = None):
         self.cfg = cfg
-        self.options = options or MpcOptions(period_s=cfg.realtime.period_s,
-                                             horizon_s=cfg.realtime.horizon_s)
+        self.net = net if net is not None else build_network(cfg)
+        self.options = options or MpcOptions.from_config(cfg)
+        o = self.options
+        self.bess = list(cfg.resources.bess)
+        self.stations = list(cfg.resources.evcs)
+        self.plugs = [(st, pl) for st in self.stations for pl in st.plugs]
+        self.plug_keys = [plug_key(st.id, pl.id) for st, pl in self.plugs]
+        self.n_fine = max(1, math.ceil(o.slot_s / o.period_s - 1e-9))
+        self.n_coarse = max(0, math.ceil(o.horizon_s / o.slot_s - 1e-9))
+        self.n_steps = self.n_fine + self.n_coarse
+        self.n_slots = 1 + self.n_coarse
+        lim = cfg.grid.limits
+        self.v_min_pu, self.v_max_pu = float(lim.v_min_pu), float(lim.v_max_pu)
+        self.gcp_s_max_kva = float(lim.gcp_s_max_kva)
+        n_sides = o.polygon_sides
+        ang = 2 * np.pi * np.arange(n_sides) / n_sides
+        self._cos, self._sin = np.cos(ang), np.sin(ang)
+        self._shrink = math.cos(math.pi / n_sides)
+        pq_pos = {int(b): j for j, b in enumerate(self.net.pq)}
+        m = len(self.net.pq)
 
-    def step(self, inputs: MpcInputs) -> MpcDecision:
-        """Solve one MPC step; see the module docstring."""
-        raise NotImplementedError
+        def cols(rid):
+            k = self.net.resource_bus[rid]
+            if k not in pq_pos:
+                raise ValueError(f"resource {rid} is at the slack bus: not supported by the MPC")
+            return pq_pos[k], m + pq_pos[k]
+
+        self._bess_cols = [cols(b.id) for b in self.bess]
+        self._plug_cols = [cols(st.id)[0] for st, _ in self.plugs]
+        #: energy rows [kWh] are multiplied by this so that their coefficients are ~1
+        self._row_scale = 3600.0 / o.slot_s
+        self._v_rows = np.array([i for i in range(self.net.n_bus) if i != self.net.slack])
+        self._layout()
+        # candidates for "the previous step" of step k (the first coarse step follows the
+        # last USED fine step, which depends on the time in the slot)
+        pk, pj = [], []
+        for k in range(1, self.n_steps):
+            cands = range(self.n_fine) if k == self.n_fine else [k - 1]
+            pk += [k] * len(cands)
+            pj += list(cands)
+        self._prev_k, self._prev_j = np.array(pk, dtype=np.int64), np.array(pj, dtype=np.int64)
+        self._solver = None
+        self._have_solution = False
+        data = self._dummy_data()
+        r, c, _ = self._assemble_a(data).arrays()
+        self.a_pattern = _Pattern(r, c, (self.n_con, self.n_var))
+        r, c, _ = self._assemble_p(data).arrays()
+        self.p_pattern = _Pattern(r, c, (self.n_var, self.n_var))
+        self.last_problem = None
+
+    # ------------------------------------------------------------------ layout
+
+    def _layout(self):
+        K, nb, ne = self.n_steps, len(self.bess), len(self.plugs)
+        nxt = iter(range(10**9))
+
+        def block(*shape):
+            size = int(np.prod(shape)) if shape else 1
+            return np.array([next(nxt) for _ in range(size)], dtype=np.int64).reshape(shape)
+
+        self.i_pb = block(nb, K)
+        self.i_qb = block(nb, K)
+        self.i_u = block(ne, K)
+        self.i_pg = block(K)
+        self.i_qg = block(K)
+        self.i_soc = block(nb, K)  # stored energy at the step end [kWh]
+        self.i_d = block(self.n_slots)
+        self.i_sm = block(ne)
+        self.i_sf = block(ne)
+        self.n_var = next(nxt)
+        rows = iter(range(10**9))
+        nv, nbr, ns = len(self._v_rows), self.net.n_branch, len(self._cos)
+        n_st = len(self.stations)
+        self.r_box = np.arange(self.n_var)
+        for _ in range(self.n_var):
+            next(rows)
+        self.r_pg = np.array([next(rows) for _ in range(K)])
+        self.r_qg = np.array([next(rows) for _ in range(K)])
+        self.r_v = np.array([next(rows) for _ in range(K * nv)]).reshape(K, nv)
+        self.r_i = np.array([next(rows) for _ in range(K * nbr)]).reshape(K, nbr)
+        self.r_gpoly = np.array([next(rows) for _ in range(K * ns)]).reshape(K, ns)
+        self.r_bpoly = np.array([next(rows) for _ in range(nb * K * ns)]).reshape(nb, K, ns)
+        self.r_soc = np.array([next(rows) for _ in range(nb * K)]).reshape(nb, K)
+        self.r_st = np.array([next(rows) for _ in range(n_st * K)]).reshape(n_st, K)
+        self.r_trk = np.array([next(rows) for _ in range(self.n_slots)])
+        self.r_em = np.array([next(rows) for _ in range(ne)])
+        self.r_ef = np.array([next(rows) for _ in range(ne)])
+        self.n_con = next(rows)
+
+    # ------------------------------------------------------------------ data of one step
+
+    def _dummy_data(self) -> dict:
+        K, ne, nb = self.n_steps, len(self.plugs), len(self.bess)
+        n2 = 2 * len(self.net.pq)
+        return {
+            "dt_s": np.full(K, 1.0), "a_v": np.ones((self.net.n_bus, n2)),
+            "a_i": np.ones((self.net.n_branch, n2)), "a_p": np.ones(n2), "a_q": np.ones(n2),
+            "alpha": np.ones((ne, K)), "gamma": np.ones((ne, K)), "pres": np.ones((ne, K)),
+            "prev_of": np.arange(K) - 1, "e_cap_kwh": np.ones(nb), "e_need_kwh": np.ones(ne),
+            "p_ref_kw": np.ones(ne), "slot_w": np.ones(self.n_slots), "term_w": np.ones(nb),
+        }
+
+    def _mean_weights(self, d, j, w) -> np.ndarray:
+        """Per variable ``u_j,k`` the weight of ``sum_k w_k (mean EV power of step k)``."""
+        out = d["alpha"][j] * w
+        k = np.arange(1, self.n_steps)
+        np.add.at(out, d["prev_of"][k], d["gamma"][j][k] * w[k])
+        return out
+
+    def _assemble_a(self, d) -> _Entries:
+        """Constraint matrix entries in a fixed order (values from ``d``)."""
+        e = _Entries()
+        K, dt_s, alpha, pres = self.n_steps, d["dt_s"], d["alpha"], d["pres"]
+        rs = self._row_scale
+        pk, pj = self._prev_k, self._prev_j
+        hit = (pj == d["prev_of"][pk]).astype(float)
+
+        def u_mean(rows, j, coef):
+            """Mean EV power of step k: ``alpha u_k + gamma u_prev(k)`` (the lag)."""
+            coef = np.broadcast_to(np.asarray(coef, float), (K,))
+            e.add(rows, self.i_u[j], alpha[j] * coef)
+            e.add(rows[pk], self.i_u[j][pj], d["gamma"][j][pk] * hit * coef[pk])
+
+        e.add(self.r_box, np.arange(self.n_var), 1.0)
+        # controllable columns: coefficient of each decision in an injection row vector a
+        for name, rows, scale in (("a_p", self.r_pg, 1.0), ("a_q", self.r_qg, 1.0)):
+            a = d[name]
+            e.add(rows, self.i_pg if name == "a_p" else self.i_qg, 1.0)
+            for b, (cp, cq) in enumerate(self._bess_cols):
+                e.add(rows, self.i_pb[b], -scale * a[cp])
+                e.add(rows, self.i_qb[b], -scale * a[cq])
+            for j, cp in enumerate(self._plug_cols):
+                u_mean(rows, j, -scale * a[cp])
+        for name, rows, sel in (("a_v", self.r_v, self._v_rows),
+                                ("a_i", self.r_i, np.arange(self.net.n_branch))):
+            a = d[name][sel]  # (n_rows, 2m), already scaled
+            for b, (cp, cq) in enumerate(self._bess_cols):
+                e.add(rows, self.i_pb[b][:, None], np.broadcast_to(a[:, cp], rows.shape))
+                e.add(rows, self.i_qb[b][:, None], np.broadcast_to(a[:, cq], rows.shape))
+            for j, cp in enumerate(self._plug_cols):  # settled power (after the lag)
+                e.add(rows, self.i_u[j][:, None], a[None, :, cp] * pres[j][:, None])
+        e.add(self.r_gpoly, self.i_pg[:, None], np.broadcast_to(self._cos, self.r_gpoly.shape))
+        e.add(self.r_gpoly, self.i_qg[:, None], np.broadcast_to(self._sin, self.r_gpoly.shape))
+        for b in range(len(self.bess)):
+            rp = self.r_bpoly[b]
+            e.add(rp, self.i_pb[b][:, None], np.broadcast_to(self._cos, rp.shape))
+            e.add(rp, self.i_qb[b][:, None], np.broadcast_to(self._sin, rp.shape))
+            e.add(self.r_soc[b], self.i_soc[b], rs)
+            e.add(self.r_soc[b][1:], self.i_soc[b][:-1], -rs)
+            e.add(self.r_soc[b], self.i_pb[b], -dt_s / 3600.0 * rs)
+        for s, st in enumerate(self.stations):
+            for j, (st_j, _) in enumerate(self.plugs):
+                if st_j is st:
+                    e.add(self.r_st[s], self.i_u[j], pres[j])
+        nf = self.n_fine
+        e.add(self.r_trk[0], self.i_pg[:nf], dt_s[:nf] / 3600.0 * rs)
+        e.add(self.r_trk[1:], self.i_pg[nf:], dt_s[nf:] / 3600.0 * rs)
+        e.add(self.r_trk, self.i_d, -rs)
+        for j in range(len(self.plugs)):
+            w = self._mean_weights(d, j, dt_s / 3600.0 * rs)
+            e.add(self.r_em[j], self.i_u[j], w)
+            e.add(self.r_em[j], self.i_sm[j], rs)
+            e.add(self.r_ef[j], self.i_u[j], w)
+            e.add(self.r_ef[j], self.i_sf[j], rs)
+        return e
+
+    def _assemble_p(self, d) -> _Entries:
+        """Upper-triangular Hessian entries (OSQP minimizes 1/2 x'Px + q'x)."""
+        o, e = self.options, _Entries()
+        K, dt_h = self.n_steps, d["dt_s"] / 3600.0
+        diag = np.full(self.n_var, 1e-9)
+        diag[self.i_soc] = 0.0
+        # unused fine steps (length 0) carry no energy: pin their free variables (a
+        # direction without cost slows ADMM down)
+        idle = (d["dt_s"] <= 0).astype(float)
+        for blk in (self.i_pb, self.i_qb, self.i_u):
+            diag[blk] += idle[None, :]
+        diag[self.i_pg] += idle
+        diag[self.i_qg] += idle
+        diag[self.i_pb] += 2 * o.w_bess_p * dt_h[None, :]
+        diag[self.i_qb] += 2 * o.w_bess_q * dt_h[None, :]
+        diag[self.i_d] += 2 * o.w_track * d["slot_w"]
+        diag[self.i_sm] += 2 * o.w_ev_must / d["e_need_kwh"]
+        diag[self.i_sf] += 2 * o.w_ev_fair / d["e_need_kwh"]
+        diag[self.i_soc[:, -1]] += 2 * o.w_terminal * d["term_w"]
+        wv = 2 * o.w_ev_var / d["p_ref_kw"] ** 2  # per plug
+        n_diff = np.full(K, 2.0)
+        n_diff[-1] = 1.0
+        diag[self.i_u] += wv[:, None] * n_diff[None, :]
+        # BESS power held steady over the rest of the current slot (used fine steps only)
+        nf = self.n_fine
+        both = ((d["dt_s"][:nf - 1] > 0) & (d["dt_s"][1:nf] > 0)).astype(float)
+        wb = 2 * o.w_bess_var * both
+        for b in range(len(self.bess)):
+            diag[self.i_pb[b, :nf - 1]] += wb
+            diag[self.i_pb[b, 1:nf]] += wb
+        e.add(np.arange(self.n_var), np.arange(self.n_var), diag)
+        for b in range(len(self.bess)):
+            if nf > 1:
+                e.add(self.i_pb[b, :nf - 1], self.i_pb[b, 1:nf], -wb)
+        if K > 1:
+            e.add(self.i_u[:, :-1], self.i_u[:, 1:], np.broadcast_to(-wv[:, None],
+                                                                     self.i_u[:, 1:].shape))
+        return e
+
+    # ------------------------------------------------------------------ the step
+
+    def _time_grid(self, t: dt.datetime, plan) -> tuple[int, np.ndarray, np.ndarray]:
+        """Current slot index, step lengths [s] and step starts [s after t]."""
+        o = self.options
+        j0 = plan.slot_at(t)
+        rem = (plan.slot_start(j0 + 1) - t).total_seconds()
+        rem = min(max(rem, 0.0), o.slot_s)
+        fine = np.clip(rem - o.period_s * np.arange(self.n_fine), 0.0, o.period_s)
+        dt_s = np.concatenate([fine, np.full(self.n_coarse, o.slot_s)])
+        start = np.concatenate([[0.0], np.cumsum(dt_s)[:-1]])
+        return j0, dt_s, start
+
+    def _operating_point(self, inp: MpcInputs, meas_p, meas_q):
+        """Per-bus (p, q) now and the LOPF model there; None if there is no state."""
+        net = self.net
+        if inp.grid is not None and inp.grid.valid:
+            p0, q0 = np.array(inp.grid.p_kw, float), np.array(inp.grid.q_kvar, float)
+        elif inp.forecast is not None:
+            p0 = np.array(inp.forecast.p_kw[0], float) + meas_p
+            q0 = np.array(inp.forecast.q_kvar[0], float) + meas_q
+        else:
+            return None
+        p0[net.slack] = 0.0
+        q0[net.slack] = 0.0
+        try:
+            model = lopf.linearize(net, p0, q0)
+        except ConvergenceError:
+            return None
+        return p0, q0, model
+
+    def step(self, inputs: MpcInputs, warm: bool = True) -> MpcDecision:
+        """Solve one MPC step.
+
+        Parameters
+        ----------
+        inputs : MpcInputs
+        warm : bool
+            Warm-start from the previous solution (False: from zero, for benchmarks).
+
+        Returns
+        -------
+        MpcDecision
+            ``status`` ``ok`` with set-points, or ``no_plan`` / ``no_state`` / ``failed`` /
+            ``timeout`` without.
+        """
+        t_start = time.perf_counter()
+        o, net, inp = self.options, self.net, inputs
+        K, nb, ne = self.n_steps, len(self.bess), len(self.plugs)
+        plan = inp.plan
+        j0 = plan.slot_at(inp.t) if plan is not None else -1
+        if plan is None or not 0 <= j0 < plan.n_slots:
+            return MpcDecision("no_plan", inp.t, detail="no plan slot covers now",
+                               stats=MpcStats("osqp", "not run", _ms(t_start)))
+        j0, dt_s, start_s = self._time_grid(inp.t, plan)
+
+        # ---- devices now
+        bess_in = [inp.bess.get(b.id) for b in self.bess]
+        plug_in: list[PlugInput | None] = [inp.plugs.get(k) for k in self.plug_keys]
+        meas_p, meas_q = np.zeros(net.n_bus), np.zeros(net.n_bus)
+        c_now = np.zeros(2 * nb + ne)
+        for b, (r, x) in enumerate(zip(self.bess, bess_in, strict=True)):
+            if x is not None:
+                k = net.resource_bus[r.id]
+                meas_p[k] += x.p_kw
+                meas_q[k] += x.q_kvar
+                c_now[b], c_now[nb + b] = x.p_kw, x.q_kvar
+        p_meas_ev = np.zeros(ne)
+        for j, ((st, _), x) in enumerate(zip(self.plugs, plug_in, strict=True)):
+            if x is not None:
+                meas_p[net.resource_bus[st.id]] += x.p_kw
+                p_meas_ev[j] = x.p_kw if x.connected else 0.0
+                c_now[2 * nb + j] = x.p_kw
+        op = self._operating_point(inp, meas_p, meas_q)
+        if op is None:
+            return MpcDecision("no_state", inp.t, detail="no valid grid estimate or forecast",
+                               stats=MpcStats("osqp", "not run", _ms(t_start)))
+        p0, q0, model = op
+
+        # ---- uncontrollable change over the steps (forecast deltas on the estimated state)
+        n2 = 2 * len(net.pq)
+        dx_unc = np.zeros((K, n2))
+        fc = inp.forecast
+        if fc is not None:
+            lead0 = max(0.0, (inp.t - fc.t).total_seconds())
+            p_f0, q_f0 = fc.mean_over(lead0, lead0)
+            for k in range(K):
+                a = lead0 + start_s[k]
+                pk, qk = fc.mean_over(a, a + dt_s[k])
+                dx_unc[k] = lopf.stack_x(net.pq, pk - p_f0, qk - q_f0)
+
+        # ---- EV presence, lag and targets
+        # mean EV power of step k: alpha u_k + gamma u_prev(k) (+ beta in step 0: the metered
+        # power held during the lag); the settled power (limits) is pres u_k
+        pres = np.zeros((ne, K))
+        alpha = np.zeros((ne, K))
+        gamma = np.zeros((ne, K))
+        beta = np.zeros((ne, K))
+        n_used = int(np.count_nonzero(dt_s[:self.n_fine] > 0))
+        prev_of = np.arange(K) - 1
+        prev_of[0] = 0
+        if self.n_coarse:
+            prev_of[self.n_fine] = max(n_used - 1, 0)
+        safe_dt = np.where(dt_s > 0, dt_s, 1.0)
+        lag_frac = np.where(dt_s > 0, np.minimum(o.ev_lag_s, dt_s) / safe_dt, 0.0)
+        u_hi = np.zeros((ne, K))
+        e_must, e_fair, e_need = np.zeros(ne), np.zeros(ne), np.ones(ne)
+        u_prev = np.zeros(ne)
+        t_h = start_s[-1] + dt_s[-1]
+        for j, ((st, pl), x) in enumerate(zip(self.plugs, plug_in, strict=True)):
+            if x is None or not x.connected:
+                continue
+            p_cap = min(pl.p_max_kw, st.p_max_kw,
+                        x.p_ev_max_kw if x.p_ev_max_kw is not None else pl.p_max_kw)
+            dep = x.departure or ((x.arrival or inp.t)
+                                  + dt.timedelta(seconds=o.default_dwell_s))
+            t_dep = max((dep - inp.t).total_seconds(), o.period_s)
+            present = np.where(dt_s > 0, np.clip((t_dep - start_s) / safe_dt, 0.0, 1.0),
+                               (start_s < t_dep).astype(float))
+            pres[j] = present
+            alpha[j] = present * (1.0 - lag_frac)
+            gamma[j, 1:] = present[1:] * lag_frac[1:]
+            beta[j, 0] = present[0] * lag_frac[0] * p_meas_ev[j]
+            u_hi[j] = np.where(present > 0, max(p_cap, 0.0), 0.0)
+            need = x.energy_needed_kwh()
+            need = o.default_e_need_kwh if need is None else need
+            e_need[j] = max(need, 0.1)
+            if t_dep <= t_h:
+                e_must[j] = e_fair[j] = need
+            else:
+                e_must[j] = max(0.0, need - p_cap * (t_dep - t_h) / 3600.0)
+                e_fair[j] = need * t_h / t_dep
+            u_prev[j] = x.limit_kw if x.limit_kw is not None else x.p_kw
+        p_ref = np.array([max(pl.p_max_kw, 1.0) for _, pl in self.plugs])
+
+        # ---- plan energies and terminal SoC targets
+        slot_idx = j0 + np.arange(self.n_slots)
+        in_plan = slot_idx < plan.n_slots
+        p_dp = np.where(in_plan, np.asarray(plan.p_dp_kw)[np.minimum(slot_idx, plan.n_slots - 1)],
+                        0.0)
+        e_dp = p_dp * plan.dt_s / 3600.0
+        slot_w = in_plan.astype(float)
+        e_cap = np.array([b.e_kwh for b in self.bess], float)
+        soc_now = np.array([x.soc if x is not None else 0.5 for x in bess_in])
+        term_w = np.array([1.0 if x is not None else 0.0 for x in bess_in])
+        soc_target = soc_now.copy()
+        j_end = min(j0 + self.n_coarse, plan.n_slots - 1)
+        for b, r in enumerate(self.bess):
+            if r.id in plan.soc_bess:
+                soc_target[b] = float(np.asarray(plan.soc_bess[r.id])[j_end])
+            elif r.id in plan.p_bess_kw:
+                pb_plan = np.asarray(plan.p_bess_kw[r.id], float)
+                e = pb_plan[j0] * dt_s[:self.n_fine].sum() + pb_plan[j0 + 1:j_end + 1].sum() \
+                    * plan.dt_s
+                soc_target[b] = soc_now[b] + e / 3600.0 / r.e_kwh
+            soc_target[b] = float(np.clip(soc_target[b], r.soc_min, r.soc_max))
+
+        # ---- LOPF blocks, scaled: voltages in percent, currents per ampacity
+        a_v = model.a_v * 100.0
+        amp = np.where(np.isfinite(net.ampacity_a), net.ampacity_a, 1e9)
+        a_i = model.a_i / amp[:, None]
+        data = {"dt_s": dt_s, "a_v": a_v, "a_i": a_i, "a_p": model.a_pgcp, "a_q": model.a_qgcp,
+                "alpha": alpha, "gamma": gamma, "pres": pres, "prev_of": prev_of, "e_cap_kwh": e_cap, "e_need_kwh": e_need, "p_ref_kw": p_ref,
+                "slot_w": slot_w, "term_w": term_w}
+        _, _, a_vals = self._assemble_a(data).arrays()
+        _, _, p_vals = self._assemble_p(data).arrays()
+
+        # constant part of every LOPF row: y0 + A (dx_unc + C (beta - c_now))
+        c_mat = np.zeros((n2, 2 * nb + ne))
+        for b, (cp, cq) in enumerate(self._bess_cols):
+            c_mat[cp, b] += 1.0
+            c_mat[cq, nb + b] += 1.0
+        for j, cp in enumerate(self._plug_cols):
+            c_mat[cp, 2 * nb + j] += 1.0
+        # voltages and currents at the settled powers, the GCP at the step means (energy)
+        settled = dx_unc - (c_mat @ c_now)[None, :]
+        mean = settled + (c_mat[:, 2 * nb:] @ beta).T
+        const_v = (model.v0_pu * 100.0)[None, :] + settled @ a_v.T
+        const_i = (model.i0_a / amp)[None, :] + settled @ a_i.T
+        const_p = model.p_gcp0_kw + mean @ model.a_pgcp
+        const_q = model.q_gcp0_kvar + mean @ model.a_qgcp
+
+        inf = np.inf
+        rs = self._row_scale
+        lo = np.full(self.n_con, -inf)
+        hi = np.full(self.n_con, inf)
+        q_lin = np.zeros(self.n_var)
+        # variable boxes
+        for b, (r, x) in enumerate(zip(self.bess, bess_in, strict=True)):
+            if x is None:
+                lo[self.i_pb[b]] = hi[self.i_pb[b]] = 0.0
+                lo[self.i_qb[b]] = hi[self.i_qb[b]] = 0.0
+                continue
+            s_max = min(r.s_kva, x.s_max_kva if x.s_max_kva is not None else r.s_kva)
+            p_ch = min(s_max, x.p_charge_max_kw if x.p_charge_max_kw is not None else s_max)
+            p_dis = min(s_max, x.p_discharge_max_kw if x.p_discharge_max_kw is not None
+                        else s_max)
+            lo[self.i_pb[b]], hi[self.i_pb[b]] = -p_dis, p_ch
+            lo[self.i_qb[b]], hi[self.i_qb[b]] = -s_max, s_max
+            lo[self.i_soc[b]] = min(r.soc_min, x.soc) * r.e_kwh
+            hi[self.i_soc[b]] = max(r.soc_max, x.soc) * r.e_kwh
+            hi[self.r_bpoly[b]] = s_max * self._shrink
+            q_lin[self.i_soc[b, -1]] = -2 * o.w_terminal * e_cap[b] * soc_target[b]
+        lo[self.i_u] = 0.0
+        hi[self.i_u] = u_hi
+        lo[self.i_sm] = lo[self.i_sf] = 0.0
+        # LOPF rows
+        lo[self.r_pg] = hi[self.r_pg] = const_p
+        lo[self.r_qg] = hi[self.r_qg] = const_q
+        lo[self.r_v] = self.v_min_pu * 100.0 - const_v[:, self._v_rows]
+        hi[self.r_v] = self.v_max_pu * 100.0 - const_v[:, self._v_rows]
+        hi[self.r_i] = 1.0 - const_i
+        hi[self.r_gpoly] = self.gcp_s_max_kva * self._shrink
+        # SoC dynamics: soc_0 - p_0 dt/E = soc_now
+        for b in range(nb):
+            lo[self.r_soc[b]] = hi[self.r_soc[b]] = 0.0
+            lo[self.r_soc[b, 0]] = hi[self.r_soc[b, 0]] = soc_now[b] * e_cap[b] * rs
+        for s, st in enumerate(self.stations):
+            hi[self.r_st[s]] = st.p_max_kw
+        e_slot = float(inp.e_slot_kwh)
+        lo[self.r_trk] = hi[self.r_trk] = e_dp * rs
+        lo[self.r_trk[0]] = hi[self.r_trk[0]] = (e_dp[0] - e_slot) * rs
+        e_beta = (beta * dt_s[None, :]).sum(axis=1) / 3600.0
+        lo[self.r_em] = (e_must - e_beta) * rs
+        lo[self.r_ef] = (e_fair - e_beta) * rs
+        # EV limit variation: w (u_0 - u_prev)^2 -> linear term
+        wv = 2 * o.w_ev_var / p_ref**2
+        q_lin[self.i_u[:, 0]] += -wv * u_prev
+        q_lin[self.i_sm] = o.w_ev_must_lin
+
+        # ---- solve
+        a_data = self.a_pattern.data(a_vals)
+        p_data = self.p_pattern.data(p_vals)
+        lo = np.maximum(lo, -1e20)
+        hi = np.minimum(hi, 1e20)
+        self.last_problem = (self.p_pattern.matrix(p_vals), q_lin.copy(),
+                             self.a_pattern.matrix(a_vals), lo.copy(), hi.copy())
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            self._solver.setup(self.last_problem[0], q_lin, self.last_problem[2], lo, hi,
+                               verbose=False, eps_abs=o.eps_abs, eps_rel=o.eps_rel,
+                               max_iter=o.max_iter, time_limit=o.time_limit_s, polishing=True,
+                               warm_starting=True)
+        else:
+            self._solver.update(q=q_lin, l=lo, u=hi, Px=p_data, Ax=a_data)
+        if not warm or not self._have_solution:
+            self._solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
+        res = self._solver.solve(raise_error=False)
+        info = res.info
+        status = str(info.status)
+        solve_ms = _ms(t_start)
+        stats_kw = {"solver": "osqp", "status": status, "solve_ms": solve_ms,
+                    "iterations": int(info.iter), "objective": float(info.obj_val),
+                    "n_var": self.n_var, "n_con": self.n_con,
+                    "warm": bool(warm and self._have_solution)}
+        if status not in ("solved", "solved inaccurate"):
+            self._have_solution = False
+            kind = "timeout" if "time limit" in status else "failed"
+            return MpcDecision(kind, inp.t, stats=MpcStats(**stats_kw),
+                               detail=f"OSQP: {status}", step_s=dt_s)
+        self._have_solution = True
+        x = res.x
+        softened = []
+        if abs(x[self.i_d[0]]) > 0.05:
+            softened.append("tracking")
+        if o.w_terminal > 0 and np.any(np.abs(x[self.i_soc[:, -1]] - soc_target * e_cap)
+                                       * term_w > 1.0):
+            softened.append("bess_terminal")
+        if np.any(x[self.i_sf] > 0.1):
+            softened.append("ev_fair")
+        if np.any(x[self.i_sm] > 0.1):
+            softened.append("ev_service")
+        stats_kw["softened"] = tuple(softened)
+        stats_kw["solve_ms"] = _ms(t_start)
+
+        bess_sp = {}
+        for b, (r, xin) in enumerate(zip(self.bess, bess_in, strict=True)):
+            if xin is None:
+                continue
+            p = float(np.clip(x[self.i_pb[b, 0]], lo[self.i_pb[b, 0]], hi[self.i_pb[b, 0]]))
+            if dt_s[0] > 0:  # keep the SoC inside its window over the first step
+                h0, e0 = dt_s[0] / 3600.0, xin.soc * r.e_kwh
+                p = float(np.clip(p, (lo[self.i_soc[b, 0]] - e0) / h0,
+                                  (hi[self.i_soc[b, 0]] - e0) / h0))
+            qv = float(np.clip(x[self.i_qb[b, 0]], lo[self.i_qb[b, 0]], hi[self.i_qb[b, 0]]))
+            s_max = hi[self.i_qb[b, 0]]
+            s = math.hypot(p, qv)
+            if s > s_max > 0:
+                p, qv = p * s_max / s, qv * s_max / s
+            bess_sp[r.id] = (p, qv)
+        limits: dict[str, dict[str, float]] = {}
+        station_use: dict[str, float] = {}
+        for j, ((st, pl), xin) in enumerate(zip(self.plugs, plug_in, strict=True)):
+            if xin is None:
+                continue
+            u = float(np.clip(x[self.i_u[j, 0]], 0.0, u_hi[j, 0]))
+            room = st.p_max_kw - station_use.get(st.id, 0.0)
+            u = max(0.0, min(u, room))
+            station_use[st.id] = station_use.get(st.id, 0.0) + u
+            limits.setdefault(st.id, {})[pl.id] = u
+        e_ev = {}
+        for j, key in enumerate(self.plug_keys):
+            if plug_in[j] is not None:
+                u = x[self.i_u[j]]
+                mean = alpha[j] * u + gamma[j] * u[prev_of] + beta[j]
+                e_ev[key] = float((mean * dt_s).sum() / 3600.0)
+        nf = self.n_fine
+        pg = x[self.i_pg]
+        return MpcDecision(
+            "ok", inp.t, bess=bess_sp, limits_kw=limits, stats=MpcStats(**stats_kw),
+            detail=status, p_gcp_kw=pg.copy(), step_s=dt_s,
+            e_slot_pred_kwh=e_slot + float(pg[:nf] @ dt_s[:nf]) / 3600.0,
+            e_slot_plan_kwh=float(e_dp[0]), e_ev_pred_kwh=e_ev,
+        )
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0

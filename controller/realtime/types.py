@@ -399,6 +399,8 @@ class MpcDecision:
         Predicted energy of the current slot at its end [kWh].
     e_slot_plan_kwh : float or None
         The plan's energy of the current slot [kWh].
+    e_ev_pred_kwh : dict of str to float
+        Per plug key, energy the EV is planned to receive over the horizon [kWh].
     """
 
     status: str
@@ -411,6 +413,7 @@ class MpcDecision:
     step_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     e_slot_pred_kwh: float | None = None
     e_slot_plan_kwh: float | None = None
+    e_ev_pred_kwh: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
