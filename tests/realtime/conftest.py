@@ -1,5 +1,6 @@
-"""Fixtures of the real-time tests: the device-layer fixtures (free ports, zenoh peer pairs,
-the asyncio task-leak check, the socket-leak check) and a small site configuration."""
+"""Fixtures of the real-time tests: the ELL site and its network; the device-layer fixtures
+(free ports, zenoh peer pairs, the asyncio task-leak check, the socket-leak check) and a small
+site configuration."""
 
 from __future__ import annotations
 
@@ -49,3 +50,17 @@ def site_dict(bess_port: int = 15021, pmu_port: int = 4712, bus_port: int = 1744
 def site():
     """The small site's SiteConfig (no file)."""
     return parse_config(site_dict())
+
+
+@pytest.fixture(scope="session")
+def ell_cfg():
+    from evdispatch.controller.config import load_config
+
+    return load_config(CONFIG_DIR / "ell.yaml")
+
+
+@pytest.fixture(scope="session")
+def ell_net(ell_cfg):
+    from evdispatch.controller.grid.network import build_network
+
+    return build_network(ell_cfg)
