@@ -11,7 +11,9 @@
    random phase of the publish period, so the figure includes the wait for the next frame
    (50 frames/s) and for the next publication (``publish_hz``, the decimation).
 
-    python -m benchmarks._bus_pmu [--quick]
+Rates are the median of 5 timed runs.
+
+    python -m benchmarks._bus_pmu [--quick] [--decode-only]
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import collections
 import collections.abc
 import math
 import random
+import statistics
 import threading
 import time
 import uuid
@@ -118,15 +121,16 @@ def _frames() -> dict[str, tuple[c.ConfigFrame, bytes]]:
 TARGET_FRAMES_S = 20000
 
 
-def _rate(fn, n: int) -> float:
+def _rate(fn, n: int, repeats: int = 5) -> float:
+    """Calls of ``fn`` per second: the median of ``repeats`` timed runs of ``n`` calls."""
     fn()  # warm up
-    best = 0.0
-    for _ in range(3):
+    rates = []
+    for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(n):
             fn()
-        best = max(best, n / (time.perf_counter() - t0))
-    return best
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates)
 
 
 def _peer():
@@ -286,9 +290,11 @@ def latency(n: int = 1000, publish_hz: float = 50.0) -> dict:
 # --------------------------------------------------------------------------- entry
 
 
-def run(quick: bool = False) -> list[dict]:
+def run(quick: bool = False, decode_only: bool = False) -> list[dict]:
     """All PMU-path figures: decode throughput (with the peer ratio) and latencies."""
     rows = decode_throughput(5000 if quick else 20000)
+    if decode_only:
+        return rows
     rows.append(latency(100 if quick else 1000, publish_hz=50.0))
     rows.append(latency(30 if quick else 200, publish_hz=10.0))
     return rows
@@ -316,4 +322,7 @@ def _print(rows: list[dict]) -> None:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames and round trips")
-    _print(run(quick=ap.parse_args().quick))
+    ap.add_argument("--decode-only", action="store_true",
+                    help="only the decode throughput (no sockets, no zenoh)")
+    args = ap.parse_args()
+    _print(run(quick=args.quick, decode_only=args.decode_only))

@@ -27,6 +27,9 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
+from evdispatch.drivers.bess_modbus.config import BessModbusDevice
+from evdispatch.drivers.evcs_can.config import EvcsCanDevice
+from evdispatch.drivers.pmu_c37118.config import PmuDevice
 from evdispatch.errors import ConfigError
 
 __all__ = [
@@ -170,49 +173,12 @@ class Resources(_Model):
 # --------------------------------------------------------------------------- devices
 
 
-class _Device(_Model):
-    id: Ident
-    timeout_s: PositiveFloat = 1.0
-
-
-class _PolledDevice(_Device):
-    poll_s: PositiveFloat = 1.0
-
-
-class BessModbusDevice(_PolledDevice):
-    driver: Literal["bess_modbus"]
-    host: str
-    port: Annotated[int, Field(ge=1, le=65535)] = 502
-    unit: Annotated[int, Field(ge=0, le=255)] = 1
-    registers: str = "registers/bess.yaml"
-    heartbeat_timeout_s: PositiveFloat = 5.0
-
-
-class EvcsCanDevice(_PolledDevice):
-    driver: Literal["evcs_can"]
-    interface: Literal["socketcan", "socketcand", "virtual"]
-    channel: str
-    host: str | None = None
-    port: Annotated[int, Field(ge=1, le=65535)] | None = None
-    dbc: str = "can/evcs.dbc"
-    node_id: Annotated[int, Field(ge=0, le=15)] = 0
-
-
-class PmuDevice(_Device):
-    driver: Literal["pmu_c37118"]
-    host: str
-    port: Annotated[int, Field(ge=1, le=65535)] = 4712
-    idcode: Annotated[int, Field(ge=1, le=65534)]
-    bus: Ident
-    publish_hz: PositiveFloat = 10.0  # rate of PmuMeasurement on the bus (the PMU streams faster)
-
-    @property
-    def poll_s(self) -> float:
-        """Publication period [s]: a PMU is read at ``publish_hz``, there is no other poll."""
-        return 1.0 / self.publish_hz
-
-
+# Each device family owns its configuration model (pydantic only, no protocol library).
 Device = Annotated[BessModbusDevice | EvcsCanDevice | PmuDevice, Field(discriminator="driver")]
+
+#: Driver names of the ``devices`` union (the tags pydantic puts in error locations).
+DRIVER_NAMES = tuple(m.model_fields["driver"].annotation.__args__[0]
+                     for m in (BessModbusDevice, EvcsCanDevice, PmuDevice))
 
 
 # --------------------------------------------------------------------------- bus, stages
@@ -427,7 +393,7 @@ def _yaml_path(loc: tuple) -> str:
             out += f"[{part}]"
         else:
             # pydantic puts the discriminator value of a tagged union in the location
-            if part in ("bess_modbus", "evcs_can", "pmu_c37118"):
+            if part in DRIVER_NAMES:
                 continue
             out += ("." if out else "") + str(part)
     return out or "<root>"
@@ -456,7 +422,7 @@ def _format_pydantic(exc: ValidationError) -> list[str]:
             )
         elif kind == "union_tag_not_found":
             problems.append(f"{path}.driver: missing required key "
-                            "(expected bess_modbus, evcs_can or pmu_c37118)")
+                            f"(expected {', '.join(DRIVER_NAMES[:-1])} or {DRIVER_NAMES[-1]})")
         else:
             msg = err["msg"]
             if msg.startswith("Value error, "):

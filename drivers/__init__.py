@@ -3,24 +3,60 @@
 >>> cls = driver_class("bess_modbus")          # doctest: +SKIP
 >>> drv = create(cfg.device("BESS1"), bus, site_cfg=cfg)   # doctest: +SKIP
 
-A driver module defines one :class:`evdispatch.drivers.base.Driver` subclass whose ``kind`` is its
-registry name (or exposes it as the module attribute ``DRIVER``).
+A device family is a package ``evdispatch.drivers.<name>``: its ``config`` module (pydantic
+only: the site schema imports it) and its ``driver`` module, which defines one
+:class:`evdispatch.drivers.base.Driver` subclass whose ``kind`` is its registry name (or
+exposes it as the module attribute ``DRIVER``). The package takes the driver's names lazily
+(:func:`lazy_exports`), so importing a family's configuration imports no protocol library.
 """
 
 from __future__ import annotations
 
 import importlib
 import inspect
-from typing import Any
+from collections.abc import Callable, Collection
+from typing import TYPE_CHECKING, Any
 
 from evdispatch.errors import EvDispatchError
 
+if TYPE_CHECKING:
+    from evdispatch.bus import Bus
+    from evdispatch.drivers.base import Driver
+    from evdispatch.drivers.config import DriverConfig, SiteView
+
 #: Registry name -> module implementing it.
 DRIVER_MODULES = {
-    "bess_modbus": "evdispatch.drivers.bess_modbus",
-    "evcs_can": "evdispatch.drivers.evcs_can",
-    "pmu_c37118": "evdispatch.drivers.pmu_c37118",
+    "bess_modbus": "evdispatch.drivers.bess_modbus.driver",
+    "evcs_can": "evdispatch.drivers.evcs_can.driver",
+    "pmu_c37118": "evdispatch.drivers.pmu_c37118.driver",
 }
+
+
+def lazy_exports(package: str, module: str, submodules: Collection[str] = ()) -> Callable:
+    """A module ``__getattr__`` for ``package`` that takes unknown names from
+    ``package.module``, importing it on first use.
+
+    Parameters
+    ----------
+    package : str
+        The package's ``__name__``.
+    module : str
+        Its submodule holding the names (e.g. ``"driver"``).
+    submodules : collection of str
+        The package's other submodules: never resolved here, so ``from package import
+        config`` imports that submodule and nothing heavy.
+    """
+
+    def __getattr__(name: str) -> Any:
+        if name.startswith("__") or name in submodules or name == module:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        target = importlib.import_module(f"{package}.{module}")
+        try:
+            return getattr(target, name)
+        except AttributeError:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}") from None
+
+    return __getattr__
 
 
 class DriverError(EvDispatchError):
@@ -52,6 +88,11 @@ def driver_class(name: str) -> type:
     return cls
 
 
-def create(device_cfg: Any, bus: Any, *, site_cfg: Any = None, **kwargs):
-    """Build the driver of one device entry: ``driver_class(device_cfg.driver)(...)``."""
+def create(device_cfg: DriverConfig, bus: Bus, *, site_cfg: SiteView | None = None,
+           **kwargs) -> Driver:
+    """Build the driver of one device entry: ``driver_class(device_cfg.driver)(...)``.
+
+    ``site_cfg`` (a :class:`~evdispatch.controller.config.SiteConfig`) gives the driver the
+    ratings of its resource and the folder its files (register map, DBC) are relative to.
+    """
     return driver_class(device_cfg.driver)(device_cfg, bus, site_cfg=site_cfg, **kwargs)

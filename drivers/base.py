@@ -32,9 +32,10 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar
 
 from evdispatch.bus import Bus, BusError, keys
+from evdispatch.drivers.config import DriverConfig, SiteView, resolve_file
 from evdispatch.messages import Health, utcnow
 
 log = logging.getLogger(__name__)
@@ -59,26 +60,18 @@ COUNTERS = (
 )
 
 
-def cfg_field(cfg: Any, name: str, default: Any = None) -> Any:
-    """Field ``name`` of a config entry given as a pydantic model, an object or a dict."""
-    if isinstance(cfg, dict):
-        return cfg.get(name, default)
-    return getattr(cfg, name, default)
-
-
-
 class Driver(abc.ABC):
     """Base of every device driver (one asyncio task per device).
 
     Parameters
     ----------
-    device_cfg : object
-        The device entry of the site config (``id``, ``poll_s``, ``timeout_s`` and the
-        protocol's own fields); a pydantic model or any object/dict with those attributes.
+    device_cfg : DriverConfig
+        The device entry of the site config: the family's model (``id``, ``poll_s``,
+        ``timeout_s`` and the protocol's own fields).
     bus : evdispatch.bus.Bus
         Open bus; its ``prefix`` is the site prefix.
-    site_cfg : SiteConfig, optional
-        The whole site config (resources, ``resolve()`` for relative files).
+    site_cfg : SiteView, optional
+        The whole site config (resource ratings, ``resolve()`` for relative files).
     now : callable, optional
         Clock returning aware UTC datetimes (default: the system clock). Validity of
         set-points and message ``ts`` use it; a ``SimClock.now`` makes a driver follow an
@@ -106,10 +99,10 @@ class Driver(abc.ABC):
 
     def __init__(
         self,
-        device_cfg: Any,
+        device_cfg: DriverConfig,
         bus: Bus,
         *,
-        site_cfg: Any = None,
+        site_cfg: SiteView | None = None,
         now: Callable[[], dt.datetime] | None = None,
         backoff_initial_s: float | None = None,
         backoff_max_s: float = 10.0,
@@ -117,11 +110,11 @@ class Driver(abc.ABC):
     ):
         self.device_cfg = device_cfg
         self.site_cfg = site_cfg
-        self.device_id: str = cfg_field(device_cfg, "id")
+        self.device_id: str = device_cfg.id
         self.bus = bus
         self.prefix = bus.prefix
-        self.poll_s = float(cfg_field(device_cfg, "poll_s", 1.0))
-        self.timeout_s = float(cfg_field(device_cfg, "timeout_s", 1.0) or 1.0)
+        self.poll_s = float(device_cfg.poll_s)
+        self.timeout_s = float(device_cfg.timeout_s)
         self.now = now or utcnow
         self.backoff_initial_s = float(backoff_initial_s or self.poll_s)
         self.backoff_max_s = max(float(backoff_max_s), self.backoff_initial_s)
@@ -185,13 +178,8 @@ class Driver(abc.ABC):
 
     def resolve(self, relpath: str | Path) -> Path:
         """A file of the config (e.g. a register map) relative to the site config's folder,
-        or to the shipped ``config/`` folder when there is no site config."""
-        if self.site_cfg is not None and hasattr(self.site_cfg, "resolve"):
-            return Path(self.site_cfg.resolve(relpath))
-        from evdispatch.controller.paths import CONFIG_DIR
-
-        p = Path(relpath)
-        return p if p.is_absolute() else CONFIG_DIR / p
+        or to the bundled site folder when there is no site config."""
+        return resolve_file(relpath, self.site_cfg)
 
     # ------------------------------------------------------------------ lifecycle
 

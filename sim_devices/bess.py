@@ -24,24 +24,19 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Any
 
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from evdispatch.clock import SimClock
+from evdispatch.drivers.bess_modbus.config import BessModbusDevice
+from evdispatch.drivers.config import BessView, resolve_file
 from evdispatch.drivers.modbus_map import RegisterMap, load_map
 
 log = logging.getLogger(__name__)
 
 #: Alarms that trip the converter (hold 0 kW while set).
 TRIP_ALARMS = ("overtemperature", "dc_fault", "grid_fault")
-
-
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
 
 
 def _ramp(x: float, target: float, max_step: float) -> float:
@@ -53,18 +48,18 @@ class BessSim:
 
     Parameters
     ----------
-    resource : object or dict
+    resource : BessView
         The ``resources.bess`` entry: ``id``, ``e_kwh``, ``s_kva``, ``soc_min``, ``soc_max``,
         ``soc_init``.
-    device : object or dict
+    device : BessModbusDevice
         The ``devices`` entry: ``host``, ``port``, ``unit``, ``registers``,
         ``heartbeat_timeout_s``.
     clock : SimClock
     regmap : RegisterMap, optional
         Default: the device's ``registers`` file under ``config_dir``.
     config_dir : path, optional
-        Folder the device's relative ``registers`` path starts from (default: the shipped
-        ``config/``).
+        Folder the device's relative ``registers`` path starts from (default: the bundled
+        site folder).
     efficiency : float
         One-way conversion efficiency (0..1].
     ramp_kw_s : float, optional
@@ -92,8 +87,8 @@ class BessSim:
 
     def __init__(
         self,
-        resource: Any,
-        device: Any,
+        resource: BessView,
+        device: BessModbusDevice,
         clock: SimClock,
         *,
         regmap: RegisterMap | None = None,
@@ -103,27 +98,26 @@ class BessSim:
         heartbeat_timeout_s: float | None = -1.0,
         autostep_s: float | None = None,
     ):
-        self.id = _get(resource, "id")
-        self.e_kwh = float(_get(resource, "e_kwh"))
-        self.s_kva = float(_get(resource, "s_kva"))
-        self.soc_min = float(_get(resource, "soc_min", 0.0))
-        self.soc_max = float(_get(resource, "soc_max", 1.0))
-        self.soc = float(_get(resource, "soc_init", 0.5))
+        self.id = resource.id
+        self.e_kwh = float(resource.e_kwh)
+        self.s_kva = float(resource.s_kva)
+        self.soc_min = float(resource.soc_min)
+        self.soc_max = float(resource.soc_max)
+        self.soc = float(resource.soc_init)
         if not 0 < efficiency <= 1:
             raise ValueError(f"efficiency must be in (0, 1], got {efficiency}")
         self.efficiency = float(efficiency)
         self.ramp_kw_s = float(ramp_kw_s) if ramp_kw_s is not None else self.s_kva
         if heartbeat_timeout_s is not None and heartbeat_timeout_s < 0:
-            heartbeat_timeout_s = float(_get(device, "heartbeat_timeout_s", 5.0) or 5.0)
+            heartbeat_timeout_s = float(device.heartbeat_timeout_s)
         self.heartbeat_timeout_s = heartbeat_timeout_s
-        self.host = _get(device, "host", "127.0.0.1")
-        self.port = int(_get(device, "port"))
-        self.unit = int(_get(device, "unit", 1))
+        self.host = device.host
+        self.port = int(device.port)
+        self.unit = int(device.unit)
         if regmap is None:
-            from evdispatch.controller.paths import CONFIG_DIR
-
-            rel = Path(_get(device, "registers", "registers/bess.yaml"))
-            regmap = load_map(rel if rel.is_absolute() else Path(config_dir or CONFIG_DIR) / rel)
+            rel = Path(device.registers)
+            in_site = config_dir is not None and not rel.is_absolute()
+            regmap = load_map(Path(config_dir) / rel if in_site else resolve_file(rel))
         self.map = regmap
         self.clock = clock
         self.autostep_s = autostep_s

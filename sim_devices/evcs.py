@@ -27,14 +27,16 @@ import datetime as dt
 import logging
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import can
 import numpy as np
 
-from evdispatch.drivers.evcs_can import (
+from evdispatch.clock import SimClock
+from evdispatch.drivers.config import StationView, resolve_file
+from evdispatch.drivers.evcs_can.codec import (
     CanFrameError,
-    CanReader,
     ChargingLimitFrame,
     EvcsCodec,
     HeartbeatFrame,
@@ -43,8 +45,13 @@ from evdispatch.drivers.evcs_can import (
     PlugSessionFrame,
     PlugStatusFrame,
     StationStatusFrame,
-    open_can_bus,
     session_tag,
+)
+from evdispatch.drivers.evcs_can.config import EvcsCanDevice
+from evdispatch.drivers.evcs_can.transport import (
+    notify,
+    open_can_bus,
+    stop_notifier,
     wait_event,
 )
 from evdispatch.sim_devices.socketcand import SocketcandServer
@@ -122,12 +129,6 @@ def _aware(value: Any, what: str) -> dt.datetime:
     return value.astimezone(dt.UTC)
 
 
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
-
-
 @dataclasses.dataclass
 class SimSession:
     """An EV visit (normalized from an ``EvSession``-like object or dict)."""
@@ -142,14 +143,16 @@ class SimSession:
 
     @classmethod
     def from_any(cls, obj: Any) -> SimSession:
+        if isinstance(obj, dict):
+            obj = SimpleNamespace(**{"plug_id": None, **obj})
         s = cls(
-            arrival=_aware(_get(obj, "arrival"), "arrival"),
-            departure=_aware(_get(obj, "departure"), "departure"),
-            e_kwh=float(_get(obj, "e_kwh")),
-            soc_arrival=float(_get(obj, "soc_arrival")),
-            soc_target=float(_get(obj, "soc_target")),
-            p_max_kw=float(_get(obj, "p_max_kw")),
-            plug_id=_get(obj, "plug_id"),
+            arrival=_aware(obj.arrival, "arrival"),
+            departure=_aware(obj.departure, "departure"),
+            e_kwh=float(obj.e_kwh),
+            soc_arrival=float(obj.soc_arrival),
+            soc_target=float(obj.soc_target),
+            p_max_kw=float(obj.p_max_kw),
+            plug_id=getattr(obj, "plug_id", None),
         )
         if not s.departure > s.arrival:
             raise ValueError(f"session departure {s.departure} not after arrival {s.arrival}")
@@ -210,7 +213,7 @@ class EvcsSimulator:
 
     Parameters
     ----------
-    station : Evcs
+    station : StationView
         The resource config (``id``, ``p_max_kw``, ``max_active_plugs``, ``plugs``).
     device : EvcsCanDevice
         The device config (``interface``, ``channel``, ``host``, ``port``, ``dbc``,
@@ -225,7 +228,7 @@ class EvcsSimulator:
     dbc_path : str or Path, optional
         The DBC; default ``device.dbc`` relative to ``config_dir``.
     config_dir : str or Path, optional
-        Folder of the site config (default: the shipped ``config/``).
+        Folder of the site config (default: the bundled site folder).
     tx_period_s : float
         Cycle of the status frames [s, wall clock].
     default_limit_kw : float, optional
@@ -251,29 +254,27 @@ class EvcsSimulator:
         ``sessions_ended``, ``sessions_rejected``, ``tx_errors``.
     """
 
-    def __init__(self, station, device, clock, sessions=(), *, server=None, dbc_path=None,
-                 config_dir=None, tx_period_s: float = 0.1, default_limit_kw=None,
+    def __init__(self, station: StationView, device: EvcsCanDevice, clock: SimClock,
+                 sessions=(), *, server: SocketcandServer | None = None,
+                 dbc_path: str | Path | None = None, config_dir: str | Path | None = None, tx_period_s: float = 0.1, default_limit_kw=None,
                  preparing_s: float = 2.0, taper_band: float = 0.2,
                  heartbeat_timeout_s: float = 3.0, autostep_s: float | None = None):
         self.station = station
         self.device = device
         self.clock = clock
-        self.id = _get(station, "id")
-        self.p_station_max_kw = float(_get(station, "p_max_kw"))
-        self.max_active_plugs = int(_get(station, "max_active_plugs"))
-        self.plugs = [PlugSim(_get(p, "id"), float(_get(p, "p_max_kw")))
-                      for p in _get(station, "plugs")]
-        self.interface = _get(device, "interface")
-        self.channel = _get(device, "channel")
-        self.host = _get(device, "host") or "127.0.0.1"
-        self.port = _get(device, "port")
+        self.id = station.id
+        self.p_station_max_kw = float(station.p_max_kw)
+        self.max_active_plugs = int(station.max_active_plugs)
+        self.plugs = [PlugSim(p.id, float(p.p_max_kw)) for p in station.plugs]
+        self.interface = device.interface
+        self.channel = device.channel
+        self.host = device.host or "127.0.0.1"
+        self.port = device.port
         if dbc_path is None:
-            from evdispatch.controller.paths import CONFIG_DIR
-
-            base = Path(config_dir) if config_dir is not None else CONFIG_DIR
-            rel = Path(_get(device, "dbc", "can/evcs.dbc") or "can/evcs.dbc")
-            dbc_path = rel if rel.is_absolute() else base / rel
-        self.codec = EvcsCodec(dbc_path, node_id=_get(device, "node_id", 0) or 0)
+            rel = Path(device.dbc)
+            in_site = config_dir is not None and not rel.is_absolute()
+            dbc_path = Path(config_dir) / rel if in_site else resolve_file(rel)
+        self.codec = EvcsCodec(dbc_path, node_id=device.node_id)
         self.tx_period_s = float(tx_period_s)
         self.default_limit_kw = default_limit_kw
         self.preparing_s = float(preparing_s)
@@ -296,7 +297,7 @@ class EvcsSimulator:
         self._server = server
         self._own_server: SocketcandServer | None = None
         self._bus = None
-        self._reader: CanReader | None = None
+        self._notifier: can.Notifier | None = None
         self._tasks: list[asyncio.Task] = []
         self._wake: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -348,8 +349,7 @@ class EvcsSimulator:
             self._bus = open_can_bus(self.interface, self.channel)
         else:
             raise CanFrameError(f"{self.id}: unknown CAN interface {self.interface!r}")
-        self._reader = CanReader(self._bus, self._on_frame, name=f"evcs-sim-rx {self.id}")
-        self._reader.start()
+        self._notifier = notify(self._bus, self._on_frame)
         self._tasks.append(asyncio.create_task(self._tx_loop(), name=f"{self.id}-sim-tx"))
         if self.autostep_s:
             self._tasks.append(asyncio.create_task(self._step_loop(), name=f"{self.id}-sim-step"))
@@ -360,9 +360,8 @@ class EvcsSimulator:
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-        reader, self._reader = self._reader, None
-        if reader is not None:
-            await reader.stop()
+        notifier, self._notifier = self._notifier, None
+        stop_notifier(notifier)
         bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()

@@ -24,9 +24,10 @@ import contextlib
 import logging
 import math
 from collections import deque
-from typing import Any
 
+from evdispatch.clock import SimClock
 from evdispatch.drivers import c37118 as c
+from evdispatch.drivers.pmu_c37118.config import PmuDevice
 
 log = logging.getLogger(__name__)
 
@@ -34,18 +35,12 @@ log = logging.getLogger(__name__)
 FAULTS = ("crc", "truncate", "length", "garbage", "false_sync")
 
 
-def _field(cfg: Any, name: str, default: Any = None) -> Any:
-    if isinstance(cfg, dict):
-        return cfg.get(name, default)
-    return getattr(cfg, name, default)
-
-
 class PmuSimulator:
     """C37.118.2 PMU server streaming the phasors of one bus.
 
     Parameters
     ----------
-    device_cfg : object or dict
+    device_cfg : PmuDevice
         The ``pmu_c37118`` device entry: ``id``, ``host``, ``port``, ``idcode``, ``bus``.
     clock : SimClock
         Source of the frames' time tags.
@@ -83,8 +78,8 @@ class PmuSimulator:
 
     def __init__(
         self,
-        device_cfg: Any,
-        clock: Any,
+        device_cfg: PmuDevice,
+        clock: SimClock,
         *,
         kv: float,
         f_nom_hz: float = 50.0,
@@ -96,11 +91,11 @@ class PmuSimulator:
         host: str | None = None,
         port: int | None = None,
     ):
-        self.device_id = str(_field(device_cfg, "id"))
-        self.idcode = int(_field(device_cfg, "idcode"))
-        self.bus_id = _field(device_cfg, "bus")
-        self.host = host or _field(device_cfg, "host", "127.0.0.1")
-        self.port = int(port if port is not None else _field(device_cfg, "port"))
+        self.device_id = device_cfg.id
+        self.idcode = device_cfg.idcode
+        self.bus_id = device_cfg.bus
+        self.host = host or device_cfg.host
+        self.port = int(port if port is not None else device_cfg.port)
         self.clock = clock
         self.kv = float(kv)
         self.v_base_v = self.kv * 1e3 / math.sqrt(3.0)

@@ -28,7 +28,7 @@ import socket
 
 import can
 
-from evdispatch.drivers.evcs_can import CanReader
+from evdispatch.drivers.evcs_can.transport import notify, stop_notifier
 
 log = logging.getLogger(__name__)
 
@@ -230,9 +230,7 @@ class SocketcandServer:
             writer.write(format_frame(msg).encode("ascii"))
             self.counters["frames_out"] += 1
 
-        reader_thread = CanReader(bus, forward, name=f"socketcand-rx {channel} {peer}")
-        node["reader"] = reader_thread
-        reader_thread.start()
+        node["notifier"] = notify(bus, forward)
         while True:
             command, buffer = await _read_command(reader, buffer)
             if command is None:
@@ -248,9 +246,7 @@ class SocketcandServer:
 
 
 async def _release(node: dict, writer: asyncio.StreamWriter) -> None:
-    reader_thread = node.get("reader")
-    if reader_thread is not None:
-        await reader_thread.stop()
+    stop_notifier(node.get("notifier"))
     bus = node.get("bus")
     if bus is not None:
         bus.shutdown()

@@ -12,7 +12,9 @@ import datetime as dt
 import time
 
 from evdispatch.bus import keys
+from evdispatch.clock import SimClock
 from evdispatch.drivers.base import Driver
+from evdispatch.drivers.config import PolledDeviceModel
 from evdispatch.messages import BessMeasurement, BessSetpoint, Health
 from tests.support.devices import driving
 
@@ -34,9 +36,11 @@ class MemDriver(Driver):
         super().__init__(*args, **kwargs)
         self.device = device
         self.connect_times: list[float] = []
+        self.backoffs_s: list[float] = []  # the delay before the next attempt if this one fails
 
     async def connect(self):
         self.connect_times.append(time.monotonic())
+        self.backoffs_s.append(self._backoff_s)
         if not self.device.up:
             raise ConnectionRefusedError("device down")
 
@@ -104,7 +108,8 @@ def test_polls_publishes_and_reconnects(bus_pair, arun):
         health = collector(a, "health")
         alive = []
         a.subscribe_alive(keys.all(a.prefix, "alive"), lambda k, up: alive.append(up))
-        drv = MemDriver(dev, {"id": "M1", "poll_s": poll, "timeout_s": 0.05}, b, backoff_max_s=0.2)
+        drv = MemDriver(dev, PolledDeviceModel(id="M1", poll_s=poll, timeout_s=0.05), b,
+                        backoff_max_s=0.2)
         try:
             async with driving(drv, 2):
                 # the first health message can precede the discovery of this subscriber by the peer;
@@ -119,20 +124,17 @@ def test_polls_publishes_and_reconnects(bus_pair, arun):
                 assert hs and isinstance(hs[-1], Health) and hs[-1].status == "ok"
 
                 dev.up = False
-                t_down = time.monotonic()
+                seq_down = drv._seq  # the next measurement published, read after the loss
                 item = await asyncio.wait_for(meas.get(), 1)
                 while item[1].valid:
                     item = await asyncio.wait_for(meas.get(), 1)
-                assert time.monotonic() - t_down < 2 * poll + 0.05  # invalid within 2 polls
+                assert item[1].seq == seq_down  # invalid at the first poll after the loss
                 bad = item[1]
                 assert bad.p_kw is None and bad.soc is None
                 await asyncio.sleep(0.8)
                 assert drv.counters["connect_errors"] >= 3
-                gaps = [
-                    b - a
-                    for a, b in zip(drv.connect_times[1:], drv.connect_times[2:], strict=False)
-                ]
-                assert gaps[0] < gaps[-1] <= 0.2 + 2 * poll  # exponential, capped
+                backoffs = drv.backoffs_s[1:]  # the attempts after the loss
+                assert backoffs[0] < backoffs[1] < backoffs[-1] == 0.2  # exponential, capped
                 hs = await drain(health)
                 assert hs[-1].status == "down" and "connect failed" in hs[-1].detail
                 await drain(meas)
@@ -156,9 +158,10 @@ def test_setpoint_rules(bus_pair, arun):
     dev = Device()
 
     async def main():
-        drv = MemDriver(dev, {"id": "M2", "poll_s": 0.05}, b)
+        clock = SimClock(speed=None)  # validity ends when the test advances the clock
+        drv = MemDriver(dev, PolledDeviceModel(id="M2", poll_s=0.05), b, now=clock.now)
         key = keys.cmd(a.prefix, "M2")
-        now = dt.datetime.now(dt.UTC)
+        now = clock.now()
         later = now + dt.timedelta(seconds=30)
         async with driving(drv, 2):
             await until(lambda: drv.last is not None)
@@ -171,10 +174,11 @@ def test_setpoint_rules(bus_pair, arun):
             assert dev.written == [(10.0, 0.0)]  # clamped to the live charge limit
             old = now - dt.timedelta(seconds=1)
             a.publish(key, BessSetpoint(device="M2", p_kw=-1.0, valid_until=later, ts=old))
-            soon = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=0.3)
+            soon = clock.now() + dt.timedelta(seconds=0.3)
             a.publish(key, BessSetpoint(device="M2", p_kw=-2.0, valid_until=soon))
             await until(lambda: len(dev.written) == 2)
             assert dev.written[1] == (-2.0, 0.0)
+            clock.advance(0.5)
             await until(lambda: "safe" in dev.written)  # the set-point in force expired
             c = drv.counters
             assert (
@@ -196,7 +200,7 @@ def test_setpoint_while_down_is_applied_on_reconnect(bus_pair, arun):
     dev.up = False
 
     async def main():
-        drv = MemDriver(dev, {"id": "M3", "poll_s": 0.05}, b, backoff_max_s=0.1)
+        drv = MemDriver(dev, PolledDeviceModel(id="M3", poll_s=0.05), b, backoff_max_s=0.1)
         key = keys.cmd(a.prefix, "M3")
         async with driving(drv, 2):
             assert await a.await_subscribers(key)
@@ -217,19 +221,21 @@ def test_failed_writes_are_counted_and_kept_pending(bus_pair, arun):
     dev = Device()
 
     async def main():
-        drv = MemDriver(dev, {"id": "M4", "poll_s": 0.05}, b)
+        clock = SimClock(speed=None)  # validity ends when the test advances the clock
+        drv = MemDriver(dev, PolledDeviceModel(id="M4", poll_s=0.05), b, now=clock.now)
         key = keys.cmd(a.prefix, "M4")
         async with driving(drv, 2):
             await until(lambda: drv.last is not None)
             assert await a.await_subscribers(key)
-            soon = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=0.3)
+            soon = clock.now() + dt.timedelta(seconds=0.3)
             a.publish(key, BessSetpoint(device="M4", p_kw=2.0, valid_until=soon))
             await until(lambda: dev.written == [(2.0, 0.0)])
             dev.writes_fail = True
+            clock.advance(0.5)
             # the set-point in force expires; its safe state cannot be written
             await until(lambda: drv.counters["write_errors"] == 1)
             assert drv.active is None and drv.counters["setpoints_expired_active"] == 1
-            later = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=30)
+            later = clock.now() + dt.timedelta(seconds=30)
             a.publish(key, BessSetpoint(device="M4", p_kw=3.0, valid_until=later))
             await until(lambda: drv.counters["write_errors"] == 2)
             assert drv._pending is not None and drv._pending.p_kw == 3.0

@@ -12,7 +12,7 @@ import pytest
 from evdispatch.bus import keys
 from evdispatch.clock import SimClock
 from evdispatch.drivers import c37118 as c
-from evdispatch.drivers.pmu_c37118 import PmuDriver
+from evdispatch.drivers.pmu_c37118 import PmuDevice, PmuDriver
 from evdispatch.messages import BessSetpoint, Health, PmuMeasurement
 from evdispatch.sim_devices.pmu import PmuSimulator
 from tests.support.devices import driving, terminate
@@ -20,11 +20,11 @@ from tests.support.devices import driving, terminate
 V_BASE_LV = 400.0 / math.sqrt(3.0)
 
 
-def pmu_cfg(port: int, **kw) -> dict:
+def pmu_cfg(port: int, **kw) -> PmuDevice:
     cfg = {"id": "PMU-B02", "driver": "pmu_c37118", "host": "127.0.0.1", "port": port,
-           "idcode": 2, "bus": "B02", "publish_hz": 10.0, "poll_s": 0.1, "timeout_s": 0.5}
+           "idcode": 2, "bus": "B02", "publish_hz": 10.0, "timeout_s": 0.5}
     cfg.update(kw)
-    return cfg
+    return PmuDevice(**cfg)
 
 
 class Collector:

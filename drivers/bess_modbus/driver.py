@@ -18,7 +18,10 @@ import math
 
 from pymodbus.client import AsyncModbusTcpClient
 
-from evdispatch.drivers.base import Driver, cfg_field
+from evdispatch.bus import Bus
+from evdispatch.drivers.base import Driver
+from evdispatch.drivers.bess_modbus.config import BessModbusDevice
+from evdispatch.drivers.config import SiteView
 from evdispatch.drivers.modbus_map import RegisterMap, load_map
 from evdispatch.messages import BessMeasurement, BessSetpoint
 
@@ -76,8 +79,19 @@ def clamp_pq(p_kw, q_kvar, p_charge_max_kw, p_discharge_max_kw, s_max_kva):
 class BessModbusDriver(Driver):
     """Driver of a BESS converter on Modbus TCP.
 
-    Device config fields: ``host``, ``port``, ``unit``, ``registers`` (map file relative to
-    the site config), ``poll_s``, ``timeout_s``.
+    Parameters
+    ----------
+    device_cfg : BessModbusDevice
+        ``host``, ``port``, ``unit``, ``registers`` (map file relative to the site config),
+        ``poll_s``, ``timeout_s``.
+    bus : evdispatch.bus.Bus
+    site_cfg : SiteView, optional
+        For the register map's folder and the SoC window of the ``resources.bess`` entry of
+        the same id (without it, set-points are not limited by SoC).
+    regmap : RegisterMap, optional
+        The register map, instead of reading ``registers``.
+    **kwargs
+        Passed to :class:`evdispatch.drivers.base.Driver`.
     """
 
     kind = "bess_modbus"
@@ -85,15 +99,19 @@ class BessModbusDriver(Driver):
     setpoint_type = BessSetpoint
 
     def __init__(
-        self, device_cfg, bus, *, site_cfg=None, regmap: RegisterMap | None = None, **kwargs
+        self,
+        device_cfg: BessModbusDevice,
+        bus: Bus,
+        *,
+        site_cfg: SiteView | None = None,
+        regmap: RegisterMap | None = None,
+        **kwargs,
     ):
         super().__init__(device_cfg, bus, site_cfg=site_cfg, **kwargs)
-        self.host = cfg_field(device_cfg, "host")
-        self.port = int(cfg_field(device_cfg, "port", 502))
-        self.unit = int(cfg_field(device_cfg, "unit", 1))
-        self.map = regmap or load_map(
-            self.resolve(cfg_field(device_cfg, "registers", "registers/bess.yaml"))
-        )
+        self.host = device_cfg.host
+        self.port = device_cfg.port
+        self.unit = device_cfg.unit
+        self.map = regmap or load_map(self.resolve(device_cfg.registers))
         self.map.require(REQUIRED)
         self._blocks = self.map.blocks([n for n in self.map.registers if n != "heartbeat"])
         self.soc_window = self._soc_window(site_cfg)
@@ -101,8 +119,8 @@ class BessModbusDriver(Driver):
         self.readback: dict[str, float] = {}
         self.client: AsyncModbusTcpClient | None = None
 
-    def _soc_window(self, site_cfg):
-        for res in getattr(getattr(site_cfg, "resources", None), "bess", []) or []:
+    def _soc_window(self, site_cfg: SiteView | None) -> tuple[float, float] | None:
+        for res in site_cfg.resources.bess if site_cfg is not None else ():
             if res.id == self.device_id:
                 return float(res.soc_min), float(res.soc_max)
         return None

@@ -32,10 +32,12 @@ import contextlib
 import logging
 import math
 import time
-from typing import Any
 
+from evdispatch.bus import Bus
 from evdispatch.drivers import c37118 as c
 from evdispatch.drivers.base import Driver
+from evdispatch.drivers.config import SiteView
+from evdispatch.drivers.pmu_c37118.config import PmuDevice
 from evdispatch.messages import Phasor, PmuMeasurement
 
 log = logging.getLogger(__name__)
@@ -46,18 +48,11 @@ PMU_COUNTERS = ("frames", "data_frames", "bad_frames", "bad_crc", "bad_length",
                 "cfg_requests", "stat_errors", "not_finite")
 
 
-def _field(cfg: Any, name: str, default: Any = None) -> Any:
-    if isinstance(cfg, dict):
-        return cfg.get(name, default)
-    return getattr(cfg, name, default)
-
-
-def bus_base_v(site_cfg: Any, bus_id: str | None) -> float | None:
+def bus_base_v(site_cfg: SiteView | None, bus_id: str | None) -> float | None:
     """Phase-to-neutral base voltage of a bus [V] from the site config, or None."""
-    grid = _field(site_cfg, "grid") if site_cfg is not None else None
-    for b in _field(grid, "buses", None) or []:
-        if _field(b, "id") == bus_id:
-            return float(_field(b, "kv")) * 1e3 / math.sqrt(3.0)
+    for b in site_cfg.grid.buses if site_cfg is not None else ():
+        if b.id == bus_id:
+            return float(b.kv) * 1e3 / math.sqrt(3.0)
     return None
 
 
@@ -66,11 +61,11 @@ class PmuDriver(Driver):
 
     Parameters
     ----------
-    device_cfg : object or dict
+    device_cfg : PmuDevice
         ``id``, ``host``, ``port``, ``idcode``, ``bus``, ``publish_hz`` (default 10),
         ``timeout_s``.
     bus : evdispatch.bus.Bus
-    site_cfg : SiteConfig, optional
+    site_cfg : SiteView, optional
         For the bus's nominal voltage (``v_pu``); without it ``v_pu`` is None.
     v_base_v : float, optional
         Phase-to-neutral base voltage [V], overriding the site config.
@@ -87,15 +82,14 @@ class PmuDriver(Driver):
     measurement_type = PmuMeasurement
     setpoint_type = None  # a PMU takes no set-points; anything on its cmd key is rejected
 
-    def __init__(self, device_cfg: Any, bus: Any, *, site_cfg: Any = None,
+    def __init__(self, device_cfg: PmuDevice, bus: Bus, *, site_cfg: SiteView | None = None,
                  v_base_v: float | None = None, **kwargs):
         super().__init__(device_cfg, bus, site_cfg=site_cfg, **kwargs)
-        self.host = str(_field(device_cfg, "host"))
-        self.port = int(_field(device_cfg, "port"))
-        self.idcode = int(_field(device_cfg, "idcode"))
-        self.bus_id = _field(device_cfg, "bus")
-        self.publish_hz = float(_field(device_cfg, "publish_hz", 10.0) or 10.0)
-        self.poll_s = 1.0 / self.publish_hz
+        self.host = device_cfg.host
+        self.port = device_cfg.port
+        self.idcode = device_cfg.idcode
+        self.bus_id = device_cfg.bus
+        self.publish_hz = device_cfg.publish_hz
         self.v_base_v = v_base_v if v_base_v is not None else bus_base_v(site_cfg, self.bus_id)
         self.counters.update(dict.fromkeys(PMU_COUNTERS, 0))
         self.config: c.ConfigFrame | None = None

@@ -1,0 +1,28 @@
+"""Configuration of a BESS converter on Modbus TCP (a ``driver: bess_modbus`` device entry).
+
+Imports only pydantic, so the site schema validates it without pymodbus.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from evdispatch.drivers.config import PolledDeviceModel, Port, PositiveFloat
+
+
+class BessModbusDevice(PolledDeviceModel):
+    """A BESS converter reached over Modbus TCP.
+
+    ``registers`` is the register map, relative to the site file (or to the bundled site
+    folder); ``heartbeat_timeout_s`` [s] is how long the converter keeps a set-point without
+    a heartbeat write.
+    """
+
+    driver: Literal["bess_modbus"]
+    host: str
+    port: Port = 502
+    unit: Annotated[int, Field(ge=0, le=255)] = 1
+    registers: str = "registers/bess.yaml"
+    heartbeat_timeout_s: PositiveFloat = 5.0

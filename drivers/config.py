@@ -1,0 +1,184 @@
+"""What every device configuration shares, and what a driver reads of the site.
+
+This module imports only pydantic (and the standard library), as does each family's
+``config`` module (:mod:`evdispatch.drivers.bess_modbus.config`,
+:mod:`evdispatch.drivers.evcs_can.config`, :mod:`evdispatch.drivers.pmu_c37118.config`):
+the site schema (:mod:`evdispatch.controller.config`) builds its ``devices`` union from them,
+so ``evdispatch check-config`` runs on a host without pymodbus or python-can.
+
+The ``*View`` protocols name the few site facts a driver or simulator reads (ratings of its
+resource, the nominal voltage of a bus, files relative to the site file);
+:class:`evdispatch.controller.config.SiteConfig` satisfies them without drivers importing it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Protocol
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "DeviceModel",
+    "PolledDeviceModel",
+    "DriverConfig",
+    "SiteView",
+    "bundled_file",
+    "resolve_file",
+]
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+Ident = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-/]+$")]
+Port = Annotated[int, Field(ge=1, le=65535)]
+
+
+class DeviceModel(BaseModel):
+    """Base of a device entry: unknown keys are errors, values are not coerced silently."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, frozen=True)
+
+    id: Ident
+    timeout_s: PositiveFloat = 1.0
+
+
+class PolledDeviceModel(DeviceModel):
+    """A device read every ``poll_s`` [s]."""
+
+    poll_s: PositiveFloat = 1.0
+
+
+class DriverConfig(Protocol):
+    """The fields the driver lifecycle (:class:`evdispatch.drivers.base.Driver`) reads."""
+
+    @property
+    def id(self) -> str: ...
+
+    @property
+    def poll_s(self) -> float: ...
+
+    @property
+    def timeout_s(self) -> float: ...
+
+
+# --------------------------------------------------------------------------- site facts
+
+
+class PlugView(Protocol):
+    @property
+    def id(self) -> str: ...
+
+    @property
+    def p_max_kw(self) -> float: ...
+
+
+class StationView(Protocol):
+    """A charging station resource: its plugs and power ratings [kW]."""
+
+    @property
+    def id(self) -> str: ...
+
+    @property
+    def p_max_kw(self) -> float: ...
+
+    @property
+    def max_active_plugs(self) -> int: ...
+
+    @property
+    def plugs(self) -> Sequence[PlugView]: ...
+
+
+class BessView(Protocol):
+    """A battery resource: energy [kWh], apparent power [kVA], SoC window and start [0..1]."""
+
+    @property
+    def id(self) -> str: ...
+
+    @property
+    def e_kwh(self) -> float: ...
+
+    @property
+    def s_kva(self) -> float: ...
+
+    @property
+    def soc_min(self) -> float: ...
+
+    @property
+    def soc_max(self) -> float: ...
+
+    @property
+    def soc_init(self) -> float: ...
+
+
+class BusView(Protocol):
+    @property
+    def id(self) -> str: ...
+
+    @property
+    def kv(self) -> float: ...
+
+
+class GridView(Protocol):
+    @property
+    def buses(self) -> Sequence[BusView]: ...
+
+
+class ResourcesView(Protocol):
+    @property
+    def bess(self) -> Sequence[BessView]: ...
+
+    @property
+    def evcs(self) -> Sequence[StationView]: ...
+
+
+class SiteView(Protocol):
+    """What a driver reads of the whole site configuration."""
+
+    @property
+    def grid(self) -> GridView: ...
+
+    @property
+    def resources(self) -> ResourcesView: ...
+
+    def resolve(self, relpath: str | Path) -> Path: ...
+
+
+# --------------------------------------------------------------------------- files
+
+
+def bundled_file(relpath: str | Path) -> Path:
+    """A file of the bundled site folder (package data of :mod:`evdispatch.sites`)."""
+    return Path(str(resources.files("evdispatch.sites").joinpath(str(relpath))))
+
+
+def resolve_file(relpath: str | Path, site: SiteView | None = None) -> Path:
+    """A configured file (register map, DBC): absolute as given, else relative to the site
+    file's folder, else (no site) to the bundled site folder."""
+    p = Path(relpath).expanduser()
+    if p.is_absolute():
+        return p
+    return site.resolve(p) if site is not None else bundled_file(p)
+
+
+def station_of(site: SiteView, device_id: str) -> StationView:
+    """The ``resources.evcs`` entry of a device; KeyError naming the known ids otherwise."""
+    return _by_id(site.resources.evcs, device_id, "resources.evcs")
+
+
+def bess_of(site: SiteView, device_id: str) -> BessView:
+    """The ``resources.bess`` entry of a device; KeyError naming the known ids otherwise."""
+    return _by_id(site.resources.bess, device_id, "resources.bess")
+
+
+def bus_kv(site: SiteView, bus_id: str) -> float:
+    """Nominal line-to-line voltage of a bus [kV]; KeyError for an unknown bus."""
+    return _by_id(site.grid.buses, bus_id, "grid.buses").kv
+
+
+def _by_id(items, ident: str, where: str):
+    for item in items:
+        if item.id == ident:
+            return item
+    known = ", ".join(i.id for i in items) or "none"
+    raise KeyError(f"no {where} entry {ident!r} (known: {known})")

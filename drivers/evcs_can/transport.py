@@ -1,0 +1,118 @@
+"""The CAN transport of the charging stations, shared by the driver and the simulator.
+
+A bus is python-can's, opened by interface name (``can.Bus(interface=...)`` resolves
+``virtual``, ``socketcand``, ``socketcan``); frames reach the asyncio loop through python-can's
+:class:`can.Notifier` given that loop, which also reports a failing bus once and then ends.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import Callable
+
+import can
+
+from evdispatch.drivers.evcs_can.codec import CanFrameError
+
+__all__ = ["open_can_bus", "notify", "stop_notifier", "wait_event", "in_thread"]
+
+#: Longest a notifier thread blocks in ``recv`` [s]: bounds the time :func:`stop_notifier`
+#: waits for it.
+RECV_TIMEOUT_S = 0.05
+
+
+def open_can_bus(interface: str, channel: str, host: str | None = None,
+                 port: int | None = None, can_filters=None) -> can.BusABC:
+    """Open a python-can bus of the configured interface (blocking: run it in a thread).
+
+    Parameters
+    ----------
+    interface : {"virtual", "socketcand", "socketcan"}
+        python-can interface name.
+    channel : str
+        Virtual channel name, socketcand's remote interface, or the local CAN interface.
+    host, port : str, int
+        socketcand server (``socketcand`` only).
+    can_filters : list of dict, optional
+        python-can acceptance filters.
+    """
+    extra: dict = {}
+    if interface == "socketcand":
+        if host is None or port is None:
+            raise CanFrameError("interface socketcand needs host and port")
+        extra = {"host": host, "port": int(port), "tcp_tune": True}
+    elif interface == "virtual":
+        extra = {"receive_own_messages": False}
+    return can.Bus(interface=interface, channel=channel, can_filters=can_filters, **extra)
+
+
+class _LoopListener(can.Listener):
+    """Hands each frame to ``on_frame`` and a bus failure to ``on_error`` (both already in
+    the loop, where the notifier schedules them)."""
+
+    def __init__(self, on_frame: Callable[[can.Message], None],
+                 on_error: Callable[[Exception], None] | None):
+        self._on_frame = on_frame
+        self._on_error = on_error
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._on_frame(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        if self._on_error is not None:
+            self._on_error(exc)
+
+
+def notify(bus: can.BusABC, on_frame: Callable[[can.Message], None],
+           on_error: Callable[[Exception], None] | None = None) -> can.Notifier:
+    """Deliver every frame of ``bus`` to ``on_frame(msg)`` in the running loop.
+
+    ``on_error(exc)`` runs in the loop once if the bus fails; the notifier then stops
+    receiving. Stop it with :func:`stop_notifier` before shutting the bus down.
+    """
+    listener = _LoopListener(on_frame, on_error)
+    return can.Notifier(bus, [listener], timeout=RECV_TIMEOUT_S,
+                        loop=asyncio.get_running_loop())
+
+
+def stop_notifier(notifier: can.Notifier | None) -> None:
+    """Stop a notifier (waits at most about :data:`RECV_TIMEOUT_S` for its thread); the bus
+    stays open."""
+    if notifier is not None:
+        notifier.stop(timeout=4 * RECV_TIMEOUT_S)
+
+
+async def wait_event(event: asyncio.Event, timeout_s: float) -> bool:
+    """Wait for ``event`` at most ``timeout_s`` [s]; True if it was set.
+
+    Unlike ``asyncio.wait_for`` on Python 3.11 this never swallows a cancellation that
+    coincides with the event being set.
+    """
+    if event.is_set():
+        return True
+    waiter = asyncio.ensure_future(event.wait())
+    try:
+        done, _ = await asyncio.wait({waiter}, timeout=timeout_s)
+    finally:
+        if not waiter.done():
+            waiter.cancel()
+    return bool(done)
+
+
+async def in_thread(func, *args):
+    """Run a blocking call that returns a bus in a worker thread; if the caller is cancelled
+    (timeout), the bus it eventually returns is shut down instead of leaking."""
+    loop = asyncio.get_running_loop()
+    fut = loop.run_in_executor(None, func, *args)
+    try:
+        return await asyncio.shield(fut)
+    except asyncio.CancelledError:
+
+        def _discard(f):
+            if not f.cancelled() and f.exception() is None:
+                with contextlib.suppress(Exception):
+                    f.result().shutdown()
+
+        fut.add_done_callback(_discard)
+        raise
