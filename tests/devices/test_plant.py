@@ -321,7 +321,7 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
 
 
 def test_sim_profile_day_keeps_date_and_weekday():
-    from evdispatch.controller.commands.sim import profile_day
+    from evdispatch.sim_devices.site import profile_day
 
     for day in (dt.date(2026, 12, 12), dt.date(2025, 1, 1), dt.date(2024, 2, 29),
                 dt.date(2026, 12, 31), dt.date(2016, 6, 16)):

@@ -1,0 +1,284 @@
+"""The site twin: every device simulator of a site config and the plant stepping them.
+
+:class:`SiteTwin` starts, on the addresses of the config's ``devices``, one simulator per
+device speaking its real protocol -- BESS converters (Modbus TCP servers), charging stations
+(CAN nodes, reached through socketcand TCP servers shared per host:port), PMUs (IEEE C37.118
+TCP servers) -- and the plant (the grid twin) that steps their physics and solves the load
+flow, so that the PMUs stream the true phasors. Drivers connect to it as to the site.
+
+It is used by ``evdispatch sim`` (real time or accelerated), by hardware-in-the-loop runs and
+by tests. With a manual clock (``SimClock(speed=None)``) the plant does not run by itself:
+:meth:`SiteTwin.advance` moves the clock and steps the plant in lock-step.
+
+Realizations for a day (:meth:`SiteTwin.for_day`): loads and PV from the data sets
+(:func:`evdispatch.sim_devices.plant.load_profiles`; a day outside 2016 takes the 2016 day of
+the same date and weekday), EV arrivals sampled from the fitted EV models beside the site
+file. Without data or models those resources stay at 0, and the log says so.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+
+from evdispatch.clock import SimClock
+from evdispatch.errors import DataError
+from evdispatch.sim_devices.bess import BessSim
+from evdispatch.sim_devices.evcs import EvcsSimulator
+from evdispatch.sim_devices.plant import Plant, Profiles, load_profiles
+from evdispatch.sim_devices.pmu import PmuSimulator
+from evdispatch.sim_devices.socketcand import SocketcandServer
+
+if TYPE_CHECKING:
+    from evdispatch.controller.config import SiteConfig
+
+__all__ = ["SiteTwin", "profile_day", "day_profiles", "ev_sessions"]
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------- realizations
+
+
+def profile_day(day: dt.date) -> dt.date:
+    """The day of the 2016 data sets standing in for ``day``: same date, same weekday."""
+    if day.year == 2016:
+        return day
+    cand = dt.date(2016, day.month, day.day)  # 2016 is a leap year: every date exists
+    shift = (day.weekday() - cand.weekday() + 3) % 7 - 3  # in [-3, 3]
+    out = cand + dt.timedelta(days=shift)
+    if out.year != 2016:
+        out += dt.timedelta(days=7 if out.year < 2016 else -7)
+    return out
+
+
+def day_profiles(cfg: SiteConfig, day: dt.date, data_dir: Path | None = None) -> Profiles | None:
+    """Realization profiles of ``day`` (2016 stand-in shifted onto ``day``) or None."""
+    src = profile_day(day)
+    try:
+        pr = load_profiles(cfg, src, data_dir=data_dir)
+    except (DataError, OSError) as exc:
+        log.warning("no load/PV profiles for %s (%s): those resources run at 0 kW", day, exc)
+        return None
+    if src == day:
+        return pr
+    times = pr.times + pd.Timedelta(days=(day - src).days)
+    return Profiles(times, pr.p_load_kw, pr.q_load_kvar, pr.p_pv_kw)
+
+
+def ev_sessions(cfg: SiteConfig, day: dt.date, seed: int = 0) -> dict[str, list]:
+    """One sampled day of EV sessions per station from the fitted models ({} if none)."""
+    try:
+        from evdispatch.controller.forecast.ev import load_ev_models
+
+        models = load_ev_models(cfg.models_dir)
+    except Exception as exc:  # models missing or unreadable: chargers stay idle
+        log.warning("no EV models (%s): no EV arrivals", exc)
+        return {}
+    rng = np.random.default_rng(seed)
+    out = {}
+    for st in cfg.resources.evcs:
+        model = models.get(st.id)
+        if model is None:
+            log.warning("no EV model for %s: no EV arrivals", st.id)
+            continue
+        try:
+            out[st.id] = list(model.sample_days(day, 1, st, cfg.tz, rng)[0])
+        except Exception as exc:
+            log.warning("cannot sample EV sessions of %s: %s", st.id, exc)
+    return out
+
+
+# --------------------------------------------------------------------------- the twin
+
+
+class SiteTwin:
+    """Every simulator of a site and the plant stepping them.
+
+    Parameters
+    ----------
+    cfg : SiteConfig
+        The site; its ``devices`` say which simulators run where.
+    clock : SimClock
+        Shared by every simulator and the plant; manual (``speed=None``) for lock-step runs.
+    profiles : Profiles, optional
+        Load and PV realizations (None: those resources at 0 kW).
+    sessions : mapping of str to list, optional
+        EV visits per station id (``EvSession``-like).
+    step_s : float
+        Plant step period [s, wall clock] when the clock runs by itself.
+
+    Attributes
+    ----------
+    bess, evcs, pmus : dict of str to simulator
+        By resource id (BESS, EVCS) and device id (PMU).
+    servers : list of SocketcandServer
+        The socketcand servers, one per host:port (several stations may share one).
+    plant : Plant
+
+    Examples
+    --------
+    >>> twin = SiteTwin.for_day(cfg, dt.datetime(2016, 6, 16, tzinfo=dt.UTC), speed=60)  # doctest: +SKIP
+    >>> async with twin:                                # doctest: +SKIP
+    ...     ...  # drivers connect to cfg.devices
+    """
+
+    def __init__(self, cfg: SiteConfig, clock: SimClock, profiles: Profiles | None = None,
+                 sessions: Mapping[str, Sequence] | None = None, *, step_s: float = 0.1):
+        if not step_s > 0:
+            raise ValueError(f"step_s must be > 0, got {step_s}")
+        self.cfg = cfg
+        self.clock = clock
+        self.profiles = profiles
+        self.sessions = dict(sessions or {})
+        self.step_s = float(step_s)
+        self.bess: dict[str, BessSim] = {}
+        self.evcs: dict[str, EvcsSimulator] = {}
+        self.pmus: dict[str, PmuSimulator] = {}
+        config_dir = cfg.path.parent if cfg.path is not None else None
+        kv = {b.id: b.kv for b in cfg.grid.buses}
+        slack = cfg.slack_bus.id
+        cans: dict[tuple[str, int], SocketcandServer] = {}
+        for dev in cfg.devices:
+            if dev.driver == "bess_modbus":
+                self.bess[dev.id] = BessSim(cfg.resource(dev.id), dev, clock,
+                                            config_dir=config_dir)
+            elif dev.driver == "evcs_can":
+                server = None
+                if dev.interface == "socketcand":
+                    key = (dev.host or "127.0.0.1", int(dev.port))
+                    if key not in cans:
+                        cans[key] = SocketcandServer(*key)
+                    server = cans[key]
+                self.evcs[dev.id] = EvcsSimulator(cfg.resource(dev.id), dev, clock,
+                                                  self.sessions.get(dev.id, ()), server=server,
+                                                  config_dir=config_dir)
+            elif dev.driver == "pmu_c37118":
+                self.pmus[dev.id] = PmuSimulator(dev, clock, kv=kv[dev.bus],
+                                                 f_nom_hz=cfg.grid.f_hz,
+                                                 current_name="I1" if dev.bus == slack else None)
+        self.servers = list(cans.values())
+        self.plant = Plant(cfg, clock, profiles, devices={**self.bess, **self.evcs},
+                           pmus=list(self.pmus.values()))
+        self._task: asyncio.Task | None = None
+
+    @classmethod
+    def for_day(cls, cfg: SiteConfig, start: dt.datetime, *, speed: float | None = 1.0,
+                with_data: bool = True, seed: int = 0, step_s: float = 0.1,
+                data_dir: Path | None = None) -> SiteTwin:
+        """The twin of the local day of ``start``, on a clock starting at ``start``.
+
+        Parameters
+        ----------
+        cfg : SiteConfig
+        start : datetime
+            Simulated start (aware).
+        speed : float or None
+            Simulated seconds per wall second; None for a manual clock (:meth:`advance`).
+        with_data : bool
+            Load/PV realizations and sampled EV arrivals (False: devices only).
+        seed : int
+            Seed of the EV arrivals.
+        step_s : float
+            Plant step period [s, wall clock].
+        data_dir : Path, optional
+            The data folder (default :func:`evdispatch.controller.paths.data_dir`).
+        """
+        clock = SimClock(speed=speed, start=start)
+        day = start.astimezone(cfg.tz).date()
+        profiles = sessions = None
+        if with_data:
+            profiles = day_profiles(cfg, day, data_dir=data_dir)
+            sessions = ev_sessions(cfg, day, seed)
+        return cls(cfg, clock, profiles, sessions, step_s=step_s)
+
+    @property
+    def day(self) -> dt.date:
+        """The local day the clock started on."""
+        return self.clock.start.astimezone(self.cfg.tz).date()
+
+    @property
+    def n_sessions(self) -> int:
+        """EV visits planned over all stations."""
+        return sum(len(s) for s in self.sessions.values())
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def start(self) -> None:
+        """Start every server, then the plant loop (unless the clock is manual); stops what
+        started on failure (e.g. ``OSError`` for a port in use)."""
+        try:
+            for s in self.servers:
+                await s.start()
+            for group in (self.bess, self.evcs, self.pmus):
+                for s in group.values():
+                    await s.start()
+        except BaseException:
+            await self.stop()
+            raise
+        if self.clock.manual:
+            self.plant.step(0.0, step_devices=False)
+        else:
+            self._task = asyncio.create_task(self.plant.run(self.step_s), name="plant")
+
+    async def stop(self) -> None:
+        """Stop the plant and every simulator (idempotent)."""
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+        for group in (self.pmus, self.evcs, self.bess):
+            for s in group.values():
+                with contextlib.suppress(Exception):
+                    await s.stop()
+        for s in self.servers:
+            with contextlib.suppress(Exception):
+                await s.stop()
+
+    async def __aenter__(self) -> SiteTwin:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.stop()
+
+    def advance(self, dt_s: float) -> None:
+        """Lock-step (manual clock): move the clock by ``dt_s`` simulated seconds, then step
+        the plant and every device over them."""
+        if not self.clock.manual:
+            raise RuntimeError("advance() needs a manual clock (SimClock(speed=None))")
+        self.clock.advance(dt_s)
+        self.plant.step(float(dt_s))
+
+    # ------------------------------------------------------------------ reporting
+
+    def endpoints(self) -> list[str]:
+        """One line per device: id, protocol and address."""
+        out = []
+        for dev in self.cfg.devices:
+            if dev.driver == "evcs_can":
+                where = (f"socketcand {dev.host}:{dev.port} channel {dev.channel}"
+                         if dev.interface == "socketcand" else f"{dev.interface} {dev.channel}")
+            else:
+                where = f"{dev.host}:{dev.port}"
+            out.append(f"{dev.id} ({dev.driver}) on {where}")
+        return out
+
+    def status(self) -> str:
+        """A one-line summary of the plant state."""
+        st = self.plant.state
+        if st is None:
+            return "plant not stepped yet"
+        v = np.abs(st.v)
+        socs = ", ".join(f"{k} SoC {s.soc:.3f} P {s.p_kw:.1f} kW" for k, s in self.bess.items())
+        evs = ", ".join(f"{k} {s.p_kw:.1f} kW" for k, s in self.evcs.items())
+        return (f"{st.t.isoformat(timespec='seconds')} GCP {st.p_gcp_kw:.1f} kW "
+                f"{st.q_gcp_kvar:.1f} kvar, |V| {v.min():.4f}..{v.max():.4f} pu; {socs}; {evs}")
