@@ -293,10 +293,11 @@ def test_simulator_restart_invalid_then_reconnect(arun, site, bus_pair, free_por
         rig.send(30.0)
         await until(lambda: rig.sim.p_set_kw == 30.0, what="first set-point")
         await rig.next_meas(lambda m: m.valid)
+        seq_stop = rig.driver._seq  # the next measurement published
         await rig.sim.stop()
-        t_stop = time.monotonic()
         bad = await rig.next_meas(lambda m: not m.valid)
-        assert time.monotonic() - t_stop <= 2 * POLL + 0.05, "invalid within 2 poll periods"
+        # invalid within 2 polls: the poll in flight at the stop may still have succeeded
+        assert bad.seq <= seq_stop + 1, "invalid within 2 poll periods"
         assert bad.p_kw is None and bad.soc is None and bad.p_charge_max_kw is None
         _, h = await asyncio.wait_for(rig.health.get(), 2)
         while h.status == "ok":

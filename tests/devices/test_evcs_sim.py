@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import time
 
 import numpy as np
 import pytest
@@ -36,7 +35,8 @@ def ev(plug=None, e_kwh=60.0, soc=0.2, target=0.8, p_max_kw=150.0, dep_s=7200.0,
 def sim(sessions, **kw):
     kw.setdefault("preparing_s", 0.0)
     st_cfg = kw.pop("station", station())
-    return EvcsSimulator(st_cfg, DEVICE, SimClock(start=T0), sessions, **kw)
+    # a manual clock: validity and preparing times pass when the test advances it
+    return EvcsSimulator(st_cfg, DEVICE, SimClock(speed=None, start=T0), sessions, **kw)
 
 
 def test_taper():
@@ -108,7 +108,7 @@ def test_limit_expires_to_default():
     s.apply_limit(ChargingLimitFrame(0, 40.0, 0.3, 7))
     s.step(1.0)
     assert s.plug("P1").p_kw == pytest.approx(40.0) and s.last_request_id == 7
-    time.sleep(0.35)
+    s.clock.advance(0.35)
     s.step(1.0)
     assert s.plug("P1").p_kw == pytest.approx(100.0)
     assert s.plug("P1").limit_kw is None and s.counters["limits_expired"] == 1
@@ -131,12 +131,12 @@ def test_preparing_then_charging_then_departure():
     s = sim([ev(plug="P1", arr_s=0.0, dep_s=1.5)], preparing_s=0.2)
     s.step(0.0)
     assert s.plug("P1").status == "preparing" and s.plug("P1").p_kw == 0.0
-    time.sleep(0.25)
+    s.clock.advance(0.25)
     s.step(0.25)
     assert s.plug("P1").status == "charging"
     sid = s.plug("P1").session_id
     assert sid is not None
-    time.sleep(1.3)
+    s.clock.advance(1.3)
     s.step(1.3)
     p = s.plug("P1")
     assert p.status == "available" and p.session is None and p.p_kw == 0.0
