@@ -573,18 +573,47 @@ class MpcController:
     name = "mpc"
 
     def __init__(self, cfg, mpc=None, estimator: Any = "default", publish_state=None):
+        from evdispatch.controller.grid.network import build_network
         from evdispatch.controller.realtime.mpc import Mpc
+        from evdispatch.controller.realtime.shortterm import ShortTermForecaster
 
         self.cfg = cfg
-        self.mpc = mpc if mpc is not None else Mpc(cfg)
+        self.net = build_network(cfg)
+        self.mpc = mpc if mpc is not None else Mpc(cfg, net=self.net)
         if estimator == "default":
             from evdispatch.controller.realtime.estimator import GridEstimator
 
-            estimator = GridEstimator(cfg)
+            estimator = GridEstimator(cfg, net=self.net)
         self.estimator = estimator
+        self.forecaster = ShortTermForecaster(None, horizon_s=cfg.realtime.horizon_s)
         self.publish_state = publish_state
         self._bus_of_pmu = {d.id: d.bus for d in cfg.devices if d.driver == "pmu_c37118"}
         self._seq = 0
+
+    def _grid(self, snap: Snapshot):
+        """State estimate and short-term forecast of the snapshot (None, None if none)."""
+        from evdispatch.controller.realtime.estimator import pseudo_injections
+        from evdispatch.controller.realtime.shortterm import uncontrollable_now
+
+        if self.estimator is None or not snap.pmu:
+            return None, None
+        device_kw = {d: (m.p_kw or 0.0, m.q_kvar or 0.0) for d, m in snap.bess.items()}
+        for d, m in snap.evcs.items():
+            device_kw[d] = (sum(max(0.0, p.p_kw or 0.0) for p in m.plugs), 0.0)
+        pmu = {self._bus_of_pmu[d]: m for d, m in snap.pmu.items() if d in self._bus_of_pmu}
+        try:
+            pseudo = pseudo_injections(self.cfg, self.net, device_kw, pmu_buses=pmu)
+            est = self.estimator.estimate(pmu, pseudo, t=snap.t)
+        except Exception as exc:  # no estimate: the MPC linearizes without it
+            log.warning("state estimate failed: %s: %s", type(exc).__name__, exc)
+            return None, None
+        self._seq += 1
+        if self.publish_state is not None:
+            self.publish_state(est.to_message(seq=self._seq, ts=snap.t))
+        if not est.valid:
+            return None, None
+        fresh = {d: v for d, v in device_kw.items() if d in self.net.resource_bus}
+        return est, self.forecaster.forecast(snap.t, *uncontrollable_now(est, self.net, fresh))
 
     def mpc_inputs(self, inputs: CycleInputs):
         """The :class:`MpcInputs` of one cycle."""
@@ -620,21 +649,10 @@ class MpcController:
                         connected=s.status in _CONNECTED, p_kw=max(0.0, s.p_kw or 0.0),
                         limit_kw=s.limit_kw, departure=s.departure, e_ev_kwh=s.e_ev_kwh,
                         soc=s.soc, soc_target=s.soc_target, p_ev_max_kw=s.p_ev_max_kw)
-        grid = None
-        if self.estimator is not None and snap.pmu:
-            pmu = {self._bus_of_pmu[d]: m for d, m in snap.pmu.items() if d in self._bus_of_pmu}
-            try:
-                est = self.estimator.estimate(pmu, t=snap.t)
-            except Exception as exc:  # no estimate: the MPC linearizes without it
-                log.debug("state estimate failed: %s", exc)
-                est = None
-            if est is not None:
-                self._seq += 1
-                if self.publish_state is not None:
-                    self.publish_state(est.to_message(seq=self._seq, ts=snap.t))
-                grid = est if est.valid else None
+        grid, forecast = self._grid(snap)
         return MpcInputs(t=snap.t, plan=PlanView.from_message(inputs.plan),
-                         e_slot_kwh=inputs.e_slot_kwh, bess=bess, plugs=plugs, grid=grid)
+                         e_slot_kwh=inputs.e_slot_kwh, bess=bess, plugs=plugs, grid=grid,
+                         forecast=forecast)
 
     def solve(self, inputs: CycleInputs) -> Decision:
         dec = self.mpc.step(self.mpc_inputs(inputs))

@@ -370,3 +370,24 @@ def test_cycle_is_driven_by_the_manual_clock(rig, arun):
     results = arun(slot())
     assert [x.controller for x in results] == ["mpc"] * 10
     assert r.cycle.counters == {"cycles": 10, "fallbacks": 0, "clamps": 0}
+
+
+def test_the_real_mpc_drives_the_cycle(rig, arun):
+    """The cycle with the OSQP MPC and the state estimator: an MPC decision (no fallback)
+    that pulls the GCP toward the plan, within the envelope; statistics on mpc/solve."""
+    from evdispatch.controller.realtime.loop import MpcController
+
+    r = rig()
+    states = []
+    r.cycle.controller = MpcController(r.cfg, publish_state=states.append)
+    _prime(r, p_gcp_kw=80.0, soc=0.5)  # plan 100 kW, GCP at 80 kW: the BESS should charge
+    res = arun(r.cycle.run_once())
+    assert res.fallback_reason is None, res.fallback_reason
+    assert res.controller == "mpc"
+    (sp,) = res.setpoints
+    assert 0.0 < sp.p_kw <= 50.0 + 1e-9
+    assert states and states[-1].valid
+    assert states[-1].p_gcp_kw == pytest.approx(80.0, abs=1.0)
+    (stats,) = r.wait_for(SolverStats)
+    assert stats.fallback is False and stats.solver == "osqp"
+    assert stats.n_var and stats.n_con
