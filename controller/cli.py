@@ -27,7 +27,6 @@ COMMANDS = (
     "driver",
     "monitor",
     "run",
-    "hil",
 )
 
 

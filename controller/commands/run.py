@@ -36,9 +36,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "default 1 = real time)")
     parser.add_argument("--start", default=None, metavar="ISO",
                         help="clock start, aware ISO time (simulations only; default now)")
-    parser.add_argument("--follow-clock", action="store_true",
-                        help="follow the simulation clock published on <prefix>/clock "
-                        "(HIL runs)")
     parser.set_defaults(func=run)
     return parser
 
@@ -71,30 +68,16 @@ def run(args) -> int:
     factory = None if args.no_mpc else _mpc_factory()
 
     async def main() -> int:
-        if args.follow_clock:
-            from evdispatch.controller.commands.hil import BusClock
-
-            clock = BusClock.attach(cfg.bus)
-        else:
-            clock = SimClock(speed=args.speed, start=start)
+        clock = SimClock(speed=args.speed, start=start)
         daemon = Daemon(cfg, clock, db, compute_plans=not args.no_planner,
-                        controller_factory=factory,
-                        solve_timeout_s=None if args.follow_clock else "config",
-                        bus=getattr(clock, "bus", None))
-        try:
-            return await daemon.run()
-        finally:
-            close = getattr(clock, "close", None)
-            if close is not None:
-                close()
+                        controller_factory=factory)
+        return await daemon.run()
 
     return asyncio.run(main())
 
 
 def _mpc_factory():
-    """The MPC adapter when the real-time math is installed, else None (fallback only)."""
-    try:
-        from evdispatch.controller.realtime.loop import mpc_controller
-    except ImportError:
-        return None
+    """The MPC with the state estimator (imported here: numpy, scipy, osqp)."""
+    from evdispatch.controller.realtime.loop import mpc_controller
+
     return mpc_controller
