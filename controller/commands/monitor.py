@@ -16,7 +16,6 @@ import sys
 import threading
 import time
 
-from evdispatch.bus import keys, open_site_bus
 from evdispatch.controller.config import load_config
 from evdispatch.messages import (
     BessMeasurement,
@@ -128,6 +127,8 @@ class _State:
 
 
 def run(args) -> int:
+    from evdispatch.bus import keys, open_site_bus
+
     cfg = load_config(args.config)
     prefix = cfg.bus.prefix
     configured = [d.id for d in cfg.devices]

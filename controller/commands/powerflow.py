@@ -12,13 +12,14 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from evdispatch.controller.config import load_config
-from evdispatch.controller.grid import loadflow, sensitivity
-from evdispatch.controller.grid.network import Network, build_network, nominal_injections
 from evdispatch.errors import DataError
+
+if TYPE_CHECKING:  # the numerical stack is imported when the command runs
+    import numpy as np
+
+    from evdispatch.controller.grid.network import Network
 
 NOMINAL_HELP = (
     "Without --injections every resource is at its nominal value: loads at p_peak_kw "
@@ -73,6 +74,8 @@ def read_injections(path: str | Path, net: Network) -> tuple[np.ndarray, np.ndar
         raise DataError(
             f"{path}: missing column(s) {', '.join(missing)} (expected header bus,p_kw,q_kvar)"
         )
+    import numpy as np
+
     p = np.zeros(net.n_bus)
     q = np.zeros(net.n_bus)
     problems = []
@@ -86,8 +89,11 @@ def read_injections(path: str | Path, net: Network) -> tuple[np.ndarray, np.ndar
             continue
         for name, arr in (("p_kw", p), ("q_kvar", q)):
             raw = row.get(name, "")
+            if not raw:
+                problems.append(f"{path}:{line_no}: {name} is empty (write 0 for none)")
+                continue
             try:
-                val = float(raw) if raw else 0.0
+                val = float(raw)
             except ValueError:
                 problems.append(f"{path}:{line_no}: {name}={raw!r} is not a number")
                 continue
@@ -101,6 +107,10 @@ def read_injections(path: str | Path, net: Network) -> tuple[np.ndarray, np.ndar
 
 
 def run(args) -> int:
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.grid import loadflow, sensitivity
+    from evdispatch.controller.grid.network import build_network, nominal_injections
+
     cfg = load_config(args.config)
     net = build_network(cfg)
     if args.injections:

@@ -58,7 +58,7 @@ def test_json_sensitivities(capsys, ell_cfg, ell_net):
 
 def test_injections_csv(tmp_path, capsys, ell_net):
     csv = tmp_path / "inj.csv"
-    csv.write_text("bus,p_kw,q_kvar\nB06,100,10\nB06,50,\nB12,-80,5\n")
+    csv.write_text("bus,p_kw,q_kvar\nB06,100,10\nB06,50,0\nB12,-80,5\n")
     code, out = _json(capsys, "--injections", str(csv))
     assert code == 0
     p = np.zeros(ell_net.n_bus)
@@ -80,6 +80,9 @@ def test_bad_injections_file_exit_2(tmp_path, capsys):
     csv.write_text("bus,p\nB02,1\n")
     assert main(["powerflow", "--config", ELL, "--injections", str(csv)]) == 2
     assert "missing column(s) p_kw, q_kvar" in capsys.readouterr().err
+    csv.write_text("bus,p_kw,q_kvar\nB05,,0\n")  # an empty cell is not a zero
+    assert main(["powerflow", "--config", ELL, "--injections", str(csv)]) == 2
+    assert "p_kw is empty" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("as_json", [False, True])
