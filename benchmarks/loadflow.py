@@ -51,6 +51,10 @@ def _wall_cpu(fn):
     return (time.perf_counter() - t0, time.process_time() - c0), out
 
 
+#: Rows of the --markdown table: what, ours, peer, ratio.
+TABLE: list[list[str]] = []
+
+
 def _bench_network(name, cfg, p, q, repeat_ours, repeat_pp):
     import pandapower as pp
 
@@ -74,6 +78,8 @@ def _bench_network(name, cfg, p, q, repeat_ours, repeat_pp):
         f"pandapower runpp {t_pp * 1e3:8.2f} ms, ratio {t_pp / t_ours:6.1f}x "
         f"(max |dV| {dv:.1e} pu)"
     )
+    TABLE.append([f"{name}: one load flow ({net.n_bus} buses)", f"{t_ours * 1e3:.3f} ms",
+                  f"pandapower runpp {t_pp * 1e3:.2f} ms", f"{t_pp / t_ours:.1f}x"])
     return net
 
 
@@ -86,11 +92,15 @@ def _bench_batch(name, net, p, q, k):
         t = _median_s(lambda m=method: loadflow.solve(net, pb, qb, method=m), 3)
         out.append(f"{method} {t * 1e3:8.1f} ms ({t / k * 1e6:6.1f} us/point)")
     print(f"{name:<22} batch of {k} load flows: " + ", ".join(out))
+    TABLE.append([f"{name}: batch of {k} load flows", out[0].split(" (")[0].strip(),
+                  out[1].split(" (")[0].strip(), ""])
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--markdown", metavar="FILE", help="also write the table as markdown "
+                    "(e.g. docs/benchmarks/loadflow.md)")
     args = ap.parse_args(argv)
     rep_ours, rep_pp = (50, 5) if args.quick else (300, 30)
     numba = importlib.util.find_spec("numba") is not None
@@ -127,6 +137,18 @@ def main(argv=None) -> int:
         f"(cpu {c_k:.2f} s)"
     )
     print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    TABLE.append([f"ELL: sensitivities of {288 * 75} operating points", f"{t_sens:.2f} s",
+                  "target < 2 s", ""])
+    TABLE.append(["Kerber Dorfnetz: sensitivities of 288 operating points", f"{t_k:.2f} s",
+                  "", ""])
+    if args.markdown:
+        from benchmarks._markdown import write_table
+
+        write_table(args.markdown, "Load flow and sensitivities",
+                    "python -m benchmarks.loadflow" + (" --quick" if args.quick else ""),
+                    ["case", "evdispatch", "peer", "ratio"], TABLE,
+                    [f"pandapower numba {'on' if numba else 'off'}; medians of "
+                     f"{rep_ours} (ours) and {rep_pp} (pandapower) runs"])
     return 0
 
 
