@@ -224,7 +224,7 @@ def parse_map(data: Any, source: str = "<map>") -> RegisterMap:
             problems.append(f"{where}.address: {addr!r} is not an integer 0..65535")
             continue
         typ = spec.get("type")
-        if typ not in TYPES:
+        if not isinstance(typ, str) or typ not in TYPES:
             problems.append(f"{where}.type: {typ!r} is not one of {', '.join(TYPES)}")
             continue
         scale = spec.get("scale", 1)

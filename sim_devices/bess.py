@@ -1,4 +1,4 @@
-"""A simulated BESS converter behind a real pymodbus TCP server, on the driver's register map.
+"""A simulated BESS converter behind a Modbus TCP server, on the driver's register map.
 
 Physics (:meth:`BessSim.step`): the converter follows its P/Q set-points when enabled, ramps
 at ``ramp_kw_s``, stays inside its apparent power ``s_kva`` (P priority) and the SoC window
@@ -6,7 +6,13 @@ at ``ramp_kw_s``, stays inside its apparent power ``s_kva`` (P priority) and the
 efficiency (charging stores ``eta * p``, discharging draws ``p / eta``). When the heartbeat
 register has not changed for ``heartbeat_timeout_s`` of wall-clock time (a communication
 watchdog, independent of the simulation speed) the converter ramps to 0 kW and raises the
-``heartbeat_timeout`` alarm until the heartbeat moves again.
+``heartbeat_timeout`` alarm until the heartbeat moves again; the trip also clears ``enable``,
+so the converter resumes only on a fresh enable write, never by itself.
+
+The server (:mod:`evdispatch.sim_devices.modbus_tcp`) is as strict as a converter: holding
+registers only (FC3/6/16; coil and input functions get exception 01), an address outside the
+map 02, a set-point beyond the rating (``|p|`` or ``|q|`` above ``s_kva``) or an ``enable``
+other than 0/1 exception 03 with nothing changed, a wrong unit id 0B (logged once).
 
 Registers are refreshed from the state on every read request, and set-points take effect
 the moment their write request arrives, so the protocol adds no latency of its own.
@@ -26,11 +32,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pymodbus.server import ModbusTcpServer
-from pymodbus.simulator import DataType, SimData, SimDevice
-
 from evdispatch.clock import SimClock
 from evdispatch.drivers.modbus_map import RegisterMap, load_map
+from evdispatch.sim_devices.modbus_tcp import (
+    ILLEGAL_ADDRESS,
+    ILLEGAL_VALUE,
+    ModbusException,
+    ModbusTcpServer,
+)
 
 log = logging.getLogger(__name__)
 
@@ -156,6 +165,10 @@ class BessSim:
         self._server: ModbusTcpServer | None = None
         self._step_task: asyncio.Task | None = None
         self._cmd = {r.name for r in self.map.registers.values() if r.writable}
+        #: address -> (register, word index inside it)
+        self._layout = {
+            r.address + i: (r, i) for r in self.map.registers.values() for i in range(r.count)
+        }
         self._last_step = None
 
     # ------------------------------------------------------------------ server
@@ -163,21 +176,6 @@ class BessSim:
     @property
     def running(self) -> bool:
         return self._server is not None
-
-    def _simdevice(self) -> SimDevice:
-        # Registers start from the current state, so that a stop/start (a link loss) keeps
-        # the set-points the converter holds; :meth:`reboot` clears them first.
-        state = {**self.registers_now(), **self.commands_now()}
-        data = [
-            SimData(
-                r.address,
-                values=r.encode(state.get(r.name, 0), self.map.word_order),
-                datatype=DataType.REGISTERS,
-                readonly=not r.writable,
-            )
-            for r in self.map.registers.values()
-        ]
-        return SimDevice(self.unit, simdata=data, action=self._action)
 
     def commands_now(self) -> dict[str, float]:
         """Engineering values of the command registers the converter holds."""
@@ -192,8 +190,9 @@ class BessSim:
         """Start the Modbus server on ``host:port`` (and the autostep task, if configured)."""
         if self._server is not None:
             return
-        server = ModbusTcpServer(self._simdevice(), address=(self.host, self.port))
-        await server.serve_forever(background=True)
+        server = ModbusTcpServer(self.host, self.port, self.unit, read=self._read_words,
+                                 write=self._write_words, name=f"BESS sim {self.id}")
+        await server.start()
         self._server = server
         self.counters["starts"] += 1
         self.heartbeat_at = time.monotonic()
@@ -208,7 +207,7 @@ class BessSim:
             await asyncio.gather(task, return_exceptions=True)
         server, self._server = self._server, None
         if server is not None:
-            await server.shutdown()
+            await server.stop()
 
     async def restart(self, down_s: float = 0.0, reboot: bool = False) -> None:
         """Stop, stay down ``down_s`` wall seconds, start again.
@@ -255,22 +254,53 @@ class BessSim:
             "heartbeat_echo": self.heartbeat,
         }
 
-    async def _action(self, function_code, start_address, address, count, registers, set_values):
-        """pymodbus request hook: refresh on read, take set-points on write."""
-        if set_values is None:
-            self.counters["reads"] += 1
-            for name, value in self.registers_now().items():
-                if name in self.map.registers:
-                    r = self.map[name]
-                    off = r.address - start_address
-                    registers[off : off + r.count] = r.encode(value, self.map.word_order)
-            return None
+    def _words(self) -> dict[int, int]:
+        """Register words of the whole map for the current state (address -> word)."""
+        state = {**self.registers_now(), **self.commands_now()}
+        words = {}
+        for r in self.map.registers.values():
+            for i, w in enumerate(r.encode(state.get(r.name, 0), self.map.word_order)):
+                words[r.address + i] = w
+        return words
+
+    def _read_words(self, address: int, count: int) -> list[int]:
+        """Modbus read (FC3): exception 02 unless every address is in the map."""
+        if any(a not in self._layout for a in range(address, address + count)):
+            raise ModbusException(ILLEGAL_ADDRESS)
+        self.counters["reads"] += 1
+        words = self._words()
+        return [words[a] for a in range(address, address + count)]
+
+    def _write_words(self, address: int, values: list[int]) -> None:
+        """Modbus write (FC6/16): 02 for a read-only or unmapped address, 03 for a value the
+        converter refuses; a refused write changes nothing."""
+        span = range(address, address + len(values))
+        if any(a not in self._layout or not self._layout[a][0].writable for a in span):
+            self.counters["rejected_writes"] += 1
+            raise ModbusException(ILLEGAL_ADDRESS)
+        words = self._words()
+        words.update(zip(span, values, strict=True))
+        values_now = {}
+        for name in self._cmd:
+            r = self.map[name]
+            values_now[name] = r.decode(
+                [words[r.address + i] for i in range(r.count)], self.map.word_order)
+        touched = {self._layout[a][0].name for a in span}
+        problem = self._refuse(values_now, touched)
+        if problem:
+            self.counters["rejected_writes"] += 1
+            log.debug("%s: write refused (exception 03): %s", self.id, problem)
+            raise ModbusException(ILLEGAL_VALUE, problem)
         self.counters["writes"] += 1
-        words = list(registers)
-        off = address - start_address
-        words[off : off + count] = list(set_values)
-        values = self.map.decode_block(start_address, words, names=self._cmd)
-        self._take_commands(values, address, count)
+        self._take_commands(values_now, address, len(values))
+
+    def _refuse(self, values: dict[str, float], touched: set[str]) -> str | None:
+        """Why the converter refuses the command values (None: accepted)."""
+        for name in ("p_set_kw", "q_set_kvar"):
+            if name in touched and abs(values[name]) > self.s_kva + 1e-9:
+                return f"{name} = {values[name]:g} beyond the rating of {self.s_kva:g}"
+        if "enable" in touched and values["enable"] not in (0, 1):
+            return f"enable = {values['enable']} is not 0 or 1"
         return None
 
     def _take_commands(self, values: dict[str, float], address: int, count: int) -> None:
@@ -352,8 +382,9 @@ class BessSim:
             and time.monotonic() - self.heartbeat_at > self.heartbeat_timeout_s
         ):
             self.heartbeat_lost = True
+            self.enabled = False  # a tripped watchdog waits for a fresh enable
             self.counters["heartbeat_timeouts"] += 1
-            log.warning("%s: heartbeat lost, ramping to 0 kW", self.id)
+            log.warning("%s: heartbeat lost, ramping to 0 kW (disabled)", self.id)
 
     def step(self, dt_s: float) -> None:
         """Advance the converter by ``dt_s`` simulated seconds [s]."""

@@ -117,6 +117,7 @@ class PmuSimulator:
             ("frames_sent", "clients", "commands", "bad_frames", "dropped_slow", "faults_sent",
              "unknown_commands", "encode_errors"), 0)
         self._faults: deque[str] = deque()
+        self._slot: int | None = None
         self._encode_failing = False
         self._server: asyncio.AbstractServer | None = None
         self._tx_task: asyncio.Task | None = None
@@ -201,11 +202,24 @@ class PmuSimulator:
         """Number of clients with data transmission on."""
         return sum(1 for s in self._clients.values() if s["tx"])
 
+    def next_slot(self) -> int:
+        """Index of the next report slot (time tag = slot / data_rate [s]).
+
+        Slots are counted, not derived from the send time: each frame takes the slot after
+        the previous one, so no two frames share a time tag however the sends jitter. The
+        count jumps forward only when the clock is a whole slot or more ahead (an
+        accelerated clock, or frames not sent while the loop was busy).
+        """
+        now_slot = math.floor(self.clock.now().timestamp() * self.data_rate + 1e-6)
+        self._slot = now_slot if self._slot is None else max(self._slot + 1, now_slot)
+        return self._slot
+
     def data_frame(self) -> bytes:
-        """Bytes of the data frame for the current state and time (time tag on the grid of
-        the reporting rate, as a PMU reports at multiples of 1 / data_rate)."""
-        t = round(self.clock.now().timestamp() * self.data_rate) / self.data_rate
-        soc, frac = c.split_time(t, self.config.time_base)
+        """Bytes of the data frame for the current state in the next report slot (time tags
+        on the grid of the reporting rate, as a PMU reports at multiples of 1 / data_rate)."""
+        slot = self.next_slot()
+        soc, frac = divmod(slot, self.data_rate)
+        frac = frac * self.config.time_base // self.data_rate
         phasors = [(self.v_pu * self.v_base_v, self.v_angle_rad)]
         if len(self.config.pmus[0].phasors) > 1:
             phasors.append((self.i_a, self.i_angle_rad))

@@ -21,11 +21,41 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return parser
 
 
+def device_file_problems(cfg) -> list[str]:
+    """Problems of the files the devices name (register maps, CAN database), each prefixed
+    with the device's YAML path, e.g. ``devices[0] (BESS1).registers: ...``.
+
+    The drivers read these files at start; checking them here with the drivers' own loaders
+    turns a driver crash into a configuration error.
+    """
+    from evdispatch.drivers.bess_modbus import REQUIRED
+    from evdispatch.drivers.evcs_can import CanFrameError, EvcsCodec
+    from evdispatch.drivers.modbus_map import RegisterMapError, load_map
+
+    problems = []
+    for i, dev in enumerate(cfg.devices):
+        where = f"devices[{i}] ({dev.id})"
+        try:
+            if dev.driver == "bess_modbus":
+                load_map(cfg.resolve(dev.registers)).require(REQUIRED)
+            elif dev.driver == "evcs_can":
+                EvcsCodec(cfg.resolve(dev.dbc))
+        except (RegisterMapError, CanFrameError, KeyError) as exc:  # KeyError: a DBC signal missing
+            field = "registers" if dev.driver == "bess_modbus" else "dbc"
+            text = str(exc).replace("\n", "\n  ")
+            problems.append(f"{where}.{field}: {text}")
+    return problems
+
+
 def run(args) -> int:
     try:
         cfg = load_config(args.file)
     except ConfigError as exc:
         print(str(exc), file=sys.stderr)
+        return 2
+    problems = device_file_problems(cfg)
+    if problems:
+        print(str(ConfigError(problems, args.file)), file=sys.stderr)
         return 2
     print(f"{args.file}: OK — {cfg.summary()}")
     return 0

@@ -333,8 +333,11 @@ def test_heartbeat_stop_drives_converter_to_zero(arun, site, bus_pair, free_port
         await until(lambda: rig.sim.p_kw == 0.0, timeout_s=3, what="0 kW")
         assert rig.sim.status == "heartbeat_timeout"
         assert rig.sim.alarms_now() & rig.sim.map.alarm_bit("heartbeat_timeout")
-        rig.start_driver()  # heartbeat back: the converter follows its set-point again
+        rig.start_driver()  # heartbeat back: the trip cleared enable, the converter waits
         await until(lambda: not rig.sim.heartbeat_lost, what="heartbeat back")
+        m = await rig.next_meas(lambda m: m.status == rig.sim.map.status_code("off"))
+        assert m.p_kw == 0.0 and not m.enabled
+        rig.send(80.0, valid_s=60)  # a fresh enable
         m = await rig.next_meas(lambda m: m.p_kw == pytest.approx(80.0, abs=0.01))
         assert m.alarms & rig.sim.map.alarm_bit("heartbeat_timeout") == 0
 
