@@ -225,9 +225,20 @@ class ZenohConfig(_Model):
     multicast: bool = False
 
 
+class BusAuth(_Model):
+    """zenoh user/password authentication and an access-control list made from the site
+    (see :func:`evdispatch.bus.access_control`); off by default (loopback simulation)."""
+
+    enabled: bool = False
+    credentials_file: str | None = None  # "user:password" lines, relative to the site file
+    controller: Ident = "controller"
+    commanders: list[Ident] = []  # tools besides the controller that may put on cmd/**
+
+
 class BusConfig(_Model):
     prefix: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")] = "site"
     zenoh: ZenohConfig = ZenohConfig()
+    auth: BusAuth = BusAuth()
 
 
 class ScenarioCounts(_Model):

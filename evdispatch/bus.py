@@ -104,7 +104,102 @@ def _get(obj: Any, name: str, default: Any = None) -> Any:
     return getattr(obj, name, default)
 
 
-def zenoh_config(zcfg: Any) -> zenoh.Config:
+def read_credentials(path: str) -> dict[str, str]:
+    """``user -> password`` of a zenoh credentials dictionary (``user:password`` lines)."""
+    try:
+        text = open(path, encoding="utf-8").read()  # noqa: SIM115 - read at once
+    except OSError as exc:
+        raise BusError(f"bus.auth.credentials_file: cannot read {path}: {exc}") from None
+    users = {}
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise BusError(f"{path}:{n}: expected 'user:password'")
+        users[user] = password
+    return users
+
+
+def access_control(prefix: str, users, *, controller: str = "controller", commanders=(),
+                   drivers=()) -> dict:
+    """The zenoh ``access_control`` section of a site (enforced on ingress by every peer).
+
+    Only ``controller`` and the ``commanders`` (tools the site names) may put on
+    ``<prefix>/cmd/**``. A driver may put (and declare liveliness) only on its own
+    ``meas/``, ``health/`` and ``alive/`` keys; a tool that is not a driver on no ``meas/``
+    key and only on its own ``health/`` and ``alive/`` keys; the controller's families
+    (``plan``, ``state``, ``mpc``) are the controller's alone. A peer without valid
+    credentials is refused by the user/password authentication before any message flows.
+
+    Parameters
+    ----------
+    prefix : str
+        The site's key prefix.
+    users : iterable of str
+        Every user name of the credentials dictionary.
+    controller : str
+    commanders : iterable of str
+    drivers : iterable of str
+        Device ids; a driver authenticates with its device id as user name.
+
+    Returns
+    -------
+    dict
+        The section, with ``default_permission: allow`` for what no rule names (queries,
+        subscriptions: reading is not restricted).
+    """
+    users, drivers = set(users), set(drivers)
+    commanders = {controller, *commanders}
+    everyone = sorted(users | drivers | {controller})
+    rules, subjects, policies = [], [], []
+    for user in sorted(users - {controller}):
+        own = {"health", "alive"} | ({"meas"} if user in drivers else set())
+        denied = [f"{prefix}/{fam}/{c}" for fam in sorted(own) for c in everyone if c != user]
+        denied += [f"{prefix}/{fam}/**" for fam in ("plan", "state", "mpc")]
+        if user not in drivers:
+            denied.append(f"{prefix}/meas/**")
+        if user not in commanders:
+            denied.append(f"{prefix}/cmd/**")
+        rules.append({"id": f"only-own-keys-{user}", "permission": "deny", "flows": ["ingress"],
+                      "messages": ["put", "delete", "liveliness_token"], "key_exprs": denied})
+        subjects.append({"id": f"user-{user}", "usernames": [user]})
+        policies.append({"rules": [f"only-own-keys-{user}"], "subjects": [f"user-{user}"]})
+    return {"enabled": True, "default_permission": "allow", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def site_auth(bus_cfg: Any, user: str, drivers=(), base_dir: str | None = None) -> dict | None:
+    """Authentication and access control of component ``user`` from the ``bus.auth`` section.
+
+    Returns None when ``bus.auth.enabled`` is false (the default, for loopback simulation).
+    Otherwise ``{"user", "password", "dictionary_file", "access_control"}`` for
+    :func:`zenoh_config`: the component logs in as ``user`` with its password from the
+    credentials file (a relative path starts from ``base_dir``, the site file's folder).
+    """
+    auth = _get(bus_cfg, "auth", None)
+    if auth is None or not _get(auth, "enabled", False):
+        return None
+    path = str(_get(auth, "credentials_file", "") or "")
+    if not path:
+        raise BusError("bus.auth.credentials_file: required when bus.auth.enabled is true")
+    if base_dir is not None and not path.startswith("/"):
+        path = f"{base_dir}/{path}"
+    users = read_credentials(path)
+    if user not in users:
+        raise BusError(f"bus.auth: user {user!r} has no entry in {path}")
+    controller = _get(auth, "controller", "controller") or "controller"
+    return {
+        "user": user,
+        "password": users[user],
+        "dictionary_file": path,
+        "access_control": access_control(
+            _get(bus_cfg, "prefix", "site"), users, controller=controller,
+            commanders=_get(auth, "commanders", []) or [], drivers=drivers),
+    }
+
+
+def zenoh_config(zcfg: Any, auth: Mapping | None = None) -> zenoh.Config:
     """Build a :class:`zenoh.Config` from the ``bus.zenoh`` section (model or mapping).
 
     Parameters
@@ -112,6 +207,8 @@ def zenoh_config(zcfg: Any) -> zenoh.Config:
     zcfg : object or mapping
         With ``mode`` ("peer" | "client"), ``listen`` and ``connect`` (lists of zenoh
         endpoints such as ``tcp/127.0.0.1:7447``) and ``multicast`` (bool, default False).
+    auth : mapping, optional
+        From :func:`site_auth`: zenoh user/password authentication and access control.
     """
     mode = _get(zcfg, "mode", "peer") or "peer"
     if mode not in ("peer", "client"):
@@ -129,6 +226,11 @@ def zenoh_config(zcfg: Any) -> zenoh.Config:
     }
     if mode == "peer":
         conf["listen"] = {"endpoints": listen}
+    if auth is not None:
+        conf["transport"] = {"auth": {"usrpwd": {
+            "user": auth["user"], "password": auth["password"],
+            "dictionary_file": auth["dictionary_file"]}}}
+        conf["access_control"] = auth["access_control"]
     try:
         return zenoh.Config.from_json5(json.dumps(conf))
     except zenoh.ZError as exc:
@@ -174,23 +276,23 @@ def joining_config(bus_cfg: Any, listen=None, connect=None) -> dict:
     }
 
 
-def open_site_bus(bus_cfg: Any, listen=None, connect=None) -> Bus:
+def open_site_bus(bus_cfg: Any, listen=None, connect=None, auth: Mapping | None = None) -> Bus:
     """Open the bus for a stand-alone process (``evdispatch driver``, ``monitor``).
 
     With explicit ``listen``/``connect`` endpoints, exactly those. Otherwise the process
     takes the site's configured ``listen`` endpoints when they are free (it is the first
     process of the site on this host, so others can reach it there) and else joins the
-    process that holds them (:func:`joining_config`).
+    process that holds them (:func:`joining_config`). ``auth``: see :func:`site_auth`.
     """
     if listen is not None or connect is not None:
-        return Bus.open(joining_config(bus_cfg, listen=listen, connect=connect))
+        return Bus.open(joining_config(bus_cfg, listen=listen, connect=connect), auth)
     z = _get(bus_cfg, "zenoh", {}) or {}
     if _get(z, "mode", "peer") == "peer" and _get(z, "listen", []):
         try:
-            return Bus.open(bus_cfg)
+            return Bus.open(bus_cfg, auth)
         except BusError as exc:
             log.info("site endpoints taken (%s): joining the process that holds them", exc)
-    return Bus.open(joining_config(bus_cfg))
+    return Bus.open(joining_config(bus_cfg), auth)
 
 
 # --------------------------------------------------------------------------- bus
@@ -264,13 +366,15 @@ class Bus:
     # -- lifecycle ---------------------------------------------------------------------------
 
     @classmethod
-    def open(cls, bus_cfg: Any) -> Bus:
+    def open(cls, bus_cfg: Any, auth: Mapping | None = None) -> Bus:
         """Open a session from the ``bus`` config section (model or mapping).
 
         Parameters
         ----------
         bus_cfg : object or mapping
             ``prefix`` (str) and ``zenoh`` (see :func:`zenoh_config`).
+        auth : mapping, optional
+            Credentials and access control of this component (:func:`site_auth`).
 
         Raises
         ------
@@ -278,7 +382,7 @@ class Bus:
             The endpoints are invalid or (in client mode) no router is reachable.
         """
         prefix = keys._check(_get(bus_cfg, "prefix", "site"), "prefix")
-        conf = zenoh_config(_get(bus_cfg, "zenoh", {}) or {})
+        conf = zenoh_config(_get(bus_cfg, "zenoh", {}) or {}, auth)
         try:
             session = zenoh.open(conf)
         except zenoh.ZError as exc:

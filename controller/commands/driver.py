@@ -13,7 +13,7 @@ import asyncio
 import logging
 import signal
 
-from evdispatch.bus import open_site_bus
+from evdispatch.bus import open_site_bus, site_auth
 from evdispatch.controller.config import load_config
 from evdispatch.errors import ConfigError
 
@@ -54,7 +54,8 @@ async def _serve(cfg, dev, listen, connect) -> int:
     from evdispatch import drivers
 
     loop = asyncio.get_running_loop()
-    with open_site_bus(cfg.bus, listen=listen, connect=connect) as bus:
+    auth = site_auth(cfg.bus, dev.id, [d.id for d in cfg.devices], base_dir=str(cfg.resolve(".")))
+    with open_site_bus(cfg.bus, listen=listen, connect=connect, auth=auth) as bus:
         drv = drivers.create(dev, bus, site_cfg=cfg)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, drv.stop)
