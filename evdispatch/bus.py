@@ -231,6 +231,9 @@ def zenoh_config(zcfg: Any, auth: Mapping | None = None) -> zenoh.Config:
             "user": auth["user"], "password": auth["password"],
             "dictionary_file": auth["dictionary_file"]}}}
         conf["access_control"] = auth["access_control"]
+        # usrpwd authenticates the side that dials, so the ACL knows a remote only on links
+        # it accepted: no gossip links, every link is one dialled to a configured endpoint.
+        conf["scouting"]["gossip"] = {"enabled": False}
     try:
         return zenoh.Config.from_json5(json.dumps(conf))
     except zenoh.ZError as exc:

@@ -102,7 +102,7 @@ def test_unauthenticated_cmd_put_is_never_acted_on(tmp_path, free_port, arun):
                         intruder.publish(cmd, BessSetpoint(device="BESS1", p_kw=40.0 + i,
                                                            valid_until=until))
                         intruder.publish(keys.meas(prefix, "BESS1"), BessMeasurement(
-                            device="BESS1", valid=True, p_kw=999.0))
+                            device="BESS1", valid=True, p_kw=990.0 + i))
                 await asyncio.sleep(1.0)
                 assert driver.counters["setpoints_received"] == 0
                 assert sim.counters["setpoint_writes"] == 0
@@ -115,7 +115,8 @@ def test_unauthenticated_cmd_put_is_never_acted_on(tmp_path, free_port, arun):
                 seen = []
                 while not meas.queue.empty():
                     seen.append(meas.queue.get_nowait()[1])
-                assert seen and all(m.p_kw != 999.0 for m in seen)
+                forged = sorted({m.p_kw for m in seen if m.p_kw is not None and m.p_kw >= 990})
+                assert seen and not forged, forged
             finally:
                 meas.close()
                 driver.stop()

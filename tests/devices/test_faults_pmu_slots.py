@@ -13,6 +13,7 @@ import datetime as dt
 import pytest
 
 from evdispatch.clock import SimClock
+from evdispatch.drivers.pmu_c37118 import PmuDevice
 from evdispatch.drivers import c37118 as c
 from evdispatch.sim_devices.pmu import PmuSimulator
 
@@ -48,8 +49,9 @@ async def read_tags(sim: PmuSimulator, n: int) -> list[int]:
 def test_time_tags_never_repeat(free_port, arun, speed):
     start = dt.datetime(2025, 6, 2, 10, 0, 0, 7_000, tzinfo=dt.UTC)  # off the 20 ms grid
     clock = SimClock(speed=speed, start=start)
-    sim = PmuSimulator({"id": "PMU-T", "idcode": 9, "bus": "B01", "port": free_port()},
-                       clock, kv=0.4, data_rate=RATE)
+    dev = PmuDevice(id="PMU-T", driver="pmu_c37118", host="127.0.0.1", port=free_port(),
+                    idcode=9, bus="B01")
+    sim = PmuSimulator(dev, clock, kv=0.4, data_rate=RATE)
 
     async def body():
         await sim.start()
