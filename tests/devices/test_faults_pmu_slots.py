@@ -13,8 +13,8 @@ import datetime as dt
 import pytest
 
 from evdispatch.clock import SimClock
-from evdispatch.drivers.pmu_c37118 import PmuDevice
 from evdispatch.drivers import c37118 as c
+from evdispatch.drivers.pmu_c37118 import PmuDevice
 from evdispatch.sim_devices.pmu import PmuSimulator
 
 RATE = 50
