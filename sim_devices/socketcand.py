@@ -38,6 +38,13 @@ DEFAULT_PORT = 29536
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.:\-]{1,64}$")
 _HEX_RE = re.compile(r"^[0-9A-Fa-f]{1,8}$")
 _MAX_COMMAND = 256
+#: Bytes queued towards a client beyond which frames for it are dropped.
+WRITE_BUFFER_MAX = 256 * 1024
+#: Frames dropped in a row after which a client that does not read is disconnected.
+SLOW_CLIENT_DROPS = 2000
+#: Frames per second one client may put on a channel: classic CAN at 500 kbit/s carries
+#: about 4000 frames/s of 8 data bytes (about 125 bits each with stuffing).
+MAX_FRAMES_S = 4000.0
 
 
 def format_frame(msg: can.Message) -> str:
@@ -108,20 +115,26 @@ class SocketcandServer:
         TCP port; 0 picks a free one (see :attr:`port` after :meth:`start`).
     channels : iterable of str, optional
         Channel names clients may open; any name when omitted.
+    max_frames_s : float
+        Frames per second one client may send (paced; its TCP stream backs up beyond).
 
     Attributes
     ----------
     counters : dict of str to int
         ``clients`` (accepted), ``frames_in`` (TCP -> CAN), ``frames_out`` (CAN -> TCP),
-        ``bad_commands``, ``rejected`` (failed handshakes).
+        ``bad_commands``, ``rejected`` (failed handshakes), ``dropped_slow`` (frames not
+        queued to a client whose write buffer is full), ``slow_disconnects``.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, channels=None):
+    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, channels=None,
+                 max_frames_s: float = MAX_FRAMES_S):
         self.host = host
+        self.max_frames_s = float(max_frames_s)
         self._port = int(port)
         self.channels = None if channels is None else set(channels)
         self.counters = {
             "clients": 0, "frames_in": 0, "frames_out": 0, "bad_commands": 0, "rejected": 0,
+            "dropped_slow": 0, "slow_disconnects": 0,
         }
         self._server: asyncio.AbstractServer | None = None
         self._handlers: set[asyncio.Task] = set()
@@ -224,13 +237,27 @@ class SocketcandServer:
         await asyncio.sleep(0.02)
         self.counters["clients"] += 1
 
+        drops = [0]  # consecutive frames dropped for this client
+
         def forward(msg: can.Message) -> None:
             if msg.is_error_frame or msg.is_remote_frame or writer.is_closing():
                 return
+            if writer.transport.get_write_buffer_size() > WRITE_BUFFER_MAX:
+                # A client that does not read loses frames, then its connection.
+                self.counters["dropped_slow"] += 1
+                drops[0] += 1
+                if drops[0] == SLOW_CLIENT_DROPS:
+                    self.counters["slow_disconnects"] += 1
+                    log.warning("socketcand client %s does not read: disconnecting", peer)
+                    writer.transport.abort()
+                return
+            drops[0] = 0
             writer.write(format_frame(msg).encode("ascii"))
             self.counters["frames_out"] += 1
 
         node["notifier"] = notify(bus, forward)
+        loop = asyncio.get_running_loop()
+        next_slot = loop.time()
         while True:
             command, buffer = await _read_command(reader, buffer)
             if command is None:
@@ -240,9 +267,15 @@ class SocketcandServer:
             except ValueError as exc:
                 self.counters["bad_commands"] += 1
                 log.debug("socketcand client %s: %s", peer, exc)
+                await asyncio.sleep(0)  # garbage must not hold the loop either
                 continue
             bus.send(msg)
             self.counters["frames_in"] += 1
+            # A CAN bus carries a bounded frame rate: pace each client to it (the TCP
+            # stream backs up), and yield so one client cannot starve the others.
+            now = loop.time()
+            next_slot = max(next_slot, now) + 1.0 / self.max_frames_s
+            await asyncio.sleep(next_slot - now if next_slot - now > 0.005 else 0)
 
 
 async def _release(node: dict, writer: asyncio.StreamWriter) -> None:
