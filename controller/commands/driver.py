@@ -13,7 +13,6 @@ import asyncio
 import logging
 import signal
 
-from evdispatch.bus import open_site_bus, site_auth
 from evdispatch.controller.config import load_config
 from evdispatch.errors import ConfigError
 
@@ -52,6 +51,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 async def _serve(cfg, dev, listen, connect) -> int:
     from evdispatch import drivers
+    from evdispatch.bus import open_site_bus, site_auth
 
     loop = asyncio.get_running_loop()
     auth = site_auth(cfg.bus, dev.id, [d.id for d in cfg.devices], base_dir=str(cfg.resolve(".")))

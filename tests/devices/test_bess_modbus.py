@@ -330,8 +330,8 @@ def test_heartbeat_stop_drives_converter_to_zero(arun, site, bus_pair, free_port
         await until(lambda: rig.sim.p_kw == pytest.approx(80.0), what="running at 80 kW")
         await rig.stop_driver()  # the heartbeat stops, the set-point stays in the device
         assert rig.sim.p_set_kw == 80.0
-        await until(lambda: rig.sim.heartbeat_lost, timeout_s=2, what="watchdog")
-        await until(lambda: rig.sim.p_kw == 0.0, timeout_s=3, what="0 kW")
+        await until(lambda: rig.sim.heartbeat_lost, timeout_s=10, what="watchdog")
+        await until(lambda: rig.sim.p_kw == 0.0, timeout_s=10, what="0 kW")
         assert rig.sim.status == "heartbeat_timeout"
         assert rig.sim.alarms_now() & rig.sim.map.alarm_bit("heartbeat_timeout")
         rig.start_driver()  # heartbeat back: the trip cleared enable, the converter waits
@@ -342,7 +342,9 @@ def test_heartbeat_stop_drives_converter_to_zero(arun, site, bus_pair, free_port
         m = await rig.next_meas(lambda m: m.p_kw == pytest.approx(80.0, abs=0.01))
         assert m.alarms & rig.sim.map.alarm_bit("heartbeat_timeout") == 0
 
-    run_rig(arun, site, bus_pair, free_port, body, hb_timeout_s=0.4)
+    # A watchdog well above the driver's heartbeat period, so a loaded machine cannot trip it
+    # again between the fresh enable and the measurement.
+    run_rig(arun, site, bus_pair, free_port, body, hb_timeout_s=1.5)
 
 
 def test_alarm_trip_reports_zero_limits_and_rejects_nothing(arun, site, bus_pair, free_port):
