@@ -312,13 +312,14 @@ def test_gcp_power_from_phasors_and_meter_across_a_slot_boundary():
 
 
 _F = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_CFG = parse_config(site_dict())
 
 
 @settings(max_examples=300, deadline=None)
 @given(p=_F, q=_F, soc=st.floats(0.0, 1.0), ch=st.floats(0.0, 80.0), dis=st.floats(0.0, 80.0),
        s_live=st.floats(0.0, 80.0), horizon=st.floats(1.0, 600.0))
 def test_bess_envelope_never_exceeds_a_limit(p, q, soc, ch, dis, s_live, horizon):
-    res = parse_config(site_dict()).resources.bess[0]
+    res = _CFG.resources.bess[0]
     meas = BessMeasurement(device="BESS1", valid=True, soc=soc, p_charge_max_kw=ch,
                            p_discharge_max_kw=dis, s_max_kva=s_live)
     pc, qc, _ = clamp_bess(p, q, meas, res, horizon)
@@ -334,7 +335,7 @@ def test_bess_envelope_never_exceeds_a_limit(p, q, soc, ch, dis, s_live, horizon
 @settings(max_examples=300, deadline=None)
 @given(l1=_F, l2=_F, extra=_F, faulted=st.booleans())
 def test_evcs_envelope_never_exceeds_a_limit(l1, l2, extra, faulted):
-    station = parse_config(site_dict()).resources.evcs[0]
+    station = _CFG.resources.evcs[0]
     meas = EvcsMeasurement(device="EVCS1", valid=True, plugs=[
         PlugState(plug="P1", status="faulted" if faulted else "charging"),
         PlugState(plug="P2", status="charging")])
