@@ -92,8 +92,8 @@ def _bench_batch(name, net, p, q, k):
         t = _median_s(lambda m=method: loadflow.solve(net, pb, qb, method=m), 3)
         out.append(f"{method} {t * 1e3:8.1f} ms ({t / k * 1e6:6.1f} us/point)")
     print(f"{name:<22} batch of {k} load flows: " + ", ".join(out))
-    TABLE.append([f"{name}: batch of {k} load flows", out[0].split(" (")[0].strip(),
-                  out[1].split(" (")[0].strip(), ""])
+    dense, sparse = (" ".join(o.split(" (")[0].split()) for o in out)
+    TABLE.append([f"{name}: batch of {k} load flows", dense, sparse, ""])
 
 
 def main(argv=None) -> int:

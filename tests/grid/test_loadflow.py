@@ -86,6 +86,7 @@ def test_meshed_heavily_loaded_near_voltage_limits():
     assert res.v_pu.min() < 0.92
 
 
+@pytest.mark.slow
 def test_case33bw_heavy_load_equals_pandapower():
     cfg, p, q = case33bw_cfg()
     _, res = _compare(cfg, 1.8 * p, 1.8 * q)
@@ -143,6 +144,7 @@ def test_bad_shape_rejected(ell_net):
         solve(ell_net, np.zeros(3), np.zeros(3))
 
 
+@pytest.mark.slow
 def test_sparse_path_on_large_network():
     cfg = radial_feeder_cfg(n_bus=120, length_km=0.01)
     net = build_network(cfg)
@@ -158,6 +160,7 @@ def test_sparse_path_on_large_network():
     assert abs(a.p_gcp_kw[0] - p_gcp) < P_TOL_KW
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("load_scale", [1.0, 2.5])
 def test_kerber_dorfnetz_116_buses_equals_pandapower(load_scale):
     cfg, p, q = kerber_dorfnetz_cfg()

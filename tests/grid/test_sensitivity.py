@@ -140,6 +140,7 @@ def test_complex_voltage_sensitivity_matches_magnitude(ell_net, which):
     np.testing.assert_allclose(dv, ref, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_large_network_sparse_path_equals_fd_and_dense(monkeypatch):
     cfg, p, q = kerber_dorfnetz_cfg()
     net = build_network(cfg)
