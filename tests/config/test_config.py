@@ -200,7 +200,7 @@ def test_config_is_immutable(raw):
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "evdispatch.controller.cli", *args],
+    return subprocess.run([sys.executable, "-m", "evdispatch", *args],
                           capture_output=True, text=True, timeout=60)
 
 

@@ -412,7 +412,7 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
         )
         await sim.start()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "BESS1", "--config", str(cfg_path)],
+            [sys.executable, "-m", "evdispatch", "driver", "BESS1", "--config", str(cfg_path)],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
         )

@@ -262,7 +262,7 @@ def test_driver_process_over_socketcand(free_port, tmp_path, arun):
                             expected=EvcsMeasurement)
         log = open(tmp_path / "driver.log", "w")  # noqa: SIM115 - closed in finally
         proc = subprocess.Popen(
-            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "EVCS1", "--config",
+            [sys.executable, "-m", "evdispatch", "driver", "EVCS1", "--config",
              str(cfg_file)], stdout=log, stderr=subprocess.STDOUT)
         try:
             def charging():

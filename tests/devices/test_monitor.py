@@ -92,7 +92,7 @@ def monitor_once(path, duration_s: float) -> subprocess.CompletedProcess:
         [
             sys.executable,
             "-m",
-            "evdispatch.controller.cli",
+            "evdispatch",
             "monitor",
             "--config",
             str(path),
@@ -147,7 +147,7 @@ def test_monitor_once_exits_1_without_data(tmp_path, free_port):
 def test_driver_unknown_device_is_a_clear_error(tmp_path, free_port):
     path = site_file(tmp_path, free_port(), "drv")
     proc = subprocess.run(
-        [sys.executable, "-m", "evdispatch.controller.cli", "driver", "NOPE", "--config", str(path)],
+        [sys.executable, "-m", "evdispatch", "driver", "NOPE", "--config", str(path)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -178,7 +178,7 @@ def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port,
         )
         await sim.start()
         drv = subprocess.Popen(
-            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "BESS1", "--config", str(path)],
+            [sys.executable, "-m", "evdispatch", "driver", "BESS1", "--config", str(path)],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
         )

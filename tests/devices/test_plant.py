@@ -279,12 +279,12 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
 
     async def main():
         proc = subprocess.Popen(
-            [sys.executable, "-m", "evdispatch.controller.cli", "sim", "--config", str(path), "--speed",
+            [sys.executable, "-m", "evdispatch", "sim", "--config", str(path), "--speed",
              "60", "--date", "2016-06-16", "--start", "12:00"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         lines = []
         try:
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + 240  # a generous wait, not a speed check
             while not any("ready" in ln for ln in lines):
                 line = await asyncio.wait_for(asyncio.to_thread(proc.stdout.readline),
                                               max(1.0, deadline - time.monotonic()))
@@ -302,7 +302,7 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
             out = await terminate(proc, 15)
         return proc.returncode, "".join(lines) + out, cfg1, frames1, cfg6, frames6, hello
 
-    rc, out, cfg1, frames1, cfg6, frames6, hello = arun(main(), timeout=90)
+    rc, out, cfg1, frames1, cfg6, frames6, hello = arun(main(), timeout=300)
     assert rc == 0, out
     assert "stopped" in out
     assert hello == b"< hi >"

@@ -341,7 +341,7 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
         sim.set_state(1.0123, 0.0456, f_hz=49.995)
         await sim.start()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "PMU-B03", "--config",
+            [sys.executable, "-m", "evdispatch", "driver", "PMU-B03", "--config",
              str(path)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         meas = bus.subscribe_queue(keys.meas(prefix, "PMU-B03"), expected=PmuMeasurement)
         try:
