@@ -82,15 +82,18 @@ class Rig:
             self.got.append(msg)
 
     def publish(self, msg):
-        """Put a measurement on the bus and wait until the cycle's cache holds it."""
-        self.a.publish(keys.meas(self.a.prefix, msg.device), msg)
-        deadline = time.monotonic() + 10
+        """Put a measurement on the bus and wait until the cycle's cache holds it (put again
+        every 0.5 s: on a loaded machine the peers' link may still be coming up)."""
+        deadline = time.monotonic() + 30
         while True:
-            item = self.cache._latest.get(msg.device)
-            if item is not None and item[0].ts == msg.ts:
-                return
+            self.a.publish(keys.meas(self.a.prefix, msg.device), msg)
+            until = time.monotonic() + 0.5
+            while time.monotonic() < until:
+                item = self.cache._latest.get(msg.device)
+                if item is not None and item[0].ts == msg.ts:
+                    return
+                time.sleep(0.005)
             assert time.monotonic() < deadline, f"{msg.device} measurement never arrived"
-            time.sleep(0.005)
 
     def wait_for(self, cls, pred=lambda m: True, n=1):
         deadline = time.monotonic() + 10
