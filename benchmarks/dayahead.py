@@ -32,7 +32,7 @@ import numpy as np
 
 def one_size(spec: str, day: str, peer: bool, peer_limit_s: float) -> dict:
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.dayahead import problem as lp
+    from evdispatch.controller.dayahead import lp
     from evdispatch.controller.dayahead.plan import make_plan
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.paths import CONFIG_DIR
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
         print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s)))
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
-    n_workers = 2  # solve_decomposed's default
+    n_workers = 2  # solve_interior_certified's default
     rows = []  # per size: its runs
     for spec, k in ((sp, k) for sp in args.sizes.split(",") for k in range(args.repeat)):
         cmd = [sys.executable, __file__, "--one", spec, "--day", args.day,

@@ -3,7 +3,10 @@
 Synthetic ELL-like copper-plate instances (``tests/support/synth.py``, T = 288 slots) with
 the objective weights of ``config/ell.yaml``.
 Run: ``python -m benchmarks.dayahead_lp [S ...]`` (default 25 75 125 250); the monolithic
-solve is only run where it is affordable (S <= 25).
+solve is only run where it is affordable (S <= 25). ``--warm-start``: dual simplex iterations
+of a scenario LP started from the basis of a scenario of the same structure against a cold
+start (``ScenarioSolver.start_from``). ``--pool``: the cost of the worker pool's start
+method (forkserver) against fork.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import sys
 import time
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.dayahead.problem import Alphas, solve
+from evdispatch.controller.dayahead.lp import Alphas, solve
 from evdispatch.controller.paths import CONFIG_DIR
 from tests.support.synth import synthetic_data
 
@@ -35,7 +38,7 @@ def main(sizes):
             f"{'gap':>9} {'objective':>14} {'mono/dec':>8}")
     print(head)
     for S in sizes:
-        rows = [run(S, "decomposed")]
+        rows = [run(S, "interior")]
         if S <= MONOLITHIC_MAX_S:
             rows.append(run(S, "monolithic"))
         for r in rows:
@@ -47,5 +50,74 @@ def main(sizes):
                   f"{r['objective']:>14.6f} {ratio:>8}", flush=True)
 
 
+def warm_start(S: int = 8, T: int = 288) -> None:
+    """Simplex iterations of the first solve of scenarios 1..S-1 (one EV scenario, so one
+    structure), cold and from scenario 0's optimal basis, at the middle of the plan's box."""
+    import numpy as np
+
+    from evdispatch.controller.dayahead.lp import ScenarioSolver, p_disp_bounds
+
+    data = synthetic_data(S=S, T=T, seed=2, n_ev_scen=1)
+    p = 0.5 * np.add(*p_disp_bounds(data))
+    first = ScenarioSolver(data, 0)
+    first.solve(p)
+    cold, warm = [], []
+    for s in range(1, S):
+        c, w = ScenarioSolver(data, s), ScenarioSolver(data, s)
+        w.start_from(first.first_basis)
+        c.solve(p)
+        w.solve(p)
+        cold.append(c.h.getInfo().simplex_iteration_count)
+        warm.append(w.h.getInfo().simplex_iteration_count)
+    print(f"first solve of a scenario LP (T = {T}), median of {S - 1}: cold "
+          f"{np.median(cold):.0f} dual simplex iterations, warm from a same-structure basis "
+          f"{np.median(warm):.0f}: ratio {np.median(cold) / max(np.median(warm), 1):.1f}x")
+
+
+def pool_start(S: int = 15, T: int = 288, repeat: int = 5) -> None:
+    """Wall time to start two scenario-LP workers and get their first certificate back, with
+    the pool's start method (forkserver) against fork, alternated, median of ``repeat`` each;
+    the forkserver's own start (once per process) is timed apart."""
+    import multiprocessing as mp
+
+    import numpy as np
+
+    from evdispatch.controller.dayahead.lp import scenario
+    from evdispatch.controller.dayahead.lp.block import build_block
+
+    data = synthetic_data(S=S, T=T, seed=0)
+    blocks = [build_block(data, s) for s in range(S)]
+    p = np.zeros(T)
+    mu = np.zeros((S, T))
+    methods = {"forkserver": scenario._context, "fork": lambda: mp.get_context("fork")}
+
+    def once(ctx) -> float:
+        saved = scenario._context
+        scenario._context = ctx
+        try:
+            t0 = time.perf_counter()
+            with scenario.ScenarioPool(data, 2, None, blocks) as pool:
+                pool.certify(p, mu, p, p)
+            return time.perf_counter() - t0
+        finally:
+            scenario._context = saved
+
+    first = once(methods["forkserver"])
+    walls = {k: [] for k in methods}
+    for _ in range(repeat):
+        for name, ctx in methods.items():
+            walls[name].append(once(ctx))
+    med = {k: float(np.median(v)) for k, v in walls.items()}
+    print(f"pool of 2 workers, {S} scenarios, start + one certificate, median of {repeat}: "
+          f"forkserver {med['forkserver']:.2f} s, fork {med['fork']:.2f} s, ratio "
+          f"{med['forkserver'] / med['fork']:.2f}; the first forkserver pool of a process "
+          f"(server start included) {first:.2f} s", flush=True)
+
+
 if __name__ == "__main__":
-    main([int(a) for a in sys.argv[1:]] or [25, 75, 125, 250])
+    if "--pool" in sys.argv[1:]:
+        pool_start()
+    elif "--warm-start" in sys.argv[1:]:
+        warm_start()
+    else:
+        main([int(a) for a in sys.argv[1:]] or [25, 75, 125, 250])

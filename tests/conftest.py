@@ -52,9 +52,20 @@ def _child_pids() -> set[int]:
         except OSError:
             continue
         state, ppid = fields[0], int(fields[1])
-        if ppid == me and state != "Z":
+        if ppid == me and state != "Z" and not _persistent_helper(entry):
             pids.add(int(entry))
     return pids
+
+
+def _persistent_helper(pid: str) -> bool:
+    """multiprocessing's forkserver and resource tracker: started once per process for the
+    scenario-LP workers and kept by design (not leaks of a test)."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            cmd = fh.read()
+    except OSError:
+        return False
+    return b"multiprocessing.forkserver" in cmd or b"multiprocessing.resource_tracker" in cmd
 
 
 # Threads that libraries start once per process and keep by design (not leaks of a test).

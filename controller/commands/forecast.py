@@ -19,29 +19,15 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import logging
-import re
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from evdispatch.controller.commands._options import counts, date
 from evdispatch.errors import DataError
 
 log = logging.getLogger(__name__)
-
-
-def _counts(text: str) -> tuple[int, int, int]:
-    m = re.fullmatch(r"\s*(\d+)\s*x\s*(\d+)\s*x\s*(\d+)\s*", text or "")
-    if not m:
-        raise argparse.ArgumentTypeError(f"expected N_EVxN_LOADxN_PV like 5x5x3, got {text!r}")
-    return int(m.group(1)), int(m.group(2)), int(m.group(3))
-
-
-def _date(text: str) -> _dt.date:
-    try:
-        return _dt.date.fromisoformat(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from exc
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -52,9 +38,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "from the fitted models and write it as CSV files with PNG plots.",
     )
     parser.add_argument("--config", required=True, help="site configuration YAML")
-    parser.add_argument("--date", required=True, type=_date, help="local day YYYY-MM-DD")
+    parser.add_argument("--date", required=True, type=date, help="local day YYYY-MM-DD")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--scenarios", type=_counts, default=None,
+    parser.add_argument("--scenarios", type=counts, default=None,
                         help="N_EVxN_LOADxN_PV, e.g. 5x5x3 (default: the config's dayahead)")
     parser.add_argument("--models", default=None, metavar="DIR",
                         help="fitted models folder (default: models/ beside the site YAML)")

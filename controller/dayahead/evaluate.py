@@ -23,12 +23,13 @@ Metrics, with ``e[s, t] = p_gcp[s, t] - p_disp[t]`` and the slot length ``dt_h``
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
-from evdispatch.controller.dayahead import problem as lp
+from evdispatch.controller.dayahead import lp
 from evdispatch.controller.dayahead.plan import (
     DispatchPlan,
     ProgressFn,
@@ -38,6 +39,7 @@ from evdispatch.controller.dayahead.plan import (
 )
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import Network, build_network
+from evdispatch.errors import ConvergenceError
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +115,8 @@ class Evaluation:
     cases: dict
     dt_s: float
     times: pd.DatetimeIndex
+    #: wall time [s] of each case's computation (no_control: its load flow; bess: its plan)
+    timings_s: dict = field(default_factory=dict)
 
     def table(self) -> pd.DataFrame:
         """``evaluation.csv``: one row per case, the columns of :data:`COLUMNS`."""
@@ -193,15 +197,18 @@ def evaluate(cfg, scen, plan: DispatchPlan, net: Network | None = None, method: 
     ev_unc = shortfall_table(recs_unc, w, scen.times, cfg.tz)
 
     say("evaluation: no control (BESS idle, EVs at full power on arrival)")
+    t0 = time.perf_counter()
     lf = loadflow.solve(net, p_unc, scen.q_kvar)
     if not lf.all_converged:
-        raise RuntimeError("load flow of the uncontrolled case did not converge")
+        raise ConvergenceError("load flow of the uncontrolled case did not converge")
     dp0 = w @ lf.p_gcp_kw
     cases = {"no_control": CaseResult("no_control", dp0, lf.p_gcp_kw,
                                       tracking_metrics(lf.p_gcp_kw, dp0, dt_s), ev_unc,
                                       extra={"p_evcs_kw": p_st})}
 
+    timings = {"no_control": time.perf_counter() - t0}
     say("evaluation: BESS only (EVs uncontrolled)")
+    t0 = time.perf_counter()
     plan_b = solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, w, None, net=net, method=method,
                             progress=progress, meta={**plan.meta, "control": "bess"})
     cases["bess"] = CaseResult("bess", plan_b.p_disp_kw, plan_b.p_gcp_kw,
@@ -211,4 +218,5 @@ def evaluate(cfg, scen, plan: DispatchPlan, net: Network | None = None, method: 
     cases["bess_evcs"] = CaseResult("bess_evcs", plan.p_disp_kw, plan.p_gcp_kw,
                                     tracking_metrics(plan.p_gcp_kw, plan.p_disp_kw, dt_s), ev_ctl,
                                     plan=plan, extra={"p_evcs_kw": plan.p_evcs_kw})
-    return Evaluation(cases, dt_s, scen.times)
+    timings["bess"] = time.perf_counter() - t0
+    return Evaluation(cases, dt_s, scen.times, timings)

@@ -2,7 +2,7 @@
 
 The paper's Sec. III-B: the power-flow sensitivity coefficients are first computed at the
 forecast operating point of every (slot, scenario) (uncontrollable injections only), the
-scenario LP (:mod:`evdispatch.controller.dayahead.problem`) is solved, the TRUE load flow of every scenario
+scenario LP (:mod:`evdispatch.controller.dayahead.lp`) is solved, the TRUE load flow of every scenario
 is run at the solution, and the coefficients are recomputed there, until the largest
 difference between the load-flow voltages and the LOPF voltages is below
 ``cfg.dayahead.lopf_tol_pu`` or ``cfg.dayahead.lopf_max_iter`` is reached.
@@ -22,27 +22,26 @@ solution keeps the limits, not only its linearization. (The first iteration's er
 as large as a whole branch current, where the operating point carries none: |I| has no
 derivative at zero, so its linearization there is flat.)
 
-Only the last iteration's LP is certified (:func:`evdispatch.controller.dayahead.problem.solve_decomposed`:
-exact scenario LPs, certified gap); the earlier ones stop at the interior point
-(:func:`~evdispatch.controller.dayahead.problem.solve_interior`), whose solution serves only as the next
-operating point and trust-region center. The iteration whose interior point passes the
+Only the last iteration's LP is certified
+(:func:`~evdispatch.controller.dayahead.lp.solve_interior_certified`: exact scenario LPs,
+certified gap); the earlier ones stop at the interior point
+(:func:`~evdispatch.controller.dayahead.lp.solve_interior`), whose solution serves only as the
+next operating point and trust-region center. The iteration whose interior point passes the
 mismatch test is certified from that point's plan and multipliers and its load flow is run
 again on the certified columns (they lie in the same trust region); that load flow decides.
-This saves the certificate (a quarter of each LP's time) in all but one iteration. When the
+This saves the certificate in all but one iteration. When the
 square law predicts that an iteration converges (the last mismatch scaled to the new trust
 radius is below :data:`SPECULATE_BELOW` of the tolerance), its interior point is certified at
 once and only the certified columns' load flow is run; should it not converge after all, the
 certified point is the next operating point.
 
 The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
-interior point on this LP is long (at 125 scenarios, 59 iterations to 1e-6 against 39 to
-1e-3 and 32 to 1e-2), and the first iteration, linearized at the idle operating point, is
-rarely the last;
-from the second on, an interior point is likely to be certified, and 1e-4 leaves its
-certificate a gap well inside the certified tolerance (2.5e-6 against 1e-4 at 125
-scenarios). Whenever a certificate's gap does not close, a tighter interior point follows
-(:func:`~evdispatch.controller.dayahead.problem.solve_decomposed`): looser tolerances cost time, never
-exactness.
+interior point on this LP is long, and the first iteration, linearized at the idle operating
+point, is rarely the last; from the second on, an interior point is likely to be certified,
+and 1e-4 leaves its certificate a gap well inside the certified tolerance. Whenever a
+certificate's gap does not close, a tighter interior point follows
+(:func:`~evdispatch.controller.dayahead.lp.solve_interior_certified`): looser tolerances cost
+time, never exactness.
 
 Everything is in load convention (positive = consumption / charging, GCP > 0 = import).
 
@@ -62,7 +61,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pandas as pd
 
-from evdispatch.controller.dayahead import problem as lp
+from evdispatch.controller.dayahead import lp
 from evdispatch.controller.grid import loadflow, sensitivity
 from evdispatch.controller.grid.network import Network, build_network
 from evdispatch.errors import ConvergenceError, SolverError
@@ -86,7 +85,7 @@ __all__ = ["DispatchPlan", "ev_windows", "make_plan", "solve_dispatch", "uncontr
 # --------------------------------------------------------------------------------------------
 def ev_windows(cfg, times: pd.DatetimeIndex, dt_s: float, sessions_by_station: dict
                ) -> list[lp.EvWindow]:
-    """EV sessions of one scenario as :class:`~evdispatch.controller.dayahead.problem.EvWindow` objects.
+    """EV sessions of one scenario as :class:`~evdispatch.controller.dayahead.lp.EvWindow` objects.
 
     Parameters
     ----------
@@ -415,10 +414,8 @@ def solve_dispatch(
             )
         t0 = time.perf_counter()
         # an intermediate iteration's LP only gives the next linearization point and trust
-        # region: its interior point is not certified; the last one is (see the docstring).
-        # (A warm start of the decomposed solve from the previous plan and multipliers does
-        # not pay: even inside the trust region their certificate does not close, measured
-        # on Day 1 with 15 scenarios.)
+        # region: its interior point is not certified; the last one is (see the docstring);
+        # the previous plan's multipliers are no warm start (their certificate does not close)
         data, sol = solve_in_trust_region(data, method, certify=False,
                                           ipm_tol=IPM_TOL_FIRST if it == 1 else IPM_TOL)
         interior = sol
@@ -554,7 +551,7 @@ def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: b
     linearization (a limit that binds); the box is then dropped for that iteration. Returns
     the data actually solved (``trust`` None after a fallback) and the solution; a problem
     infeasible without the box raises the usual :class:`SolverError`. ``ipm_tol``: the
-    interior point's tolerance (decomposed method; None = its default).
+    interior point's tolerance (interior method; None = its default).
     """
     kw = {} if ipm_tol is None else {"ipm_tol": ipm_tol}
 
@@ -592,7 +589,7 @@ def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
 
 
 def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: str = "auto"):
-    """Certify an interior-point solution (:func:`evdispatch.controller.dayahead.problem.certify`); if
+    """Certify an interior-point solution (:func:`evdispatch.controller.dayahead.lp.certify`); if
     the full LP (with the converter polygons that the interior point left out) is infeasible
     inside the trust region, solve it certified without the box. Returns (data, solution)."""
     return _without_box_if_infeasible(data, lambda d: lp.certify(d, sol),
@@ -621,17 +618,17 @@ def _assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs,
     dt_h = dt_s / 3600.0
     p_bess, q_bess, soc_bess = {}, {}, {}
     for b, bp in enumerate(bess):
-        p = np.stack([sol.column(s, f"bess{b}_p_plus") - sol.column(s, f"bess{b}_p_minus")
-                      for s in range(S)])
+        p = np.stack([sol.bess_p_kw(s, b) for s in range(S)])
         p_bess[bp.id] = p
-        q_bess[bp.id] = np.stack([sol.column(s, f"bess{b}_q") for s in range(S)])
+        q_bess[bp.id] = np.stack([sol.bess_q_kvar(s, b) for s in range(S)])
         soc_bess[bp.id] = bp.soc_init + np.cumsum(p, axis=1) * dt_h / bp.e_kwh
     p_evcs = {e.id: np.zeros((S, T)) for e in evcs}
     ev_records = []
     for s in range(S):
         recs = []
-        for j, (pc, _uc, _sc, evw) in enumerate(sol.blocks[s].ev_cols):
-            p = sol.x[s][pc]
+        for j, evc in enumerate(sol.blocks[s].layout.ev):
+            evw = evc.window
+            p = sol.x[s][evc.p]
             st = cfg.resources.evcs[evw.station].id
             p_evcs[st][s, evw.k0:evw.k1] += p
             e = float(p.sum() * dt_h)

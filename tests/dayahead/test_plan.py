@@ -13,8 +13,8 @@ import yaml
 
 from evdispatch.controller.cli import main
 from evdispatch.controller.config import load_config
+from evdispatch.controller.dayahead import lp
 from evdispatch.controller.dayahead import plan as plan_mod
-from evdispatch.controller.dayahead import problem as lp
 from evdispatch.controller.dayahead.evaluate import evaluate, tracking_metrics, uee_curves
 from evdispatch.controller.dayahead.plan import (
     certify_in_trust_region,
@@ -171,7 +171,7 @@ def test_trust_radius_follows_the_quadratic_error_model():
 
 
 def test_decomposed_plan_certifies_only_its_last_iteration(cfg):
-    """With the decomposed LP (4 scenarios) the intermediate LOPF iterations stop at the
+    """With the interior-point LP (4 scenarios) the intermediate LOPF iterations stop at the
     interior point and the last one is certified; the plan's stored GCP power is the true
     load flow of the CERTIFIED columns, and the LP objective is the monolithic optimum of the
     last iteration's LP."""
@@ -364,7 +364,7 @@ def test_plan_command_reports_infeasibility_with_its_family(tmp_path, capsys):
     y.write_text(f"extends: {ELL}\ngrid:\n  limits: {{v_min_pu: 0.9, v_max_pu: 0.97}}\n")
     rc = main(["plan", "--config", str(y), "--date", "2016-06-16", "--scenarios", "1x1x1",
                "--out", str(tmp_path / "x"), "--method", "monolithic", "--quiet",
-               "--no-evaluate"])
+               "--no-evaluate", "--models", str(CONFIG_DIR / "models")])
     assert rc == 1
     err = capsys.readouterr().err
     assert "no plan for 2016-06-16" in err and "voltage" in err
@@ -376,14 +376,14 @@ def test_certification_infeasible_in_the_box_falls_back_to_the_open_lp():
     around batteries charging at full power all day, beyond their SoC window), the interior
     point's LP is certified without the box: the open LP's certified optimum."""
     data = synthetic_data(S=4, T=24, seed=2)
-    interior = lp.solve(data, method="decomposed", certify=False)
+    interior = lp.solve(data, method="interior", certify=False)
     centers = []
     for blk, x in zip(interior.blocks, interior.x, strict=True):
         c = x.copy()
         for b, bp in enumerate(data.bess):
-            c[blk.layout[f"bess{b}_p_plus"]] = bp.s_kva
+            c[blk.layout.bess[b].p_plus] = bp.s_kva
         centers.append(c)
     boxed = replace(data, trust=lp.TrustRegion(centers, 1e-3))
-    used, sol = certify_in_trust_region(boxed, interior, method="decomposed")
+    used, sol = certify_in_trust_region(boxed, interior, method="interior")
     assert used.trust is None and sol.stats.status == "Optimal"
     assert sol.objective == pytest.approx(lp.solve_monolithic(data).objective, rel=1e-4)

@@ -1,4 +1,4 @@
-"""Semantics of the day-ahead scenario LP (controller/dayahead/problem.py, paper Sec. III-B).
+"""Semantics of the day-ahead scenario LP (controller/dayahead/lp/, paper Sec. III-B).
 
 Small instances only. Every result is checked by formulas written here (SoC integration,
 grid quantities from the LOPF coefficients, the objective), not by the LP's own rows; the
@@ -15,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from evdispatch.controller.dayahead.problem import (
+from evdispatch.controller.dayahead.lp import (
     Alphas,
     BessParams,
     EvcsParams,
@@ -23,12 +23,12 @@ from evdispatch.controller.dayahead.problem import (
     GridModel,
     ProblemData,
     TrustRegion,
-    _polygon,
     build_block,
     q_max_in_polygon,
     solve,
     solve_monolithic,
 )
+from evdispatch.controller.dayahead.lp.block import _polygon
 from evdispatch.errors import SolverError
 from tests.support.synth import synthetic_data
 
@@ -114,8 +114,8 @@ def _quantities(data: ProblemData, sol, s: int) -> dict:
     P = np.zeros((T, n_c))
     Q = np.zeros((T, n_c))
     for b, bp in enumerate(data.bess):
-        p = sol.column(s, f"bess{b}_p_plus") - sol.column(s, f"bess{b}_p_minus")
-        q = sol.column(s, f"bess{b}_q")
+        p = sol.bess_p_kw(s, b)
+        q = sol.bess_q_kvar(s, b)
         out["p_bess"].append(p)
         out["q_bess"].append(q)
         out["soc"].append(bp.soc_init + np.cumsum(p) * dt_h / bp.e_kwh)
@@ -123,7 +123,7 @@ def _quantities(data: ProblemData, sol, s: int) -> dict:
         Q[:, bp.bus] += q
     station = np.zeros((len(data.evcs), T))
     for j, w in enumerate(data.ev[s]):
-        p = sol.column(s, f"ev{j}_p")
+        p = sol.ev_p_kw(s, j)
         out["ev_p"].append(p)
         out["ev_soc_dep"].append(w.soc_arrival + p.sum() * dt_h / w.e_kwh)
         P[w.k0 : w.k1, data.evcs[w.station].bus] += p
@@ -269,16 +269,16 @@ def test_bess_soc_integrates_and_ev_energy_and_shortfall():
     n_short = n_full = 0
     for s in range(data.n_scenarios):
         for b, bp in enumerate(data.bess):
-            p = sol.column(s, f"bess{b}_p_plus") - sol.column(s, f"bess{b}_p_minus")
-            soc = sol.column(s, f"bess{b}_soc")
+            p = sol.bess_p_kw(s, b)
+            soc = sol.bess_soc(s, b)
             prev = np.concatenate([[bp.soc_init], soc[:-1]])
             np.testing.assert_allclose(soc, prev + p * dt_h / bp.e_kwh, rtol=0, atol=1e-9)
         for j, w in enumerate(data.ev[s]):
-            p = sol.column(s, f"ev{j}_p")
+            p = sol.ev_p_kw(s, j)
             assert p.shape == (w.k1 - w.k0,)
             e_kwh = float(np.sum(p * dt_h))
             soc_dep = w.soc_arrival + e_kwh / w.e_kwh
-            short = float(sol.column(s, f"ev{j}_short")[0])
+            short = sol.ev_soc_shortfall(s, j)
             assert short == pytest.approx(max(w.soc_target - soc_dep, 0.0), abs=1e-9)
             n_short += short > 1e-3
             n_full += soc_dep >= w.soc_target - 1e-9
@@ -329,7 +329,7 @@ def test_bess_power_bound_binds():
     sol = _binding_pair(data, replace(data, bess=[_bess(e_kwh=100.0, s_kva=50.0)]))
     p = _quantities(data, sol, 1)["p_bess"][0]
     np.testing.assert_allclose(p, [-5.0, 5.0], atol=1e-7)
-    np.testing.assert_allclose(sol.column(1, "bess0_q"), 0.0, atol=1e-7)  # on the vertex
+    np.testing.assert_allclose(sol.bess_q_kvar(1, 0), 0.0, atol=1e-7)  # on the vertex
 
 
 @pytest.mark.parametrize("n_sides", [16, 32])
@@ -373,7 +373,7 @@ def test_bess_soc_bounds_bind():
     wide = replace(bess, soc_min=0.0, soc_max=1.0, e_kwh=50.0)
     sol = _binding_pair(data, replace(data, bess=[wide]))
     soc = _quantities(data, sol, 1)["soc"][0]
-    np.testing.assert_allclose(sol.column(1, "bess0_soc"), soc, atol=1e-9)
+    np.testing.assert_allclose(sol.bess_soc(1, 0), soc, atol=1e-9)
     assert soc.min() == pytest.approx(0.2, abs=1e-9)
     assert soc.max() == pytest.approx(0.9, abs=1e-9)
 
@@ -394,8 +394,8 @@ def test_ev_plug_bound_binds_and_shortfall_is_the_rest():
     ev = _ev(0, 2, 2.0, e_kwh=10.0, soc_arrival=0.3, soc_target=0.9)
     data = _copper([[5.0, 5.0]], evcs=[_station()], ev=[[ev]])
     sol = _binding_pair(data, replace(data, ev=[[_ev(0, 2, 3.0, 10.0, 0.3, 0.9)]]))
-    np.testing.assert_allclose(sol.column(0, "ev0_p"), [2.0, 2.0], atol=1e-7)
-    assert sol.column(0, "ev0_short")[0] == pytest.approx(0.2, abs=1e-9)
+    np.testing.assert_allclose(sol.ev_p_kw(0, 0), [2.0, 2.0], atol=1e-7)
+    assert sol.ev_soc_shortfall(0, 0) == pytest.approx(0.2, abs=1e-9)
 
 
 def test_ev_soc_at_most_one():
@@ -408,7 +408,7 @@ def test_ev_soc_at_most_one():
     x = _quantities(data, sol, 0)
     assert x["ev_soc_dep"][0] == pytest.approx(1.0, abs=1e-9)
     assert x["ev_p"][0].sum() * data.dt_h == pytest.approx(2.0, abs=1e-8)
-    assert sol.column(0, "ev0_short")[0] == pytest.approx(0.0, abs=1e-9)
+    assert sol.ev_soc_shortfall(0, 0) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_station_power_limit_binds():
@@ -546,7 +546,7 @@ def test_cvxpy_formulation_agrees(case, solve_cvxpy):
 
 
 def test_auto_solve_decomposes_many_scenarios_to_the_same_optimum():
-    """S = 5 goes to the decomposed solver: its certified gap holds against the monolithic LP
+    """S = 5 goes to the certified interior point: its certified gap holds against the monolithic LP
     and its point is feasible and costed as our own formula says."""
     data = synthetic_data(S=5, T=24, seed=2, weights=np.array([0.3, 0.25, 0.2, 0.15, 0.1]))
     ref = solve_monolithic(data, lazy=False)
@@ -583,7 +583,7 @@ def _rating(data: ProblemData, blk) -> np.ndarray:
     for bp in data.bess:  # p+, p-, q+, q-
         r[k : k + 4 * data.n_slots] = bp.s_kva
         k += 4 * data.n_slots
-    for _pc, _uc, _sc, w in blk.ev_cols:
+    for w in (e.window for e in blk.layout.ev):
         n = w.k1 - w.k0
         r[k : k + n] = w.p_max_kw
         k += n
@@ -594,7 +594,7 @@ def _rating(data: ProblemData, blk) -> np.ndarray:
 def test_trust_region_bounds_the_injections_and_nothing_else():
     """LOPF iterations >= 2 keep every injection within ``frac`` of its rating of the previous
     solution; a box that covers the whole range changes nothing; the box propagates to the
-    scenario LPs of the decomposed solve."""
+    scenario LPs of the certified interior point."""
     data = synthetic_data(S=4, T=36, seed=5)
     free = solve_monolithic(data)
     # centred on the optimum with a box over the whole range: the same optimum
@@ -616,7 +616,7 @@ def test_trust_region_bounds_the_injections_and_nothing_else():
         np.testing.assert_array_equal(blk.col_lo[other], ref.col_lo[other])
         np.testing.assert_array_equal(blk.col_hi[other], ref.col_hi[other])
     assert binding > 0
-    dec = solve(boxed, method="decomposed")
+    dec = solve(boxed, method="interior")
     assert dec.objective == pytest.approx(sol.objective, rel=1e-4)
     for s, blk in enumerate(dec.blocks):
         assert np.all(np.abs(dec.x[s][blk.inj_col]) <= 0.1 * _rating(data, blk) + 1e-7)
@@ -634,8 +634,8 @@ def test_trust_region_infeasible_falls_back_to_the_open_lp():
     for blk, x in zip(free.blocks, free.x, strict=True):
         c = x.copy()
         for b, bp in enumerate(data.bess):
-            c[blk.layout[f"bess{b}_p_plus"]] = bp.s_kva
-            c[blk.layout[f"bess{b}_p_minus"]] = 0.0
+            c[blk.layout.bess[b].p_plus] = bp.s_kva
+            c[blk.layout.bess[b].p_minus] = 0.0
         centers.append(c)
     boxed = replace(data, trust=TrustRegion(centers, 0.01))
     with pytest.raises(SolverError):
@@ -646,7 +646,9 @@ def test_trust_region_infeasible_falls_back_to_the_open_lp():
     # a feasible box is kept
     near = replace(data, trust=TrustRegion([x.copy() for x in free.x], 0.5))
     used, sol = solve_in_trust_region(near, method="monolithic")
-    assert used.trust is near.trust
+    assert used.trust is not None and used.trust.frac == near.trust.frac
+    assert all(np.array_equal(a, b) for a, b in zip(used.trust.center, near.trust.center,
+                                                    strict=True))
     assert sol.objective == pytest.approx(free.objective, rel=1e-9)
 
 
@@ -675,15 +677,15 @@ def test_trust_region_center_outside_the_polygon_keeps_the_lp_feasible():
         x = np.zeros_like(free.x[s])
         L = blk.layout
         for b, bp in enumerate(data.bess):
-            x[L[f"bess{b}_p_plus"].start] = 0.2 * bp.s_kva  # charge, then give it back
-            x[L[f"bess{b}_p_minus"].start + 1] = 0.2 * bp.s_kva
-            x[L[f"bess{b}_q_plus"]] = bp.s_kva
+            x[L.bess[b].p_plus.start] = 0.2 * bp.s_kva  # charge, then give it back
+            x[L.bess[b].p_minus.start + 1] = 0.2 * bp.s_kva
+            x[L.bess[b].q_plus] = bp.s_kva
         centers.append(x)
     sol = solve_monolithic(replace(data, trust=TrustRegion(centers, 1e-3)))
     for s in range(data.n_scenarios):
         for b, bp in enumerate(data.bess):
-            p = sol.column(s, f"bess{b}_p")
-            q = sol.column(s, f"bess{b}_q")
+            p = sol.bess_p_kw(s, b)
+            q = sol.bess_q_kvar(s, b)
             want = np.zeros(data.n_slots)
             want[:2] = [0.2 * bp.s_kva, -0.2 * bp.s_kva]
             assert np.all(np.abs(p - want) <= 2e-3 * bp.s_kva + 1e-9)
@@ -704,7 +706,7 @@ def test_gcp_vertex_faces_are_base_rows_where_the_limit_can_bind():
     the uncontrolled power plus the batteries and plugged EVs at full power (10 % headroom)
     can reach the limit, the two at the export vertex where the export can; none without a
     finite limit or with the family disabled."""
-    from evdispatch.controller.dayahead.problem import gcp_vertex_faces
+    from evdispatch.controller.dayahead.lp import gcp_vertex_faces
 
     data = synthetic_data(S=2, T=48, seed=1)
     assert gcp_vertex_faces(data, 0) == []  # no transformer limit

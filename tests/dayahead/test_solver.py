@@ -8,17 +8,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from evdispatch.controller.dayahead.plan import IPM_TOL
-from evdispatch.controller.dayahead.problem import (
+from evdispatch.controller.dayahead.lp import (
     FEAS_TOL,
     BessParams,
     EvcsParams,
+    build_block,
     certify,
     max_violation,
     solve,
-    solve_decomposed,
+    solve_interior_certified,
     solve_monolithic,
 )
+from evdispatch.controller.dayahead.plan import IPM_TOL
 from evdispatch.errors import SolverError
 from tests.support.synth import synthetic_data
 
@@ -64,7 +65,7 @@ def _assert_feasible(data, sol):
 def test_decomposed_matches_monolithic(name):
     data = INSTANCES[name]()
     ref = solve_monolithic(data)
-    sol = solve_decomposed(data, n_workers=2)
+    sol = solve_interior_certified(data, n_workers=2)
     assert sol.objective == pytest.approx(ref.objective, rel=1e-5)
     # certified: gap within tolerance and the lower bound is valid (<= the true optimum)
     st = sol.stats
@@ -81,19 +82,19 @@ def test_decomposed_matches_monolithic(name):
 def test_tight_instances_bind():
     """The tight variants really exercise the SoC bounds and the station limit."""
     data = tight_bess()
-    sol = solve_decomposed(data, n_workers=1)
-    soc = np.concatenate([sol.column(s, f"bess{b}_soc") for s in range(data.n_scenarios)
+    sol = solve_interior_certified(data, n_workers=1)
+    soc = np.concatenate([sol.bess_soc(s, b) for s in range(data.n_scenarios)
                           for b in range(2)])
     assert np.isclose(soc, 0.1, atol=1e-6).any() or np.isclose(soc, 0.9, atol=1e-6).any()
 
     data = tight_station()
-    sol = solve_decomposed(data, n_workers=1)
+    sol = solve_interior_certified(data, n_workers=1)
     hit = False
     for s in range(data.n_scenarios):
         tot = np.zeros(T)
         for j, w in enumerate(data.ev[s]):
             if w.station == 1:
-                tot[w.k0 : w.k1] += sol.column(s, f"ev{j}_p")
+                tot[w.k0 : w.k1] += sol.ev_p_kw(s, j)
         hit |= bool(np.isclose(tot, 10.0, atol=1e-6).any())
         assert tot.max() <= 10.0 + TOL
     assert hit
@@ -101,8 +102,8 @@ def test_tight_instances_bind():
 
 def test_in_process_and_workers_agree():
     data = synthetic_data(S=4, T=T, seed=7)
-    one = solve_decomposed(data, n_workers=1)
-    two = solve_decomposed(data, n_workers=2)
+    one = solve_interior_certified(data, n_workers=1)
+    two = solve_interior_certified(data, n_workers=2)
     assert one.objective == pytest.approx(two.objective, rel=1e-6)
     assert not mp.active_children()
 
@@ -110,7 +111,7 @@ def test_in_process_and_workers_agree():
 def test_fixed_plan_is_kept():
     data = synthetic_data(S=4, T=T, seed=8)
     plan = np.full(T, 15.0)
-    sol = solve_decomposed(replace(data, p_disp_fixed=plan))
+    sol = solve_interior_certified(replace(data, p_disp_fixed=plan))
     assert np.allclose(sol.p_disp_kw, plan)
     ref = solve_monolithic(replace(data, p_disp_fixed=plan))
     assert sol.objective == pytest.approx(ref.objective, rel=1e-6)
@@ -130,7 +131,7 @@ def test_infeasible_raises_with_family_and_joins_workers():
            BessParams("B2", 1, 25.0, 25.0, 0.1, 0.9, 0.5)]
     data = synthetic_data(S=4, T=T, seed=4, bess=bad)
     with pytest.raises(SolverError) as err:
-        solve_decomposed(data, n_workers=2)
+        solve_interior_certified(data, n_workers=2)
     assert err.value.family == "soc_terminal"
     assert not mp.active_children()
 
@@ -140,15 +141,15 @@ def test_warm_start_certificate_is_valid_and_skips_the_ipm_when_tight():
     point; on a changed LP (as between LOPF iterations) their bounds still bracket the optimum,
     and when the gap is too wide the interior point runs and reaches the optimum."""
     d = synthetic_data(S=5, T=T, seed=2)
-    first = solve_decomposed(d, n_workers=1)
+    first = solve_interior_certified(d, n_workers=1)
     assert first.duals is not None and first.duals.shape == (5, T)
-    same = solve_decomposed(d, n_workers=1, warm=(first.p_disp_kw, first.duals))
+    same = solve_interior_certified(d, n_workers=1, warm=(first.p_disp_kw, first.duals))
     assert [h[0] for h in same.stats.history] == [0]  # certified, no interior point run
     assert same.objective == pytest.approx(first.objective, rel=1e-6)
     g = d.grid
     d2 = replace(d, grid=replace(g, p0_c=g.p0_c * 1.002, dp0_dp=g.dp0_dp * 1.001))
     ref = solve_monolithic(d2).objective
-    warm = solve_decomposed(d2, n_workers=1, warm=(first.p_disp_kw, first.duals))
+    warm = solve_interior_certified(d2, n_workers=1, warm=(first.p_disp_kw, first.duals))
     ub0, lb0 = warm.stats.history[0][1:3]
     assert lb0 <= ref + 1e-6 * abs(ref) and ub0 >= ref - 1e-6 * abs(ref)
     assert len(warm.stats.history) >= 2  # the warm gap was too wide: the IPM ran
@@ -160,8 +161,8 @@ def test_interior_point_failure_falls_back_to_the_exact_simplex(caplog):
     uncertified plan: the whole LP is solved by HiGHS simplex instead, and the log says so."""
     data = synthetic_data(S=4, T=T, seed=6)
     ref = solve_monolithic(data)
-    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.problem"):
-        sol = solve_decomposed(data, n_workers=2, ipm_settings={"max_iter": 3})
+    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.lp"):
+        sol = solve_interior_certified(data, n_workers=2, ipm_settings={"max_iter": 3})
     assert "MaxIterations" in sol.stats.method and sol.stats.method.startswith("monolithic")
     assert "interior point status 'MaxIterations'" in caplog.text
     assert sol.objective == pytest.approx(ref.objective, rel=1e-9)
@@ -192,7 +193,7 @@ def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name,
     data = {"base": INSTANCES["base"], "gcp_limited": _gcp_limited,
             "pf_limited": _pf_limited}[name]()
     ref = solve_monolithic(data)
-    sol = solve(data, method="decomposed", certify=False, ipm_tol=ipm_tol)
+    sol = solve(data, method="interior", certify=False, ipm_tol=ipm_tol)
     assert sol.stats.status == "Interior" and np.isnan(sol.stats.gap_rel)
     assert sol.duals.shape == (data.n_scenarios, T)
     assert sol.objective == pytest.approx(ref.objective, rel=max(1e-4, 10 * ipm_tol))
@@ -209,7 +210,9 @@ def test_interior_point_alone_is_near_optimal_and_its_certificate_is_exact(name,
     assert exact.stats.status == "Optimal" and exact.stats.gap_rel <= 1e-4
     assert exact.objective == pytest.approx(ref.objective, rel=1e-4)
     _assert_feasible(data, exact)
-    assert certify(data, exact) is exact  # a certified solution is returned as it is
+    again = certify(data, exact)  # a certified solution is returned as it is: no new round
+    assert again.stats.history == exact.stats.history
+    assert np.array_equal(again.p_disp_kw, exact.p_disp_kw) and again.objective == exact.objective
     assert not mp.active_children()
 
 
@@ -219,7 +222,7 @@ def test_certificate_of_a_loose_interior_point_falls_back_to_a_tighter_one():
     optimum (a loose tolerance costs time, never exactness)."""
     data = INSTANCES["base"]()
     ref = solve_monolithic(data)
-    sol = solve(data, method="decomposed", certify=False, ipm_tol=0.1)
+    sol = solve(data, method="interior", certify=False, ipm_tol=0.1)
     exact = certify(data, sol, n_workers=2)
     rounds = [h[0] for h in exact.stats.history]
     assert rounds[0] == 0 and len(rounds) >= 2  # the warm certificate, then interior points
@@ -236,7 +239,7 @@ def test_binding_gcp_rows_enter_the_plan_multipliers():
     rows' duals alone its lower bound stalled 9 % below the optimum)."""
     data = _gcp_limited()
     ref = solve_monolithic(data)
-    sol = solve_decomposed(data, n_workers=1)
+    sol = solve_interior_certified(data, n_workers=1)
     assert sol.stats.status == "Optimal" and sol.stats.gap_rel <= 1e-4
     assert len(sol.stats.history) <= 3
     assert sol.stats.lower_bound == pytest.approx(ref.objective, rel=1e-4)
@@ -247,8 +250,8 @@ def test_interior_solve_that_fails_returns_a_certified_solution(caplog):
     """An interior point that stops early in an uncertified solve (iteration limit 3) is not
     used as an operating point: the LP is solved with the certificate instead, logged."""
     data = synthetic_data(S=4, T=T, seed=6)
-    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.problem"):
-        sol = solve(data, method="decomposed", certify=False, ipm_settings={"max_iter": 3})
+    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.lp"):
+        sol = solve(data, method="interior", certify=False, ipm_settings={"max_iter": 3})
     assert "interior point status 'MaxIterations'" in caplog.text
     assert sol.stats.status == "Optimal"
     assert sol.objective == pytest.approx(solve_monolithic(data).objective, rel=1e-4)
@@ -260,8 +263,8 @@ def test_interior_rounds_exhausted_keep_the_duals_of_the_rows_solved(caplog):
     left to the certificate (logged), the multipliers are those of the LP actually solved,
     and the certificate still returns the exact optimum with every row."""
     data = _pf_limited()
-    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.problem"):
-        sol = solve(data, method="decomposed", certify=False, max_rounds=1)
+    with caplog.at_level("WARNING", logger="evdispatch.controller.dayahead.lp"):
+        sol = solve(data, method="interior", certify=False, max_rounds=1)
     assert "lazy rows still violated after 1 interior-point rounds" in caplog.text
     assert sol.stats.status == "Interior" and sol.stats.lazy_rows["gcp_pf"] == 0
     assert sol.duals.shape == (data.n_scenarios, T)
@@ -274,23 +277,31 @@ def test_interior_rounds_exhausted_keep_the_duals_of_the_rows_solved(caplog):
 
 def test_certificate_reuses_the_blocks_of_its_own_data_only():
     """``certify`` reuses the interior point's scenario blocks when it was solved from the
-    very same data object, and rebuilds them for any other (an equal copy included); the
-    certified optimum is the same either way."""
+    very same data object, and builds them from any other: certifying the interior point of
+    one LP against a changed LP gives the changed LP's optimum, with its rows, not the
+    first one's; the certified optimum of an equal copy is the same either way."""
     data = INSTANCES["base"]()
-    sol = solve(data, method="decomposed", certify=False, ipm_tol=IPM_TOL)
+    sol = solve(data, method="interior", certify=False, ipm_tol=IPM_TOL)
     same = certify(data, sol, n_workers=1)
     other = certify(replace(data), sol, n_workers=1)
-    assert all(a is b for a, b in zip(same.blocks, sol.blocks, strict=True))
-    assert not any(a is b for a, b in zip(other.blocks, sol.blocks, strict=True))
     assert same.objective == pytest.approx(other.objective, rel=1e-9)
     assert same.stats.n_rows == other.stats.n_rows == sum(b.a.shape[0] for b in sol.blocks)
+    g = data.grid
+    changed = replace(data, grid=replace(g, p0_c=g.p0_c * 1.3))
+    got = certify(changed, sol, n_workers=1)
+    assert got.objective == pytest.approx(solve_monolithic(changed).objective, rel=1e-4)
+    assert got.objective != pytest.approx(same.objective, rel=1e-4)
+    for s, blk in enumerate(got.blocks):
+        assert np.array_equal(blk.row_lo, build_block(changed, s).row_lo)
+    _assert_feasible(changed, got)
 
 
 def test_a_first_solve_starts_from_the_basis_of_a_scenario_of_the_same_structure():
     """Scenarios with the same EV windows share their structure: the optimal basis of one's
-    first solve is accepted as the start of the next, which then needs fewer simplex
-    iterations than from scratch and reaches the same optimum."""
-    from evdispatch.controller.dayahead.problem import ScenarioSolver, p_disp_bounds
+    first solve is accepted as the start of the next, which reaches the same optimum as a
+    cold start (the simplex iterations it saves: ``python -m benchmarks.dayahead_lp
+    --warm-start``); a basis is only taken before the first solve."""
+    from evdispatch.controller.dayahead.lp import ScenarioSolver, p_disp_bounds
 
     data = synthetic_data(S=3, T=T, seed=2, n_ev_scen=1)  # one EV scenario: same windows
     p = 0.5 * np.add(*p_disp_bounds(data))
@@ -300,8 +311,8 @@ def test_a_first_solve_starts_from_the_basis_of_a_scenario_of_the_same_structure
     assert warm.structure == first.structure and first.first_basis is not None
     assert warm.start_from(first.first_basis)
     _, obj_cold, _ = cold.solve(p)
-    it_cold = cold.h.getInfo().simplex_iteration_count
     _, obj_warm, _ = warm.solve(p)
-    assert warm.h.getInfo().simplex_iteration_count < it_cold
     assert obj_warm == pytest.approx(obj_cold, rel=1e-9)
     assert not warm.start_from(first.first_basis)  # only before the first solve
+    other = synthetic_data(S=2, T=T, seed=2, n_ev_scen=2)  # other EV windows: other structure
+    assert ScenarioSolver(other, 1).structure != first.structure

@@ -1,6 +1,6 @@
 """The day-ahead dispatch LP written a second time, with cvxpy expressions.
 
-Benchmark peer and test oracle of :mod:`evdispatch.controller.dayahead.problem`: the same optimization
+Benchmark peer and test oracle of :mod:`evdispatch.controller.dayahead.lp`: the same optimization
 (paper Sec. III-B, the objective scaling of the ``ProblemData`` docstring) built from
 :class:`ProblemData` alone, with EVERY row of the full problem (converter and GCP polygons,
 voltage, current and power-factor rows; no lazy rows). Absolute values are written as
@@ -18,7 +18,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
-from evdispatch.controller.dayahead.problem import ProblemData
+from evdispatch.controller.dayahead.lp import ProblemData
 
 
 def polygon_faces(n_sides: int, radius: float) -> tuple[np.ndarray, np.ndarray]:

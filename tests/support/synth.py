@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evdispatch.controller.dayahead.problem import (
+from evdispatch.controller.dayahead.lp import (
     Alphas,
     BessParams,
     EvcsParams,

@@ -1,0 +1,184 @@
+"""An exact certificate of an interior point's plan from the scenario LPs alone.
+
+The scenario LPs with the plan fixed sum to the objective of a feasible point (an upper
+bound); the Lagrangian of the plan copies, priced with the interior point's multipliers,
+gives a lower bound. :func:`solve_interior_certified` alternates interior points on the whole
+stacked LP and certificates until the gap closes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from evdispatch.controller.dayahead.lp import highs
+from evdispatch.controller.dayahead.lp.block import Block, build_block
+from evdispatch.controller.dayahead.lp.data import LAZY_FAMILIES, ProblemData
+from evdispatch.controller.dayahead.lp.interior import (
+    clip_multipliers,
+    ipm,
+    plan_and_multipliers,
+    plan_box,
+    stacked_problem,
+)
+from evdispatch.controller.dayahead.lp.monolithic import raise_scenario_infeasible, solve_monolithic
+from evdispatch.controller.dayahead.lp.scenario import ScenarioPool
+from evdispatch.controller.dayahead.lp.solution import LpSolution, SolveStats
+
+log = logging.getLogger(__name__)
+
+
+def _certificate(data, pool, p, mu, p_lo, p_hi) -> tuple[float, float]:
+    """Exact bounds at plan ``p`` with multipliers ``mu`` (S, T): (upper, lower).
+
+    Upper: the scenario LPs with the plan fixed. Lower: the Lagrangian of the plan copies,
+    ``sum_s min (f_s + mu_s . p_s) + min_p (-sum_s mu_s) . p`` over the box [p_lo, p_hi].
+    """
+    res = pool.certify(p, mu, p_lo, p_hi)
+    bad = [r for r in res if not highs.optimal(r[1])]
+    if bad:
+        raise_scenario_infeasible(data, pool, bad[0][0], bad[0][1])
+    ub = float(sum(r[2] for r in res))
+    r_sum = mu.sum(0)
+    lb = float(sum(r[3] for r in res)) - float(np.sum(np.where(r_sum > 0, r_sum * p_hi,
+                                                               r_sum * p_lo)))
+    return ub, lb
+
+
+def solve_interior_certified(
+    data: ProblemData,
+    tol_rel: float = 1e-4,
+    max_rounds: int = 6,
+    n_workers: int = 2,
+    ipm_tol: float = 1e-6,
+    ipm_settings: dict | None = None,
+    options: dict | None = None,
+    progress=None,
+    warm: tuple | None = None,
+    warm_tol_rel: float | None = None,
+    blocks: list[Block] | None = None,
+) -> LpSolution:
+    """Interior point on the whole LP, then an exact certificate from the scenario LPs.
+
+    1. The stacked LP (base rows plus the lazy rows found so far) is solved by PIQP's
+       interior point: a near-optimal plan ``p`` and the multipliers ``mu_s`` of the plan
+       copies (:func:`~evdispatch.controller.dayahead.lp.interior.plan_and_multipliers`).
+    2. Every scenario LP is solved exactly by HiGHS with the plan fixed at ``p`` (lazy rows
+       added until every row of the full LP holds): their sum is the objective of a feasible
+       point, the upper bound ``U``.
+    3. With these ``mu_s`` the Lagrangian of the copies ``p_s = p`` gives the lower bound
+       ``L = sum_s min_{x_s, p_s} (f_s + mu_s . p_s) + min_p (-sum_s mu_s) . p`` over the
+       box of :func:`~evdispatch.controller.dayahead.lp.interior.p_disp_bounds` (it contains
+       an optimal plan), each scenario term solved exactly by HiGHS (warm, from step 2's
+       basis).
+
+    Stop when ``(U - L) <= tol_rel * max(|U|, 1)``; otherwise the lazy rows violated by the
+    interior point are added and the tolerance tightened (at most ``max_rounds`` rounds).
+
+    Parameters
+    ----------
+    tol_rel : certified relative gap.
+    n_workers : processes over which the scenario LPs are split (1: in this process).
+    ipm_tol : initial interior-point tolerance (residuals and duality gap).
+    ipm_settings : further ``piqp.Settings`` attributes.
+    progress : callable(round, upper, lower), called after each round.
+    warm : (plan (T,), duals (S, T)) of a nearby LP (e.g. the previous LOPF iteration's
+        ``LpSolution.p_disp_kw`` and ``.duals``): they are certified first, and when their
+        gap is within ``warm_tol_rel`` (default ``tol_rel``) no interior point is run (and
+        the stacked LP is not built).
+    blocks : the scenario blocks of ``data`` if already built (e.g. by the interior point
+        that gave ``warm``).
+
+    Returns
+    -------
+    LpSolution at the plan ``p``; its columns satisfy every row of the full LP;
+    ``stats.gap_rel`` is the certified gap.
+    """
+    T = data.n_slots
+    S = data.n_scenarios
+    t0 = time.perf_counter()
+    if blocks is None:
+        blocks = [build_block(data, s) for s in range(S)]
+    p_lo, p_hi = plan_box(data, blocks)
+    lp = None  # the stacked LP, built for the first interior-point round
+    stats = SolveStats(method=f"ipm+certificate(workers={n_workers})")
+    lazy_count = {f: 0 for f in LAZY_FAMILIES}
+    stats.build_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    best = None
+    best_mu = None
+    stats.lower_bound = -np.inf
+    failed = None
+    with ScenarioPool(data, n_workers, options, blocks) as pool:
+        tol = ipm_tol
+        if warm is not None:
+            p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
+            mu = clip_multipliers(data, warm[1])
+            t_r = time.perf_counter()
+            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
+            last_p = p
+            stats.history.append((0, ub, lb, 0, 0.0, time.perf_counter() - t_r))
+            best, best_mu, stats.lower_bound = (p.copy(), ub), mu, lb
+            if progress is not None:
+                progress(0, ub, lb)
+        wtol = tol_rel if warm_tol_rel is None else warm_tol_rel
+        warm_ok = best is not None and best[1] - stats.lower_bound <= wtol * max(abs(best[1]), 1)
+        for rnd in range(0 if warm_ok else max_rounds):
+            if lp is None:
+                t_b = time.perf_counter()
+                lp, _, _ = stacked_problem(data, blocks)
+                stats.build_s += time.perf_counter() - t_b
+            t_r = time.perf_counter()
+            status, x, y, n_it = ipm(lp, tol, ipm_settings)
+            t_ipm = time.perf_counter() - t_r
+            stats.iterations += n_it
+            if status != "Solved":
+                if status == "PrimalInfeasible":
+                    raise_scenario_infeasible(data, pool)
+                failed = status
+                break
+            p, mu = plan_and_multipliers(data, lp, x, y, p_lo, p_hi)
+            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
+            last_p = p
+            stats.history.append((rnd + 1, ub, lb, n_it, t_ipm, time.perf_counter() - t_r - t_ipm))
+            if progress is not None:
+                progress(rnd + 1, ub, lb)
+            if best is None or ub < best[1]:
+                best, best_mu = (p.copy(), ub), mu
+            stats.lower_bound = max(stats.lower_bound, lb)
+            if best[1] - stats.lower_bound <= tol_rel * max(abs(best[1]), 1.0):
+                break
+            new = lp.lazy_rows(data, lp.split(x), lazy_count)
+            lp.add_rows(new)
+            if not new:
+                tol = max(tol * 0.01, 1e-12)
+        got = None
+        if best is not None:
+            if not np.array_equal(best[0], last_p):  # the returned columns: the best plan's
+                pool.certify(best[0], np.zeros((S, T)), best[0], best[0])
+            got = pool.results()
+    if got is None:
+        # the interior point gave up (iteration limit, numerical trouble) before any plan was
+        # certified: the exact simplex on the whole LP, slower but never approximate
+        log.warning("day-ahead LP: interior point status '%s'; solving the whole LP with HiGHS "
+                    "simplex instead", failed)
+        sol = solve_monolithic(data, options=options)
+        sol.stats.method += f" (interior point: {failed})"
+        return sol
+    stats.solve_s = time.perf_counter() - t1
+    ub = best[1]
+    stats.objective = ub
+    stats.gap_rel = (ub - stats.lower_bound) / max(abs(ub), 1.0)
+    stats.status = "Optimal" if stats.gap_rel <= max(tol_rel, warm_tol_rel or 0.0) else "gap"
+    stats.lazy_rows = {f: lazy_count[f] + sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
+    stats.n_subsolves = int(sum(r[2] for r in got))
+    if lp is not None:
+        stats.n_cols, stats.n_rows, stats.nnz = lp.n_cols, int(lp.a.shape[0]), int(lp.a.nnz)
+    else:  # the stacked LP of the base rows, counted from its blocks
+        stats.n_cols = T + sum(b.c.size - T for b in blocks)
+        stats.n_rows = sum(b.a.shape[0] for b in blocks)
+        stats.nnz = sum(b.a.nnz for b in blocks)
+    return LpSolution(best[0].copy(), [r[0] for r in got], blocks, ub, stats, duals=best_mu,
+                      source=data)

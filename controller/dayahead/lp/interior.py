@@ -1,0 +1,118 @@
+"""PIQP's interior point on the stacked LP, and the plan and multipliers read from it.
+
+The interior point gives a near-optimal plan and the duals of every scenario's rows; the
+multipliers of the plan copies built from them certify a lower bound
+(:mod:`evdispatch.controller.dayahead.lp.certificate`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from evdispatch.controller.dayahead.lp.block import Block, build_block
+from evdispatch.controller.dayahead.lp.data import ProblemData
+from evdispatch.controller.dayahead.lp.stacked import StackedLp
+
+
+def p_disp_bounds(data: ProblemData) -> tuple[np.ndarray, np.ndarray]:
+    """Per-slot range [kW] that contains an optimal plan.
+
+    The tracking term is a weighted L1 distance, so an optimal ``p_disp[t]`` lies within the
+    range of the achievable GCP powers of the scenarios: no more than the uncontrolled power
+    plus every charger and battery at full power, no less than minus the batteries.
+    """
+    g = data.grid
+    up = sum(b.s_kva for b in data.bess) + sum(e.p_max_kw for e in data.evcs)
+    dn = sum(b.s_kva for b in data.bess)
+    slack = 1.1  # headroom for losses/sensitivities != 1
+    lo = g.p0_c.min(0) - slack * dn - 1.0
+    hi = g.p0_c.max(0) + slack * up + 1.0
+    pm = data.p_disp_max_kw
+    return np.maximum(lo, -pm), np.minimum(hi, pm)
+
+
+def plan_box(data: ProblemData, blocks: list[Block]) -> tuple[np.ndarray, np.ndarray]:
+    """The plan's box [p_lo, p_hi]: :func:`p_disp_bounds` (an optimum lies inside), or the
+    fixed plan's bounds."""
+    T = data.n_slots
+    if data.p_disp_fixed is None:
+        return p_disp_bounds(data)
+    return blocks[0].col_lo[:T].copy(), blocks[0].col_hi[:T].copy()
+
+
+#: PIQP exit states and the names the caller tests
+_PIQP_STATUS = {
+    "PIQP_SOLVED": "Solved",
+    "PIQP_PRIMAL_INFEASIBLE": "PrimalInfeasible",
+    "PIQP_DUAL_INFEASIBLE": "DualInfeasible",
+    "PIQP_MAX_ITER_REACHED": "MaxIterations",
+    "PIQP_NUMERICS": "Numerics",
+    "PIQP_UNSOLVED": "Unsolved",
+    "PIQP_INVALID_SETTINGS": "InvalidSettings",
+}
+
+
+def ipm(lp: StackedLp, tol, settings=None):
+    """Solve the LP with PIQP's interior point; return (status, x, row duals of ``a``, iterations).
+
+    PIQP takes variable bounds and two-sided rows as they are (no bound rows in its KKT
+    system, unlike a conic solver). The duals of every row use HiGHS' sign convention
+    (reduced costs ``c - a^T y``).
+    """
+    import piqp
+
+    lo, hi, c, clo, chi = lp.row_lo, lp.row_hi, lp.c, lp.col_lo, lp.col_hi
+    n = lp.a.shape[1]
+    eq = np.isfinite(lo) & (lo == hi)
+    a = lp.a.tocsr()
+    solver = piqp.SparseSolver()
+    st = solver.settings
+    st.verbose = False
+    st.eps_abs = st.eps_rel = tol
+    st.eps_duality_gap_abs = st.eps_duality_gap_rel = tol
+    for k, v in (settings or {}).items():
+        setattr(st, k, v)
+    solver.setup(sp.csc_matrix((n, n)), np.asarray(c, float), a[eq].tocsc(), hi[eq],
+                 a[~eq].tocsc(), lo[~eq], hi[~eq], clo, chi)
+    status = _PIQP_STATUS.get(str(solver.solve()).split(".")[-1], "Unknown")
+    res = solver.result
+    y = np.zeros(a.shape[0])
+    y[eq] = -np.asarray(res.y)
+    y[~eq] = np.asarray(res.z_l) - np.asarray(res.z_u)
+    return status, np.asarray(res.x), y, int(res.info.iter)
+
+
+def plan_and_multipliers(data, lp: StackedLp, x, y, p_lo, p_hi):
+    """The plan of an interior point (inside its box) and the multipliers (S, T) of the plan
+    copies.
+
+    Scenario s's multiplier of ``p_disp[t]`` is the sum over its rows of row dual times the
+    row's coefficient of ``p_disp[t]``: the tracking row, and the GCP polygon and power-factor
+    rows where they are in the LP. It is clipped to [-w_s alpha_disp, w_s alpha_disp], the
+    range of an optimal multiplier (a plan change can always be absorbed by the tracking
+    error at that price).
+    """
+    T = data.n_slots
+    S = data.n_scenarios
+    pick = sp.csr_matrix((y, (lp.row_scenario, np.arange(y.size))), shape=(S, y.size))
+    return np.clip(x[:T], p_lo, p_hi), clip_multipliers(data, (pick @ lp.a[:, :T]).toarray())
+
+
+def clip_multipliers(data: ProblemData, mu) -> np.ndarray:
+    """Plan-copy multipliers (S, T) clipped to [-w_s alpha_disp, w_s alpha_disp]."""
+    w_disp = np.asarray(data.weights, float)[:, None] * data.alphas.disp
+    return np.clip(np.asarray(mu, float), -w_disp, w_disp)
+
+
+def stacked_problem(data: ProblemData, blocks: list[Block] | None = None
+                    ) -> tuple[StackedLp, np.ndarray, np.ndarray]:
+    """The stacked LP of the base rows for the interior point, with the plan's columns boxed
+    to [p_lo, p_hi] (:func:`plan_box`); returns (LP, p_lo, p_hi). ``blocks``: the scenario
+    blocks of ``data`` if already built."""
+    if blocks is None:
+        blocks = [build_block(data, s) for s in range(data.n_scenarios)]
+    lp = StackedLp.of(blocks, data.n_slots)
+    p_lo, p_hi = plan_box(data, blocks)
+    lp.col_lo[: data.n_slots], lp.col_hi[: data.n_slots] = p_lo, p_hi
+    return lp, p_lo, p_hi
