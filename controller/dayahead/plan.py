@@ -643,6 +643,7 @@ def _assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs,
     meta = dict(meta)
     meta.setdefault("control", "bess_evcs" if windows is not None else "bess")
     meta["bess_soc_init"] = {bp.id: bp.soc_init for bp in bess}
+    meta["bess_soc_window"] = {bp.id: (bp.soc_min, bp.soc_max) for bp in bess}
     lim = cfg.grid.limits
     meta["true_loadflow_violations"] = {
         "v_below_min": int((v.min(-1) < lim.v_min_pu - 1e-6).sum()),

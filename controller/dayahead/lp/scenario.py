@@ -145,7 +145,8 @@ class ScenarioPool:
 
     Always use as a context manager: the workers are joined (or terminated) on exit.
     ``blocks``: the scenario blocks of ``data`` if already built (each worker receives its
-    own).
+    own). As with any non-fork start method, a script that solves with workers must guard
+    its top level with ``if __name__ == "__main__":`` (a worker imports the main module).
     """
 
     def __init__(self, data, n_workers, options, blocks=None):
