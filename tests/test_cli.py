@@ -24,8 +24,7 @@ def _evdispatch(*args, **kw) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize("argv", [["--version"], ["--help"]]
-                         + [[name, "--help"] for name in cli.COMMANDS
-                            if name not in ("forecast", "plan")])
+                         + [[name, "--help"] for name in cli.COMMANDS])
 def test_start_imports_no_heavy_library(argv):
     code = (
         "import sys\nfrom evdispatch.controller.cli import main\n"

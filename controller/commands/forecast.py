@@ -20,12 +20,13 @@ import argparse
 import datetime as _dt
 import logging
 from pathlib import Path
-
-import numpy as np
-import pandas as pd
+from typing import TYPE_CHECKING
 
 from evdispatch.controller.commands._options import counts, date
 from evdispatch.errors import DataError
+
+if TYPE_CHECKING:  # the numerical stack is imported when the command runs
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def realized_load_kw(cfg, day: _dt.date, times: pd.DatetimeIndex, data_dir: Path) -> dict:
     """SimBench P of each load on ``day`` at the slots [kW]; {} when not in the history."""
+
     from evdispatch.controller.forecast import load as _load
 
     out = {}
@@ -84,6 +86,7 @@ def realized_load_kw(cfg, day: _dt.date, times: pd.DatetimeIndex, data_dir: Path
 
 def realized_pv(cfg, times: pd.DatetimeIndex, data_dir: Path) -> dict:
     """PV per plant from the Payerne measurements through our chain; {} when not covered."""
+
     from evdispatch.controller.forecast import pv as _pv
 
     try:
@@ -101,6 +104,9 @@ def realized_pv(cfg, times: pd.DatetimeIndex, data_dir: Path) -> dict:
 
 
 def write_csvs(sset, out: Path, real_load: dict, real_pv: dict) -> list[Path]:
+    import numpy as np
+    import pandas as pd
+
     out.mkdir(parents=True, exist_ok=True)
     t = sset.times.strftime("%Y-%m-%dT%H:%M:%SZ")
     paths = []
@@ -164,6 +170,9 @@ def write_csvs(sset, out: Path, real_load: dict, real_pv: dict) -> list[Path]:
 
 def ev_per_6h(sset, tz) -> dict:
     """Per station and EV scenario: mean plugged EVs and energy need [kWh] per 6-h period."""
+    import numpy as np
+    import pandas as pd
+
     start = sset.times[0]
     edges = [start + pd.Timedelta(hours=6 * k) for k in range(4)] + [
         sset.times[-1] + pd.Timedelta(seconds=sset.dt_s)]
@@ -187,6 +196,7 @@ def ev_per_6h(sset, tz) -> dict:
 
 def write_plots(sset, out: Path, real_load: dict, real_pv: dict, tz) -> list[Path]:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -254,6 +264,7 @@ def write_plots(sset, out: Path, real_load: dict, real_pv: dict, tz) -> list[Pat
 
 
 def run(args) -> int:
+
     from evdispatch.controller.config import load_config
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.paths import data_dir as _default_data_dir
