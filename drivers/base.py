@@ -17,7 +17,10 @@ rest, once for all protocols:
   ``valid_until`` is dropped and counted; a valid one is clamped to the live limits
   (:meth:`clamp`) and written. A set-point that arrives while the device is unreachable is
   kept and written after the first valid read on reconnection, if still valid. When the set-point in force expires,
-  :meth:`on_expired` puts the device in its safe state.
+  :meth:`on_expired` puts the device in its safe state;
+- re-asserts the set-point in force after every reconnect (a device that restarted has
+  forgotten it) and whenever a read shows the device no longer holds it (:meth:`holds`); the
+  write verifies it by read-back, and a device found without it counts in ``restarts``.
 
 Every failure is counted in ``counters`` (published in Health) and logged; nothing raises out
 of :meth:`run` except cancellation.
@@ -57,6 +60,8 @@ COUNTERS = (
     "setpoints_rejected",
     "setpoints_expired_active",
     "write_errors",
+    "setpoints_reasserted",
+    "restarts",
 )
 
 
@@ -137,6 +142,7 @@ class Driver(abc.ABC):
         self._backoff_s = self.backoff_initial_s
         self._next_attempt = 0.0
         self._ever_connected = False
+        self._reassert = False
         self._io_lock = asyncio.Lock()
         self._stop = asyncio.Event()
 
@@ -170,6 +176,14 @@ class Driver(abc.ABC):
     async def on_expired(self, setpoint) -> None:
         """Put the device in its safe state when the set-point in force expires (default:
         nothing; the device's own timeout applies)."""
+        return None
+
+    def holds(self, meas, setpoint) -> bool | None:
+        """Whether the device, as just read (``meas``), still holds the set-point in force.
+
+        Returns None when the reading cannot tell (the default). False re-asserts the
+        set-point and counts a device restart.
+        """
         return None
 
     def invalid_measurement(self):
@@ -250,7 +264,26 @@ class Driver(abc.ABC):
         self._publish_health()
         pending, self._pending = self._pending, None
         if pending is not None:  # arrived while the device was unreachable
+            self._reassert = False
             await self._apply(pending)
+            return
+        await self._check_active(meas)
+
+    async def _check_active(self, meas) -> None:
+        """Re-assert the set-point in force after a reconnect or when the device lost it."""
+        active, reconnected = self.active, self._reassert
+        self._reassert = False
+        if active is None:
+            return
+        held = self.holds(meas, active)
+        if held is False:
+            self.counters["restarts"] += 1
+            self.detail = "device lost the set-point in force (restarted?): re-asserted"
+            log.warning("%s: %s", self.device_id, self.detail)
+        if reconnected or held is False:
+            self.counters["setpoints_reasserted"] += 1
+            await self._apply(active)
+            self._publish_health(force=True)
 
     async def _try_connect(self, mono: float) -> None:
         try:
@@ -273,6 +306,7 @@ class Driver(abc.ABC):
             self.counters["reconnects"] += 1
             log.info("%s: reconnected", self.device_id)
         self._ever_connected = True
+        self._reassert = True  # the device may have restarted while the link was down
         self._backoff_s = self.backoff_initial_s
 
     async def _disconnect(self) -> None:

@@ -193,6 +193,19 @@ class BessModbusDriver(Driver):
     async def on_expired(self, setpoint: BessSetpoint) -> None:
         await self._write_verified(0.0, 0.0)
 
+    def holds(self, meas: BessMeasurement, setpoint: BessSetpoint) -> bool | None:
+        """Whether the command registers just read hold ``setpoint`` and enable = 1.
+
+        Compared as register words, so the map's resolution cannot make a false mismatch.
+        """
+        back = self.readback
+        if not all(n in back for n in COMMANDS):
+            return None
+        want = {"p_set_kw": setpoint.p_kw, "q_set_kvar": setpoint.q_kvar, "enable": 1}
+        return self.map.encode_block(want) == self.map.encode_block(
+            {n: back[n] for n in COMMANDS}
+        )
+
     # -- Modbus requests ------------------------------------------------------------------
 
     async def _write_verified(self, p_kw: float, q_kvar: float) -> None:

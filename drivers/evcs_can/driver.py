@@ -182,6 +182,7 @@ class EvcsCanDriver(Driver):
         self._request_id = 0
         self._hb_counter = 0
         self._ack: asyncio.Event | None = None
+        self._confirmed_at = float("inf")
         self._ready: asyncio.Event | None = None
 
     # ------------------------------------------------------------------ link
@@ -238,6 +239,7 @@ class EvcsCanDriver(Driver):
         self._station_at = -1e9
         self._plugs = [_PlugView(p.id, float(p.p_max_kw)) for p in self.station.plugs]
         self._ack = asyncio.Event()
+        self._confirmed_at = float("inf")
         self._ready = asyncio.Event()
 
     def _on_link_error(self, exc: Exception) -> None:
@@ -351,6 +353,22 @@ class EvcsCanDriver(Driver):
         if not await wait_event(self._ack, max(0.05, 0.8 * self.timeout_s)):
             raise TimeoutError(f"the station did not confirm request {self._request_id}")
         self.counters["limits_confirmed"] += 1
+        self._confirmed_at = time.monotonic()
+
+    def holds(self, meas, setpoint) -> bool | None:
+        """Whether every plug of ``setpoint`` reports its controller limit in force.
+
+        Only PlugStatus frames sent after the station confirmed the limit count (older ones
+        may still show the previous limit); None until each plug has sent one.
+        """
+        for plug, limit in setpoint.limits_kw.items():
+            view = self._plugs[self.plug_ids.index(plug)]
+            st = view.status
+            if st is None or view.status_at <= self._confirmed_at:
+                return None
+            if not st.limit_active or st.limit_kw is None or abs(st.limit_kw - limit) > 0.051:
+                return False
+        return True
 
     async def on_expired(self, setpoint) -> None:
         """Clear the expired limits (the station also expires them by itself)."""
