@@ -13,8 +13,10 @@ import asyncio
 from pymodbus.client import AsyncModbusTcpClient
 
 from tests.devices.test_bess_modbus import Rig as BessRig
-from tests.devices.test_bess_modbus import site  # noqa: F401 - fixture
-from tests.devices.test_bess_modbus import until
+from tests.devices.test_bess_modbus import (
+    site,  # noqa: F401 - fixture
+    until,
+)
 from tests.devices.test_evcs_driver import Rig as EvcsRig
 from tests.devices.test_evcs_driver import device, plug
 
