@@ -13,6 +13,9 @@ Drills:
 - ``pmu-tags``: frames of a real-time PMU stream whose time tag repeats or skips a slot.
 - ``auth-cmd``: set-points put on ``cmd/`` by peers without valid credentials that the driver
   acted on (must be 0).
+- ``charger-failsafe``: the EVCS driver holds a 60 kW limit valid 300 s on a charger over
+  socketcand and is then stopped (its heartbeat stops): the charger's limit afterwards and
+  after how long (the charger's fail-safe timeout set to 3 s for the drill).
 """
 
 from __future__ import annotations
@@ -37,8 +40,9 @@ from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers import c37118 as c
 from evdispatch.drivers import create
 from evdispatch.drivers.pmu_c37118 import PmuDevice
-from evdispatch.messages import BessMeasurement, BessSetpoint
+from evdispatch.messages import BessMeasurement, BessSetpoint, EvcsSetpoint
 from evdispatch.sim_devices.bess import BessSim
+from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.pmu import PmuSimulator
 from evdispatch.sim_devices.socketcand import SocketcandServer
 
@@ -253,6 +257,46 @@ async def drill_auth(site):
           f"acted on: {acted}")
 
 
+async def drill_charger_failsafe(site, timeout_s=3.0):
+    prefix = f"f{uuid.uuid4().hex[:6]}"
+    pa = free_port()
+    a, b = bus(prefix, pa, []), bus(prefix, free_port(), [f"tcp/127.0.0.1:{pa}"])
+    dev = site.device("EVCS1").model_copy(update={
+        "interface": "socketcand", "host": "127.0.0.1", "port": free_port(),
+        "channel": f"vc{uuid.uuid4().hex[:6]}", "poll_s": 0.2})
+    station = site.resource("EVCS1").model_copy(update={"failsafe_timeout_s": timeout_s})
+    clock = SimClock()
+    sim = EvcsSimulator(station, dev, clock, [], autostep_s=0.1)
+    await sim.start()
+    driver = create(dev, a, site_cfg=site, now=clock.now)
+    task = asyncio.create_task(driver.run())
+    plug = sim.plug("CCS2")
+    try:
+        await wait_for(lambda: driver.last is not None)
+        cmd = keys.cmd(prefix, "EVCS1")
+        await b.await_subscribers(cmd)
+        b.publish(cmd, EvcsSetpoint(device="EVCS1", limits_kw={"CCS2": 60.0},
+                                    valid_until=until_utc(300)))
+        await wait_for(lambda: plug.limit_kw == 60.0)
+        driver.stop()  # the controller dies: no more heartbeats
+        await asyncio.wait_for(task, 5)
+        t_stop = time.monotonic()
+        held = await wait_for(lambda: sim.limit_in_force(plug) != 60.0, 4 * timeout_s)
+        after = sim.limit_in_force(plug)
+        held_s = time.monotonic() - t_stop
+    finally:
+        if not task.done():
+            driver.stop()
+            await asyncio.wait_for(task, 5)
+        await sim.stop()
+        b.close()
+        a.close()
+    print(f"charger-failsafe: limit 60 kW while the controller lives; heartbeat stopped: "
+          f"{'never changed' if held is None else f'{after:g} kW after {held_s:.1f} s'} "
+          f"(fail-safe {station.failsafe_limit_kw:g} kW after {timeout_s:g} s; shipped "
+          f"default {site.resource('EVCS1').failsafe_timeout_s:g} s)")
+
+
 async def main():
     site = load_config(CONFIG_DIR / "ell-sim.yaml")
     await drill_bess_kill(site)
@@ -260,7 +304,7 @@ async def main():
         await drill_flood(site, kind)
     await drill_pmu_tags()
     await drill_auth(site)
-    print("charger-failsafe: not implemented yet (issue 13 point 4)")
+    await drill_charger_failsafe(site)
 
 
 if __name__ == "__main__":

@@ -161,6 +161,11 @@ class Evcs(_Model):
     p_max_kw: PositiveFloat
     plugs: Annotated[list[Plug], Field(min_length=1)]
     history: Literal["desl-level3", "acn-caltech"] | None = None
+    #: Per-plug limit the charger falls back to when its controller is silent [kW]
+    #: (chargers ship with 0 A or the 6 A minimum; 0 kW is the conservative one).
+    failsafe_limit_kw: NonNegFloat = 0.0
+    #: Silence of the controller (heartbeat, limits) before the fail-safe applies [s].
+    failsafe_timeout_s: PositiveFloat = 30.0
 
 
 class Resources(_Model):

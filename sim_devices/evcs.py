@@ -6,7 +6,12 @@ plug charges its EV with a taper near full (CC-CV-like,
 ``p <= p_ev_max * min(1, (1 - soc) / taper_band)``), never past the EV's target SoC, within
 the plug rating and the limit in force; the station power is shared between plugs by
 water-filling. Limits come from ``ChargingLimit`` frames and hold for their validity from
-receipt (simulated clock), after which the plug reverts to its default limit.
+receipt (simulated clock), after which the plug reverts to its default limit. A frame for a
+plug index out of range, of the wrong length or above the plug rating is answered with a
+``LimitReject`` frame and changes nothing. Fail-safe: once a controller has spoken, its
+silence (no heartbeat, no accepted limit) for the resource's ``failsafe_timeout_s`` (wall
+clock; simulated seconds on a manual clock) drops every controller limit and holds each plug at ``failsafe_limit_kw`` until
+the controller returns.
 
 The station transmits ``StationStatus`` and, per plug, ``PlugStatus``, ``PlugSession``,
 ``PlugDeparture``, ``PlugMeter`` every ``tx_period_s`` (wall clock) and at once after a
@@ -40,6 +45,7 @@ from evdispatch.drivers.evcs_can.codec import (
     ChargingLimitFrame,
     EvcsCodec,
     HeartbeatFrame,
+    LimitRejectFrame,
     PlugDepartureFrame,
     PlugMeterFrame,
     PlugSessionFrame,
@@ -275,11 +281,19 @@ class EvcsSimulator:
             in_site = config_dir is not None and not rel.is_absolute()
             dbc_path = Path(config_dir) / rel if in_site else resolve_file(rel)
         self.codec = EvcsCodec(dbc_path, node_id=device.node_id)
+        self._limit_id = self.codec.frame_id(ChargingLimitFrame)
         self.tx_period_s = float(tx_period_s)
         self.default_limit_kw = default_limit_kw
         self.preparing_s = float(preparing_s)
         self.taper_band = float(taper_band)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.failsafe_limit_kw = float(getattr(station, "failsafe_limit_kw", 0.0))
+        self.failsafe_timeout_s = float(getattr(station, "failsafe_timeout_s", 30.0))
+        #: Last heartbeat or accepted limit of the controller (monotonic wall time, or
+        #: ``clock.elapsed_s()`` on a manual clock) [s]; None until a controller has spoken
+        #: (a station without one charges at its default).
+        self.controller_seen_s: float | None = None
+        self._in_failsafe = False
         self.autostep_s = autostep_s
         self.pending = sorted((SimSession.from_any(s) for s in sessions),
                               key=lambda s: s.arrival)
@@ -287,7 +301,7 @@ class EvcsSimulator:
         self.counters = dict.fromkeys(
             ("frames_tx", "frames_rx", "bad_frames", "limits_received", "limits_expired",
              "limits_cleared", "heartbeats", "sessions_started", "sessions_ended",
-             "sessions_rejected", "tx_errors"), 0)
+             "sessions_rejected", "tx_errors", "limits_rejected", "failsafe_trips"), 0)
         #: Callbacks ``f(plug_id, limit_kw)`` run in the loop when a limit frame is accepted.
         self.on_limit: list = []
         self.last_request_id = 0
@@ -325,8 +339,33 @@ class EvcsSimulator:
         d = self.default_limit_kw
         return plug.p_max_kw if d is None else min(float(d), plug.p_max_kw)
 
+    def _controller_clock_s(self) -> float:
+        # A charger's fail-safe timer runs on wall time (an accelerated simulation must not
+        # trip it between two real heartbeats); a manual clock's tests move it by advance().
+        return self.clock.elapsed_s() if self.clock.manual else time.monotonic()
+
+    @property
+    def failsafe(self) -> bool:
+        """Whether the controller has been silent for more than ``failsafe_timeout_s``."""
+        seen = self.controller_seen_s
+        if seen is None:
+            return False
+        return self._controller_clock_s() - seen > self.failsafe_timeout_s
+
     def limit_in_force(self, plug: PlugSim) -> float:
-        """The power limit of a plug now (controller limit unless expired, else default)."""
+        """The power limit of a plug now: the fail-safe limit while the controller is
+        silent, else the controller limit unless expired, else the default."""
+        if self.failsafe:
+            if not self._in_failsafe:
+                # Limits of a dead controller must not outlive it: drop them all.
+                self._in_failsafe = True
+                self.counters["failsafe_trips"] += 1
+                log.warning("%s: no controller for %g s: fail-safe limit %g kW", self.id,
+                            self.failsafe_timeout_s, self.failsafe_limit_kw)
+                for p in self.plugs:
+                    p.limit_kw = p.limit_until = None
+            return min(self.failsafe_limit_kw, plug.p_max_kw)
+        self._in_failsafe = False
         self._expire(plug)
         return self.default_limit(plug) if plug.limit_kw is None else plug.limit_kw
 
@@ -490,15 +529,19 @@ class EvcsSimulator:
     def apply_limit(self, frame: ChargingLimitFrame) -> None:
         """Take a ChargingLimit frame (validity counted from now on the simulated clock)."""
         if not 0 <= frame.plug_idx < len(self.plugs):
-            self.counters["bad_frames"] += 1
+            self.reject(frame.request_id, frame.plug_idx, "plug_index", frame.limit_kw)
             return
         p = self.plugs[frame.plug_idx]
+        if frame.limit_kw is not None and frame.limit_kw > p.p_max_kw + 1e-9:
+            self.reject(frame.request_id, frame.plug_idx, "above_rating", frame.limit_kw)
+            return
         self.last_request_id = frame.request_id
+        self.controller_seen_s = self._controller_clock_s()
         if frame.limit_kw is None:
             p.limit_kw = p.limit_until = None
             self.counters["limits_cleared"] += 1
         else:
-            p.limit_kw = min(frame.limit_kw, p.p_max_kw)
+            p.limit_kw = float(frame.limit_kw)
             p.limit_until = (None if frame.valid_for_s is None
                              else self.clock.now() + dt.timedelta(seconds=frame.valid_for_s))
             self.counters["limits_received"] += 1
@@ -507,12 +550,36 @@ class EvcsSimulator:
 
     # ------------------------------------------------------------------ CAN
 
+    def reject(self, request_id: int, plug_idx: int, reason: str, limit_kw=None) -> None:
+        """Answer a ChargingLimit frame with a LimitReject frame (nothing else changes)."""
+        self.counters["limits_rejected"] += 1
+        log.info("%s: limit request %d for plug index %d rejected: %s", self.id, request_id,
+                 plug_idx, reason)
+        if limit_kw is not None and not 0.0 <= limit_kw <= 6553.4:
+            limit_kw = None
+        bus = self._bus
+        if bus is None:
+            return
+        try:
+            arb_id, data = self.codec.encode(
+                LimitRejectFrame(request_id & 0xFF, plug_idx & 0xFF, reason, limit_kw))
+            bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+        except Exception as exc:  # a full queue or a closed bus: count, go on
+            self.counters["tx_errors"] += 1
+            log.warning("%s: cannot send LimitReject: %s", self.id, exc)
+            return
+        self.counters["frames_tx"] += 1
+
     def _on_frame(self, msg) -> None:
         try:
             frame = self.codec.decode_message(msg)
         except CanFrameError as exc:
             self.counters["bad_frames"] += 1
             log.warning("%s: bad CAN frame skipped: %s", self.id, exc)
+            if msg.arbitration_id == self._limit_id and not msg.is_extended_id:
+                data = bytes(msg.data)
+                reason = "length" if len(data) != 8 else "bad_value"
+                self.reject(data[7] if len(data) > 7 else 0, data[0] if data else 255, reason)
             return
         if frame is None:
             return  # another node's traffic
@@ -522,6 +589,7 @@ class EvcsSimulator:
             self.kick()
         elif isinstance(frame, HeartbeatFrame):
             self.last_heartbeat_mono = time.monotonic()
+            self.controller_seen_s = self._controller_clock_s()
             self.counters["heartbeats"] += 1
 
     def frames(self) -> list:

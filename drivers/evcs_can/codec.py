@@ -211,6 +211,27 @@ class HeartbeatFrame:
     unix_time_s: int
 
 
+@dataclasses.dataclass(frozen=True)
+class LimitRejectFrame:
+    """Negative acknowledgement of a ChargingLimit frame (charger -> controller).
+
+    Attributes
+    ----------
+    request_id : int
+        RequestId of the rejected frame (0 when the frame was too short to carry one).
+    plug_idx : int
+        PlugIdx of the rejected frame (255 when the frame was empty).
+    reason : {"plug_index", "length", "above_rating", "bad_value"}
+    limit_kw : float or None
+        The requested limit [kW], None when it could not be decoded.
+    """
+
+    request_id: int
+    plug_idx: int
+    reason: str
+    limit_kw: float | None
+
+
 Frame = (
     StationStatusFrame
     | PlugStatusFrame
@@ -219,6 +240,7 @@ Frame = (
     | PlugMeterFrame
     | ChargingLimitFrame
     | HeartbeatFrame
+    | LimitRejectFrame
 )
 
 # frame class -> (DBC message, [(field, signal, kind)]); kind says how to convert:
@@ -282,6 +304,15 @@ _LAYOUT: dict[type, tuple[str, list[tuple[str, str, str]]]] = {
             ("limit_kw", "LimitPower", "num"),
             ("valid_for_s", "ValidFor", "num"),
             ("request_id", "RequestId", "int"),
+        ],
+    ),
+    LimitRejectFrame: (
+        "LimitReject",
+        [
+            ("request_id", "RequestId", "int"),
+            ("plug_idx", "PlugIdx", "int"),
+            ("reason", "Reason", "status"),
+            ("limit_kw", "LimitRequested", "num"),
         ],
     ),
     HeartbeatFrame: (

@@ -11,6 +11,7 @@ frames (OCPP SetChargingProfile) confirmed by the station.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import dataclasses
 import logging
@@ -30,6 +31,7 @@ from evdispatch.drivers.evcs_can.codec import (  # noqa: F401 - re-exported by t
     EvcsCodec,
     Frame,
     HeartbeatFrame,
+    LimitRejectFrame,
     PlugDepartureFrame,
     PlugMeterFrame,
     PlugSessionFrame,
@@ -131,10 +133,10 @@ class EvcsCanDriver(Driver):
     -----
     Counters added to the base ones: ``frames`` (decoded), ``bad_frames`` (undecodable
     frames of the station: wrong length, value out of range; skipped), ``limits_sent``,
-    ``limits_confirmed``, ``heartbeats``.
+    ``limits_confirmed``, ``limits_rejected`` (LimitReject frames), ``heartbeats``.
 
     A lost socketcand server is seen as silence: python-can's client does not report the
-    closed TCP connection, so the read fails after ``stale_s`` (or at the next heartbeat
+    closed TCP connection, so the read fails after :meth:`stale_limit_s` (or at the next heartbeat
     send), the link is closed and re-opened with the base's backoff. ``ValidFor`` is
     counted on the station's clock from receipt: driver and station need not share a clock.
     """
@@ -170,7 +172,8 @@ class EvcsCanDriver(Driver):
         self.plug_ids = [p.id for p in station.plugs]
         self._plug_max = {p.id: float(p.p_max_kw) for p in station.plugs}
         self.counters.update(
-            frames=0, bad_frames=0, limits_sent=0, limits_confirmed=0, heartbeats=0
+            frames=0, bad_frames=0, limits_sent=0, limits_confirmed=0, limits_rejected=0,
+            heartbeats=0
         )
         self._can = None
         self._notifier: can.Notifier | None = None
@@ -183,6 +186,8 @@ class EvcsCanDriver(Driver):
         self._hb_counter = 0
         self._ack: asyncio.Event | None = None
         self._confirmed_at = float("inf")
+        self._rejected: LimitRejectFrame | None = None
+        self._station_gaps: collections.deque = collections.deque(maxlen=16)
         self._ready: asyncio.Event | None = None
 
     # ------------------------------------------------------------------ link
@@ -196,6 +201,7 @@ class EvcsCanDriver(Driver):
                 PlugSessionFrame,
                 PlugDepartureFrame,
                 PlugMeterFrame,
+                LimitRejectFrame,
             )
         ]
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
@@ -240,6 +246,8 @@ class EvcsCanDriver(Driver):
         self._plugs = [_PlugView(p.id, float(p.p_max_kw)) for p in self.station.plugs]
         self._ack = asyncio.Event()
         self._confirmed_at = float("inf")
+        self._rejected: LimitRejectFrame | None = None
+        self._station_gaps: collections.deque = collections.deque(maxlen=16)
         self._ready = asyncio.Event()
 
     def _on_link_error(self, exc: Exception) -> None:
@@ -274,7 +282,15 @@ class EvcsCanDriver(Driver):
         if frame is None:
             return  # another node's traffic
         mono = time.monotonic()
+        if isinstance(frame, LimitRejectFrame):
+            self.counters["limits_rejected"] += 1
+            if frame.request_id == self._request_id and self._ack is not None:
+                self._rejected = frame
+                self._ack.set()
+            return
         if isinstance(frame, StationStatusFrame):
+            if self._station is not None:
+                self._station_gaps.append(mono - self._station_at)
             self._station, self._station_at = frame, mono
             if self._ack is not None and frame.last_request_id == self._request_id:
                 self._ack.set()
@@ -310,7 +326,7 @@ class EvcsCanDriver(Driver):
         if self._link_error is not None:
             raise CanFrameError(f"CAN link failed: {self._link_error}")
         age = time.monotonic() - self._station_at
-        if self._station is None or age > self.stale_s:
+        if self._station is None or age > self.stale_limit_s():
             raise TimeoutError(f"no StationStatus frame for {min(age, 9e9):.3g} s")
         missing = [
             v.plug_id
@@ -322,6 +338,14 @@ class EvcsCanDriver(Driver):
         return EvcsMeasurement(
             device=self.device_id, valid=True, ts=self.now(), plugs=[v.state() for v in self._plugs]
         )
+
+    def stale_limit_s(self) -> float:
+        """Silence of the station after which a read fails [s]: ``stale_s``, or sooner,
+        three times the longest of the last gaps between its StationStatus frames (at
+        least 0.5 s), so that a dead station is seen within a few of its own cycles."""
+        if len(self._station_gaps) < 4:
+            return self.stale_s
+        return min(self.stale_s, max(0.5, 3.0 * max(self._station_gaps)))
 
     def clamp(self, setpoint):
         """Keep the plugs of this station, each limit in [0, plug p_max_kw]; None if none."""
@@ -344,6 +368,7 @@ class EvcsCanDriver(Driver):
         valid_for_s = min(valid_for_s, 4294967.0)
         self._request_id = (self._request_id + 1) & 0xFF
         self._ack.clear()
+        self._rejected = None
         for plug, limit in setpoint.limits_kw.items():
             idx = self.plug_ids.index(plug)
             self._send(
@@ -352,6 +377,12 @@ class EvcsCanDriver(Driver):
             self.counters["limits_sent"] += 1
         if not await wait_event(self._ack, max(0.05, 0.8 * self.timeout_s)):
             raise TimeoutError(f"the station did not confirm request {self._request_id}")
+        rej = self._rejected
+        if rej is not None:
+            raise CanFrameError(
+                f"the station rejected request {rej.request_id} for plug index "
+                f"{rej.plug_idx}: {rej.reason}"
+            )
         self.counters["limits_confirmed"] += 1
         self._confirmed_at = time.monotonic()
 

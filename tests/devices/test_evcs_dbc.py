@@ -21,6 +21,7 @@ from evdispatch.drivers.evcs_can import (
     ChargingLimitFrame,
     EvcsCodec,
     HeartbeatFrame,
+    LimitRejectFrame,
     PlugDepartureFrame,
     PlugMeterFrame,
     PlugSessionFrame,
@@ -59,6 +60,9 @@ frames = st.one_of(
     st.builds(ChargingLimitFrame, plug_idx, opt(q(0.1, 0, 6553.4)),
               opt(q(0.001, 0, 4294967.294)), st.integers(0, 255)),
     st.builds(HeartbeatFrame, st.integers(0, 255), st.integers(0, 2**32 - 2)),
+    st.builds(LimitRejectFrame, st.integers(0, 255), st.integers(0, 255),
+              st.sampled_from(["plug_index", "length", "above_rating", "bad_value"]),
+              opt(q(0.1, 0, 6553.4))),
 )
 
 
@@ -66,7 +70,7 @@ def test_dbc_layout():
     """Classic CAN: every message 8 bytes, 11-bit ids, senders EVCS (charger) / CTRL."""
     assert {m.name for m in DB.messages} == {
         "ChargingLimit", "ControllerHeartbeat", "StationStatus", "PlugStatus", "PlugSession",
-        "PlugDeparture", "PlugMeter",
+        "PlugDeparture", "PlugMeter", "LimitReject",
     }
     for m in DB.messages:
         assert m.length == 8, m.name

@@ -112,8 +112,11 @@ def test_limit_expires_to_default():
     s.step(1.0)
     assert s.plug("P1").p_kw == pytest.approx(100.0)
     assert s.plug("P1").limit_kw is None and s.counters["limits_expired"] == 1
-    # a limit above the plug rating is held to the rating; None clears
+    # a limit above the plug rating is rejected (nothing changes); None clears
     s.apply_limit(ChargingLimitFrame(0, 500.0, None, 8))
+    assert s.plug("P1").limit_kw is None and s.counters["limits_rejected"] == 1
+    assert s.last_request_id == 7
+    s.apply_limit(ChargingLimitFrame(0, 150.0, None, 8))
     assert s.plug("P1").limit_kw == 150.0 and s.plug("P1").limit_until is None
     s.apply_limit(ChargingLimitFrame(0, None, None, 9))
     assert s.plug("P1").limit_kw is None and s.counters["limits_cleared"] == 1
