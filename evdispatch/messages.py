@@ -530,7 +530,7 @@ def decode(payload: bytes | bytearray | memoryview | str, expected=None):
             f"unsupported message schema version v={obj['v']!r} (this reader knows v=1)"
         )
     kind = obj["kind"]
-    if kind not in KINDS:
+    if not isinstance(kind, str) or kind not in KINDS:  # a list or dict is not hashable
         raise MessageError(f"unknown message kind {kind!r} (known: {', '.join(KINDS)})")
     try:
         msg = _ADAPTER.validate_python(obj)
