@@ -478,3 +478,46 @@ def test_against_independent_parser_if_installed(monkeypatch):
     assert math.isclose(d.get_phasors()[0][0], 230.5)
     assert d.get_freq() == 20 and d.get_dfreq() == 3
     assert d.get_analog() == [7] and d.get_digital() == [3]
+
+
+def test_float_freq_against_independent_parser(monkeypatch):
+    """Float FREQ/DFREQ (and float phasors and analogs) cross-checked with `synchrophasor`.
+
+    IEEE C37.118.2 carries a floating-point FREQ as the actual frequency [Hz], an integer one
+    as the deviation from nominal [mHz]. pyPMU 1.0.0a0 range-checks a float FREQ in
+    ``DataFrame._freq2int`` as if it were the deviation in Hz (|FREQ| <= 32.767), so it
+    refuses 50.02 Hz while decoding; that one check is patched out here, nothing else.
+    """
+    if os.environ.get("CI", "").lower() in {"1", "true", "yes"}:
+        import synchrophasor.frame as frame_mod
+    else:
+        frame_mod = pytest.importorskip("synchrophasor.frame")
+    monkeypatch.setattr(collections, "Sequence", collections.abc.Sequence, raising=False)
+    original = frame_mod.DataFrame._freq2int
+
+    def freq2int(freq, data_format):
+        fmt = data_format
+        if isinstance(fmt, int):
+            fmt = frame_mod.DataFrame._int2format(fmt)
+        if fmt[3]:  # float: the actual frequency, any finite value
+            return struct.unpack("!I", struct.pack("!f", float(freq)))[0]
+        return original(freq, data_format)
+
+    monkeypatch.setattr(frame_mod.DataFrame, "_freq2int", staticmethod(freq2int))
+    pmu = c.PmuConfig("PMU-F01", 2, (c.PhasorChannel("VA", False, 1000),),
+                      (c.AnalogChannel("X", 1, 100000),), (c.DigitalWord(),), polar=True,
+                      phasor_float=True, analog_float=True, freq_float=True)
+    cfg = c.ConfigFrame(2, (pmu,), time_base=1_000_000, data_rate=50, soc=1_765_000_000)
+    theirs = frame_mod.CommonFrame.convert2frame(c.encode_frame(cfg))
+    assert theirs.get_data_format() == (True, True, True, True)  # polar, float x3
+    codec = c.DataCodec(cfg)
+    raw = codec.encode(c.DataFrame(2, 1_765_000_000, 500_000, (
+        c.PmuData(0, ((11547.0, 0.5),), 50.0213, -0.125, (7.25,), (3,)),)))
+    d = frame_mod.CommonFrame.convert2frame(raw, theirs)
+    assert math.isclose(d.get_freq(), 50.0213, rel_tol=1e-6)  # absolute Hz, not deviation
+    assert math.isclose(d.get_dfreq(), -0.125)
+    mag, ang = d.get_phasors()[0]
+    assert math.isclose(mag, 11547.0, rel_tol=1e-6) and math.isclose(ang, 0.5, rel_tol=1e-6)
+    assert math.isclose(d.get_analog()[0], 7.25) and d.get_digital() == [3]
+    ours = codec.decode(raw).pmus[0]
+    assert math.isclose(ours.freq_hz, d.get_freq(), rel_tol=1e-7)
