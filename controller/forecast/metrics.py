@@ -32,7 +32,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats
 
 __all__ = [
     "mape",
@@ -294,5 +293,7 @@ def ks_test(x, y) -> tuple[float, float]:
     ya = ya[np.isfinite(ya)]
     if xa.size == 0 or ya.size == 0:
         return float("nan"), float("nan")
+    from scipy import stats  # only here: importing scipy.stats takes seconds
+
     res = stats.ks_2samp(xa, ya)
     return float(res.statistic), float(res.pvalue)
