@@ -278,16 +278,16 @@ async def drill_charger_failsafe(site, timeout_s=3.0):
         b.publish(cmd, EvcsSetpoint(device="EVCS1", limits_kw={"CCS2": 60.0},
                                     valid_until=until_utc(300)))
         await wait_for(lambda: plug.limit_kw == 60.0)
-        driver.stop()  # the controller dies: no more heartbeats
-        await asyncio.wait_for(task, 5)
         t_stop = time.monotonic()
+        driver.stop()  # the controller dies: no more heartbeats
         held = await wait_for(lambda: sim.limit_in_force(plug) != 60.0, 4 * timeout_s)
         after = sim.limit_in_force(plug)
         held_s = time.monotonic() - t_stop
+        await asyncio.wait_for(task, 20)
     finally:
         if not task.done():
             driver.stop()
-            await asyncio.wait_for(task, 5)
+            await asyncio.wait_for(task, 20)
         await sim.stop()
         b.close()
         a.close()

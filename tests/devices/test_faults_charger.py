@@ -7,6 +7,7 @@ client with the project's DBC codec; a manual clock moves the fail-safe timer.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import datetime as dt
 
 import can
@@ -127,27 +128,33 @@ def test_negative_acknowledgements(arun):
     arun(main())
 
 
+@contextlib.asynccontextmanager
+async def station_and_driver(bus, **drv_kw):
+    """A simulated station on a virtual channel and its driver, running until the exit."""
+    dev = device()
+    clock = SimClock()
+    sim = EvcsSimulator(STATION, dev, clock, one_ev(clock), preparing_s=0.0)
+    drv = EvcsCanDriver(dev, bus, site_cfg=CFG, now=clock.now, **drv_kw)
+    await sim.start()
+    task = asyncio.create_task(drv.run())
+    try:
+        await until(lambda: drv.last is not None, 10.0, "first valid read")
+        yield sim, drv, clock
+    finally:
+        drv.stop()
+        await asyncio.wait_for(task, 10)
+        await sim.stop()
+
+
 def test_driver_invalid_soon_after_station_dies(bus_pair, arun):
     """With ``stale_s`` at 30 s, a dead station is still seen within a few of its cycles."""
 
     async def main():
-        a, _b = bus_pair
-        dev = device()
-        clock = SimClock()
-        sim = EvcsSimulator(STATION, dev, clock, one_ev(clock), preparing_s=0.0)
-        drv = EvcsCanDriver(dev, a, site_cfg=CFG, now=clock.now, stale_s=30.0)
-        await sim.start()
-        task = asyncio.create_task(drv.run())
-        try:
-            await until(lambda: drv.last is not None, 10.0, "first valid read")
+        async with station_and_driver(bus_pair[0], stale_s=30.0) as (sim, drv, _clock):
             await until(lambda: len(drv._station_gaps) >= 4, 10.0, "station cycles seen")
             await sim.stop()
             await until(lambda: drv.last is None, 10.0, "invalid after the station died")
             assert drv.counters["invalid_published"] >= 1
-        finally:
-            drv.stop()
-            await asyncio.wait_for(task, 10)
-            await sim.stop()
 
     arun(main(), timeout=40)
 
@@ -156,24 +163,12 @@ def test_driver_reports_a_rejected_limit(bus_pair, arun):
     """A LimitReject of the driver's own request fails the write (counted, kept pending)."""
 
     async def main():
-        a, _b = bus_pair
-        dev = device()
-        clock = SimClock()
-        sim = EvcsSimulator(STATION, dev, clock, one_ev(clock), preparing_s=0.0)
-        drv = EvcsCanDriver(dev, a, site_cfg=CFG, now=clock.now)
-        await sim.start()
-        task = asyncio.create_task(drv.run())
-        try:
-            await until(lambda: drv.last is not None, 10.0, "first valid read")
+        async with station_and_driver(bus_pair[0]) as (sim, drv, clock):
             drv._plug_max["CCS2"] = 400.0  # a driver whose rating is wrong asks for too much
             sp = EvcsSetpoint(device="EVCS1", limits_kw={"CCS2": 300.0}, ts=clock.now(),
                               valid_until=clock.now() + dt.timedelta(seconds=60))
             await drv.handle_setpoint(sp)
             assert drv.counters["limits_rejected"] == 1 and drv.counters["write_errors"] == 1
             assert drv.active is None and sim.plug("CCS2").limit_kw is None
-        finally:
-            drv.stop()
-            await asyncio.wait_for(task, 10)
-            await sim.stop()
 
     arun(main(), timeout=40)
