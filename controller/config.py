@@ -212,7 +212,44 @@ class PmuDevice(_Device):
         return 1.0 / self.publish_hz
 
 
-Device = Annotated[BessModbusDevice | EvcsCanDevice | PmuDevice, Field(discriminator="driver")]
+class OcppChargePoint(_Model):
+    """One OCPP charge point of an ``evcs_ocpp16`` station: its connectors are plugs."""
+
+    id: Annotated[str, Field(min_length=1, max_length=48, pattern=r"^[A-Za-z0-9_.\-]+$")]
+    #: HTTP basic-auth password (OCPP AuthorizationKey), security profiles 1 and 2
+    password: Annotated[str, Field(min_length=16, max_length=40)] | None = None
+    #: OCPP connector id (1, 2, ...) -> plug id of the station
+    connectors: Annotated[dict[Annotated[int, Field(ge=1)], Ident], Field(min_length=1)]
+    #: phases used for current (A) limits; supply voltage per phase [V]
+    phases: Annotated[int, Field(ge=1, le=3)] = 3
+    voltage_v: PositiveFloat = 230.0
+
+
+class EvcsOcpp16Device(_PolledDevice):
+    """A charging station of OCPP 1.6J charge points that connect to this driver."""
+
+    driver: Literal["evcs_ocpp16"]
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=1, le=65535)] = 9000
+    #: 0 none, 1 HTTP basic auth, 2 TLS + basic auth (OCPP 1.6 security whitepaper)
+    security_profile: Literal[0, 1, 2] = 0
+    tls_cert: str | None = None  # PEM server certificate (chain), relative to the site file
+    tls_key: str | None = None
+    charge_points: Annotated[list[OcppChargePoint], Field(min_length=1)]
+    #: idTags accepted by Authorize and StartTransaction; null = every idTag
+    id_tags: list[Annotated[str, Field(min_length=1, max_length=20)]] | None = None
+    heartbeat_s: Annotated[int, Field(ge=1)] = 60
+    meter_interval_s: Annotated[int, Field(ge=1)] = 10
+    #: TxDefaultProfile limit per plug sent at boot (fail-safe) [kW]; null = the plug rating
+    failsafe_kw: NonNegFloat | None = None
+    #: longest validity of a TxProfile on a charger; re-sent before it lapses [s]
+    profile_s: Annotated[float, Field(ge=10)] = 300.0
+    #: departure assumed for a session (OCPP 1.6 has none): start + dwell; null = unknown [s]
+    dwell_assumed_s: PositiveFloat | None = None
+
+
+Device = Annotated[BessModbusDevice | EvcsCanDevice | EvcsOcpp16Device | PmuDevice,
+                   Field(discriminator="driver")]
 
 
 # --------------------------------------------------------------------------- bus, stages
@@ -603,7 +640,7 @@ def _semantic_problems(raw: dict) -> list[str]:
             problems.append(f"{path}.max_active_plugs: more active plugs than plugs "
                             f"(got {n_active}, {len(plugs)} plugs)")
 
-    kinds = {"bess_modbus": "bess", "evcs_can": "evcs"}
+    kinds = {"bess_modbus": "bess", "evcs_can": "evcs", "evcs_ocpp16": "evcs"}
     res_ids = {kind: {r.get("id") for _, r in _entries(raw, "resources", kind)}
                for kind in ("bess", "evcs")}
     for path, dev in devices:
@@ -616,6 +653,8 @@ def _semantic_problems(raw: dict) -> list[str]:
                                 f"entry of that id (expected one of {choices or 'none'})")
         if drv == "pmu_c37118":
             bus_ref(path, "bus", dev.get("bus"))
+        if drv == "evcs_ocpp16":
+            problems.extend(_ocpp_problems(path, dev, raw))
         if drv == "evcs_can" and dev.get("interface") == "socketcand":
             for key in ("host", "port"):
                 if dev.get(key) is None:
@@ -627,4 +666,34 @@ def _semantic_problems(raw: dict) -> list[str]:
                 if isinstance(ep, str) and not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/", ep):
                     problems.append(f"bus.zenoh.{key}[{i}]: not a zenoh endpoint (got {ep!r}; "
                                     "expected e.g. tcp/127.0.0.1:7447)")
+    return problems
+
+
+def _ocpp_problems(path: str, dev: dict, raw: dict) -> list[str]:
+    """An ``evcs_ocpp16`` device: every connector is a plug of its station, each plug on one
+    connector, passwords for security profiles 1-2 and a certificate for profile 2."""
+    problems: list[str] = []
+    station = next((e for _, e in _entries(raw, "resources", "evcs") if e.get("id") == dev.get("id")),
+                   None)
+    plugs = [p.get("id") for _, p in _entries(station or {}, "plugs")]
+    profile = dev.get("security_profile", 0)
+    if profile == 2:
+        for key in ("tls_cert", "tls_key"):
+            if not dev.get(key):
+                problems.append(f"{path}.{key}: required for security_profile 2 (TLS)")
+    seen: dict[str, str] = {}
+    for cpath, cp in _entries(dev, "charge_points"):
+        where = f"{path}.{cpath}"
+        if profile in (1, 2) and not cp.get("password"):
+            problems.append(f"{where}.password: required for security_profile {profile}")
+        conns = cp.get("connectors")
+        for conn, plug in (conns.items() if isinstance(conns, dict) else ()):
+            if station is not None and plug not in plugs:
+                problems.append(f"{where}.connectors.{conn}: unknown plug {plug!r} "
+                                f"(expected one of {', '.join(map(str, plugs))})")
+            elif plug in seen:
+                problems.append(f"{where}.connectors.{conn}: plug {plug!r} already on "
+                                f"{seen[plug]}")
+            else:
+                seen[plug] = f"{where}.connectors.{conn}"
     return problems

@@ -19,6 +19,7 @@ from evdispatch.errors import EvDispatchError
 DRIVER_MODULES = {
     "bess_modbus": "evdispatch.drivers.bess_modbus",
     "evcs_can": "evdispatch.drivers.evcs_can",
+    "evcs_ocpp16": "evdispatch.drivers.evcs_ocpp16",
     "pmu_c37118": "evdispatch.drivers.pmu_c37118",
 }
 
