@@ -27,6 +27,10 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
+from evdispatch.drivers.bess_modbus.config import BessModbusDevice
+from evdispatch.drivers.evcs_can.config import EvcsCanDevice
+from evdispatch.drivers.evcs_ocpp16.config import EvcsOcpp16Device
+from evdispatch.drivers.pmu_c37118.config import PmuDevice
 from evdispatch.errors import ConfigError
 
 __all__ = [
@@ -170,86 +174,13 @@ class Resources(_Model):
 # --------------------------------------------------------------------------- devices
 
 
-class _Device(_Model):
-    id: Ident
-    timeout_s: PositiveFloat = 1.0
-
-
-class _PolledDevice(_Device):
-    poll_s: PositiveFloat = 1.0
-
-
-class BessModbusDevice(_PolledDevice):
-    driver: Literal["bess_modbus"]
-    host: str
-    port: Annotated[int, Field(ge=1, le=65535)] = 502
-    unit: Annotated[int, Field(ge=0, le=255)] = 1
-    registers: str = "registers/bess.yaml"
-    heartbeat_timeout_s: PositiveFloat = 5.0
-
-
-class EvcsCanDevice(_PolledDevice):
-    driver: Literal["evcs_can"]
-    interface: Literal["socketcan", "socketcand", "virtual"]
-    channel: str
-    host: str | None = None
-    port: Annotated[int, Field(ge=1, le=65535)] | None = None
-    dbc: str = "can/evcs.dbc"
-    node_id: Annotated[int, Field(ge=0, le=15)] = 0
-
-
-class PmuDevice(_Device):
-    driver: Literal["pmu_c37118"]
-    host: str
-    port: Annotated[int, Field(ge=1, le=65535)] = 4712
-    idcode: Annotated[int, Field(ge=1, le=65534)]
-    bus: Ident
-    publish_hz: PositiveFloat = 10.0  # rate of PmuMeasurement on the bus (the PMU streams faster)
-
-    @property
-    def poll_s(self) -> float:
-        """Publication period [s]: a PMU is read at ``publish_hz``, there is no other poll."""
-        return 1.0 / self.publish_hz
-
-
-class OcppChargePoint(_Model):
-    """One OCPP charge point of an ``evcs_ocpp16`` station: its connectors are plugs."""
-
-    id: Annotated[str, Field(min_length=1, max_length=48, pattern=r"^[A-Za-z0-9_.\-]+$")]
-    #: HTTP basic-auth password (OCPP AuthorizationKey), security profiles 1 and 2
-    password: Annotated[str, Field(min_length=16, max_length=40)] | None = None
-    #: OCPP connector id (1, 2, ...) -> plug id of the station
-    connectors: Annotated[dict[Annotated[int, Field(ge=1)], Ident], Field(min_length=1)]
-    #: phases used for current (A) limits; supply voltage per phase [V]
-    phases: Annotated[int, Field(ge=1, le=3)] = 3
-    voltage_v: PositiveFloat = 230.0
-
-
-class EvcsOcpp16Device(_PolledDevice):
-    """A charging station of OCPP 1.6J charge points that connect to this driver."""
-
-    driver: Literal["evcs_ocpp16"]
-    host: str = "127.0.0.1"
-    port: Annotated[int, Field(ge=1, le=65535)] = 9000
-    #: 0 none, 1 HTTP basic auth, 2 TLS + basic auth (OCPP 1.6 security whitepaper)
-    security_profile: Literal[0, 1, 2] = 0
-    tls_cert: str | None = None  # PEM server certificate (chain), relative to the site file
-    tls_key: str | None = None
-    charge_points: Annotated[list[OcppChargePoint], Field(min_length=1)]
-    #: idTags accepted by Authorize and StartTransaction; null = every idTag
-    id_tags: list[Annotated[str, Field(min_length=1, max_length=20)]] | None = None
-    heartbeat_s: Annotated[int, Field(ge=1)] = 60
-    meter_interval_s: Annotated[int, Field(ge=1)] = 10
-    #: TxDefaultProfile limit per plug sent at boot (fail-safe) [kW]; null = the plug rating
-    failsafe_kw: NonNegFloat | None = None
-    #: longest validity of a TxProfile on a charger; re-sent before it lapses [s]
-    profile_s: Annotated[float, Field(ge=10)] = 300.0
-    #: departure assumed for a session (OCPP 1.6 has none): start + dwell; null = unknown [s]
-    dwell_assumed_s: PositiveFloat | None = None
-
-
+# Each device family owns its configuration model (pydantic only, no protocol library).
 Device = Annotated[BessModbusDevice | EvcsCanDevice | EvcsOcpp16Device | PmuDevice,
                    Field(discriminator="driver")]
+
+#: Driver names of the ``devices`` union (the tags pydantic puts in error locations).
+DRIVER_NAMES = tuple(m.model_fields["driver"].annotation.__args__[0]
+                     for m in (BessModbusDevice, EvcsCanDevice, EvcsOcpp16Device, PmuDevice))
 
 
 # --------------------------------------------------------------------------- bus, stages
@@ -464,7 +395,7 @@ def _yaml_path(loc: tuple) -> str:
             out += f"[{part}]"
         else:
             # pydantic puts the discriminator value of a tagged union in the location
-            if part in ("bess_modbus", "evcs_can", "pmu_c37118"):
+            if part in DRIVER_NAMES:
                 continue
             out += ("." if out else "") + str(part)
     return out or "<root>"
@@ -493,7 +424,7 @@ def _format_pydantic(exc: ValidationError) -> list[str]:
             )
         elif kind == "union_tag_not_found":
             problems.append(f"{path}.driver: missing required key "
-                            "(expected bess_modbus, evcs_can or pmu_c37118)")
+                            f"(expected {', '.join(DRIVER_NAMES[:-1])} or {DRIVER_NAMES[-1]})")
         else:
             msg = err["msg"]
             if msg.startswith("Value error, "):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import logging
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -98,12 +99,6 @@ def _aware(value: Any, what: str) -> dt.datetime:
     return value.astimezone(dt.UTC)
 
 
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
-
-
 @dataclasses.dataclass
 class SimSession:
     """An EV visit (normalized from an ``EvSession``-like object or dict)."""
@@ -118,14 +113,16 @@ class SimSession:
 
     @classmethod
     def from_any(cls, obj: Any) -> SimSession:
+        if isinstance(obj, dict):
+            obj = SimpleNamespace(**{"plug_id": None, **obj})
         s = cls(
-            arrival=_aware(_get(obj, "arrival"), "arrival"),
-            departure=_aware(_get(obj, "departure"), "departure"),
-            e_kwh=float(_get(obj, "e_kwh")),
-            soc_arrival=float(_get(obj, "soc_arrival")),
-            soc_target=float(_get(obj, "soc_target")),
-            p_max_kw=float(_get(obj, "p_max_kw")),
-            plug_id=_get(obj, "plug_id"),
+            arrival=_aware(obj.arrival, "arrival"),
+            departure=_aware(obj.departure, "departure"),
+            e_kwh=float(obj.e_kwh),
+            soc_arrival=float(obj.soc_arrival),
+            soc_target=float(obj.soc_target),
+            p_max_kw=float(obj.p_max_kw),
+            plug_id=getattr(obj, "plug_id", None),
         )
         if not s.departure > s.arrival:
             raise ValueError(f"session departure {s.departure} not after arrival {s.arrival}")
@@ -190,7 +187,7 @@ class StationPhysics:
 
     Parameters
     ----------
-    station : Evcs
+    station : StationView
         The resource config (``id``, ``p_max_kw``, ``max_active_plugs``, ``plugs``).
     clock : evdispatch.clock.SimClock
     sessions : iterable, optional
@@ -213,11 +210,10 @@ class StationPhysics:
                  taper_band: float = 0.2):
         self.station = station
         self.clock = clock
-        self.id = _get(station, "id")
-        self.p_station_max_kw = float(_get(station, "p_max_kw"))
-        self.max_active_plugs = int(_get(station, "max_active_plugs"))
-        self.plugs = [PlugSim(_get(p, "id"), float(_get(p, "p_max_kw")))
-                      for p in _get(station, "plugs")]
+        self.id = station.id
+        self.p_station_max_kw = float(station.p_max_kw)
+        self.max_active_plugs = int(station.max_active_plugs)
+        self.plugs = [PlugSim(p.id, float(p.p_max_kw)) for p in station.plugs]
         self.preparing_s = float(preparing_s)
         self.taper_band = float(taper_band)
         self.pending = sorted((SimSession.from_any(s) for s in sessions),

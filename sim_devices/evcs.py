@@ -30,9 +30,10 @@ from pathlib import Path
 
 import can
 
-from evdispatch.drivers.evcs_can import (
+from evdispatch.clock import SimClock
+from evdispatch.drivers.config import StationView, resolve_file
+from evdispatch.drivers.evcs_can.codec import (
     CanFrameError,
-    CanReader,
     ChargingLimitFrame,
     EvcsCodec,
     HeartbeatFrame,
@@ -41,15 +42,19 @@ from evdispatch.drivers.evcs_can import (
     PlugSessionFrame,
     PlugStatusFrame,
     StationStatusFrame,
-    open_can_bus,
     session_tag,
+)
+from evdispatch.drivers.evcs_can.config import EvcsCanDevice
+from evdispatch.drivers.evcs_can.transport import (
+    notify,
+    open_can_bus,
+    stop_notifier,
     wait_event,
 )
 from evdispatch.sim_devices.ev_session import (  # noqa: F401 (re-exported)
     PlugSim,
     SimSession,
     StationPhysics,
-    _get,
     share_power,
     taper_kw,
 )
@@ -66,7 +71,7 @@ class EvcsSimulator(StationPhysics):
 
     Parameters
     ----------
-    station : Evcs
+    station : StationView
         The resource config (``id``, ``p_max_kw``, ``max_active_plugs``, ``plugs``).
     device : EvcsCanDevice
         The device config (``interface``, ``channel``, ``host``, ``port``, ``dbc``,
@@ -81,7 +86,7 @@ class EvcsSimulator(StationPhysics):
     dbc_path : str or Path, optional
         The DBC; default ``device.dbc`` relative to ``config_dir``.
     config_dir : str or Path, optional
-        Folder of the site config (default: the shipped ``config/``).
+        Folder of the site config (default: the bundled site folder).
     tx_period_s : float
         Cycle of the status frames [s, wall clock].
     default_limit_kw : float, optional
@@ -107,24 +112,23 @@ class EvcsSimulator(StationPhysics):
         ``sessions_ended``, ``sessions_rejected``, ``tx_errors``.
     """
 
-    def __init__(self, station, device, clock, sessions=(), *, server=None, dbc_path=None,
-                 config_dir=None, tx_period_s: float = 0.1, default_limit_kw=None,
+    def __init__(self, station: StationView, device: EvcsCanDevice, clock: SimClock,
+                 sessions=(), *, server: SocketcandServer | None = None,
+                 dbc_path: str | Path | None = None, config_dir: str | Path | None = None, tx_period_s: float = 0.1, default_limit_kw=None,
                  preparing_s: float = 2.0, taper_band: float = 0.2,
                  heartbeat_timeout_s: float = 3.0, autostep_s: float | None = None):
         super().__init__(station, clock, sessions, preparing_s=preparing_s,
                          taper_band=taper_band)
         self.device = device
-        self.interface = _get(device, "interface")
-        self.channel = _get(device, "channel")
-        self.host = _get(device, "host") or "127.0.0.1"
-        self.port = _get(device, "port")
+        self.interface = device.interface
+        self.channel = device.channel
+        self.host = device.host or "127.0.0.1"
+        self.port = device.port
         if dbc_path is None:
-            from evdispatch.controller.paths import CONFIG_DIR
-
-            base = Path(config_dir) if config_dir is not None else CONFIG_DIR
-            rel = Path(_get(device, "dbc", "can/evcs.dbc") or "can/evcs.dbc")
-            dbc_path = rel if rel.is_absolute() else base / rel
-        self.codec = EvcsCodec(dbc_path, node_id=_get(device, "node_id", 0) or 0)
+            rel = Path(device.dbc)
+            in_site = config_dir is not None and not rel.is_absolute()
+            dbc_path = Path(config_dir) / rel if in_site else resolve_file(rel)
+        self.codec = EvcsCodec(dbc_path, node_id=device.node_id)
         self.tx_period_s = float(tx_period_s)
         self.default_limit_kw = default_limit_kw
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
@@ -141,7 +145,7 @@ class EvcsSimulator(StationPhysics):
         self._server = server
         self._own_server: SocketcandServer | None = None
         self._bus = None
-        self._reader: CanReader | None = None
+        self._notifier: can.Notifier | None = None
         self._tasks: list[asyncio.Task] = []
         self._wake: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -182,8 +186,7 @@ class EvcsSimulator(StationPhysics):
             self._bus = open_can_bus(self.interface, self.channel)
         else:
             raise CanFrameError(f"{self.id}: unknown CAN interface {self.interface!r}")
-        self._reader = CanReader(self._bus, self._on_frame, name=f"evcs-sim-rx {self.id}")
-        self._reader.start()
+        self._notifier = notify(self._bus, self._on_frame)
         self._tasks.append(asyncio.create_task(self._tx_loop(), name=f"{self.id}-sim-tx"))
         if self.autostep_s:
             self._tasks.append(asyncio.create_task(self._step_loop(), name=f"{self.id}-sim-step"))
@@ -194,9 +197,8 @@ class EvcsSimulator(StationPhysics):
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-        reader, self._reader = self._reader, None
-        if reader is not None:
-            await reader.stop()
+        notifier, self._notifier = self._notifier, None
+        stop_notifier(notifier)
         bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()

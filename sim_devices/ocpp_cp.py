@@ -50,9 +50,14 @@ from evdispatch.drivers.evcs_ocpp16.codec import (
     limit_to_kw,
     schedule_limit,
 )
-from evdispatch.sim_devices.ev_session import PlugSim, StationPhysics, _get
+from evdispatch.sim_devices.ev_session import PlugSim, StationPhysics
 
 log = logging.getLogger(__name__)
+
+
+def _get(obj: Any, name: str, default: Any = None) -> Any:
+    """A field of a config entry given as a pydantic model or a dict."""
+    return obj.get(name, default) if isinstance(obj, dict) else getattr(obj, name, default)
 
 #: OCPP status of the physics' plug status.
 _OCPP_STATUS = {"available": "Available", "preparing": "Preparing", "charging": "Charging",
@@ -330,8 +335,12 @@ class _SimChargePoint:
             await cp.call(call.Heartbeat())
 
     async def _meter_loop(self, cp: _ChargerSide) -> None:
+        clock = self.sim.clock
+        due = clock.elapsed_s()
         while True:
-            await self.sim.clock.sleep(max(1.0, float(self.config["MeterValueSampleInterval"])))
+            # a fixed grid of sample instants: a slow send does not shift the next one
+            due += max(1.0, float(self.config["MeterValueSampleInterval"]))
+            await clock.sleep(max(0.0, due - clock.elapsed_s()))
             for conn in self.conns.values():
                 await self._meter(cp, conn, "Sample.Periodic")
 

@@ -60,7 +60,8 @@ from websockets.asyncio.server import serve
 from websockets.exceptions import ConnectionClosed
 from websockets.headers import parse_authorization_basic
 
-from evdispatch.drivers.base import Driver, cfg_field
+from evdispatch.drivers.base import Driver
+from evdispatch.drivers.config import station_of
 from evdispatch.drivers.evcs_ocpp16.codec import (
     MEASURANDS,
     STATUS,
@@ -117,12 +118,12 @@ class _Link:
 
     def __init__(self, cfg: Any, plug_max: dict[str, float]):
         self.cfg = cfg
-        self.id: str = cfg_field(cfg, "id")
-        self.password: str | None = cfg_field(cfg, "password")
-        self.phases = int(cfg_field(cfg, "phases", 3) or 3)
-        self.voltage_v = float(cfg_field(cfg, "voltage_v", 230.0) or 230.0)
+        self.id: str = cfg.id
+        self.password: str | None = cfg.password
+        self.phases = int(cfg.phases)
+        self.voltage_v = float(cfg.voltage_v)
         self.connectors = {int(c): _Connector(p, plug_max[p])
-                           for c, p in dict(cfg_field(cfg, "connectors")).items()}
+                           for c, p in dict(cfg.connectors).items()}
         self.cp: _CentralSide | None = None
         self.connected = False
         self.booted = False
@@ -262,28 +263,28 @@ class EvcsOcpp16Driver(Driver):
 
     def __init__(self, device_cfg, bus, *, site_cfg=None, station=None, **kwargs):
         # the server is always up: "connecting" is waiting for a charger, retried every poll
-        kwargs.setdefault("backoff_max_s", float(cfg_field(device_cfg, "poll_s", 1.0)))
+        kwargs.setdefault("backoff_max_s", float(device_cfg.poll_s))
         super().__init__(device_cfg, bus, site_cfg=site_cfg, **kwargs)
         if station is None:
             if site_cfg is None:
                 raise EvDispatchError(f"{self.device_id}: needs site_cfg or station")
-            station = site_cfg.resource(self.device_id)
+            station = station_of(site_cfg, self.device_id)
         self.station = station
-        self.host = cfg_field(device_cfg, "host", "127.0.0.1")
-        self.port = int(cfg_field(device_cfg, "port", 9000))
-        self.security_profile = int(cfg_field(device_cfg, "security_profile", 0) or 0)
-        tags = cfg_field(device_cfg, "id_tags")
+        self.host = device_cfg.host
+        self.port = int(device_cfg.port)
+        self.security_profile = int(device_cfg.security_profile)
+        tags = device_cfg.id_tags
         self.id_tags = None if tags is None else set(tags)
-        self.heartbeat_s = int(cfg_field(device_cfg, "heartbeat_s", 60))
-        self.meter_interval_s = int(cfg_field(device_cfg, "meter_interval_s", 10))
-        self.failsafe_kw = cfg_field(device_cfg, "failsafe_kw")
-        self.profile_s = float(cfg_field(device_cfg, "profile_s", 300.0))
-        dwell = cfg_field(device_cfg, "dwell_assumed_s")
+        self.heartbeat_s = int(device_cfg.heartbeat_s)
+        self.meter_interval_s = int(device_cfg.meter_interval_s)
+        self.failsafe_kw = device_cfg.failsafe_kw
+        self.profile_s = float(device_cfg.profile_s)
+        dwell = device_cfg.dwell_assumed_s
         self.dwell = None if dwell is None else dt.timedelta(seconds=float(dwell))
         self.call_timeout_s = 0.8 * self.timeout_s
         self._plug_max = {p.id: float(p.p_max_kw) for p in station.plugs}
-        self.links = {cfg_field(c, "id"): _Link(c, self._plug_max)
-                      for c in cfg_field(device_cfg, "charge_points")}
+        self.links = {c.id: _Link(c, self._plug_max)
+                      for c in device_cfg.charge_points}
         self._by_plug = {conn.plug_id: (link, cid) for link in self.links.values()
                          for cid, conn in link.connectors.items()}
         self.counters.update(dict.fromkeys(
@@ -305,8 +306,8 @@ class EvcsOcpp16Driver(Driver):
             return None
         ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
         ctx.minimum_version = ssl.TLSVersion.TLSv1_2
-        ctx.load_cert_chain(self.resolve(cfg_field(self.device_cfg, "tls_cert")),
-                            self.resolve(cfg_field(self.device_cfg, "tls_key")))
+        ctx.load_cert_chain(self.resolve(self.device_cfg.tls_cert),
+                            self.resolve(self.device_cfg.tls_key))
         return ctx
 
     def _process_request(self, connection, request):
@@ -550,10 +551,13 @@ class EvcsOcpp16Driver(Driver):
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._sync_wake.wait(), self.poll_s)
             self._sync_wake.clear()
-            for link, cid, limit_kw, until in self._due():
-                await self._write_locked(
-                    lambda link=link, cid=cid, kw=limit_kw, u=until: self._send_tx(link, cid, kw, u),
-                    f"TxProfile re-send to {link.id}/{cid}")
+            if self._due():
+                await self._write_locked(self._resend_due, "TxProfile (re-)send")
+
+    async def _resend_due(self) -> None:
+        # under the I/O lock: what is due is decided after a concurrent write has finished
+        for link, cid, limit_kw, until in self._due():
+            await self._send_tx(link, cid, limit_kw, until)
 
     # ------------------------------------------------------------------ Driver surface
 
@@ -616,7 +620,6 @@ class EvcsOcpp16Driver(Driver):
         for plug, limit_kw in setpoint.limits_kw.items():
             link, cid = self._by_plug[plug]
             conn = link.connectors[cid]
-            conn.tx_sent_until = None  # superseded: the sync loop re-sends it if this fails
             if link.ready and conn.transaction_id is not None:
                 jobs.append(self._send_tx(link, cid, limit_kw, setpoint.valid_until))
         results = await asyncio.gather(*jobs, return_exceptions=True)

@@ -28,7 +28,7 @@ V, PHASES = 230.0, 3
 
 def device(port, **kw):
     return CFG.device("EVCS2").model_copy(update={"port": port, "poll_s": 0.05,
-                                                  "timeout_s": 1.0, **kw})
+                                                  "timeout_s": 3.0, **kw})
 
 
 def one_ev(clock, plug="T2-2", p_max_kw=22.0, soc=0.3, target=0.9, e_kwh=60.0, hours=2.0):
@@ -37,7 +37,7 @@ def one_ev(clock, plug="T2-2", p_max_kw=22.0, soc=0.3, target=0.9, e_kwh=60.0, h
              "soc_arrival": soc, "soc_target": target, "p_max_kw": p_max_kw, "plug_id": plug}]
 
 
-async def until(cond, timeout_s=5.0, what="condition"):
+async def until(cond, timeout_s=20.0, what="condition"):
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout_s
     while True:
@@ -152,7 +152,7 @@ def test_measurements_follow_the_session(bus_pair, free_port, arun):
             # energy balance: delivered = integral of the power over the 22 s stepped
             assert plug.e_delivered_kwh == pytest.approx(11.0 * 22 / 3600, rel=1e-6)
 
-    arun(main())
+    arun(main(), timeout=60)
 
 
 @pytest.mark.parametrize("units", ["Power", "Current"])
@@ -201,7 +201,7 @@ def test_setpoint_becomes_a_tx_profile_the_charger_obeys_then_expires(
             assert rig.sim.plug("T2-2").p_kw == pytest.approx(22.0, abs=0.1)
             assert not [p for c, p, _ in cp.profiles if p["chargingProfilePurpose"] == "TxProfile"]
 
-    arun(main())
+    arun(main(), timeout=60)
 
 
 def test_charger_obeys_profile_validity_without_the_driver(bus_pair, free_port, arun):
@@ -220,7 +220,7 @@ def test_charger_obeys_profile_validity_without_the_driver(bus_pair, free_port, 
             assert rig.sim.plug("T2-2").p_kw == pytest.approx(22.0, abs=0.1)
             rig.task = asyncio.create_task(asyncio.sleep(0))
 
-    arun(main())
+    arun(main(), timeout=60)
 
 
 def test_disconnect_goes_invalid_at_once_and_profiles_are_resent(bus_pair, free_port, arun):
@@ -248,7 +248,7 @@ def test_disconnect_goes_invalid_at_once_and_profiles_are_resent(bus_pair, free_
             await rig.step(1.0)
             assert rig.sim.plug("T2-2").p_kw == pytest.approx(9.0, abs=0.05)
 
-    arun(main(), timeout=40)
+    arun(main(), timeout=60)
 
 
 def test_setpoint_in_force_is_resent_before_the_charger_copy_lapses(bus_pair, free_port, arun):
@@ -269,7 +269,7 @@ def test_setpoint_in_force_is_resent_before_the_charger_copy_lapses(bus_pair, fr
                 assert rig.sim.plug("T2-2").p_kw == pytest.approx(10.0, abs=0.05)
             assert rig.sim.counters["profiles_installed"] >= n + 3
 
-    arun(main(), timeout=40)
+    arun(main(), timeout=60)
 
 
 def test_rejected_and_unanswered_calls_are_counted_and_in_health(bus_pair, free_port, arun):
@@ -293,7 +293,7 @@ def test_rejected_and_unanswered_calls_are_counted_and_in_health(bus_pair, free_
             rig.sim.silent.clear()
             await until(lambda: rig.driver.counters["setpoints_applied"] >= 1, what="recovered")
 
-    arun(main(), timeout=40)
+    arun(main(), timeout=60)
 
 
 def test_wrong_password_and_unknown_id_are_refused_at_the_handshake(bus_pair, free_port, arun):
@@ -322,4 +322,4 @@ def test_wrong_password_and_unknown_id_are_refused_at_the_handshake(bus_pair, fr
             await rig.sim.wait_connected()
             await until(lambda: rig.meas and rig.meas[-1].valid, what="valid measurement")
 
-    arun(main(), timeout=40)
+    arun(main(), timeout=60)

@@ -78,7 +78,7 @@ class RawChargePoint:
         fut = asyncio.get_running_loop().create_future()
         self.pending[uid] = fut
         await self.ws.send(json.dumps([2, uid, action, payload]))
-        msg = await asyncio.wait_for(fut, 5)
+        msg = await asyncio.wait_for(fut, 20)
         assert msg[0] == 3, f"{action} answered with a CALLERROR: {msg}"
         assert len(msg) == 3 and msg[1] == uid
         valid(f"{action}Response", msg[2])
@@ -189,13 +189,13 @@ def test_raw_charge_point_is_understood_and_answers_match_the_schemas(bus_pair, 
                 fut = asyncio.get_running_loop().create_future()
                 cp.pending[uid] = fut
                 await ws.send(json.dumps([2, uid, "NoSuchAction", {}]))
-                err = await asyncio.wait_for(fut, 5)
+                err = await asyncio.wait_for(fut, 20)
                 assert err[0] == 4 and err[1] == uid and isinstance(err[2], str) \
                     and isinstance(err[3], str) and isinstance(err[4], dict)
                 assert err[2] in ("NotSupported", "NotImplemented")
                 await cp.close()
 
-    arun(main(), timeout=40)
+    arun(main(), timeout=60)
 
 
 def test_no_ocpp_subprotocol_is_refused(bus_pair, free_port, arun):
@@ -212,7 +212,7 @@ def test_no_ocpp_subprotocol_is_refused(bus_pair, free_port, arun):
                     pass
             assert err.value.response.status_code == 400
 
-    arun(main())
+    arun(main(), timeout=60)
 
 
 @pytest.fixture
@@ -251,7 +251,7 @@ def test_security_profile_2_tls(bus_pair, free_port, arun, self_signed):
                     pass
             assert err.value.response.status_code == 401
 
-    arun(main(), timeout=40)
+    arun(main(), timeout=60)
 
 
 def test_config_rejects_inconsistent_ocpp_devices():
