@@ -8,7 +8,8 @@ Per protocol, on loopback, median and p99 over N round trips (default 1000):
     reaches the simulated converter (the driver writes on arrival, not at the next poll).
   * device change -> zenoh: the simulated converter's power changes until the benchmark peer
     receives a ``BessMeasurement`` showing it (bounded below by the poll period).
-- CAN (EVCS) and PMU (C37.118): ``benchmarks/_bus_can.py:run()`` and
+- CAN (EVCS), PMU (C37.118) and OCPP 1.6J (EVCS, ``_bus_ocpp.py``: set-point -> profile
+  accepted by the charger, target p99 < 100 ms): ``benchmarks/_bus_can.py:run()`` and
   ``benchmarks/_bus_pmu.py:run()`` when present (written with those drivers); each returns
   rows (dicts); rows with ``median_ms``/``p99_ms`` join the latency table.
 
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     n = 100 if args.quick else args.n
     latency = asyncio.run(modbus(n, args.poll_s))
-    for name, label in (("_bus_can.py", "CAN"), ("_bus_pmu.py", "PMU")):
+    for name, label in (("_bus_can.py", "CAN"), ("_bus_pmu.py", "PMU"), ("_bus_ocpp.py", "OCPP")):
         module = _sibling(name)
         if module is None:
             print(f"{label}: benchmarks/{name} not present, section skipped")

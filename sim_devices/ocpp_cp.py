@@ -32,7 +32,6 @@ import asyncio
 import contextlib
 import dataclasses
 import datetime as dt
-import decimal
 import logging
 import ssl
 from pathlib import Path
@@ -49,6 +48,7 @@ from evdispatch.drivers.evcs_ocpp16.codec import (
     iso,
     limit_to_kw,
     schedule_limit,
+    wire_keys,
 )
 from evdispatch.sim_devices.ev_session import PlugSim, StationPhysics
 
@@ -90,7 +90,7 @@ class _ChargerSide(_OcppChargePoint):
 
     @on(Action.set_charging_profile, skip_schema_validation=False)
     def on_set_profile(self, connector_id, cs_charging_profiles, **_):
-        status = self.cp.set_profile(connector_id, _camel(cs_charging_profiles))
+        status = self.cp.set_profile(connector_id, wire_keys(cs_charging_profiles))
         if self._blocked("SetChargingProfile"):
             status = "Rejected"
         return call_result.SetChargingProfile(status=status)
@@ -110,21 +110,6 @@ class _ChargerSide(_OcppChargePoint):
         known, unknown = self.cp.get_configuration(key)
         return call_result.GetConfiguration(configuration_key=known, unknown_key=unknown or None)
 
-
-def _camel(obj):
-    """snake_case keys of the ocpp library back to the wire's camelCase; numbers as float
-    (the library parses profile limits as Decimal)."""
-    if isinstance(obj, decimal.Decimal):
-        return int(obj) if obj == obj.to_integral_value() else float(obj)
-    if isinstance(obj, list):
-        return [_camel(x) for x in obj]
-    if isinstance(obj, dict):
-        out = {}
-        for key, value in obj.items():
-            head, *rest = key.split("_")
-            out[head + "".join(w.title() for w in rest)] = _camel(value)
-        return out
-    return obj
 
 
 class _SimChargePoint:
@@ -185,6 +170,8 @@ class _SimChargePoint:
         ]
         self.profiles.append((connector_id, profile, self.sim.clock.now()))
         self.sim.counters["profiles_installed"] += 1
+        for cb in list(self.sim.on_profile):
+            cb(self.id, connector_id, profile)
         return "Accepted"
 
     def clear_profiles(self, pid=None, connector_id=None, purpose=None, stack_level=None) -> int:
@@ -500,6 +487,8 @@ class OcppStationSim(StationPhysics):
         self.reject: set[str] = set()
         self.silent: set[str] = set()
         self.password: dict[str, str] = {}
+        #: Callbacks ``f(charge point id, connector id, profile)`` run when a profile is accepted.
+        self.on_profile: list = []
         self.counters.update(dict.fromkeys(
             ("connects", "connect_errors", "transactions", "meter_values", "profiles_installed",
              "profiles_cleared"), 0))

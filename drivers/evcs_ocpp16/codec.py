@@ -13,6 +13,7 @@ with ``numberPhases`` n draws ``n * limit * voltage_v`` [W]. A charger cannot ch
 from __future__ import annotations
 
 import datetime as dt
+import decimal
 import math
 from typing import Any
 
@@ -220,3 +221,19 @@ def read_meter_values(meter_value: list[dict], voltage_v: float = 230.0,
             n_phase = {"": phases}
             out["p_kw"] = sum(i * n_phase.get(ph, 1) for ph, i in currents.items()) * voltage_v / 1e3
     return out
+
+
+def wire_keys(obj: Any) -> Any:
+    """A payload as the ``ocpp`` library hands it to a handler (snake_case keys, profile
+    numbers as Decimal) back in the wire's form: camelCase keys, int or float numbers."""
+    if isinstance(obj, decimal.Decimal):
+        return int(obj) if obj == obj.to_integral_value() else float(obj)
+    if isinstance(obj, list):
+        return [wire_keys(x) for x in obj]
+    if isinstance(obj, dict):
+        out = {}
+        for key, value in obj.items():
+            head, *rest = key.split("_")
+            out[head + "".join(w.title() for w in rest)] = wire_keys(value)
+        return out
+    return obj

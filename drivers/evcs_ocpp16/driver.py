@@ -72,6 +72,7 @@ from evdispatch.drivers.evcs_ocpp16.codec import (
     limit_to_kw,
     parse_time,
     read_meter_values,
+    wire_keys,
 )
 from evdispatch.errors import EvDispatchError
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health, PlugState
@@ -212,23 +213,12 @@ class _CentralSide(_OcppChargePoint):
         conn = self.link.connector_of(connector_id)
         if conn is not None:
             # the library gives snake_case keys; the codec reads the wire's camelCase
-            values = read_meter_values(_camel(meter_value), self.link.voltage_v, self.link.phases)
+            values = read_meter_values(wire_keys(meter_value), self.link.voltage_v, self.link.phases)
             for key, value in values.items():
                 setattr(conn, key, value)
             self.driver.counters["meter_values"] += 1
         return call_result.MeterValues()
 
-
-def _camel(obj):
-    if isinstance(obj, list):
-        return [_camel(x) for x in obj]
-    if isinstance(obj, dict):
-        out = {}
-        for key, value in obj.items():
-            head, *rest = key.split("_")
-            out[head + "".join(w.title() for w in rest)] = _camel(value)
-        return out
-    return obj
 
 
 class EvcsOcpp16Driver(Driver):
