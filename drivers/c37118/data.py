@@ -128,31 +128,43 @@ class _PmuLayout:
         an = ("f" if self.an_float else "h") * self.n_an
         return "H" + ph + fr + an + "H" * self.n_dg
 
-    def decode(self, v: tuple) -> PmuData:
-        """This block's :class:`PmuData` from the values tuple of the whole frame."""
-        o = self.at
-        k = o + 1 + 2 * self.n_ph
-        first, second = v[o + 1 : k : 2], v[o + 2 : k : 2]
+    def decoder(self):
+        """A function ``v -> PmuData`` for the values tuple of the whole frame.
+
+        A closure over this block's value indices and scalings, precomputed per phasor
+        (local names and a comprehension over constant tuples are the fastest plain code).
+        """
+        o, polar = self.at, self.polar
+        first = range(o + 1, o + 1 + 2 * self.n_ph, 2)  # index of each phasor's first number
         if self.ph_float:
-            ph = tuple(zip(first, second, strict=True))
-        elif self.polar:  # magnitude * PHUNIT, angle in 1e-4 rad
-            ph = tuple(zip([m * s for m, s in zip(first, self.ph_scales, strict=True)],
-                           [a * 1e-4 for a in second], strict=True))
+            scaled = None
+            at = tuple(first)
+        elif polar:  # magnitude * PHUNIT, angle in 1e-4 rad
+            scaled = tuple((i, s, 1e-4) for i, s in zip(first, self.ph_scales, strict=True))
         else:
-            ph = tuple(zip([x * s for x, s in zip(first, self.ph_scales, strict=True)],
-                           [y * s for y, s in zip(second, self.ph_scales, strict=True)],
-                           strict=True))
-        if self.freq_float:
-            fr, df = v[k], v[k + 1]
-        else:  # FREQ in mHz from nominal, DFREQ in 0.01 Hz/s
-            fr, df = self.f_nom + v[k] * 1e-3, v[k + 1] * 1e-2
-        k += 2
-        an = v[k : k + self.n_an]
-        if not self.an_float:
-            an = tuple([x * s for x, s in zip(an, self.an_scales, strict=True)])
-        k += self.n_an
-        # tuple.__new__ directly: the named tuple without its Python-level __new__
-        return _new_tuple(PmuData, (v[o], ph, fr, df, an, v[k : k + self.n_dg], self.polar))
+            scaled = tuple((i, s, s) for i, s in zip(first, self.ph_scales, strict=True))
+        f_at = o + 1 + 2 * self.n_ph
+        an_lo = f_at + 2
+        dg_lo = an_lo + self.n_an
+        dg_hi = dg_lo + self.n_dg
+        f_nom = None if self.freq_float else self.f_nom
+        analogs = None if self.an_float else tuple(zip(range(an_lo, dg_lo), self.an_scales,
+                                                       strict=True))
+
+        def decode(v: tuple) -> PmuData:
+            if scaled is None:
+                ph = tuple([(v[i], v[i + 1]) for i in at])
+            else:
+                ph = tuple([(v[i] * s1, v[i + 1] * s2) for i, s1, s2 in scaled])
+            if f_nom is None:
+                fr, df = v[f_at], v[f_at + 1]
+            else:  # FREQ in mHz from nominal, DFREQ in 0.01 Hz/s
+                fr, df = f_nom + v[f_at] * 1e-3, v[f_at + 1] * 1e-2
+            an = v[an_lo:dg_lo] if analogs is None else tuple([v[i] * s for i, s in analogs])
+            # tuple.__new__ directly: the named tuple without its Python-level __new__
+            return _new_tuple(PmuData, (v[o], ph, fr, df, an, v[dg_lo:dg_hi], polar))
+
+        return decode
 
 
 #: Values of the common header in the unpacked tuple: sync, type, size, idcode, soc, fracsec.
@@ -189,6 +201,7 @@ class DataCodec:
         self.frame_size = _HEADER_SIZE + self._body.size + 2
         assert self.frame_size == config.data_frame_size
         self._whole = struct.Struct(">BBHHII" + self._body.format[1:] + "H")
+        self._decoders = tuple(lay.decoder() for lay in layouts)
 
     # -- decoding
     def decode(self, buf: bytes | bytearray | memoryview) -> DataFrame:
@@ -210,7 +223,7 @@ class DataCodec:
         if self.check_idcode and idcode != self.config.idcode:
             raise ConfigMismatchError(
                 f"data frame IDCODE {idcode} is not the configuration's {self.config.idcode}")
-        pmus = tuple([lay.decode(v) for lay in self._layouts])
+        pmus = tuple([decode(v) for decode in self._decoders])
         frac = v[5]
         return _new_tuple(DataFrame, (idcode, v[4], frac & 0xFFFFFF, pmus, frac >> 24,
                                       v[1] & 0xF))

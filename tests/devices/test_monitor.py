@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 
+import pytest
 import yaml
 
 from evdispatch.bus import Bus, keys
@@ -156,6 +157,7 @@ def test_driver_unknown_device_is_a_clear_error(tmp_path, free_port):
     assert "no device 'NOPE'" in proc.stderr and "BESS1" in proc.stderr
 
 
+@pytest.mark.slow  # two processes: one of the longest tests of tests/devices
 def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port, arun):
     """The operator flow: simulator, `evdispatch driver` and `evdispatch monitor` from one
     config; the first process takes the site endpoint, the other joins it."""

@@ -143,6 +143,7 @@ def test_plant_without_profiles_and_unknown_resource(cfg):
         plant.attach("NOPE", object())
 
 
+@pytest.mark.slow  # reads a day of the real data sets
 def test_load_profiles_from_the_data_sets(cfg, data_dir):
     pr = load_profiles(cfg, dt.date(2016, 6, 16), data_dir=data_dir)
     assert len(pr.times) == 96 and str(pr.times.tz) == "UTC"
@@ -216,6 +217,7 @@ def test_pmu_driver_publishes_the_plant_phasors(cfg, bus_pair, free_port, arun):
     assert abs(state.v[net.bus_index("B06")]) < 1.0   # the charging EV pulls B06 down
 
 
+@pytest.mark.slow  # a whole `evdispatch sim` process: the longest test of tests/devices
 def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, arun):
     """`evdispatch sim` in its own process: all protocol servers up, the PMUs stream the
     plant's phasors, SIGTERM stops it with exit code 0."""
