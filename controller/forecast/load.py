@@ -42,6 +42,7 @@ import numpy as np
 import pandas as pd
 from threadpoolctl import threadpool_limits
 
+from evdispatch.controller.forecast.ev_data import day_type
 from evdispatch.errors import DataError
 
 #: Day types of the paper: C1 Mon-Thu, C2 Fri, C3 Sat, C4 Sun.
@@ -53,12 +54,6 @@ MIN_VAR_PU2 = 1e-8
 #: Steps per history day (15 min).
 STEPS = 96
 SIMBENCH_FILE = "simbench-profiles/load_profiles_2016_15min.csv.gz"
-
-
-def day_type(day: _dt.date) -> str:
-    """Day type of a local date: 'mon-thu', 'fri', 'sat' or 'sun'."""
-    wd = day.weekday()
-    return DAY_TYPES[0] if wd <= 3 else DAY_TYPES[wd - 3]
 
 
 def local_day_times(day: _dt.date, tz, dt_s: float = 300.0) -> pd.DatetimeIndex:
