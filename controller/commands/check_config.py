@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from evdispatch.controller.config import load_config
-from evdispatch.errors import ConfigError
+from evdispatch.errors import ConfigError, EvDispatchError
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -26,10 +26,11 @@ def device_file_problems(cfg) -> list[str]:
     with the device's YAML path, e.g. ``devices[0] (BESS1).registers: ...``.
 
     The drivers read these files at start; checking them here with the drivers' own loaders
-    turns a driver crash into a configuration error.
+    turns a driver crash into a configuration error. Neither pymodbus nor python-can is
+    needed; a DBC is checked when cantools is installed (the ``edge`` extra) and skipped
+    with a warning otherwise, so a host without it still validates its site.
     """
-    from evdispatch.drivers.bess_modbus import REQUIRED
-    from evdispatch.drivers.evcs_can import CanFrameError, EvcsCodec
+    from evdispatch.drivers.bess_modbus.config import REQUIRED
     from evdispatch.drivers.modbus_map import RegisterMapError, load_map
 
     problems = []
@@ -39,8 +40,13 @@ def device_file_problems(cfg) -> list[str]:
             if dev.driver == "bess_modbus":
                 load_map(cfg.resolve(dev.registers)).require(REQUIRED)
             elif dev.driver == "evcs_can":
+                try:
+                    from evdispatch.drivers.evcs_can.codec import EvcsCodec
+                except ImportError as exc:
+                    print(f"warning: {where}.dbc not checked ({exc})", file=sys.stderr)
+                    continue
                 EvcsCodec(cfg.resolve(dev.dbc))
-        except (RegisterMapError, CanFrameError, KeyError) as exc:  # KeyError: a DBC signal missing
+        except (RegisterMapError, EvDispatchError, KeyError) as exc:  # KeyError: a DBC signal missing
             field = "registers" if dev.driver == "bess_modbus" else "dbc"
             text = str(exc).replace("\n", "\n  ")
             problems.append(f"{where}.{field}: {text}")

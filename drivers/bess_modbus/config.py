@@ -11,6 +11,20 @@ from pydantic import Field
 
 from evdispatch.drivers.config import PolledDeviceModel, Port, PositiveFloat
 
+#: Registers the driver needs in the map (checked by ``check-config`` as well).
+MEASURED = (
+    "p_kw",
+    "q_kvar",
+    "soc",
+    "p_charge_max_kw",
+    "p_discharge_max_kw",
+    "s_max_kva",
+    "status",
+    "alarms",
+)
+COMMANDS = ("p_set_kw", "q_set_kvar", "enable")
+REQUIRED = MEASURED + COMMANDS + ("heartbeat",)
+
 
 class BessModbusDevice(PolledDeviceModel):
     """A BESS converter reached over Modbus TCP.

@@ -20,26 +20,12 @@ from pymodbus.client import AsyncModbusTcpClient
 
 from evdispatch.bus import Bus
 from evdispatch.drivers.base import Driver
-from evdispatch.drivers.bess_modbus.config import BessModbusDevice
+from evdispatch.drivers.bess_modbus.config import REQUIRED, BessModbusDevice
 from evdispatch.drivers.config import SiteView
 from evdispatch.drivers.modbus_map import RegisterMap, load_map
 from evdispatch.messages import BessMeasurement, BessSetpoint
 
 log = logging.getLogger(__name__)
-
-#: Registers the driver needs in the map.
-MEASURED = (
-    "p_kw",
-    "q_kvar",
-    "soc",
-    "p_charge_max_kw",
-    "p_discharge_max_kw",
-    "s_max_kva",
-    "status",
-    "alarms",
-)
-COMMANDS = ("p_set_kw", "q_set_kvar", "enable")
-REQUIRED = MEASURED + COMMANDS + ("heartbeat",)
 
 
 class ModbusIOError(ConnectionError):

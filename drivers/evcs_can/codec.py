@@ -34,14 +34,16 @@ import dataclasses
 import datetime as dt
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import can
 import cantools
 from cantools.database.namedsignalvalue import NamedSignalValue
 
 from evdispatch.drivers.config import bundled_file
 from evdispatch.errors import EvDispatchError
+
+if TYPE_CHECKING:  # the codec needs cantools only; python-can is the transport's
+    import can
 
 #: The bundled DBC (package data of :mod:`evdispatch.sites`; a device's ``dbc`` overrides it).
 DEFAULT_DBC = bundled_file("can/evcs.dbc")

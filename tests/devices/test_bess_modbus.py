@@ -235,16 +235,19 @@ def test_measurements_and_setpoints(arun, site, bus_pair, free_port):
         assert (m.p_charge_max_kw, m.p_discharge_max_kw, m.s_max_kva) == (150.0, 150.0, 150.0)
         assert m.p_kw == 0.0 and m.enabled is False
         hb0 = rig.sim.counters["heartbeats"]
-        await asyncio.sleep(5 * POLL)
-        assert rig.sim.counters["heartbeats"] >= hb0 + 3  # heartbeat every poll
+        await until(lambda: rig.sim.counters["heartbeats"] >= hb0 + 3,
+                    what="a heartbeat every poll")
 
         rig.send(-60.0, 20.0)
         await until(lambda: rig.sim.p_set_kw == -60.0, what="set-point in the device")
         assert rig.sim.q_set_kvar == 20.0 and rig.sim.enabled
+        rig.clock.advance(1.0)  # the converter ramps to the set-point (150 kW/s)
         m = await rig.next_meas(lambda m: m.p_kw == pytest.approx(-60.0, abs=0.01))
         assert m.q_kvar == pytest.approx(20.0, abs=0.01) and m.enabled
         assert m.status == rig.sim.map.status_code("running")
-        await asyncio.sleep(0.5)  # 50 s of simulated time at 60 kW: -0.83 kWh
+        soc_before = rig.sim.soc
+        rig.clock.advance(50.0)  # 50 s at 60 kW: -0.83 kWh
+        await until(lambda: rig.sim.soc < soc_before, what="the simulator steps")
         m = await rig.fresh_meas()
         assert m.soc < rig.res.soc_init - 0.002  # discharging
         assert m.soc == pytest.approx(rig.sim.soc, abs=2e-4)
@@ -255,7 +258,9 @@ def test_measurements_and_setpoints(arun, site, bus_pair, free_port):
         assert rig.driver.counters["setpoints_clamped"] == 1
         assert rig.driver.counters["write_errors"] == 0
 
-    run_rig(arun, site, bus_pair, free_port, body, speed=100.0)
+    # a manual clock: the simulated time passes when the test advances it, so the SoC the
+    # driver reads is the simulator's whatever the delay of the measurement
+    run_rig(arun, site, bus_pair, free_port, body, speed=None)
 
 
 def test_expired_setpoint_not_applied(arun, site, bus_pair, free_port):
