@@ -138,11 +138,12 @@ class _PmuLayout:
         first = range(o + 1, o + 1 + 2 * self.n_ph, 2)  # index of each phasor's first number
         if self.ph_float:
             scaled = None
-            at = tuple(first)
+            at = tuple((i, i + 1) for i in first)
         elif polar:  # magnitude * PHUNIT, angle in 1e-4 rad
-            scaled = tuple((i, s, 1e-4) for i, s in zip(first, self.ph_scales, strict=True))
+            scaled = tuple((i, i + 1, s, 1e-4)
+                           for i, s in zip(first, self.ph_scales, strict=True))
         else:
-            scaled = tuple((i, s, s) for i, s in zip(first, self.ph_scales, strict=True))
+            scaled = tuple((i, i + 1, s, s) for i, s in zip(first, self.ph_scales, strict=True))
         f_at = o + 1 + 2 * self.n_ph
         an_lo = f_at + 2
         dg_lo = an_lo + self.n_an
@@ -153,9 +154,9 @@ class _PmuLayout:
 
         def decode(v: tuple) -> PmuData:
             if scaled is None:
-                ph = tuple([(v[i], v[i + 1]) for i in at])
+                ph = tuple([(v[i], v[j]) for i, j in at])
             else:
-                ph = tuple([(v[i] * s1, v[i + 1] * s2) for i, s1, s2 in scaled])
+                ph = tuple([(v[i] * s1, v[j] * s2) for i, j, s1, s2 in scaled])
             if f_nom is None:
                 fr, df = v[f_at], v[f_at + 1]
             else:  # FREQ in mHz from nominal, DFREQ in 0.01 Hz/s
