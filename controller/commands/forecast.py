@@ -19,29 +19,16 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import logging
-import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-import pandas as pd
-
+from evdispatch.controller.commands._options import counts, date
 from evdispatch.errors import DataError
 
+if TYPE_CHECKING:  # the numerical stack is imported when the command runs
+    import pandas as pd
+
 log = logging.getLogger(__name__)
-
-
-def _counts(text: str) -> tuple[int, int, int]:
-    m = re.fullmatch(r"\s*(\d+)\s*x\s*(\d+)\s*x\s*(\d+)\s*", text or "")
-    if not m:
-        raise argparse.ArgumentTypeError(f"expected N_EVxN_LOADxN_PV like 5x5x3, got {text!r}")
-    return int(m.group(1)), int(m.group(2)), int(m.group(3))
-
-
-def _date(text: str) -> _dt.date:
-    try:
-        return _dt.date.fromisoformat(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from exc
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -52,9 +39,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "from the fitted models and write it as CSV files with PNG plots.",
     )
     parser.add_argument("--config", required=True, help="site configuration YAML")
-    parser.add_argument("--date", required=True, type=_date, help="local day YYYY-MM-DD")
+    parser.add_argument("--date", required=True, type=date, help="local day YYYY-MM-DD")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--scenarios", type=_counts, default=None,
+    parser.add_argument("--scenarios", type=counts, default=None,
                         help="N_EVxN_LOADxN_PV, e.g. 5x5x3 (default: the config's dayahead)")
     parser.add_argument("--models", default=None, metavar="DIR",
                         help="fitted models folder (default: models/ beside the site YAML)")
@@ -77,6 +64,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def realized_load_kw(cfg, day: _dt.date, times: pd.DatetimeIndex, data_dir: Path) -> dict:
     """SimBench P of each load on ``day`` at the slots [kW]; {} when not in the history."""
+
     from evdispatch.controller.forecast import load as _load
 
     out = {}
@@ -98,6 +86,7 @@ def realized_load_kw(cfg, day: _dt.date, times: pd.DatetimeIndex, data_dir: Path
 
 def realized_pv(cfg, times: pd.DatetimeIndex, data_dir: Path) -> dict:
     """PV per plant from the Payerne measurements through our chain; {} when not covered."""
+
     from evdispatch.controller.forecast import pv as _pv
 
     try:
@@ -115,6 +104,9 @@ def realized_pv(cfg, times: pd.DatetimeIndex, data_dir: Path) -> dict:
 
 
 def write_csvs(sset, out: Path, real_load: dict, real_pv: dict) -> list[Path]:
+    import numpy as np
+    import pandas as pd
+
     out.mkdir(parents=True, exist_ok=True)
     t = sset.times.strftime("%Y-%m-%dT%H:%M:%SZ")
     paths = []
@@ -178,6 +170,9 @@ def write_csvs(sset, out: Path, real_load: dict, real_pv: dict) -> list[Path]:
 
 def ev_per_6h(sset, tz) -> dict:
     """Per station and EV scenario: mean plugged EVs and energy need [kWh] per 6-h period."""
+    import numpy as np
+    import pandas as pd
+
     start = sset.times[0]
     edges = [start + pd.Timedelta(hours=6 * k) for k in range(4)] + [
         sset.times[-1] + pd.Timedelta(seconds=sset.dt_s)]
@@ -201,6 +196,7 @@ def ev_per_6h(sset, tz) -> dict:
 
 def write_plots(sset, out: Path, real_load: dict, real_pv: dict, tz) -> list[Path]:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -268,6 +264,7 @@ def write_plots(sset, out: Path, real_load: dict, real_pv: dict, tz) -> list[Pat
 
 
 def run(args) -> int:
+
     from evdispatch.controller.config import load_config
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.paths import data_dir as _default_data_dir
