@@ -1,9 +1,10 @@
-"""Benchmark: the day-ahead plan on ELL for 75, 125 and 250 scenarios, against cvxpy + HiGHS.
+"""Benchmark: the day-ahead plan on ELL with its evaluation, against cvxpy + HiGHS.
 
 Each size runs in a fresh subprocess (so that its peak memory is its own) and reports the
 wall time split into forecast, sensitivity coefficients, LP build, LP solve (PIQP interior
-point + HiGHS certificate) and the true load-flow check, with the number of LOPF iterations
-and the peak resident memory of the process and of its largest LP worker.
+point + HiGHS certificate), the true load-flow check and the evaluation (the no-control load
+flow and the BESS-only plan, as ``evdispatch plan`` runs them), with the number of LOPF
+iterations and the peak resident memory of the process and of its largest LP worker.
 
 The peer: the LP of the last LOPF iteration (without its trust region) built and solved
 through cvxpy (the same model written independently in ``tests/support/dayahead_cvxpy.py``,
@@ -11,8 +12,9 @@ every row, HiGHS as solver), against our build + solve of that same LP, in the s
 (``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
 
 Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
-[--repeat 3]`` (the wall times of this 2-core machine vary by up to +-25 % between runs:
-``--repeat`` gives the median).
+[--repeat 3] [--no-evaluate] [--markdown FILE]`` (wall times on a shared 2-core machine vary
+a lot between runs: ``--repeat`` gives the median; ``--markdown`` writes the table of medians
+for the docs).
 Targets: 125 scenarios x 288 slots under 60 s and 4 GB; >= 3x faster than cvxpy.
 """
 
@@ -30,9 +32,11 @@ from dataclasses import replace
 import numpy as np
 
 
-def one_size(spec: str, day: str, peer: bool, peer_limit_s: float) -> dict:
+def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bool = True
+             ) -> dict:
     from evdispatch.controller.config import load_config
     from evdispatch.controller.dayahead import lp
+    from evdispatch.controller.dayahead.evaluate import evaluate
     from evdispatch.controller.dayahead.plan import make_plan
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.paths import CONFIG_DIR
@@ -45,13 +49,19 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float) -> dict:
     t1 = time.perf_counter()
     plan = make_plan(cfg, scen)
     t_plan = time.perf_counter() - t1
+    t_ev = 0.0
+    if evaluate_:
+        t2 = time.perf_counter()
+        evaluate(cfg, scen, plan)
+        t_ev = time.perf_counter() - t2
     out = {"spec": spec, "scenarios": scen.n_scenarios, "slots": len(scen.times),
            "forecast_s": t_fc, **{f"{k}_s": v for k, v in plan.timings_s.items()},
-           "plan_s": t_plan, "total_s": t_fc + t_plan, "lopf_iterations": len(plan.iterations),
+           "plan_s": t_plan, "evaluation_s": t_ev, "total_s": t_fc + t_plan + t_ev,
+           "lopf_iterations": len(plan.iterations),
            "lp_method": plan.stats.get("method"), "lp_gap": plan.stats.get("gap_rel"),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-           # the scenario LP workers (forked, joined after every LP): the largest of them
-           "peak_rss_worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
+           # the largest scenario-LP worker of the last certified LP (NaN: no workers)
+           "peak_rss_worker_mb": plan.stats.get("worker_peak_rss_mb", float("nan"))}
     if peer:
         from tests.support.dayahead_cvxpy import solve_cvxpy
 
@@ -79,20 +89,25 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=1,
                     help="fresh runs per size (the peer in the first only); the target is "
                          "judged on the median total")
+    ap.add_argument("--no-evaluate", action="store_true", help="time the plan alone")
+    ap.add_argument("--markdown", default=None, metavar="FILE",
+                    help="write the table of medians as Markdown to FILE")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.repeat < 1:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")
     if args.one:
-        print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s)))
+        print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s,
+                                  not args.no_evaluate)))
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
     n_workers = 2  # solve_interior_certified's default
     rows = []  # per size: its runs
     for spec, k in ((sp, k) for sp in args.sizes.split(",") for k in range(args.repeat)):
-        cmd = [sys.executable, __file__, "--one", spec, "--day", args.day,
+        cmd = [sys.executable, "-m", "benchmarks.dayahead", "--one", spec, "--day", args.day,
                "--peer-limit-s", str(args.peer_limit_s)]
+        cmd += ["--no-evaluate"] if args.no_evaluate else []
         cmd += ["--peer"] if spec in peers and k == 0 else []
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if res.returncode != 0:
@@ -105,7 +120,8 @@ def main(argv=None) -> int:
         print(f"{spec:>8} ({r['scenarios']:3d} scen x {r['slots']} slots): total "
               f"{r['total_s']:6.1f} s = forecast {r['forecast_s']:.1f} + coefficients "
               f"{r['coefficients_s']:.1f} + LP build {r['lp_build_s']:.1f} + LP solve "
-              f"{r['lp_solve_s']:.1f} + load flow {r['loadflow_s']:.1f}; LOPF iterations "
+              f"{r['lp_solve_s']:.1f} + load flow {r['loadflow_s']:.1f} + evaluation "
+              f"{r['evaluation_s']:.1f}; LOPF iterations "
               f"{r['lopf_iterations']}; LP {r['lp_method']}; peak RSS {r['peak_rss_mb']:.0f} MB "
               f"(+ {n_workers} workers of at most {r['peak_rss_worker_mb']:.0f} MB)", flush=True)
         if "cvxpy_s" in r:
@@ -121,6 +137,8 @@ def main(argv=None) -> int:
             tot = [x["total_s"] for x in rows[-1]]
             print(f"{spec:>8} median of {len(tot)} runs: total {np.median(tot):.1f} s (min "
                   f"{min(tot):.1f}, max {max(tot):.1f})", flush=True)
+    if args.markdown:
+        write_markdown(args.markdown, rows, args)
     for runs in rows:
         if runs[0]["scenarios"] == 125:
             total = float(np.median([x["total_s"] for x in runs]))
@@ -130,6 +148,26 @@ def main(argv=None) -> int:
             print(f"target 125 scenarios < 60 s and < 4 GB: {'met' if ok else 'NOT met'} "
                   f"({'median ' if len(runs) > 1 else ''}{total:.1f} s, at most {mem:.0f} MB)")
     return 0
+
+
+def write_markdown(path: str, rows: list, args) -> None:
+    """The medians of every size as a Markdown table (for docs/benchmarks.md)."""
+    import os
+
+    keys = ("forecast_s", "coefficients_s", "lp_build_s", "lp_solve_s", "loadflow_s",
+            "evaluation_s", "total_s")
+    head = ("| scenarios | forecast s | coefficients s | LP build s | LP solve s | load flow s "
+            "| evaluation s | total s | LOPF iterations |")
+    lines = [f"Day {args.day}, ELL, {'plan only' if args.no_evaluate else 'plan and evaluation'}"
+             f", median of {args.repeat} fresh process(es) per size, {os.cpu_count()} cores "
+             "(`python -m benchmarks.dayahead`).", "", head, "|" + "---|" * 9]
+    for runs in rows:
+        med = {k: float(np.median([x[k] for x in runs])) for k in keys}
+        it = int(np.median([x["lopf_iterations"] for x in runs]))
+        lines.append(f"| {runs[0]['spec']} = {runs[0]['scenarios']} | "
+                     + " | ".join(f"{med[k]:.1f}" for k in keys) + f" | {it} |")
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

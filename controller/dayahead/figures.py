@@ -75,7 +75,9 @@ class _Clock:
         ax.xaxis.set_major_formatter(mdates.DateFormatter("%H:%M", tz=zone))
         ax.set_xlim(self.x[0], self.x[-1])
         if label:
-            ax.set_xlabel(f"local time ({self.tz}), {self.day}")
+            dst = "" if abs(self.hours - 24) < 1e-6 else (
+                f", {self.hours:.0f} h (daylight-saving change)")
+            ax.set_xlabel(f"local time ({self.tz}), {self.day}{dst}")
 
     def step(self, y: np.ndarray) -> np.ndarray:
         """Per-slot values (..., T) -> (..., T + 1) for ``drawstyle='steps-post'``."""
@@ -155,7 +157,7 @@ def make_bess_figure(plan, tz):
     clock = _Clock(plan, tz)
     ids = list(plan.p_bess_kw)
     n = max(len(ids), 1)
-    fig, axes = plt.subplots(3, n, figsize=(5.6 * n, 8), sharex=True, squeeze=False,
+    fig, axes = plt.subplots(3, n, figsize=(max(5.6 * n, 10), 8), sharex=True, squeeze=False,
                              layout="constrained")
     w = plan.weights
     window = plan.meta.get("bess_soc_window", {})
@@ -238,7 +240,7 @@ def make_ev_figure(ev, plan, tz):
     clock = _Clock(plan, tz)
     stations = list(plan.p_evcs_kw)
     n = max(len(stations), 1)
-    fig, axes = plt.subplots(2, n, figsize=(6 * n, 7), squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(2, n, figsize=(max(6 * n, 10), 7), squeeze=False, layout="constrained")
     w = plan.weights
     for j, st in enumerate(stations):
         a_p, a_b = axes[:, j]

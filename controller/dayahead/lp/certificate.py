@@ -174,6 +174,7 @@ def solve_interior_certified(
     stats.status = "Optimal" if stats.gap_rel <= max(tol_rel, warm_tol_rel or 0.0) else "gap"
     stats.lazy_rows = {f: lazy_count[f] + sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
     stats.n_subsolves = int(sum(r[2] for r in got))
+    stats.worker_peak_rss_mb = float(max(r[3] for r in got))
     if lp is not None:
         stats.n_cols, stats.n_rows, stats.nnz = lp.n_cols, int(lp.a.shape[0]), int(lp.a.nnz)
     else:  # the stacked LP of the base rows, counted from its blocks

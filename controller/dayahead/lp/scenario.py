@@ -121,11 +121,18 @@ def _worker(conn, data, scen, options, blocks):
             if cmd == "certify":
                 conn.send(_certify_part(solvers, *arg))
             elif cmd == "x":
-                conn.send([(sv.x, sv.lazy_count, sv.n_solves) for sv in solvers])
+                conn.send([(sv.x, sv.lazy_count, sv.n_solves, _peak_rss_mb()) for sv in solvers])
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
         conn.close()
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident memory [MB] (Linux reports kB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _context():
@@ -192,9 +199,10 @@ class ScenarioPool:
         return out
 
     def results(self):
-        """[(columns, lazy-row counts, number of solves)] of every scenario, in order."""
+        """[(columns, lazy-row counts, number of solves, peak memory of its process [MB])] of
+        every scenario, in order."""
         if self.local is not None:
-            return [(sv.x, sv.lazy_count, sv.n_solves) for sv in self.local]
+            return [(sv.x, sv.lazy_count, sv.n_solves, _peak_rss_mb()) for sv in self.local]
         for c in self.conns:
             c.send(("x", None))
         out = []

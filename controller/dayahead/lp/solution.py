@@ -32,6 +32,8 @@ class SolveStats:
     lazy_rows: dict = field(default_factory=dict)
     iterations: int = 0
     n_subsolves: int = 0
+    #: peak resident memory [MB] of the largest process that solved scenario LPs
+    worker_peak_rss_mb: float = np.nan
     build_s: float = 0.0
     solve_s: float = 0.0
     history: list = field(default_factory=list)
