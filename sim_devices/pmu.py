@@ -24,9 +24,10 @@ import contextlib
 import logging
 import math
 from collections import deque
-from typing import Any
 
+from evdispatch.clock import SimClock
 from evdispatch.drivers import c37118 as c
+from evdispatch.drivers.pmu_c37118.config import PmuDevice
 
 log = logging.getLogger(__name__)
 
@@ -34,18 +35,12 @@ log = logging.getLogger(__name__)
 FAULTS = ("crc", "truncate", "length", "garbage", "false_sync")
 
 
-def _field(cfg: Any, name: str, default: Any = None) -> Any:
-    if isinstance(cfg, dict):
-        return cfg.get(name, default)
-    return getattr(cfg, name, default)
-
-
 class PmuSimulator:
     """C37.118.2 PMU server streaming the phasors of one bus.
 
     Parameters
     ----------
-    device_cfg : object or dict
+    device_cfg : PmuDevice
         The ``pmu_c37118`` device entry: ``id``, ``host``, ``port``, ``idcode``, ``bus``.
     clock : SimClock
         Source of the frames' time tags.
@@ -83,8 +78,8 @@ class PmuSimulator:
 
     def __init__(
         self,
-        device_cfg: Any,
-        clock: Any,
+        device_cfg: PmuDevice,
+        clock: SimClock,
         *,
         kv: float,
         f_nom_hz: float = 50.0,
@@ -96,11 +91,11 @@ class PmuSimulator:
         host: str | None = None,
         port: int | None = None,
     ):
-        self.device_id = str(_field(device_cfg, "id"))
-        self.idcode = int(_field(device_cfg, "idcode"))
-        self.bus_id = _field(device_cfg, "bus")
-        self.host = host or _field(device_cfg, "host", "127.0.0.1")
-        self.port = int(port if port is not None else _field(device_cfg, "port"))
+        self.device_id = device_cfg.id
+        self.idcode = device_cfg.idcode
+        self.bus_id = device_cfg.bus
+        self.host = host or device_cfg.host
+        self.port = int(port if port is not None else device_cfg.port)
         self.clock = clock
         self.kv = float(kv)
         self.v_base_v = self.kv * 1e3 / math.sqrt(3.0)
@@ -117,6 +112,7 @@ class PmuSimulator:
             ("frames_sent", "clients", "commands", "bad_frames", "dropped_slow", "faults_sent",
              "unknown_commands", "encode_errors"), 0)
         self._faults: deque[str] = deque()
+        self._slot: int | None = None
         self._encode_failing = False
         self._server: asyncio.AbstractServer | None = None
         self._tx_task: asyncio.Task | None = None
@@ -201,11 +197,24 @@ class PmuSimulator:
         """Number of clients with data transmission on."""
         return sum(1 for s in self._clients.values() if s["tx"])
 
+    def next_slot(self) -> int:
+        """Index of the next report slot (time tag = slot / data_rate [s]).
+
+        Slots are counted, not derived from the send time: each frame takes the slot after
+        the previous one, so no two frames share a time tag however the sends jitter. The
+        count jumps forward only when the clock is a whole slot or more ahead (an
+        accelerated clock, or frames not sent while the loop was busy).
+        """
+        now_slot = math.floor(self.clock.now().timestamp() * self.data_rate + 1e-6)
+        self._slot = now_slot if self._slot is None else max(self._slot + 1, now_slot)
+        return self._slot
+
     def data_frame(self) -> bytes:
-        """Bytes of the data frame for the current state and time (time tag on the grid of
-        the reporting rate, as a PMU reports at multiples of 1 / data_rate)."""
-        t = round(self.clock.now().timestamp() * self.data_rate) / self.data_rate
-        soc, frac = c.split_time(t, self.config.time_base)
+        """Bytes of the data frame for the current state in the next report slot (time tags
+        on the grid of the reporting rate, as a PMU reports at multiples of 1 / data_rate)."""
+        slot = self.next_slot()
+        soc, frac = divmod(slot, self.data_rate)
+        frac = frac * self.config.time_base // self.data_rate
         phasors = [(self.v_pu * self.v_base_v, self.v_angle_rad)]
         if len(self.config.pmus[0].phasors) > 1:
             phasors.append((self.i_a, self.i_angle_rad))

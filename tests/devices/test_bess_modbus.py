@@ -293,10 +293,11 @@ def test_simulator_restart_invalid_then_reconnect(arun, site, bus_pair, free_por
         rig.send(30.0)
         await until(lambda: rig.sim.p_set_kw == 30.0, what="first set-point")
         await rig.next_meas(lambda m: m.valid)
+        seq_stop = rig.driver._seq  # the next measurement published
         await rig.sim.stop()
-        t_stop = time.monotonic()
         bad = await rig.next_meas(lambda m: not m.valid)
-        assert time.monotonic() - t_stop <= 2 * POLL + 0.05, "invalid within 2 poll periods"
+        # invalid within 2 polls: the poll in flight at the stop may still have succeeded
+        assert bad.seq <= seq_stop + 1, "invalid within 2 poll periods"
         assert bad.p_kw is None and bad.soc is None and bad.p_charge_max_kw is None
         _, h = await asyncio.wait_for(rig.health.get(), 2)
         while h.status == "ok":
@@ -329,16 +330,21 @@ def test_heartbeat_stop_drives_converter_to_zero(arun, site, bus_pair, free_port
         await until(lambda: rig.sim.p_kw == pytest.approx(80.0), what="running at 80 kW")
         await rig.stop_driver()  # the heartbeat stops, the set-point stays in the device
         assert rig.sim.p_set_kw == 80.0
-        await until(lambda: rig.sim.heartbeat_lost, timeout_s=2, what="watchdog")
-        await until(lambda: rig.sim.p_kw == 0.0, timeout_s=3, what="0 kW")
+        await until(lambda: rig.sim.heartbeat_lost, timeout_s=10, what="watchdog")
+        await until(lambda: rig.sim.p_kw == 0.0, timeout_s=10, what="0 kW")
         assert rig.sim.status == "heartbeat_timeout"
         assert rig.sim.alarms_now() & rig.sim.map.alarm_bit("heartbeat_timeout")
-        rig.start_driver()  # heartbeat back: the converter follows its set-point again
+        rig.start_driver()  # heartbeat back: the trip cleared enable, the converter waits
         await until(lambda: not rig.sim.heartbeat_lost, what="heartbeat back")
+        m = await rig.next_meas(lambda m: m.status == rig.sim.map.status_code("off"))
+        assert m.p_kw == 0.0 and not m.enabled
+        rig.send(80.0, valid_s=60)  # a fresh enable
         m = await rig.next_meas(lambda m: m.p_kw == pytest.approx(80.0, abs=0.01))
         assert m.alarms & rig.sim.map.alarm_bit("heartbeat_timeout") == 0
 
-    run_rig(arun, site, bus_pair, free_port, body, hb_timeout_s=0.4)
+    # A watchdog well above the driver's heartbeat period, so a loaded machine cannot trip it
+    # again between the fresh enable and the measurement.
+    run_rig(arun, site, bus_pair, free_port, body, hb_timeout_s=1.5)
 
 
 def test_alarm_trip_reports_zero_limits_and_rejects_nothing(arun, site, bus_pair, free_port):
@@ -406,7 +412,7 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
         )
         await sim.start()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "BESS1", "--config", str(cfg_path)],
+            [sys.executable, "-m", "evdispatch", "driver", "BESS1", "--config", str(cfg_path)],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
         )
