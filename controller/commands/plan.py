@@ -225,9 +225,6 @@ def run(args) -> int:
     try:
         _plan_into(tmp, args, cfg, models, pv_source, note, stages, say)
         _move_into_place(tmp, out)
-    except SolverError as exc:  # exit 1 (no plan), one line
-        print(f"evdispatch plan: {exc}", file=sys.stderr)
-        return 1
     finally:
         if tmp.exists():
             import shutil
