@@ -152,23 +152,33 @@ class MpcOptions:
 
 
 class _Entries:
-    """Sparse entries in a fixed emission order (the pattern), values refreshed per step."""
+    """Sparse entries in a fixed emission order (the pattern), values refreshed per step.
 
-    def __init__(self):
+    With ``values_only`` the row and column indices are not kept (the per-cycle path)."""
+
+    def __init__(self, values_only: bool = False):
+        self.values_only = values_only
         self.r: list[np.ndarray] = []
         self.c: list[np.ndarray] = []
         self.v: list[np.ndarray] = []
 
     def add(self, rows, cols, vals):
+        if self.values_only:
+            shape = np.broadcast_shapes(np.shape(rows), np.shape(cols), np.shape(vals))
+            self.v.append(np.broadcast_to(np.asarray(vals, float), shape).ravel())
+            return
         rows, cols, vals = np.broadcast_arrays(np.atleast_1d(rows), np.atleast_1d(cols),
                                                np.atleast_1d(np.asarray(vals, float)))
         self.r.append(rows.ravel())
         self.c.append(cols.ravel())
         self.v.append(vals.ravel())
 
+    def values(self) -> np.ndarray:
+        return np.concatenate([np.atleast_1d(v) for v in self.v])
+
     def arrays(self):
         return (np.concatenate(self.r).astype(np.int64), np.concatenate(self.c).astype(np.int64),
-                np.concatenate(self.v))
+                self.values())
 
 
 class _Pattern:
@@ -256,7 +266,18 @@ class Mpc:
         self.a_pattern = _Pattern(r, c, (self.n_con, self.n_var))
         r, c, _ = self._assemble_p(data).arrays()
         self.p_pattern = _Pattern(r, c, (self.n_var, self.n_var))
-        self.last_problem = None
+        self._last = None
+
+    @property
+    def last_problem(self):
+        """The QP of the last step as ``(P, q, A, l, u)`` (P upper triangular, CSC), or None:
+        OSQP minimizes ``1/2 x'Px + q'x`` subject to ``l <= Ax <= u``; the first ``n_var``
+        rows of A are the identity (variable bounds)."""
+        if self._last is None:
+            return None
+        p_vals, q, a_vals, lo, hi = self._last
+        return (self.p_pattern.matrix(p_vals), q.copy(), self.a_pattern.matrix(a_vals),
+                lo.copy(), hi.copy())
 
     # ------------------------------------------------------------------ layout
 
@@ -317,9 +338,9 @@ class Mpc:
         np.add.at(out, d["prev_of"][k], d["gamma"][j][k] * w[k])
         return out
 
-    def _assemble_a(self, d) -> _Entries:
+    def _assemble_a(self, d, values_only: bool = False) -> _Entries:
         """Constraint matrix entries in a fixed order (values from ``d``)."""
-        e = _Entries()
+        e = _Entries(values_only)
         K, dt_s, alpha, pres = self.n_steps, d["dt_s"], d["alpha"], d["pres"]
         rs = self._row_scale
         pk, pj = self._prev_k, self._prev_j
@@ -374,9 +395,9 @@ class Mpc:
             e.add(self.r_ef[j], self.i_sf[j], rs)
         return e
 
-    def _assemble_p(self, d) -> _Entries:
+    def _assemble_p(self, d, values_only: bool = False) -> _Entries:
         """Upper-triangular Hessian entries (OSQP minimizes 1/2 x'Px + q'x)."""
-        o, e = self.options, _Entries()
+        o, e = self.options, _Entries(values_only)
         K, dt_h = self.n_steps, d["dt_s"] / 3600.0
         diag = np.full(self.n_var, 1e-9)
         diag[self.i_soc] = 0.0
@@ -577,8 +598,8 @@ class Mpc:
         data = {"dt_s": dt_s, "a_v": a_v, "a_i": a_i, "a_p": model.a_pgcp, "a_q": model.a_qgcp,
                 "alpha": alpha, "gamma": gamma, "pres": pres, "prev_of": prev_of, "e_cap_kwh": e_cap, "e_need_kwh": e_need, "p_ref_kw": p_ref,
                 "slot_w": slot_w, "term_w": term_w}
-        _, _, a_vals = self._assemble_a(data).arrays()
-        _, _, p_vals = self._assemble_p(data).arrays()
+        a_vals = self._assemble_a(data, values_only=True).values()
+        p_vals = self._assemble_p(data, values_only=True).values()
 
         # constant part of every LOPF row: y0 + A (dx_unc + C (beta - c_now))
         c_mat = np.zeros((n2, 2 * nb + ne))
@@ -648,11 +669,11 @@ class Mpc:
         p_data = self.p_pattern.data(p_vals)
         lo = np.maximum(lo, -1e20)
         hi = np.minimum(hi, 1e20)
-        self.last_problem = (self.p_pattern.matrix(p_vals), q_lin.copy(),
-                             self.a_pattern.matrix(a_vals), lo.copy(), hi.copy())
+        self._last = (p_vals, q_lin, a_vals, lo, hi)
         if self._solver is None:
             self._solver = osqp.OSQP()
-            self._solver.setup(self.last_problem[0], q_lin, self.last_problem[2], lo, hi,
+            self._solver.setup(self.p_pattern.matrix(p_vals), q_lin,
+                               self.a_pattern.matrix(a_vals), lo, hi,
                                verbose=False, eps_abs=o.eps_abs, eps_rel=o.eps_rel,
                                max_iter=o.max_iter, time_limit=o.time_limit_s, polishing=True,
                                warm_starting=True)
@@ -666,6 +687,7 @@ class Mpc:
         solve_ms = _ms(t_start)
         stats_kw = {"solver": "osqp", "status": status, "solve_ms": solve_ms,
                     "iterations": int(info.iter), "objective": float(info.obj_val),
+                    "solver_ms": float(info.run_time) * 1000.0,
                     "n_var": self.n_var, "n_con": self.n_con,
                     "warm": bool(warm and self._have_solution)}
         if status not in ("solved", "solved inaccurate"):

@@ -350,7 +350,9 @@ class MpcStats:
     status : str
         The solver's own status string.
     solve_ms : float
-        Wall time of update + solve [ms].
+        Wall time of the whole step: linearization, update and solve [ms].
+    solver_ms : float or None
+        The solver's own run time [ms].
     iterations : int or None
     objective : float or None
     n_var, n_con : int
@@ -365,6 +367,7 @@ class MpcStats:
     status: str
     solve_ms: float
     iterations: int | None = None
+    solver_ms: float | None = None
     objective: float | None = None
     n_var: int = 0
     n_con: int = 0
