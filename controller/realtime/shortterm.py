@@ -26,8 +26,9 @@ from evdispatch.controller.realtime.types import GridEstimate, ShortTermForecast
 __all__ = ["Baseline", "blend", "baseline_from_scenarios", "ShortTermForecaster",
            "uncontrollable_now", "DEFAULT_TAU_S"]
 
-#: Default decay of the measured residual [s] (chosen on training days; see the benchmark).
-DEFAULT_TAU_S = 3600.0
+#: Default decay of the measured residual [s]: on the training days (1-15 June 2016) 2 h and
+#: 4 h tie and both beat 1 h and shorter (``benchmarks/shortterm.py``).
+DEFAULT_TAU_S = 7200.0
 
 
 def blend(x_now, base_now, base_ahead, lead_s, tau_s: float = DEFAULT_TAU_S) -> np.ndarray:
