@@ -25,9 +25,9 @@ import time
 import numpy as np
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import build_network
 from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.controller.realtime.estimator import exact_estimate
 from evdispatch.controller.realtime.mpc import Mpc, MpcOptions
 from evdispatch.controller.realtime.types import (
     BessInput,
@@ -58,11 +58,8 @@ def scaled_config(cfg, copies: int):
 
 
 def estimate_at(net, p_kw, q_kvar, t) -> GridEstimate:
-    res = loadflow.solve(net, p_kw, q_kvar)
-    s = res.v * np.conj(net.ybus @ res.v)
-    return GridEstimate(t=t, bus_ids=list(net.bus_ids), v=res.v, p_kw=-s.real * net.base_kva,
-                        q_kvar=-s.imag * net.base_kva, p_gcp_kw=float(res.p_gcp_kw),
-                        q_gcp_kvar=float(res.q_gcp_kvar), i_a=res.i_a, residual=0.0, dof=0)
+    """The true load flow of these injections, as the estimator would report it."""
+    return exact_estimate(net, p_kw, q_kvar, t)
 
 
 def highs_solve(problem, n_box: int) -> tuple[float, float, str]:

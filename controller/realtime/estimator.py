@@ -33,7 +33,7 @@ from evdispatch.controller.grid.network import Network, build_network
 from evdispatch.controller.realtime.types import GridEstimate, PseudoInjection
 
 __all__ = ["GridEstimator", "EstimatorOptions", "GridEstimate", "PseudoInjection",
-           "pseudo_injections", "zero_injection_buses"]
+           "pseudo_injections", "zero_injection_buses", "exact_estimate"]
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,27 @@ class EstimatorOptions:
     lnr_threshold: float = 4.0
     max_removals: int = 3
     pseudo_passes: int = 4
+
+
+def exact_estimate(net: Network, p_kw, q_kvar, t: dt.datetime) -> GridEstimate:
+    """The estimate a perfect estimator would give: the load flow of these injections.
+
+    Parameters
+    ----------
+    net : Network
+    p_kw, q_kvar : array_like (n_bus,)
+        Per-bus injections, load convention [kW], [kvar].
+    t : datetime
+        Time tag (aware UTC).
+    """
+    from evdispatch.controller.grid import loadflow
+
+    res = loadflow.solve(net, p_kw, q_kvar)
+    s = res.v * np.conj(net.ybus @ res.v)
+    return GridEstimate(t=t, bus_ids=list(net.bus_ids), v=res.v, p_kw=-s.real * net.base_kva,
+                        q_kvar=-s.imag * net.base_kva, p_gcp_kw=float(res.p_gcp_kw),
+                        q_gcp_kvar=float(res.q_gcp_kvar), i_a=res.i_a, residual=0.0, dof=0,
+                        valid=bool(res.converged), observable=True)
 
 
 def zero_injection_buses(net: Network) -> list[int]:

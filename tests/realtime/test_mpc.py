@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from evdispatch.controller.config import SiteConfig
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import build_network
+from evdispatch.controller.realtime.estimator import exact_estimate
 from evdispatch.controller.realtime.mpc import Mpc, MpcOptions
 from evdispatch.controller.realtime.types import (
     BessInput,
@@ -49,11 +50,7 @@ def small_cfg(station_kw: float = 22.0, n_plugs: int = 1) -> SiteConfig:
 
 def estimate_at(net, p_kw, q_kvar, t) -> GridEstimate:
     """The true load flow of these injections, as the estimator would report it."""
-    res = loadflow.solve(net, p_kw, q_kvar)
-    s = res.v * np.conj(net.ybus @ res.v)
-    return GridEstimate(t=t, bus_ids=list(net.bus_ids), v=res.v, p_kw=-s.real * net.base_kva,
-                        q_kvar=-s.imag * net.base_kva, p_gcp_kw=float(res.p_gcp_kw),
-                        q_gcp_kvar=float(res.q_gcp_kvar), i_a=res.i_a, residual=0.0, dof=0)
+    return exact_estimate(net, p_kw, q_kvar, t)
 
 
 def flat_plan(p_kw: float, n: int = 288) -> PlanView:
