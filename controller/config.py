@@ -151,13 +151,42 @@ class Plug(_Model):
     p_max_kw: PositiveFloat
 
 
+class EvHistorySource(_Model):
+    """Where an EV station's session history is and how it is written.
+
+    ``format``: ``desl-level3`` (the DESL ``sessions.csv`` or its folder), ``acn`` (an
+    ACN-Data site folder of ``*.csv[.gz]`` windows, or one file), ``sessions-csv`` (the
+    generic sessions CSV of ``evdispatch.controller.forecast.ev_sources``). ``path``:
+    relative to the site file's folder, or to the data folder with the prefix ``data:``
+    (e.g. ``data:acn-caltech-sessions``). ``tz``: zone of the history's site (its local days
+    and clock hours; default per format). ``windows``: ACN files to use, each as the two
+    dates of its file name (``2019-05-01_2019-08-31``); default every file.
+    """
+
+    format: Literal["desl-level3", "acn", "sessions-csv"]
+    path: Annotated[str, Field(min_length=1)]
+    tz: str | None = None
+    windows: list[Annotated[str, Field(pattern=r"^\d{4}-\d{2}-\d{2}_\d{4}-\d{2}-\d{2}$")]] | None = None
+
+    @field_validator("tz")
+    @classmethod
+    def _known_tz(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                ZoneInfo(value)
+            except (ZoneInfoNotFoundError, ValueError) as exc:
+                raise ValueError("unknown IANA time zone (expected e.g. US/Pacific)") from exc
+        return value
+
+
 class Evcs(_Model):
     id: Ident
     bus: Ident
     max_active_plugs: Annotated[int, Field(ge=1)]
     p_max_kw: PositiveFloat
     plugs: Annotated[list[Plug], Field(min_length=1)]
-    history: Literal["desl-level3", "acn-caltech"] | None = None
+    # the two names are the shipped histories; an object names any history source
+    history: Literal["desl-level3", "acn-caltech"] | EvHistorySource | None = None
 
 
 class Resources(_Model):

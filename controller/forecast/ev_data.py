@@ -46,6 +46,7 @@ a missing file or column raises :class:`evdispatch.errors.DataError`.
 from __future__ import annotations
 
 import datetime as dt
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,6 +57,7 @@ from evdispatch.errors import DataError
 
 __all__ = [
     "FEATURES",
+    "FEATURE_INDEX",
     "DAY_TYPES",
     "ACN_FLEET",
     "ACN_DEFAULT_WINDOWS",
@@ -63,7 +65,11 @@ __all__ = [
     "day_type",
     "read_desl_level3",
     "read_acn_caltech",
-    "read_history",
+    "acn_files",
+    "window_of",
+    "derive_fleet",
+    "finish_sessions",
+    "count_dropped",
 ]
 
 #: Per-session features, in model order (units in names; hours are local clock / elapsed).
@@ -75,6 +81,9 @@ FEATURES: tuple[str, ...] = (
     "e_kwh",  # EV battery energy capacity [kWh] > 0
     "p_max_kw",  # EV maximum charging power [kW] > 0
 )
+
+#: Column of each feature in a session feature array (n, len(FEATURES)).
+FEATURE_INDEX: dict[str, int] = {f: i for i, f in enumerate(FEATURES)}
 
 #: Day types (same as the load model): Monday-Thursday, Friday, Saturday, Sunday.
 DAY_TYPES: tuple[str, ...] = ("mon-thu", "fri", "sat", "sun")
@@ -138,6 +147,10 @@ class EvHistory:
     resolution : dict[str, float]
         Recording resolution of rounded features [feature units] (e.g. 1 min, 1 % SoC);
         the fit dequantizes those values (see ``evdispatch.controller.forecast.ev.dequantize``).
+    derived : str or None
+        ``"acn-fleet"`` when only arrival, stay and delivered energy are measured and the
+        capacity, SoCs and EV power are derived from them (:func:`derive_fleet`); None when
+        every feature is measured.
     """
 
     source: str
@@ -146,6 +159,7 @@ class EvHistory:
     day_counts: pd.DataFrame
     dropped: dict[str, int] = field(default_factory=dict)
     resolution: dict[str, float] = field(default_factory=dict)
+    derived: str | None = None
 
     @property
     def days(self) -> list[dt.date]:
@@ -157,10 +171,11 @@ class EvHistory:
         keep = set(days)
         s = self.sessions[self.sessions["day"].isin(keep)].reset_index(drop=True)
         c = self.day_counts[self.day_counts["day"].isin(keep)].reset_index(drop=True)
-        return EvHistory(self.source, self.tz, s, c, dict(self.dropped), dict(self.resolution))
+        return EvHistory(self.source, self.tz, s, c, dict(self.dropped), dict(self.resolution),
+                         self.derived)
 
 
-def _count(dropped: dict[str, int], reason: str, n: int) -> None:
+def count_dropped(dropped: dict[str, int], reason: str, n: int) -> None:
     if n:
         dropped[reason] = dropped.get(reason, 0) + int(n)
 
@@ -171,18 +186,18 @@ def _require(df: pd.DataFrame, columns, path: Path) -> None:
         raise DataError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
 
 
-def _finish(
+def finish_sessions(
     frame: pd.DataFrame, tz: str, dropped: dict[str, int]
 ) -> pd.DataFrame:
     """Common checks and feature columns from UTC arrival/departure and raw features."""
     n0 = len(frame)
     frame = frame.dropna(subset=["arrival", "departure"])
-    _count(dropped, "unparsable or non-existent time", n0 - len(frame))
+    count_dropped(dropped, "unparsable or non-existent time", n0 - len(frame))
     bad = frame["departure"] <= frame["arrival"]
-    _count(dropped, "departure <= arrival", bad.sum())
+    count_dropped(dropped, "departure <= arrival", bad.sum())
     frame = frame[~bad]
     long = (frame["departure"] - frame["arrival"]) > pd.Timedelta(hours=MAX_STAY_H)
-    _count(dropped, f"stay > {MAX_STAY_H:g} h (abandoned vehicle)", long.sum())
+    count_dropped(dropped, f"stay > {MAX_STAY_H:g} h (abandoned vehicle)", long.sum())
     frame = frame[~long].copy()
     local = frame["arrival"].dt.tz_convert(tz)
     frame["day"] = [t.date() for t in local]
@@ -192,7 +207,7 @@ def _finish(
     feats = list(FEATURES)
     n1 = len(frame)
     frame = frame[np.isfinite(frame[feats].to_numpy(dtype=float)).all(axis=1)]
-    _count(dropped, "NaN feature", n1 - len(frame))
+    count_dropped(dropped, "NaN feature", n1 - len(frame))
     bad = ~(
         (frame["soc_arrival"] >= 0)
         & (frame["soc_target"] <= 1)
@@ -200,7 +215,7 @@ def _finish(
         & (frame["e_kwh"].between(*E_KWH_RANGE))
         & (frame["p_max_kw"] > 0)
     )
-    _count(dropped, "implausible SoC, capacity or power", bad.sum())
+    count_dropped(dropped, "implausible SoC, capacity or power", bad.sum())
     frame = frame[~bad]
     cols = ["day", "day_type", "arrival", "departure", "plug", *feats]
     return frame[cols].sort_values("arrival").reset_index(drop=True)
@@ -240,7 +255,7 @@ def read_desl_level3(path: str | Path, tz: str = "Europe/Zurich") -> EvHistory:
     dropped: dict[str, int] = {}
     n0 = len(raw)
     raw = raw.dropna(subset=list(DESL_COLUMNS))
-    _count(dropped, "missing value", n0 - len(raw))
+    count_dropped(dropped, "missing value", n0 - len(raw))
 
     def to_utc(col: pd.Series) -> pd.Series:
         naive = pd.to_datetime(col, errors="coerce")
@@ -250,7 +265,7 @@ def read_desl_level3(path: str | Path, tz: str = "Europe/Zurich") -> EvHistory:
         pd.to_numeric, errors="coerce"
     )
     no_charge = ~(num["SOC departure"] > num["SOC arrival"])
-    _count(dropped, "SoC at departure <= SoC at arrival", no_charge.sum())
+    count_dropped(dropped, "SoC at departure <= SoC at arrival", no_charge.sum())
     raw, num = raw[~no_charge], num[~no_charge]
     frame = pd.DataFrame({"arrival": to_utc(raw["Arrival"]), "departure": to_utc(raw["Departure"])})
     soc_a = num["SOC arrival"].to_numpy() / 100.0
@@ -265,7 +280,7 @@ def read_desl_level3(path: str | Path, tz: str = "Europe/Zurich") -> EvHistory:
     frame["p_max_kw"] = num["Pmax (W)"].to_numpy() / 1000.0
     frame["plug"] = raw["CCS"].astype(str).to_numpy()
     frame.index = raw.index
-    sessions = _finish(frame, tz, dropped)
+    sessions = finish_sessions(frame, tz, dropped)
     if sessions.empty:
         raise DataError(f"{path}: no valid session (dropped: {dropped})")
     counts = sessions.groupby("day").size()
@@ -281,8 +296,22 @@ def read_desl_level3(path: str | Path, tz: str = "Europe/Zurich") -> EvHistory:
     return EvHistory("desl-level3", tz, sessions, day_counts, dropped, resolution)
 
 
-def _derive_acn(e_kwh_delivered: np.ndarray, stay_h: np.ndarray, rng: np.random.Generator):
-    """Capacity, SoCs and EV power for ACN sessions (see module docstring)."""
+def derive_fleet(e_kwh_delivered: np.ndarray, stay_h: np.ndarray, rng: np.random.Generator):
+    """Capacity, SoCs and EV power of sessions that measure only energy and stay.
+
+    Parameters
+    ----------
+    e_kwh_delivered : ndarray
+        Delivered energy per session [kWh] > 0.
+    stay_h : ndarray
+        Stay per session [h].
+    rng : numpy Generator
+
+    Returns
+    -------
+    (e_kwh, soc_arrival, soc_target, p_max_kw) : ndarrays
+        Capacity [kWh], SoCs [-] and EV maximum power [kW] (see the module docstring).
+    """
     caps = np.array([c[1] for c in ACN_FLEET])
     p_obc = np.array([c[2] for c in ACN_FLEET])
     share = np.array([c[3] for c in ACN_FLEET])
@@ -311,39 +340,78 @@ def _derive_acn(e_kwh_delivered: np.ndarray, stay_h: np.ndarray, rng: np.random.
     return e_kwh, soc_arrival, soc_target, p_max
 
 
+#: The two dates of an ACN window in a file name, with any separator (``_``, a space, ...).
+_WINDOW_RE = re.compile(r"(\d{4}-\d{2}-\d{2})\D+?(\d{4}-\d{2}-\d{2})")
+
+
+def window_of(name: str) -> str | None:
+    """The window ``"YYYY-MM-DD_YYYY-MM-DD"`` of an ACN file name, or None without dates."""
+    m = _WINDOW_RE.search(name)
+    return f"{m.group(1)}_{m.group(2)}" if m else None
+
+
+def acn_files(path: str | Path, windows: tuple[str, ...] | None = None) -> list[Path]:
+    """The session files of an ACN site folder (``*.csv.gz``, ``*.csv``) of the given windows.
+
+    Parameters
+    ----------
+    path : str or Path
+        The folder, or one file (then ``windows`` is not applied).
+    windows : tuple of str or None
+        Windows ``"YYYY-MM-DD_YYYY-MM-DD"`` to keep, matched on the two dates in each file
+        name whatever separates them; None keeps every file.
+
+    Raises
+    ------
+    DataError
+        No matching file; the message lists the files found.
+    """
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise DataError(f"ACN sessions not found: {path} (no such file or folder)")
+    found = sorted(path.glob("*.csv.gz")) + sorted(path.glob("*.csv"))
+    files = found if windows is None else [f for f in found if window_of(f.name) in set(windows)]
+    if not files:
+        names = ", ".join(repr(f.name) for f in found) or "no *.csv or *.csv.gz file"
+        raise DataError(f"no ACN session file of windows {list(windows or [])} under {path} "
+                        f"(found: {names})")
+    return files
+
+
 def read_acn_caltech(
     path: str | Path,
     windows: tuple[str, ...] | None = ACN_DEFAULT_WINDOWS,
     plugs_per_station: int = 2,
     tz: str = "US/Pacific",
     seed: int = 20190501,
+    source: str = "acn-caltech",
 ) -> EvHistory:
-    """Read the ACN Caltech sessions and derive capacity, SoC and EV power.
+    """Read the sessions of an ACN-Data site and derive capacity, SoC and EV power.
 
     Parameters
     ----------
     path : str or Path
-        The folder ``acn-caltech-sessions`` (``*.csv.gz``) or one such file.
+        The site folder (``*.csv.gz``, ``*.csv``; e.g. ``acn-caltech-sessions``) or one file.
     windows : tuple of str or None
-        File stems to use; ``None`` uses every file of the folder.
+        Windows to use (see :func:`acn_files`); ``None`` uses every file of the folder.
     plugs_per_station : int, default 2
         Parking spots of the modelled station (EVSEs grouped per station-day).
     tz : str, default "US/Pacific"
         Local time zone of the garage (day types, clock hours).
     seed : int
         Seed of the derivation and of the EVSE grouping (reproducible).
+    source : str
+        Label of the history (:attr:`EvHistory.source`).
 
     Raises
     ------
     DataError
-        No file, missing columns, or no valid session.
+        No file (the message lists what was found), missing columns, or no valid session.
     """
     path = Path(path)
-    files = [path] if path.is_file() else sorted(path.glob("*.csv.gz")) + sorted(path.glob("*.csv"))
-    if windows is not None and path.is_dir():
-        files = [f for f in files if f.name.split(".")[0] in set(windows)]
-    if not files:
-        raise DataError(f"no ACN session file under {path} (windows {windows})")
+    files = acn_files(path, windows)
     if plugs_per_station < 1:
         raise DataError(f"plugs_per_station must be >= 1, got {plugs_per_station}")
     rng = np.random.default_rng(seed)
@@ -359,17 +427,17 @@ def read_acn_caltech(
         n0 = len(raw)
         evses_all = sorted(set(raw["station_id"].dropna().astype(str)))
         raw = raw.dropna(subset=list(ACN_COLUMNS))
-        _count(dropped, "missing value", n0 - len(raw))
+        count_dropped(dropped, "missing value", n0 - len(raw))
         arrival = pd.to_datetime(raw["arrival"], utc=True, errors="coerce")
         departure = pd.to_datetime(raw["departure"], utc=True, errors="coerce")
         e_del = pd.to_numeric(raw["delivered_energy (kWh)"], errors="coerce").to_numpy(float)
         bad_e = ~(e_del > 0)
-        _count(dropped, "non-positive delivered energy", bad_e.sum())
+        count_dropped(dropped, "non-positive delivered energy", bad_e.sum())
         keep = ~bad_e
         arrival, departure, e_del = arrival[keep], departure[keep], e_del[keep]
         evse = raw["station_id"].astype(str).to_numpy()[keep]
         stay_h = (departure - arrival).dt.total_seconds().to_numpy() / 3600.0
-        e_kwh, soc_a, soc_t, p_max = _derive_acn(e_del, stay_h, rng)
+        e_kwh, soc_a, soc_t, p_max = derive_fleet(e_del, stay_h, rng)
         frame = pd.DataFrame(
             {
                 "arrival": arrival.to_numpy(),
@@ -383,7 +451,7 @@ def read_acn_caltech(
         )
         frame["arrival"] = pd.to_datetime(frame["arrival"], utc=True)
         frame["departure"] = pd.to_datetime(frame["departure"], utc=True)
-        s = _finish(frame, tz, dropped)
+        s = finish_sessions(frame, tz, dropped)
         parts.append(s)
         groups.append((f, s, evses_all))
     sessions = pd.concat(parts, ignore_index=True).sort_values("arrival").reset_index(drop=True)
@@ -402,16 +470,4 @@ def read_acn_caltech(
                 n = int(sum(int(counts_day.get(i, 0)) for i in ids))
                 rows.append((day, day_type(day), n))
     day_counts = pd.DataFrame(rows, columns=["day", "day_type", "n_sessions"])
-    return EvHistory("acn-caltech", tz, sessions, day_counts, dropped)
-
-
-def read_history(
-    history: str, data_dir: str | Path, plugs_per_station: int = 2
-) -> EvHistory:
-    """Read a station history by its config name (``"desl-level3"`` | ``"acn-caltech"``)."""
-    data_dir = Path(data_dir)
-    if history == "desl-level3":
-        return read_desl_level3(data_dir / "desl-level3-ev-sessions")
-    if history == "acn-caltech":
-        return read_acn_caltech(data_dir / "acn-caltech-sessions", plugs_per_station=plugs_per_station)
-    raise DataError(f"unknown EV history {history!r}; expected 'desl-level3' or 'acn-caltech'")
+    return EvHistory(source, tz, sessions, day_counts, dropped, derived="acn-fleet")

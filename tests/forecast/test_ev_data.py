@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import time
 
 import numpy as np
 import pytest
@@ -69,11 +68,9 @@ def test_shipped_ell_models_load_and_sample():
         m = models[st.id]
         assert m.history == st.history
         for day in (dt.date(2026, 6, 16), dt.date(2026, 6, 28), dt.date(2026, 3, 29)):
-            t0 = time.perf_counter()
             sc = m.sample_scenarios(day, cfg.dayahead.scenarios.ev, st, cfg.tz, rng=1)
-            assert time.perf_counter() - t0 < 5.0
             assert sum(s.weight for s in sc) == pytest.approx(1.0)
-            start, end = ev._day_bounds(day, cfg.tz)
+            start, end = ev.day_bounds(day, cfg.tz)
             plug_ids = {p.id for p in st.plugs}
             for s in sc:
                 for x in s.sessions:

@@ -222,7 +222,7 @@ def test_scenarios_weights_and_count(model):
 
 def test_scenario_day_is_the_local_day_on_dst_change(model):
     for day, hours in ((dt.date(2024, 3, 31), 23), (dt.date(2024, 10, 27), 25)):
-        start, end = ev._day_bounds(day, TZ)
+        start, end = ev.day_bounds(day, TZ)
         assert (end - start) == pd.Timedelta(hours=hours)
         for s in model.sample_scenarios(day, 4, STATION, TZ, rng=2):
             for x in s.sessions:
@@ -298,7 +298,7 @@ def test_scenarios_never_violate_plug_or_station_constraints(
     station = StationCfg(
         "S", max_active, station_kw, [PlugCfg(f"P{i}", plug_kw * (1 + i)) for i in range(n_plugs)]
     )
-    start, end = ev._day_bounds(day, TZ)
+    start, end = ev.day_bounds(day, TZ)
     sc = model.sample_scenarios(day, n, station, TZ, rng=seed, n_days=200)
     assert 1 <= len(sc) <= n
     assert sum(s.weight for s in sc) == pytest.approx(1.0)
@@ -309,7 +309,7 @@ def test_scenarios_never_violate_plug_or_station_constraints(
 def test_dense_station_drops_sessions_that_do_not_fit(model):
     one = StationCfg("S1", 1, 50.0, [PlugCfg("A", 50.0), PlugCfg("B", 50.0)])
     days = model.sample_days(dt.date(2024, 6, 4), 300, one, TZ, rng=4)
-    start, end = ev._day_bounds(dt.date(2024, 6, 4), TZ)
+    start, end = ev.day_bounds(dt.date(2024, 6, 4), TZ)
     for d in days:
         check_feasible(d, one, start, end)
     # with one active EV at a time, plug B is never needed

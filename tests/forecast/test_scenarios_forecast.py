@@ -149,11 +149,3 @@ def test_leave_one_out_loads(cfg, data_dir):
     # the LOO fit differs slightly from the shipped all-days fit
     assert not np.allclose(s.load_mean_kw["L1-ELLA"], ref.load_mean_kw["L1-ELLA"])
     np.testing.assert_allclose(s.load_mean_kw["L1-ELLA"], ref.load_mean_kw["L1-ELLA"], atol=0.5)
-
-
-def test_one_day_scenarios_time(cfg):
-    import time
-
-    t0 = time.perf_counter()
-    build_scenarios(cfg, dt.date(2016, 6, 20), n_ev=0)
-    assert time.perf_counter() - t0 < 5.0

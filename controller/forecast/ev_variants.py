@@ -1,0 +1,376 @@
+"""EV model variants: per-feature marginals, their dependence, physical bounds and scores.
+
+The features are fitted in the model space of :data:`TRANSFORMS`; a :class:`VariantModel`
+holds one 1-D GMM per free feature and GMMs over the normal scores of groups of features
+(the dependence). ``_fit_variants`` fits the three variants of the paper,
+:func:`score_samples` scores generated against observed sessions (A, B, R, E and KS) and
+``_choose`` picks the dominant one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from evdispatch.controller.forecast import metrics
+from evdispatch.controller.forecast.ev_data import E_KWH_RANGE, FEATURES
+from evdispatch.controller.forecast.ev_data import FEATURE_INDEX as _IX
+from evdispatch.controller.forecast.ev_gmm import (
+    GmmBlock,
+    _gmm1_cdf,
+    _gmm1_grid,
+    _quantiles_at,
+    fit_gmm,
+    select_order,
+)
+from evdispatch.errors import DataError
+
+VARIANTS = ("multivariate", "univariate", "mixed")
+MIN_STAY_H = 2.0 / 60.0
+MAX_STAY_H = 48.0
+P_MIN_KW = 1.0
+#: The same for the joint (dependence) GMMs on normal scores: 0, the plain minimum (the
+#: paper's rule). The marginals of normal scores are N(0, 1) by construction, so the CV
+#: MAE of joint orders differs only through the dependence, by less than one standard
+#: error; the one-standard-error rule then always fell back to order 1 (a Gaussian copula)
+#: and the DESL held-out energy KS passed in 2 of 5 splits instead of 4 of 5.
+JOINT_SE_FACTOR = 0.0
+
+
+@dataclass
+class VariantModel:
+    """One fitted variant: per-feature marginal GMMs, a dependence structure, fixed features.
+
+    Every free feature has a 1-D GMM ``marginals[f]`` (in the transformed space of
+    :data:`TRANSFORMS`, order by CV). The variants differ in the dependence of the features:
+    the normal scores ``u_f = Phi^-1(F_f(x_f))`` are modelled by GMMs ``joint`` over groups
+    of features (a feature in no group has independent ``u_f ~ N(0, 1)``):
+
+    - ``univariate``: no group, all features independent;
+    - ``multivariate``: one GMM over all free features (order by CV);
+    - ``mixed``: one GMM per group of features correlated with Pearson ``|r| >= tol``.
+
+    Fitting the joint GMM on normal scores rather than on the raw features lets all three
+    variants share the same accurate marginals, so they differ only where the paper's
+    variants differ: in the correlation between features.
+    """
+
+    name: str
+    marginals: dict[str, GmmBlock]
+    joint: list[GmmBlock] = field(default_factory=list)
+    fixed: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self._grids: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    @property
+    def order_label(self) -> str:
+        """Orders as text: the joint GMM order(s), or the marginal orders (univariate)."""
+        if self.name == "univariate" or not self.joint:
+            return ",".join(f"{f}:{b.order}" for f, b in self.marginals.items())
+        if len(self.joint) == 1 and len(self.joint[0].features) == len(self.marginals):
+            return str(self.joint[0].order)
+        return ",".join("+".join(b.features) + f":{b.order}" for b in self.joint)
+
+    def _inverse_marginal(self, f: str, p: np.ndarray) -> np.ndarray:
+        if f not in self._grids:
+            self._grids[f] = _gmm1_grid(self.marginals[f])
+        grid, cdf = self._grids[f]
+        return np.interp(p, cdf, grid)
+
+    def sample_raw(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Unchecked samples in feature units; SoCs censored to [0, 1]."""
+        from scipy.special import ndtr
+
+        out = np.empty((n, len(FEATURES)))
+        scores: dict[str, np.ndarray] = {}
+        for b in self.joint:
+            u = b.sample(n, rng)
+            for j, f in enumerate(b.features):
+                scores[f] = u[:, j]
+        for f, m in self.marginals.items():
+            if self.name == "univariate" or f not in scores:
+                out[:, _IX[f]] = m.sample(n, rng)[:, 0]
+            else:
+                out[:, _IX[f]] = self._inverse_marginal(f, ndtr(scores[f]))
+        for f, v in self.fixed.items():  # model-space value; set in feature units below
+            out[:, _IX[f]] = np.log(max(v, 1e-9)) if TRANSFORMS[f] == "log" else v
+        out = from_model_space(out)
+        for f, v in self.fixed.items():
+            out[:, _IX[f]] = v
+        for f in ("soc_arrival", "soc_target"):
+            out[:, _IX[f]] = np.clip(out[:, _IX[f]], 0.0, 1.0)
+        return out
+
+    def sample(self, n: int, rng: np.random.Generator, max_rounds: int = 30) -> np.ndarray:
+        """``n`` sessions' features within the physical bounds, shape (n, len(FEATURES))."""
+        out = np.empty((0, len(FEATURES)))
+        need = n
+        for _ in range(max_rounds):
+            if need <= 0:
+                break
+            cand = self.sample_raw(int(need * 1.3) + 8, rng)
+            ok = _within_bounds(cand)
+            out = np.vstack([out, cand[ok][:need]])
+            need = n - out.shape[0]
+        if need > 0:
+            out = np.vstack([out, _clip_bounds(self.sample_raw(need, rng))])
+        return out[:n]
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "transforms": dict(TRANSFORMS),
+            "marginals": {f: b.to_dict() for f, b in self.marginals.items()},
+            "joint": [b.to_dict() for b in self.joint],
+            "fixed": dict(self.fixed),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> VariantModel:
+        name = str(d["name"])
+        if name not in VARIANTS:
+            raise DataError(f"unknown EV model variant {name!r}")
+        if d.get("transforms", TRANSFORMS) != TRANSFORMS:
+            raise DataError(f"EV variant {name}: transforms {d.get('transforms')} != {TRANSFORMS}")
+        marg = {str(f): GmmBlock.from_dict(b) for f, b in d["marginals"].items()}
+        joint = [GmmBlock.from_dict(b) for b in d.get("joint", [])]
+        fixed = {str(k): float(v) for k, v in d.get("fixed", {}).items()}
+        if sorted([*marg, *fixed]) != sorted(FEATURES) or set(marg) & set(fixed):
+            raise DataError(f"EV variant {name}: features {[*marg, *fixed]} != {list(FEATURES)}")
+        in_joint = [f for b in joint for f in b.features]
+        if len(in_joint) != len(set(in_joint)) or not set(in_joint) <= set(marg):
+            raise DataError(f"EV variant {name}: bad joint feature groups {in_joint}")
+        if any(b.means.shape[1] != 1 for b in marg.values()):
+            raise DataError(f"EV variant {name}: marginal GMMs must be 1-D")
+        return cls(name, marg, joint, fixed)
+
+
+
+#: Per-feature transform under which the GMMs are fitted: ``log`` for the positive, skewed
+#: features (so samples are positive and the right tails are fitted with few components),
+#: ``identity`` for the time of day and the SoCs (the SoCs are censored to [0, 1] when
+#: sampling: a sample above 1 is a full battery, which reproduces the point mass of
+#: sessions charged to 100 %). (Representing the target SoC by the log energy demand was
+#: tried: it fits a synthetic energy better but the DESL held-out energy KS worse, because
+#: the censoring at full battery then cuts the energy of too many samples.)
+TRANSFORMS: dict[str, str] = {
+    "arrival_h": "identity",
+    "stay_h": "log",
+    "soc_arrival": "identity",
+    "soc_target": "identity",
+    "e_kwh": "log",
+    "p_max_kw": "log",
+}
+_LOG_COLS = [i for i, f in enumerate(FEATURES) if TRANSFORMS[f] == "log"]
+
+
+def to_model_space(x: np.ndarray) -> np.ndarray:
+    """Forward :data:`TRANSFORMS` of session features (n, len(FEATURES))."""
+    x = np.asarray(x, dtype=float)
+    z = x.copy()
+    z[:, _LOG_COLS] = np.log(np.maximum(x[:, _LOG_COLS], 1e-9))
+    return z
+
+
+def from_model_space(z: np.ndarray) -> np.ndarray:
+    """Inverse :data:`TRANSFORMS` (n, len(FEATURES)); the target SoC is not clipped here."""
+    x = np.array(z, dtype=float, copy=True)
+    x[:, _LOG_COLS] = np.exp(np.clip(x[:, _LOG_COLS], -50.0, 50.0))
+    return x
+
+
+def _within_bounds(x: np.ndarray) -> np.ndarray:
+    a = x[:, _IX["arrival_h"]]
+    s = x[:, _IX["stay_h"]]
+    sa = x[:, _IX["soc_arrival"]]
+    st = x[:, _IX["soc_target"]]
+    e = x[:, _IX["e_kwh"]]
+    p = x[:, _IX["p_max_kw"]]
+    return (
+        (a >= 0)
+        & (a < 24)
+        & (s >= MIN_STAY_H)
+        & (s <= MAX_STAY_H)
+        & (sa >= 0)
+        & (st <= 1)
+        & (st >= sa)
+        & (e >= E_KWH_RANGE[0])
+        & (e <= E_KWH_RANGE[1])
+        & (p >= P_MIN_KW)
+    )
+
+
+def _clip_bounds(x: np.ndarray) -> np.ndarray:
+    x = x.copy()
+    x[:, _IX["arrival_h"]] = np.clip(x[:, _IX["arrival_h"]], 0.0, 24.0 - 1e-6)
+    x[:, _IX["stay_h"]] = np.clip(x[:, _IX["stay_h"]], MIN_STAY_H, MAX_STAY_H)
+    x[:, _IX["soc_arrival"]] = np.clip(x[:, _IX["soc_arrival"]], 0.0, 1.0)
+    x[:, _IX["soc_target"]] = np.clip(x[:, _IX["soc_target"]], x[:, _IX["soc_arrival"]], 1.0)
+    x[:, _IX["e_kwh"]] = np.clip(x[:, _IX["e_kwh"]], *E_KWH_RANGE)
+    x[:, _IX["p_max_kw"]] = np.maximum(x[:, _IX["p_max_kw"]], P_MIN_KW)
+    return x
+
+
+#: Features scored by A, B, R, E and KS: the model features plus the derived energy demand.
+SCORE_FEATURES: tuple[str, ...] = (*FEATURES, "e_need_kwh")
+
+
+def _score_columns(x: np.ndarray) -> np.ndarray:
+    e_need = (x[:, _IX["soc_target"]] - x[:, _IX["soc_arrival"]]) * x[:, _IX["e_kwh"]]
+    return np.column_stack([x, e_need])
+
+
+def score_samples(x_obs: np.ndarray, x_gen: np.ndarray, weights=(1.0, 1.0, 1.0)) -> dict:
+    """A, B, R, E and per-feature KS p-values of generated against observed sessions.
+
+    Observation ``x`` and forecast ``y`` vectors of a feature are paired by quantile: ``x``
+    is the sorted observations (K values) and ``y`` the quantiles of the generated sample at
+    the same plotting positions ``(k + 0.5) / K``. KS is the two-sample test between the
+    observations and the whole generated sample.
+
+    Parameters
+    ----------
+    x_obs, x_gen : ndarray, shape (n, len(FEATURES))
+        Observed and generated session features.
+    weights : (w1, w2, w3)
+        Weights of E.
+
+    Returns
+    -------
+    dict
+        ``A, B, R, E`` [%], ``ks_p`` (dict feature -> p-value, over :data:`SCORE_FEATURES`),
+        ``ks_p_min`` and ``ks_passed`` (number of features with p >= 0.05).
+    """
+    so = _score_columns(np.asarray(x_obs, float))
+    sg = _score_columns(np.asarray(x_gen, float))
+    k = so.shape[0]
+    xs, ys, ks = [], [], {}
+    for j, name in enumerate(SCORE_FEATURES):
+        xo = np.sort(so[:, j])
+        xs.append(xo)
+        ys.append(_quantiles_at(sg[:, j], k))
+        ks[name] = metrics.ks_test(so[:, j], sg[:, j])[1]
+    res = metrics.error_e(xs, ys, weights)
+    pvals = np.array(list(ks.values()))
+    res["ks_p"] = ks
+    res["ks_p_min"] = float(np.nanmin(pvals)) if np.isfinite(pvals).any() else float("nan")
+    res["ks_passed"] = int(np.sum(pvals >= 0.05))
+    return res
+
+
+def dequantize(
+    x: np.ndarray, resolution: dict[str, float], rng: np.random.Generator
+) -> np.ndarray:
+    """Spread values recorded on a grid (e.g. whole minutes, whole percent) uniformly
+    within +-half a step, so that a continuous density is fitted and tested against
+    continuous values rather than spikes. Only values lying on the grid are moved; SoCs of
+    exactly 0 or 1 (real point masses: empty, full) are kept.
+
+    Parameters
+    ----------
+    x : ndarray, shape (n, len(FEATURES))
+    resolution : dict
+        Feature -> grid step [feature units].
+    rng : numpy Generator
+    """
+    x = np.array(x, dtype=float, copy=True)
+    for f, q in resolution.items():
+        if f not in _IX or not q > 0:
+            continue
+        col = x[:, _IX[f]]
+        on_grid = np.abs(col / q - np.round(col / q)) < 1e-6
+        if f.startswith("soc"):
+            on_grid &= (col > 0) & (col < 1)
+        jit = rng.uniform(-0.5 * q, 0.5 * q, size=col.size)
+        col = np.where(on_grid, col + jit, col)
+        if f == "stay_h":
+            col = np.maximum(col, MIN_STAY_H)
+        if f.startswith("soc"):
+            col = np.clip(col, 0.0, 1.0)
+        x[:, _IX[f]] = col
+    sa, st = _IX["soc_arrival"], _IX["soc_target"]
+    x[:, st] = np.maximum(x[:, st], x[:, sa])
+    return x
+
+
+def _split_by_correlation(x: np.ndarray, names: list[str], tol: float) -> list[list[str]]:
+    """Connected groups of features with Pearson ``|r| >= tol`` (singletons included)."""
+    d = len(names)
+    if d == 1:
+        return [names]
+    r = np.corrcoef(x, rowvar=False)
+    adj = np.abs(r) >= tol
+    seen = [False] * d
+    groups = []
+    for i in range(d):
+        if seen[i]:
+            continue
+        stack, comp = [i], []
+        seen[i] = True
+        while stack:
+            u = stack.pop()
+            comp.append(u)
+            for v in range(d):
+                if not seen[v] and adj[u, v]:
+                    seen[v] = True
+                    stack.append(v)
+        groups.append([names[j] for j in sorted(comp)])
+    return groups
+
+
+
+def _fit_variants(
+    x: np.ndarray, orders, folds: int, corr_tol: float, seed: int
+) -> list[VariantModel]:
+    """Fit the three variants on x (n, len(FEATURES)) (see :class:`VariantModel`)."""
+    from scipy.special import ndtri
+
+    sd = x.std(axis=0)
+    const = {
+        f: float(x[0, i])
+        for i, f in enumerate(FEATURES)
+        if sd[i] <= 1e-9 * max(1.0, abs(x[0, i]))
+    }
+    free = [f for f in FEATURES if f not in const]
+    xm = to_model_space(x)
+    marg: dict[str, GmmBlock] = {}
+    u = np.empty((x.shape[0], len(free)))
+    for j, f in enumerate(free):
+        col = xm[:, [_IX[f]]]
+        order, _ = select_order(col, orders=orders, folds=folds, seed=seed)
+        marg[f] = fit_gmm(col, order, seed=seed, features=(f,))
+        u[:, j] = ndtri(np.clip(_gmm1_cdf(marg[f], col[:, 0]), 1e-6, 1 - 1e-6))
+    cache: dict[tuple[str, ...], GmmBlock] = {}
+
+    def joint(names: list[str]) -> GmmBlock:
+        key = tuple(names)
+        if key not in cache:
+            cols = [free.index(f) for f in names]
+            order, _ = select_order(
+                u[:, cols], orders=orders, folds=folds, seed=seed, se_factor=JOINT_SE_FACTOR
+            )
+            cache[key] = fit_gmm(u[:, cols], order, seed=seed, features=key)
+        return cache[key]
+
+    out = [VariantModel("univariate", marg, [], dict(const))]
+    if len(free) >= 2:
+        out.append(VariantModel("multivariate", marg, [joint(free)], dict(const)))
+        groups = [g for g in _split_by_correlation(u, free, corr_tol) if len(g) >= 2]
+        out.append(VariantModel("mixed", marg, [joint(g) for g in groups], dict(const)))
+    else:
+        out.append(VariantModel("multivariate", marg, [], dict(const)))
+        out.append(VariantModel("mixed", marg, [], dict(const)))
+    return out
+
+
+def _choose(scores: list[dict]) -> int:
+    """Index of the dominant variant: KS on every feature, then smallest E (step 3)."""
+
+    def key(i: int):
+        s = scores[i]
+        e = s["E"] if np.isfinite(s["E"]) else np.inf
+        return (-s["ks_passed"], e)
+
+    return min(range(len(scores)), key=key)
