@@ -26,6 +26,7 @@ COMMANDS = (
     "sim",
     "driver",
     "monitor",
+    "validate_forecast",
 )
 
 

@@ -315,23 +315,20 @@ def derive_fleet(e_kwh_delivered: np.ndarray, stay_h: np.ndarray, rng: np.random
     caps = np.array([c[1] for c in ACN_FLEET])
     p_obc = np.array([c[2] for c in ACN_FLEET])
     share = np.array([c[3] for c in ACN_FLEET])
+    e_kwh_delivered = np.asarray(e_kwh_delivered, dtype=float)
     n = e_kwh_delivered.size
-    e_kwh = np.empty(n)
-    p_ev = np.empty(n)
     u = rng.random(n)
     spread = rng.uniform(0.85, 1.15, n)
     spread_p = rng.uniform(0.9, 1.1, n)
-    for i in range(n):
-        fits = 0.8 * caps >= e_kwh_delivered[i]
-        if fits.any():
-            w = np.where(fits, share, 0.0)
-            cdf = np.cumsum(w) / w.sum()
-            k = int(np.searchsorted(cdf, u[i], side="right"))
-            k = min(k, len(caps) - 1)
-            e_kwh[i] = max(caps[k] * spread[i], e_kwh_delivered[i] / 0.8)
-            p_ev[i] = p_obc[k] * spread_p[i]
-        else:
-            e_kwh[i], p_ev[i] = e_kwh_delivered[i] / 0.8, p_obc[-1]
+    fits = 0.8 * caps[None, :] >= e_kwh_delivered[:, None]
+    w = np.where(fits, share[None, :], 0.0)
+    any_fit = fits.any(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cdf = np.cumsum(w, axis=1) / w.sum(axis=1, keepdims=True)
+    k = np.minimum(np.sum(cdf <= u[:, None], axis=1), len(caps) - 1)
+    e_kwh = np.where(any_fit, np.maximum(caps[k] * spread, e_kwh_delivered / 0.8),
+                     e_kwh_delivered / 0.8)
+    p_ev = np.where(any_fit, p_obc[k] * spread_p, p_obc[-1])
     soc_target = np.full(n, 0.9)
     soc_arrival = soc_target - e_kwh_delivered / e_kwh
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -80,7 +80,7 @@ def _fit_ev_model(
     weights=(1.0, 1.0, 1.0),
     min_days: int = 8,
     min_sessions: int = 150,
-    max_sessions: int = 1500,
+    max_sessions: int = 5000,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
 ) -> EvModel:
@@ -102,7 +102,7 @@ def _fit_ev_model(
         Weights of E.
     min_days, min_sessions : int
         Minimum data of a day-type group before it is merged (step 1).
-    max_sessions : int, default 1500
+    max_sessions : int, default 5000
         Sessions per group used for fitting (random subsample above; keeps training fast).
     seed : int
         Seed of subsampling, folds, fits and scoring.
@@ -131,7 +131,7 @@ def _fit_ev_model(
         x = dequantize(x, hist.resolution, rng)
         max_order = max(1, min(max(orders), x.shape[0] // (2 * folds)))
         grp_orders = [k for k in orders if k <= max_order] or [1]
-        variants = _fit_variants(x, grp_orders, folds, corr_tol, seed)
+        variants = _fit_variants(x, grp_orders, folds, corr_tol, seed, hist.derived)
         vs = []
         for v in variants:
             gen = v.sample(max(5 * x.shape[0], 5000), rng)

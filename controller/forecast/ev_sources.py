@@ -131,6 +131,9 @@ def read_sessions_csv(path: str | Path, tz: str = "UTC", seed: int = 20190501,
             soc_t = soc_a + e / num["capacity_kwh"]
         else:
             raise DataError(f"{path}: column soc_arrival needs soc_target or capacity_kwh")
+        no_charge = ~(soc_t > soc_a)
+        count_dropped(dropped, "soc_target <= soc_arrival", int((no_charge & ~bad_e).sum()))
+        bad_e = bad_e | no_charge
         with np.errstate(divide="ignore", invalid="ignore"):
             e_kwh = np.where(soc_t > soc_a, e / (soc_t - soc_a), np.nan)
     else:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from evdispatch.controller.forecast import metrics
-from evdispatch.controller.forecast.ev_data import E_KWH_RANGE, FEATURES
+from evdispatch.controller.forecast.ev_data import E_KWH_RANGE, FEATURES, derive_fleet
 from evdispatch.controller.forecast.ev_data import FEATURE_INDEX as _IX
 from evdispatch.controller.forecast.ev_gmm import (
     GmmBlock,
@@ -54,12 +54,20 @@ class VariantModel:
     Fitting the joint GMM on normal scores rather than on the raw features lets all three
     variants share the same accurate marginals, so they differ only where the paper's
     variants differ: in the correlation between features.
+
+    A history that measures only arrival, stay and energy (``derive="acn-fleet"``) is
+    modelled on :data:`DERIVED_MODEL_FEATURES`; the capacity, SoCs and EV power of a sample
+    are then derived from its energy and stay as the reader derives them from the data
+    (:func:`~evdispatch.controller.forecast.ev_data.derive_fleet`), so the energy keeps the
+    distribution fitted to it.
     """
 
     name: str
     marginals: dict[str, GmmBlock]
     joint: list[GmmBlock] = field(default_factory=list)
     fixed: dict[str, float] = field(default_factory=dict)
+    features: tuple[str, ...] = FEATURES
+    derive: str | None = None
 
     def __post_init__(self):
         self._grids: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -83,7 +91,7 @@ class VariantModel:
         """Unchecked samples in feature units; SoCs censored to [0, 1]."""
         from scipy.special import ndtr
 
-        out = np.empty((n, len(FEATURES)))
+        cols: dict[str, np.ndarray] = {}
         scores: dict[str, np.ndarray] = {}
         for b in self.joint:
             u = b.sample(n, rng)
@@ -91,14 +99,16 @@ class VariantModel:
                 scores[f] = u[:, j]
         for f, m in self.marginals.items():
             if self.name == "univariate" or f not in scores:
-                out[:, _IX[f]] = m.sample(n, rng)[:, 0]
+                z = m.sample(n, rng)[:, 0]
             else:
-                out[:, _IX[f]] = self._inverse_marginal(f, ndtr(scores[f]))
-        for f, v in self.fixed.items():  # model-space value; set in feature units below
-            out[:, _IX[f]] = np.log(max(v, 1e-9)) if TRANSFORMS[f] == "log" else v
-        out = from_model_space(out)
+                z = self._inverse_marginal(f, ndtr(scores[f]))
+            cols[f] = np.exp(np.clip(z, -50.0, 50.0)) if TRANSFORMS[f] == "log" else z
         for f, v in self.fixed.items():
-            out[:, _IX[f]] = v
+            cols[f] = np.full(n, v)
+        if self.derive == "acn-fleet":
+            e_kwh, soc_a, soc_t, p_max = derive_fleet(cols["e_need_kwh"], cols["stay_h"], rng)
+            cols.update(e_kwh=e_kwh, soc_arrival=soc_a, soc_target=soc_t, p_max_kw=p_max)
+        out = np.column_stack([cols[f] for f in FEATURES])
         for f in ("soc_arrival", "soc_target"):
             out[:, _IX[f]] = np.clip(out[:, _IX[f]], 0.0, 1.0)
         return out
@@ -121,10 +131,12 @@ class VariantModel:
     def to_dict(self) -> dict:
         return {
             "name": self.name,
-            "transforms": dict(TRANSFORMS),
+            "transforms": {f: TRANSFORMS[f] for f in self.features},
             "marginals": {f: b.to_dict() for f, b in self.marginals.items()},
             "joint": [b.to_dict() for b in self.joint],
             "fixed": dict(self.fixed),
+            "features": list(self.features),
+            "derive": self.derive,
         }
 
     @classmethod
@@ -132,19 +144,27 @@ class VariantModel:
         name = str(d["name"])
         if name not in VARIANTS:
             raise DataError(f"unknown EV model variant {name!r}")
-        if d.get("transforms", TRANSFORMS) != TRANSFORMS:
-            raise DataError(f"EV variant {name}: transforms {d.get('transforms')} != {TRANSFORMS}")
+        derive = d.get("derive")
+        if derive not in DERIVATIONS:
+            raise DataError(f"EV variant {name}: unknown derivation {derive!r}")
+        feats = tuple(d.get("features", DERIVATIONS[derive]))
+        if feats != DERIVATIONS[derive]:
+            raise DataError(f"EV variant {name}: features {list(feats)} with derivation "
+                            f"{derive!r} (expected {list(DERIVATIONS[derive])})")
+        want = {f: TRANSFORMS[f] for f in feats}
+        if d.get("transforms", want) != want:
+            raise DataError(f"EV variant {name}: transforms {d.get('transforms')} != {want}")
         marg = {str(f): GmmBlock.from_dict(b) for f, b in d["marginals"].items()}
         joint = [GmmBlock.from_dict(b) for b in d.get("joint", [])]
         fixed = {str(k): float(v) for k, v in d.get("fixed", {}).items()}
-        if sorted([*marg, *fixed]) != sorted(FEATURES) or set(marg) & set(fixed):
-            raise DataError(f"EV variant {name}: features {[*marg, *fixed]} != {list(FEATURES)}")
+        if sorted([*marg, *fixed]) != sorted(feats) or set(marg) & set(fixed):
+            raise DataError(f"EV variant {name}: features {[*marg, *fixed]} != {list(feats)}")
         in_joint = [f for b in joint for f in b.features]
         if len(in_joint) != len(set(in_joint)) or not set(in_joint) <= set(marg):
             raise DataError(f"EV variant {name}: bad joint feature groups {in_joint}")
         if any(b.means.shape[1] != 1 for b in marg.values()):
             raise DataError(f"EV variant {name}: marginal GMMs must be 1-D")
-        return cls(name, marg, joint, fixed)
+        return cls(name, marg, joint, fixed, feats, derive)
 
 
 
@@ -162,8 +182,25 @@ TRANSFORMS: dict[str, str] = {
     "soc_target": "identity",
     "e_kwh": "log",
     "p_max_kw": "log",
+    "e_need_kwh": "log",
 }
+#: Modelled features of a history that measures only arrival, stay and delivered energy.
+DERIVED_MODEL_FEATURES: tuple[str, ...] = ("arrival_h", "stay_h", "e_need_kwh")
+#: Derivation (``EvHistory.derived``) -> modelled features.
+DERIVATIONS: dict[str | None, tuple[str, ...]] = {None: FEATURES,
+                                                  "acn-fleet": DERIVED_MODEL_FEATURES}
 _LOG_COLS = [i for i, f in enumerate(FEATURES) if TRANSFORMS[f] == "log"]
+
+
+def model_columns(x: np.ndarray, features: tuple[str, ...]) -> np.ndarray:
+    """Columns of the modelled ``features`` [feature units] of session rows (n, len(FEATURES))."""
+    cols = []
+    for f in features:
+        if f == "e_need_kwh":
+            cols.append((x[:, _IX["soc_target"]] - x[:, _IX["soc_arrival"]]) * x[:, _IX["e_kwh"]])
+        else:
+            cols.append(x[:, _IX[f]])
+    return np.column_stack(cols)
 
 
 def to_model_space(x: np.ndarray) -> np.ndarray:
@@ -213,13 +250,15 @@ def _clip_bounds(x: np.ndarray) -> np.ndarray:
     return x
 
 
-#: Features scored by A, B, R, E and KS: the model features plus the derived energy demand.
-SCORE_FEATURES: tuple[str, ...] = (*FEATURES, "e_need_kwh")
+#: Features scored by A, B, R, E and KS: the session features plus the energy demand and the
+#: departure (arrival + stay [h since the local midnight of the arrival day]), which only a
+#: model of the joint distribution gets right.
+SCORE_FEATURES: tuple[str, ...] = (*FEATURES, "e_need_kwh", "departure_h")
 
 
 def _score_columns(x: np.ndarray) -> np.ndarray:
     e_need = (x[:, _IX["soc_target"]] - x[:, _IX["soc_arrival"]]) * x[:, _IX["e_kwh"]]
-    return np.column_stack([x, e_need])
+    return np.column_stack([x, e_need, x[:, _IX["arrival_h"]] + x[:, _IX["stay_h"]]])
 
 
 def score_samples(x_obs: np.ndarray, x_gen: np.ndarray, weights=(1.0, 1.0, 1.0)) -> dict:
@@ -322,23 +361,26 @@ def _split_by_correlation(x: np.ndarray, names: list[str], tol: float) -> list[l
 
 
 def _fit_variants(
-    x: np.ndarray, orders, folds: int, corr_tol: float, seed: int
+    x: np.ndarray, orders, folds: int, corr_tol: float, seed: int, derive: str | None = None
 ) -> list[VariantModel]:
     """Fit the three variants on x (n, len(FEATURES)) (see :class:`VariantModel`)."""
     from scipy.special import ndtri
 
-    sd = x.std(axis=0)
+    feats = DERIVATIONS[derive]
+    xf = model_columns(x, feats)
+    sd = xf.std(axis=0)
     const = {
-        f: float(x[0, i])
-        for i, f in enumerate(FEATURES)
-        if sd[i] <= 1e-9 * max(1.0, abs(x[0, i]))
+        f: float(xf[0, i])
+        for i, f in enumerate(feats)
+        if sd[i] <= 1e-9 * max(1.0, abs(xf[0, i]))
     }
-    free = [f for f in FEATURES if f not in const]
-    xm = to_model_space(x)
+    free = [f for f in feats if f not in const]
     marg: dict[str, GmmBlock] = {}
     u = np.empty((x.shape[0], len(free)))
     for j, f in enumerate(free):
-        col = xm[:, [_IX[f]]]
+        col = xf[:, [feats.index(f)]]
+        if TRANSFORMS[f] == "log":
+            col = np.log(np.maximum(col, 1e-9))
         order, _ = select_order(col, orders=orders, folds=folds, seed=seed)
         marg[f] = fit_gmm(col, order, seed=seed, features=(f,))
         u[:, j] = ndtri(np.clip(_gmm1_cdf(marg[f], col[:, 0]), 1e-6, 1 - 1e-6))
@@ -354,23 +396,34 @@ def _fit_variants(
             cache[key] = fit_gmm(u[:, cols], order, seed=seed, features=key)
         return cache[key]
 
-    out = [VariantModel("univariate", marg, [], dict(const))]
+    out = [VariantModel("univariate", marg, [], dict(const), feats, derive)]
     if len(free) >= 2:
-        out.append(VariantModel("multivariate", marg, [joint(free)], dict(const)))
+        out.append(VariantModel("multivariate", marg, [joint(free)], dict(const), feats, derive))
         groups = [g for g in _split_by_correlation(u, free, corr_tol) if len(g) >= 2]
-        out.append(VariantModel("mixed", marg, [joint(g) for g in groups], dict(const)))
+        out.append(VariantModel("mixed", marg, [joint(g) for g in groups], dict(const), feats,
+                                derive))
     else:
-        out.append(VariantModel("multivariate", marg, [], dict(const)))
-        out.append(VariantModel("mixed", marg, [], dict(const)))
+        out.append(VariantModel("multivariate", marg, [], dict(const), feats, derive))
+        out.append(VariantModel("mixed", marg, [], dict(const), feats, derive))
     return out
 
 
 def _choose(scores: list[dict]) -> int:
-    """Index of the dominant variant: KS on every feature, then smallest E (step 3)."""
+    """Index of the dominant variant (step 3).
+
+    Among the variants passing KS at 5 % on every scored feature, the smallest E; if none
+    passes them all, the variant whose worst feature is least bad (largest smallest KS
+    p-value), then the smallest E. Counting passed features instead would keep a variant
+    that fails one feature by far (e.g. energy at p = 1e-7) over one that fails two
+    features narrowly.
+    """
 
     def key(i: int):
         s = scores[i]
         e = s["E"] if np.isfinite(s["E"]) else np.inf
-        return (-s["ks_passed"], e)
+        p_min = s["ks_p_min"] if np.isfinite(s["ks_p_min"]) else 0.0
+        if p_min >= 0.05:
+            return (0, 0.0, e)
+        return (1, -p_min, e)
 
     return min(range(len(scores)), key=key)
