@@ -28,6 +28,7 @@ def test_desl_reader(desl):
     assert len(desl.day_counts) == 221 and (desl.day_counts["n_sessions"] >= 1).all()
 
 
+@pytest.mark.slow
 def test_desl_heldout_days_pass_ks_for_arrival_and_energy(desl):
     """Fit on 80 % of the days, KS at 5 % on the other 20 % (split seed 0).
 

@@ -177,6 +177,7 @@ def test_real_scenarios_reproduce_mean_and_lag1(simbench, profile):
         assert abs(d_lag) < LAG1_TOL
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("profile", ["G1-A", "G1-B"])
 def test_real_band_covers_held_out_days(simbench, profile):
     """Leave-one-out: every 4th day of the year is held out of its fit; its 15-min P points

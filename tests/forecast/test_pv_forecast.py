@@ -243,6 +243,7 @@ def test_shipped_model_forecasts_any_date():
     assert dt.date(2016, 6, 16) in m.days
 
 
+@pytest.mark.slow
 def test_analog_band_covers_80pct_of_realized_pv_payerne(data_dir):
     """Leave-one-day-out over the 30 Payerne days; realized PV = our chain on measurements."""
     from evdispatch.controller.forecast.train import pv_loo_evaluation

@@ -21,6 +21,7 @@ def _no_ev(cfg):
     return cfg.model_copy(update={"resources": cfg.resources.model_copy(update={"evcs": []})})
 
 
+@pytest.mark.slow
 def test_train_all_loads_and_pv(data_dir, tmp_path):
     cfg = _no_ev(load_config(ELL))
     rows = T.train_all(cfg, data_dir, tmp_path, progress=False)
@@ -54,6 +55,7 @@ def test_train_without_data_folder_is_a_clear_error(tmp_path, capsys):
     assert "data folder not found" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_forecast_command_writes_csvs_and_plots(tmp_path, capsys):
     out = tmp_path / "fc"
     rc = main(["forecast", "--config", str(ELL), "--date", "2016-06-26", "--out", str(out),
@@ -74,6 +76,7 @@ def test_forecast_command_writes_csvs_and_plots(tmp_path, capsys):
     assert "12 scenarios (2 EV x 2 load x 3 PV)" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_forecast_command_realizations(data_dir, tmp_path):
     out = tmp_path / "fc"
     assert main(["forecast", "--config", str(ELL), "--date", "2016-06-16", "--out", str(out),
