@@ -64,8 +64,6 @@ def test_desl_heldout_ks_passes_on_four_of_five_seeds(data_dir):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured with 1500 sessions per group: departure 2/5, energy 3/5 "
-                   "(arrival 4/5, stay 4/5); the 4-of-5 target is not reached yet", strict=False)
 def test_caltech_heldout_ks_passes_on_four_of_five_seeds(data_dir):
     res = _pass_rates(read_acn_caltech(data_dir / "acn-caltech-sessions", plugs_per_station=2))
     for f in PASSING:
