@@ -20,7 +20,7 @@ from pymodbus.client import AsyncModbusTcpClient
 
 from evdispatch.bus import Bus
 from evdispatch.drivers.base import Driver
-from evdispatch.drivers.bess_modbus.config import REQUIRED, BessModbusDevice
+from evdispatch.drivers.bess_modbus.config import COMMANDS, REQUIRED, BessModbusDevice
 from evdispatch.drivers.config import SiteView
 from evdispatch.drivers.modbus_map import RegisterMap, load_map
 from evdispatch.messages import BessMeasurement, BessSetpoint
