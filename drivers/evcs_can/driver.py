@@ -47,6 +47,7 @@ from evdispatch.drivers.evcs_can.transport import (  # noqa: F401 - re-exported 
     stop_notifier,
     wait_event,
 )
+from evdispatch.drivers.evcs_limits import clamp_plug_limits
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, PlugState
 
 log = logging.getLogger(__name__)
@@ -349,17 +350,7 @@ class EvcsCanDriver(Driver):
 
     def clamp(self, setpoint):
         """Keep the plugs of this station, each limit in [0, plug p_max_kw]; None if none."""
-        limits = {}
-        for plug, value in setpoint.limits_kw.items():
-            if plug not in self._plug_max:
-                log.warning("%s: set-point for unknown plug %r ignored", self.device_id, plug)
-                continue
-            limits[plug] = min(max(float(value), 0.0), self._plug_max[plug])
-        if not limits:
-            return None
-        if limits == dict(setpoint.limits_kw):
-            return setpoint
-        return setpoint.model_copy(update={"limits_kw": limits})
+        return clamp_plug_limits(setpoint, self._plug_max, self.device_id)
 
     async def write(self, setpoint) -> None:
         valid_for_s = (setpoint.valid_until - self.now()).total_seconds()

@@ -62,6 +62,7 @@ from websockets.headers import parse_authorization_basic
 
 from evdispatch.drivers.base import Driver
 from evdispatch.drivers.config import station_of
+from evdispatch.drivers.evcs_limits import clamp_plug_limits
 from evdispatch.drivers.evcs_ocpp16.codec import (
     MEASURANDS,
     STATUS,
@@ -591,17 +592,7 @@ class EvcsOcpp16Driver(Driver):
 
     def clamp(self, setpoint):
         """Keep the plugs of this station, each limit in [0, plug p_max_kw]; None if none."""
-        limits = {}
-        for plug, value in setpoint.limits_kw.items():
-            if plug not in self._plug_max:
-                log.warning("%s: set-point for unknown plug %r ignored", self.device_id, plug)
-                continue
-            limits[plug] = min(max(float(value), 0.0), self._plug_max[plug])
-        if not limits:
-            return None
-        if limits == dict(setpoint.limits_kw):
-            return setpoint
-        return setpoint.model_copy(update={"limits_kw": limits})
+        return clamp_plug_limits(setpoint, self._plug_max, self.device_id)
 
     async def write(self, setpoint) -> None:
         """One TxProfile per plug with a running transaction (the others get theirs when
