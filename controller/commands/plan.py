@@ -271,7 +271,9 @@ def _plan_into(tmp: Path, args, cfg, models, pv_source, note, stages, say) -> No
         figures.write_all(tmp, plan, ev, cfg.tz)
         stages.lap("figures")
     info = run_record(args, cfg, models, scen, plan, ev, seed, note, stages)
-    (tmp / "run.json").write_text(json.dumps(_jsonable(info), indent=2))
+    from evdispatch.controller.serialize import jsonable
+
+    (tmp / "run.json").write_text(json.dumps(jsonable(info), indent=2))
     (tmp / "summary.txt").write_text(summary_text(plan, ev))
 
 
@@ -358,22 +360,6 @@ def write_outputs(out: Path, cfg, scen, plan, ev) -> list[Path]:
         ev.shortfall_by_period().round(4).to_csv(p, index=False)
         paths.append(p)
     return paths
-
-
-def _jsonable(x):
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 def summary_text(plan, ev) -> str:

@@ -22,6 +22,7 @@ from evdispatch.controller.forecast.ev_days import (
 )
 from evdispatch.controller.forecast.ev_variants import VariantModel
 from evdispatch.controller.paths import MODELS_DIR
+from evdispatch.controller.serialize import jsonable
 from evdispatch.errors import DataError
 
 MODEL_KIND = "ev-gmm"
@@ -110,8 +111,8 @@ class EvModel:
             "features": list(FEATURES),
             "day_type_group": dict(self.day_type_group),
             "groups": {k: g.to_dict() for k, g in self.groups.items()},
-            "scores": [_jsonable(s) for s in self.scores],
-            "meta": _jsonable(self.meta),
+            "scores": [jsonable(s) for s in self.scores],
+            "meta": jsonable(self.meta),
         }
 
     @classmethod
@@ -291,22 +292,6 @@ class EvModel:
             scen.append(EvScenario(sessions=list(days[pick]), weight=members.size / len(days)))
         scen.sort(key=lambda s: -s.weight)
         return scen
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating | float):
-        v = float(obj)
-        return v if np.isfinite(v) else None
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj
-
 
 
 def save_ev_models(models: dict[str, EvModel], models_dir=MODELS_DIR) -> list[Path]:
