@@ -211,21 +211,15 @@ async def _latency(n: int, publish_hz: float) -> dict:
     from evdispatch.bus import keys
     from evdispatch.clock import SimClock
     from evdispatch.drivers.pmu_c37118 import PmuDriver
+    from evdispatch.drivers.pmu_c37118.config import PmuDevice
     from evdispatch.messages import PmuMeasurement
     from evdispatch.sim_devices.pmu import PmuSimulator
 
     prefix = f"bench{uuid.uuid4().hex[:8]}"
     port = free_port()
     observer, drv_bus = zenoh_peers(prefix)
-    dev = {
-        "id": "PMU-BENCH",
-        "host": "127.0.0.1",
-        "port": port,
-        "idcode": 7,
-        "bus": "B01",
-        "publish_hz": publish_hz,
-        "timeout_s": 1.0,
-    }
+    dev = PmuDevice(id="PMU-BENCH", driver="pmu_c37118", host="127.0.0.1", port=port,
+                    idcode=7, bus="B01", publish_hz=publish_hz, timeout_s=1.0)
     sim = PmuSimulator(dev, SimClock(), kv=20.0)
     lock = threading.Lock()
     state = {"marker": None, "t0": 0.0, "done": threading.Event(), "lat": []}

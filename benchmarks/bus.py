@@ -105,7 +105,7 @@ def _sibling(name: str):
     return module
 
 
-def print_table(rows: list[dict]) -> None:
+def print_table(rows: list[dict], markdown: str | None = None, command: str = "") -> None:
     head = ("protocol", "path", "n", "median ms", "p99 ms", "max ms", "target")
     table = [head]
     for r in rows:
@@ -132,6 +132,14 @@ def print_table(rows: list[dict]) -> None:
     widths = [max(len(row[i]) for row in table) for i in range(len(head))]
     for row in table:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+    if markdown:
+        from benchmarks._markdown import write_table
+
+        write_table(markdown, "Bus latency on loopback", command, list(head),
+                    [list(r) for r in table[1:]],
+                    ["Modbus, CAN and OCPP: a set-point put on the bus until the device "
+                     "holds it; PMU: a phasor change at the simulator until the driver's "
+                     "measurement on the bus."])
 
 
 def main(argv=None) -> int:
@@ -139,6 +147,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=1000, help="round trips per path (Modbus)")
     ap.add_argument("--quick", action="store_true", help="fewer round trips everywhere")
     ap.add_argument("--poll-s", type=float, default=0.01, help="Modbus driver poll period [s]")
+    ap.add_argument("--markdown", metavar="FILE", help="also write the latency table as "
+                    "markdown (e.g. docs/benchmarks/bus.md)")
     args = ap.parse_args(argv)
     n = 100 if args.quick else args.n
     latency = asyncio.run(modbus(n, args.poll_s))
@@ -159,7 +169,8 @@ def main(argv=None) -> int:
             for r in other:
                 print(f"{label}: " + ", ".join(f"{k}={v}" for k, v in r.items()))
     print()
-    print_table(latency)
+    print_table(latency, args.markdown,
+                "python -m benchmarks.bus" + (" --quick" if args.quick else ""))
     bad = [
         r
         for r in latency
