@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "driver": ("driver", "run one device driver as its own process"),
     "monitor": ("monitor", "print live measurements and health from the bus"),
     "run": ("run", "run the edge controller daemon (drivers, plan, 30-s MPC, store, systemd)"),
+    "hil": ("hil", "closed-loop day: simulators, drivers and the controller in lock-step"),
 }
 
 EXIT_OK, EXIT_NO_RESULT, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130

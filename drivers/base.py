@@ -30,7 +30,7 @@ import asyncio
 import datetime as dt
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import ClassVar
 
@@ -76,6 +76,10 @@ class Driver(abc.ABC):
         Clock returning aware UTC datetimes (default: the system clock). Validity of
         set-points and message ``ts`` use it; a ``SimClock.now`` makes a driver follow an
         accelerated simulation.
+    sleep : callable, optional
+        ``await sleep(s)`` of the same clock (e.g. ``SimClock.sleep``): polls then follow
+        its time grid, so a lock-step run (manual clock) reads once per clock advance.
+        Default: poll on the event loop's monotonic time.
     backoff_initial_s, backoff_max_s : float, optional
         First reconnect delay (default ``poll_s``) and its cap (default 10 s) [s].
     health_period_s : float
@@ -107,6 +111,7 @@ class Driver(abc.ABC):
         backoff_initial_s: float | None = None,
         backoff_max_s: float = 10.0,
         health_period_s: float = 1.0,
+        sleep: Callable[[float], Awaitable[None]] | None = None,
     ):
         self.device_cfg = device_cfg
         self.site_cfg = site_cfg
@@ -119,6 +124,7 @@ class Driver(abc.ABC):
         self.backoff_initial_s = float(backoff_initial_s or self.poll_s)
         self.backoff_max_s = max(float(backoff_max_s), self.backoff_initial_s)
         self.health_period_s = float(health_period_s)
+        self.sleep = sleep
         self.meas_key = keys.meas(self.prefix, self.device_id)
         self.cmd_key = keys.cmd(self.prefix, self.device_id)
         self.health_key = keys.health(self.prefix, self.device_id)
@@ -201,6 +207,9 @@ class Driver(abc.ABC):
             next_tick = loop.time()
             while not self._stop.is_set():
                 await self._cycle()
+                if self.sleep is not None:  # a simulation clock: poll on its time grid
+                    await self._sleep_or_stop(self.poll_s - self.now().timestamp() % self.poll_s)
+                    continue
                 next_tick += self.poll_s
                 now = loop.time()
                 if next_tick < now:  # the cycle overran: skip the missed ticks
@@ -220,6 +229,16 @@ class Driver(abc.ABC):
             await self._disconnect()
             self.status, self.detail = "down", "stopped"
             self._publish_health(force=True)
+
+    async def _sleep_or_stop(self, delay_s: float) -> None:
+        sleeper = asyncio.ensure_future(self.sleep(delay_s))
+        stopper = asyncio.ensure_future(self._stop.wait())
+        try:
+            await asyncio.wait({sleeper, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in (sleeper, stopper):
+                t.cancel()
+            await asyncio.gather(sleeper, stopper, return_exceptions=True)
 
     async def _cycle(self) -> None:
         mono = time.monotonic()

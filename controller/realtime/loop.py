@@ -200,6 +200,11 @@ class MeasurementCache:
         if self.on_measurement is not None:
             self.on_measurement(msg)
 
+    def latest_ts(self) -> dict[str, dt.datetime]:
+        """The ``ts`` of each device's newest measurement (a lock-step run waits on it)."""
+        with self._lock:
+            return {dev: item[0].ts for dev, item in self._latest.items()}
+
     def snapshot(self, stale_after_s: float) -> Snapshot:
         """Freeze the fresh, valid measurements of every configured device."""
         now = self.now()

@@ -1,0 +1,143 @@
+"""``report.md`` and the PNG plots of an ``evdispatch hil`` run (local clock time, zone named)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.dates as mdates  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from evdispatch.controller.commands._hil_run import slot_means  # noqa: E402
+
+COLORS = {"no_control": "tab:gray", "bess": "tab:blue", "bess_evcs": "tab:green"}
+KEYS = ("mae_kw", "rmse_kw", "max_abs_kw", "energy_error_kwh", "v_min_pu", "v_max_pu",
+        "max_loading_pct", "solve_ms_p50", "solve_ms_p99")
+
+
+def _fmt(x) -> str:
+    return "n/a" if x is None else f"{x:.3f}" if abs(x) < 10 else f"{x:.1f}"
+
+
+def _time_axis(ax, tz) -> None:
+    ax.xaxis.set_major_formatter(mdates.DateFormatter("%H:%M", tz=tz))
+    ax.set_xlabel(f"local time ({tz})")
+    ax.grid(alpha=0.3)
+
+
+def write(out, cfg, plan, traces, report, meta) -> None:
+    """Write report.md and the plots into ``out``."""
+    tz = cfg.tz
+    # GCP power against the plan
+    fig, ax = plt.subplots(figsize=(11, 4.5))
+    t0 = pd.Timestamp(plan.t0)
+    tp = [t0 + pd.Timedelta(seconds=k * plan.dt_s) for k in range(len(plan.p_dp_kw) + 1)]
+    t_lo, t_hi = min(tr.t[0] for tr in traces.values()), max(tr.t[-1] for tr in traces.values())
+    ax.step(tp, [*plan.p_dp_kw, plan.p_dp_kw[-1]], where="post", color="k", lw=1.6,
+            label="dispatch plan (5-min)")
+    for case, tr in traces.items():
+        starts, meas, _ = slot_means(tr, plan)
+        ax.step(list(starts) + [starts[-1] + pd.Timedelta(seconds=plan.dt_s)] if len(starts)
+                else [], [*meas, meas[-1]] if len(meas) else [], where="post",
+                color=COLORS[case], lw=1.0, label=f"GCP 5-min mean, {case}")
+    ax.set_xlim(t_lo, t_hi)
+    ax.set_ylabel("GCP active power, import > 0 [kW]")
+    ax.set_title(f"{meta['site']} {meta['day']}: GCP power against the plan")
+    _time_axis(ax, tz)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(out / "gcp_vs_plan.png", dpi=110)
+    plt.close(fig)
+    # tracking error per slot
+    fig, ax = plt.subplots(figsize=(11, 4))
+    for case, tr in traces.items():
+        starts, meas, ref = slot_means(tr, plan)
+        ax.plot(starts, meas - ref, ".-", ms=3, lw=0.8, color=COLORS[case],
+                label=f"{case} (MAE {_fmt(report[case]['mae_kw'])} kW)")
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_ylabel("5-min mean GCP power - plan [kW]")
+    ax.set_title("Tracking error of the plan's 5-min energy (as mean power)")
+    _time_axis(ax, tz)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "tracking_error.png", dpi=110)
+    plt.close(fig)
+    # BESS SoC
+    fig, ax = plt.subplots(figsize=(11, 4))
+    for case, tr in traces.items():
+        for i, (bid, soc) in enumerate(sorted(tr.soc.items())):
+            ax.plot(tr.t, soc, color=COLORS[case], ls=("-", "--", ":")[i % 3], lw=1.0,
+                    label=f"{bid}, {case}")
+    for b in cfg.resources.bess:
+        ax.axhline(b.soc_min, color="r", lw=0.5, ls=":")
+        ax.axhline(b.soc_max, color="r", lw=0.5, ls=":")
+    ax.set_ylabel("BESS state of charge [-]")
+    ax.set_title("BESS SoC (red dotted: SoC window)")
+    _time_axis(ax, tz)
+    ax.legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    fig.savefig(out / "bess_soc.png", dpi=110)
+    plt.close(fig)
+    # EV SoC at departure against target
+    fig, ax = plt.subplots(figsize=(7, 6))
+    for case, tr in traces.items():
+        if not tr.evs:
+            continue
+        tgt = np.array([e["soc_target"] for e in tr.evs])
+        dep = np.array([e["soc_departure"] for e in tr.evs])
+        ok = np.array([e["long_enough"] for e in tr.evs])
+        ax.scatter(tgt[ok], dep[ok], color=COLORS[case], s=22, label=f"{case}")
+        ax.scatter(tgt[~ok], dep[~ok], facecolors="none", edgecolors=COLORS[case], s=22,
+                   label=f"{case} (short stay)")
+    ax.plot([0, 1], [0, 1], "k", lw=0.8)
+    ax.plot([0, 1], [-0.05, 0.95], "k:", lw=0.8, label="target - 5 pp")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("EV target SoC [-]")
+    ax.set_ylabel("EV SoC at departure [-]")
+    ax.set_title("Departed EVs: SoC at departure against target")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "ev_soc_departure.png", dpi=110)
+    plt.close(fig)
+    # solver times
+    fig, ax = plt.subplots(figsize=(8, 4))
+    data = {c: tr.solve_ms for c, tr in traces.items() if tr.solve_ms}
+    for case, ms in data.items():
+        ax.hist(ms, bins=40, alpha=0.6, color=COLORS[case], label=f"{case} (p50 "
+                f"{np.percentile(ms, 50):.0f} ms, p99 {np.percentile(ms, 99):.0f} ms)")
+    ax.set_xlabel("cycle solve time (estimate + forecast + MPC), wall clock [ms]")
+    ax.set_ylabel("cycles")
+    ax.set_title("Controller solve time per 30-s cycle")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "solve_ms.png", dpi=110)
+    plt.close(fig)
+    # report.md
+    lines = [f"# HIL run: {meta['site']}, {meta['day']}", "",
+             f"Local start {meta['start_local']}, {meta['hours']} h, lock-step "
+             f"(plant step {meta['step_s']} s, controller period {meta['period_s']} s). "
+             f"EV sessions replayed: "
+             + "; ".join(f"{k}: {v} ({meta['ev_sessions'][k]} sessions)"
+                         for k, v in meta["ev_replay"].items()) + ".", "",
+             "| case | " + " | ".join(KEYS) + " | EVs departed | EVs missing target > 5 pp "
+             "(long stays) |",
+             "|---" * (len(KEYS) + 3) + "|"]
+    for case, r in report.items():
+        miss = [m for m in r["ev_long_enough_miss_pp"] if m > 5]
+        lines.append(f"| {case} | " + " | ".join(_fmt(r[k]) for k in KEYS)
+                     + f" | {len(r['ev_target_miss_pp'])} | {len(miss)} of "
+                     f"{len(r['ev_long_enough_miss_pp'])} |")
+    if "no_control" in report and "bess_evcs" in report and report["no_control"]["mae_kw"]:
+        ratio = report["bess_evcs"]["mae_kw"] / report["no_control"]["mae_kw"]
+        lines += ["", f"Tracking MAE with BESS + EVCS = {100 * ratio:.1f} % of the "
+                  "uncontrolled MAE."]
+    lines += ["", "Tracking: 5-min mean GCP power of the plant against the plan's slot power "
+              "(energy error = sum of |slot energy error|). Voltages and loading: plant truth "
+              "at every step. Plots: gcp_vs_plan.png, tracking_error.png, bess_soc.png, "
+              "ev_soc_departure.png, solve_ms.png."]
+    (out / "report.md").write_text("\n".join(lines) + "\n")

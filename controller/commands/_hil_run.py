@@ -1,0 +1,496 @@
+"""Closed-loop hardware-in-the-loop runs of ``evdispatch hil`` (a composition root).
+
+It wires the site twin (every simulator and the plant, :mod:`evdispatch.sim_devices.site`),
+the drivers and the controller daemon together, which only a composition root may do: the
+controller never imports drivers or simulators. Everything runs in one process and one
+asyncio loop, but through the real interfaces: Modbus TCP, CAN over socketcand and
+C37.118 on loopback sockets, and two zenoh peers (the drivers' and the controller's) on a
+loopback endpoint.
+
+One manual :class:`~evdispatch.clock.SimClock` drives every part (lock-step): the plant
+steps ``step_s`` at a time; the drivers poll on the clock's grid; after each step the run
+waits until the controller's cache holds every device's measurement of that instant; at a
+cycle boundary the daemon's cycle runs, and the clock moves on only once its set-points
+have reached the simulated devices. Results therefore do not depend on machine load.
+The PMU and charger readings a driver takes right after a step carry the frames sent just
+before it, so those measurements lag the plant by at most one step.
+
+Realizations the forecasts never saw: load and PV of day D from the data
+(:func:`~evdispatch.sim_devices.site.day_profiles`); EV sessions replayed from a held-out
+day of each station's history (:func:`replay_day`), with EV models refitted without that
+day, and the plan of D made with them before the run (as the evening before).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import datetime as dt
+import json
+import logging
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evdispatch import drivers
+from evdispatch.bus import Bus, joining_config
+from evdispatch.clock import SimClock
+from evdispatch.controller.daemon import Daemon, plan_from_outputs
+from evdispatch.controller.forecast.ev import fit_ev_model, save_ev_models
+from evdispatch.controller.forecast.ev_data import day_type, read_history
+from evdispatch.controller.realtime.loop import mpc_controller
+from evdispatch.controller.store import Store
+from evdispatch.errors import DataError, EvDispatchError
+from evdispatch.messages import PlanMessage
+from evdispatch.sim_devices.evcs import SimSession
+from evdispatch.sim_devices.site import SiteTwin, day_profiles
+
+log = logging.getLogger(__name__)
+
+CASES = ("no_control", "bess", "bess_evcs")
+
+#: An EV counts as "stayed long enough" when its stay could deliver its energy at 1.5x the
+#: time its own maximum power needs (and at least 1 h) [-].
+STAY_MARGIN = 1.5
+
+#: Longest wall-clock wait for one lock-step barrier before the run goes on regardless [s].
+BARRIER_TIMEOUT_S = 5.0
+
+
+# --------------------------------------------------------------------------- realizations
+
+
+def replay_day(sessions: pd.DataFrame, day: dt.date) -> dt.date:
+    """The held-out day of a station history replayed on ``day``.
+
+    Among the history's days of ``day``'s day type (other than ``day`` itself), the one
+    whose session count is closest to that day type's median (ties: the latest), so the
+    replay is a typical day of its kind rather than an extreme one.
+    """
+    counts = sessions.groupby("day").size()
+    kind = day_type(day)
+    counts = counts[[day_type(d) == kind and d != day for d in counts.index]]
+    if counts.empty:
+        raise DataError(f"no {kind} day in the EV history to replay on {day}")
+    med = float(np.median(counts.to_numpy()))
+    best = min(counts.index, key=lambda d: (abs(counts[d] - med), -d.toordinal()))
+    return best
+
+
+def replay_sessions(sessions: pd.DataFrame, src: dt.date, day: dt.date, tz) -> list[SimSession]:
+    """The sessions of history day ``src`` placed on local ``day`` (same local clock time of
+    arrival in the history's zone, same stay, energy, SoCs and power)."""
+    out = []
+    midnight = pd.Timestamp(day).tz_localize(tz)
+    for r in sessions[sessions["day"] == src].itertuples():
+        arrival = (midnight + pd.Timedelta(hours=float(r.arrival_h))).to_pydatetime()
+        out.append(SimSession(arrival=arrival.astimezone(dt.UTC),
+                              departure=(arrival + dt.timedelta(hours=float(r.stay_h)))
+                              .astimezone(dt.UTC),
+                              e_kwh=float(r.e_kwh), soc_arrival=float(r.soc_arrival),
+                              soc_target=float(r.soc_target), p_max_kw=float(r.p_max_kw)))
+    return out
+
+
+@dataclasses.dataclass
+class Realization:
+    """What day D brings: profiles, EV sessions per station, and where they came from."""
+
+    profiles: object
+    sessions: dict[str, list[SimSession]]
+    replayed: dict[str, str]  # station -> "<history> <day>"
+    models_dir: Path
+
+
+def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print) -> Realization:
+    """Realizations of ``day`` and EV models refitted without the replayed days.
+
+    The EV models are refitted (seed 0, as ``evdispatch train``) on each history minus its
+    replayed day, into ``out/models`` beside copies of the load and PV models, so the plan
+    of ``day`` is made by models that never saw the sessions the chargers will meet.
+    """
+    profiles = day_profiles(cfg, day, data_dir=data_dir)
+    if profiles is None:
+        raise DataError(f"no load/PV data for {day} under {data_dir}")
+    models_dir = out / "models"
+    models_dir.mkdir(parents=True, exist_ok=True)
+    for f in Path(cfg.models_dir).glob("*.json"):
+        if not f.name.startswith("ev-"):
+            shutil.copy2(f, models_dir / f.name)
+    sessions, replayed, models = {}, {}, {}
+    histories = {}
+    for st in cfg.resources.evcs:
+        if not st.history:
+            continue
+        key = (st.history, int(st.max_active_plugs))
+        if key not in histories:
+            histories[key] = read_history(st.history, data_dir, int(st.max_active_plugs))
+        hist = histories[key]
+        src = replay_day(hist.sessions, day)
+        sessions[st.id] = replay_sessions(hist.sessions, src, day, cfg.tz)
+        replayed[st.id] = f"{st.history} {src}"
+        progress(f"{st.id}: replaying {len(sessions[st.id])} sessions of {st.history} "
+                 f"{src}; refitting its EV model without that day")
+        models[st.id] = fit_ev_model(hist.subset([d for d in hist.days if d != src]), st.id,
+                                     seed=0)
+    save_ev_models(models, models_dir)
+    return Realization(profiles, sessions, replayed, models_dir)
+
+
+def make_plan(config_path: Path, cfg, day: dt.date, models_dir: Path, out: Path) -> PlanMessage:
+    """``evdispatch plan`` of ``day`` with ``models_dir`` in a child process (reused when
+    ``out/plan.csv`` exists)."""
+    if not (out / "plan.csv").exists():
+        proc = subprocess.run(
+            [sys.executable, "-m", "evdispatch", "plan", "--config", str(config_path),
+             "--date", day.isoformat(), "--models", str(models_dir), "--out", str(out),
+             "--no-evaluate", "--no-figures", "--quiet"],
+            capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            tail = " | ".join(proc.stderr.strip().splitlines()[-3:])
+            raise EvDispatchError(f"planner exited {proc.returncode}: {tail}")
+    return plan_from_outputs(out, cfg, day)
+
+
+# --------------------------------------------------------------------------- wiring
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback_config(cfg):
+    """``cfg`` with every device and the bus on free loopback ports (a HIL run must not
+    collide with a simulator or controller already running on this host)."""
+    can_ports: dict[int, int] = {}
+    devs = []
+    for d in cfg.devices:
+        if d.driver == "evcs_can" and d.interface == "socketcand":
+            port = can_ports.setdefault(int(d.port), _free_port())
+        else:
+            port = _free_port()
+        devs.append(d.model_copy(update={"port": port, "host": "127.0.0.1"}))
+    z = cfg.bus.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{_free_port()}"],
+                                         "multicast": False})
+    rt = cfg.realtime.model_copy(update={"drivers": "attach"})
+    new = cfg.model_copy(update={"devices": devs, "bus": cfg.bus.model_copy(
+        update={"zenoh": z}), "realtime": rt})
+    new._path = cfg.path
+    return new
+
+
+class LockstepGate:
+    """The daemon's view of the one clock: ``now()`` is the clock's; ``sleep`` returns only
+    when the run releases the instant (its measurements are in), not when the clock passes
+    it, so a cycle never runs on data of the previous step."""
+
+    def __init__(self, clock: SimClock):
+        self.clock = clock
+        self._waiters: list[tuple[float, asyncio.Future]] = []
+
+    def now(self) -> dt.datetime:
+        return self.clock.now()
+
+    async def sleep(self, seconds: float) -> None:
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append((self.clock.elapsed_s() + max(0.0, seconds), fut))
+        await fut
+
+    def release(self) -> int:
+        """Wake every sleeper whose instant has come; returns how many."""
+        now = self.clock.elapsed_s() + 1e-9
+        due = [w for w in self._waiters if w[0] <= now]
+        self._waiters = [w for w in self._waiters if w[0] > now]
+        for _, fut in due:
+            if not fut.done():
+                fut.set_result(None)
+        return len(due)
+
+
+# --------------------------------------------------------------------------- one case
+
+
+@dataclasses.dataclass
+class CaseTrace:
+    """Everything recorded of one case (plant truth, EVs, solver)."""
+
+    name: str
+    t: list = dataclasses.field(default_factory=list)
+    p_gcp_kw: list = dataclasses.field(default_factory=list)
+    v_min_pu: list = dataclasses.field(default_factory=list)
+    v_max_pu: list = dataclasses.field(default_factory=list)
+    loading_pct: list = dataclasses.field(default_factory=list)
+    soc: dict = dataclasses.field(default_factory=dict)  # BESS id -> list
+    evs: list = dataclasses.field(default_factory=list)  # one dict per departed EV
+    solve_ms: list = dataclasses.field(default_factory=list)
+    fallbacks: int = 0
+    cycles: int = 0
+    barrier_timeouts: int = 0
+    wall_s: float = 0.0
+
+
+def _record_departures(twin: SiteTwin, t_next: dt.datetime, trace: CaseTrace) -> None:
+    for sid, sim in twin.evcs.items():
+        for p in sim.plugs:
+            s = p.session
+            if s is not None and t_next >= s.departure:
+                stay_h = (s.departure - p.connected_at).total_seconds() / 3600.0
+                need_h = (s.soc_target - s.soc_arrival) * s.e_kwh / max(
+                    min(s.p_max_kw, p.p_max_kw), 1e-6)
+                trace.evs.append({
+                    "station": sid, "plug": p.plug_id,
+                    "arrival": p.connected_at.isoformat(), "departure": s.departure.isoformat(),
+                    "soc_arrival": s.soc_arrival, "soc_target": s.soc_target,
+                    "soc_departure": float(p.soc),
+                    "miss_pp": 100.0 * max(0.0, s.soc_target - float(p.soc)),
+                    "long_enough": bool(stay_h >= max(1.0, STAY_MARGIN * need_h)),
+                })
+
+
+def _sample(twin: SiteTwin, trace: CaseTrace, ampacity_a: np.ndarray) -> None:
+    st = twin.plant.state
+    v = np.abs(st.v)
+    trace.t.append(st.t)
+    trace.p_gcp_kw.append(float(st.p_gcp_kw))
+    trace.v_min_pu.append(float(v.min()))
+    trace.v_max_pu.append(float(v.max()))
+    trace.loading_pct.append(float(np.max(np.asarray(st.i_a) / ampacity_a) * 100.0))
+    for bid, sim in twin.bess.items():
+        trace.soc.setdefault(bid, []).append(float(sim.soc))
+
+
+async def _until(cond, timeout_s: float = BARRIER_TIMEOUT_S) -> bool:
+    """Yield to the loop until ``cond()``; False after ``timeout_s`` of wall time."""
+    t_end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > t_end:
+            return False
+        await asyncio.sleep(0.001)
+    return True
+
+
+async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
+                   t0: dt.datetime, t1: dt.datetime, db_path: Path, *, step_s: float = 5.0,
+                   progress=None) -> CaseTrace:
+    """Run one case from ``t0`` to ``t1`` in lock-step and return its trace.
+
+    ``no_control``: the devices only (BESS idle, chargers at their plug rating);
+    ``bess``: the daemon with the MPC, the charger drivers not started (the MPC sees the
+    EVs only in the GCP power, and the chargers run at their default); ``bess_evcs``: the
+    daemon controls both.
+    """
+    if case not in CASES:
+        raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
+    cfg = loopback_config(cfg)
+    period_s = float(cfg.realtime.period_s)
+    if period_s % step_s:
+        raise ValueError(f"step_s={step_s} must divide realtime.period_s={period_s}")
+    clock = SimClock(speed=None, start=t0)
+    twin = SiteTwin(cfg, clock, real.profiles, real.sessions)
+    trace = CaseTrace(case)
+    from evdispatch.controller.grid.network import build_network
+
+    ampacity = np.asarray(build_network(cfg).ampacity_a, dtype=float)
+    n_steps = int(round((t1 - t0).total_seconds() / step_s))
+    wall0 = time.perf_counter()
+    await twin.start()
+    bus_ctl = bus_drv = None
+    tasks: list[asyncio.Task] = []
+    drvs = []
+    daemon = None
+    try:
+        _sample(twin, trace, ampacity)
+        if case != "no_control":
+            bus_ctl = Bus.open(cfg.bus)
+            bus_drv = Bus.open(joining_config(cfg.bus))
+            devices = [d for d in cfg.devices if case == "bess_evcs" or d.driver != "evcs_can"]
+            for dev in devices:
+                drv = drivers.create(dev, bus_drv, site_cfg=cfg, now=clock.now,
+                                     sleep=clock.sleep)
+                drvs.append(drv)
+                tasks.append(asyncio.create_task(drv.run(), name=f"hil-{dev.id}"))
+            if plan is not None:
+                store = Store(db_path, cfg.realtime.retention_days, now=clock.now)
+                store.put_plan(plan)
+                store.close()
+            gate = LockstepGate(clock)
+            cycle_done = asyncio.Event()
+            last: dict = {}
+
+            async def on_cycle(res):
+                last["res"] = res
+                cycle_done.set()
+
+            daemon = Daemon(cfg, gate, db_path, compute_plans=False,
+                            controller_factory=mpc_controller, solve_timeout_s=None,
+                            on_cycle=on_cycle, bus=bus_ctl)
+            tasks.append(asyncio.create_task(daemon.run(), name="hil-daemon"))
+            want = {d.id for d in devices}
+
+            def fresh() -> bool:
+                if daemon.cycle is None:
+                    return False
+                seen = daemon.cycle.cache.latest_ts()
+                now = clock.now()
+                return all(d in seen and seen[d] >= now for d in want)
+
+            if not await _until(fresh, 30.0):  # first connections take longer
+                trace.barrier_timeouts += 1
+        for k in range(n_steps):
+            _record_departures(twin, clock.now() + dt.timedelta(seconds=step_s), trace)
+            twin.advance(step_s)
+            _sample(twin, trace, ampacity)
+            if progress is not None and k % int(3600 / step_s) == 0:
+                progress(f"{case}: {clock.now().astimezone(cfg.tz):%H:%M}, "
+                         f"{time.perf_counter() - wall0:.0f} s")
+            if daemon is None:
+                continue
+            if not await _until(fresh):
+                trace.barrier_timeouts += 1
+            cycle_done.clear()
+            bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
+            ev_marks = {e: sim.counters["limits_received"] + sim.counters["limits_cleared"]
+                        for e, sim in twin.evcs.items()}
+            if gate.release() == 0:  # not a cycle boundary: the daemon still sleeps
+                continue
+            if not await _until(cycle_done.is_set, 120.0):
+                trace.barrier_timeouts += 1
+                continue
+            res = last["res"]
+            trace.cycles += 1
+            trace.fallbacks += res.fallback_reason is not None
+            if res.fallback_reason is None:
+                trace.solve_ms.append(1e3 * float(res.solve_s))
+            await _delivered(res, twin, bess_marks, ev_marks, trace)
+    finally:
+        if daemon is not None:
+            daemon.stop_event.set()
+            gate.release()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.shield(tasks[-1]), 8.0)
+        for drv in drvs:
+            drv.stop()
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        for b in (bus_drv, bus_ctl):
+            if b is not None:
+                with contextlib.suppress(Exception):
+                    b.close()
+        await twin.stop()
+    trace.wall_s = time.perf_counter() - wall0
+    return trace
+
+
+async def _delivered(res, twin: SiteTwin, bess_marks, ev_marks, trace: CaseTrace) -> None:
+    """Wait until the cycle's set-points have reached the simulated devices."""
+    from evdispatch.messages import BessSetpoint, EvcsSetpoint
+
+    def done() -> bool:
+        for sp in res.setpoints:
+            if isinstance(sp, BessSetpoint) and sp.device in twin.bess:
+                if twin.bess[sp.device].setpoint_at == bess_marks[sp.device]:
+                    return False
+            elif isinstance(sp, EvcsSetpoint) and sp.device in twin.evcs:
+                sim = twin.evcs[sp.device]
+                got = sim.counters["limits_received"] + sim.counters["limits_cleared"]
+                if got - ev_marks[sp.device] < len(sp.limits_kw):
+                    return False
+        return True
+
+    if not await _until(done):
+        trace.barrier_timeouts += 1
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def slot_means(trace: CaseTrace, plan: PlanMessage) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean GCP power of each plan slot fully covered by the trace and the plan's power
+    there: (slot start times, measured [kW], plan [kW])."""
+    t = pd.DatetimeIndex(trace.t)
+    p = np.asarray(trace.p_gcp_kw)
+    # Each sample ends a step: it holds over the step before it (the plant's own step).
+    s = pd.Series(p[1:], index=t[1:])
+    t0 = pd.Timestamp(plan.t0)
+    slot = ((s.index - t0).total_seconds() - 1e-6) // plan.dt_s
+    g = s.groupby(slot.astype(int))
+    n_full = int(round(plan.dt_s / max((t[1] - t[0]).total_seconds(), 1e-9)))
+    means = g.mean()[g.size() == n_full]
+    idx = means.index.to_numpy()
+    idx = idx[(idx >= 0) & (idx < len(plan.p_dp_kw))]
+    starts = np.array([t0 + pd.Timedelta(seconds=float(k * plan.dt_s)) for k in idx])
+    return starts, means.loc[idx].to_numpy(), np.asarray(plan.p_dp_kw)[idx]
+
+
+def case_report(trace: CaseTrace, plan: PlanMessage) -> dict:
+    """The ``report.json`` object of one case."""
+    _, meas, ref = slot_means(trace, plan)
+    err = meas - ref
+    solve = np.asarray(trace.solve_ms, dtype=float)
+    return {
+        "mae_kw": float(np.mean(np.abs(err))) if err.size else None,
+        "rmse_kw": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
+        "max_abs_kw": float(np.max(np.abs(err))) if err.size else None,
+        "energy_error_kwh": float(np.sum(np.abs(err)) * plan.dt_s / 3600.0),
+        "ev_target_miss_pp": [round(e["miss_pp"], 3) for e in trace.evs],
+        "v_min_pu": float(min(trace.v_min_pu)),
+        "v_max_pu": float(max(trace.v_max_pu)),
+        "max_loading_pct": float(max(trace.loading_pct)),
+        "solve_ms_p50": float(np.percentile(solve, 50)) if solve.size else None,
+        "solve_ms_p99": float(np.percentile(solve, 99)) if solve.size else None,
+        "slots": int(err.size),
+        "cycles": trace.cycles,
+        "fallbacks": trace.fallbacks,
+        "barrier_timeouts": trace.barrier_timeouts,
+        "ev_long_enough_miss_pp": [round(e["miss_pp"], 3) for e in trace.evs
+                                   if e["long_enough"]],
+        "wall_s": round(trace.wall_s, 1),
+    }
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
+            cases=CASES, start: dt.time = dt.time(0, 0), hours: float = 24.0,
+            step_s: float = 5.0, progress=print) -> dict:
+    """Prepare day ``day``, run ``cases`` over ``hours`` from local ``start`` and write
+    ``report.json``, ``report.md``, ``traces.json`` and the PNG plots into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    real = prepare(cfg, day, out, data_dir, progress)
+    progress(f"planning {day} with the refitted models (child process)")
+    plan = make_plan(config_path, cfg, day, real.models_dir, out / "plan")
+    t0 = dt.datetime.combine(day, start, tzinfo=cfg.tz).astimezone(dt.UTC)
+    t1 = t0 + dt.timedelta(hours=hours)
+    traces = {}
+    for case in cases:
+        db = out / f"{case}.db"
+        for f in out.glob(f"{case}.db*"):
+            f.unlink()
+        traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1, db,
+                                            step_s=step_s, progress=progress))
+        progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+    report = {case: case_report(tr, plan) for case, tr in traces.items()}
+    meta = {"site": cfg.site.id, "day": day.isoformat(), "timezone": str(cfg.tz),
+            "start_local": t0.astimezone(cfg.tz).isoformat(), "hours": hours,
+            "step_s": step_s, "period_s": cfg.realtime.period_s,
+            "ev_replay": real.replayed,
+            "ev_sessions": {k: len(v) for k, v in real.sessions.items()}}
+    (out / "report.json").write_text(json.dumps({**report, "meta": meta}, indent=1))
+    (out / "traces.json").write_text(json.dumps(
+        {c: {"t": [x.isoformat() for x in tr.t], "p_gcp_kw": tr.p_gcp_kw, "soc": tr.soc,
+             "evs": tr.evs, "solve_ms": tr.solve_ms} for c, tr in traces.items()}))
+    from evdispatch.controller.commands import _hil_report
+
+    _hil_report.write(out, cfg, plan, traces, report, meta)
+    return report

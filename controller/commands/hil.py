@@ -1,0 +1,75 @@
+"""``evdispatch hil``: a closed-loop day of the controller against the simulated site.
+
+Argument parsing and file output only; the run is wired in
+:mod:`evdispatch.controller.commands._hil_run` (a composition root: simulators, drivers and
+the daemon in lock-step on one simulated clock).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+from pathlib import Path
+
+
+def _date(text: str) -> dt.date:
+    try:
+        return dt.date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a date YYYY-MM-DD: {text!r}") from None
+
+
+def _hhmm(text: str) -> dt.time:
+    try:
+        return dt.time.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a local time HH:MM: {text!r}") from None
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "hil", help="closed-loop day: simulators, drivers and the controller in lock-step",
+        description="Run local day D of the site against its simulators with the plan made "
+        "before the day, load/PV of D from the data and EV sessions replayed from a held-out "
+        "day, for the cases no_control, bess and bess_evcs; write report.json, report.md "
+        "and PNG plots.")
+    parser.add_argument("--config", required=True, help="site configuration YAML")
+    parser.add_argument("--date", required=True, type=_date, help="local day YYYY-MM-DD")
+    parser.add_argument("--speed", default="max",
+                        help="'max' (lock-step, the only mode implemented) or a number")
+    parser.add_argument("--cases", default="no_control,bess,bess_evcs",
+                        help="comma-separated cases (default all three)")
+    parser.add_argument("--start", type=_hhmm, default=dt.time(0, 0),
+                        help="local start time HH:MM (default 00:00)")
+    parser.add_argument("--hours", type=float, default=24.0, help="duration [h] (default 24)")
+    parser.add_argument("--step-s", type=float, default=5.0,
+                        help="plant step [s simulated], divides realtime.period_s (default 5)")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args) -> int:
+    from evdispatch.controller.commands._hil_run import CASES, run_hil
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.paths import data_dir
+    from evdispatch.errors import ConfigError
+
+    cfg = load_config(args.config)
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    bad = [c for c in cases if c not in CASES]
+    if bad or not cases:
+        raise ConfigError([f"--cases: unknown {bad or 'none given'}; expected some of "
+                           f"{','.join(CASES)}"])
+    if args.speed != "max":
+        raise ConfigError([f"--speed {args.speed}: only 'max' (lock-step) is implemented"])
+    if not 0 < args.hours <= 24:
+        raise ConfigError([f"--hours must be in (0, 24], got {args.hours}"])
+    report = run_hil(Path(args.config).resolve(), cfg, args.date, Path(args.out), data_dir(),
+                     cases=cases, start=args.start, hours=args.hours, step_s=args.step_s)
+    for case, r in report.items():
+        print(f"{case}: MAE {r['mae_kw']:.2f} kW, RMSE {r['rmse_kw']:.2f} kW, "
+              f"V {r['v_min_pu']:.4f}..{r['v_max_pu']:.4f} pu, "
+              f"loading {r['max_loading_pct']:.1f} %, EVs {len(r['ev_target_miss_pp'])}")
+    print(f"wrote {Path(args.out) / 'report.json'} and report.md, plots")
+    return 0
