@@ -84,13 +84,23 @@ def replay_day(sessions: pd.DataFrame, day: dt.date) -> dt.date:
     return best
 
 
-def replay_sessions(sessions: pd.DataFrame, src: dt.date, day: dt.date, tz) -> list[SimSession]:
+def replay_sessions(sessions: pd.DataFrame, src: dt.date, day: dt.date, tz,
+                    n_plugs: int | None = None) -> list[SimSession]:
     """The sessions of history day ``src`` placed on local ``day`` (same local clock time of
-    arrival in the history's zone, same stay, energy, SoCs and power)."""
+    arrival in the history's zone, same stay, energy, SoCs and power).
+
+    With ``n_plugs``, a history of a larger site (a garage of many EVSEs) gives the sessions
+    of its ``n_plugs`` busiest plugs that day: one station of that many plugs, at its busiest.
+    """
     out = []
     midnight = pd.Timestamp(day).tz_localize(tz)
-    for r in sessions[sessions["day"] == src].itertuples():
-        arrival = (midnight + pd.Timedelta(hours=float(r.arrival_h))).to_pydatetime()
+    rows = sessions[sessions["day"] == src]
+    if n_plugs is not None:
+        busiest = rows.groupby("plug").size().sort_values(ascending=False, kind="stable")
+        rows = rows[rows["plug"].isin(list(busiest.index[:n_plugs]))]
+    for r in rows.itertuples():
+        at_s = round(float(r.arrival_h) * 3600.0)
+        arrival = (midnight + pd.Timedelta(seconds=at_s)).to_pydatetime()
         out.append(SimSession(arrival=arrival.astimezone(dt.UTC),
                               departure=(arrival + dt.timedelta(hours=float(r.stay_h)))
                               .astimezone(dt.UTC),
@@ -124,8 +134,9 @@ def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print) -> Rea
     for f in Path(cfg.models_dir).glob("*.json"):
         if not f.name.startswith("ev-"):
             shutil.copy2(f, models_dir / f.name)
-    sessions, replayed, models = {}, {}, {}
-    histories = {}
+    sessions, replayed, histories = {}, {}, {}
+    marker = models_dir / "refitted.json"  # station -> replay the model was refitted for
+    done = json.loads(marker.read_text()) if marker.exists() else {}
     for st in cfg.resources.evcs:
         if not st.history:
             continue
@@ -134,13 +145,18 @@ def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print) -> Rea
             histories[key] = read_history(st.history, data_dir, int(st.max_active_plugs))
         hist = histories[key]
         src = replay_day(hist.sessions, day)
-        sessions[st.id] = replay_sessions(hist.sessions, src, day, cfg.tz)
+        # ACN is a garage of many EVSEs: the station is its busiest plugs of the day.
+        garage = int(st.max_active_plugs) if hist.source == "acn-caltech" else None
+        sessions[st.id] = replay_sessions(hist.sessions, src, day, cfg.tz, garage)
         replayed[st.id] = f"{st.history} {src}"
-        progress(f"{st.id}: replaying {len(sessions[st.id])} sessions of {st.history} "
-                 f"{src}; refitting its EV model without that day")
-        models[st.id] = fit_ev_model(hist.subset([d for d in hist.days if d != src]), st.id,
-                                     seed=0)
-    save_ev_models(models, models_dir)
+        progress(f"{st.id}: replaying {len(sessions[st.id])} sessions of {st.history} {src}")
+        if (models_dir / f"ev-{st.id}.json").exists() and done.get(st.id) == replayed[st.id]:
+            continue  # refitted before for this replay day
+        progress(f"{st.id}: refitting its EV model without {src}")
+        save_ev_models({st.id: fit_ev_model(hist.subset([d for d in hist.days if d != src]),
+                                            st.id, seed=0)}, models_dir)
+        done[st.id] = replayed[st.id]
+        marker.write_text(json.dumps(done))
     return Realization(profiles, sessions, replayed, models_dir)
 
 

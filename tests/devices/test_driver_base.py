@@ -243,3 +243,28 @@ def test_failed_writes_are_counted_and_kept_pending(bus_pair, arun):
             assert dev.written == [(2.0, 0.0)]
 
     arun(main())
+
+
+def test_polls_on_a_manual_clock_once_per_advance(bus_pair, arun):
+    """With ``sleep=`` of a manual clock the driver reads on the clock's grid: nothing while
+    the clock stands still, one read per advance (however far), stamped with the clock."""
+    a, b = bus_pair
+    dev = Device()
+    clock = SimClock(speed=None, start=dt.datetime(2016, 6, 16, 10, tzinfo=dt.UTC))
+
+    async def main():
+        # poll_s far above the test's wall time: every read after the first is the clock's
+        drv = MemDriver(dev, PolledDeviceModel(id="M1", poll_s=30.0, timeout_s=0.5), b,
+                        now=clock.now, sleep=clock.sleep)
+        async with driving(drv, 2):
+            await until(lambda: drv.counters["reads"] == 1)
+            await asyncio.sleep(0.2)  # wall time passes, the simulated clock does not
+            assert drv.counters["reads"] == 1
+            for k in range(2, 5):
+                clock.advance(75.0)  # past two ticks of poll_s: one read, not two
+                await until(lambda k=k: drv.counters["reads"] == k)
+                await asyncio.sleep(0.05)
+                assert drv.counters["reads"] == k
+                assert drv.last.ts == clock.now()
+
+    arun(main())
