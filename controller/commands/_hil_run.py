@@ -184,9 +184,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def loopback_config(cfg):
+def loopback_config(cfg, step_s: float = 5.0):
     """``cfg`` with every device and the bus on free loopback ports (a HIL run must not
-    collide with a simulator or controller already running on this host)."""
+    collide with a simulator or controller already running on this host), and data counted
+    stale only after two plant steps: a reading taken right after a step may carry the
+    frame of the step before, so two readings can be up to two steps apart."""
     can_ports: dict[int, int] = {}
     devs = []
     for d in cfg.devices:
@@ -197,7 +199,8 @@ def loopback_config(cfg):
         devs.append(d.model_copy(update={"port": port, "host": "127.0.0.1"}))
     z = cfg.bus.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{_free_port()}"],
                                          "multicast": False})
-    rt = cfg.realtime.model_copy(update={"drivers": "attach"})
+    rt = cfg.realtime.model_copy(update={"drivers": "attach", "stale_after_s": max(
+        cfg.realtime.stale_after_s, 2.0 * step_s + 1.0)})
     new = cfg.model_copy(update={"devices": devs, "bus": cfg.bus.model_copy(
         update={"zenoh": z}), "realtime": rt})
     new._path = cfg.path
@@ -291,6 +294,10 @@ async def _until(cond, timeout_s: float = BARRIER_TIMEOUT_S) -> bool:
         if time.monotonic() > t_end:
             return False
         await asyncio.sleep(0.001)
+    # A driver that has just published has queued its next clock sleep, which registers its
+    # deadline when it first runs: one more turn of the loop lets it run before the clock
+    # moves (else that sleep would count from the next instant and miss a tick).
+    await asyncio.sleep(0)
     return True
 
 
@@ -306,7 +313,7 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
     """
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
-    cfg = loopback_config(cfg)
+    cfg = loopback_config(cfg, step_s)
     period_s = float(cfg.realtime.period_s)
     if period_s % step_s:
         raise ValueError(f"step_s={step_s} must divide realtime.period_s={period_s}")
@@ -372,6 +379,10 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                 continue
             if not await _until(fresh):
                 trace.barrier_timeouts += 1
+                seen = daemon.cycle.cache.latest_ts()
+                log.warning("%s: no fresh data at %s from %s", case, clock.now(),
+                            ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in drvs
+                                      if seen.get(d.device_id, t0) < clock.now()))
             cycle_done.clear()
             bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
             ev_marks = {e: sim.counters["limits_received"] + sim.counters["limits_cleared"]
