@@ -56,9 +56,9 @@ log = logging.getLogger(__name__)
 
 CASES = ("no_control", "bess", "bess_evcs")
 
-#: An EV counts as "stayed long enough" when its stay could deliver its energy at 1.5x the
-#: time its own maximum power needs (and at least 1 h) [-].
-STAY_MARGIN = 1.5
+#: An EV counts as "stayed long enough" when its stay is at least 1.5x the time its energy
+#: needs at its own maximum power, plus 5 min (plug-in preparation and actuation lag).
+STAY_MARGIN, STAY_EXTRA_H = 1.5, 5.0 / 60.0
 
 #: Longest wall-clock wait for one lock-step barrier before the run goes on regardless [s].
 BARRIER_TIMEOUT_S = 5.0
@@ -119,12 +119,14 @@ class Realization:
     models_dir: Path
 
 
-def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print) -> Realization:
+def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print, *,
+            refit: bool = True) -> Realization:
     """Realizations of ``day`` and EV models refitted without the replayed days.
 
     The EV models are refitted (seed 0, as ``evdispatch train``) on each history minus its
     replayed day, into ``out/models`` beside copies of the load and PV models, so the plan
     of ``day`` is made by models that never saw the sessions the chargers will meet.
+    ``refit=False`` only picks and places the sessions.
     """
     profiles = day_profiles(cfg, day, data_dir=data_dir)
     if profiles is None:
@@ -150,7 +152,7 @@ def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print) -> Rea
         sessions[st.id] = replay_sessions(hist.sessions, src, day, cfg.tz, garage)
         replayed[st.id] = f"{st.history} {src}"
         progress(f"{st.id}: replaying {len(sessions[st.id])} sessions of {st.history} {src}")
-        if (models_dir / f"ev-{st.id}.json").exists() and done.get(st.id) == replayed[st.id]:
+        if not refit or (models_dir / f"ev-{st.id}.json").exists() and done.get(st.id) == replayed[st.id]:
             continue  # refitted before for this replay day
         progress(f"{st.id}: refitting its EV model without {src}")
         save_ev_models({st.id: fit_ev_model(hist.subset([d for d in hist.days if d != src]),
@@ -271,7 +273,7 @@ def _record_departures(twin: SiteTwin, t_next: dt.datetime, trace: CaseTrace) ->
                     "soc_arrival": s.soc_arrival, "soc_target": s.soc_target,
                     "soc_departure": float(p.soc),
                     "miss_pp": 100.0 * max(0.0, s.soc_target - float(p.soc)),
-                    "long_enough": bool(stay_h >= max(1.0, STAY_MARGIN * need_h)),
+                    "long_enough": bool(stay_h >= STAY_MARGIN * need_h + STAY_EXTRA_H),
                 })
 
 
