@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from evdispatch.bus import keys, open_site_bus
+from evdispatch.clock import sleep_or_stop
 from evdispatch.controller.config import load_config
 from evdispatch.controller.realtime.loop import Cycle, CycleResult, MeasurementCache
 from evdispatch.controller.store import Store
@@ -410,15 +411,7 @@ class Daemon:
 
     async def _sleep_or_stop(self, seconds: float) -> bool:
         """Sleep on the daemon's clock; True when a stop was asked meanwhile."""
-        sleeper = asyncio.ensure_future(self.clock.sleep(seconds))
-        stopper = asyncio.ensure_future(self.stop_event.wait())
-        try:
-            await asyncio.wait({sleeper, stopper}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            for t in (sleeper, stopper):
-                t.cancel()
-            await asyncio.gather(sleeper, stopper, return_exceptions=True)
-        return self.stop_event.is_set()
+        return await sleep_or_stop(self.clock.sleep, seconds, self.stop_event)
 
     async def _shutdown(self, sub) -> None:
         """Safe set-points, then stop drivers, planner and subscriptions (hard limit 5 s)."""

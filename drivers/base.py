@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import ClassVar
 
 from evdispatch.bus import Bus, BusError, keys
+from evdispatch.clock import sleep_or_stop
 from evdispatch.drivers.config import DriverConfig, SiteView, resolve_file
 from evdispatch.messages import Health, utcnow
 
@@ -208,7 +209,8 @@ class Driver(abc.ABC):
             while not self._stop.is_set():
                 await self._cycle()
                 if self.sleep is not None:  # a simulation clock: poll on its time grid
-                    await self._sleep_or_stop(self.poll_s - self.now().timestamp() % self.poll_s)
+                    await sleep_or_stop(self.sleep, self.poll_s - self.now().timestamp() % self.poll_s,
+                                        self._stop)
                     continue
                 next_tick += self.poll_s
                 now = loop.time()
@@ -229,16 +231,6 @@ class Driver(abc.ABC):
             await self._disconnect()
             self.status, self.detail = "down", "stopped"
             self._publish_health(force=True)
-
-    async def _sleep_or_stop(self, delay_s: float) -> None:
-        sleeper = asyncio.ensure_future(self.sleep(delay_s))
-        stopper = asyncio.ensure_future(self._stop.wait())
-        try:
-            await asyncio.wait({sleeper, stopper}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            for t in (sleeper, stopper):
-                t.cancel()
-            await asyncio.gather(sleeper, stopper, return_exceptions=True)
 
     async def _cycle(self) -> None:
         mono = time.monotonic()

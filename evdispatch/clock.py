@@ -105,3 +105,17 @@ class SimClock:
 def _wake(fut: asyncio.Future) -> None:
     if not fut.done():
         fut.set_result(None)
+
+
+async def sleep_or_stop(sleep, seconds: float, stop: asyncio.Event) -> bool:
+    """Await ``sleep(seconds)`` (a clock's sleep) or ``stop``, whichever comes first; True
+    when ``stop`` is set."""
+    sleeper = asyncio.ensure_future(sleep(seconds))
+    stopper = asyncio.ensure_future(stop.wait())
+    try:
+        await asyncio.wait({sleeper, stopper}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for t in (sleeper, stopper):
+            t.cancel()
+        await asyncio.gather(sleeper, stopper, return_exceptions=True)
+    return stop.is_set()
