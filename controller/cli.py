@@ -34,6 +34,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("sim", "run the site's device simulators (BESS, EVCS, PMU, plant) on loopback"),
     "driver": ("driver", "run one device driver as its own process"),
     "monitor": ("monitor", "print live measurements and health from the bus"),
+    "validate-forecast": ("validate_forecast", "held-out check of the EV, load and PV forecast "
+                          "models against the data"),
     "run": ("run", "run the edge controller daemon (drivers, plan, 30-s MPC, store, systemd)"),
     "hil": ("hil", "closed-loop day: simulators, drivers and the controller in lock-step"),
 }

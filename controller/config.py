@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 
 from evdispatch.drivers.bess_modbus.config import BessModbusDevice
 from evdispatch.drivers.evcs_can.config import EvcsCanDevice
+from evdispatch.drivers.evcs_ocpp16.config import EvcsOcpp16Device
 from evdispatch.drivers.pmu_c37118.config import PmuDevice
 from evdispatch.errors import ConfigError
 
@@ -154,13 +155,47 @@ class Plug(_Model):
     p_max_kw: PositiveFloat
 
 
+class EvHistorySource(_Model):
+    """Where an EV station's session history is and how it is written.
+
+    ``format``: ``desl-level3`` (the DESL ``sessions.csv`` or its folder), ``acn`` (an
+    ACN-Data site folder of ``*.csv[.gz]`` windows, or one file), ``sessions-csv`` (the
+    generic sessions CSV of ``evdispatch.controller.forecast.ev_sources``). ``path``:
+    relative to the site file's folder, or to the data folder with the prefix ``data:``
+    (e.g. ``data:acn-caltech-sessions``). ``tz``: zone of the history's site (its local days
+    and clock hours; default per format). ``windows``: ACN files to use, each as the two
+    dates of its file name (``2019-05-01_2019-08-31``); default every file.
+    """
+
+    format: Literal["desl-level3", "acn", "sessions-csv"]
+    path: Annotated[str, Field(min_length=1)]
+    tz: str | None = None
+    windows: list[Annotated[str, Field(pattern=r"^\d{4}-\d{2}-\d{2}_\d{4}-\d{2}-\d{2}$")]] | None = None
+
+    @field_validator("tz")
+    @classmethod
+    def _known_tz(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                ZoneInfo(value)
+            except (ZoneInfoNotFoundError, ValueError) as exc:
+                raise ValueError("unknown IANA time zone (expected e.g. US/Pacific)") from exc
+        return value
+
+
 class Evcs(_Model):
     id: Ident
     bus: Ident
     max_active_plugs: Annotated[int, Field(ge=1)]
     p_max_kw: PositiveFloat
     plugs: Annotated[list[Plug], Field(min_length=1)]
-    history: Literal["desl-level3", "acn-caltech"] | None = None
+    # the two names are the shipped histories; an object names any history source
+    history: Literal["desl-level3", "acn-caltech"] | EvHistorySource | None = None
+    #: Per-plug limit the charger falls back to when its controller is silent [kW]
+    #: (chargers ship with 0 A or the 6 A minimum; 0 kW is the conservative one).
+    failsafe_limit_kw: NonNegFloat = 0.0
+    #: Silence of the controller (heartbeat, limits) before the fail-safe applies [s].
+    failsafe_timeout_s: PositiveFloat = 30.0
 
 
 class Resources(_Model):
@@ -174,11 +209,12 @@ class Resources(_Model):
 
 
 # Each device family owns its configuration model (pydantic only, no protocol library).
-Device = Annotated[BessModbusDevice | EvcsCanDevice | PmuDevice, Field(discriminator="driver")]
+Device = Annotated[BessModbusDevice | EvcsCanDevice | EvcsOcpp16Device | PmuDevice,
+                   Field(discriminator="driver")]
 
 #: Driver names of the ``devices`` union (the tags pydantic puts in error locations).
 DRIVER_NAMES = tuple(m.model_fields["driver"].annotation.__args__[0]
-                     for m in (BessModbusDevice, EvcsCanDevice, PmuDevice))
+                     for m in (BessModbusDevice, EvcsCanDevice, EvcsOcpp16Device, PmuDevice))
 
 
 # --------------------------------------------------------------------------- bus, stages
@@ -592,7 +628,7 @@ def _semantic_problems(raw: dict) -> list[str]:
             problems.append(f"{path}.max_active_plugs: more active plugs than plugs "
                             f"(got {n_active}, {len(plugs)} plugs)")
 
-    kinds = {"bess_modbus": "bess", "evcs_can": "evcs"}
+    kinds = {"bess_modbus": "bess", "evcs_can": "evcs", "evcs_ocpp16": "evcs"}
     res_ids = {kind: {r.get("id") for _, r in _entries(raw, "resources", kind)}
                for kind in ("bess", "evcs")}
     for path, dev in devices:
@@ -605,6 +641,8 @@ def _semantic_problems(raw: dict) -> list[str]:
                                 f"entry of that id (expected one of {choices or 'none'})")
         if drv == "pmu_c37118":
             bus_ref(path, "bus", dev.get("bus"))
+        if drv == "evcs_ocpp16":
+            problems.extend(_ocpp_problems(path, dev, raw))
         if drv == "evcs_can" and dev.get("interface") == "socketcand":
             for key in ("host", "port"):
                 if dev.get(key) is None:
@@ -616,4 +654,34 @@ def _semantic_problems(raw: dict) -> list[str]:
                 if isinstance(ep, str) and not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/", ep):
                     problems.append(f"bus.zenoh.{key}[{i}]: not a zenoh endpoint (got {ep!r}; "
                                     "expected e.g. tcp/127.0.0.1:7447)")
+    return problems
+
+
+def _ocpp_problems(path: str, dev: dict, raw: dict) -> list[str]:
+    """An ``evcs_ocpp16`` device: every connector is a plug of its station, each plug on one
+    connector, passwords for security profiles 1-2 and a certificate for profile 2."""
+    problems: list[str] = []
+    station = next((e for _, e in _entries(raw, "resources", "evcs") if e.get("id") == dev.get("id")),
+                   None)
+    plugs = [p.get("id") for _, p in _entries(station or {}, "plugs")]
+    profile = dev.get("security_profile", 0)
+    if profile == 2:
+        for key in ("tls_cert", "tls_key"):
+            if not dev.get(key):
+                problems.append(f"{path}.{key}: required for security_profile 2 (TLS)")
+    seen: dict[str, str] = {}
+    for cpath, cp in _entries(dev, "charge_points"):
+        where = f"{path}.{cpath}"
+        if profile in (1, 2) and not cp.get("password"):
+            problems.append(f"{where}.password: required for security_profile {profile}")
+        conns = cp.get("connectors")
+        for conn, plug in (conns.items() if isinstance(conns, dict) else ()):
+            if station is not None and plug not in plugs:
+                problems.append(f"{where}.connectors.{conn}: unknown plug {plug!r} "
+                                f"(expected one of {', '.join(map(str, plugs))})")
+            elif plug in seen:
+                problems.append(f"{where}.connectors.{conn}: plug {plug!r} already on "
+                                f"{seen[plug]}")
+            else:
+                seen[plug] = f"{where}.connectors.{conn}"
     return problems

@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 DRIVER_MODULES = {
     "bess_modbus": "evdispatch.drivers.bess_modbus.driver",
     "evcs_can": "evdispatch.drivers.evcs_can.driver",
+    "evcs_ocpp16": "evdispatch.drivers.evcs_ocpp16.driver",
     "pmu_c37118": "evdispatch.drivers.pmu_c37118.driver",
 }
 

@@ -161,6 +161,12 @@ class SiteTwin:
                 self.evcs[dev.id] = EvcsSimulator(cfg.resource(dev.id), dev, clock,
                                                   self.sessions.get(dev.id, ()), server=server,
                                                   config_dir=config_dir)
+            elif dev.driver == "evcs_ocpp16":
+                from evdispatch.sim_devices.ocpp_cp import OcppStationSim
+
+                self.evcs[dev.id] = OcppStationSim(cfg.resource(dev.id), dev, clock,
+                                                   self.sessions.get(dev.id, ()),
+                                                   config_dir=config_dir)
             elif dev.driver == "pmu_c37118":
                 self.pmus[dev.id] = PmuSimulator(dev, clock, kv=kv[dev.bus],
                                                  f_nom_hz=cfg.grid.f_hz,

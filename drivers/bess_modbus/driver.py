@@ -20,26 +20,12 @@ from pymodbus.client import AsyncModbusTcpClient
 
 from evdispatch.bus import Bus
 from evdispatch.drivers.base import Driver
-from evdispatch.drivers.bess_modbus.config import BessModbusDevice
+from evdispatch.drivers.bess_modbus.config import COMMANDS, REQUIRED, BessModbusDevice
 from evdispatch.drivers.config import SiteView
 from evdispatch.drivers.modbus_map import RegisterMap, load_map
 from evdispatch.messages import BessMeasurement, BessSetpoint
 
 log = logging.getLogger(__name__)
-
-#: Registers the driver needs in the map.
-MEASURED = (
-    "p_kw",
-    "q_kvar",
-    "soc",
-    "p_charge_max_kw",
-    "p_discharge_max_kw",
-    "s_max_kva",
-    "status",
-    "alarms",
-)
-COMMANDS = ("p_set_kw", "q_set_kvar", "enable")
-REQUIRED = MEASURED + COMMANDS + ("heartbeat",)
 
 
 class ModbusIOError(ConnectionError):
@@ -192,6 +178,19 @@ class BessModbusDriver(Driver):
 
     async def on_expired(self, setpoint: BessSetpoint) -> None:
         await self._write_verified(0.0, 0.0)
+
+    def holds(self, meas: BessMeasurement, setpoint: BessSetpoint) -> bool | None:
+        """Whether the command registers just read hold ``setpoint`` and enable = 1.
+
+        Compared as register words, so the map's resolution cannot make a false mismatch.
+        """
+        back = self.readback
+        if not all(n in back for n in COMMANDS):
+            return None
+        want = {"p_set_kw": setpoint.p_kw, "q_set_kvar": setpoint.q_kvar, "enable": 1}
+        return self.map.encode_block(want) == self.map.encode_block(
+            {n: back[n] for n in COMMANDS}
+        )
 
     # -- Modbus requests ------------------------------------------------------------------
 

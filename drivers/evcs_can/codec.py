@@ -34,14 +34,16 @@ import dataclasses
 import datetime as dt
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import can
 import cantools
 from cantools.database.namedsignalvalue import NamedSignalValue
 
 from evdispatch.drivers.config import bundled_file
 from evdispatch.errors import EvDispatchError
+
+if TYPE_CHECKING:  # the codec needs cantools only; python-can is the transport's
+    import can
 
 #: The bundled DBC (package data of :mod:`evdispatch.sites`; a device's ``dbc`` overrides it).
 DEFAULT_DBC = bundled_file("can/evcs.dbc")
@@ -211,6 +213,27 @@ class HeartbeatFrame:
     unix_time_s: int
 
 
+@dataclasses.dataclass(frozen=True)
+class LimitRejectFrame:
+    """Negative acknowledgement of a ChargingLimit frame (charger -> controller).
+
+    Attributes
+    ----------
+    request_id : int
+        RequestId of the rejected frame (0 when the frame was too short to carry one).
+    plug_idx : int
+        PlugIdx of the rejected frame (255 when the frame was empty).
+    reason : {"plug_index", "length", "above_rating", "bad_value"}
+    limit_kw : float or None
+        The requested limit [kW], None when it could not be decoded.
+    """
+
+    request_id: int
+    plug_idx: int
+    reason: str
+    limit_kw: float | None
+
+
 Frame = (
     StationStatusFrame
     | PlugStatusFrame
@@ -219,6 +242,7 @@ Frame = (
     | PlugMeterFrame
     | ChargingLimitFrame
     | HeartbeatFrame
+    | LimitRejectFrame
 )
 
 # frame class -> (DBC message, [(field, signal, kind)]); kind says how to convert:
@@ -282,6 +306,15 @@ _LAYOUT: dict[type, tuple[str, list[tuple[str, str, str]]]] = {
             ("limit_kw", "LimitPower", "num"),
             ("valid_for_s", "ValidFor", "num"),
             ("request_id", "RequestId", "int"),
+        ],
+    ),
+    LimitRejectFrame: (
+        "LimitReject",
+        [
+            ("request_id", "RequestId", "int"),
+            ("plug_idx", "PlugIdx", "int"),
+            ("reason", "Reason", "status"),
+            ("limit_kw", "LimitRequested", "num"),
         ],
     ),
     HeartbeatFrame: (

@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 
+import pytest
 import yaml
 
 from evdispatch.bus import Bus, keys
@@ -92,7 +93,7 @@ def monitor_once(path, duration_s: float) -> subprocess.CompletedProcess:
         [
             sys.executable,
             "-m",
-            "evdispatch.controller.cli",
+            "evdispatch",
             "monitor",
             "--config",
             str(path),
@@ -147,7 +148,7 @@ def test_monitor_once_exits_1_without_data(tmp_path, free_port):
 def test_driver_unknown_device_is_a_clear_error(tmp_path, free_port):
     path = site_file(tmp_path, free_port(), "drv")
     proc = subprocess.run(
-        [sys.executable, "-m", "evdispatch.controller.cli", "driver", "NOPE", "--config", str(path)],
+        [sys.executable, "-m", "evdispatch", "driver", "NOPE", "--config", str(path)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -156,6 +157,7 @@ def test_driver_unknown_device_is_a_clear_error(tmp_path, free_port):
     assert "no device 'NOPE'" in proc.stderr and "BESS1" in proc.stderr
 
 
+@pytest.mark.slow  # two processes: one of the longest tests of tests/devices
 def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port, arun):
     """The operator flow: simulator, `evdispatch driver` and `evdispatch monitor` from one
     config; the first process takes the site endpoint, the other joins it."""
@@ -178,7 +180,7 @@ def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port,
         )
         await sim.start()
         drv = subprocess.Popen(
-            [sys.executable, "-m", "evdispatch.controller.cli", "driver", "BESS1", "--config", str(path)],
+            [sys.executable, "-m", "evdispatch", "driver", "BESS1", "--config", str(path)],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
         )

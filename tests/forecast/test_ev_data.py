@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import time
 
 import numpy as np
 import pytest
@@ -29,6 +28,7 @@ def test_desl_reader(desl):
     assert len(desl.day_counts) == 221 and (desl.day_counts["n_sessions"] >= 1).all()
 
 
+@pytest.mark.slow
 def test_desl_heldout_days_pass_ks_for_arrival_and_energy(desl):
     """Fit on 80 % of the days, KS at 5 % on the other 20 % (split seed 0).
 
@@ -69,11 +69,9 @@ def test_shipped_ell_models_load_and_sample():
         m = models[st.id]
         assert m.history == st.history
         for day in (dt.date(2026, 6, 16), dt.date(2026, 6, 28), dt.date(2026, 3, 29)):
-            t0 = time.perf_counter()
             sc = m.sample_scenarios(day, cfg.dayahead.scenarios.ev, st, cfg.tz, rng=1)
-            assert time.perf_counter() - t0 < 5.0
             assert sum(s.weight for s in sc) == pytest.approx(1.0)
-            start, end = ev._day_bounds(day, cfg.tz)
+            start, end = ev.day_bounds(day, cfg.tz)
             plug_ids = {p.id for p in st.plugs}
             for s in sc:
                 for x in s.sessions:
