@@ -223,8 +223,8 @@ class Driver(abc.ABC):
             while not self._stop.is_set():
                 await self._cycle()
                 if self.sleep is not None:  # a simulation clock: poll on its time grid
-                    await sleep_or_stop(self.sleep, self.poll_s - self.now().timestamp() % self.poll_s,
-                                        self._stop)
+                    delay_s = self.poll_s - self.now().timestamp() % self.poll_s
+                    await sleep_or_stop(self.sleep, delay_s, self._stop)
                     continue
                 next_tick += self.poll_s
                 now = loop.time()

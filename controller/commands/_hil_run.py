@@ -43,8 +43,10 @@ from evdispatch import drivers
 from evdispatch.bus import Bus, joining_config
 from evdispatch.clock import SimClock
 from evdispatch.controller.daemon import Daemon, plan_from_outputs
-from evdispatch.controller.forecast.ev import fit_ev_model, save_ev_models
-from evdispatch.controller.forecast.ev_data import day_type, read_history
+from evdispatch.controller.forecast.ev_data import day_type
+from evdispatch.controller.forecast.ev_fit import fit_ev_model
+from evdispatch.controller.forecast.ev_model import save_ev_models
+from evdispatch.controller.forecast.ev_sources import history_label, read_history
 from evdispatch.controller.realtime.loop import mpc_controller
 from evdispatch.controller.store import Store
 from evdispatch.errors import DataError, EvDispatchError
@@ -142,16 +144,18 @@ def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print, *,
     for st in cfg.resources.evcs:
         if not st.history:
             continue
-        key = (st.history, int(st.max_active_plugs))
+        label = history_label(st.history)
+        key = (label, int(st.max_active_plugs))
         if key not in histories:
-            histories[key] = read_history(st.history, data_dir, int(st.max_active_plugs))
+            histories[key] = read_history(st.history, data_dir, int(st.max_active_plugs),
+                                          site_dir=cfg.resolve("."))
         hist = histories[key]
         src = replay_day(hist.sessions, day)
         # ACN is a garage of many EVSEs: the station is its busiest plugs of the day.
-        garage = int(st.max_active_plugs) if hist.source == "acn-caltech" else None
+        garage = int(st.max_active_plugs) if "acn" in hist.source else None
         sessions[st.id] = replay_sessions(hist.sessions, src, day, cfg.tz, garage)
-        replayed[st.id] = f"{st.history} {src}"
-        progress(f"{st.id}: replaying {len(sessions[st.id])} sessions of {st.history} {src}")
+        replayed[st.id] = f"{label} {src}"
+        progress(f"{st.id}: replaying {len(sessions[st.id])} sessions of {label} {src}")
         if not refit or (models_dir / f"ev-{st.id}.json").exists() and done.get(st.id) == replayed[st.id]:
             continue  # refitted before for this replay day
         progress(f"{st.id}: refitting its EV model without {src}")
