@@ -13,6 +13,8 @@ import pandas as pd  # noqa: E402
 from evdispatch.controller.commands._hil_run import slot_means  # noqa: E402
 
 COLORS = {"no_control": "tab:gray", "bess": "tab:blue", "bess_evcs": "tab:green"}
+#: Different shapes, so that cases landing on the same point stay visible.
+MARKERS = {"no_control": "s", "bess": "^", "bess_evcs": "o"}
 KEYS = ("mae_kw", "rmse_kw", "max_abs_kw", "energy_error_kwh", "v_min_pu", "v_max_pu",
         "max_loading_pct", "solve_ms_p50", "solve_ms_p99")
 
@@ -88,16 +90,21 @@ def write(out, cfg, plan, traces, report, meta) -> None:
         tgt = np.array([e["soc_target"] for e in tr.evs])
         dep = np.array([e["soc_departure"] for e in tr.evs])
         ok = np.array([e["long_enough"] for e in tr.evs])
-        ax.scatter(tgt[ok], dep[ok], color=COLORS[case], s=22, label=f"{case}")
-        ax.scatter(tgt[~ok], dep[~ok], facecolors="none", edgecolors=COLORS[case], s=22,
-                   label=f"{case} (short stay)")
+        mk = MARKERS[case]
+        if ok.any():
+            ax.scatter(tgt[ok], dep[ok], color=COLORS[case], marker=mk, s=30, alpha=0.7,
+                       label=f"{case}")
+        if (~ok).any():
+            ax.scatter(tgt[~ok], dep[~ok], facecolors="none", edgecolors=COLORS[case],
+                       marker=mk, s=30, label=f"{case} (too short a stay)")
     ax.plot([0, 1], [0, 1], "k", lw=0.8)
     ax.plot([0, 1], [-0.05, 0.95], "k:", lw=0.8, label="target - 5 pp")
     ax.set_xlim(0, 1.02)
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("EV target SoC [-]")
     ax.set_ylabel("EV SoC at departure [-]")
-    ax.set_title("Departed EVs: SoC at departure against target")
+    ax.set_title("Departed EVs: SoC at departure against target\n(hollow: stay shorter "
+                 "than 1.5x its charging time + 5 min)", fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()

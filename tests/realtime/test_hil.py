@@ -1,8 +1,9 @@
 """Closed-loop HIL window: the three cases in lock-step against the simulated ELL.
 
 Simulators, drivers and the daemon with its MPC talk through their real sockets (Modbus
-TCP, CAN over socketcand, C37.118) and two zenoh peers, all on one manual clock, over one
-hour (12:30-13:30, a fast-charging visit in it) of validation day 2016-06-16 with its load and PV and the EV sessions of held-out days.
+TCP, CAN over socketcand, C37.118) and two zenoh peers, all on one manual clock, over
+09:00-10:00 of validation day 2016-06-16 (a window with an EV visit that stays long
+enough), with its load and PV and the EV sessions of held-out days.
 
 The reference is scripted so the test does not need the day-ahead planner (a run of its
 own): the uncontrolled case's 5-min GCP energy plus a known square wave of +-15 kW the
@@ -24,7 +25,7 @@ from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import PlanMessage
 
 DAY = dt.date(2016, 6, 16)
-T0 = dt.datetime(2016, 6, 16, 12, 30, tzinfo=dt.timezone(dt.timedelta(hours=2)))  # local 12:30
+T0 = dt.datetime(2016, 6, 16, 9, 0, tzinfo=dt.timezone(dt.timedelta(hours=2)))  # local 09:00
 HOURS = 1.0
 WAVE_KW = 15.0
 
@@ -121,5 +122,7 @@ def test_bess_energy_balance_and_soc_window(hil):
 
 def test_evs_that_stay_long_enough_reach_target(hil):
     _, _, report, traces = hil
-    assert all(m <= 5.0 for m in report["bess_evcs"]["ev_long_enough_miss_pp"])
+    served = report["bess_evcs"]["ev_long_enough_miss_pp"]
+    assert served, "the window must hold a departure of an EV that stayed long enough"
+    assert all(m <= 5.0 for m in served)
     assert len(traces["bess_evcs"].evs) == len(traces["no_control"].evs)
