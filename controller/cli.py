@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "validate-forecast": ("validate_forecast", "held-out check of the EV, load and PV forecast "
                           "models against the data"),
     "run": ("run", "run the edge controller daemon (drivers, plan, 30-s MPC, store, systemd)"),
+    "hil": ("hil", "closed-loop day: simulators, drivers and the controller in lock-step"),
 }
 
 EXIT_OK, EXIT_NO_RESULT, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130

@@ -33,11 +33,12 @@ import asyncio
 import datetime as dt
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import ClassVar
 
 from evdispatch.bus import Bus, BusError, keys
+from evdispatch.clock import sleep_or_stop
 from evdispatch.drivers.config import DriverConfig, SiteView, resolve_file
 from evdispatch.messages import Health, utcnow
 
@@ -81,6 +82,10 @@ class Driver(abc.ABC):
         Clock returning aware UTC datetimes (default: the system clock). Validity of
         set-points and message ``ts`` use it; a ``SimClock.now`` makes a driver follow an
         accelerated simulation.
+    sleep : callable, optional
+        ``await sleep(s)`` of the same clock (e.g. ``SimClock.sleep``): polls then follow
+        its time grid, so a lock-step run (manual clock) reads once per clock advance.
+        Default: poll on the event loop's monotonic time.
     backoff_initial_s, backoff_max_s : float, optional
         First reconnect delay (default ``poll_s``) and its cap (default 10 s) [s].
     health_period_s : float
@@ -112,6 +117,7 @@ class Driver(abc.ABC):
         backoff_initial_s: float | None = None,
         backoff_max_s: float = 10.0,
         health_period_s: float = 1.0,
+        sleep: Callable[[float], Awaitable[None]] | None = None,
     ):
         self.device_cfg = device_cfg
         self.site_cfg = site_cfg
@@ -124,6 +130,7 @@ class Driver(abc.ABC):
         self.backoff_initial_s = float(backoff_initial_s or self.poll_s)
         self.backoff_max_s = max(float(backoff_max_s), self.backoff_initial_s)
         self.health_period_s = float(health_period_s)
+        self.sleep = sleep
         self.meas_key = keys.meas(self.prefix, self.device_id)
         self.cmd_key = keys.cmd(self.prefix, self.device_id)
         self.health_key = keys.health(self.prefix, self.device_id)
@@ -215,6 +222,10 @@ class Driver(abc.ABC):
             next_tick = loop.time()
             while not self._stop.is_set():
                 await self._cycle()
+                if self.sleep is not None:  # a simulation clock: poll on its time grid
+                    delay_s = self.poll_s - self.now().timestamp() % self.poll_s
+                    await sleep_or_stop(self.sleep, delay_s, self._stop)
+                    continue
                 next_tick += self.poll_s
                 now = loop.time()
                 if next_tick < now:  # the cycle overran: skip the missed ticks
