@@ -3,7 +3,9 @@
 Each size runs in a fresh subprocess (so that its peak memory is its own) and reports the
 wall time split into forecast, sensitivity coefficients, LP build, LP solve (PIQP interior
 point + HiGHS certificate), the true load-flow check and the evaluation (the no-control load
-flow and the BESS-only plan, as ``evdispatch plan`` runs them), with the number of LOPF
+flow and the BESS-only plan, as ``evdispatch plan`` runs them: the BESS-only plan is solved in
+a worker process beside the plan, and the evaluation's time is what remains of it after the
+plan; ``--serial`` solves it after the plan instead), with the number of LOPF
 iterations and the peak resident memory of the process and of its largest LP worker.
 
 The peer: the LP of the last LOPF iteration (without its trust region) built and solved
@@ -12,7 +14,7 @@ every row, HiGHS as solver), against our build + solve of that same LP, in the s
 (``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
 
 Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
-[--repeat 3] [--no-evaluate] [--markdown FILE]`` (wall times on a shared 2-core machine vary
+[--repeat 3] [--no-evaluate] [--serial] [--markdown FILE]`` (wall times on a shared 2-core machine vary
 a lot between runs: ``--repeat`` gives the median; ``--markdown`` writes the table of medians
 for the docs).
 Targets: 125 scenarios x 288 slots under 60 s and 4 GB; >= 3x faster than cvxpy.
@@ -21,6 +23,7 @@ Targets: 125 scenarios x 288 slots under 60 s and 4 GB; >= 3x faster than cvxpy.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import json
 import resource
@@ -32,12 +35,12 @@ from dataclasses import replace
 import numpy as np
 
 
-def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bool = True
-             ) -> dict:
+def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bool = True,
+             beside_: bool = True) -> dict:
     from evdispatch.controller.config import load_config
     from evdispatch.controller.dayahead import lp
-    from evdispatch.controller.dayahead.evaluate import evaluate
-    from evdispatch.controller.dayahead.plan import make_plan
+    from evdispatch.controller.dayahead.evaluate import BessOnlyCase, evaluate
+    from evdispatch.controller.dayahead.plan import make_plan, plan_meta
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.paths import CONFIG_DIR
 
@@ -46,14 +49,19 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
     t0 = time.perf_counter()
     scen = build_scenarios(cfg, dt.date.fromisoformat(day), n_ev, n_load, n_pv)
     t_fc = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    plan = make_plan(cfg, scen)
-    t_plan = time.perf_counter() - t1
     t_ev = 0.0
-    if evaluate_:
-        t2 = time.perf_counter()
-        evaluate(cfg, scen, plan)
-        t_ev = time.perf_counter() - t2
+    with contextlib.ExitStack() as stack:
+        # as `evdispatch plan` does: the BESS-only case is solved beside the plan (its wait
+        # is the evaluation's time)
+        beside = stack.enter_context(BessOnlyCase(cfg, scen, plan_meta(cfg, scen))) if (
+            evaluate_ and beside_) else None
+        t1 = time.perf_counter()
+        plan = make_plan(cfg, scen)
+        t_plan = time.perf_counter() - t1
+        if evaluate_:
+            t2 = time.perf_counter()
+            evaluate(cfg, scen, plan, bess_only=beside)
+            t_ev = time.perf_counter() - t2
     out = {"spec": spec, "scenarios": scen.n_scenarios, "slots": len(scen.times),
            "forecast_s": t_fc, **{f"{k}_s": v for k, v in plan.timings_s.items()},
            "plan_s": t_plan, "evaluation_s": t_ev, "total_s": t_fc + t_plan + t_ev,
@@ -90,6 +98,8 @@ def main(argv=None) -> int:
                     help="fresh runs per size (the peer in the first only); the target is "
                          "judged on the median total")
     ap.add_argument("--no-evaluate", action="store_true", help="time the plan alone")
+    ap.add_argument("--serial", action="store_true",
+                    help="solve the evaluation's BESS-only case after the plan, not beside it")
     ap.add_argument("--markdown", default=None, metavar="FILE",
                     help="write the table of medians as Markdown to FILE")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
@@ -99,7 +109,7 @@ def main(argv=None) -> int:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")
     if args.one:
         print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s,
-                                  not args.no_evaluate)))
+                                  not args.no_evaluate, not args.serial)))
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
     n_workers = 2  # solve_interior_certified's default
@@ -108,6 +118,7 @@ def main(argv=None) -> int:
         cmd = [sys.executable, "-m", "benchmarks.dayahead", "--one", spec, "--day", args.day,
                "--peer-limit-s", str(args.peer_limit_s)]
         cmd += ["--no-evaluate"] if args.no_evaluate else []
+        cmd += ["--serial"] if args.serial else []
         cmd += ["--peer"] if spec in peers and k == 0 else []
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if res.returncode != 0:

@@ -235,8 +235,10 @@ def run(args) -> int:
 
 
 def _plan_into(tmp: Path, args, cfg, models, pv_source, note, stages, say) -> None:
-    from evdispatch.controller.dayahead.evaluate import evaluate
-    from evdispatch.controller.dayahead.plan import make_plan
+    import contextlib
+
+    from evdispatch.controller.dayahead.evaluate import BessOnlyCase, evaluate
+    from evdispatch.controller.dayahead.plan import make_plan, plan_meta
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.grid.network import build_network
 
@@ -251,17 +253,22 @@ def _plan_into(tmp: Path, args, cfg, models, pv_source, note, stages, say) -> No
     say(f"forecast: {scen.n_scenarios} scenarios ({ne} EV x {nl} load x {npv} PV), "
         f"{len(scen.times)} slots")
     net = build_network(cfg)
-    try:
-        plan = make_plan(cfg, scen, net=net, method=args.method, progress=say)
-        stages.lap("plan")
-        ev = None
-        if not args.no_evaluate:
-            ev = evaluate(cfg, scen, plan, net=net, method=args.method, progress=say)
-            stages.lap("evaluation")
-    except SolverError as exc:
-        fam = f" (constraint family: {exc.family})" if exc.family else ""
-        raise SolverError(f"no plan for {args.date}: {exc}{fam}", family=exc.family,
-                          status=exc.status) from None
+    with contextlib.ExitStack() as stack:
+        # the evaluation's BESS-only plan is independent of the plan: solved beside it
+        beside = None if args.no_evaluate else stack.enter_context(
+            BessOnlyCase(cfg, scen, plan_meta(cfg, scen), method=args.method))
+        try:
+            plan = make_plan(cfg, scen, net=net, method=args.method, progress=say)
+            stages.lap("plan")
+            ev = None
+            if not args.no_evaluate:
+                ev = evaluate(cfg, scen, plan, net=net, method=args.method, progress=say,
+                              bess_only=beside)
+                stages.lap("evaluation")
+        except SolverError as exc:
+            fam = f" (constraint family: {exc.family})" if exc.family else ""
+            raise SolverError(f"no plan for {args.date}: {exc}{fam}", family=exc.family,
+                              status=exc.status) from None
     write_outputs(tmp, cfg, scen, plan, ev)
     stages.lap("tables")
     if not args.no_figures:

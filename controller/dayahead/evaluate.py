@@ -115,7 +115,8 @@ class Evaluation:
     cases: dict
     dt_s: float
     times: pd.DatetimeIndex
-    #: wall time [s] of each case's computation (no_control: its load flow; bess: its plan)
+    #: wall time [s] of each case's computation (no_control: its load flow; bess: its plan,
+    #: or the wait for it when it was solved beside the plan by :class:`BessOnlyCase`)
     timings_s: dict = field(default_factory=dict)
 
     def table(self) -> pd.DataFrame:
@@ -185,9 +186,87 @@ def uncontrolled_injections(cfg, net: Network, scen, windows) -> tuple[np.ndarra
     return p, p_st, records
 
 
+def bess_only_plan(cfg, scen, meta: dict, net: Network | None = None, method: str = "auto",
+                   progress: ProgressFn | None = None) -> DispatchPlan:
+    """The ``bess`` case's plan: the LP over the batteries alone, EVs charging uncontrolled."""
+    net = net or build_network(cfg)
+    p_unc, _p_st, _recs = uncontrolled_injections(cfg, net, scen, scenario_windows(cfg, scen))
+    return solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, scen.weights, None, net=net,
+                          method=method, progress=progress, meta={**meta, "control": "bess"})
+
+
+def _bess_only_worker(conn, cfg, scen, meta, method) -> None:
+    try:
+        plan = bess_only_plan(cfg, scen, meta, method=method)
+        plan.problem = None  # large, and only the benchmarks read it (of the main plan)
+        conn.send(plan)
+    except BaseException as exc:  # noqa: BLE001 - the caller recomputes to raise it itself
+        log.debug("BESS-only plan in its worker failed: %r", exc)
+        try:
+            conn.send(None)
+        except OSError:
+            pass
+    finally:
+        conn.close()
+
+
+class BessOnlyCase:
+    """The evaluation's ``bess`` case (:func:`bess_only_plan`), solved in a worker process
+    while the caller solves the plan itself.
+
+    The two LOPF runs are independent, and each leaves a core idle for much of its time
+    (its interior point is single-threaded), so side by side they take little more than the
+    longer one. Pass it to :func:`evaluate`; always use as a context manager (the worker is
+    ended on exit). Should the worker fail, :meth:`result` gives None and :func:`evaluate`
+    solves the case in this process, where the error is raised as usual. ``meta``: the
+    plan's ``meta`` as :func:`~evdispatch.controller.dayahead.plan.make_plan` gives it
+    (:func:`~evdispatch.controller.dayahead.plan.plan_meta`).
+    """
+
+    def __init__(self, cfg, scen, meta: dict, method: str = "auto"):
+        from evdispatch.controller.dayahead.lp.scenario import worker_context
+
+        ctx = worker_context()
+        self._conn, child = ctx.Pipe(duplex=False)
+        # not a daemon: it starts the LP's own worker processes
+        self._proc = ctx.Process(target=_bess_only_worker,
+                                 args=(child, cfg, scen, meta, method), daemon=False)
+        self._proc.start()
+        child.close()
+        self._done = False
+        self._plan = None
+
+    def result(self) -> DispatchPlan | None:
+        """The worker's plan (waits for it), or None if the worker failed."""
+        if not self._done:
+            try:
+                self._plan = self._conn.recv()
+            except EOFError:
+                self._plan = None
+            self._done = True
+            self._proc.join()
+        return self._plan
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._proc.join()
+        self._conn.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def evaluate(cfg, scen, plan: DispatchPlan, net: Network | None = None, method: str = "auto",
-             progress: ProgressFn | None = None) -> Evaluation:
-    """Evaluate the three cases of Table IV on the plan's scenarios ``scen``."""
+             progress: ProgressFn | None = None, bess_only: BessOnlyCase | None = None
+             ) -> Evaluation:
+    """Evaluate the three cases of Table IV on the plan's scenarios ``scen``.
+
+    ``bess_only``: the ``bess`` case already under way beside the plan (its result is the
+    same as solving it here)."""
     say = progress or (lambda _m: None)
     net = net or build_network(cfg)
     windows = scenario_windows(cfg, scen)
@@ -207,10 +286,16 @@ def evaluate(cfg, scen, plan: DispatchPlan, net: Network | None = None, method: 
                                       extra={"p_evcs_kw": p_st})}
 
     timings = {"no_control": time.perf_counter() - t0}
-    say("evaluation: BESS only (EVs uncontrolled)")
     t0 = time.perf_counter()
-    plan_b = solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, w, None, net=net, method=method,
-                            progress=progress, meta={**plan.meta, "control": "bess"})
+    plan_b = None
+    if bess_only is not None:
+        say("evaluation: BESS only (EVs uncontrolled), solved beside the plan")
+        plan_b = bess_only.result()
+    if plan_b is None:
+        say("evaluation: BESS only (EVs uncontrolled)")
+        plan_b = solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, w, None, net=net,
+                                method=method, progress=progress,
+                                meta={**plan.meta, "control": "bess"})
     cases["bess"] = CaseResult("bess", plan_b.p_disp_kw, plan_b.p_gcp_kw,
                                tracking_metrics(plan_b.p_gcp_kw, plan_b.p_disp_kw, dt_s), ev_unc,
                                plan=plan_b, extra={"p_evcs_kw": p_st})

@@ -77,7 +77,8 @@ IPM_TOL = 1e-4
 #: load flow.
 SPECULATE_BELOW = 0.5
 
-__all__ = ["DispatchPlan", "ev_windows", "make_plan", "solve_dispatch", "uncontrolled_ev_kw"]
+__all__ = ["DispatchPlan", "ev_windows", "make_plan", "plan_meta", "solve_dispatch",
+           "uncontrolled_ev_kw"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -682,10 +683,14 @@ def make_plan(cfg, scen, net: Network | None = None, method: str = "auto",
     net = net or build_network(cfg)
     _check_axes(net, scen)
     windows = scenario_windows(cfg, scen)
-    meta = {"site": cfg.site.id, "day": str(scen.day), "scenarios": list(scen.shape),
-            "n_scenarios": scen.n_scenarios, "control": "bess_evcs"}
     return solve_dispatch(cfg, scen.times, scen.p_kw, scen.q_kvar, scen.weights, windows,
-                          net=net, method=method, progress=progress, meta=meta)
+                          net=net, method=method, progress=progress, meta=plan_meta(cfg, scen))
+
+
+def plan_meta(cfg, scen) -> dict:
+    """The ``meta`` that :func:`make_plan` starts its plan's from."""
+    return {"site": cfg.site.id, "day": str(scen.day), "scenarios": list(scen.shape),
+            "n_scenarios": scen.n_scenarios, "control": "bess_evcs"}
 
 
 def _check_axes(net: Network, scen) -> None:

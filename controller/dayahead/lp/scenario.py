@@ -147,6 +147,11 @@ def _context():
     return mp.get_context("spawn")
 
 
+def worker_context():
+    """The start method of every solver worker process (:func:`_context`)."""
+    return _context()
+
+
 class ScenarioPool:
     """Scenario solvers, in this process (n_workers=1) or split over worker processes.
 
