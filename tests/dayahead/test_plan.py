@@ -15,11 +15,17 @@ from evdispatch.controller.cli import main
 from evdispatch.controller.config import load_config
 from evdispatch.controller.dayahead import lp
 from evdispatch.controller.dayahead import plan as plan_mod
-from evdispatch.controller.dayahead.evaluate import evaluate, tracking_metrics, uee_curves
+from evdispatch.controller.dayahead.evaluate import (
+    BessOnlyCase,
+    evaluate,
+    tracking_metrics,
+    uee_curves,
+)
 from evdispatch.controller.dayahead.plan import (
     certify_in_trust_region,
     ev_windows,
     make_plan,
+    plan_meta,
     trust_radius,
     uncontrolled_ev_kw,
 )
@@ -387,3 +393,32 @@ def test_certification_infeasible_in_the_box_falls_back_to_the_open_lp():
     used, sol = certify_in_trust_region(boxed, interior, method="interior")
     assert used.trust is None and sol.stats.status == "Optimal"
     assert sol.objective == pytest.approx(lp.solve_monolithic(data).objective, rel=1e-4)
+
+
+# ------------------------------------------------------------------ BESS-only case beside
+def _same_case(a, b):
+    np.testing.assert_array_equal(a.p_disp_kw, b.p_disp_kw)
+    np.testing.assert_array_equal(a.p_gcp_kw, b.p_gcp_kw)
+    assert a.metrics == b.metrics
+    assert a.plan.meta == b.plan.meta
+    assert a.plan.stats["objective"] == b.plan.stats["objective"]
+    for k in a.plan.p_bess_kw:
+        np.testing.assert_array_equal(a.plan.p_bess_kw[k], b.plan.p_bess_kw[k])
+        np.testing.assert_array_equal(a.plan.q_bess_kvar[k], b.plan.q_bess_kvar[k])
+
+
+def test_bess_only_case_beside_the_plan_equals_the_case_solved_after_it(cfg, small):
+    scen, plan, ev = small
+    with BessOnlyCase(cfg, scen, plan_meta(cfg, scen), method="monolithic") as beside:
+        got = evaluate(cfg, scen, plan, method="monolithic", bess_only=beside)
+    _same_case(got.cases["bess"], ev.cases["bess"])
+    assert got.table().equals(ev.table())
+
+
+def test_bess_only_case_whose_worker_fails_is_solved_in_this_process(cfg, small):
+    scen, plan, ev = small
+    # an unknown method makes the worker's solve raise; the caller's own method is valid
+    with BessOnlyCase(cfg, scen, plan_meta(cfg, scen), method="no-such-method") as beside:
+        assert beside.result() is None
+        got = evaluate(cfg, scen, plan, method="monolithic", bess_only=beside)
+    _same_case(got.cases["bess"], ev.cases["bess"])
