@@ -372,8 +372,10 @@ class Daemon:
             return
         from evdispatch import drivers
 
+        # An accelerated clock: the drivers poll and heartbeat on it too.
+        sim = {} if getattr(self.clock, "speed", 1.0) == 1.0 else {"sleep": self.clock.sleep}
         for dev in self.cfg.devices:
-            drv = drivers.create(dev, self.bus, site_cfg=self.cfg, now=self.clock.now)
+            drv = drivers.create(dev, self.bus, site_cfg=self.cfg, now=self.clock.now, **sim)
             self.drivers.append(drv)
             self.tasks.append(asyncio.create_task(drv.run(), name=f"driver-{dev.id}"))
 

@@ -7,6 +7,12 @@ clock has been advanced past its deadline, so a test or a lock-step run does not
 how loaded the machine is. Simulators, the plant and drivers read the same clock so that
 their states and validity times agree at any instant.
 
+Across processes, every process builds its clock from the same ``(start, epoch, speed)``
+triple (:meth:`SimClock.spec`, :meth:`SimClock.from_spec`, the environment variable
+``EVDISPATCH_CLOCK`` read by :func:`clock_from_env`): simulated time is then
+``start + speed * (wall - epoch)`` on the system's wall clock (``time.time()``), the same
+instant in every process; before ``epoch`` it holds at ``start``.
+
 It is part of the bus contract (it imports nothing else of the project), so drivers can take
 it as their time source without depending on the simulators.
 """
@@ -17,8 +23,12 @@ import asyncio
 import datetime as dt
 import heapq
 import itertools
+import os
 import threading
 import time
+
+#: Environment variable carrying the shared clock of a multi-process simulation.
+CLOCK_ENV = "EVDISPATCH_CLOCK"
 
 
 class SimClock:
@@ -31,9 +41,15 @@ class SimClock:
         clock that only :meth:`advance` moves.
     start : datetime, optional
         Simulated time at creation (aware; converted to UTC). Default: now.
+    epoch : float, optional
+        Wall-clock instant (``time.time()``, [s since 1970]) at which simulated time is
+        ``start``; the clock then reads the shared wall clock, so clocks of several processes
+        built with the same (start, epoch, speed) agree. Default: the creation instant, on
+        the monotonic clock of this process.
     """
 
-    def __init__(self, speed: float | None = 1.0, start: dt.datetime | None = None):
+    def __init__(self, speed: float | None = 1.0, start: dt.datetime | None = None,
+                 epoch: float | None = None):
         if speed is not None and not speed > 0:
             raise ValueError(f"SimClock speed must be > 0 or None (manual), got {speed!r}")
         if start is None:
@@ -42,6 +58,9 @@ class SimClock:
             raise ValueError(f"SimClock start must be timezone-aware, got {start!r}")
         self.speed = None if speed is None else float(speed)
         self.start = start.astimezone(dt.UTC)
+        if epoch is not None and self.speed is None:
+            raise ValueError("SimClock: a manual clock (speed=None) takes no epoch")
+        self.epoch = None if epoch is None else float(epoch)
         self._t0 = time.monotonic()
         self._manual_s = 0.0
         self._lock = threading.Lock()
@@ -58,6 +77,8 @@ class SimClock:
         """Simulated seconds since the clock was created [s]."""
         if self.speed is None:
             return self._manual_s
+        if self.epoch is not None:
+            return max(0.0, time.time() - self.epoch) * self.speed
         return (time.monotonic() - self._t0) * self.speed
 
     def now(self) -> dt.datetime:
@@ -87,6 +108,12 @@ class SimClock:
 
     async def sleep(self, sim_seconds: float) -> None:
         """Sleep ``sim_seconds`` of simulated time."""
+        if self.epoch is not None:
+            # Sleep to the wall instant of the deadline, so that sleeps do not drift from
+            # the shared clock (and one that starts before the epoch waits for it).
+            deadline = self.elapsed_s() + max(0.0, sim_seconds)
+            await asyncio.sleep(max(0.0, self.epoch + deadline / self.speed - time.time()))
+            return
         if self.speed is not None:
             await asyncio.sleep(max(0.0, sim_seconds) / self.speed)
             return
@@ -100,6 +127,43 @@ class SimClock:
         # Yield at least once, as asyncio.sleep(0) would, so a loop of sleeps cannot starve.
         await asyncio.sleep(0)
         await fut
+
+
+    def spec(self) -> str:
+        """``START,EPOCH,SPEED`` (ISO UTC, wall seconds, simulated s per wall s): the text
+        :meth:`from_spec` turns into the same clock in another process."""
+        if self.speed is None or self.epoch is None:
+            raise ValueError("spec(): only a clock with a speed and an epoch can be shared")
+        return f"{self.start.isoformat()},{self.epoch!r},{self.speed!r}"
+
+    @classmethod
+    def from_spec(cls, text: str) -> SimClock:
+        """The clock of :meth:`spec` text ``START,EPOCH,SPEED``.
+
+        Raises
+        ------
+        ValueError
+            One line naming the part that is wrong.
+        """
+        parts = [p.strip() for p in str(text).split(",")]
+        if len(parts) != 3:
+            raise ValueError(f"clock spec {text!r}: expected START,EPOCH,SPEED")
+        try:
+            start = dt.datetime.fromisoformat(parts[0])
+        except ValueError:
+            raise ValueError(f"clock spec {text!r}: START is not an ISO time") from None
+        try:
+            epoch, speed = float(parts[1]), float(parts[2])
+        except ValueError:
+            raise ValueError(f"clock spec {text!r}: EPOCH and SPEED must be numbers") from None
+        return cls(speed=speed, start=start, epoch=epoch)
+
+
+def clock_from_env(environ=None) -> SimClock | None:
+    """The shared clock of ``$EVDISPATCH_CLOCK`` (see :meth:`SimClock.from_spec`), or None
+    when the variable is unset or empty."""
+    text = (os.environ if environ is None else environ).get(CLOCK_ENV, "").strip()
+    return SimClock.from_spec(text) if text else None
 
 
 def _wake(fut: asyncio.Future) -> None:

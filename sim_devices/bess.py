@@ -4,8 +4,9 @@ Physics (:meth:`BessSim.step`): the converter follows its P/Q set-points when en
 at ``ramp_kw_s``, stays inside its apparent power ``s_kva`` (P priority) and the SoC window
 ``[soc_min, soc_max]`` of the resource; the stored energy integrates the power with a one-way
 efficiency (charging stores ``eta * p``, discharging draws ``p / eta``). When the heartbeat
-register has not changed for ``heartbeat_timeout_s`` of wall-clock time (a communication
-watchdog, independent of the simulation speed) the converter ramps to 0 kW and raises the
+register has not changed for ``heartbeat_timeout_s`` of simulated time (a communication
+watchdog on the one clock of the simulation, like the driver's polls that write the
+heartbeat) the converter ramps to 0 kW and raises the
 ``heartbeat_timeout`` alarm until the heartbeat moves again; the trip also clears ``enable``,
 so the converter resumes only on a fresh enable write, never by itself.
 
@@ -74,7 +75,7 @@ class BessSim:
     ramp_kw_s : float, optional
         Ramp rate of P and Q [kW/s] (default: ``s_kva`` per second).
     heartbeat_timeout_s : float, optional
-        Watchdog [s, wall clock]; default from the device config (5 s); None disables it.
+        Watchdog [s, simulated]; default from the device config (5 s); None disables it.
     autostep_s : float, optional
         If given, :meth:`start` runs :meth:`step` every ``autostep_s`` wall seconds with the
         elapsed simulated time (otherwise the plant calls :meth:`step`).
@@ -138,7 +139,7 @@ class BessSim:
         self.enabled = False
         self.alarms = 0
         self.heartbeat = 0
-        self.heartbeat_at = time.monotonic()
+        self.heartbeat_at = self.clock.elapsed_s()
         self.heartbeat_lost = False
         #: Wall time (monotonic) when the last set-point write arrived.
         self.setpoint_at: float | None = None
@@ -189,7 +190,7 @@ class BessSim:
         await server.start()
         self._server = server
         self.counters["starts"] += 1
-        self.heartbeat_at = time.monotonic()
+        self.heartbeat_at = self.clock.elapsed_s()
         if self.autostep_s and self._step_task is None:
             self._step_task = asyncio.create_task(self._autostep(), name=f"sim-{self.id}-step")
 
@@ -305,7 +306,7 @@ class BessSim:
         }
         if "heartbeat" in touched and int(values["heartbeat"]) != self.heartbeat:
             self.heartbeat = int(values["heartbeat"])
-            self.heartbeat_at = time.monotonic()
+            self.heartbeat_at = self.clock.elapsed_s()
             self.counters["heartbeats"] += 1
             if self.heartbeat_lost:
                 log.info("%s: heartbeat back", self.id)
@@ -373,7 +374,7 @@ class BessSim:
         if (
             self.heartbeat_timeout_s is not None
             and not self.heartbeat_lost
-            and time.monotonic() - self.heartbeat_at > self.heartbeat_timeout_s
+            and self.clock.elapsed_s() - self.heartbeat_at > self.heartbeat_timeout_s
         ):
             self.heartbeat_lost = True
             self.enabled = False  # a tripped watchdog waits for a fresh enable

@@ -10,9 +10,9 @@ the OCPP simulator). Limits come from ``ChargingLimit`` frames and hold for thei
 receipt (simulated clock), after which the plug reverts to its default limit. A frame for a
 plug index out of range, of the wrong length or above the plug rating is answered with a
 ``LimitReject`` frame and changes nothing. Fail-safe: once a controller has spoken, its
-silence (no heartbeat, no accepted limit) for the resource's ``failsafe_timeout_s`` (wall
-clock; simulated seconds on a manual clock) drops every controller limit and holds each plug
-at ``failsafe_limit_kw`` until the controller returns.
+silence (no heartbeat, no accepted limit) for the resource's ``failsafe_timeout_s``
+(simulated seconds, as every duration of the station's process) drops every controller
+limit and holds each plug at ``failsafe_limit_kw`` until the controller returns.
 
 The station transmits ``StationStatus`` and, per plug, ``PlugStatus``, ``PlugSession``,
 ``PlugDeparture``, ``PlugMeter`` every ``tx_period_s`` (wall clock) and at once after a
@@ -30,7 +30,6 @@ import asyncio
 import contextlib
 import datetime as dt
 import logging
-import time
 from pathlib import Path
 
 import can
@@ -102,7 +101,7 @@ class EvcsSimulator(StationPhysics):
     taper_band : float
         SoC band of the taper below full [-].
     heartbeat_timeout_s : float
-        The controller heartbeat counts as fresh this long [s, wall clock].
+        The controller heartbeat counts as fresh this long [s, simulated].
     autostep_s : float, optional
         When set, :meth:`start` also runs the physics every ``autostep_s`` simulated
         seconds (for tests without a plant; the plant calls :meth:`step` otherwise).
@@ -141,9 +140,9 @@ class EvcsSimulator(StationPhysics):
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.failsafe_limit_kw = float(getattr(station, "failsafe_limit_kw", 0.0))
         self.failsafe_timeout_s = float(getattr(station, "failsafe_timeout_s", 30.0))
-        #: Last heartbeat or accepted limit of the controller (monotonic wall time, or
-        #: ``clock.elapsed_s()`` on a manual clock) [s]; None until a controller has spoken
-        #: (a station without one charges at its default).
+        #: Last heartbeat or accepted limit of the controller (``clock.elapsed_s()``) [s];
+        #: None until a controller has spoken (a station without one charges at its
+        #: default).
         self.controller_seen_s: float | None = None
         self._in_failsafe = False
         self.autostep_s = autostep_s
@@ -171,16 +170,17 @@ class EvcsSimulator(StationPhysics):
     @property
     def heartbeat_ok(self) -> bool:
         hb = self.last_heartbeat_mono
-        return hb is not None and time.monotonic() - hb <= self.heartbeat_timeout_s
+        return hb is not None and self.clock.elapsed_s() - hb <= self.heartbeat_timeout_s
 
     def default_limit(self, plug: PlugSim) -> float:
         d = self.default_limit_kw
         return plug.p_max_kw if d is None else min(float(d), plug.p_max_kw)
 
     def _controller_clock_s(self) -> float:
-        # A charger's fail-safe timer runs on wall time (an accelerated simulation must not
-        # trip it between two real heartbeats); a manual clock's tests move it by advance().
-        return self.clock.elapsed_s() if self.clock.manual else time.monotonic()
+        # The fail-safe counts simulated time, like the validity of a limit: at any speed a
+        # dead controller leaves the plugs at their fail-safe after failsafe_timeout_s of
+        # the simulated process (the driver's heartbeat follows the same clock).
+        return self.clock.elapsed_s()
 
     @property
     def failsafe(self) -> bool:
@@ -343,7 +343,7 @@ class EvcsSimulator(StationPhysics):
             self.apply_limit(frame)
             self.kick()
         elif isinstance(frame, HeartbeatFrame):
-            self.last_heartbeat_mono = time.monotonic()
+            self.last_heartbeat_mono = self.clock.elapsed_s()
             self.controller_seen_s = self._controller_clock_s()
             self.counters["heartbeats"] += 1
 

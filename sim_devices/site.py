@@ -179,7 +179,7 @@ class SiteTwin:
     @classmethod
     def for_day(cls, cfg: SiteConfig, start: dt.datetime, *, speed: float | None = 1.0,
                 with_data: bool = True, seed: int = 0, step_s: float = 0.1,
-                data_dir: Path | None = None) -> SiteTwin:
+                data_dir: Path | None = None, clock: SimClock | None = None) -> SiteTwin:
         """The twin of the local day of ``start``, on a clock starting at ``start``.
 
         Parameters
@@ -197,8 +197,11 @@ class SiteTwin:
             Plant step period [s, wall clock].
         data_dir : Path, optional
             The data folder (default :func:`evdispatch.controller.paths.data_dir`).
+        clock : SimClock, optional
+            The clock to run on (the shared clock of a multi-process simulation) instead of
+            one built from ``start`` and ``speed``.
         """
-        clock = SimClock(speed=speed, start=start)
+        clock = clock or SimClock(speed=speed, start=start)
         day = start.astimezone(cfg.tz).date()
         profiles = sessions = None
         if with_data:
@@ -218,9 +221,10 @@ class SiteTwin:
 
     # ------------------------------------------------------------------ lifecycle
 
-    async def start(self) -> None:
-        """Start every server, then the plant loop (unless the clock is manual); stops what
-        started on failure (e.g. ``OSError`` for a port in use)."""
+    async def start(self, *, plant_loop: bool = True) -> None:
+        """Start every server, then the plant loop (unless the clock is manual or
+        ``plant_loop`` is False: the caller steps the plant, e.g. on a grid of simulated
+        time); stops what started on failure (e.g. ``OSError`` for a port in use)."""
         try:
             for s in self.servers:
                 await s.start()
@@ -230,7 +234,7 @@ class SiteTwin:
         except BaseException:
             await self.stop()
             raise
-        if self.clock.manual:
+        if self.clock.manual or not plant_loop:
             self.plant.step(0.0, step_devices=False)
         else:
             self._task = asyncio.create_task(self.plant.run(self.step_s), name="plant")

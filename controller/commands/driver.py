@@ -4,6 +4,10 @@ The driver (any kind, from the registry) joins the site's bus, polls its device,
 ``<prefix>/meas/ID`` and ``<prefix>/health/ID``, holds the liveliness token
 ``<prefix>/alive/ID`` and applies set-points from ``<prefix>/cmd/ID`` until SIGINT or
 SIGTERM, then closes the device link and the bus and exits 0.
+
+In a simulation the driver runs on the shared clock of ``$EVDISPATCH_CLOCK``
+(:func:`evdispatch.clock.clock_from_env`): set-point validity, message times, polls and
+heartbeats then follow simulated time, as the simulators' do.
 """
 
 from __future__ import annotations
@@ -49,14 +53,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return parser
 
 
-async def _serve(cfg, dev, listen, connect) -> int:
+async def _serve(cfg, dev, listen, connect, clock=None) -> int:
     from evdispatch import drivers
     from evdispatch.bus import open_site_bus, site_auth
 
     loop = asyncio.get_running_loop()
     auth = site_auth(cfg.bus, dev.id, [d.id for d in cfg.devices], base_dir=str(cfg.resolve(".")))
     with open_site_bus(cfg.bus, listen=listen, connect=connect, auth=auth) as bus:
-        drv = drivers.create(dev, bus, site_cfg=cfg)
+        on_clock = {} if clock is None else {"now": clock.now, "sleep": clock.sleep}
+        drv = drivers.create(dev, bus, site_cfg=cfg, **on_clock)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, drv.stop)
         log.info("driver %s (%s) running on prefix %s", dev.id, dev.driver, bus.prefix)
@@ -82,4 +87,14 @@ def run(args) -> int:
         field = "publish_hz" if "publish_hz" in type(dev).model_fields else "poll_s"
         value = 1.0 / args.poll_s if field == "publish_hz" else args.poll_s
         dev = dev.model_copy(update={field: value})
-    return asyncio.run(_serve(cfg, dev, args.listen, args.connect))
+    return asyncio.run(_serve(cfg, dev, args.listen, args.connect, _env_clock()))
+
+
+def _env_clock():
+    """The shared simulation clock of ``$EVDISPATCH_CLOCK`` (None when unset)."""
+    from evdispatch.clock import CLOCK_ENV, clock_from_env
+
+    try:
+        return clock_from_env()
+    except ValueError as exc:
+        raise ConfigError([f"${CLOCK_ENV}: {exc}"]) from None

@@ -2,7 +2,8 @@
 
 Runs until SIGTERM or SIGINT (safe set-points, then exit 0 within 5 s); SIGHUP reloads the
 configuration. Under systemd (``config/evdispatch.service``, ``Type=notify``) it reports
-READY, WATCHDOG, STATUS and STOPPING on ``$NOTIFY_SOCKET``.
+READY, WATCHDOG, STATUS and STOPPING on ``$NOTIFY_SOCKET``. In a multi-process simulation
+``$EVDISPATCH_CLOCK`` gives the shared clock (it replaces ``--speed``/``--start``).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     import asyncio
 
-    from evdispatch.clock import SimClock
+    from evdispatch.clock import CLOCK_ENV, SimClock, clock_from_env
     from evdispatch.controller.config import load_config
     from evdispatch.controller.daemon import Daemon
     from evdispatch.controller.store import default_db_path
@@ -67,8 +68,13 @@ def run(args) -> int:
     db = Path(args.db) if args.db else default_db_path(cfg)
     factory = None if args.no_mpc else _mpc_factory()
 
+    try:
+        shared = clock_from_env()
+    except ValueError as exc:
+        raise ConfigError([f"${CLOCK_ENV}: {exc}"]) from None
+
     async def main() -> int:
-        clock = SimClock(speed=args.speed, start=start)
+        clock = shared or SimClock(speed=args.speed, start=start)
         daemon = Daemon(cfg, clock, db, compute_plans=not args.no_planner,
                         controller_factory=factory)
         return await daemon.run()

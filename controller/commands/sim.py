@@ -9,7 +9,9 @@ phasors. It runs until SIGINT or SIGTERM (or ``--duration``), then stops everyth
 exits 0. Drivers (``evdispatch driver ID``) or the daemon connect to it like to the site.
 
 The site twin itself is :class:`evdispatch.sim_devices.site.SiteTwin`; this module only
-parses the arguments and reports. Realizations for the day ``--date`` (local; default today):
+parses the arguments and reports. ``$EVDISPATCH_CLOCK`` (a multi-process simulation's shared
+clock, :func:`evdispatch.clock.clock_from_env`) replaces ``--speed``, ``--date`` and
+``--start``. Realizations for the day ``--date`` (local; default today):
 loads and PV from the data sets, EV arrivals sampled from the fitted EV models beside the
 site file; without data or models those resources stay at 0 and the log says so.
 """
@@ -75,11 +77,16 @@ def _start_time(cfg, day: dt.date | None, start: str | None) -> dt.datetime:
 
 
 async def _serve(args, cfg) -> int:
+    from evdispatch.clock import CLOCK_ENV, clock_from_env
     from evdispatch.sim_devices.site import SiteTwin
 
-    start = _start_time(cfg, args.date, args.start)
+    try:
+        shared = clock_from_env()
+    except ValueError as exc:
+        raise ConfigError([f"${CLOCK_ENV}: {exc}"]) from None
+    start = shared.start if shared else _start_time(cfg, args.date, args.start)
     sim = SiteTwin.for_day(cfg, start, speed=args.speed, with_data=not args.no_data,
-                           seed=args.seed, step_s=args.step_s)
+                           seed=args.seed, step_s=args.step_s, clock=shared)
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -90,7 +97,7 @@ async def _serve(args, cfg) -> int:
         except OSError as exc:  # typically a port already in use
             raise EvDispatchError(f"cannot start the simulators: {exc} (is another "
                                   "`evdispatch sim` running on these ports?)") from None
-        print(f"evdispatch sim: ready, {len(cfg.devices)} devices, speed {args.speed:g}x, "
+        print(f"evdispatch sim: ready, {len(cfg.devices)} devices, speed {sim.clock.speed:g}x, "
               f"simulated day {sim.day} from {start.isoformat()} ({sim.n_sessions} EV "
               f"sessions, profiles {'yes' if sim.profiles is not None else 'no'})", flush=True)
         for line in sim.endpoints():

@@ -52,6 +52,9 @@ from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, PlugState
 
 log = logging.getLogger(__name__)
 
+#: A frame ordinal no frame reaches (no confirmation yet).
+NEVER = 1 << 62
+
 
 # --------------------------------------------------------------------------- driver
 
@@ -67,14 +70,17 @@ class _PlugView:
     departure: PlugDepartureFrame | None = None
     meter: PlugMeterFrame | None = None
     status_at: float = -1e9
+    #: Ordinal of the frame (count of frames received) that brought ``status``.
+    status_seq: int = -1
 
-    def on_status(self, frame: PlugStatusFrame, mono: float) -> None:
+    def on_status(self, frame: PlugStatusFrame, mono: float, seq: int = -1) -> None:
         if self.status is None or self.status.session_id != frame.session_id:
             # A new session (or none): data of the previous one no longer apply.
             self.session = self.departure = None
             self.meter = None
         self.status = frame
         self.status_at = mono
+        self.status_seq = seq
 
     def tag(self) -> int:
         return session_tag(self.status.session_id if self.status else None)
@@ -140,6 +146,13 @@ class EvcsCanDriver(Driver):
     closed TCP connection, so the read fails after :meth:`stale_limit_s` (or at the next heartbeat
     send), the link is closed and re-opened with the base's backoff. ``ValidFor`` is
     counted on the station's clock from receipt: driver and station need not share a clock.
+
+    Clocks: the limit's validity and the heartbeat (period and time field) follow the
+    driver's ``now``/``sleep`` (the simulated clock in a simulation: the station counts its
+    fail-safe on that clock); the silence of the link (``stale_s``) and the transport's
+    time-outs stay on the monotonic wall clock, as the station's frame cadence is that of the
+    wire, not of the simulated process; which status frames follow a confirmation is told by
+    the order of the frames.
     """
 
     kind = "evcs_can"
@@ -186,7 +199,10 @@ class EvcsCanDriver(Driver):
         self._request_id = 0
         self._hb_counter = 0
         self._ack: asyncio.Event | None = None
-        self._confirmed_at = float("inf")
+        # Ordinal of the last received frame when the station confirmed the limit: the
+        # order of frames, not a clock, tells which statuses came after the confirmation.
+        self._confirmed_seq = NEVER
+        self._rx_seq = 0
         self._rejected: LimitRejectFrame | None = None
         self._station_gaps: collections.deque = collections.deque(maxlen=16)
         self._ready: asyncio.Event | None = None
@@ -220,7 +236,7 @@ class EvcsCanDriver(Driver):
             open_can_bus, self.interface, self.channel, self.host, self.port, self._filters()
         )
         self._notifier = notify(self._can, self._on_frame, self._on_link_error)
-        self._send(HeartbeatFrame(self._hb_counter, int(time.time()) & 0xFFFFFFFF))
+        self._send(HeartbeatFrame(self._hb_counter, self._hb_time()))
         self._hb_task = asyncio.create_task(
             self._heartbeat_loop(), name=f"{self.device_id}-heartbeat"
         )
@@ -246,7 +262,10 @@ class EvcsCanDriver(Driver):
         self._station_at = -1e9
         self._plugs = [_PlugView(p.id, float(p.p_max_kw)) for p in self.station.plugs]
         self._ack = asyncio.Event()
-        self._confirmed_at = float("inf")
+        # Ordinal of the last received frame when the station confirmed the limit: the
+        # order of frames, not a clock, tells which statuses came after the confirmation.
+        self._confirmed_seq = NEVER
+        self._rx_seq = 0
         self._rejected: LimitRejectFrame | None = None
         self._station_gaps: collections.deque = collections.deque(maxlen=16)
         self._ready = asyncio.Event()
@@ -260,12 +279,19 @@ class EvcsCanDriver(Driver):
         arb_id, data = self.codec.encode(frame)
         self._can.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
 
+    def _hb_time(self) -> int:
+        """The heartbeat's time field: UNIX seconds of the driver's clock (mod 2**32)."""
+        return int(self.now().timestamp()) & 0xFFFFFFFF
+
     async def _heartbeat_loop(self) -> None:
+        # The station's fail-safe counts the controller's silence on the simulated clock:
+        # the heartbeat period must be on that clock too.
+        sleep = self.sleep or asyncio.sleep
         while True:
-            await asyncio.sleep(self.heartbeat_s)
+            await sleep(self.heartbeat_s)
             self._hb_counter = (self._hb_counter + 1) & 0xFF
             try:
-                self._send(HeartbeatFrame(self._hb_counter, int(time.time()) & 0xFFFFFFFF))
+                self._send(HeartbeatFrame(self._hb_counter, self._hb_time()))
             except Exception as exc:  # noticed by the next read
                 self._link_error = exc
                 return
@@ -283,6 +309,7 @@ class EvcsCanDriver(Driver):
         if frame is None:
             return  # another node's traffic
         mono = time.monotonic()
+        self._rx_seq += 1
         if isinstance(frame, LimitRejectFrame):
             self.counters["limits_rejected"] += 1
             if frame.request_id == self._request_id and self._ack is not None:
@@ -306,7 +333,7 @@ class EvcsCanDriver(Driver):
                 return
             view = self._plugs[frame.plug_idx]
             if isinstance(frame, PlugStatusFrame):
-                view.on_status(frame, mono)
+                view.on_status(frame, mono, self._rx_seq)
             elif isinstance(frame, PlugSessionFrame):
                 view.session = frame
             elif isinstance(frame, PlugDepartureFrame):
@@ -375,7 +402,7 @@ class EvcsCanDriver(Driver):
                 f"{rej.plug_idx}: {rej.reason}"
             )
         self.counters["limits_confirmed"] += 1
-        self._confirmed_at = time.monotonic()
+        self._confirmed_seq = self._rx_seq
 
     def holds(self, meas, setpoint) -> bool | None:
         """Whether every plug of ``setpoint`` reports its controller limit in force.
@@ -386,7 +413,7 @@ class EvcsCanDriver(Driver):
         for plug, limit in setpoint.limits_kw.items():
             view = self._plugs[self.plug_ids.index(plug)]
             st = view.status
-            if st is None or view.status_at <= self._confirmed_at:
+            if st is None or view.status_seq <= self._confirmed_seq:
                 return None
             if not st.limit_active or st.limit_kw is None or abs(st.limit_kw - limit) > 0.051:
                 return False
