@@ -11,7 +11,9 @@ Across processes, every process builds its clock from the same ``(start, epoch, 
 triple (:meth:`SimClock.spec`, :meth:`SimClock.from_spec`, the environment variable
 ``EVDISPATCH_CLOCK`` read by :func:`clock_from_env`): simulated time is then
 ``start + speed * (wall - epoch)`` on the system's wall clock (``time.time()``), the same
-instant in every process; before ``epoch`` it holds at ``start``.
+instant in every process; before ``epoch`` it holds at ``start``. The epoch may be given as
+a file (``@PATH`` in the spec) that one process writes once the others are ready
+(:meth:`SimClock.set_epoch`): until it exists the clock holds at ``start``.
 
 It is part of the bus contract (it imports nothing else of the project), so drivers can take
 it as their time source without depending on the simulators.
@@ -29,6 +31,8 @@ import time
 
 #: Environment variable carrying the shared clock of a multi-process simulation.
 CLOCK_ENV = "EVDISPATCH_CLOCK"
+#: How often a clock waiting for its epoch file looks for it [s, wall clock].
+EPOCH_POLL_S = 0.02
 
 
 class SimClock:
@@ -46,10 +50,13 @@ class SimClock:
         ``start``; the clock then reads the shared wall clock, so clocks of several processes
         built with the same (start, epoch, speed) agree. Default: the creation instant, on
         the monotonic clock of this process.
+    epoch_file : str or Path, optional
+        Instead of ``epoch``: a file holding it (a number), read once it exists; the clock
+        holds at ``start`` until then.
     """
 
     def __init__(self, speed: float | None = 1.0, start: dt.datetime | None = None,
-                 epoch: float | None = None):
+                 epoch: float | None = None, epoch_file=None):
         if speed is not None and not speed > 0:
             raise ValueError(f"SimClock speed must be > 0 or None (manual), got {speed!r}")
         if start is None:
@@ -58,9 +65,12 @@ class SimClock:
             raise ValueError(f"SimClock start must be timezone-aware, got {start!r}")
         self.speed = None if speed is None else float(speed)
         self.start = start.astimezone(dt.UTC)
-        if epoch is not None and self.speed is None:
+        if (epoch is not None or epoch_file is not None) and self.speed is None:
             raise ValueError("SimClock: a manual clock (speed=None) takes no epoch")
-        self.epoch = None if epoch is None else float(epoch)
+        if epoch is not None and epoch_file is not None:
+            raise ValueError("SimClock: give epoch or epoch_file, not both")
+        self._epoch = None if epoch is None else float(epoch)
+        self.epoch_file = None if epoch_file is None else str(epoch_file)
         self._t0 = time.monotonic()
         self._manual_s = 0.0
         self._lock = threading.Lock()
@@ -73,12 +83,40 @@ class SimClock:
         """True when only :meth:`advance` moves the clock."""
         return self.speed is None
 
+    @property
+    def shared(self) -> bool:
+        """True when the clock reads the shared wall clock (an epoch or an epoch file)."""
+        return self._epoch is not None or self.epoch_file is not None
+
+    @property
+    def epoch(self) -> float | None:
+        """The wall-clock instant of ``start`` [s since 1970]; None while the epoch file
+        does not exist yet (or for an unshared clock)."""
+        if self._epoch is None and self.epoch_file is not None:
+            try:
+                with open(self.epoch_file) as f:
+                    self._epoch = float(f.read())
+            except (FileNotFoundError, ValueError):  # not written (or not completely) yet
+                return None
+        return self._epoch
+
+    def set_epoch(self, epoch: float) -> None:
+        """Write the epoch file (atomically): every clock of this spec starts at ``epoch``."""
+        if self.epoch_file is None:
+            raise ValueError("set_epoch(): this clock has no epoch file")
+        tmp = f"{self.epoch_file}.tmp{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write(repr(float(epoch)))
+        os.replace(tmp, self.epoch_file)
+        self._epoch = float(epoch)
+
     def elapsed_s(self) -> float:
-        """Simulated seconds since the clock was created [s]."""
+        """Simulated seconds since the clock was created (or since its epoch) [s]."""
         if self.speed is None:
             return self._manual_s
-        if self.epoch is not None:
-            return max(0.0, time.time() - self.epoch) * self.speed
+        if self.shared:
+            epoch = self.epoch
+            return 0.0 if epoch is None else max(0.0, time.time() - epoch) * self.speed
         return (time.monotonic() - self._t0) * self.speed
 
     def now(self) -> dt.datetime:
@@ -108,11 +146,13 @@ class SimClock:
 
     async def sleep(self, sim_seconds: float) -> None:
         """Sleep ``sim_seconds`` of simulated time."""
-        if self.epoch is not None:
+        if self.shared:
             # Sleep to the wall instant of the deadline, so that sleeps do not drift from
             # the shared clock (and one that starts before the epoch waits for it).
             deadline = self.elapsed_s() + max(0.0, sim_seconds)
-            await asyncio.sleep(max(0.0, self.epoch + deadline / self.speed - time.time()))
+            while (epoch := self.epoch) is None:
+                await asyncio.sleep(EPOCH_POLL_S)
+            await asyncio.sleep(max(0.0, epoch + deadline / self.speed - time.time()))
             return
         if self.speed is not None:
             await asyncio.sleep(max(0.0, sim_seconds) / self.speed)
@@ -130,11 +170,13 @@ class SimClock:
 
 
     def spec(self) -> str:
-        """``START,EPOCH,SPEED`` (ISO UTC, wall seconds, simulated s per wall s): the text
-        :meth:`from_spec` turns into the same clock in another process."""
-        if self.speed is None or self.epoch is None:
-            raise ValueError("spec(): only a clock with a speed and an epoch can be shared")
-        return f"{self.start.isoformat()},{self.epoch!r},{self.speed!r}"
+        """``START,EPOCH,SPEED`` (ISO UTC, wall seconds or ``@`` and the epoch file,
+        simulated s per wall s): the text :meth:`from_spec` turns into the same clock in
+        another process."""
+        if not self.shared:
+            raise ValueError("spec(): only a clock with an epoch or epoch file can be shared")
+        epoch = f"@{self.epoch_file}" if self.epoch_file is not None else repr(self._epoch)
+        return f"{self.start.isoformat()},{epoch},{self.speed!r}"
 
     @classmethod
     def from_spec(cls, text: str) -> SimClock:
@@ -148,6 +190,11 @@ class SimClock:
         parts = [p.strip() for p in str(text).split(",")]
         if len(parts) != 3:
             raise ValueError(f"clock spec {text!r}: expected START,EPOCH,SPEED")
+        epoch_file = parts[1][1:] if parts[1].startswith("@") else None
+        if epoch_file is not None:
+            if not epoch_file:
+                raise ValueError(f"clock spec {text!r}: '@' needs the epoch file's path")
+            parts[1] = "0"
         try:
             start = dt.datetime.fromisoformat(parts[0])
         except ValueError:
@@ -156,6 +203,8 @@ class SimClock:
             epoch, speed = float(parts[1]), float(parts[2])
         except ValueError:
             raise ValueError(f"clock spec {text!r}: EPOCH and SPEED must be numbers") from None
+        if epoch_file is not None:
+            return cls(speed=speed, start=start, epoch_file=epoch_file)
         return cls(speed=speed, start=start, epoch=epoch)
 
 

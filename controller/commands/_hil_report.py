@@ -126,8 +126,10 @@ def write(out, cfg, plan, traces, report, meta) -> None:
     plt.close(fig)
     # report.md
     lines = [f"# HIL run: {meta['site']}, {meta['day']}", "",
-             f"Local start {meta['start_local']}, {meta['hours']} h, lock-step "
-             f"(plant step {meta['step_s']} s, controller period {meta['period_s']} s). "
+             f"Local start {meta['start_local']}, {meta['hours']} h, "
+             + ("lock-step" if meta.get("speed", "max") == "max" else
+                f"speed {meta['speed']:g}x, every part its own process")
+             + f" (plant step {meta['step_s']} s, controller period {meta['period_s']} s). "
              f"EV sessions replayed: "
              + "; ".join(f"{k}: {v} ({meta['ev_sessions'][k]} sessions)"
                          for k, v in meta["ev_replay"].items()) + ".", "",

@@ -261,6 +261,9 @@ class CaseTrace:
     cycles: int = 0
     barrier_timeouts: int = 0
     wall_s: float = 0.0
+    #: Separate-process runs: child pids and exit codes, the daemon's events, plant extras.
+    procs: dict = dataclasses.field(default_factory=dict)
+    extra: dict = dataclasses.field(default_factory=dict)
 
 
 def _record_departures(twin: SiteTwin, t_next: dt.datetime, trace: CaseTrace) -> None:
@@ -470,7 +473,7 @@ def case_report(trace: CaseTrace, plan: PlanMessage) -> dict:
     _, meas, ref = slot_means(trace, plan)
     err = meas - ref
     solve = np.asarray(trace.solve_ms, dtype=float)
-    return {
+    out = {
         "mae_kw": float(np.mean(np.abs(err))) if err.size else None,
         "rmse_kw": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
         "max_abs_kw": float(np.max(np.abs(err))) if err.size else None,
@@ -489,6 +492,11 @@ def case_report(trace: CaseTrace, plan: PlanMessage) -> dict:
                                    if e["long_enough"]],
         "wall_s": round(trace.wall_s, 1),
     }
+    counters = trace.extra.get("counters")
+    if counters:  # separate processes: what the devices saw of the controller's timing
+        for name in ("limits_expired", "failsafe_trips", "heartbeat_timeouts"):
+            out[name] = int(sum(c.get(name, 0) for c in counters.values()))
+    return out
 
 
 # --------------------------------------------------------------------------- the command
@@ -496,9 +504,14 @@ def case_report(trace: CaseTrace, plan: PlanMessage) -> dict:
 
 def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
             cases=CASES, start: dt.time = dt.time(0, 0), hours: float = 24.0,
-            step_s: float = 5.0, progress=print) -> dict:
+            step_s: float = 5.0, speed: float | None = None, startup_s: float = 60.0,
+            progress=print) -> dict:
     """Prepare day ``day``, run ``cases`` over ``hours`` from local ``start`` and write
-    ``report.json``, ``report.md``, ``traces.json`` and the PNG plots into ``out``."""
+    ``report.json``, ``report.md``, ``traces.json`` and the PNG plots into ``out``.
+
+    ``speed`` None: lock-step in this process (:func:`run_case`); a number: accelerated real
+    time, every part its own process (:func:`~evdispatch.controller.commands._hil_proc.
+    run_case_procs`, ``startup_s``: longest wait [s, wall] for the children to be ready)."""
     out.mkdir(parents=True, exist_ok=True)
     real = prepare(cfg, day, out, data_dir, progress)
     progress(f"planning {day} with the refitted models (child process)")
@@ -510,15 +523,29 @@ def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
         db = out / f"{case}.db"
         for f in out.glob(f"{case}.db*"):
             f.unlink()
-        traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1, db,
-                                            step_s=step_s, progress=progress))
+        if speed is None:
+            traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1, db,
+                                                step_s=step_s, progress=progress))
+        else:
+            from evdispatch.controller.commands._hil_proc import run_case_procs
+
+            traces[case] = run_case_procs(cfg, case, plan, real, t0, t1, out / case,
+                                          speed=speed, step_s=step_s, startup_s=startup_s,
+                                          progress=progress)
         progress(f"{case}: done in {traces[case].wall_s:.0f} s")
-    report = {case: case_report(tr, plan) for case, tr in traces.items()}
     meta = {"site": cfg.site.id, "day": day.isoformat(), "timezone": str(cfg.tz),
             "start_local": t0.astimezone(cfg.tz).isoformat(), "hours": hours,
             "step_s": step_s, "period_s": cfg.realtime.period_s,
+            "speed": "max" if speed is None else speed,
             "ev_replay": real.replayed,
             "ev_sessions": {k: len(v) for k, v in real.sessions.items()}}
+    return write_outputs(out, cfg, plan, traces, meta)
+
+
+def write_outputs(out: Path, cfg, plan: PlanMessage, traces: dict, meta: dict) -> dict:
+    """``report.json``, ``traces.json``, ``report.md`` and the plots of ``traces`` (case ->
+    :class:`CaseTrace`) into ``out``; returns the report (case -> metrics)."""
+    report = {case: case_report(tr, plan) for case, tr in traces.items()}
     (out / "report.json").write_text(json.dumps({**report, "meta": meta}, indent=1))
     (out / "traces.json").write_text(json.dumps(
         {c: {"t": [x.isoformat() for x in tr.t], "p_gcp_kw": tr.p_gcp_kw, "soc": tr.soc,

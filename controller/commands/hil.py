@@ -2,7 +2,9 @@
 
 Argument parsing and file output only; the run is wired in
 :mod:`evdispatch.controller.commands._hil_run` (a composition root: simulators, drivers and
-the daemon in lock-step on one simulated clock).
+the daemon in lock-step on one simulated clock) and, for ``--speed N``, in
+:mod:`evdispatch.controller.commands._hil_proc` (every part its own process on one shared
+clock).
 """
 
 from __future__ import annotations
@@ -19,6 +21,20 @@ def _date(text: str) -> dt.date:
         raise argparse.ArgumentTypeError(f"not a date YYYY-MM-DD: {text!r}") from None
 
 
+def _speed(text: str) -> float | None:
+    """``max`` (None: lock-step) or simulated seconds per wall second (> 0)."""
+    if text.strip().lower() == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'max' or a number > 0, got {text!r}") \
+            from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected 'max' or a number > 0, got {text!r}")
+    return value
+
+
 def _hhmm(text: str) -> dt.time:
     try:
         return dt.time.fromisoformat(text)
@@ -28,15 +44,22 @@ def _hhmm(text: str) -> dt.time:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
-        "hil", help="closed-loop day: simulators, drivers and the controller in lock-step",
+        "hil", help="closed-loop day: simulators, drivers and the controller (lock-step, or "
+        "accelerated in separate processes)",
         description="Run local day D of the site against its simulators with the plan made "
         "before the day, load/PV of D from the data and EV sessions replayed from a held-out "
         "day, for the cases no_control, bess and bess_evcs; write report.json, report.md "
         "and PNG plots.")
     parser.add_argument("--config", required=True, help="site configuration YAML")
     parser.add_argument("--date", required=True, type=_date, help="local day YYYY-MM-DD")
-    parser.add_argument("--speed", default="max",
-                        help="'max' (lock-step, the only mode implemented) or a number")
+    parser.add_argument("--speed", default=None, type=_speed,
+                        help="'max' (default): lock-step in one process, results independent "
+                        "of machine load; N: simulated seconds per wall second, the "
+                        "simulators, each driver and the daemon as separate processes on "
+                        "one shared clock")
+    parser.add_argument("--startup-s", type=float, default=60.0,
+                        help="with --speed N: longest wait [s, wall clock] for the processes "
+                        "to be ready before the clock runs (default 60)")
     parser.add_argument("--cases", default="no_control,bess,bess_evcs",
                         help="comma-separated cases (default all three)")
     parser.add_argument("--start", type=_hhmm, default=dt.time(0, 0),
@@ -61,12 +84,13 @@ def run(args) -> int:
     if bad or not cases:
         raise ConfigError([f"--cases: unknown {bad or 'none given'}; expected some of "
                            f"{','.join(CASES)}"])
-    if args.speed != "max":
-        raise ConfigError([f"--speed {args.speed}: only 'max' (lock-step) is implemented"])
+    if not args.startup_s > 0:
+        raise ConfigError([f"--startup-s must be > 0, got {args.startup_s}"])
     if not 0 < args.hours <= 24:
         raise ConfigError([f"--hours must be in (0, 24], got {args.hours}"])
     report = run_hil(Path(args.config).resolve(), cfg, args.date, Path(args.out), data_dir(),
-                     cases=cases, start=args.start, hours=args.hours, step_s=args.step_s)
+                     cases=cases, start=args.start, hours=args.hours, step_s=args.step_s,
+                     speed=args.speed, startup_s=args.startup_s)
     for case, r in report.items():
         print(f"{case}: MAE {r['mae_kw']:.2f} kW, RMSE {r['rmse_kw']:.2f} kW, "
               f"V {r['v_min_pu']:.4f}..{r['v_max_pu']:.4f} pu, "

@@ -12,7 +12,9 @@ from evdispatch.controller.paths import CONFIG_DIR
 
 @pytest.mark.parametrize(("extra", "says"), [
     (["--cases", "no_control,bogus"], "--cases"),
-    (["--speed", "60"], "--speed"),
+    (["--speed", "0"], "--speed"),
+    (["--speed", "fast"], "--speed"),
+    (["--speed", "60", "--startup-s", "0"], "--startup-s"),
     (["--hours", "0"], "--hours"),
 ])
 def test_bad_arguments_exit_2(tmp_path, extra, says):

@@ -167,3 +167,26 @@ async def _drive(sim, clock, site, cfg_file, zenoh_port, prefix, tmp_path):
     assert not sim.failsafe
     await clock.sleep(150.0)  # > 120 simulated s of silence (2.5 s of wall time)
     assert sim.failsafe and sim.limit_in_force(sim.plug("CCS2")) == 0.0
+
+
+def test_epoch_file_starts_every_process_when_written(tmp_path):
+    """A clock whose epoch is a file holds at its start until one process writes it."""
+    clock = SimClock(speed=SPEED, start=START, epoch_file=tmp_path / "epoch")
+    other = SimClock.from_spec(clock.spec())
+    assert other.epoch_file == str(tmp_path / "epoch") and other.epoch is None
+    time.sleep(0.05)
+    assert other.now() == START and clock.elapsed_s() == 0.0
+
+    async def main():
+        sleeper = asyncio.ensure_future(other.sleep(6.0))  # 0.1 s of wall time once it runs
+        await asyncio.sleep(0.2)
+        assert not sleeper.done()  # no epoch yet: held
+        t_set = time.time()
+        clock.set_epoch(t_set + 0.05)
+        await sleeper
+        return time.time() - t_set
+
+    wall_s = asyncio.run(main())
+    assert wall_s >= 0.15 - 1e-3
+    assert other.epoch == clock.epoch
+    assert other.elapsed_s() == pytest.approx(clock.elapsed_s(), abs=0.05)

@@ -1,0 +1,119 @@
+"""``evdispatch hil --speed 60``: the twin, eight drivers and the daemon as separate processes
+on one shared clock, over 20 simulated minutes (09:00-09:20 of 2016-06-16, an EV charging).
+
+The reference is a scripted plan (no planner run): 0 kW then -20 kW, which the batteries can
+follow. The checks are physical and of the contract between the processes, not of tracking
+quality (that depends on machine load at 60x): the plant's GCP power is the sum of its
+injections and losses; each battery's SoC integrates its power and stays in its window; no
+EV draws more than its limit in force; every limit reached the charger with the validity the
+daemon gave it on the shared clock, never a lapse before its time; every child exited on
+SIGTERM and none is left.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+
+import numpy as np
+import pytest
+
+from evdispatch.controller.config import load_config
+from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.messages import PlanMessage
+
+DAY = dt.date(2016, 6, 16)
+T0 = dt.datetime(2016, 6, 16, 9, 0, tzinfo=dt.timezone(dt.timedelta(hours=2)))
+MINUTES = 20
+SPEED = 60.0
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, data_dir):
+    from evdispatch.controller.commands._hil_proc import run_case_procs
+    from evdispatch.controller.commands._hil_run import prepare, write_outputs
+
+    cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
+    out = tmp_path_factory.mktemp("hilproc")
+    real = prepare(cfg, DAY, out, data_dir, lambda *_: None, refit=False)
+    t0 = T0.astimezone(dt.UTC)
+    t1 = t0 + dt.timedelta(minutes=MINUTES)
+    n = MINUTES // 5
+    plan = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0,
+                       p_dp_kw=[0.0] * (n // 2) + [-20.0] * (n - n // 2))
+    trace = run_case_procs(cfg, "bess_evcs", plan, real, t0, t1, out / "bess_evcs",
+                           speed=SPEED, startup_s=120.0)
+    meta = {"site": cfg.site.id, "day": DAY.isoformat(), "timezone": str(cfg.tz),
+            "start_local": T0.isoformat(), "hours": MINUTES / 60, "step_s": 5.0,
+            "period_s": cfg.realtime.period_s, "speed": SPEED, "ev_replay": real.replayed,
+            "ev_sessions": {k: len(v) for k, v in real.sessions.items()}}
+    report = write_outputs(out, cfg, plan, {"bess_evcs": trace}, meta)
+    return cfg, trace, report["bess_evcs"], out
+
+
+def test_children_stopped_and_gone(run):
+    _, trace, _, _ = run
+    pids = trace.procs["pids"]
+    assert set(pids) == {"twin", "daemon", *(f"driver-{d}" for d in (
+        "BESS1", "BESS2", "EVCS1", "EVCS2", "PMU-B01", "PMU-B02", "PMU-B03", "PMU-B04"))}
+    assert trace.procs["exit_codes"] == dict.fromkeys(pids, 0)  # clean stops on SIGTERM
+    for pid in pids.values():
+        with pytest.raises(ProcessLookupError):
+            os.killpg(pid, 0)  # nothing left of its process group (its own children)
+
+
+def test_report_files_and_cycles(run):
+    _, trace, rep, out = run
+    assert {"report.json", "report.md", "traces.json", "gcp_vs_plan.png"} <= {
+        p.name for p in out.iterdir()}
+    saved = json.loads((out / "report.json").read_text())
+    assert saved["bess_evcs"]["cycles"] == rep["cycles"] and saved["meta"]["speed"] == SPEED
+    assert "speed 60x, every part its own process" in (out / "report.md").read_text()
+    assert rep["slots"] == MINUTES // 5
+    # One cycle per 30 simulated s once the clock runs (the first at t0 + 30 s); a late
+    # one on a loaded machine is skipped, not run twice.
+    assert 0.5 * MINUTES * 2 <= rep["cycles"] <= MINUTES * 2
+    assert len(trace.t) == MINUTES * 12 + 1  # every 5-s step of the plant, none skipped
+
+
+def test_plant_power_balance_and_soc_integration(run):
+    cfg, trace, rep, _ = run
+    parts = trace.extra["p_parts_kw"]
+    p_sum = np.array([sum(p.values()) for p in parts])
+    losses = np.asarray(trace.extra["losses_kw"])
+    assert np.allclose(trace.p_gcp_kw, p_sum + losses, atol=1e-3)  # GCP = injections + losses
+    assert (losses >= 0).all()
+    for b in cfg.resources.bess:
+        soc = np.asarray(trace.soc[b.id])
+        p = np.array([q[b.id] for q in parts])
+        eta = 0.95  # BessSim's one-way efficiency
+        de_kwh = np.where(p[1:] > 0, eta * p[1:], p[1:] / eta) * 5.0 / 3600.0
+        assert np.allclose(np.diff(soc) * b.e_kwh, de_kwh, atol=1e-6)
+        assert soc.min() >= b.soc_min - 1e-9 and soc.max() <= b.soc_max + 1e-9
+        assert np.abs(p).max() <= b.s_kva + 1e-6
+    # The batteries were used (the MPC's set-points reached them across the processes).
+    assert max(np.abs([q[b.id] for q in parts]).max() for b in cfg.resources.bess) > 1.0
+    assert rep["v_min_pu"] >= cfg.grid.limits.v_min_pu and rep["v_max_pu"] <= \
+        cfg.grid.limits.v_max_pu
+    assert rep["max_loading_pct"] <= 100.0
+
+
+def test_ev_limits_respected_and_never_lapsed_early(run):
+    cfg, trace, rep, _ = run
+    rating = {f"{s.id}/{p.id}": p.p_max_kw for s in cfg.resources.evcs for p in s.plugs}
+    charging = 0
+    for sample in trace.extra["ev_plugs"]:
+        for plug, (p_kw, limit_kw) in sample.items():
+            assert p_kw <= min(limit_kw, rating[plug]) + 1e-6, (plug, p_kw, limit_kw)
+            charging += p_kw > 1.0
+    assert charging > 0, "no EV charged in the window: the limit check would be vacuous"
+    limits = np.asarray(trace.extra["limits"])
+    assert len(limits) >= rep["cycles"]  # the daemon re-sends them every cycle
+    # Each limit is valid ~2 cycles on the charger's (simulated) clock, as the daemon sent
+    # it: a driver counting on the wall clock would give 1/60 of it.
+    period_s = cfg.realtime.period_s
+    assert limits[:, 1].min() >= period_s and limits[:, 1].max() <= 2.0 * period_s + 1e-6
+    assert rep["failsafe_trips"] == 0
