@@ -199,6 +199,8 @@ class SimClock:
             start = dt.datetime.fromisoformat(parts[0])
         except ValueError:
             raise ValueError(f"clock spec {text!r}: START is not an ISO time") from None
+        if start.tzinfo is None:
+            raise ValueError(f"clock spec {text!r}: START needs a UTC offset")
         try:
             epoch, speed = float(parts[1]), float(parts[2])
         except ValueError:

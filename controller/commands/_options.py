@@ -21,3 +21,20 @@ def date(text: str) -> _dt.date:
         return _dt.date.fromisoformat(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from exc
+
+
+def env_clock():
+    """The shared simulation clock of ``$EVDISPATCH_CLOCK``, or None when it is unset.
+
+    Raises
+    ------
+    ConfigError
+        The variable's value is not ``START,EPOCH,SPEED`` (one line naming it).
+    """
+    from evdispatch.clock import CLOCK_ENV, clock_from_env
+    from evdispatch.errors import ConfigError
+
+    try:
+        return clock_from_env()
+    except ValueError as exc:
+        raise ConfigError([f"${CLOCK_ENV}: {exc}"]) from None

@@ -87,14 +87,6 @@ def run(args) -> int:
         field = "publish_hz" if "publish_hz" in type(dev).model_fields else "poll_s"
         value = 1.0 / args.poll_s if field == "publish_hz" else args.poll_s
         dev = dev.model_copy(update={field: value})
-    return asyncio.run(_serve(cfg, dev, args.listen, args.connect, _env_clock()))
+    from evdispatch.controller.commands._options import env_clock
 
-
-def _env_clock():
-    """The shared simulation clock of ``$EVDISPATCH_CLOCK`` (None when unset)."""
-    from evdispatch.clock import CLOCK_ENV, clock_from_env
-
-    try:
-        return clock_from_env()
-    except ValueError as exc:
-        raise ConfigError([f"${CLOCK_ENV}: {exc}"]) from None
+    return asyncio.run(_serve(cfg, dev, args.listen, args.connect, env_clock()))

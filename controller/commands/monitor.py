@@ -5,7 +5,8 @@ Subscribes to ``<prefix>/meas/**``, ``<prefix>/health/**`` and the liveliness to
 seen on the bus): presence, validity and age of the last measurement, its main values, the
 health status and detail. Refreshes every second until Ctrl-C or ``--duration``; with
 ``--once`` it listens for ``--duration`` seconds (default 3), prints one table and exits 1 if
-a configured device has no valid measurement (0 otherwise).
+a configured device has no valid measurement (0 otherwise). Ages count on the shared clock
+of ``$EVDISPATCH_CLOCK`` when it is set (a simulation), else on the system clock.
 """
 
 from __future__ import annotations
@@ -145,6 +146,10 @@ def run(args) -> int:
         state.put(key[tail:].split("/", 1)[1], "alive", alive)
 
     duration = args.duration if args.duration is not None else (3.0 if args.once else None)
+    from evdispatch.controller.commands._options import env_clock
+
+    shared = env_clock()
+    now = shared.now if shared is not None else utcnow
     with open_site_bus(cfg.bus, listen=args.listen, connect=args.connect) as bus:
         bus.subscribe(
             keys.all(prefix, "meas"),
@@ -164,7 +169,7 @@ def run(args) -> int:
                     time.sleep(1.0 if remaining is None else max(min(1.0, remaining), 0.0))
                 snap = state.snapshot()
                 ids = configured + sorted(set(snap) - set(configured))
-                table = format_table(ids, snap, utcnow())
+                table = format_table(ids, snap, now())
                 if args.once:
                     print(table)
                     ok = all(
@@ -174,7 +179,7 @@ def run(args) -> int:
                     return 0 if ok else 1
                 if tty:
                     sys.stdout.write("\x1b[H\x1b[2J")
-                stamp = utcnow().strftime("%Y-%m-%d %H:%M:%S UTC")
+                stamp = now().strftime("%Y-%m-%d %H:%M:%S UTC")
                 print(f"evdispatch monitor - {prefix} - {stamp}\n{table}\n", flush=True)
                 if t_end is not None and time.monotonic() >= t_end:
                     return 0

@@ -44,7 +44,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     import asyncio
 
-    from evdispatch.clock import CLOCK_ENV, SimClock, clock_from_env
+    from evdispatch.clock import SimClock
+    from evdispatch.controller.commands._options import env_clock
     from evdispatch.controller.config import load_config
     from evdispatch.controller.daemon import Daemon
     from evdispatch.controller.store import default_db_path
@@ -68,10 +69,7 @@ def run(args) -> int:
     db = Path(args.db) if args.db else default_db_path(cfg)
     factory = None if args.no_mpc else _mpc_factory()
 
-    try:
-        shared = clock_from_env()
-    except ValueError as exc:
-        raise ConfigError([f"${CLOCK_ENV}: {exc}"]) from None
+    shared = env_clock()
 
     async def main() -> int:
         clock = shared or SimClock(speed=args.speed, start=start)

@@ -77,13 +77,10 @@ def _start_time(cfg, day: dt.date | None, start: str | None) -> dt.datetime:
 
 
 async def _serve(args, cfg) -> int:
-    from evdispatch.clock import CLOCK_ENV, clock_from_env
+    from evdispatch.controller.commands._options import env_clock
     from evdispatch.sim_devices.site import SiteTwin
 
-    try:
-        shared = clock_from_env()
-    except ValueError as exc:
-        raise ConfigError([f"${CLOCK_ENV}: {exc}"]) from None
+    shared = env_clock()
     start = shared.start if shared else _start_time(cfg, args.date, args.start)
     sim = SiteTwin.for_day(cfg, start, speed=args.speed, with_data=not args.no_data,
                            seed=args.seed, step_s=args.step_s, clock=shared)

@@ -190,3 +190,14 @@ def test_epoch_file_starts_every_process_when_written(tmp_path):
     assert wall_s >= 0.15 - 1e-3
     assert other.epoch == clock.epoch
     assert other.elapsed_s() == pytest.approx(clock.elapsed_s(), abs=0.05)
+
+
+@pytest.mark.parametrize("command", [["driver", "BESS1"], ["run"], ["sim"], ["monitor"]])
+def test_bad_clock_variable_exit_2(command):
+    out = subprocess.run(
+        [sys.executable, "-m", "evdispatch", *command, "--config",
+         str(CONFIG_DIR / "ell-sim.yaml")], capture_output=True, text=True, timeout=60,
+        env={**os.environ, CLOCK_ENV: "2016-06-16T07:00:00,1,60"})
+    assert out.returncode == 2, out.stderr
+    assert f"${CLOCK_ENV}" in out.stderr and "UTC offset" in out.stderr
+    assert "Traceback" not in out.stderr
