@@ -123,7 +123,7 @@ async def _twin(args) -> int:
         # The grid instant of the step (the state's own time carries the step's wall jitter).
         trace.t[-1] = clock.start + dt.timedelta(seconds=k * step_s)
         st = twin.plant.state
-        extra["p_parts_kw"].append({k: float(v) for k, v in st.parts_kw.items()})
+        extra["p_parts_kw"].append({rid: float(p) for rid, p in st.parts_kw.items()})
         extra["losses_kw"].append(float(st.losses_kw))
         extra["ev_plugs"].append({f"{sid}/{p.plug_id}": [float(p.p_kw), float(
             sim.limit_in_force(p))] for sid, sim in twin.evcs.items() for p in sim.plugs})
@@ -147,8 +147,8 @@ async def _twin(args) -> int:
         out = {"t": [x.isoformat() for x in trace.t], "p_gcp_kw": trace.p_gcp_kw,
                "v_min_pu": trace.v_min_pu, "v_max_pu": trace.v_max_pu,
                "loading_pct": trace.loading_pct, "soc": trace.soc, "evs": trace.evs,
-               "counters": {**{f"{k}": dict(s.counters) for k, s in twin.evcs.items()},
-                            **{f"{k}": dict(s.counters) for k, s in twin.bess.items()}},
+               "counters": {rid: dict(sim.counters) for group in (twin.evcs, twin.bess)
+                            for rid, sim in group.items()},
                "steps": k, **extra}
         tmp = Path(args.trace).with_suffix(".tmp")
         tmp.write_text(json.dumps(out))

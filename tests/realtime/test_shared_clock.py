@@ -9,7 +9,6 @@ import asyncio
 import datetime as dt
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -23,6 +22,7 @@ from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint
 from evdispatch.sim_devices.evcs import EvcsSimulator
+from tests.support.devices import terminate
 
 START = dt.datetime(2016, 6, 16, 7, 0, tzinfo=dt.UTC)
 SPEED = 60.0
@@ -154,16 +154,11 @@ async def _drive(sim, clock, site, cfg_file, zenoh_port, prefix, tmp_path):
         assert sim.counters["heartbeats"] > 60  # one per simulated second
     finally:
         if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            code = await asyncio.to_thread(proc.wait, 15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            code = await asyncio.to_thread(proc.wait, 5)
+            await terminate(proc, 15.0)
         log.close()
         sub.close()
         bus.close()
-    assert code == 0, (tmp_path / "driver.log").read_text()
+    assert proc.returncode == 0, (tmp_path / "driver.log").read_text()
     assert not sim.failsafe
     await clock.sleep(150.0)  # > 120 simulated s of silence (2.5 s of wall time)
     assert sim.failsafe and sim.limit_in_force(sim.plug("CCS2")) == 0.0
