@@ -110,7 +110,7 @@ class PmuDriver(Driver):
     # ------------------------------------------------------------------ helpers
 
     def _send(self, command: int) -> None:
-        soc, frac = c.split_time(time.time(), 1_000_000)
+        soc, frac = c.split_time(self.now().timestamp(), 1_000_000)
         self._writer.write(c.encode_command(self.idcode, command, soc, frac))
 
     def _count_splitter(self, errors_before: dict[str, int]) -> None:
