@@ -220,12 +220,14 @@ def _port_open(host: str, port: int) -> bool:
 
 
 class Children:
-    """Child processes of one case: started with a log file each, stopped with SIGTERM
-    then SIGKILL, every one waited for."""
+    """Child processes of one case: started with a log file each (``folder/<name>.log``),
+    stopped with SIGTERM then, after ``stop_wait_s`` [s, wall clock], SIGKILL; every one is
+    waited for."""
 
-    def __init__(self, folder: Path, env: dict):
+    def __init__(self, folder: Path, env: dict, stop_wait_s: float = STOP_WAIT_S):
         self.folder = folder
         self.env = env
+        self.stop_wait_s = float(stop_wait_s)
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs = []
 
@@ -260,7 +262,7 @@ class Children:
                 with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGTERM)
         codes = {}
-        deadline = time.monotonic() + STOP_WAIT_S
+        deadline = time.monotonic() + self.stop_wait_s
         for n in names:
             p = self.procs[n]
             try:

@@ -28,8 +28,6 @@ T0 = dt.datetime(2016, 6, 16, 9, 0, tzinfo=dt.timezone(dt.timedelta(hours=2)))
 MINUTES = 20
 SPEED = 60.0
 
-pytestmark = pytest.mark.slow
-
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory, data_dir):
@@ -54,6 +52,7 @@ def run(tmp_path_factory, data_dir):
     return cfg, trace, report["bess_evcs"], out
 
 
+@pytest.mark.slow
 def test_children_stopped_and_gone(run):
     _, trace, _, _ = run
     pids = trace.procs["pids"]
@@ -65,6 +64,7 @@ def test_children_stopped_and_gone(run):
             os.killpg(pid, 0)  # nothing left of its process group (its own children)
 
 
+@pytest.mark.slow
 def test_report_files_and_cycles(run):
     _, trace, rep, out = run
     assert {"report.json", "report.md", "traces.json", "gcp_vs_plan.png"} <= {
@@ -79,6 +79,7 @@ def test_report_files_and_cycles(run):
     assert len(trace.t) == MINUTES * 12 + 1  # every 5-s step of the plant, none skipped
 
 
+@pytest.mark.slow
 def test_plant_power_balance_and_soc_integration(run):
     cfg, trace, rep, _ = run
     parts = trace.extra["p_parts_kw"]
@@ -101,6 +102,7 @@ def test_plant_power_balance_and_soc_integration(run):
     assert rep["max_loading_pct"] <= 100.0
 
 
+@pytest.mark.slow
 def test_ev_limits_respected_and_never_lapsed_early(run):
     cfg, trace, rep, _ = run
     rating = {f"{s.id}/{p.id}": p.p_max_kw for s in cfg.resources.evcs for p in s.plugs}
@@ -117,3 +119,28 @@ def test_ev_limits_respected_and_never_lapsed_early(run):
     period_s = cfg.realtime.period_s
     assert limits[:, 1].min() >= period_s and limits[:, 1].max() <= 2.0 * period_s + 1e-6
     assert rep["failsafe_trips"] == 0
+
+
+def test_children_killed_when_they_ignore_sigterm(tmp_path):
+    """A child that ignores SIGTERM is killed after the wait; one that obeys exits 0."""
+    import sys
+    import time
+
+    from evdispatch.controller.commands._hil_proc import Children
+
+    kids = Children(tmp_path, dict(os.environ), stop_wait_s=0.5)
+    stubborn = ("import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                "print('up', flush=True); time.sleep(60)")
+    kids.start("stubborn", [sys.executable, "-c", stubborn])
+    kids.start("polite", [sys.executable, "-c", "import time; print('up', flush=True); "
+                          "time.sleep(60)"])
+    deadline = time.monotonic() + 30
+    while not all("up" in kids.log_text(n) for n in ("stubborn", "polite")):
+        assert time.monotonic() < deadline and kids.failed() is None
+        time.sleep(0.02)
+    pids = {n: p.pid for n, p in kids.procs.items()}
+    codes = kids.stop()
+    assert codes == {"stubborn": -9, "polite": -15}
+    for pid in pids.values():
+        with pytest.raises(ProcessLookupError):
+            os.killpg(pid, 0)
