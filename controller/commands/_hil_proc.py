@@ -346,7 +346,12 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
         if progress is not None:
             progress(f"{case}: {len(kids.procs)} processes ready in {ready_s:.1f} s")
         t_end = clock.epoch + (t1 - t0).total_seconds() / speed
+        next_report_s = 3600.0
         while not trace_path.exists():
+            if progress is not None and clock.elapsed_s() >= next_report_s:
+                progress(f"{case}: {clock.now().astimezone(cfg.tz):%H:%M}, "
+                         f"{time.perf_counter() - wall0:.0f} s")
+                next_report_s += 3600.0
             bad = kids.failed()
             if bad:
                 raise EvDispatchError(f"HIL {case}: {bad}")
