@@ -342,9 +342,10 @@ class Plant:
             parts[rid] = pk
         return p, q, parts
 
-    def step(self, dt_s: float, step_devices: bool = True) -> PlantState:
+    def step(self, dt_s: float, step_devices: bool = True,
+             at: dt.datetime | None = None) -> PlantState:
         """Advance the devices by ``dt_s`` simulated seconds, then solve the load flow at
-        ``clock.now()`` and update the PMUs.
+        ``clock.now()`` (or ``at``) and update the PMUs.
 
         Parameters
         ----------
@@ -352,11 +353,14 @@ class Plant:
             Simulated time since the previous step [s].
         step_devices : bool
             Call ``step(dt_s)`` of every attached device simulator first.
+        at : datetime, optional
+            The instant of the step (aware) when the caller steps on a grid of simulated
+            time and the clock has already moved a little past it.
         """
         if step_devices and dt_s > 0:
             for sim in self.devices.values():
                 sim.step(dt_s)
-        t = self.clock.now()
+        t = self.clock.now() if at is None else at
         p, q, parts = self.injections(t)
         res = loadflow.solve(self.net, p, q, v0=self._v)
         converged = bool(res.converged)

@@ -120,8 +120,6 @@ async def _twin(args) -> int:
 
     def sample(k: int) -> None:
         _sample(twin, trace, ampacity)
-        # The grid instant of the step (the state's own time carries the step's wall jitter).
-        trace.t[-1] = clock.start + dt.timedelta(seconds=k * step_s)
         st = twin.plant.state
         extra["p_parts_kw"].append({rid: float(p) for rid, p in st.parts_kw.items()})
         extra["losses_kw"].append(float(st.losses_kw))
@@ -141,7 +139,7 @@ async def _twin(args) -> int:
             while k < n_steps and clock.elapsed_s() >= (k + 1) * step_s - 1e-9:
                 t_next = clock.start + dt.timedelta(seconds=(k + 1) * step_s)
                 _record_departures(twin, t_next, trace)
-                twin.plant.step(step_s)
+                twin.plant.step(step_s, at=t_next)
                 k += 1
                 sample(k)
         out = {"t": [x.isoformat() for x in trace.t], "p_gcp_kw": trace.p_gcp_kw,
