@@ -66,6 +66,21 @@ COUNTERS = (
 )
 
 
+
+async def cancel_and_wait(task: asyncio.Task, retry_s: float = 0.5) -> None:
+    """Cancel ``task`` and wait until it has ended.
+
+    The cancellation is repeated while the task runs on: ``asyncio.wait_for`` on Python 3.11
+    swallows a cancellation that coincides with its inner future finishing (a set-point write
+    completing just as the driver stops), which would leave the task waiting for the next
+    command forever.
+    """
+    while not task.done():
+        task.cancel()
+        await asyncio.wait({task}, timeout=retry_s)
+    if not task.cancelled() and task.exception() is not None:
+        log.debug("task %s ended with %r", task.get_name(), task.exception())
+
 class Driver(abc.ABC):
     """Base of every device driver (one asyncio task per device).
 
@@ -235,8 +250,7 @@ class Driver(abc.ABC):
                 except TimeoutError:
                     pass
         finally:
-            sp_task.cancel()
-            await asyncio.gather(sp_task, return_exceptions=True)
+            await cancel_and_wait(sp_task)
             sub.close()
             try:
                 token.undeclare()

@@ -91,17 +91,22 @@ def bus_pair(free_port):
 
 def _run_checked(coro, timeout: float):
     async def main():
+        failed = False
         try:
             return await asyncio.wait_for(coro, timeout)
+        except BaseException:
+            failed = True
+            raise
         finally:
             for _ in range(3):  # let finished tasks settle
                 await asyncio.sleep(0)
             me = asyncio.current_task()
             left = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
-            if left:
-                for t in left:
-                    t.cancel()
-                await asyncio.gather(*left, return_exceptions=True)
+            for t in left:
+                t.cancel()
+            await asyncio.gather(*left, return_exceptions=True)
+            # a test that already failed keeps its own traceback; leftovers are its echo
+            if left and not failed:
                 names = ", ".join(sorted(t.get_name() for t in left))
                 pytest.fail(f"asyncio tasks left running: {names}", pytrace=False)
 

@@ -25,6 +25,7 @@ from evdispatch.drivers.evcs_can import (
 )
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health
 from evdispatch.sim_devices.evcs import EvcsSimulator
+from tests.support.devices import ev_session, until
 
 CFG = load_config(CONFIG_DIR / "ell-sim.yaml")
 STATION = CFG.resource("EVCS1")  # CCS1, CCS2 of 150 kW, station 172.5 kW
@@ -39,21 +40,7 @@ def device(interface="virtual", port=None, **kw):
 
 
 def one_ev(clock, plug="CCS2", p_max_kw=120.0, soc=0.3, target=0.9, e_kwh=60.0):
-    now = clock.now()
-    return [{"arrival": now - dt.timedelta(seconds=1), "departure": now + dt.timedelta(hours=2),
-             "e_kwh": e_kwh, "soc_arrival": soc, "soc_target": target, "p_max_kw": p_max_kw,
-             "plug_id": plug}]
-
-
-async def until(cond, timeout_s=5.0, what="condition"):
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while True:
-        value = cond()
-        if value:
-            return value
-        assert loop.time() < deadline, f"{what} not reached in {timeout_s} s"
-        await asyncio.sleep(0.01)
+    return [ev_session(clock, plug, p_max_kw, soc, target, e_kwh, arrived_s=1.0)]
 
 
 class Rig:

@@ -20,6 +20,7 @@ from evdispatch.drivers import driver_class
 from evdispatch.drivers.evcs_ocpp16 import EvcsOcpp16Driver
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health
 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
+from tests.support.devices import ev_session, until
 
 CFG = load_config(CONFIG_DIR / "ell-sim-ocpp.yaml")
 STATION = CFG.resource("EVCS2")  # T2-1, T2-2 of 22 kW (32 A x 3 x 230 V), station 44 kW
@@ -32,20 +33,7 @@ def device(port, **kw):
 
 
 def one_ev(clock, plug="T2-2", p_max_kw=22.0, soc=0.3, target=0.9, e_kwh=60.0, hours=2.0):
-    now = clock.now()
-    return [{"arrival": now, "departure": now + dt.timedelta(hours=hours), "e_kwh": e_kwh,
-             "soc_arrival": soc, "soc_target": target, "p_max_kw": p_max_kw, "plug_id": plug}]
-
-
-async def until(cond, timeout_s=20.0, what="condition"):
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while True:
-        value = cond()
-        if value:
-            return value
-        assert loop.time() < deadline, f"{what} not reached in {timeout_s} s"
-        await asyncio.sleep(0.01)
+    return [ev_session(clock, plug, p_max_kw, soc, target, e_kwh, hours)]
 
 
 class Rig:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import datetime as dt
 import signal
 import subprocess
 
@@ -33,3 +34,27 @@ async def driving(drv, timeout_s: float = 5.0):
     finally:
         drv.stop()
         await asyncio.wait_for(task, timeout_s)
+
+
+async def until(cond, timeout_s: float = 20.0, what: str = "condition"):
+    """Poll ``cond()`` every 10 ms until it is truthy and return its value; fail the test
+    with ``what`` once ``timeout_s`` of the loop's time has passed (a functional deadline,
+    not a timing assert)."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while True:
+        value = cond()
+        if value:
+            return value
+        assert loop.time() < deadline, f"{what} not reached in {timeout_s} s"
+        await asyncio.sleep(0.01)
+
+
+def ev_session(clock, plug: str, p_max_kw: float, soc: float = 0.3, target: float = 0.9,
+               e_kwh: float = 60.0, hours: float = 2.0, arrived_s: float = 0.0) -> dict:
+    """One EV session as the charger simulators take it: plugged in ``arrived_s`` before the
+    clock's now, staying ``hours``."""
+    now = clock.now()
+    return {"arrival": now - dt.timedelta(seconds=arrived_s),
+            "departure": now + dt.timedelta(hours=hours), "e_kwh": e_kwh, "soc_arrival": soc,
+            "soc_target": target, "p_max_kw": p_max_kw, "plug_id": plug}
