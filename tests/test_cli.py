@@ -89,6 +89,8 @@ def test_ctrl_c_exits_130_with_one_line():
     # SIGINT arrives while the command imports numpy, as a Ctrl-C during a slow start does.
     code = (
         "import builtins, os, signal, sys\n"
+        # a shell's background job inherits SIGINT ignored; a terminal's Ctrl-C does not
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "from evdispatch.controller.cli import main\n"
         "real = builtins.__import__\n"
         "def hook(name, *a, **k):\n"
