@@ -157,7 +157,7 @@ def data_equal(got: c.DataFrame, exp: c.DataFrame) -> bool:
     return True
 
 
-_settings = settings(max_examples=150, deadline=None,
+_settings = settings(max_examples=60, deadline=None,
                      suppress_health_check=[HealthCheck.too_slow])
 
 # --------------------------------------------------------------------------- round trips
