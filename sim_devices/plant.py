@@ -26,16 +26,18 @@ import datetime as dt
 import logging
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import Network, build_network
 from evdispatch.errors import DataError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -49,41 +51,71 @@ _SIMBENCH_PV = Path("simbench-profiles") / "pv_profiles_2016_15min.csv.gz"
 # --------------------------------------------------------------------------- profiles
 
 
-@dataclass
 class Profiles:
     """Realization profiles of the uncontrollable resources (piecewise linear in time).
 
-    Attributes
+    Parameters
     ----------
-    times : DatetimeIndex
-        Sample instants, tz-aware UTC, increasing.
-    p_load_kw, q_load_kvar : dict of str to ndarray
+    times : DatetimeIndex or sequence of aware instants
+        Sample instants, tz-aware, increasing.
+    p_load_kw, q_load_kvar : dict of str to array, optional
         Per load id, (T,) consumption [kW], [kvar] (load convention).
-    p_pv_kw : dict of str to ndarray
+    p_pv_kw : dict of str to array, optional
         Per PV id, (T,) AC generation >= 0 [kW] (the plant applies the minus sign).
 
+    Attributes
+    ----------
+    t_ns : ndarray of int64, (T,)
+        The instants as UTC epoch nanoseconds (what the plant interpolates on).
+    times : DatetimeIndex
+        The instants, tz-aware UTC (built on first use: pandas is not needed to run).
+
     Before the first and after the last sample the edge values hold.
+    :meth:`from_epoch_ns` builds profiles without pandas (a cached day).
     """
 
-    times: pd.DatetimeIndex
-    p_load_kw: dict[str, np.ndarray] = field(default_factory=dict)
-    q_load_kvar: dict[str, np.ndarray] = field(default_factory=dict)
-    p_pv_kw: dict[str, np.ndarray] = field(default_factory=dict)
+    def __init__(self, times, p_load_kw=None, q_load_kvar=None, p_pv_kw=None):
+        import pandas as pd
 
-    def __post_init__(self):
-        self.times = pd.DatetimeIndex(self.times)
-        if self.times.tz is None:
+        idx = pd.DatetimeIndex(times)
+        if idx.tz is None:
             raise DataError("Profiles.times must be tz-aware (UTC)")
-        self.times = self.times.tz_convert("UTC")
-        self._t_s = (self.times.as_unit("ns").asi8 / 1e9).astype(float)
-        n = len(self.times)
-        for name in ("p_load_kw", "q_load_kvar", "p_pv_kw"):
-            d = getattr(self, name)
-            for rid, arr in d.items():
+        self._init(idx.tz_convert("UTC").as_unit("ns").asi8, p_load_kw, q_load_kvar, p_pv_kw)
+
+    @classmethod
+    def from_epoch_ns(cls, t_ns, p_load_kw=None, q_load_kvar=None, p_pv_kw=None) -> Profiles:
+        """Profiles on instants given as UTC epoch nanoseconds (int64), without pandas."""
+        obj = cls.__new__(cls)
+        obj._init(np.asarray(t_ns, dtype=np.int64), p_load_kw, q_load_kvar, p_pv_kw)
+        return obj
+
+    def _init(self, t_ns, p_load_kw, q_load_kvar, p_pv_kw) -> None:
+        self.t_ns = np.array(t_ns, dtype=np.int64).reshape(-1)
+        self._t_s = self.t_ns / 1e9
+        self._times = None
+        n = len(self.t_ns)
+        for name, d in (("p_load_kw", p_load_kw), ("q_load_kvar", q_load_kvar),
+                        ("p_pv_kw", p_pv_kw)):
+            out = {}
+            for rid, arr in (d or {}).items():
                 a = np.asarray(arr, dtype=float)
                 if a.shape != (n,):
                     raise DataError(f"Profiles.{name}[{rid}] has shape {a.shape}, times {n}")
-                d[rid] = a
+                out[rid] = a
+            setattr(self, name, out)
+
+    @property
+    def times(self) -> pd.DatetimeIndex:
+        if self._times is None:
+            import pandas as pd
+
+            self._times = pd.DatetimeIndex(pd.to_datetime(self.t_ns, unit="ns", utc=True))
+        return self._times
+
+    def shifted(self, days: int) -> Profiles:
+        """The same values ``days`` x 24 h later (a stand-in day moved onto another)."""
+        return Profiles.from_epoch_ns(self.t_ns + int(days) * 86_400 * 10**9, self.p_load_kw,
+                                      self.q_load_kvar, self.p_pv_kw)
 
     def at(self, t: dt.datetime) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
         """Values at instant ``t`` (aware): (p_load_kw, q_load_kvar, p_pv_kw) per id."""
@@ -96,6 +128,8 @@ class Profiles:
 
 
 def _local_quarter_hours(day: dt.date, tz) -> pd.DatetimeIndex:
+    import pandas as pd
+
     start = pd.Timestamp(day).tz_localize(tz)
     end = pd.Timestamp(day + dt.timedelta(days=1)).tz_localize(tz)
     return pd.date_range(start, end, freq="15min", inclusive="left")
@@ -104,6 +138,8 @@ def _local_quarter_hours(day: dt.date, tz) -> pd.DatetimeIndex:
 def _simbench_day(path: Path, columns: list[str], day: dt.date, tz) -> tuple[pd.DatetimeIndex,
                                                                              pd.DataFrame]:
     """Rows of SimBench columns for one local day, with their UTC instants."""
+    import pandas as pd
+
     if not path.exists():
         raise DataError(f"SimBench profiles not found: {path}")
     df = pd.read_csv(path, usecols=["time", *columns])
@@ -149,6 +185,8 @@ def load_profiles(cfg, day: dt.date, data_dir: str | Path | None = None,
         ``p = p_pu * p_peak_kw``, ``q = q_pu * q_peak_kvar / max|q_pu|`` if ``q_peak_kvar``
         is given else ``q_pu * p_peak_kw``.
     """
+    import pandas as pd
+
     from evdispatch.controller.paths import data_dir as _data_dir
 
     root = Path(data_dir) if data_dir is not None else _data_dir()

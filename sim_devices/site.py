@@ -13,7 +13,13 @@ by tests. With a manual clock (``SimClock(speed=None)``) the plant does not run 
 Realizations for a day (:meth:`SiteTwin.for_day`): loads and PV from the data sets
 (:func:`evdispatch.sim_devices.plant.load_profiles`; a day outside 2016 takes the 2016 day of
 the same date and weekday), EV arrivals sampled from the fitted EV models beside the site
-file. Without data or models those resources stay at 0, and the log says so.
+file. Without data or models those resources stay at 0, and the log says so. Both are kept
+in the day cache (:mod:`evdispatch.sim_devices.day_cache`), so a day simulated before is read
+back in milliseconds, without pandas or pvlib.
+
+``evdispatch sim`` opens the ports first (``start(plant=False)``: the devices answer with
+their initial state), loads the day in a worker thread, then starts the plant
+(:meth:`SiteTwin.set_realizations`, :meth:`SiteTwin.start_plant`).
 """
 
 from __future__ import annotations
@@ -21,26 +27,34 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
+import importlib.util
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from evdispatch.clock import SimClock
 from evdispatch.errors import DataError
+from evdispatch.sim_devices import day_cache
 from evdispatch.sim_devices.bess import BessSim
+from evdispatch.sim_devices.ev_session import SimSession
 from evdispatch.sim_devices.evcs import EvcsSimulator
-from evdispatch.sim_devices.plant import Plant, Profiles, load_profiles
+from evdispatch.sim_devices.plant import (
+    _SIMBENCH_LOAD,
+    _SIMBENCH_PV,
+    Plant,
+    Profiles,
+    load_profiles,
+)
 from evdispatch.sim_devices.pmu import PmuSimulator
 from evdispatch.sim_devices.socketcand import SocketcandServer
 
 if TYPE_CHECKING:
     from evdispatch.controller.config import SiteConfig
 
-__all__ = ["SiteTwin", "profile_day", "day_profiles", "ev_sessions"]
+__all__ = ["SiteTwin", "profile_day", "day_profiles", "ev_sessions", "load_realizations"]
 
 log = logging.getLogger(__name__)
 
@@ -60,22 +74,97 @@ def profile_day(day: dt.date) -> dt.date:
     return out
 
 
-def day_profiles(cfg: SiteConfig, day: dt.date, data_dir: Path | None = None) -> Profiles | None:
-    """Realization profiles of ``day`` (2016 stand-in shifted onto ``day``) or None."""
+#: Source folder of the forecast code whose results are cached (found without importing it).
+_FORECAST_DIR = Path(importlib.util.find_spec("evdispatch.controller.forecast").origin).parent
+
+#: The data files a day's profiles are computed from (relative to the data folder): the
+#: SimBench profiles and the Payerne weather read by the PV chain.
+_PROFILE_SOURCES = (_SIMBENCH_LOAD, _SIMBENCH_PV,
+                    Path("bsrn-payerne-2016-06") / "payerne_2016-06_1min.csv.gz")
+
+
+def profiles_key(cfg: SiteConfig, day: dt.date, root: Path) -> str:
+    """Day-cache key of the profiles of ``day`` from the data folder ``root``: the site's
+    ``site``/loads/PV sections, the source files' stamps, the code and library versions."""
+    from evdispatch.sim_devices import plant
+
+    return day_cache.fingerprint({
+        "what": "day_profiles", "day": day.isoformat(), "source_day": profile_day(day),
+        "site": cfg.site.model_dump(mode="json"),
+        "loads": [x.model_dump(mode="json") for x in cfg.resources.loads],
+        "pv": [x.model_dump(mode="json") for x in cfg.resources.pv],
+        "files": [day_cache.file_stamp(root / rel) for rel in _PROFILE_SOURCES],
+        "code": day_cache.code_stamp([plant.__file__, __file__, _FORECAST_DIR / "pv.py"]),
+        "versions": day_cache.versions("evdispatch", "numpy", "pandas", "pvlib"),
+    })
+
+
+def day_profiles(cfg: SiteConfig, day: dt.date, data_dir: Path | None = None, *,
+                 cache: bool = True) -> Profiles | None:
+    """Realization profiles of ``day`` (2016 stand-in shifted onto ``day``) or None.
+
+    With ``cache`` the result is read from, or else stored in, the day cache
+    (:mod:`evdispatch.sim_devices.day_cache`): the same arrays without reading the data sets
+    or running pvlib again.
+    """
+    from evdispatch.controller.paths import data_dir as _data_dir
+
+    root = Path(data_dir) if data_dir is not None else _data_dir()
+    key = profiles_key(cfg, day, root) if cache else None
+    if key is not None:
+        hit = day_cache.read_profiles(key)
+        if hit is not None:
+            log.info("load/PV profiles of %s from the cache", day)
+            return hit
     src = profile_day(day)
     try:
-        pr = load_profiles(cfg, src, data_dir=data_dir)
+        pr = load_profiles(cfg, src, data_dir=root)
     except (DataError, OSError) as exc:
         log.warning("no load/PV profiles for %s (%s): those resources run at 0 kW", day, exc)
         return None
-    if src == day:
-        return pr
-    times = pr.times + pd.Timedelta(days=(day - src).days)
-    return Profiles(times, pr.p_load_kw, pr.q_load_kvar, pr.p_pv_kw)
+    if src != day:
+        pr = pr.shifted((day - src).days)
+    if key is not None:
+        day_cache.write_profiles(key, pr)
+    return pr
 
 
-def ev_sessions(cfg: SiteConfig, day: dt.date, seed: int = 0) -> dict[str, list]:
-    """One sampled day of EV sessions per station from the fitted models ({} if none)."""
+def _session_dict(s) -> dict:
+    """The values of an EV visit that the charger simulators use (JSON-able, exact)."""
+    n = SimSession.from_any(s)
+    return {"arrival": n.arrival.isoformat(), "departure": n.departure.isoformat(),
+            "e_kwh": n.e_kwh, "soc_arrival": n.soc_arrival, "soc_target": n.soc_target,
+            "p_max_kw": n.p_max_kw, "plug_id": n.plug_id}
+
+
+def sessions_key(cfg: SiteConfig, day: dt.date, seed: int) -> str:
+    """Day-cache key of the EV sessions of ``day`` and ``seed``: the stations, the fitted
+    model files' stamps, the code and library versions."""
+    return day_cache.fingerprint({
+        "what": "ev_sessions", "day": day.isoformat(), "seed": int(seed),
+        "timezone": cfg.site.timezone,
+        "evcs": [x.model_dump(mode="json") for x in cfg.resources.evcs],
+        "models": [day_cache.file_stamp(p) for p in sorted(cfg.models_dir.glob("ev-*.json"))],
+        "code": day_cache.code_stamp([*_FORECAST_DIR.glob("ev*.py"), __file__]),
+        "versions": day_cache.versions("evdispatch", "numpy", "pandas", "scikit-learn"),
+    })
+
+
+def ev_sessions(cfg: SiteConfig, day: dt.date, seed: int = 0, *,
+                cache: bool = True) -> dict[str, list[dict]]:
+    """One sampled day of EV sessions per station from the fitted models ({} if none).
+
+    Each session is a dict of the values a charger simulator takes (``arrival``,
+    ``departure`` as aware ISO times, ``e_kwh``, ``soc_arrival``, ``soc_target``,
+    ``p_max_kw``, ``plug_id``). With ``cache`` a complete sample is read from, or else stored
+    in, the day cache.
+    """
+    key = sessions_key(cfg, day, seed) if cache else None
+    if key is not None:
+        hit = day_cache.read_sessions(key)
+        if hit is not None:
+            log.info("EV sessions of %s (seed %d) from the cache", day, seed)
+            return hit
     try:
         from evdispatch.controller.forecast.ev import load_ev_models
 
@@ -84,17 +173,32 @@ def ev_sessions(cfg: SiteConfig, day: dt.date, seed: int = 0) -> dict[str, list]
         log.warning("no EV models (%s): no EV arrivals", exc)
         return {}
     rng = np.random.default_rng(seed)
-    out = {}
+    out, complete = {}, True
     for st in cfg.resources.evcs:
         model = models.get(st.id)
         if model is None:
             log.warning("no EV model for %s: no EV arrivals", st.id)
             continue
         try:
-            out[st.id] = list(model.sample_days(day, 1, st, cfg.tz, rng)[0])
+            out[st.id] = [_session_dict(s) for s in model.sample_days(day, 1, st, cfg.tz,
+                                                                      rng)[0]]
         except Exception as exc:
+            complete = False
             log.warning("cannot sample EV sessions of %s: %s", st.id, exc)
+    if key is not None and complete:
+        day_cache.write_sessions(key, out)
     return out
+
+
+def load_realizations(cfg: SiteConfig, day: dt.date, seed: int = 0,
+                      data_dir: Path | None = None, *, cache: bool = True
+                      ) -> tuple[Profiles | None, dict[str, list[dict]]]:
+    """The day's load/PV profiles and EV sessions (:func:`day_profiles`, :func:`ev_sessions`).
+
+    Blocking (reads files, may run pvlib): call it in a worker thread from a running loop.
+    """
+    return (day_profiles(cfg, day, data_dir=data_dir, cache=cache),
+            ev_sessions(cfg, day, seed, cache=cache))
 
 
 # --------------------------------------------------------------------------- the twin
@@ -202,8 +306,7 @@ class SiteTwin:
         day = start.astimezone(cfg.tz).date()
         profiles = sessions = None
         if with_data:
-            profiles = day_profiles(cfg, day, data_dir=data_dir)
-            sessions = ev_sessions(cfg, day, seed)
+            profiles, sessions = load_realizations(cfg, day, seed, data_dir=data_dir)
         return cls(cfg, clock, profiles, sessions, step_s=step_s)
 
     @property
@@ -218,9 +321,14 @@ class SiteTwin:
 
     # ------------------------------------------------------------------ lifecycle
 
-    async def start(self) -> None:
-        """Start every server, then the plant loop (unless the clock is manual); stops what
-        started on failure (e.g. ``OSError`` for a port in use)."""
+    async def start(self, *, plant: bool = True) -> None:
+        """Start every server, then (with ``plant``) the plant (:meth:`start_plant`); stops
+        what started on failure (e.g. ``OSError`` for a port in use).
+
+        With ``plant=False`` the ports are open and the devices answer with their initial
+        state (BESS at ``soc_init`` and 0 kW, no EV plugged, PMUs at 1 pu) until
+        :meth:`start_plant`: a caller loads the day (:meth:`set_realizations`) meanwhile.
+        """
         try:
             for s in self.servers:
                 await s.start()
@@ -230,10 +338,29 @@ class SiteTwin:
         except BaseException:
             await self.stop()
             raise
+        if plant:
+            self.start_plant()
+
+    def start_plant(self) -> None:
+        """Step the plant once now, then every ``step_s`` (unless the clock is manual)."""
         if self.clock.manual:
             self.plant.step(0.0, step_devices=False)
-        else:
+        elif self._task is None:
             self._task = asyncio.create_task(self.plant.run(self.step_s), name="plant")
+
+    def set_realizations(self, profiles: Profiles | None,
+                         sessions: Mapping[str, Sequence] | None = None) -> None:
+        """Give the twin the day's load/PV profiles and EV visits (before :meth:`start_plant`;
+        visits of a station without a simulator are ignored)."""
+        self.profiles = profiles
+        self.plant.profiles = profiles
+        for sid, visits in (sessions or {}).items():
+            sim = self.evcs.get(sid)
+            if sim is None:
+                continue
+            for v in visits:
+                sim.add_session(v)
+            self.sessions[sid] = [*self.sessions.get(sid, ()), *visits]
 
     async def stop(self) -> None:
         """Stop the plant and every simulator (idempotent)."""

@@ -12,6 +12,11 @@ The site twin itself is :class:`evdispatch.sim_devices.site.SiteTwin`; this modu
 parses the arguments and reports. Realizations for the day ``--date`` (local; default today):
 loads and PV from the data sets, EV arrivals sampled from the fitted EV models beside the
 site file; without data or models those resources stay at 0 and the log says so.
+
+Start-up: the ports open first (devices answer with their initial state), the day's
+realizations load in a worker thread (from the day cache when this day was simulated before:
+no pandas, no pvlib), then the plant starts and ``ready`` is printed: from that line on the
+twin runs on the day's data.
 """
 
 from __future__ import annotations
@@ -75,21 +80,29 @@ def _start_time(cfg, day: dt.date | None, start: str | None) -> dt.datetime:
 
 
 async def _serve(args, cfg) -> int:
-    from evdispatch.sim_devices.site import SiteTwin
+    from evdispatch.clock import SimClock
+    from evdispatch.sim_devices.site import SiteTwin, load_realizations
 
     start = _start_time(cfg, args.date, args.start)
-    sim = SiteTwin.for_day(cfg, start, speed=args.speed, with_data=not args.no_data,
-                           seed=args.seed, step_s=args.step_s)
+    sim = SiteTwin(cfg, SimClock(speed=args.speed, start=start), step_s=args.step_s)
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     try:
         try:
-            await sim.start()
+            await sim.start(plant=False)
         except OSError as exc:  # typically a port already in use
             raise EvDispatchError(f"cannot start the simulators: {exc} (is another "
                                   "`evdispatch sim` running on these ports?)") from None
+        # Ports first, so drivers started beside us connect at once; "ready" only once the
+        # plant runs on the day's data, so nothing seen after it is a load-less grid.
+        log.info("ports open; loading the realizations of %s", sim.day)
+        if not args.no_data:
+            sim.set_realizations(*await asyncio.to_thread(load_realizations, cfg, sim.day,
+                                                          args.seed))
+        sim.start_plant()
+        await asyncio.sleep(0)  # the plant's first load flow: PMUs carry the day's phasors
         print(f"evdispatch sim: ready, {len(cfg.devices)} devices, speed {args.speed:g}x, "
               f"simulated day {sim.day} from {start.isoformat()} ({sim.n_sessions} EV "
               f"sessions, profiles {'yes' if sim.profiles is not None else 'no'})", flush=True)
