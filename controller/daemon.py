@@ -38,7 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from evdispatch.bus import keys, open_site_bus
+from evdispatch.bus import component_auth, keys, open_site_bus
 from evdispatch.clock import sleep_or_stop
 from evdispatch.controller.config import load_config
 from evdispatch.controller.realtime.loop import Cycle, CycleResult, MeasurementCache
@@ -343,8 +343,11 @@ class Daemon:
 
     async def _main(self) -> None:
         cfg = self.cfg
+        # With bus.auth on, the daemon logs in as the site's controller: the one user the
+        # access-control list lets put on cmd/** besides the named tools.
+        auth = None if self._bus_given else component_auth(cfg, cfg.bus.auth.controller)
         self.store = Store(self.db_path, cfg.realtime.retention_days, now=self.clock.now)
-        self.bus = self._bus_given or open_site_bus(cfg.bus)
+        self.bus = self._bus_given or open_site_bus(cfg.bus, auth=auth)
         try:
             cache = MeasurementCache(cfg, self.clock.now, float(cfg.dayahead.dt_s),
                                      on_measurement=self.store.put_measurement)

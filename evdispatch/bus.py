@@ -199,6 +199,18 @@ def site_auth(bus_cfg: Any, user: str, drivers=(), base_dir: str | None = None) 
     }
 
 
+def component_auth(site: Any, user: str) -> dict | None:
+    """:func:`site_auth` of component ``user`` of a whole site configuration.
+
+    ``site`` has ``bus``, ``devices`` (their ids are the drivers' user names) and
+    ``resolve(path)`` (the credentials file is relative to the site file). None when
+    ``bus.auth`` is off. ``evdispatch run`` logs in as ``bus.auth.controller``,
+    ``evdispatch driver ID`` as ``ID``.
+    """
+    return site_auth(site.bus, user, [d.id for d in site.devices],
+                     base_dir=str(site.resolve(".")))
+
+
 def zenoh_config(zcfg: Any, auth: Mapping | None = None) -> zenoh.Config:
     """Build a :class:`zenoh.Config` from the ``bus.zenoh`` section (model or mapping).
 

@@ -51,10 +51,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 async def _serve(cfg, dev, listen, connect) -> int:
     from evdispatch import drivers
-    from evdispatch.bus import open_site_bus, site_auth
+    from evdispatch.bus import component_auth, open_site_bus
 
     loop = asyncio.get_running_loop()
-    auth = site_auth(cfg.bus, dev.id, [d.id for d in cfg.devices], base_dir=str(cfg.resolve(".")))
+    auth = component_auth(cfg, dev.id)
     with open_site_bus(cfg.bus, listen=listen, connect=connect, auth=auth) as bus:
         drv = drivers.create(dev, bus, site_cfg=cfg)
         for sig in (signal.SIGINT, signal.SIGTERM):
