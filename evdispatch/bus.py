@@ -211,6 +211,37 @@ def component_auth(site: Any, user: str) -> dict | None:
                      base_dir=str(site.resolve(".")))
 
 
+def router_config(site: Any, listen=("tcp/0.0.0.0:7447",)) -> dict:
+    """Configuration of a zenoh router for a site whose components run on several hosts.
+
+    Components in ``mode: client`` connect to the router; with ``bus.auth`` on, the router
+    checks every client's user/password against the site's credentials file and enforces the
+    site's access-control list (:func:`access_control`) on what it routes, so a client that
+    may not command cannot have a ``cmd`` put delivered anywhere. Serialized as JSON it is a
+    valid ``zenohd -c FILE`` configuration, or opens a router in a Python process
+    (``zenoh.open(zenoh.Config.from_json5(json.dumps(router_config(site))))``).
+
+    Parameters
+    ----------
+    site : SiteConfig
+        ``bus``, ``devices`` and ``resolve`` as for :func:`component_auth`.
+    listen : sequence of str
+        Endpoints the router listens on.
+    """
+    conf: dict[str, Any] = {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    auth = _get(site.bus, "auth", None)
+    if auth is not None and _get(auth, "enabled", False):
+        # the router only accepts links: it needs the dictionary, not a login of its own
+        full = component_auth(site, _get(auth, "controller", "controller") or "controller")
+        conf["transport"] = {"auth": {"usrpwd": {"dictionary_file": full["dictionary_file"]}}}
+        conf["access_control"] = full["access_control"]
+    return conf
+
+
 def zenoh_config(zcfg: Any, auth: Mapping | None = None) -> zenoh.Config:
     """Build a :class:`zenoh.Config` from the ``bus.zenoh`` section (model or mapping).
 

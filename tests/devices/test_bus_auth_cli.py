@@ -11,17 +11,20 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+import json
 import subprocess
 import sys
 import time
 import uuid
 
 import yaml
+import zenoh
 
-from evdispatch.bus import Bus, keys, site_auth
+from evdispatch.bus import Bus, BusError, component_auth, keys, router_config, site_auth
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.messages import BessSetpoint
+from evdispatch.drivers import create
+from evdispatch.messages import BessMeasurement, BessSetpoint
 from evdispatch.sim_devices.bess import BessSim
 from tests.realtime.conftest import site_dict
 from tests.support.devices import terminate
@@ -161,3 +164,64 @@ def test_driver_process_with_auth_acts_only_on_the_controller(tmp_path, free_por
     finally:  # checked first: without auth the commander cannot link at all
         assert result.get("writes", 0) == 0, "an intruder's set-point reached the converter"
     assert result["p_end"] == 25.0
+
+
+def test_drivers_on_other_hosts_through_an_authenticating_router(tmp_path, free_port, arun):
+    """The lab layout on loopback: a zenoh router configured from the site file
+    (:func:`router_config`) between a driver and the controller, all components in client
+    mode. The router refuses clients without valid credentials and drops the ``cmd`` put of a
+    logged-in tool that may not command; it still lets that tool read measurements."""
+    cfg = write_site(tmp_path, free_port(), free_port())
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(router_config(cfg, [endpoint]))))
+    client = {"prefix": cfg.bus.prefix, "zenoh": {"mode": "client", "connect": [endpoint]}}
+
+    def login(user, password=None):
+        auth = component_auth(cfg, user)
+        if password is not None:
+            auth["password"] = password
+        return Bus.open(client, auth)
+
+    sim = BessSim(cfg.resource("BESS1"), cfg.device("BESS1"), SimClock(), autostep_s=0.05,
+                  heartbeat_timeout_s=None)
+    refused = []
+    for user, password in ((None, None), ("controller", "guess")):
+        try:
+            (Bus.open(client) if user is None else login(user, password)).close()
+        except BusError:
+            refused.append(user)
+    drv_bus, ctl, mon = login("BESS1"), login("controller"), login("monitor")
+
+    async def main():
+        await sim.start()
+        driver = create(cfg.device("BESS1"), drv_bus, site_cfg=cfg)
+        task = asyncio.create_task(driver.run())
+        seen = mon.subscribe_queue(keys.meas(cfg.bus.prefix, "BESS1"), expected=BessMeasurement)
+        try:
+            cmd = keys.cmd(cfg.bus.prefix, "BESS1")
+            assert await ctl.await_subscribers(cmd, 15)
+            await mon.await_subscribers(cmd, 5)
+            until_t = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=60)
+            for _ in range(5):
+                mon.publish(cmd, BessSetpoint(device="BESS1", p_kw=40.0, valid_until=until_t))
+            await asyncio.sleep(1.5)
+            writes = sim.counters["setpoint_writes"]
+            ctl.publish(cmd, BessSetpoint(device="BESS1", p_kw=25.0, valid_until=until_t))
+            await until(lambda: sim.p_set_kw == 25.0, 10)
+            meas = await asyncio.wait_for(seen.get(), 10)
+            return writes, sim.p_set_kw, meas
+        finally:
+            seen.close()
+            driver.stop()
+            await asyncio.wait_for(task, 10)
+            await sim.stop()
+
+    try:
+        writes, p_end, meas = arun(main(), timeout=90)
+    finally:
+        for bus in (drv_bus, ctl, mon):
+            bus.close()
+        router.close()
+    assert refused == [None, "controller"]  # no credentials, wrong password: no session
+    assert writes == 0, "the router delivered a tool's cmd put"
+    assert p_end == 25.0 and meas[1].valid  # the controller commands; the tool reads
