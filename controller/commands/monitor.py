@@ -50,6 +50,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     parser.add_argument("--listen", action="append", metavar="ENDPOINT")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT")
+    parser.add_argument("--user", default="monitor",
+                        help="bus user to log in as when the site's bus.auth is on "
+                        "(default monitor)")
     parser.set_defaults(func=run)
     return parser
 
@@ -127,7 +130,7 @@ class _State:
 
 
 def run(args) -> int:
-    from evdispatch.bus import keys, open_site_bus
+    from evdispatch.bus import component_auth, keys, open_site_bus
 
     cfg = load_config(args.config)
     prefix = cfg.bus.prefix
@@ -145,7 +148,8 @@ def run(args) -> int:
         state.put(key[tail:].split("/", 1)[1], "alive", alive)
 
     duration = args.duration if args.duration is not None else (3.0 if args.once else None)
-    with open_site_bus(cfg.bus, listen=args.listen, connect=args.connect) as bus:
+    auth = component_auth(cfg, args.user)
+    with open_site_bus(cfg.bus, listen=args.listen, connect=args.connect, auth=auth) as bus:
         bus.subscribe(
             keys.all(prefix, "meas"),
             on_meas,
