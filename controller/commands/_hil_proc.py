@@ -127,7 +127,8 @@ async def _twin(args) -> int:
             sim.limit_in_force(p))] for sid, sim in twin.evcs.items() for p in sim.plugs})
 
     try:
-        await twin.start(plant_loop=False)
+        await twin.start(plant=False)  # this loop steps the plant, on the clock's grid
+        twin.plant.step(0.0, step_devices=False)
         sample(0)
         print("READY", flush=True)
         k = 0
