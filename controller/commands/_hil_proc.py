@@ -198,8 +198,8 @@ def write_site(cfg, path: Path) -> Path:
 def speed_config(cfg, step_s: float, speed: float):
     """:func:`loopback_config` for an accelerated run: data stale, and a converter's
     heartbeat watchdog tripped, only after ``speed * STALE_WALL_S`` simulated seconds (at
-    least as configured): at ``--speed 60`` the 5-s watchdog would be 83 ms of wall time,
-    less than a loaded machine may stall a process."""
+    least as :func:`loopback_config` sets them): at ``--speed 60`` the 5-s watchdog would be
+    83 ms of wall time, less than a loaded machine may stall a process."""
     new = loopback_config(cfg, step_s)
     tolerance_s = speed * STALE_WALL_S
     stale = max(new.realtime.stale_after_s, tolerance_s)

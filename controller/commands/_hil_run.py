@@ -193,8 +193,9 @@ def _free_port() -> int:
 def loopback_config(cfg, step_s: float = 5.0):
     """``cfg`` with every device and the bus on free loopback ports (a HIL run must not
     collide with a simulator or controller already running on this host), and data counted
-    stale only after two plant steps: a reading taken right after a step may carry the
-    frame of the step before, so two readings can be up to two steps apart."""
+    stale, and a converter's heartbeat watchdog (simulated time) tripped, only after two
+    plant steps: a reading taken right after a step may carry the frame of the step before,
+    so two readings (and two heartbeat writes) can be up to two steps apart."""
     can_ports: dict[int, int] = {}
     devs = []
     for d in cfg.devices:
@@ -202,7 +203,10 @@ def loopback_config(cfg, step_s: float = 5.0):
             port = can_ports.setdefault(int(d.port), _free_port())
         else:
             port = _free_port()
-        devs.append(d.model_copy(update={"port": port, "host": "127.0.0.1"}))
+        update = {"port": port, "host": "127.0.0.1"}
+        if d.driver == "bess_modbus":
+            update["heartbeat_timeout_s"] = max(d.heartbeat_timeout_s, 2.0 * step_s + 1.0)
+        devs.append(d.model_copy(update=update))
     z = cfg.bus.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{_free_port()}"],
                                          "multicast": False})
     rt = cfg.realtime.model_copy(update={"drivers": "attach", "stale_after_s": max(

@@ -144,3 +144,23 @@ def test_children_killed_when_they_ignore_sigterm(tmp_path):
     for pid in pids.values():
         with pytest.raises(ProcessLookupError):
             os.killpg(pid, 0)
+
+
+def test_lockstep_steps_longer_than_the_watchdog(tmp_path, data_dir):
+    """Lock-step with 10-s plant steps: the drivers write the heartbeat once per step, so
+    the converters' 5-s watchdog (simulated time) must allow two steps, or it trips at
+    every step and the batteries never follow the controller."""
+    import asyncio
+
+    from evdispatch.controller.commands._hil_run import prepare, run_case
+
+    cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
+    real = prepare(cfg, DAY, tmp_path, data_dir, lambda *_: None, refit=False)
+    t0 = T0.astimezone(dt.UTC)
+    plan = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0, p_dp_kw=[-20.0, -20.0])
+    trace = asyncio.run(run_case(cfg, "bess", plan, real, t0, t0 + dt.timedelta(minutes=10),
+                                 tmp_path / "b.db", step_s=10.0))
+    assert trace.cycles >= 18 and trace.barrier_timeouts == 0
+    # The batteries moved the GCP toward -20 kW: enabled, not held at 0 by the watchdog.
+    socs = [np.asarray(s) for s in trace.soc.values()]
+    assert any(abs(s[-1] - s[0]) > 1e-4 for s in socs)
