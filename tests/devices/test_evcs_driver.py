@@ -221,20 +221,11 @@ def test_driver_process_over_socketcand(free_port, tmp_path, arun):
     import sys
 
     from evdispatch.bus import Bus
-    from evdispatch.drivers.evcs_can import DEFAULT_DBC
+    from tests.support.devices import socketcand_site
 
     can_port, zenoh_port = free_port(), free_port()
-    prefix = f"t{uuid.uuid4().hex[:10]}"
-    channel = f"vc{uuid.uuid4().hex[:8]}"
     cfg_file = tmp_path / "site.yaml"
-    cfg_file.write_text(
-        f"extends: {CONFIG_DIR / 'ell-sim.yaml'}\n"
-        "devices:\n"
-        f"  - {{id: EVCS1, driver: evcs_can, interface: socketcand, channel: {channel},\n"
-        f"     host: 127.0.0.1, port: {can_port}, dbc: '{DEFAULT_DBC}', poll_s: 0.1}}\n"
-        f"bus: {{prefix: {prefix}, zenoh: {{mode: peer, listen: ['tcp/127.0.0.1:{zenoh_port}'],"
-        " multicast: false}}\n"
-    )
+    prefix, _ = socketcand_site(cfg_file, can_port, zenoh_port, poll_s=0.1)
     site = load_config(cfg_file)
     dev = site.device("EVCS1")
 

@@ -12,7 +12,6 @@ import os
 import subprocess
 import sys
 import time
-import uuid
 
 import pytest
 
@@ -22,7 +21,7 @@ from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint
 from evdispatch.sim_devices.evcs import EvcsSimulator
-from tests.support.devices import terminate
+from tests.support.devices import socketcand_site, terminate
 
 START = dt.datetime(2016, 6, 16, 7, 0, tzinfo=dt.UTC)
 SPEED = 60.0
@@ -80,19 +79,9 @@ def test_can_limit_and_heartbeat_on_the_shared_clock_at_speed_60(free_port, tmp_
     """At 60x a limit valid 60 simulated s still holds at the charger 30 simulated s later
     and lapses after it; the driver's heartbeats keep the charger out of its fail-safe, which
     it enters once the driver process is gone, after its time-out of simulated time."""
-    from evdispatch.drivers.evcs_can import DEFAULT_DBC
-
     can_port, zenoh_port = free_port(), free_port()
-    prefix = f"t{uuid.uuid4().hex[:10]}"
-    channel = f"vc{uuid.uuid4().hex[:8]}"
     cfg_file = tmp_path / "site.yaml"
-    cfg_file.write_text(
-        f"extends: {CONFIG_DIR / 'ell-sim.yaml'}\n"
-        "devices:\n"
-        f"  - {{id: EVCS1, driver: evcs_can, interface: socketcand, channel: {channel},\n"
-        f"     host: 127.0.0.1, port: {can_port}, dbc: '{DEFAULT_DBC}', poll_s: 1.0}}\n"
-        f"bus: {{prefix: {prefix}, zenoh: {{mode: peer, listen: ['tcp/127.0.0.1:{zenoh_port}'],"
-        " multicast: false}}\n")
+    prefix, _ = socketcand_site(cfg_file, can_port, zenoh_port, poll_s=1.0)
     site = load_config(cfg_file)
     # A fail-safe time-out of 120 simulated s (2 s of wall time at 60x) leaves a loaded
     # machine room between two heartbeats.

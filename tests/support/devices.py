@@ -58,3 +58,24 @@ def ev_session(clock, plug: str, p_max_kw: float, soc: float = 0.3, target: floa
     return {"arrival": now - dt.timedelta(seconds=arrived_s),
             "departure": now + dt.timedelta(hours=hours), "e_kwh": e_kwh, "soc_arrival": soc,
             "soc_target": target, "p_max_kw": p_max_kw, "plug_id": plug}
+
+
+def socketcand_site(path, can_port: int, zenoh_port: int, poll_s: float) -> tuple[str, str]:
+    """Write at ``path`` the ELL simulation site with one station, EVCS1, on a socketcand
+    server at ``127.0.0.1:can_port`` (a fresh virtual channel) and a zenoh peer listening on
+    ``zenoh_port`` under a fresh prefix; returns ``(prefix, channel)``."""
+    import uuid
+
+    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.drivers.evcs_can import DEFAULT_DBC
+
+    prefix = f"t{uuid.uuid4().hex[:10]}"
+    channel = f"vc{uuid.uuid4().hex[:8]}"
+    path.write_text(
+        f"extends: {CONFIG_DIR / 'ell-sim.yaml'}\n"
+        "devices:\n"
+        f"  - {{id: EVCS1, driver: evcs_can, interface: socketcand, channel: {channel},\n"
+        f"     host: 127.0.0.1, port: {can_port}, dbc: '{DEFAULT_DBC}', poll_s: {poll_s}}}\n"
+        f"bus: {{prefix: {prefix}, zenoh: {{mode: peer, listen: ['tcp/127.0.0.1:{zenoh_port}'],"
+        " multicast: false}}\n")
+    return prefix, channel
