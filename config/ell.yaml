@@ -108,4 +108,4 @@ dayahead:
   lopf_max_iter: 10
   lopf_trust_frac: 0.5   # LOPF iterations >= 2: injections within 50 %, 25 %, ... of rating
 
-realtime: {period_s: 30, horizon_s: 3600, stale_after_s: 5, solver: osqp}
+realtime: {period_s: 30, horizon_s: 3600, stale_after_s: 5, solver: piqp}

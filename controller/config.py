@@ -280,7 +280,8 @@ class RealTime(_Model):
     period_s: PositiveFloat = 30.0
     horizon_s: PositiveFloat = 3600.0
     stale_after_s: PositiveFloat = 5.0
-    solver: Literal["osqp"] = "osqp"
+    #: QP solver of the MPC: PIQP (interior point, steady iteration count) or OSQP (ADMM)
+    solver: Literal["piqp", "osqp"] = "piqp"
     #: deadline of one MPC solve [s]; a later solve is replaced by the fallback
     solve_timeout_s: PositiveFloat = 10.0
     #: proportional gain of the fallback (BESS follows the residual tracking error) [-]

@@ -2,10 +2,13 @@ r"""Real-time MPC: tracks the dispatch plan's 5-min energy with the BESS and EV 
 
 ``Mpc(cfg)`` is built once per configuration: network, variable and constraint layout and
 the sparsity pattern of the QP. ``Mpc.step(MpcInputs) -> MpcDecision`` linearizes the grid
-at the estimated state, writes the new data into the same pattern (OSQP ``update``) and
-re-solves warm-started. ``step`` never raises on a solver failure: a failed, infeasible or
-timed-out solve comes back as ``status != "ok"`` with no set-points, so the loop can take
-its fallback.
+at the estimated state, writes the new data into the same pattern and re-solves: with PIQP
+(default, ``realtime.solver``) by ``update`` of the set-up solver, which keeps its symbolic
+factorization; with OSQP by ``update`` and a warm start. The interior point takes a steady
+~20 iterations whatever the state, where the ADMM's count varies with it by two orders of
+magnitude, so its worst case, not its median, sets the MPC's p99 (see benchmarks/mpc.py).
+``step`` never raises on a solver failure: a failed, infeasible or timed-out solve comes
+back as ``status != "ok"`` with no set-points, so the loop can take its fallback.
 
 Time grid
 ---------
@@ -118,6 +121,13 @@ class MpcOptions:
         OSQP tolerances.
     max_iter : int
         OSQP iteration limit (reported as ``failed`` when hit).
+    solver : {"piqp", "osqp"}
+        QP solver (``realtime.solver``): PIQP's interior point (default: a steady ~20
+        iterations whatever the state, so a short p99) or OSQP's warm-started ADMM.
+    ipm_eps : float
+        PIQP's absolute and relative tolerances.
+    ipm_max_iter : int
+        PIQP iteration limit (reported as ``failed`` when hit).
     """
 
     period_s: float = 30.0
@@ -140,13 +150,16 @@ class MpcOptions:
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
     max_iter: int = 20000
+    solver: str = "piqp"
+    ipm_eps: float = 1e-6
+    ipm_max_iter: int = 200
 
     @classmethod
     def from_config(cls, cfg, **overrides) -> MpcOptions:
         """Options from the config's ``realtime`` and ``dayahead`` blocks."""
         base = {"period_s": float(cfg.realtime.period_s),
                 "horizon_s": float(cfg.realtime.horizon_s),
-                "slot_s": float(cfg.dayahead.dt_s)}
+                "slot_s": float(cfg.dayahead.dt_s), "solver": str(cfg.realtime.solver)}
         base.update(overrides)
         return cls(**base)
 
@@ -204,6 +217,121 @@ class _Pattern:
                              shape=self.shape)
 
 
+@dataclass(frozen=True)
+class _Solution:
+    """What a QP back end returns: its status text, the primal point and statistics."""
+
+    status: str
+    x: np.ndarray | None
+    iterations: int
+    objective: float
+    run_ms: float
+
+
+def _inf(a: np.ndarray) -> np.ndarray:
+    """Bounds clipped at +-1e20 (the layout's "no bound") back to +-inf."""
+    return np.where(np.abs(a) >= 1e19, np.copysign(np.inf, a), a)
+
+
+class _OsqpQp:
+    """OSQP (ADMM) on the whole pattern, set up once, then ``update`` and warm start."""
+
+    name = "osqp"
+
+    def __init__(self, mpc: Mpc):
+        self.mpc = mpc
+        self._solver = None
+        self._have_solution = False
+
+    def solve(self, p_vals, q, a_vals, lo, hi, warm: bool) -> _Solution:
+        m, o = self.mpc, self.mpc.options
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            self._solver.setup(m.p_pattern.matrix(p_vals), q, m.a_pattern.matrix(a_vals), lo, hi,
+                               verbose=False, eps_abs=o.eps_abs, eps_rel=o.eps_rel,
+                               max_iter=o.max_iter, time_limit=o.time_limit_s, polishing=True,
+                               warm_starting=True)
+        else:
+            self._solver.update(q=q, l=lo, u=hi, Px=m.p_pattern.data(p_vals),
+                                Ax=m.a_pattern.data(a_vals))
+        if not warm or not self._have_solution:
+            self._solver.warm_start(x=np.zeros(m.n_var), y=np.zeros(m.n_con))
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        self._have_solution = status in ("solved", "solved inaccurate")
+        return _Solution(status, res.x if self._have_solution else None, int(res.info.iter),
+                         float(res.info.obj_val), float(res.info.run_time) * 1000.0)
+
+
+#: PIQP exit states as the status texts the step tests (OSQP's where they mean the same)
+_PIQP_STATUS = {"PIQP_SOLVED": "solved", "PIQP_PRIMAL_INFEASIBLE": "primal infeasible",
+                "PIQP_DUAL_INFEASIBLE": "dual infeasible",
+                "PIQP_MAX_ITER_REACHED": "maximum iterations reached",
+                "PIQP_NUMERICS": "numerical problems", "PIQP_UNSOLVED": "unsolved",
+                "PIQP_INVALID_SETTINGS": "invalid settings"}
+
+
+class _PiqpQp:
+    """PIQP (proximal interior point) on the same QP split as it wants it.
+
+    The identity rows become variable bounds, the rows that are equalities by construction
+    (GCP power definitions, SoC dynamics, slot energies) its ``A x = b``, the others its
+    ``h_l <= G x <= h_u``; each block keeps a fixed pattern so that ``update`` reuses the
+    symbolic factorization. An interior point has no warm start; ``warm=False`` sets the
+    solver up afresh (the benchmark's cold start).
+    """
+
+    name = "piqp"
+
+    def __init__(self, mpc: Mpc):
+        self.mpc = mpc
+        r, c, _ = mpc._assemble_a(mpc._dummy_data()).arrays()
+        eq = np.zeros(mpc.n_con, bool)
+        for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk):
+            eq[rows.ravel()] = True
+        box = np.zeros(mpc.n_con, bool)
+        box[mpc.r_box] = True
+        self.rows_eq = np.flatnonzero(eq)
+        self.rows_in = np.flatnonzero(~eq & ~box)
+        self.sel_eq, self.sel_in = eq[r], ~eq[r] & ~box[r]
+        pos = np.zeros(mpc.n_con, dtype=np.int64)
+        pos[self.rows_eq] = np.arange(self.rows_eq.size)
+        pos[self.rows_in] = np.arange(self.rows_in.size)
+        n = mpc.n_var
+        self.eq_pattern = _Pattern(pos[r[self.sel_eq]], c[self.sel_eq], (self.rows_eq.size, n))
+        self.in_pattern = _Pattern(pos[r[self.sel_in]], c[self.sel_in], (self.rows_in.size, n))
+        self._solver = None
+
+    def solve(self, p_vals, q, a_vals, lo, hi, warm: bool) -> _Solution:
+        import piqp
+
+        m, o = self.mpc, self.mpc.options
+        lo, hi = _inf(lo), _inf(hi)
+        n = m.n_var
+        mats = (m.p_pattern.matrix(p_vals), self.eq_pattern.matrix(a_vals[self.sel_eq]),
+                self.in_pattern.matrix(a_vals[self.sel_in]))
+        vecs = (hi[self.rows_eq], lo[self.rows_in], hi[self.rows_in], lo[:n], hi[:n])
+        if self._solver is None or not warm:
+            self._solver = piqp.SparseSolver()
+            st = self._solver.settings
+            st.verbose = False
+            st.eps_abs, st.eps_rel = o.ipm_eps, o.ipm_eps
+            st.max_iter = o.ipm_max_iter
+            self._solver.setup(mats[0], q, mats[1], vecs[0], mats[2], *vecs[1:])
+        else:
+            self._solver.update(P=mats[0], c=q, A=mats[1], b=vecs[0], G=mats[2], h_l=vecs[1],
+                                h_u=vecs[2], x_l=vecs[3], x_u=vecs[4])
+        t0 = time.perf_counter()
+        code = str(self._solver.solve()).split(".")[-1]
+        run_ms = (time.perf_counter() - t0) * 1000.0
+        res = self._solver.result
+        status = _PIQP_STATUS.get(code, code.lower())
+        if status == "solved" and run_ms > o.time_limit_s * 1000.0:
+            status = "run time exceeded the time limit"  # solved, but too late to use
+        x = np.asarray(res.x) if status == "solved" else None
+        return _Solution(status, x, int(res.info.iter), float(res.info.primal_obj), run_ms)
+
+
 class Mpc:
     """The real-time MPC of one site, built once and re-solved every cycle.
 
@@ -259,14 +387,17 @@ class Mpc:
             pk += [k] * len(cands)
             pj += list(cands)
         self._prev_k, self._prev_j = np.array(pk, dtype=np.int64), np.array(pj, dtype=np.int64)
-        self._solver = None
-        self._have_solution = False
         data = self._dummy_data()
         r, c, _ = self._assemble_a(data).arrays()
         self.a_pattern = _Pattern(r, c, (self.n_con, self.n_var))
         r, c, _ = self._assemble_p(data).arrays()
         self.p_pattern = _Pattern(r, c, (self.n_var, self.n_var))
         self._last = None
+        backends = {"piqp": _PiqpQp, "osqp": _OsqpQp}
+        if self.options.solver not in backends:
+            raise ValueError(f"MpcOptions.solver: unknown solver {self.options.solver!r} "
+                             f"(expected one of {', '.join(backends)})")
+        self._qp = backends[self.options.solver](self)
 
     @property
     def last_problem(self):
@@ -459,8 +590,10 @@ class Mpc:
             return None
         p0[net.slack] = 0.0
         q0[net.slack] = 0.0
+        # the estimate's own voltages start the load flow: it then converges in one step
+        v0 = inp.grid.v if inp.grid is not None and inp.grid.valid else None
         try:
-            model = lopf.linearize(net, p0, q0)
+            model = lopf.linearize(net, p0, q0, v0=v0)
         except ConvergenceError:
             return None
         return p0, q0, model
@@ -487,7 +620,7 @@ class Mpc:
         j0 = plan.slot_at(inp.t) if plan is not None else -1
         if plan is None or not 0 <= j0 < plan.n_slots:
             return MpcDecision("no_plan", inp.t, detail="no plan slot covers now",
-                               stats=MpcStats("osqp", "not run", _ms(t_start)))
+                               stats=MpcStats(o.solver, "not run", _ms(t_start)))
         j0, dt_s, start_s = self._time_grid(inp.t, plan)
 
         # ---- devices now
@@ -510,7 +643,7 @@ class Mpc:
         op = self._operating_point(inp, meas_p, meas_q)
         if op is None:
             return MpcDecision("no_state", inp.t, detail="no valid grid estimate or forecast",
-                               stats=MpcStats("osqp", "not run", _ms(t_start)))
+                               stats=MpcStats(o.solver, "not run", _ms(t_start)))
         p0, q0, model = op
 
         # ---- uncontrollable change over the steps (forecast deltas on the estimated state)
@@ -665,38 +798,20 @@ class Mpc:
         q_lin[self.i_sm] = o.w_ev_must_lin
 
         # ---- solve
-        a_data = self.a_pattern.data(a_vals)
-        p_data = self.p_pattern.data(p_vals)
         lo = np.maximum(lo, -1e20)
         hi = np.minimum(hi, 1e20)
         self._last = (p_vals, q_lin, a_vals, lo, hi)
-        if self._solver is None:
-            self._solver = osqp.OSQP()
-            self._solver.setup(self.p_pattern.matrix(p_vals), q_lin,
-                               self.a_pattern.matrix(a_vals), lo, hi,
-                               verbose=False, eps_abs=o.eps_abs, eps_rel=o.eps_rel,
-                               max_iter=o.max_iter, time_limit=o.time_limit_s, polishing=True,
-                               warm_starting=True)
-        else:
-            self._solver.update(q=q_lin, l=lo, u=hi, Px=p_data, Ax=a_data)
-        if not warm or not self._have_solution:
-            self._solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
-        res = self._solver.solve(raise_error=False)
-        info = res.info
-        status = str(info.status)
-        solve_ms = _ms(t_start)
-        stats_kw = {"solver": "osqp", "status": status, "solve_ms": solve_ms,
-                    "iterations": int(info.iter), "objective": float(info.obj_val),
-                    "solver_ms": float(info.run_time) * 1000.0,
-                    "n_var": self.n_var, "n_con": self.n_con,
-                    "warm": bool(warm and self._have_solution)}
-        if status not in ("solved", "solved inaccurate"):
-            self._have_solution = False
+        sol = self._qp.solve(p_vals, q_lin, a_vals, lo, hi, warm)
+        status = sol.status
+        stats_kw = {"solver": self._qp.name, "status": status, "solve_ms": _ms(t_start),
+                    "iterations": sol.iterations, "objective": sol.objective,
+                    "solver_ms": sol.run_ms, "n_var": self.n_var, "n_con": self.n_con,
+                    "warm": bool(warm)}
+        if sol.x is None:
             kind = "timeout" if "time limit" in status else "failed"
             return MpcDecision(kind, inp.t, stats=MpcStats(**stats_kw),
-                               detail=f"OSQP: {status}", step_s=dt_s)
-        self._have_solution = True
-        x = res.x
+                               detail=f"{self._qp.name.upper()}: {status}", step_s=dt_s)
+        x = sol.x
         softened = []
         if abs(x[self.i_d[0]]) > 0.05:
             softened.append("tracking")

@@ -393,5 +393,5 @@ def test_the_real_mpc_drives_the_cycle(rig, arun):
     assert states and states[-1].valid
     assert states[-1].p_gcp_kw == pytest.approx(80.0, abs=1.0)
     (stats,) = r.wait_for(SolverStats)
-    assert stats.fallback is False and stats.solver == "osqp"
+    assert stats.fallback is False and stats.solver == "piqp"
     assert stats.n_var and stats.n_con
