@@ -10,8 +10,9 @@ from pathlib import Path
 
 
 def write_table(path: str | Path, title: str, command: str, header: list[str],
-                rows: list[list], notes: list[str] = ()) -> Path:
-    """Write one markdown section: title, how it was made, the table, notes."""
+                rows: list[list], notes: list[str] = (), append: bool = False) -> Path:
+    """Write one markdown section: title, how it was made, the table, notes (``append``:
+    after the sections already in the file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()[0]
@@ -28,5 +29,8 @@ def write_table(path: str | Path, title: str, command: str, header: list[str],
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     if notes:
         lines += [""] + [f"- {n}" for n in notes]
-    path.write_text("\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n"
+    if append and path.exists():
+        text = path.read_text() + "\n" + text
+    path.write_text(text)
     return path

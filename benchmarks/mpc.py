@@ -1,25 +1,33 @@
-"""Solve time of the real-time MPC per cycle: OSQP warm vs cold, against HiGHS on the same QP.
+"""Solve time of the real-time MPC per cycle, PIQP and OSQP, against HiGHS on the same QP;
+then the end-to-end latency PMU frame -> set-point at the device (``benchmarks/e2e.py``).
 
 A closed sequence of MPC cycles (30 s apart) on the ELL site and on the same network with
 4x the controllable resources (every BESS and EVCS replicated four times on other buses):
-load and PV drift, EVs come and go, the battery SoC integrates the decisions. Each cycle
-is solved by three solvers on the SAME problem data:
+load and PV drift, EVs come and go, the battery SoC integrates the production decisions.
+Each cycle is solved on the SAME problem data by:
 
-- ``osqp warm``: the production path, :meth:`Mpc.step` (LOPF linearization + update of the
-  fixed-pattern QP + warm-started OSQP);
-- ``osqp cold``: the same with the solver started from zero;
-- ``highs``: HiGHS's QP solver on the exported matrices of that cycle (``Mpc.last_problem``;
-  model passed fresh each cycle), as the named peer.
+- ``PIQP update (production)``: :meth:`Mpc.step` as the daemon runs it (LOPF linearization
+  at the estimate, values written into the fixed pattern, PIQP ``update`` and solve);
+- ``PIQP set-up each cycle``: the same with a fresh solver (no reuse of the factorization);
+- ``OSQP warm`` / ``OSQP cold``: the ADMM back end (``realtime.solver: osqp``), warm-started
+  from the previous cycle's solution or from zero;
+- ``HiGHS QP``: HiGHS's QP solver on the matrices the production solver exported in that
+  cycle (``Mpc.last_problem``; model passed fresh), the named peer and the reference
+  objective.
 
 Times are wall times per cycle; ``step`` includes the linearization and the assembly,
-``solver`` only the solver's own run time. Run: ``python -m benchmarks.mpc [--cycles N]
-[--markdown]``.
+``solver`` only the solver's own run time. The 4x network runs fewer cycles and only the
+production and OSQP warm back ends: PIQP's sparse factorization there takes ~1.5 s per
+solve, HiGHS ~1.7 s (measured), so 120 cycles of every solver would take half an hour.
+Progress goes to stderr. Run: ``python -m benchmarks.mpc [--cycles N] [--cycles-x4 N]
+[--skip-e2e] [--markdown FILE]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import sys
 import time
 
 import numpy as np
@@ -159,80 +167,144 @@ def scenario(cfg, net, n_cycles: int, rng):
             e_slot += float(dec.p_gcp_kw[0]) * 30 / 3600
 
 
-def run(name: str, cfg, n_cycles: int, seed: int = 0) -> dict:
+#: (label, MpcOptions overrides, warm) of the solvers compared; the first is production
+SOLVERS = (("PIQP update (production)", {"solver": "piqp"}, True),
+           ("PIQP set-up each cycle", {"solver": "piqp"}, False),
+           ("OSQP warm", {"solver": "osqp"}, True),
+           ("OSQP cold", {"solver": "osqp"}, False))
+
+
+def run(name: str, cfg, n_cycles: int, seed: int = 0, solvers=SOLVERS, highs_every: int = 1,
+        progress=None) -> dict:
+    """Every solver of ``solvers`` and HiGHS on the same ``n_cycles`` cycles.
+
+    The sequence follows the first solver's decisions; HiGHS solves every ``highs_every``-th
+    cycle's QP (exported by the first solver). ``progress(done, total)`` after each cycle.
+    """
     net = build_network(cfg)
-    opts = MpcOptions.from_config(cfg, time_limit_s=30.0)
-    warm, cold = Mpc(cfg, net, opts), Mpc(cfg, net, opts)
+    mpcs = [Mpc(cfg, net, MpcOptions.from_config(cfg, time_limit_s=30.0, **over))
+            for _, over, _ in solvers]
     rng = np.random.default_rng(seed)
-    out = {k: [] for k in ("warm_step", "warm_solver", "warm_iter", "cold_step", "cold_solver",
-                           "cold_iter", "highs", "obj_gap")}
-    status = {"osqp": {}, "highs": {}}
+    out = {label: {"step": [], "solver": [], "iter": [], "gap": []} for label, _, _ in solvers}
+    out["HiGHS QP"] = {"step": [], "solver": [], "iter": [], "gap": []}
+    status: dict[str, dict[str, int]] = {label: {} for label in out}
     gen = scenario(cfg, net, n_cycles, rng)
     inp = next(gen)
+    c = 0
     while True:
-        d = warm.step(inp, warm=True)
-        dc = cold.step(inp, warm=False)
-        hw, hobj, hst = highs_solve(cold.last_problem, cold.n_var)
-        out["warm_step"].append(d.stats.solve_ms)
-        out["warm_iter"].append(d.stats.iterations or 0)
-        out["cold_step"].append(dc.stats.solve_ms)
-        out["cold_iter"].append(dc.stats.iterations or 0)
-        out["warm_solver"].append(d.stats.solver_ms or np.nan)
-        out["cold_solver"].append(dc.stats.solver_ms or np.nan)
-        out["highs"].append(hw * 1000.0)
-        if dc.ok and hst == "Optimal":
-            out["obj_gap"].append(abs(dc.stats.objective - hobj) / max(1.0, abs(hobj)))
-        status["osqp"][d.status] = status["osqp"].get(d.status, 0) + 1
-        status["highs"][hst] = status["highs"].get(hst, 0) + 1
+        decisions = [m.step(inp, warm=w) for m, (_, _, w) in zip(mpcs, solvers, strict=True)]
+        h_obj = None
+        if c % highs_every == 0:
+            hw, h_obj, hst = highs_solve(mpcs[0].last_problem, mpcs[0].n_var)
+            out["HiGHS QP"]["step"].append(hw * 1000.0)
+            out["HiGHS QP"]["solver"].append(hw * 1000.0)
+            status["HiGHS QP"][hst] = status["HiGHS QP"].get(hst, 0) + 1
+            if hst != "Optimal":
+                h_obj = None
+        for (label, _, _), d in zip(solvers, decisions, strict=True):
+            r = out[label]
+            r["step"].append(d.stats.solve_ms)
+            r["solver"].append(d.stats.solver_ms if d.stats.solver_ms is not None else np.nan)
+            r["iter"].append(d.stats.iterations or 0)
+            if d.ok and h_obj is not None:
+                r["gap"].append((d.stats.objective - h_obj) / max(1.0, abs(h_obj)))
+            status[label][d.status] = status[label].get(d.status, 0) + 1
+        c += 1
+        if progress is not None:
+            progress(c, n_cycles)
         next(gen)
         try:
-            inp = gen.send(d)
+            inp = gen.send(decisions[0])
         except StopIteration:
             break
-    return {"name": name, "n_var": warm.n_var, "n_con": warm.n_con, "cycles": n_cycles,
-            "status": status, **{k: np.asarray(v, float) for k, v in out.items()}}
+    return {"name": name, "n_var": mpcs[0].n_var, "n_con": mpcs[0].n_con, "cycles": n_cycles,
+            "status": status,
+            "rows": {k: {f: np.asarray(v, float) for f, v in r.items()} for k, r in out.items()}}
 
 
-def _fmt(r: dict) -> list[tuple[str, str, str, str, str]]:
-    def q(a):
-        return f"{np.median(a):.1f}", f"{np.percentile(a, 99):.1f}"
-
+def _rows(r: dict) -> list[list[str]]:
+    """Table rows of one network: median/p99/max of step and solver time, iterations, the
+    relative objective gap to HiGHS, the ratio of HiGHS's median to this solver's."""
+    highs = np.median(r["rows"]["HiGHS QP"]["solver"])
     rows = []
-    for label, key, it in (("OSQP warm (step)", "warm_step", "warm_iter"),
-                           ("OSQP warm (solver)", "warm_solver", "warm_iter"),
-                           ("OSQP cold (step)", "cold_step", "cold_iter"),
-                           ("OSQP cold (solver)", "cold_solver", "cold_iter"),
-                           ("HiGHS QP (solver)", "highs", None)):
-        med, p99 = q(r[key])
-        iters = f"{np.median(r[it]):.0f}" if it else "-"
-        rows.append((label, med, p99, iters, f"{np.median(r['highs']) / np.median(r[key]):.2f}"))
+    for label, x in r["rows"].items():
+        step, sol = x["step"], x["solver"]
+        gap = (f"{np.max(np.abs(x['gap'])):.1e}" if x["gap"].size else
+               ("0 (reference)" if label == "HiGHS QP" else "-"))
+        rows.append([r["name"], label, str(step.size), f"{np.median(step):.1f}",
+                     f"{np.percentile(step, 99):.1f}", f"{np.max(step):.1f}",
+                     f"{np.median(sol):.1f}",
+                     f"{np.median(x['iter']):.0f}-{np.max(x['iter']):.0f}" if x["iter"].size
+                     else "-", gap, f"{highs / np.median(step):.2f}"])
     return rows
+
+
+HEADER = ["network", "solver", "cycles", "step median ms", "step p99 ms", "step max ms",
+          "solver median ms", "iterations median-max", "max objective gap to HiGHS",
+          "HiGHS / this (median)"]
+
+#: Target of the issue: p99 of the production step on ELL [ms].
+TARGET_P99_MS = 100.0
+
+
+def _progress(name: str):
+    def show(done: int, total: int) -> None:
+        if done == total or done % 10 == 0:
+            print(f"  {name}: {done}/{total} cycles", file=sys.stderr, flush=True)
+    return show
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cycles", type=int, default=120, help="MPC cycles per network")
-    ap.add_argument("--markdown", action="store_true", help="print a Markdown table")
+    ap.add_argument("--cycles", type=int, default=120, help="MPC cycles on ELL")
+    ap.add_argument("--cycles-x4", type=int, default=20,
+                    help="MPC cycles on the 4x network (each costs seconds: see the docstring)")
+    ap.add_argument("--skip-e2e", action="store_true", help="no end-to-end latency section")
+    ap.add_argument("--e2e-cycles", type=int, default=60, help="end-to-end cycles")
+    ap.add_argument("--markdown", metavar="FILE",
+                    help="also write the tables as markdown (docs/benchmarks/mpc.md)")
     args = ap.parse_args(argv)
     cfg = load_config(CONFIG_DIR / "ell.yaml")
-    results = [run("ELL", cfg, args.cycles), run("ELL x4 resources", scaled_config(cfg, 4),
-                                                 args.cycles)]
+    t0 = time.perf_counter()
+    results = [run("ELL", cfg, args.cycles, progress=_progress("ELL"))]
+    if args.cycles_x4 > 0:
+        # the 4x network: production and OSQP warm only, HiGHS every cycle
+        results.append(run("ELL x4 resources", scaled_config(cfg, 4), args.cycles_x4,
+                           solvers=(SOLVERS[0], SOLVERS[2]), progress=_progress("x4")))
+    rows = [row for r in results for row in _rows(r)]
     for r in results:
-        head = (f"{r['name']}: {r['n_var']} variables, {r['n_con']} constraints, "
-                f"{r['cycles']} cycles; status {r['status']}; "
-                f"OSQP-HiGHS objective gap median {np.median(r['obj_gap']):.1e}")
-        if args.markdown:
-            print(f"\n**{head}**\n")
-            print("| solver | median ms | p99 ms | median iterations | HiGHS / this (median) |")
-            print("|---|---:|---:|---:|---:|")
-            for row in _fmt(r):
-                print("| " + " | ".join(row) + " |")
-        else:
-            print(head)
-            print(f"  {'solver':<20} {'median ms':>10} {'p99 ms':>10} {'iter':>6} {'HiGHS/x':>8}")
-            for row in _fmt(r):
-                print(f"  {row[0]:<20} {row[1]:>10} {row[2]:>10} {row[3]:>6} {row[4]:>8}")
-    return 0
+        print(f"{r['name']}: {r['n_var']} variables, {r['n_con']} constraints, "
+              f"{r['cycles']} cycles; status {r['status']}")
+    widths = [max(len(HEADER[i]), *(len(row[i]) for row in rows)) for i in range(len(HEADER))]
+    for row in [HEADER, *rows]:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+    ell_p99 = float(np.percentile(results[0]["rows"][SOLVERS[0][0]]["step"], 99))
+    ok = ell_p99 < TARGET_P99_MS
+    print(f"ELL production step p99 {ell_p99:.1f} ms, target < {TARGET_P99_MS:g} ms: "
+          f"{'PASS' if ok else 'FAIL'} ({time.perf_counter() - t0:.0f} s)")
+    e2e = None
+    if not args.skip_e2e:
+        from benchmarks import e2e as e2e_bench
+
+        e2e = e2e_bench.run(args.e2e_cycles)
+        e2e_bench.print_rows(e2e)
+        ok = ok and e2e_bench.passed(e2e)
+    if args.markdown:
+        from benchmarks._markdown import write_table
+
+        cmd = "python -m benchmarks.mpc" + ("" if args.cycles == 120 else
+                                            f" --cycles {args.cycles}")
+        write_table(args.markdown, "MPC solve time per cycle", cmd, HEADER, rows, [
+            "step = the whole Mpc.step (LOPF linearization at the estimate, assembly, solve, "
+            "set-points); solver = the solver's own run time; HiGHS solves the QP the "
+            "production solver exported in the same cycle (fresh model each cycle).",
+            "objective gap = (objective - HiGHS objective) / max(1, |HiGHS objective|), "
+            "largest magnitude over the cycles.",
+            "the scenario: load and PV drift, EVs arrive and leave at random (seeded), the "
+            "BESS SoC integrates the production decisions, 30 s apart."])
+        if e2e is not None:
+            e2e_bench.write_markdown(args.markdown, e2e, append=True)
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

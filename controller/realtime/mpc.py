@@ -153,6 +153,7 @@ class MpcOptions:
     solver: str = "piqp"
     ipm_eps: float = 1e-6
     ipm_max_iter: int = 200
+    ipm_kkt: str = "sparse_ldlt"
 
     @classmethod
     def from_config(cls, cfg, **overrides) -> MpcOptions:
@@ -317,6 +318,7 @@ class _PiqpQp:
             st.verbose = False
             st.eps_abs, st.eps_rel = o.ipm_eps, o.ipm_eps
             st.max_iter = o.ipm_max_iter
+            st.kkt_solver = getattr(piqp.KKTSolver, o.ipm_kkt)
             self._solver.setup(mats[0], q, mats[1], vecs[0], mats[2], *vecs[1:])
         else:
             self._solver.update(P=mats[0], c=q, A=mats[1], b=vecs[0], G=mats[2], h_l=vecs[1],
