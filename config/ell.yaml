@@ -77,9 +77,9 @@ resources:
     - {id: EVCS1, bus: B06, max_active_plugs: 2, p_max_kw: 172.5,
        plugs: [{id: CCS1, p_max_kw: 150}, {id: CCS2, p_max_kw: 150}],
        history: desl-level3}
-    # Level-2 station: two active Type-2 plugs of 22 kW.
+    # Level-2 station: two active Type-2 plugs of 22 kW (3 x 32 A; at least 3 x 6 A when on).
     - {id: EVCS2, bus: B10, max_active_plugs: 2, p_max_kw: 44,
-       plugs: [{id: T2-1, p_max_kw: 22}, {id: T2-2, p_max_kw: 22}],
+       plugs: [{id: T2-1, p_max_kw: 22, phases: 3}, {id: T2-2, p_max_kw: 22, phases: 3}],
        history: acn-caltech}
 
 # How the lab PC reaches the devices (drivers). Addresses are those of a lab set-up; the

@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 
 from evdispatch.drivers.bess_modbus.config import BessModbusDevice
 from evdispatch.drivers.evcs_can.config import EvcsCanDevice
+from evdispatch.drivers.evcs_ocpp16.codec import MIN_CURRENT_A
 from evdispatch.drivers.evcs_ocpp16.config import EvcsOcpp16Device
 from evdispatch.drivers.pmu_c37118.config import PmuDevice
 from evdispatch.errors import ConfigError
@@ -153,6 +154,18 @@ class Bess(_Model):
 class Plug(_Model):
     id: Ident
     p_max_kw: PositiveFloat
+    #: AC plug: the phases it charges on; IEC 61851-1 then forbids a limit between 0 and
+    #: 6 A per phase (the EV cannot follow it). None: a DC plug, no such minimum.
+    phases: Annotated[int, Field(ge=1, le=3)] | None = None
+    #: phase voltage of an AC plug [V]
+    voltage_v: PositiveFloat = 230.0
+
+    @property
+    def p_min_kw(self) -> float:
+        """Smallest charging limit above 0 the plug can signal [kW] (0 for a DC plug)."""
+        if self.phases is None:
+            return 0.0
+        return MIN_CURRENT_A * self.phases * self.voltage_v / 1000.0
 
 
 class EvHistorySource(_Model):

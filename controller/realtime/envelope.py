@@ -7,8 +7,12 @@ and before the bus, to what the device can and may do now:
   power (``s_kva`` of the config and the live ``s_max_kva``; active power first, reactive
   power takes what is left), and its SoC window: the power is limited so that, held for the
   whole validity of the set-point, the SoC stays inside ``[soc_min, soc_max]``.
-- EVCS: each plug's rating, 0 on a faulted plug, the station's total rating (all plugs
-  scaled down alike), no plug the config does not know.
+- EVCS: each plug's rating, 0 on a faulted plug, no plug the config does not know, and
+  what IEC 61851 lets a charger signal (:func:`station_limits`): an AC plug's limit is 0 or
+  at least 6 A per phase (a value in between goes to the nearer of the two), at most the
+  station's ``max_active_plugs`` plugs have a limit above 0 (the largest are kept), and the
+  station's total rating scales all plugs down alike, switching off the smallest where the
+  scaled value would fall below its minimum.
 - A non-finite value becomes 0.
 - A device absent from the cycle's snapshot (stale, invalid, never seen) gets nothing: a
   device is never written while it is failed; its own fail-safe takes over when the last
@@ -129,6 +133,61 @@ def clamp_bess(p_kw: float, q_kvar: float, meas: BessMeasurement, res: Any,
     return p, q, clamps
 
 
+def station_limits(limits_kw: dict[str, float], p_min_kw: dict[str, float],
+                   p_max_kw: dict[str, float], station_p_max_kw: float,
+                   max_active: int) -> tuple[dict[str, float], list[tuple[str, str, float, float]]]:
+    """Charging limits of one station's plugs that a charger can signal (IEC 61851).
+
+    Every returned limit is 0 or in ``[p_min_kw, p_max_kw]`` of its plug, at most
+    ``max_active`` are above 0 and their sum is at most ``station_p_max_kw``.
+
+    Parameters
+    ----------
+    limits_kw : dict of str to float
+        Proposed finite limit per plug [kW].
+    p_min_kw, p_max_kw : dict of str to float
+        Per plug: smallest limit above 0 (0 for a DC plug) and rating [kW].
+    station_p_max_kw : float
+        The station's total rating [kW].
+    max_active : int
+        Plugs that may charge at once.
+
+    Returns
+    -------
+    limits_kw : dict of str to float
+    changes : list of (plug, reason, proposed, applied)
+    """
+    out = {k: min(max(float(v), 0.0), p_max_kw[k]) for k, v in limits_kw.items()}
+    changes: list[tuple[str, str, float, float]] = []
+
+    def put(plug: str, value: float, why: str) -> None:
+        if abs(value - out[plug]) > _EPS_KW:
+            changes.append((plug, why, out[plug], value))
+        out[plug] = value
+
+    for plug, v in out.items():
+        lo = p_min_kw.get(plug, 0.0)
+        if 0.0 < v < lo:  # nearer of 0 and the minimum (a solver's tolerance rounds up)
+            up = v >= 0.5 * lo and lo <= p_max_kw[plug]
+            put(plug, lo if up else 0.0, f"IEC 61851 minimum {lo:g} kW")
+    on = sorted((p for p, v in out.items() if v > 0.0), key=lambda p: -out[p])
+    for plug in on[max_active:]:
+        put(plug, 0.0, f"max_active_plugs {max_active}")
+    on = on[:max_active]
+    while on and sum(out[p] for p in on) > station_p_max_kw:
+        scale = station_p_max_kw / sum(out[p] for p in on)
+        low = [p for p in on if out[p] * scale < p_min_kw.get(p, 0.0) - _EPS_KW]
+        if not low:
+            for plug in on:
+                put(plug, out[plug] * scale, f"station rating {station_p_max_kw:g} kW")
+            break
+        # the smallest plug whose share would fall below its minimum stops charging
+        drop = min(low, key=lambda p: out[p])
+        put(drop, 0.0, f"station rating {station_p_max_kw:g} kW below the IEC 61851 minimum")
+        on.remove(drop)
+    return out, changes
+
+
 def clamp_evcs(limits_kw: dict[str, float], meas: EvcsMeasurement,
                station: Any) -> tuple[dict[str, float], list[Clamp]]:
     """Limit the per-plug charging limits of one station.
@@ -175,14 +234,10 @@ def clamp_evcs(limits_kw: dict[str, float], meas: EvcsMeasurement,
                                     rating[plug]))
             v = rating[plug]
         out[plug] = v
-    total = sum(out.values())
-    if total > station.p_max_kw:
-        scale = station.p_max_kw / total
-        for plug in out:
-            new = out[plug] * scale
-            clamps.append(Clamp(f"{station.id}/{plug}",
-                                f"station rating {station.p_max_kw:g} kW", out[plug], new))
-            out[plug] = new
+    out, changes = station_limits(out, {p.id: p.p_min_kw for p in station.plugs}, rating,
+                                  float(station.p_max_kw), int(station.max_active_plugs))
+    clamps += [Clamp(f"{station.id}/{plug}", why, before, after)
+               for plug, why, before, after in changes]
     return out, clamps
 
 

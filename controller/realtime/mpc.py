@@ -65,6 +65,7 @@ import scipy.sparse as sp
 
 from evdispatch.controller.grid import lopf
 from evdispatch.controller.grid.network import Network, build_network
+from evdispatch.controller.realtime.envelope import station_limits
 from evdispatch.controller.realtime.types import (
     MpcDecision,
     MpcInputs,
@@ -289,7 +290,7 @@ class _PiqpQp:
         r, c, _ = mpc._assemble_a(mpc._dummy_data()).arrays()
         eq = np.zeros(mpc.n_con, bool)
         for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk):
-            eq[rows.ravel()] = True
+            eq[np.asarray(rows, dtype=np.int64).ravel()] = True
         box = np.zeros(mpc.n_con, bool)
         box[mpc.r_box] = True
         self.rows_eq = np.flatnonzero(eq)
@@ -377,6 +378,13 @@ class Mpc:
 
         self._bess_cols = [cols(b.id) for b in self.bess]
         self._plug_cols = [cols(st.id)[0] for st, _ in self.plugs]
+        self._p_min_kw = np.array([pl.p_min_kw for _, pl in self.plugs])
+        self._station_plugs = [(st, [j for j, (s, _) in enumerate(self.plugs) if s is st])
+                               for st in self.stations]
+        #: station_limits' bounds per station: minimums, ratings, total, max_active_plugs
+        self._station_bounds = {
+            st.id: ({p.id: p.p_min_kw for p in st.plugs}, {p.id: p.p_max_kw for p in st.plugs},
+                    float(st.p_max_kw), int(st.max_active_plugs)) for st in self.stations}
         #: energy rows [kWh] are multiplied by this so that their coefficients are ~1
         self._row_scale = 3600.0 / o.slot_s
         self._v_rows = np.array([i for i in range(self.net.n_bus) if i != self.net.slack])
@@ -568,6 +576,25 @@ class Mpc:
         return e
 
     # ------------------------------------------------------------------ the step
+
+    def _on_off(self, x, plug_in, u_hi) -> dict[int, bool]:
+        """Plugs whose first limit the relaxed solution ``x`` leaves where no charger can
+        put it, with the decision (True: on at its minimum or more, False: off): a value
+        strictly between 0 and the IEC 61851 minimum goes to the nearer of the two, and
+        beyond ``max_active_plugs`` (or the station rating's room for the minimums) the
+        smallest limits go to 0, as :func:`station_limits` decides."""
+        out = {}
+        for st, js in self._station_plugs:
+            live = [j for j in js if plug_in[j] is not None and u_hi[j, 0] > 0]
+            props = {self.plugs[j][1].id: max(float(x[self.i_u[j, 0]]), 0.0) for j in live}
+            lim = station_limits(props, *self._station_bounds[st.id])[0]
+            for j in live:
+                u0, v = props[self.plugs[j][1].id], lim[self.plugs[j][1].id]
+                if v <= 0.0 and u0 > 1e-6:
+                    out[j] = False
+                elif v > 0.0 and u0 < min(self._p_min_kw[j], u_hi[j, 0]) - 1e-6:
+                    out[j] = True
+        return out
 
     def _time_grid(self, t: dt.datetime, plan) -> tuple[int, np.ndarray, np.ndarray]:
         """Current slot index, step lengths [s] and step starts [s after t]."""
@@ -814,6 +841,23 @@ class Mpc:
             return MpcDecision(kind, inp.t, stats=MpcStats(**stats_kw),
                                detail=f"{self._qp.name.upper()}: {status}", step_s=dt_s)
         x = sol.x
+        on_off = self._on_off(x, plug_in, u_hi)
+        if on_off:
+            # IEC 61851: the first limit of these EVs is 0 or at least the plug's minimum;
+            # the relaxed solution decided which, the re-solve fixes it and re-plans the rest
+            lo2, hi2 = lo.copy(), hi.copy()
+            for j, on in on_off.items():
+                if on:
+                    lo2[self.i_u[j, 0]] = min(self._p_min_kw[j], u_hi[j, 0])
+                else:
+                    hi2[self.i_u[j, 0]] = 0.0
+            sol2 = self._qp.solve(p_vals, q_lin, a_vals, lo2, hi2, True)
+            stats_kw["iterations"] += sol2.iterations
+            stats_kw["solver_ms"] += sol2.run_ms
+            if sol2.x is not None:  # else the relaxed point, rounded below like any other
+                x, lo, hi = sol2.x, lo2, hi2
+                stats_kw["objective"] = sol2.objective
+                self._last = (p_vals, q_lin, a_vals, lo, hi)
         softened = []
         if abs(x[self.i_d[0]]) > 0.05:
             softened.append("tracking")
@@ -843,15 +887,11 @@ class Mpc:
                 p, qv = p * s_max / s, qv * s_max / s
             bess_sp[r.id] = (p, qv)
         limits: dict[str, dict[str, float]] = {}
-        station_use: dict[str, float] = {}
-        for j, ((st, pl), xin) in enumerate(zip(self.plugs, plug_in, strict=True)):
-            if xin is None:
-                continue
-            u = float(np.clip(x[self.i_u[j, 0]], 0.0, u_hi[j, 0]))
-            room = st.p_max_kw - station_use.get(st.id, 0.0)
-            u = max(0.0, min(u, room))
-            station_use[st.id] = station_use.get(st.id, 0.0) + u
-            limits.setdefault(st.id, {})[pl.id] = u
+        for st, js in self._station_plugs:
+            props = {self.plugs[j][1].id: float(np.clip(x[self.i_u[j, 0]], 0.0, u_hi[j, 0]))
+                     for j in js if plug_in[j] is not None}
+            if props:
+                limits[st.id] = station_limits(props, *self._station_bounds[st.id])[0]
         e_ev = {}
         for j, key in enumerate(self.plug_keys):
             if plug_in[j] is not None:
