@@ -169,27 +169,43 @@ class MpcOptions:
 class _Entries:
     """Sparse entries in a fixed emission order (the pattern), values refreshed per step.
 
-    With ``values_only`` the row and column indices are not kept (the per-cycle path)."""
+    Built once with indices (the pattern); with ``layout`` (that build's :meth:`layout`)
+    only the values are kept, each block written into its slice of one array (the per-cycle
+    path: no index arrays and no Python-level broadcasting)."""
 
-    def __init__(self, values_only: bool = False):
-        self.values_only = values_only
+    def __init__(self, layout: list | None = None):
+        self._layout = layout
         self.r: list[np.ndarray] = []
         self.c: list[np.ndarray] = []
-        self.v: list[np.ndarray] = []
+        self.v: list = []
+        self.shapes: list[tuple] = []
 
     def add(self, rows, cols, vals):
-        if self.values_only:
-            shape = np.broadcast_shapes(np.shape(rows), np.shape(cols), np.shape(vals))
-            self.v.append(np.broadcast_to(np.asarray(vals, float), shape).ravel())
+        if self._layout is not None:
+            self.v.append(vals)
             return
         rows, cols, vals = np.broadcast_arrays(np.atleast_1d(rows), np.atleast_1d(cols),
                                                np.atleast_1d(np.asarray(vals, float)))
+        self.shapes.append(rows.shape)
         self.r.append(rows.ravel())
         self.c.append(cols.ravel())
         self.v.append(vals.ravel())
 
+    def layout(self) -> list[tuple[int, int, tuple]]:
+        """(start, end, shape) of each block in the values."""
+        out, a = [], 0
+        for r, shape in zip(self.r, self.shapes, strict=True):
+            out.append((a, a + r.size, shape))
+            a += r.size
+        return out
+
     def values(self) -> np.ndarray:
-        return np.concatenate([np.atleast_1d(v) for v in self.v])
+        if self._layout is None:
+            return np.concatenate([np.atleast_1d(v) for v in self.v])
+        out = np.empty(self._layout[-1][1] if self._layout else 0)
+        for (a, b, shape), v in zip(self._layout, self.v, strict=True):
+            out[a:b].reshape(shape)[...] = v  # broadcasts as the pattern's build did
+        return out
 
     def arrays(self):
         return (np.concatenate(self.r).astype(np.int64), np.concatenate(self.c).astype(np.int64),
@@ -398,10 +414,12 @@ class Mpc:
             pj += list(cands)
         self._prev_k, self._prev_j = np.array(pk, dtype=np.int64), np.array(pj, dtype=np.int64)
         data = self._dummy_data()
-        r, c, _ = self._assemble_a(data).arrays()
-        self.a_pattern = _Pattern(r, c, (self.n_con, self.n_var))
-        r, c, _ = self._assemble_p(data).arrays()
-        self.p_pattern = _Pattern(r, c, (self.n_var, self.n_var))
+        entries = self._assemble_a(data)
+        self._a_layout = entries.layout()
+        self.a_pattern = _Pattern(*entries.arrays()[:2], (self.n_con, self.n_var))
+        entries = self._assemble_p(data)
+        self._p_layout = entries.layout()
+        self.p_pattern = _Pattern(*entries.arrays()[:2], (self.n_var, self.n_var))
         self._last = None
         backends = {"piqp": _PiqpQp, "osqp": _OsqpQp}
         if self.options.solver not in backends:
@@ -481,7 +499,7 @@ class Mpc:
 
     def _assemble_a(self, d, values_only: bool = False) -> _Entries:
         """Constraint matrix entries in a fixed order (values from ``d``)."""
-        e = _Entries(values_only)
+        e = _Entries(self._a_layout if values_only else None)
         K, dt_s, alpha, pres = self.n_steps, d["dt_s"], d["alpha"], d["pres"]
         rs = self._row_scale
         pk, pj = self._prev_k, self._prev_j
@@ -538,7 +556,7 @@ class Mpc:
 
     def _assemble_p(self, d, values_only: bool = False) -> _Entries:
         """Upper-triangular Hessian entries (OSQP minimizes 1/2 x'Px + q'x)."""
-        o, e = self.options, _Entries(values_only)
+        o, e = self.options, _Entries(self._p_layout if values_only else None)
         K, dt_h = self.n_steps, d["dt_s"] / 3600.0
         diag = np.full(self.n_var, 1e-9)
         diag[self.i_soc] = 0.0
