@@ -1,10 +1,12 @@
 """End-to-end latency: PMU frame -> controller cycle -> set-point written at the device.
 
-The whole simulated ELL (``config/ell-sim.yaml``, every device on free loopback ports: the
-site twin's PMU, BESS and charger simulators, the plant stepping them in real time) and the
-production drivers on one zenoh peer; the controller (measurement cache, cycle with the
-state estimator, the MPC and the safety envelope) on a second peer, connected over loopback
-TCP. The cycle runs every ``period_s`` (0.5 s by default, far faster than the 30 s of the
+The whole simulated ELL (``config/ell-sim.yaml``, every device on free loopback ports) in
+its own process (``evdispatch sim --no-data``: PMU, BESS and charger simulators, the plant
+stepping them in real time), except a second simulator of the first BESS in this process
+whose Modbus writes are timed (the driver of that BESS talks to it). In this process, as in
+the daemon: the production drivers on one zenoh peer and the controller (measurement cache,
+cycle with the state estimator, the MPC and the safety envelope) on a second peer,
+connected over loopback TCP. The cycle runs every ``period_s`` (0.5 s by default, far faster than the 30 s of the
 daemon) at a random phase of the PMU stream. For each cycle:
 
 - ``PMU frame -> Modbus write``: from the time tag of the GCP PMU's frame (the newest one
@@ -27,9 +29,15 @@ import argparse
 import asyncio
 import datetime as dt
 import random
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 import uuid
+from pathlib import Path
+
+import yaml
 
 from benchmarks._latency import free_port, latency_stats, zenoh_peers
 
@@ -37,19 +45,25 @@ from benchmarks._latency import free_port, latency_stats, zenoh_peers
 TARGET_P99_MS = 250.0
 
 
-def _site():
-    """ell-sim.yaml with every device on a free port (the stations share one socketcand)."""
+def _site(folder: Path):
+    """ell-sim.yaml with every device on a free port (the stations share one socketcand),
+    written to ``folder/site.yaml`` with absolute register-map and DBC paths; the loaded
+    site and the free port of a second simulator of the first BESS."""
     from evdispatch.controller.config import load_config
     from evdispatch.controller.paths import CONFIG_DIR
 
     site = load_config(CONFIG_DIR / "ell-sim.yaml")
+    doc = site.model_dump(mode="json", by_alias=True, exclude_none=True)
     can_port = free_port()
-    devices = []
-    for d in site.devices:
-        port = can_port if d.driver == "evcs_can" and d.interface == "socketcand" else free_port()
-        devices.append(d.model_copy(update={"port": port}))
-    # model_copy keeps the site file's path: the register maps and DBC are found beside it
-    return site.model_copy(update={"devices": devices})
+    for d in doc["devices"]:
+        socketcand = d["driver"] == "evcs_can" and d.get("interface") == "socketcand"
+        d["port"] = can_port if socketcand else free_port()
+        for rel in ("registers", "dbc"):
+            if rel in d:
+                d[rel] = str(site.resolve(d[rel]))
+    path = folder / "site.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return load_config(path), free_port()
 
 
 def _plan(site, t: dt.datetime):
@@ -59,6 +73,38 @@ def _plan(site, t: dt.datetime):
     t0 = t.replace(hour=0, minute=0, second=0, microsecond=0)
     return PlanMessage(site=site.site.id, day=t0.date(), t0=t0, dt_s=300.0,
                        p_dp_kw=[20.0] * 288, ts=t, seq=1)
+
+
+async def _wait_listening(site, sim, timeout_s: float = 30.0) -> None:
+    """Until every simulator port of the child process accepts a connection."""
+    ports = {(d.host or "127.0.0.1", int(d.port)) for d in site.devices
+             if d.driver != "evcs_can" or d.interface == "socketcand"}
+    deadline = time.monotonic() + timeout_s
+    while ports:
+        if sim.poll() is not None:
+            raise RuntimeError(f"evdispatch sim exited: {sim.stderr.read().decode()[-500:]}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"simulators not listening after {timeout_s:g} s: {ports}")
+        for host, port in list(ports):
+            try:
+                _, w = await asyncio.open_connection(host, port)
+            except OSError:
+                continue
+            w.close()
+            ports.discard((host, port))
+        await asyncio.sleep(0.1)
+
+
+async def _write_seen(writes: list, n_before: int, want_kw: float) -> float | None:
+    """Time [s] of the first Modbus write of ``want_kw`` after the first ``n_before`` (the
+    register's 0.01-kW resolution), or None after 2 s."""
+    t_end = time.monotonic() + 2.0
+    while time.monotonic() < t_end:
+        hit = next((t for t, p in writes[n_before:] if abs(p - want_kw) < 0.011), None)
+        if hit is not None:
+            return hit
+        await asyncio.sleep(0.0005)
+    return None
 
 
 async def _run(n_cycles: int, period_s: float, n_peer: int, progress) -> dict:
@@ -72,24 +118,34 @@ async def _run(n_cycles: int, period_s: float, n_peer: int, progress) -> dict:
         EvcsMeasurement,
         PmuMeasurement,
     )
-    from evdispatch.sim_devices.site import SiteTwin
+    from evdispatch.sim_devices.bess import BessSim
 
-    site = _site()
-    clock = SimClock(speed=1.0, start=dt.datetime.now(dt.UTC))
-    twin = SiteTwin(site, clock)
+    folder = Path(tempfile.mkdtemp(prefix="e2e-"))
+    site, bess_port = _site(folder)
+    clock = SimClock(speed=1.0, start=dt.datetime.now(dt.UTC))  # the wall clock
+    bess_id = site.resources.bess[0].id
+    # the site's simulators in their own process, as the devices are; the driver of the
+    # first BESS talks to a second simulator in this process, which times its writes
+    sim = subprocess.Popen([sys.executable, "-m", "evdispatch", "sim", "--config",
+                            str(folder / "site.yaml"), "--no-data", "-q"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    dev_bess = site.device(bess_id).model_copy(update={"port": bess_port})
+    site = site.model_copy(update={"devices": [dev_bess if d.id == bess_id else d
+                                               for d in site.devices]})
+    bess_sim = BessSim(site.resource(bess_id), dev_bess, clock, config_dir=folder)
     prefix = f"e2e{uuid.uuid4().hex[:6]}"
     ctrl_bus, drv_bus = zenoh_peers(prefix)
     writes: list[tuple[float, float]] = []  # (wall time [s], p_kw) of each Modbus set-point
-    bess_id = site.resources.bess[0].id
     gcp_pmu = next(d.id for d in site.devices
                    if d.driver == "pmu_c37118" and d.bus == site.slack_bus.id)
     drivers, tasks, sub, cycle = [], [], None, None
     out = {"e2e": [], "age": [], "cycle": [], "delivery": [], "peer": [], "fallbacks": 0,
            "solve_status": {}}
     try:
-        await twin.start()
-        twin.bess[bess_id].on_setpoint = lambda p_kw, q_kvar: writes.append(
+        await bess_sim.start()
+        bess_sim.on_setpoint = lambda p_kw, q_kvar: writes.append(
             (clock.now().timestamp(), p_kw))
+        await _wait_listening(site, sim)
         for dev in site.devices:
             drv = create(dev, drv_bus, site_cfg=site, now=clock.now)
             drivers.append(drv)
@@ -125,12 +181,7 @@ async def _run(n_cycles: int, period_s: float, n_peer: int, progress) -> dict:
             if not sent or frame is None or frame.measured_at is None:
                 continue
             want = sent[0].p_kw
-            t_end = time.monotonic() + 2.0
-            hit = None
-            while hit is None and time.monotonic() < t_end:
-                hit = next((t for t, p in writes[n_before:] if abs(p - want) < 0.011), None)
-                if hit is None:
-                    await asyncio.sleep(0.0005)
+            hit = await _write_seen(writes, n_before, want)
             if hit is None:
                 continue
             t_frame = frame.measured_at.timestamp()
@@ -148,12 +199,7 @@ async def _run(n_cycles: int, period_s: float, n_peer: int, progress) -> dict:
             n_before = len(writes)
             t0 = clock.now().timestamp()
             ctrl_bus.publish(key, BessSetpoint(device=bess_id, p_kw=want, valid_until=until))
-            t_end = time.monotonic() + 2.0
-            hit = None
-            while hit is None and time.monotonic() < t_end:
-                hit = next((t for t, p in writes[n_before:] if abs(p - want) < 0.011), None)
-                if hit is None:
-                    await asyncio.sleep(0.0005)
+            hit = await _write_seen(writes, n_before, want)
             if hit is not None:
                 out["peer"].append(hit - t0)
             await asyncio.sleep(0.02)
@@ -165,7 +211,14 @@ async def _run(n_cycles: int, period_s: float, n_peer: int, progress) -> dict:
             sub.close()
         if cycle is not None:
             cycle.close()
-        await twin.stop()
+        await bess_sim.stop()
+        sim.terminate()
+        try:
+            sim.wait(10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.wait()
+        shutil.rmtree(folder, ignore_errors=True)
         drv_bus.close()
         ctrl_bus.close()
     out["n_cycles"] = n_cycles

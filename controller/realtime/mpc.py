@@ -44,6 +44,19 @@ Model (load convention; per step k of length ``dt_k``)
   EVs share a shortage in proportion to their needs); the change of the limit from step to
   step is penalized. Plug, EV and station ratings are bounds.
 
+IEC 61851 (no binaries in a QP)
+-------------------------------
+An AC plug's limit is 0 or at least 6 A per phase (``Plug.p_min_kw``), and at most
+``max_active_plugs`` plugs of a station charge at once. Only the first step's limit is
+sent, so only it must obey: the later steps stay relaxed (their mean power between 0 and
+the minimum is what switching the EV on and off inside the step would give). The step is
+solved relaxed; where a first-step limit lands strictly between 0 and the minimum, or more
+plugs than allowed are on, :func:`~evdispatch.controller.realtime.envelope.station_limits`
+decides (the nearer of 0 and the minimum; the largest limits stay on) and the step is
+re-solved with those bounds fixed, so that the rest of the plan (BESS, other EVs, later
+steps) takes up the energy the rounding moved. The envelope applies the same rule to every
+set-point, whatever proposed it.
+
 Softening order
 ---------------
 Grid limits are never softened (if they cannot be met the solve is infeasible and
@@ -126,7 +139,8 @@ class MpcOptions:
         QP solver (``realtime.solver``): PIQP's interior point (default: a steady ~20
         iterations whatever the state, so a short p99) or OSQP's warm-started ADMM.
     ipm_eps : float
-        PIQP's absolute and relative tolerances.
+        PIQP's absolute and relative tolerances of the residuals (its duality-gap test
+        keeps its tighter defaults: at 1e-6 it stops short of the optimum of EV shares).
     ipm_max_iter : int
         PIQP iteration limit (reported as ``failed`` when hit).
     """

@@ -18,6 +18,7 @@ from evdispatch.controller.realtime.loop import Snapshot
 from evdispatch.controller.realtime.mpc import Mpc, MpcOptions
 from evdispatch.controller.realtime.types import MpcInputs, PlanView, PlugInput
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, PlugState
+from tests.realtime.test_mpc import small_cfg
 
 T = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)
 #: 6 A x 3 phases x 230 V
@@ -26,21 +27,16 @@ P_MIN_KW = 4.14
 
 def ac_cfg(n_plugs: int = 1, max_active: int | None = None, station_kw: float = 66.0,
            phases: int | None = 3) -> SiteConfig:
-    """One LV bus behind a stiff cable: a load and one station of 22-kW AC plugs, no BESS."""
+    """test_mpc's feeder (one LV bus behind a stiff cable) with a load and one station of
+    22-kW AC plugs, no BESS."""
     plug = {"p_max_kw": 22.0} if phases is None else {"p_max_kw": 22.0, "phases": phases}
-    return SiteConfig.model_validate({
-        "site": {"id": "t", "timezone": "UTC", "latitude": 46.5, "longitude": 6.5},
-        "grid": {"base_kva": 1000,
-                 "limits": {"v_min_pu": 0.9, "v_max_pu": 1.1, "gcp_s_max_kva": 1000},
-                 "buses": [{"id": "B1", "kv": 0.4, "slack": True}, {"id": "B2", "kv": 0.4}],
-                 "lines": [{"id": "L12", "from": "B1", "to": "B2", "r_ohm_per_km": 0.001,
-                            "x_ohm_per_km": 0.001, "length_km": 0.01, "ampacity_a": 3000}]},
-        "resources": {
-            "loads": [{"id": "L", "bus": "B2", "p_peak_kw": 100}],
-            "evcs": [{"id": "EV", "bus": "B2", "max_active_plugs": max_active or n_plugs,
-                      "p_max_kw": station_kw,
-                      "plugs": [{"id": f"P{i + 1}", **plug} for i in range(n_plugs)]}]},
-    })
+    site = small_cfg().model_dump(mode="json", by_alias=True, exclude_none=True)
+    site["resources"] = {
+        "loads": [{"id": "L", "bus": "B2", "p_peak_kw": 100}],
+        "evcs": [{"id": "EV", "bus": "B2", "max_active_plugs": max_active or n_plugs,
+                  "p_max_kw": station_kw,
+                  "plugs": [{"id": f"P{i + 1}", **plug} for i in range(n_plugs)]}]}
+    return SiteConfig.model_validate(site)
 
 
 def test_the_minimum_is_six_amperes_per_phase():
