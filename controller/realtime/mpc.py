@@ -2,10 +2,13 @@ r"""Real-time MPC: tracks the dispatch plan's 5-min energy with the BESS and EV 
 
 ``Mpc(cfg)`` is built once per configuration: network, variable and constraint layout and
 the sparsity pattern of the QP. ``Mpc.step(MpcInputs) -> MpcDecision`` linearizes the grid
-at the estimated state, writes the new data into the same pattern (OSQP ``update``) and
-re-solves warm-started. ``step`` never raises on a solver failure: a failed, infeasible or
-timed-out solve comes back as ``status != "ok"`` with no set-points, so the loop can take
-its fallback.
+at the estimated state, writes the new data into the same pattern and re-solves: with PIQP
+(default, ``realtime.solver``) by ``update`` of the set-up solver, which keeps its symbolic
+factorization; with OSQP by ``update`` and a warm start. The interior point takes a steady
+~20 iterations whatever the state, where the ADMM's count varies with it by two orders of
+magnitude, so its worst case, not its median, sets the MPC's p99 (see benchmarks/mpc.py).
+``step`` never raises on a solver failure: a failed, infeasible or timed-out solve comes
+back as ``status != "ok"`` with no set-points, so the loop can take its fallback.
 
 Time grid
 ---------
@@ -41,6 +44,19 @@ Model (load convention; per step k of length ``dt_k``)
   EVs share a shortage in proportion to their needs); the change of the limit from step to
   step is penalized. Plug, EV and station ratings are bounds.
 
+IEC 61851 (no binaries in a QP)
+-------------------------------
+An AC plug's limit is 0 or at least 6 A per phase (``Plug.p_min_kw``), and at most
+``max_active_plugs`` plugs of a station charge at once. Only the first step's limit is
+sent, so only it must obey: the later steps stay relaxed (their mean power between 0 and
+the minimum is what switching the EV on and off inside the step would give). The step is
+solved relaxed; where a first-step limit lands strictly between 0 and the minimum, or more
+plugs than allowed are on, :func:`~evdispatch.controller.realtime.envelope.station_limits`
+decides (the nearer of 0 and the minimum; the largest limits stay on) and the step is
+re-solved with those bounds fixed, so that the rest of the plan (BESS, other EVs, later
+steps) takes up the energy the rounding moved. The envelope applies the same rule to every
+set-point, whatever proposed it.
+
 Softening order
 ---------------
 Grid limits are never softened (if they cannot be met the solve is infeasible and
@@ -62,6 +78,7 @@ import scipy.sparse as sp
 
 from evdispatch.controller.grid import lopf
 from evdispatch.controller.grid.network import Network, build_network
+from evdispatch.controller.realtime.envelope import station_limits
 from evdispatch.controller.realtime.types import (
     MpcDecision,
     MpcInputs,
@@ -118,6 +135,14 @@ class MpcOptions:
         OSQP tolerances.
     max_iter : int
         OSQP iteration limit (reported as ``failed`` when hit).
+    solver : {"piqp", "osqp"}
+        QP solver (``realtime.solver``): PIQP's interior point (default: a steady ~20
+        iterations whatever the state, so a short p99) or OSQP's warm-started ADMM.
+    ipm_eps : float
+        PIQP's absolute and relative tolerances of the residuals (its duality-gap test
+        keeps its tighter defaults: at 1e-6 it stops short of the optimum of EV shares).
+    ipm_max_iter : int
+        PIQP iteration limit (reported as ``failed`` when hit).
     """
 
     period_s: float = 30.0
@@ -140,13 +165,17 @@ class MpcOptions:
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
     max_iter: int = 20000
+    solver: str = "piqp"
+    ipm_eps: float = 1e-6
+    ipm_max_iter: int = 200
+    ipm_kkt: str = "sparse_ldlt"
 
     @classmethod
     def from_config(cls, cfg, **overrides) -> MpcOptions:
         """Options from the config's ``realtime`` and ``dayahead`` blocks."""
         base = {"period_s": float(cfg.realtime.period_s),
                 "horizon_s": float(cfg.realtime.horizon_s),
-                "slot_s": float(cfg.dayahead.dt_s)}
+                "slot_s": float(cfg.dayahead.dt_s), "solver": str(cfg.realtime.solver)}
         base.update(overrides)
         return cls(**base)
 
@@ -154,27 +183,43 @@ class MpcOptions:
 class _Entries:
     """Sparse entries in a fixed emission order (the pattern), values refreshed per step.
 
-    With ``values_only`` the row and column indices are not kept (the per-cycle path)."""
+    Built once with indices (the pattern); with ``layout`` (that build's :meth:`layout`)
+    only the values are kept, each block written into its slice of one array (the per-cycle
+    path: no index arrays and no Python-level broadcasting)."""
 
-    def __init__(self, values_only: bool = False):
-        self.values_only = values_only
+    def __init__(self, layout: list | None = None):
+        self._layout = layout
         self.r: list[np.ndarray] = []
         self.c: list[np.ndarray] = []
-        self.v: list[np.ndarray] = []
+        self.v: list = []
+        self.shapes: list[tuple] = []
 
     def add(self, rows, cols, vals):
-        if self.values_only:
-            shape = np.broadcast_shapes(np.shape(rows), np.shape(cols), np.shape(vals))
-            self.v.append(np.broadcast_to(np.asarray(vals, float), shape).ravel())
+        if self._layout is not None:
+            self.v.append(vals)
             return
         rows, cols, vals = np.broadcast_arrays(np.atleast_1d(rows), np.atleast_1d(cols),
                                                np.atleast_1d(np.asarray(vals, float)))
+        self.shapes.append(rows.shape)
         self.r.append(rows.ravel())
         self.c.append(cols.ravel())
         self.v.append(vals.ravel())
 
+    def layout(self) -> list[tuple[int, int, tuple]]:
+        """(start, end, shape) of each block in the values."""
+        out, a = [], 0
+        for r, shape in zip(self.r, self.shapes, strict=True):
+            out.append((a, a + r.size, shape))
+            a += r.size
+        return out
+
     def values(self) -> np.ndarray:
-        return np.concatenate([np.atleast_1d(v) for v in self.v])
+        if self._layout is None:
+            return np.concatenate([np.atleast_1d(v) for v in self.v])
+        out = np.empty(self._layout[-1][1] if self._layout else 0)
+        for (a, b, shape), v in zip(self._layout, self.v, strict=True):
+            out[a:b].reshape(shape)[...] = v  # broadcasts as the pattern's build did
+        return out
 
     def arrays(self):
         return (np.concatenate(self.r).astype(np.int64), np.concatenate(self.c).astype(np.int64),
@@ -202,6 +247,122 @@ class _Pattern:
     def matrix(self, vals: np.ndarray) -> sp.csc_matrix:
         return sp.csc_matrix((self.data(vals), self.indices.copy(), self.indptr.copy()),
                              shape=self.shape)
+
+
+@dataclass(frozen=True)
+class _Solution:
+    """What a QP back end returns: its status text, the primal point and statistics."""
+
+    status: str
+    x: np.ndarray | None
+    iterations: int
+    objective: float
+    run_ms: float
+
+
+def _inf(a: np.ndarray) -> np.ndarray:
+    """Bounds clipped at +-1e20 (the layout's "no bound") back to +-inf."""
+    return np.where(np.abs(a) >= 1e19, np.copysign(np.inf, a), a)
+
+
+class _OsqpQp:
+    """OSQP (ADMM) on the whole pattern, set up once, then ``update`` and warm start."""
+
+    name = "osqp"
+
+    def __init__(self, mpc: Mpc):
+        self.mpc = mpc
+        self._solver = None
+        self._have_solution = False
+
+    def solve(self, p_vals, q, a_vals, lo, hi, warm: bool) -> _Solution:
+        m, o = self.mpc, self.mpc.options
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            self._solver.setup(m.p_pattern.matrix(p_vals), q, m.a_pattern.matrix(a_vals), lo, hi,
+                               verbose=False, eps_abs=o.eps_abs, eps_rel=o.eps_rel,
+                               max_iter=o.max_iter, time_limit=o.time_limit_s, polishing=True,
+                               warm_starting=True)
+        else:
+            self._solver.update(q=q, l=lo, u=hi, Px=m.p_pattern.data(p_vals),
+                                Ax=m.a_pattern.data(a_vals))
+        if not warm or not self._have_solution:
+            self._solver.warm_start(x=np.zeros(m.n_var), y=np.zeros(m.n_con))
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        self._have_solution = status in ("solved", "solved inaccurate")
+        return _Solution(status, res.x if self._have_solution else None, int(res.info.iter),
+                         float(res.info.obj_val), float(res.info.run_time) * 1000.0)
+
+
+#: PIQP exit states as the status texts the step tests (OSQP's where they mean the same)
+_PIQP_STATUS = {"PIQP_SOLVED": "solved", "PIQP_PRIMAL_INFEASIBLE": "primal infeasible",
+                "PIQP_DUAL_INFEASIBLE": "dual infeasible",
+                "PIQP_MAX_ITER_REACHED": "maximum iterations reached",
+                "PIQP_NUMERICS": "numerical problems", "PIQP_UNSOLVED": "unsolved",
+                "PIQP_INVALID_SETTINGS": "invalid settings"}
+
+
+class _PiqpQp:
+    """PIQP (proximal interior point) on the same QP split as it wants it.
+
+    The identity rows become variable bounds, the rows that are equalities by construction
+    (GCP power definitions, SoC dynamics, slot energies) its ``A x = b``, the others its
+    ``h_l <= G x <= h_u``; each block keeps a fixed pattern so that ``update`` reuses the
+    symbolic factorization. An interior point has no warm start; ``warm=False`` sets the
+    solver up afresh (the benchmark's cold start).
+    """
+
+    name = "piqp"
+
+    def __init__(self, mpc: Mpc):
+        self.mpc = mpc
+        r, c, _ = mpc._assemble_a(mpc._dummy_data()).arrays()
+        eq = np.zeros(mpc.n_con, bool)
+        for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk):
+            eq[np.asarray(rows, dtype=np.int64).ravel()] = True
+        box = np.zeros(mpc.n_con, bool)
+        box[mpc.r_box] = True
+        self.rows_eq = np.flatnonzero(eq)
+        self.rows_in = np.flatnonzero(~eq & ~box)
+        self.sel_eq, self.sel_in = eq[r], ~eq[r] & ~box[r]
+        pos = np.zeros(mpc.n_con, dtype=np.int64)
+        pos[self.rows_eq] = np.arange(self.rows_eq.size)
+        pos[self.rows_in] = np.arange(self.rows_in.size)
+        n = mpc.n_var
+        self.eq_pattern = _Pattern(pos[r[self.sel_eq]], c[self.sel_eq], (self.rows_eq.size, n))
+        self.in_pattern = _Pattern(pos[r[self.sel_in]], c[self.sel_in], (self.rows_in.size, n))
+        self._solver = None
+
+    def solve(self, p_vals, q, a_vals, lo, hi, warm: bool) -> _Solution:
+        import piqp
+
+        m, o = self.mpc, self.mpc.options
+        lo, hi = _inf(lo), _inf(hi)
+        n = m.n_var
+        mats = (m.p_pattern.matrix(p_vals), self.eq_pattern.matrix(a_vals[self.sel_eq]),
+                self.in_pattern.matrix(a_vals[self.sel_in]))
+        vecs = (hi[self.rows_eq], lo[self.rows_in], hi[self.rows_in], lo[:n], hi[:n])
+        if self._solver is None or not warm:
+            self._solver = piqp.SparseSolver()
+            st = self._solver.settings
+            st.verbose = False
+            st.eps_abs, st.eps_rel = o.ipm_eps, o.ipm_eps
+            st.max_iter = o.ipm_max_iter
+            st.kkt_solver = getattr(piqp.KKTSolver, o.ipm_kkt)
+            self._solver.setup(mats[0], q, mats[1], vecs[0], mats[2], *vecs[1:])
+        else:
+            self._solver.update(P=mats[0], c=q, A=mats[1], b=vecs[0], G=mats[2], h_l=vecs[1],
+                                h_u=vecs[2], x_l=vecs[3], x_u=vecs[4])
+        t0 = time.perf_counter()
+        code = str(self._solver.solve()).split(".")[-1]
+        run_ms = (time.perf_counter() - t0) * 1000.0
+        res = self._solver.result
+        status = _PIQP_STATUS.get(code, code.lower())
+        if status == "solved" and run_ms > o.time_limit_s * 1000.0:
+            status = "run time exceeded the time limit"  # solved, but too late to use
+        x = np.asarray(res.x) if status == "solved" else None
+        return _Solution(status, x, int(res.info.iter), float(res.info.primal_obj), run_ms)
 
 
 class Mpc:
@@ -247,6 +408,13 @@ class Mpc:
 
         self._bess_cols = [cols(b.id) for b in self.bess]
         self._plug_cols = [cols(st.id)[0] for st, _ in self.plugs]
+        self._p_min_kw = np.array([pl.p_min_kw for _, pl in self.plugs])
+        self._station_plugs = [(st, [j for j, (s, _) in enumerate(self.plugs) if s is st])
+                               for st in self.stations]
+        #: station_limits' bounds per station: minimums, ratings, total, max_active_plugs
+        self._station_bounds = {
+            st.id: ({p.id: p.p_min_kw for p in st.plugs}, {p.id: p.p_max_kw for p in st.plugs},
+                    float(st.p_max_kw), int(st.max_active_plugs)) for st in self.stations}
         #: energy rows [kWh] are multiplied by this so that their coefficients are ~1
         self._row_scale = 3600.0 / o.slot_s
         self._v_rows = np.array([i for i in range(self.net.n_bus) if i != self.net.slack])
@@ -259,14 +427,19 @@ class Mpc:
             pk += [k] * len(cands)
             pj += list(cands)
         self._prev_k, self._prev_j = np.array(pk, dtype=np.int64), np.array(pj, dtype=np.int64)
-        self._solver = None
-        self._have_solution = False
         data = self._dummy_data()
-        r, c, _ = self._assemble_a(data).arrays()
-        self.a_pattern = _Pattern(r, c, (self.n_con, self.n_var))
-        r, c, _ = self._assemble_p(data).arrays()
-        self.p_pattern = _Pattern(r, c, (self.n_var, self.n_var))
+        entries = self._assemble_a(data)
+        self._a_layout = entries.layout()
+        self.a_pattern = _Pattern(*entries.arrays()[:2], (self.n_con, self.n_var))
+        entries = self._assemble_p(data)
+        self._p_layout = entries.layout()
+        self.p_pattern = _Pattern(*entries.arrays()[:2], (self.n_var, self.n_var))
         self._last = None
+        backends = {"piqp": _PiqpQp, "osqp": _OsqpQp}
+        if self.options.solver not in backends:
+            raise ValueError(f"MpcOptions.solver: unknown solver {self.options.solver!r} "
+                             f"(expected one of {', '.join(backends)})")
+        self._qp = backends[self.options.solver](self)
 
     @property
     def last_problem(self):
@@ -340,7 +513,7 @@ class Mpc:
 
     def _assemble_a(self, d, values_only: bool = False) -> _Entries:
         """Constraint matrix entries in a fixed order (values from ``d``)."""
-        e = _Entries(values_only)
+        e = _Entries(self._a_layout if values_only else None)
         K, dt_s, alpha, pres = self.n_steps, d["dt_s"], d["alpha"], d["pres"]
         rs = self._row_scale
         pk, pj = self._prev_k, self._prev_j
@@ -397,7 +570,7 @@ class Mpc:
 
     def _assemble_p(self, d, values_only: bool = False) -> _Entries:
         """Upper-triangular Hessian entries (OSQP minimizes 1/2 x'Px + q'x)."""
-        o, e = self.options, _Entries(values_only)
+        o, e = self.options, _Entries(self._p_layout if values_only else None)
         K, dt_h = self.n_steps, d["dt_s"] / 3600.0
         diag = np.full(self.n_var, 1e-9)
         diag[self.i_soc] = 0.0
@@ -436,6 +609,25 @@ class Mpc:
 
     # ------------------------------------------------------------------ the step
 
+    def _on_off(self, x, plug_in, u_hi) -> dict[int, bool]:
+        """Plugs whose first limit the relaxed solution ``x`` leaves where no charger can
+        put it, with the decision (True: on at its minimum or more, False: off): a value
+        strictly between 0 and the IEC 61851 minimum goes to the nearer of the two, and
+        beyond ``max_active_plugs`` (or the station rating's room for the minimums) the
+        smallest limits go to 0, as :func:`station_limits` decides."""
+        out = {}
+        for st, js in self._station_plugs:
+            live = [j for j in js if plug_in[j] is not None and u_hi[j, 0] > 0]
+            props = {self.plugs[j][1].id: max(float(x[self.i_u[j, 0]]), 0.0) for j in live}
+            lim = station_limits(props, *self._station_bounds[st.id])[0]
+            for j in live:
+                u0, v = props[self.plugs[j][1].id], lim[self.plugs[j][1].id]
+                if v <= 0.0 and u0 > 1e-6:
+                    out[j] = False
+                elif v > 0.0 and u0 < min(self._p_min_kw[j], u_hi[j, 0]) - 1e-6:
+                    out[j] = True
+        return out
+
     def _time_grid(self, t: dt.datetime, plan) -> tuple[int, np.ndarray, np.ndarray]:
         """Current slot index, step lengths [s] and step starts [s after t]."""
         o = self.options
@@ -459,8 +651,10 @@ class Mpc:
             return None
         p0[net.slack] = 0.0
         q0[net.slack] = 0.0
+        # the estimate's own voltages start the load flow: it then converges in one step
+        v0 = inp.grid.v if inp.grid is not None and inp.grid.valid else None
         try:
-            model = lopf.linearize(net, p0, q0)
+            model = lopf.linearize(net, p0, q0, v0=v0)
         except ConvergenceError:
             return None
         return p0, q0, model
@@ -487,7 +681,7 @@ class Mpc:
         j0 = plan.slot_at(inp.t) if plan is not None else -1
         if plan is None or not 0 <= j0 < plan.n_slots:
             return MpcDecision("no_plan", inp.t, detail="no plan slot covers now",
-                               stats=MpcStats("osqp", "not run", _ms(t_start)))
+                               stats=MpcStats(o.solver, "not run", _ms(t_start)))
         j0, dt_s, start_s = self._time_grid(inp.t, plan)
 
         # ---- devices now
@@ -510,7 +704,7 @@ class Mpc:
         op = self._operating_point(inp, meas_p, meas_q)
         if op is None:
             return MpcDecision("no_state", inp.t, detail="no valid grid estimate or forecast",
-                               stats=MpcStats("osqp", "not run", _ms(t_start)))
+                               stats=MpcStats(o.solver, "not run", _ms(t_start)))
         p0, q0, model = op
 
         # ---- uncontrollable change over the steps (forecast deltas on the estimated state)
@@ -665,38 +859,37 @@ class Mpc:
         q_lin[self.i_sm] = o.w_ev_must_lin
 
         # ---- solve
-        a_data = self.a_pattern.data(a_vals)
-        p_data = self.p_pattern.data(p_vals)
         lo = np.maximum(lo, -1e20)
         hi = np.minimum(hi, 1e20)
         self._last = (p_vals, q_lin, a_vals, lo, hi)
-        if self._solver is None:
-            self._solver = osqp.OSQP()
-            self._solver.setup(self.p_pattern.matrix(p_vals), q_lin,
-                               self.a_pattern.matrix(a_vals), lo, hi,
-                               verbose=False, eps_abs=o.eps_abs, eps_rel=o.eps_rel,
-                               max_iter=o.max_iter, time_limit=o.time_limit_s, polishing=True,
-                               warm_starting=True)
-        else:
-            self._solver.update(q=q_lin, l=lo, u=hi, Px=p_data, Ax=a_data)
-        if not warm or not self._have_solution:
-            self._solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
-        res = self._solver.solve(raise_error=False)
-        info = res.info
-        status = str(info.status)
-        solve_ms = _ms(t_start)
-        stats_kw = {"solver": "osqp", "status": status, "solve_ms": solve_ms,
-                    "iterations": int(info.iter), "objective": float(info.obj_val),
-                    "solver_ms": float(info.run_time) * 1000.0,
-                    "n_var": self.n_var, "n_con": self.n_con,
-                    "warm": bool(warm and self._have_solution)}
-        if status not in ("solved", "solved inaccurate"):
-            self._have_solution = False
+        sol = self._qp.solve(p_vals, q_lin, a_vals, lo, hi, warm)
+        status = sol.status
+        stats_kw = {"solver": self._qp.name, "status": status, "solve_ms": _ms(t_start),
+                    "iterations": sol.iterations, "objective": sol.objective,
+                    "solver_ms": sol.run_ms, "n_var": self.n_var, "n_con": self.n_con,
+                    "warm": bool(warm)}
+        if sol.x is None:
             kind = "timeout" if "time limit" in status else "failed"
             return MpcDecision(kind, inp.t, stats=MpcStats(**stats_kw),
-                               detail=f"OSQP: {status}", step_s=dt_s)
-        self._have_solution = True
-        x = res.x
+                               detail=f"{self._qp.name.upper()}: {status}", step_s=dt_s)
+        x = sol.x
+        on_off = self._on_off(x, plug_in, u_hi)
+        if on_off:
+            # IEC 61851: the first limit of these EVs is 0 or at least the plug's minimum;
+            # the relaxed solution decided which, the re-solve fixes it and re-plans the rest
+            lo2, hi2 = lo.copy(), hi.copy()
+            for j, on in on_off.items():
+                if on:
+                    lo2[self.i_u[j, 0]] = min(self._p_min_kw[j], u_hi[j, 0])
+                else:
+                    hi2[self.i_u[j, 0]] = 0.0
+            sol2 = self._qp.solve(p_vals, q_lin, a_vals, lo2, hi2, True)
+            stats_kw["iterations"] += sol2.iterations
+            stats_kw["solver_ms"] += sol2.run_ms
+            if sol2.x is not None:  # else the relaxed point, rounded below like any other
+                x, lo, hi = sol2.x, lo2, hi2
+                stats_kw["objective"] = sol2.objective
+                self._last = (p_vals, q_lin, a_vals, lo, hi)
         softened = []
         if abs(x[self.i_d[0]]) > 0.05:
             softened.append("tracking")
@@ -726,15 +919,11 @@ class Mpc:
                 p, qv = p * s_max / s, qv * s_max / s
             bess_sp[r.id] = (p, qv)
         limits: dict[str, dict[str, float]] = {}
-        station_use: dict[str, float] = {}
-        for j, ((st, pl), xin) in enumerate(zip(self.plugs, plug_in, strict=True)):
-            if xin is None:
-                continue
-            u = float(np.clip(x[self.i_u[j, 0]], 0.0, u_hi[j, 0]))
-            room = st.p_max_kw - station_use.get(st.id, 0.0)
-            u = max(0.0, min(u, room))
-            station_use[st.id] = station_use.get(st.id, 0.0) + u
-            limits.setdefault(st.id, {})[pl.id] = u
+        for st, js in self._station_plugs:
+            props = {self.plugs[j][1].id: float(np.clip(x[self.i_u[j, 0]], 0.0, u_hi[j, 0]))
+                     for j in js if plug_in[j] is not None}
+            if props:
+                limits[st.id] = station_limits(props, *self._station_bounds[st.id])[0]
         e_ev = {}
         for j, key in enumerate(self.plug_keys):
             if plug_in[j] is not None:
