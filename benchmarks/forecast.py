@@ -1,10 +1,13 @@
 """Benchmark of the forecasting stage: `train` on the full data and one day's scenarios.
 
-Targets (issue 3): train < 120 s, one day's scenarios < 5 s. Peers measured in the same run:
-pvlib's ModelChain for the PV chain (same plants, same day) and scikit-learn's LedoitWolf for
-the load covariance fit (same day-type data).
+Targets: train < 120 s on 2 cores, one day's scenarios < 5 s. Peers measured in the same run:
+pvlib's ModelChain for the PV chain (same plants, same day), scikit-learn's LedoitWolf for
+the load covariance fit (same day-type data), scikit-learn's GaussianMixture for the EM of
+the EV mixtures (same data, same settings, same seed: the parameters agree to rounding) and,
+for the whole train, the same train in one process (``workers=1``).
 
-    python -m benchmarks.forecast [--config config/ell.yaml] [--runs 5] [--no-ev]
+    python -m benchmarks.forecast [--config config/ell.yaml] [--runs 5] [--train-runs 1]
+        [--no-ev] [--no-serial] [--markdown docs/benchmarks/forecast.md]
 """
 
 from __future__ import annotations
@@ -66,12 +69,61 @@ def _modelchain(cfg, times, ghi_temp):
     return out
 
 
+def _train_once(cfg, data, workers) -> tuple[float, list[dict]]:
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        rows = train_all(cfg, data, Path(tmp), progress=False, workers=workers)
+        return time.perf_counter() - t0, rows
+
+
+def _em_peer(data, runs: int) -> list:
+    """Our EM against scikit-learn's GaussianMixture on the DESL sessions (model space)."""
+    import warnings
+
+    from sklearn.mixture import GaussianMixture
+    from threadpoolctl import threadpool_limits
+
+    from evdispatch.controller.forecast.ev_data import FEATURES, read_desl_level3
+    from evdispatch.controller.forecast.ev_gmm import _em_full
+    from evdispatch.controller.forecast.ev_variants import to_model_space
+
+    hist = read_desl_level3(data / "desl-level3-ev-sessions")
+    z = to_model_space(hist.sessions[list(FEATURES)].to_numpy(float))
+    z = (z - z.mean(axis=0)) / z.std(axis=0)
+    order = 6
+
+    def sk():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return GaussianMixture(order, covariance_type="full", reg_covar=1e-4, tol=1e-3,
+                                   max_iter=100, n_init=1, init_params="k-means++",
+                                   random_state=0).fit(z)
+
+    with threadpool_limits(limits=1):
+        t_ours = _median_time(lambda: _em_full(z, order, 0), runs)
+        t_sk = _median_time(sk, runs)
+        w, m, _ = _em_full(z, order, 0)
+        gm = sk()
+    dmax = float(max(np.abs(w - gm.weights_).max(), np.abs(m - gm.means_).max()))
+    what = f"EV mixture EM ({z.shape[0]} x {z.shape[1]}, order {order})"
+    print(f"{what}: ours {t_ours * 1e3:.0f} ms; sklearn GaussianMixture {t_sk * 1e3:.0f} ms; "
+          f"ratio {t_ours / t_sk:.2f}; largest parameter difference {dmax:.1e}")
+    return [what, f"{t_ours * 1e3:.0f} ms", f"sklearn GaussianMixture {t_sk * 1e3:.0f} ms",
+            f"{t_ours / t_sk:.2f}", f"same parameters (max diff {dmax:.0e})"]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "config" / "ell.yaml"))
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--train-runs", type=int, default=1, help="runs of train (median)")
     ap.add_argument("--no-ev", action="store_true", help="train without the EV models")
+    ap.add_argument("--no-serial", action="store_true",
+                    help="skip the peer run of train in one process")
+    ap.add_argument("--markdown", metavar="FILE",
+                    help="also write the table as markdown (e.g. docs/benchmarks/forecast.md)")
     args = ap.parse_args(argv)
+    table: list[list] = []
     cfg = load_config(args.config)
     data = data_dir()
     print(f"evdispatch forecast benchmark ({os.cpu_count()} CPUs, load average "
@@ -99,6 +151,8 @@ def main(argv=None) -> int:
     print(f"PV: our forecast_pv (3 plants x 3 paths + 19-level band) {t_pv * 1e3:.0f} ms; "
           f"pvlib ModelChain (3 plants x 3 paths, no band) {t_mc * 1e3:.0f} ms; "
           f"ratio ours/ModelChain {t_pv / t_mc:.2f}")
+    table.append(["PV chain, 3 plants x 3 paths (+ band)", f"{t_pv * 1e3:.0f} ms",
+                  f"pvlib ModelChain (no band) {t_mc * 1e3:.0f} ms", f"{t_pv / t_mc:.2f}", ""])
 
     # -- load fit vs Ledoit-Wolf
     if (data / L.SIMBENCH_FILE).exists():
@@ -110,6 +164,10 @@ def main(argv=None) -> int:
         t_lw = _median_time(lambda: LedoitWolf().fit(x), args.runs)
         print(f"load: low-rank+AR(1) fit {t_ours * 1e3:.1f} ms; sklearn LedoitWolf "
               f"{t_lw * 1e3:.1f} ms on {x.shape[0]} x {x.shape[1]}; ratio {t_ours / t_lw:.2f}")
+        table.append([f"load fit ({x.shape[0]} x {x.shape[1]})", f"{t_ours * 1e3:.1f} ms",
+                      f"sklearn LedoitWolf {t_lw * 1e3:.1f} ms", f"{t_ours / t_lw:.2f}", ""])
+    if not args.no_ev and (data / "desl-level3-ev-sessions").is_dir():
+        table.append(_em_peer(data, args.runs))
 
     # -- train on the full data (into a temporary folder)
     if not data.is_dir():
@@ -118,20 +176,36 @@ def main(argv=None) -> int:
     tcfg = cfg
     if args.no_ev:
         tcfg = cfg.model_copy(update={"resources": cfg.resources.model_copy(update={"evcs": []})})
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        rows = train_all(tcfg, data, Path(tmp), progress=False)
-        t_tr = time.perf_counter() - t0
-    per = {}
-    for r in rows:
-        per[r["kind"]] = per.get(r["kind"], 0.0) + (r["seconds"] if r["kind"] == "load" else 0)
-        if r["kind"] != "load":
-            per[r["kind"]] = r["seconds"]
-    loads = sum({r["id"]: r["seconds"] for r in rows if r["kind"] == "load"}.values())
+    label = "evdispatch train" + (" (no EV)" if args.no_ev else "")
+    runs, rows = [], []
+    for _ in range(max(1, args.train_runs)):
+        t, rows = _train_once(tcfg, data, None)
+        runs.append(t)
+    t_tr = statistics.median(runs)
     print(format_summary(rows))
-    print(f"train{' (no EV)' if args.no_ev else ''}: {t_tr:.1f} s (target < 120 s) "
-          f"{'OK' if t_tr < 120 else 'MISSED'}; loads {loads:.1f} s, PV "
-          f"{per.get('pv', float('nan')):.1f} s, EV {per.get('ev', float('nan')):.1f} s")
+    parts = {}
+    for r in rows:
+        parts[(r["kind"], r["id"])] = r["seconds"]
+    by_kind = {k: sum(v for (kk, _), v in parts.items() if kk == k) for k in ("load", "pv", "ev")}
+    print(f"{label}: median {t_tr:.1f} s over {len(runs)} run(s) (target < 120 s) "
+          f"{'OK' if t_tr < 120 else 'MISSED'}; task seconds: loads {by_kind['load']:.1f}, "
+          f"PV {by_kind['pv']:.1f}, EV {by_kind['ev']:.1f}")
+    peer, ratio = "", ""
+    if not args.no_serial:
+        t_serial, _ = _train_once(tcfg, data, 1)
+        peer, ratio = f"same train in one process {t_serial:.1f} s", f"{t_tr / t_serial:.2f}"
+        print(f"{label} in one process (workers=1): {t_serial:.1f} s; ratio {ratio}")
+    table.append([f"{label}, {os.cpu_count()} cores", f"{t_tr:.1f} s", peer, ratio, "< 120 s"])
+    if args.markdown:
+        from benchmarks._markdown import write_table
+
+        cmd = "python -m benchmarks.forecast " + " ".join(argv if argv is not None else sys.argv[1:])
+        write_table(args.markdown, "Forecasting: train and one day's scenarios", cmd.strip(),
+                    ["what", "ours", "peer (same run)", "ratio", "target"], table,
+                    [f"train: median of {len(runs)} run(s); the loads, the PV ensemble and each "
+                     "EV station are fitted as parallel tasks; task seconds: loads "
+                     f"{by_kind['load']:.1f}, PV {by_kind['pv']:.1f}, EV {by_kind['ev']:.1f}.",
+                     "Other rows: median of --runs repeats."])
     return 0
 
 

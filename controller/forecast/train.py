@@ -1,6 +1,6 @@
 """Fit every forecast model of a site and write the small parameter files (``evdispatch train``).
 
-- EV: :func:`evdispatch.controller.forecast.ev.train_ev_models` -> ``ev-<station>.json``.
+- EV: :func:`evdispatch.controller.forecast.ev.fit_ev_model` per station -> ``ev-<station>.json``.
 - Load: :func:`evdispatch.controller.forecast.load.train_load` per configured load -> ``load-<id>.json``.
 - PV: the analog ensemble from the Payerne history -> ``pv-analog.json``.
 
@@ -122,9 +122,81 @@ def pv_loo_evaluation(model: _pv.AnalogModel, weather: pd.DataFrame, plant: _pv.
             "realized": np.concatenate(real_all), "median": np.concatenate(med_all)}
 
 
-def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: int = 0
-              ) -> list[dict]:
+def _fit_loads(cfg, data_dir: Path, models_dir: Path, seed: int) -> list[dict]:
+    """Fit, write and score every load model with a history (one task of :func:`train_all`)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for ld in cfg.resources.loads:
+        if not ld.history:
+            continue
+        t0 = time.perf_counter()
+        days, dropped = _load.read_simbench_profile(
+            data_dir / _load.SIMBENCH_FILE, _load.parse_history(ld.history))
+        model = _load.fit_load_model(ld.id, ld.history, days, dropped)
+        _load.save_load_model(model, models_dir)
+        dt = time.perf_counter() - t0
+        rows += [r | {"seconds": dt} for r in score_load_model(model, days, ld, rng)]
+        if dropped:
+            log.warning("load %s: %d incomplete history day(s) dropped", ld.id, dropped)
+    return rows
+
+
+def _fit_pv(cfg, data_dir: Path, models_dir: Path, seed: int) -> list[dict]:
+    """Fit, write and evaluate the PV analog ensemble (one task of :func:`train_all`)."""
+    t0 = time.perf_counter()
+    weather = _pv.read_payerne(data_dir)
+    model = _pv.fit_analog_model(weather, _pv.PAYERNE["latitude"], _pv.PAYERNE["longitude"],
+                                 _pv.PAYERNE["altitude_m"], name=_pv.PAYERNE["name"])
+    _pv.save_analog_model(model, models_dir)
+    plant = _pv.PvPlant.from_config(cfg.resources.pv[0])
+    s = cfg.site
+    ev_ = pv_loo_evaluation(model, weather, plant, s.latitude, s.longitude, s.altitude_m)
+    sc = metrics.error_e([ev_["realized"]], [ev_["median"]])
+    return [{"kind": "pv", "id": "analog", "variant": "analog-ensemble",
+             "order": len(model.days), **sc, "KS p": float("nan"),
+             "note": f"5-95% band covers {100 * ev_['coverage']:.1f}% of "
+                     f"{ev_['n_points']} 5-min points ({plant.id}, LOO)",
+             "seconds": time.perf_counter() - t0}]
+
+
+def _fit_ev(cfg, data_dir: Path, models_dir: Path, seed: int, station_id: str) -> list[dict]:
+    """Fit, write and summarize the EV model of one station (one task of :func:`train_all`)."""
+    from evdispatch.controller.forecast.ev import fit_ev_model, save_ev_models
+    from evdispatch.controller.forecast.ev_sources import read_history
+
+    t0 = time.perf_counter()
+    st = next(st for st in cfg.resources.evcs if st.id == station_id)
+    hist = read_history(st.history, data_dir, int(st.max_active_plugs), site_dir=cfg.resolve("."))
+    m = fit_ev_model(hist, st.id, seed=seed)
+    save_ev_models({st.id: m}, models_dir)
+    dt = time.perf_counter() - t0
+    tab = m.summary()
+    if "chosen" in tab.columns:
+        tab = tab[tab["chosen"].astype(bool)]
+    return [{"kind": "ev", "id": st.id, "variant": f"{r['variant']} {r['day_type']}",
+             "order": r["order"], "A": r["A"], "B": r["B"], "R": r["R"], "E": r["E"],
+             "KS p": r["ks_p"], "note": f"KS passed {r['ks_passed']}/{r['ks_of']}",
+             "seconds": dt} for _, r in tab.iterrows()]
+
+
+def _run_task(task: tuple) -> list[dict]:
+    """Run one ``(function, *args)`` task of :func:`train_all` with single-threaded BLAS (the
+    tasks already share the cores between them)."""
+    from threadpoolctl import threadpool_limits
+
+    fn, *args = task
+    with threadpool_limits(limits=1):
+        return fn(*args)
+
+
+def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: int = 0,
+              workers: int | None = None) -> list[dict]:
     """Fit every model of the site from the data folder and write them to ``models_dir``.
+
+    The loads, the PV ensemble and each EV station are independent tasks; with more than
+    one worker they run in worker processes (``forkserver``, so that no thread state of the
+    caller is forked). Every task has its own seeded random stream, so the written models
+    and the rows do not depend on ``workers``.
 
     Parameters
     ----------
@@ -137,12 +209,18 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
         Show a tqdm progress bar (stderr).
     seed : int
         Seed of every random step.
+    workers : int, optional
+        Worker processes (default: the number of cores, at most 2; 1 = in this process).
 
     Returns
     -------
     list of dict
-        Summary rows with the keys :data:`SUMMARY_COLUMNS` plus ``seconds``.
+        Summary rows with the keys :data:`SUMMARY_COLUMNS` plus ``seconds`` (of the task:
+        all loads together, PV, one EV station); loads first, then PV, then EV stations
+        in the order of the site file.
     """
+    import os
+
     from tqdm import tqdm
 
     from evdispatch.controller.paths import data_dir as _default_data_dir
@@ -152,66 +230,45 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
         raise DataError(f"data folder not found: {data_dir} (set EVDISPATCH_DATA or --data)")
     models_dir = Path(models_dir)
     models_dir.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    loads = [ld for ld in cfg.resources.loads if ld.history]
-    stations = [st for st in cfg.resources.evcs if st.history]
-    steps = len(loads) + (1 if cfg.resources.pv else 0) + (1 if stations else 0)
-    rows: list[dict] = []
-    bar_cm = (tqdm(total=steps, desc="train", unit="model") if progress
+    common = (cfg, data_dir, models_dir, seed)
+    tasks: dict[str, tuple] = {}
+    if any(ld.history for ld in cfg.resources.loads):
+        tasks["loads"] = (_fit_loads, *common)
+    if cfg.resources.pv:
+        tasks["pv"] = (_fit_pv, *common)
+    for st in cfg.resources.evcs:
+        if st.history:
+            tasks[f"ev {st.id}"] = (_fit_ev, *common, st.id)
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1)
+    workers = max(1, min(int(workers), len(tasks)))
+    results: dict[str, list[dict]] = {}
+    bar_cm = (tqdm(total=len(tasks), desc="train", unit="model") if progress
               else contextlib.nullcontext(_NullBar()))
     with bar_cm as bar:
-        for ld in loads:
-            t0 = time.perf_counter()
-            bar.set_postfix_str(f"load {ld.id}")
-            days, dropped = _load.read_simbench_profile(
-                data_dir / _load.SIMBENCH_FILE, _load.parse_history(ld.history))
-            model = _load.fit_load_model(ld.id, ld.history, days, dropped)
-            _load.save_load_model(model, models_dir)
-            dt = time.perf_counter() - t0
-            for r in score_load_model(model, days, ld, rng):
-                rows.append(r | {"seconds": dt})
-            if dropped:
-                log.warning("load %s: %d incomplete history day(s) dropped", ld.id, dropped)
-            bar.update()
-        if cfg.resources.pv:
-            t0 = time.perf_counter()
-            bar.set_postfix_str("pv analog ensemble")
-            weather = _pv.read_payerne(data_dir)
-            model = _pv.fit_analog_model(weather, _pv.PAYERNE["latitude"],
-                                         _pv.PAYERNE["longitude"], _pv.PAYERNE["altitude_m"],
-                                         name=_pv.PAYERNE["name"])
-            _pv.save_analog_model(model, models_dir)
-            plant = _pv.PvPlant.from_config(cfg.resources.pv[0])
-            s = cfg.site
-            ev_ = pv_loo_evaluation(model, weather, plant, s.latitude, s.longitude, s.altitude_m)
-            sc = metrics.error_e([ev_["realized"]], [ev_["median"]])
-            rows.append({"kind": "pv", "id": "analog", "variant": "analog-ensemble",
-                         "order": len(model.days), **sc, "KS p": float("nan"),
-                         "note": f"5-95% band covers {100 * ev_['coverage']:.1f}% of "
-                                 f"{ev_['n_points']} 5-min points ({plant.id}, LOO)",
-                         "seconds": time.perf_counter() - t0})
-            bar.update()
-        if stations:
-            t0 = time.perf_counter()
-            bar.set_postfix_str("ev")
-            from evdispatch.controller.forecast.ev import save_ev_models, train_ev_models
+        if workers == 1:
+            for name, task in tasks.items():
+                bar.set_postfix_str(name)
+                results[name] = _run_task(task)
+                bar.update()
+        else:
+            import concurrent.futures as cf
+            import multiprocessing as mp
 
-            ev_models = train_ev_models(cfg, data_dir, progress=bar, seed=seed)
-            save_ev_models(ev_models, models_dir)
-            dt = time.perf_counter() - t0
-            for sid, m in ev_models.items():
-                tab = m.summary()
-                if "chosen" in tab.columns:
-                    tab = tab[tab["chosen"].astype(bool)]
-                for _, r in tab.iterrows():
-                    rows.append({"kind": "ev", "id": sid,
-                                 "variant": f"{r['variant']} {r['day_type']}",
-                                 "order": r["order"], "A": r["A"], "B": r["B"], "R": r["R"],
-                                 "E": r["E"], "KS p": r["ks_p"],
-                                 "note": f"KS passed {r['ks_passed']}/{r['ks_of']}",
-                                 "seconds": dt})
-            bar.update()
-    return rows
+            # the longest tasks first (PV evaluation, then the EV stations) for a short makespan
+            order = sorted(tasks, key=lambda k: (k != "pv", not k.startswith("ev"), k))
+            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("forkserver")) as ex:
+                futs = {ex.submit(_run_task, tasks[name]): name for name in order}
+                bar.set_postfix_str(", ".join(order[:workers]))
+                try:
+                    for fut in cf.as_completed(futs):
+                        results[futs[fut]] = fut.result()
+                        bar.set_postfix_str(f"{futs[fut]} done")
+                        bar.update()
+                except BaseException:
+                    ex.shutdown(wait=True, cancel_futures=True)
+                    raise
+    return [r for name in tasks for r in results[name]]
 
 
 def format_summary(rows: list[dict]) -> str:

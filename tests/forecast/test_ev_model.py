@@ -119,6 +119,44 @@ def test_cv_recovers_order_of_known_1d_mixture():
     assert hits >= 3  # measured: 3 of 4 seeds exact
 
 
+@pytest.mark.parametrize("d, order", [(1, 3), (3, 5), (6, 8)])
+def test_em_equals_scikit_learn_gaussian_mixture(d, order):
+    """The batched EM is scikit-learn's GaussianMixture (same settings and seed) to rounding."""
+    import warnings
+
+    from sklearn.mixture import GaussianMixture
+
+    from evdispatch.controller.forecast.ev_gmm import _em_full
+
+    rng = np.random.default_rng(d)
+    a = rng.standard_normal((d, d))
+    x = np.vstack([rng.normal(2.0 * i, 1.0 + 0.4 * i, (600, d)) @ (np.eye(d) + 0.3 * a)
+                   for i in range(3)])
+    z = (x - x.mean(axis=0)) / x.std(axis=0)
+    with threadpool_limits(1), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gm = GaussianMixture(order, covariance_type="full", reg_covar=1e-4, tol=1e-3,
+                             max_iter=100, n_init=1, init_params="k-means++",
+                             random_state=11).fit(z)
+        w, m, c = _em_full(z, order, 11)
+    np.testing.assert_allclose(w, gm.weights_, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(m, gm.means_, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(c, gm.covariances_, rtol=0, atol=1e-9)
+    block = ev.fit_gmm(x, order, seed=11)
+    np.testing.assert_allclose(block.means, gm.means_ * x.std(axis=0) + x.mean(axis=0),
+                               rtol=1e-9, atol=1e-9)
+
+
+def test_plotting_position_quantiles_equal_numpy_quantile():
+    from evdispatch.controller.forecast.ev_gmm import _quantiles_at
+
+    rng = np.random.default_rng(2)
+    for shape, n in (((2001,), 137), ((999, 7), 400), ((5, 3), 9)):
+        s = rng.standard_normal(shape)
+        want = np.quantile(s, (np.arange(n) + 0.5) / n, axis=0)
+        assert np.array_equal(_quantiles_at(s, n), want)
+
+
 def test_cv_mae_is_larger_for_a_too_small_order():
     rng = np.random.default_rng(5)
     x = np.concatenate([rng.normal(-4, 1, 400), rng.normal(4, 1, 400)])[:, None]

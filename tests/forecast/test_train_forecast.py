@@ -93,3 +93,41 @@ def test_forecast_command_bad_arguments(tmp_path):
     with pytest.raises(SystemExit):
         main(["forecast", "--config", str(ELL), "--date", "2016-06-16", "--out", str(tmp_path),
               "--scenarios", "5by5"])
+
+
+@pytest.mark.slow
+def test_parallel_train_writes_the_models_of_the_serial_train(tmp_path):
+    """Tasks in worker processes give the files and rows of the in-process train; a failing
+    task's error reaches the caller."""
+    from evdispatch.controller.config import EvHistorySource
+    from tests.forecast.test_ev_sources import write_csv
+
+    for i in (1, 2):
+        write_csv(tmp_path / f"h{i}.csv", n_days=30, seed=i)
+    cfg = load_config(ELL)
+    evcs = [st.model_copy(update={"history": EvHistorySource(
+        format="sessions-csv", path=str(tmp_path / f"h{i}.csv"), tz="Europe/Zurich")})
+        for i, st in zip((1, 2), cfg.resources.evcs, strict=True)]
+    small = cfg.model_copy(update={"resources": cfg.resources.model_copy(
+        update={"evcs": evcs, "loads": [], "pv": []})})
+    rows = {}
+    for workers in (1, 2):
+        rows[workers] = T.train_all(small, tmp_path, tmp_path / f"w{workers}", progress=False,
+                                    workers=workers)
+    ids = [r["id"] for r in rows[1]]
+    assert ids == [r["id"] for r in rows[2]] and ids == sorted(ids) and set(ids) == {"EVCS1", "EVCS2"}
+    for a, b in zip(rows[1], rows[2], strict=True):
+        assert {k: v for k, v in a.items() if k != "seconds"} == \
+            {k: v for k, v in b.items() if k != "seconds"}
+    for sid in ("EVCS1", "EVCS2"):
+        d1, d2 = (json.loads((tmp_path / f"w{w}" / f"ev-{sid}.json").read_text())
+                  for w in (1, 2))
+        d1["meta"].pop("train_s")
+        d2["meta"].pop("train_s")
+        assert d1 == d2
+    assert d1["groups"] != json.loads((tmp_path / "w1" / "ev-EVCS1.json").read_text())["groups"]
+    bad = small.model_copy(update={"resources": small.resources.model_copy(update={"evcs": [
+        evcs[0], evcs[1].model_copy(update={"history": EvHistorySource(
+            format="sessions-csv", path=str(tmp_path / "missing.csv"))})]})})
+    with pytest.raises(DataError, match="missing.csv"):
+        T.train_all(bad, tmp_path, tmp_path / "bad", progress=False, workers=2)
