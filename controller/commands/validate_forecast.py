@@ -30,6 +30,16 @@ def _fraction(text: str) -> float:
     return v
 
 
+def _workers(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a number of workers >= 1, got {text!r}") from exc
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a number of workers >= 1, got {text!r}")
+    return v
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "validate-forecast",
@@ -48,6 +58,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="split seeds, comma separated (default 0,1,2,3,4)")
     parser.add_argument("--data", default=None,
                         help="data folder (default: $EVDISPATCH_DATA or ../shared/data)")
+    parser.add_argument("--workers", type=_workers, default=None, metavar="N",
+                        help="worker processes for the EV split seeds (default: cores, at "
+                        "most 2; 1 = in this process); the report does not depend on it")
     parser.add_argument("--no-load", action="store_true", help="skip the load models")
     parser.add_argument("--no-pv", action="store_true", help="skip the PV model")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -73,8 +86,12 @@ def run(args) -> int:
     ids = [st.id for st in cfg.resources.evcs]
     if args.station is not None and args.station not in ids:
         raise DataError(f"--station {args.station!r}: no such EVCS (expected one of {ids})")
+    import os
+
+    workers = args.workers if args.workers is not None else min(2, os.cpu_count() or 1)
     report = validate.validate_site(cfg, data, station=args.station, holdout=args.holdout,
-                                    seeds=args.seeds, loads=not args.no_load, pv=not args.no_pv)
+                                    seeds=args.seeds, loads=not args.no_load, pv=not args.no_pv,
+                                    workers=workers)
     if args.json:
         print(json.dumps(report, indent=1, allow_nan=False, default=float))
     else:

@@ -104,9 +104,28 @@ def ev_split_pvalues(model, train: EvHistory, test: EvHistory, rng: np.random.Ge
     return p_model, p_floor
 
 
+def _ev_split(hist: EvHistory, fit: Callable[[EvHistory], object], holdout: float, seed: int
+              ) -> tuple[dict[str, float], dict[str, float]]:
+    """Model and data-floor p-values of one split seed (one task of :func:`ev_holdout`)."""
+    from threadpoolctl import threadpool_limits
+
+    train_days, test_days = split_days(hist.days, holdout, seed)
+    train, test = hist.subset(train_days), hist.subset(test_days)
+    with threadpool_limits(limits=1):
+        model = fit(train)
+    return ev_split_pvalues(model, train, test, np.random.default_rng(seed))
+
+
 def ev_holdout(hist: EvHistory, fit: Callable[[EvHistory], object], holdout: float = 0.2,
-               seeds: Sequence[int] = (0, 1, 2, 3, 4)) -> dict[str, dict]:
+               seeds: Sequence[int] = (0, 1, 2, 3, 4), workers: int = 1) -> dict[str, dict]:
     """Held-out KS of an EV model fitted by ``fit(train_history)``, per checked feature.
+
+    Parameters
+    ----------
+    workers : int, default 1
+        Worker processes for the split seeds (``forkserver``; ``fit`` must then be picklable,
+        e.g. a ``functools.partial`` of a module-level function). The result does not depend
+        on it: each split has its own seeded random stream.
 
     Returns
     -------
@@ -114,12 +133,19 @@ def ev_holdout(hist: EvHistory, fit: Callable[[EvHistory], object], holdout: flo
         Feature of :data:`EV_CHECKED` -> ``{"p": [per seed], "passed": n,
         "data_floor_p": [per seed]}``.
     """
+    seeds = list(seeds)
+    workers = max(1, min(int(workers), len(seeds)))
+    if workers == 1:
+        splits = [_ev_split(hist, fit, holdout, seed) for seed in seeds]
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("forkserver")) as ex:
+            splits = list(ex.map(_ev_split, [hist] * len(seeds), [fit] * len(seeds),
+                                 [holdout] * len(seeds), seeds))
     out = {f: {"p": [], "passed": 0, "data_floor_p": []} for f in EV_CHECKED}
-    for seed in seeds:
-        train_days, test_days = split_days(hist.days, holdout, seed)
-        train, test = hist.subset(train_days), hist.subset(test_days)
-        model = fit(train)
-        p_model, p_floor = ev_split_pvalues(model, train, test, np.random.default_rng(seed))
+    for p_model, p_floor in splits:
         for f in EV_CHECKED:
             out[f]["p"].append(p_model[f])
             out[f]["data_floor_p"].append(p_floor[f])
@@ -220,9 +246,12 @@ def pv_holdout(cfg, data_dir, holdout: float = 0.2, seeds: Sequence[int] = (0, 1
 
 def validate_site(cfg, data_dir, station: str | None = None, holdout: float = 0.2,
                   seeds: Sequence[int] = (0, 1, 2, 3, 4), loads: bool = True,
-                  pv: bool = True) -> dict:
+                  pv: bool = True, workers: int = 1) -> dict:
     """Every held-out check of a site: ``{"ev": {station: {feature: ...}}, "load": {...},
-    "pv": {...}}`` (see :func:`ev_holdout`, :func:`load_holdout`, :func:`pv_holdout`)."""
+    "pv": {...}}`` (see :func:`ev_holdout`, :func:`load_holdout`, :func:`pv_holdout`);
+    ``workers`` processes share the EV split seeds."""
+    from functools import partial
+
     from evdispatch.controller.forecast.ev import fit_ev_model
     from evdispatch.controller.forecast.ev_sources import read_history
 
@@ -234,7 +263,7 @@ def validate_site(cfg, data_dir, station: str | None = None, holdout: float = 0.
         hist = read_history(st.history, data_dir, int(st.max_active_plugs),
                             site_dir=cfg.resolve("."))
         report["ev"][st.id] = ev_holdout(
-            hist, lambda tr, sid=st.id: fit_ev_model(tr, sid, seed=0), holdout, seeds)
+            hist, partial(fit_ev_model, station_id=st.id, seed=0), holdout, seeds, workers)
     if loads and station is None:
         for ld in cfg.resources.loads:
             if ld.history:

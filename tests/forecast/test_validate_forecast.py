@@ -9,7 +9,6 @@ import pytest
 
 from evdispatch.controller.cli import main
 from evdispatch.controller.forecast import ev, validate
-from evdispatch.controller.forecast.ev_data import read_acn_caltech, read_desl_level3
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.errors import DataError
 
@@ -36,35 +35,57 @@ def test_split_days_is_a_partition():
     assert validate.split_days(list(range(50)), 0.2, 4) != (train, test)
 
 
-@pytest.mark.slow
-def test_validate_forecast_json_report(capsys, data_dir):
-    code = main(["validate-forecast", "--config", ELL, "--station", "EVCS1", "--seeds", "0",
-                 "--no-load", "--no-pv", "--json", "--data", str(data_dir)])
+@pytest.fixture(scope="module")
+def ev_report(data_dir):
+    """One run of the command for both shipped stations (five split seeds, two workers),
+    read by the tests below: the fits are the costly part."""
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(["validate-forecast", "--config", ELL, "--no-load", "--no-pv", "--json",
+                     "--workers", "2", "--data", str(data_dir)])
     assert code == 0
-    rep = json.loads(capsys.readouterr().out)
-    assert set(rep["ev"]) == {"EVCS1"}
-    feats = rep["ev"]["EVCS1"]
-    assert set(feats) == set(validate.EV_CHECKED)
-    for v in feats.values():
-        assert len(v["p"]) == 1 and len(v["data_floor_p"]) == 1
-        assert v["passed"] == int(v["p"][0] >= 0.05)
-        assert 0.0 <= v["p"][0] <= 1.0
-
-
-def _pass_rates(hist):
-    return validate.ev_holdout(hist, lambda tr: ev.fit_ev_model(tr, "X", seed=0), 0.2,
-                               range(5))
+    return json.loads(out.getvalue())
 
 
 @pytest.mark.slow
-def test_desl_heldout_ks_passes_on_four_of_five_seeds(data_dir):
-    res = _pass_rates(read_desl_level3(data_dir / "desl-level3-ev-sessions"))
+def test_validate_forecast_json_report(ev_report):
+    assert ev_report["seeds"] == [0, 1, 2, 3, 4] and ev_report["load"] == {} == ev_report["pv"]
+    assert set(ev_report["ev"]) == {"EVCS1", "EVCS2"}
+    for feats in ev_report["ev"].values():
+        assert set(feats) == set(validate.EV_CHECKED)
+        for v in feats.values():
+            assert len(v["p"]) == 5 and len(v["data_floor_p"]) == 5
+            assert v["passed"] == sum(p >= 0.05 for p in v["p"])
+            assert all(0.0 <= p <= 1.0 for p in v["p"] + v["data_floor_p"])
+
+
+@pytest.mark.slow
+def test_parallel_seeds_give_the_serial_report():
+    """Split seeds on worker processes: the same p-values as in this process."""
+    from functools import partial
+
+    from tests.forecast.test_ev_model import synthetic_history
+
+    hist = synthetic_history(n_days=40)
+    fit = partial(ev.fit_ev_model, station_id="X", orders=[1], min_sessions=100)
+    one = validate.ev_holdout(hist, fit, 0.2, (0, 1), workers=1)
+    two = validate.ev_holdout(hist, fit, 0.2, (0, 1), workers=2)
+    assert one == two
+    assert len(one["arrival_h"]["p"]) == 2 and one["arrival_h"]["p"][0] != one["arrival_h"]["p"][1]
+
+
+@pytest.mark.slow
+def test_desl_heldout_ks_passes_on_four_of_five_seeds(ev_report):
+    res = ev_report["ev"]["EVCS1"]
     for f in PASSING:
         assert res[f]["passed"] >= 4, (f, res[f])
 
 
 @pytest.mark.slow
-def test_caltech_heldout_ks_passes_on_four_of_five_seeds(data_dir):
-    res = _pass_rates(read_acn_caltech(data_dir / "acn-caltech-sessions", plugs_per_station=2))
+def test_caltech_heldout_ks_passes_on_four_of_five_seeds(ev_report):
+    res = ev_report["ev"]["EVCS2"]
     for f in PASSING:
         assert res[f]["passed"] >= 4, (f, res[f])
