@@ -177,10 +177,13 @@ def main(argv=None) -> int:
     if args.no_ev:
         tcfg = cfg.model_copy(update={"resources": cfg.resources.model_copy(update={"evcs": []})})
     label = "evdispatch train" + (" (no EV)" if args.no_ev else "")
-    runs, rows = [], []
+    # the peer runs interleaved with ours, so that both see the same machine load
+    runs, serial, rows = [], [], []
     for _ in range(max(1, args.train_runs)):
         t, rows = _train_once(tcfg, data, None)
         runs.append(t)
+        if not args.no_serial:
+            serial.append(_train_once(tcfg, data, 1)[0])
     t_tr = statistics.median(runs)
     print(format_summary(rows))
     parts = {}
@@ -191,10 +194,10 @@ def main(argv=None) -> int:
           f"{'OK' if t_tr < 120 else 'MISSED'}; task seconds: loads {by_kind['load']:.1f}, "
           f"PV {by_kind['pv']:.1f}, EV {by_kind['ev']:.1f}")
     peer, ratio = "", ""
-    if not args.no_serial:
-        t_serial, _ = _train_once(tcfg, data, 1)
+    if serial:
+        t_serial = statistics.median(serial)
         peer, ratio = f"same train in one process {t_serial:.1f} s", f"{t_tr / t_serial:.2f}"
-        print(f"{label} in one process (workers=1): {t_serial:.1f} s; ratio {ratio}")
+        print(f"{label} in one process (workers=1): median {t_serial:.1f} s; ratio {ratio}")
     table.append([f"{label}, {os.cpu_count()} cores", f"{t_tr:.1f} s", peer, ratio, "< 120 s"])
     if args.markdown:
         from benchmarks._markdown import write_table
@@ -202,7 +205,8 @@ def main(argv=None) -> int:
         cmd = "python -m benchmarks.forecast " + " ".join(argv if argv is not None else sys.argv[1:])
         write_table(args.markdown, "Forecasting: train and one day's scenarios", cmd.strip(),
                     ["what", "ours", "peer (same run)", "ratio", "target"], table,
-                    [f"train: median of {len(runs)} run(s); the loads, the PV ensemble and each "
+                    [f"train: median of {len(runs)} run(s), each followed by a run of the peer; "
+                     "the loads, the PV ensemble and each "
                      "EV station are fitted as parallel tasks; task seconds: loads "
                      f"{by_kind['load']:.1f}, PV {by_kind['pv']:.1f}, EV {by_kind['ev']:.1f}.",
                      "Other rows: median of --runs repeats."])

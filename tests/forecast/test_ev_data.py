@@ -69,7 +69,8 @@ def test_shipped_ell_models_load_and_sample():
         m = models[st.id]
         assert m.history == st.history
         for day in (dt.date(2026, 6, 16), dt.date(2026, 6, 28), dt.date(2026, 3, 29)):
-            sc = m.sample_scenarios(day, cfg.dayahead.scenarios.ev, st, cfg.tz, rng=1)
+            # 200 sampled days (the planner samples 1000): the same code path, a fifth of the cost
+            sc = m.sample_scenarios(day, cfg.dayahead.scenarios.ev, st, cfg.tz, rng=1, n_days=200)
             assert sum(s.weight for s in sc) == pytest.approx(1.0)
             start, end = ev.day_bounds(day, cfg.tz)
             plug_ids = {p.id for p in st.plugs}
