@@ -137,6 +137,8 @@ def main(argv=None) -> int:
     print(f"one day's scenarios (5x5x3): median {t_sc:.2f} s over {args.runs} runs "
           f"(target < 5 s) {'OK' if t_sc < 5 else 'MISSED'}; without EV sampling "
           f"{t_sc_noev:.2f} s")
+    table.append(["one day's scenarios (5x5x3)", f"{t_sc:.2f} s",
+                  f"without EV sampling {t_sc_noev:.2f} s", "", "< 5 s"])
 
     # -- PV chain vs pvlib ModelChain (same 3 plants x 3 GHI paths of one day)
     times = L.local_day_times(day, cfg.tz, 300)
