@@ -29,11 +29,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
 
-from evdispatch.controller.commands._options import counts, date
+from evdispatch.controller.commands._options import date
 from evdispatch.errors import DataError, SolverError
 
 #: ``--method`` values (as :data:`evdispatch.controller.dayahead.lp.METHODS`, which needs numpy)
@@ -65,9 +66,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--out", default=None,
                         help="output folder (default: out/plan-<date>); replaced as a whole "
                         "when it holds a previous plan")
-    parser.add_argument("--scenarios", type=counts, default=None,
-                        help="N_EVxN_LOADxN_PV, each at least 1, e.g. 5x5x3 (default: the "
-                        "config's dayahead.scenarios)")
+    parser.add_argument("--scenarios", default=None, metavar="N_EVxN_LOADxN_PV",
+                        help="scenario counts, three whole numbers >= 1, e.g. 5x5x3 (default: "
+                        "the config's dayahead.scenarios)")
     parser.add_argument("--models", default=None, metavar="DIR",
                         help="fitted models folder (default: models/ beside the site YAML)")
     parser.add_argument("--data", default=None, metavar="DIR",
@@ -90,7 +91,28 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--no-figures", action="store_true", help="do not write PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress messages")
     parser.set_defaults(func=run)
+    # argparse takes a value starting with "-" and a digit other than a plain number
+    # ("-1x5x3") for an unknown option; read it as a value so check_inputs names it
+    parser._negative_number_matcher = re.compile(r"^-\d")
     return parser
+
+
+def scenario_counts(text) -> tuple[int, int, int]:
+    """``--scenarios N_EVxN_LOADxN_PV`` as three integers >= 1 (a tuple is checked as it is).
+
+    Raises DataError naming the option, the value and what is expected.
+    """
+    if isinstance(text, str):
+        m = re.fullmatch(r"\s*(\d+)\s*x\s*(\d+)\s*x\s*(\d+)\s*", text)
+        got = text
+        parts = tuple(int(g) for g in m.groups()) if m else None
+    else:
+        got = "x".join(str(n) for n in text)
+        parts = tuple(text) if len(text) == 3 and all(isinstance(n, int) for n in text) else None
+    if parts is None or min(parts) < 1:
+        raise DataError(f"--scenarios: expected N_EVxN_LOADxN_PV, three whole numbers each at "
+                        f"least 1 (e.g. 5x5x3), got {got!r}")
+    return parts
 
 
 class _Progress:
@@ -132,9 +154,8 @@ def check_inputs(args):
     """
     from evdispatch.controller.config import load_config
 
-    if args.scenarios is not None and min(args.scenarios) < 1:
-        raise DataError("--scenarios: every count must be at least 1, got "
-                        + "x".join(str(n) for n in args.scenarios))
+    if args.scenarios is not None:
+        args.scenarios = scenario_counts(args.scenarios)
     if args.seed is not None and args.seed < 0:
         raise DataError(f"--seed: expected an integer >= 0, got {args.seed}")
     cfg = load_config(args.config)

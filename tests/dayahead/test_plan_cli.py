@@ -27,10 +27,14 @@ def _one_line_error(capsys, *words):
     return lines[0]
 
 
-@pytest.mark.parametrize("counts", ["0x0x0", "1x0x1", "0x5x3"])
-def test_scenario_counts_below_one_are_refused(counts, tmp_path, capsys):
+@pytest.mark.parametrize("counts", ["0x0x0", "1x0x1", "0x5x3", "-1x5x3", "5x-1x3", "0",
+                                    "2.5x5x3", "5x5", "5x5x3x1", "fivex5x3", ""])
+def test_scenario_counts_that_are_not_three_whole_numbers_from_one_are_refused(
+        counts, tmp_path, capsys):
+    """One line naming the option, the value and the expectation (no argparse usage block,
+    no "expected one argument" for a value that starts with a minus), exit 2."""
     assert _plan("--scenarios", counts, "--out", str(tmp_path / "o")) == 2
-    _one_line_error(capsys, "--scenarios", counts, "at least 1")
+    _one_line_error(capsys, "--scenarios", repr(counts), "N_EVxN_LOADxN_PV", "at least 1")
     assert not (tmp_path / "o").exists()
 
 
