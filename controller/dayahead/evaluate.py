@@ -35,7 +35,7 @@ from evdispatch.controller.dayahead.plan import (
     ProgressFn,
     scenario_windows,
     solve_dispatch,
-    uncontrolled_ev_kw,
+    uncontrolled_ev_trajectories,
 )
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import Network, build_network
@@ -160,7 +160,9 @@ class Evaluation:
 def uncontrolled_injections(cfg, net: Network, scen, windows) -> tuple[np.ndarray, dict, list]:
     """Uncontrollable injections plus uncontrolled EV charging (S, T, n_bus).
 
-    Returns (p_kw, per-station EV power {id: (S, T)}, EV records per scenario).
+    Returns (p_kw, per-station EV power {id: (S, T)}, EV records per scenario: dicts as
+    :attr:`~evdispatch.controller.dayahead.plan.DispatchPlan.ev`, without the energy and
+    session fields).
     """
     S, T = scen.n_scenarios, len(scen.times)
     evcs = [lp.EvcsParams(e.id, 0, e.p_max_kw, len(e.plugs), e.max_active_plugs)
@@ -172,16 +174,17 @@ def uncontrolled_injections(cfg, net: Network, scen, windows) -> tuple[np.ndarra
     for s in range(S):
         key = id(windows[s])
         if key not in cache:
-            cache[key] = uncontrolled_ev_kw(windows[s], evcs, T, scen.dt_s)
-        pw, soc_dep = cache[key]
+            cache[key] = uncontrolled_ev_trajectories(windows[s], evcs, T, scen.dt_s)
+        p_ev, pw, soc_dep = cache[key]
         recs = []
         for i, e in enumerate(cfg.resources.evcs):
             p[s, :, net.resource_bus[e.id]] += pw[i]
             p_st[e.id][s] = pw[i]
         for j, w in enumerate(windows[s]):
             recs.append({"station": cfg.resources.evcs[w.station].id, "plug": w.plug,
-                         "k0": w.k0, "k1": w.k1, "soc_target": w.soc_target,
-                         "soc_departure": float(soc_dep[j]), "ev": j})
+                         "k0": w.k0, "k1": w.k1, "e_kwh": w.e_kwh, "soc_arrival": w.soc_arrival,
+                         "soc_target": w.soc_target, "soc_departure": float(soc_dep[j]),
+                         "ev": j, "p_kw": p_ev[j, w.k0:w.k1]})
         records.append(recs)
     return p, p_st, records
 
@@ -283,7 +286,7 @@ def evaluate(cfg, scen, plan: DispatchPlan, net: Network | None = None, method: 
     dp0 = w @ lf.p_gcp_kw
     cases = {"no_control": CaseResult("no_control", dp0, lf.p_gcp_kw,
                                       tracking_metrics(lf.p_gcp_kw, dp0, dt_s), ev_unc,
-                                      extra={"p_evcs_kw": p_st})}
+                                      extra={"p_evcs_kw": p_st, "ev": recs_unc})}
 
     timings = {"no_control": time.perf_counter() - t0}
     t0 = time.perf_counter()

@@ -233,17 +233,63 @@ def ev_figure(path: Path, ev, plan, tz) -> Path:
     return _save(_plt(), make_ev_figure(ev, plan, tz), path)
 
 
+def representative_scenario(weights: np.ndarray) -> int:
+    """The scenario whose EV SoC trajectories the EV figure draws: the most probable one
+    (the first of equals)."""
+    return int(np.argmax(np.asarray(weights, float)))
+
+
+def ev_soc_trajectory(rec: dict, dt_s: float) -> np.ndarray:
+    """SoC (k1 - k0 + 1,) of one EV record at its slot edges, from arrival to departure:
+    ``soc_arrival`` plus its charged energy over the EV's capacity (load convention)."""
+    e = np.concatenate([[0.0], np.cumsum(np.asarray(rec["p_kw"], float))]) * dt_s / 3600.0
+    return rec["soc_arrival"] + e / rec["e_kwh"]
+
+
+def _ev_soc_panel(ax, clock: _Clock, plan, ev, st: str, s: int) -> None:
+    """One thin line per EV of station ``st`` in scenario ``s``: its SoC with control (solid)
+    and without (dashed, grey), the target at departure as a tick."""
+    styles = (("no_control", ev.cases["no_control"].extra.get("ev"), "--", 0.9),
+              ("bess_evcs", plan.ev, "-", 1.1))
+    n_ev = 0
+    for name, records, ls, lw in styles:
+        for r in (records[s] if records is not None else []):
+            if r["station"] != st or "p_kw" not in r:
+                continue
+            soc = 100 * ev_soc_trajectory(r, plan.dt_s)
+            ax.plot(clock.x[r["k0"]:r["k1"] + 1], soc, color=COLORS[name], ls=ls, lw=lw,
+                    alpha=0.85)
+            if name == "bess_evcs":
+                n_ev += 1
+                ax.plot([clock.x[r["k1"]]], [100 * r["soc_target"]], marker="_", ms=9,
+                        mew=2, color="k")
+    for name, _records, ls, lw in styles:
+        ax.plot([], [], color=COLORS[name], ls=ls, lw=lw, label=LABELS[name])
+    ax.plot([], [], ls="", marker="_", ms=9, mew=2, color="k", label="target SoC at departure")
+    ax.set_title(f"{st}: SoC of each EV ({n_ev} EV{'s' if n_ev != 1 else ''}), scenario {s}, "
+                 f"the most probable (weight {plan.weights[s]:.2f})", fontsize=10)
+    ax.set_ylabel("EV SoC [%]")
+    ax.set_ylim(0, 105)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=7, ncol=3)
+    clock.axis(ax)
+
+
 def make_ev_figure(ev, plan, tz):
-    """Per station: charging power with and without control, and the SoC shortfall at
-    departure per 6-h period as weighted box plots (the paper's Fig. 8)."""
+    """Per station: charging power with and without control, each EV's SoC in the most
+    probable scenario, and the SoC shortfall at departure per 6-h period as weighted box
+    plots (the paper's Fig. 8)."""
     plt = _plt()
     clock = _Clock(plan, tz)
     stations = list(plan.p_evcs_kw)
     n = max(len(stations), 1)
-    fig, axes = plt.subplots(2, n, figsize=(max(6 * n, 10), 7), squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(3, n, figsize=(max(6 * n, 10), 10.5), squeeze=False,
+                             layout="constrained")
     w = plan.weights
+    s_rep = representative_scenario(w)
     for j, st in enumerate(stations):
-        a_p, a_b = axes[:, j]
+        a_p, a_soc, a_b = axes[:, j]
+        _ev_soc_panel(a_soc, clock, plan, ev, st, s_rep)
         unc = ev.cases["no_control"].extra["p_evcs_kw"][st]
         _band(a_p, clock, unc, w, COLORS["no_control"], "no control")
         _band(a_p, clock, plan.p_evcs_kw[st], w, COLORS["bess_evcs"], "BESS + EVCS")

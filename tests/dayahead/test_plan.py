@@ -13,6 +13,7 @@ import yaml
 
 from evdispatch.controller.cli import main
 from evdispatch.controller.config import load_config
+from evdispatch.controller.dayahead import linearization as lin_mod
 from evdispatch.controller.dayahead import lp
 from evdispatch.controller.dayahead import plan as plan_mod
 from evdispatch.controller.dayahead.evaluate import (
@@ -218,8 +219,8 @@ def test_predicted_convergence_certifies_before_the_load_flow(cfg, monkeypatch):
     point is certified at once: one load flow per iteration (plus the idle operating
     point's), not two in the last."""
     calls = []
-    real = plan_mod._loadflow
-    monkeypatch.setattr(plan_mod, "_loadflow",
+    real = lin_mod._loadflow
+    monkeypatch.setattr(lin_mod, "_loadflow",
                         lambda *a, **k: calls.append(a[-1]) or real(*a, **k))
     scen = build_scenarios(cfg, DAY, n_ev=2, n_load=2, n_pv=1, rng=3)
     plan = make_plan(cfg, scen)
@@ -328,6 +329,43 @@ def test_evaluation_cases(small):
             assert r["soc_departure"] == pytest.approx(r["soc_arrival"] + r["energy_kwh"]
                                                        / r["e_kwh"])
             assert r["soc_departure"] <= 1.0 + 1e-9
+
+
+def test_ev_figure_draws_each_ev_soc_of_the_most_probable_scenario(small):
+    """The EV figure's SoC panel, read back from the drawn lines: per station one line per EV
+    of the most probable scenario with control and one without, each from its SoC at arrival
+    to its SoC at departure (the evaluation's numbers), rising only (no V2G) and never above
+    100 %; the no-control line reaches the target where the evaluation says it does."""
+    import matplotlib.pyplot as plt
+
+    from evdispatch.controller.dayahead import figures
+
+    _scen, plan, ev = small
+    s = figures.representative_scenario(plan.weights)
+    assert plan.weights[s] == plan.weights.max()
+    fig = figures.make_ev_figure(ev, plan, plan.tz)
+    try:
+        axes = [a for a in fig.axes if a.get_ylabel() == "EV SoC [%]"]
+        assert len(axes) == len(plan.p_evcs_kw)
+        n_drawn = 0
+        for ax, st in zip(axes, plan.p_evcs_kw, strict=True):
+            lines = [ln for ln in ax.get_lines() if len(ln.get_ydata()) > 1]
+            cases = (("bess_evcs", plan.ev[s], "-"),
+                     ("no_control", ev.cases["no_control"].extra["ev"][s], "--"))
+            for _name, recs, ls in cases:
+                mine = [r for r in recs if r["station"] == st]
+                drawn = [ln for ln in lines if ln.get_linestyle() == ls]
+                assert len(drawn) == len(mine)
+                for ln, r in zip(drawn, mine, strict=True):
+                    y = np.asarray(ln.get_ydata(), float)
+                    assert y.size == r["k1"] - r["k0"] + 1
+                    assert y[0] == pytest.approx(100 * r["soc_arrival"])
+                    assert y[-1] == pytest.approx(100 * r["soc_departure"], abs=1e-6)
+                    assert np.all(np.diff(y) >= -1e-9) and y.max() <= 100 + 1e-6
+                n_drawn += len(mine)
+        assert n_drawn > 0
+    finally:
+        plt.close(fig)
 
 
 @pytest.mark.parametrize("day, n", [(dt.date(2016, 3, 27), 276), (dt.date(2016, 10, 30), 300)])
