@@ -13,8 +13,12 @@ through cvxpy (the same model written independently in ``tests/support/dayahead_
 every row, HiGHS as solver), against our build + solve of that same LP, in the same run. The cvxpy solve gets a time limit
 (``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
 
+The previous method, ``--compare``: every run is repeated with the certificate's scenario
+workers started after the interior point instead of beside it (``prestart_pool=False``, as
+before), in alternating order, and the ratio of the median totals is printed.
+
 Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
-[--repeat 3] [--no-evaluate] [--serial] [--markdown FILE]`` (wall times on a shared 2-core machine vary
+[--repeat 3] [--no-evaluate] [--serial] [--compare] [--markdown FILE]`` (wall times on a shared 2-core machine vary
 a lot between runs: ``--repeat`` gives the median; ``--markdown`` writes the table of medians
 for the docs).
 Targets: 125 scenarios x 288 slots under 60 s and 4 GB; >= 3x faster than cvxpy.
@@ -36,10 +40,11 @@ import numpy as np
 
 
 def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bool = True,
-             beside_: bool = True) -> dict:
+             beside_: bool = True, prestart: bool = True) -> dict:
     from evdispatch.controller.config import load_config
     from evdispatch.controller.dayahead import lp
     from evdispatch.controller.dayahead.evaluate import BessOnlyCase, evaluate
+    from evdispatch.controller.dayahead.lp.scenario import start_worker_server
     from evdispatch.controller.dayahead.plan import make_plan, plan_meta
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.paths import CONFIG_DIR
@@ -47,22 +52,28 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
     n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
     cfg = load_config(CONFIG_DIR / "ell.yaml")
     t0 = time.perf_counter()
+    if prestart:  # as `evdispatch plan` does: the workers' server starts during the forecast
+        start_worker_server()
     scen = build_scenarios(cfg, dt.date.fromisoformat(day), n_ev, n_load, n_pv)
     t_fc = time.perf_counter() - t0
     t_ev = 0.0
     with contextlib.ExitStack() as stack:
         # as `evdispatch plan` does: the BESS-only case is solved beside the plan (its wait
         # is the evaluation's time)
-        beside = stack.enter_context(BessOnlyCase(cfg, scen, plan_meta(cfg, scen))) if (
+        beside = stack.enter_context(BessOnlyCase(cfg, scen, plan_meta(cfg, scen),
+                                                  prestart_pool=prestart)) if (
             evaluate_ and beside_) else None
         t1 = time.perf_counter()
-        plan = make_plan(cfg, scen)
+        plan = make_plan(cfg, scen, prestart_pool=prestart)
         t_plan = time.perf_counter() - t1
         if evaluate_:
             t2 = time.perf_counter()
-            evaluate(cfg, scen, plan, bess_only=beside)
+            ev = evaluate(cfg, scen, plan, bess_only=beside)
             t_ev = time.perf_counter() - t2
-    out = {"spec": spec, "scenarios": scen.n_scenarios, "slots": len(scen.times),
+    out = {"spec": spec, "method": "prestart" if prestart else "previous",
+           "objective": plan.stats.get("objective"),
+           "bess_objective": ev.cases["bess"].plan.stats.get("objective") if evaluate_ else None,
+           "scenarios": scen.n_scenarios, "slots": len(scen.times),
            "forecast_s": t_fc, **{f"{k}_s": v for k, v in plan.timings_s.items()},
            "plan_s": t_plan, "evaluation_s": t_ev, "total_s": t_fc + t_plan + t_ev,
            "lopf_iterations": len(plan.iterations),
@@ -100,6 +111,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-evaluate", action="store_true", help="time the plan alone")
     ap.add_argument("--serial", action="store_true",
                     help="solve the evaluation's BESS-only case after the plan, not beside it")
+    ap.add_argument("--compare", action="store_true",
+                    help="also run the previous method (workers started after the interior "
+                         "point) in alternating order and print the ratio of median totals")
+    ap.add_argument("--previous", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--markdown", default=None, metavar="FILE",
                     help="write the table of medians as Markdown to FILE")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
@@ -109,60 +124,99 @@ def main(argv=None) -> int:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")
     if args.one:
         print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s,
-                                  not args.no_evaluate, not args.serial)))
+                                  not args.no_evaluate, not args.serial, not args.previous)))
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
-    n_workers = 2  # solve_interior_certified's default
-    rows = []  # per size: its runs
+    rows = []  # per size: the runs of the current method
+    previous = {}  # spec -> the runs of the previous method (--compare)
     for spec, k in ((sp, k) for sp in args.sizes.split(",") for k in range(args.repeat)):
-        cmd = [sys.executable, "-m", "benchmarks.dayahead", "--one", spec, "--day", args.day,
-               "--peer-limit-s", str(args.peer_limit_s)]
-        cmd += ["--no-evaluate"] if args.no_evaluate else []
-        cmd += ["--serial"] if args.serial else []
-        cmd += ["--peer"] if spec in peers and k == 0 else []
-        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if res.returncode != 0:
-            print(f"{spec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
-            return 1
-        r = json.loads(res.stdout.strip().splitlines()[-1])
-        if k == 0:
-            rows.append([])
-        rows[-1].append(r)
-        print(f"{spec:>8} ({r['scenarios']:3d} scen x {r['slots']} slots): total "
-              f"{r['total_s']:6.1f} s = forecast {r['forecast_s']:.1f} + coefficients "
-              f"{r['coefficients_s']:.1f} + LP build {r['lp_build_s']:.1f} + LP solve "
-              f"{r['lp_solve_s']:.1f} + load flow {r['loadflow_s']:.1f} + evaluation "
-              f"{r['evaluation_s']:.1f}; LOPF iterations "
-              f"{r['lopf_iterations']}; LP {r['lp_method']}; peak RSS {r['peak_rss_mb']:.0f} MB "
-              f"(+ {n_workers} workers of at most {r['peak_rss_worker_mb']:.0f} MB)", flush=True)
-        if "cvxpy_s" in r:
-            limited = r["cvxpy_s"] >= 0.98 * args.peer_limit_s or r.get("cvxpy_status") not in (
-                "optimal", "")
-            ratio = r["cvxpy_s"] / r["ours_lp_s"]
-            print(f"{'':>8} one LP: ours {r['ours_lp_s']:.1f} s (objective "
-                  f"{r['ours_objective']:.6f}) vs cvxpy+HiGHS {r['cvxpy_s']:.1f} s (build "
-                  f"{r['cvxpy_build_s']:.1f} s, status {r.get('cvxpy_status')}, objective "
-                  f"{r['cvxpy_objective']:.6f}): ratio {'>' if limited else ''}{ratio:.1f}x",
-                  flush=True)
-        if k == args.repeat - 1 and k > 0:
+        # alternating order, so that neither method always runs on the warmer machine
+        order = ([False, True] if k % 2 == 0 else [True, False]) if args.compare else [False]
+        for prev in order:
+            r = _run_one(args, spec, prev, peer=spec in peers and k == 0 and not prev)
+            if r is None:
+                return 1
+            if prev:
+                previous.setdefault(spec, []).append(r)
+            else:
+                if k == 0:
+                    rows.append([])
+                rows[-1].append(r)
+            _print_run(r, args)
+        if k == args.repeat - 1:
             tot = [x["total_s"] for x in rows[-1]]
-            print(f"{spec:>8} median of {len(tot)} runs: total {np.median(tot):.1f} s (min "
-                  f"{min(tot):.1f}, max {max(tot):.1f})", flush=True)
+            if k > 0:
+                print(f"{spec:>8} median of {len(tot)} runs: total {np.median(tot):.1f} s (min "
+                      f"{min(tot):.1f}, max {max(tot):.1f})", flush=True)
+            if args.compare:
+                old = [x["total_s"] for x in previous[spec]]
+                same = all(x["objective"] == y["objective"] and x["bess_objective"]
+                           == y["bess_objective"] for x, y in zip(rows[-1], previous[spec],
+                                                                   strict=True))
+                print(f"{spec:>8} previous method (workers after the interior point): median "
+                      f"{np.median(old):.1f} s vs {np.median(tot):.1f} s: ratio "
+                      f"{np.median(old) / np.median(tot):.2f}x; objectives "
+                      f"{'identical' if same else 'DIFFER'}", flush=True)
     if args.markdown:
-        write_markdown(args.markdown, rows, args)
+        write_markdown(args.markdown, rows, args, previous)
+    targets = {75: 45.0, 125: 30.0}
     for runs in rows:
-        if runs[0]["scenarios"] == 125:
+        n = runs[0]["scenarios"]
+        if n in targets:
             total = float(np.median([x["total_s"] for x in runs]))
-            # an upper bound: the process plus its two LP workers, the largest of the runs
-            mem = max(x["peak_rss_mb"] + n_workers * x["peak_rss_worker_mb"] for x in runs)
-            ok = total < 60 and mem < 4096
-            print(f"target 125 scenarios < 60 s and < 4 GB: {'met' if ok else 'NOT met'} "
-                  f"({'median ' if len(runs) > 1 else ''}{total:.1f} s, at most {mem:.0f} MB)")
+            # an upper bound: the process plus its LP workers, the largest of the runs
+            mem = max(x["peak_rss_mb"] + N_WORKERS * x["peak_rss_worker_mb"] for x in runs)
+            ok = total < targets[n] and mem < 4096
+            print(f"target {n} scenarios < {targets[n]:.0f} s and < 4 GB: "
+                  f"{'met' if ok else 'NOT met'} ({'median ' if len(runs) > 1 else ''}"
+                  f"{total:.1f} s, at most {mem:.0f} MB)")
     return 0
 
 
-def write_markdown(path: str, rows: list, args) -> None:
-    """The medians of every size as a Markdown table (for docs/benchmarks.md)."""
+#: Worker processes of the certificate (as :data:`evdispatch.controller.dayahead.lp.N_WORKERS`,
+#: kept here so that the parent process need not import the solver stack).
+N_WORKERS = 2
+
+
+def _run_one(args, spec: str, previous: bool, peer: bool) -> dict | None:
+    """One size in a fresh process; None (and the error printed) if it failed."""
+    cmd = [sys.executable, "-m", "benchmarks.dayahead", "--one", spec, "--day", args.day,
+           "--peer-limit-s", str(args.peer_limit_s)]
+    cmd += ["--no-evaluate"] if args.no_evaluate else []
+    cmd += ["--serial"] if args.serial else []
+    cmd += ["--previous"] if previous else []
+    cmd += ["--peer"] if peer else []
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        print(f"{spec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
+        return None
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _print_run(r: dict, args) -> None:
+    spec = r["spec"]
+    print(f"{spec:>8} ({r['scenarios']:3d} scen x {r['slots']} slots, {r['method']}): total "
+          f"{r['total_s']:6.1f} s = forecast {r['forecast_s']:.1f} + coefficients "
+          f"{r['coefficients_s']:.1f} + LP build {r['lp_build_s']:.1f} + LP solve "
+          f"{r['lp_solve_s']:.1f} + load flow {r['loadflow_s']:.1f} + evaluation "
+          f"{r['evaluation_s']:.1f}; LOPF iterations "
+          f"{r['lopf_iterations']}; LP {r['lp_method']}; objective {r['objective']:.6f}; "
+          f"peak RSS {r['peak_rss_mb']:.0f} MB (+ {N_WORKERS} workers of at most "
+          f"{r['peak_rss_worker_mb']:.0f} MB)", flush=True)
+    if "cvxpy_s" in r:
+        limited = r["cvxpy_s"] >= 0.98 * args.peer_limit_s or r.get("cvxpy_status") not in (
+            "optimal", "")
+        ratio = r["cvxpy_s"] / r["ours_lp_s"]
+        print(f"{'':>8} one LP: ours {r['ours_lp_s']:.1f} s (objective "
+              f"{r['ours_objective']:.6f}) vs cvxpy+HiGHS {r['cvxpy_s']:.1f} s (build "
+              f"{r['cvxpy_build_s']:.1f} s, status {r.get('cvxpy_status')}, objective "
+              f"{r['cvxpy_objective']:.6f}): ratio {'>' if limited else ''}{ratio:.1f}x",
+              flush=True)
+
+
+def write_markdown(path: str, rows: list, args, previous: dict | None = None) -> None:
+    """The medians of every size as a Markdown table (for docs/benchmarks.md); with
+    ``previous`` (--compare) a row of the previous method under each size's."""
     import os
 
     keys = ("forecast_s", "coefficients_s", "lp_build_s", "lp_solve_s", "loadflow_s",
@@ -173,10 +227,14 @@ def write_markdown(path: str, rows: list, args) -> None:
              f", median of {args.repeat} fresh process(es) per size, {os.cpu_count()} cores "
              "(`python -m benchmarks.dayahead`).", "", head, "|" + "---|" * 9]
     for runs in rows:
-        med = {k: float(np.median([x[k] for x in runs])) for k in keys}
-        it = int(np.median([x["lopf_iterations"] for x in runs]))
-        lines.append(f"| {runs[0]['spec']} = {runs[0]['scenarios']} | "
-                     + " | ".join(f"{med[k]:.1f}" for k in keys) + f" | {it} |")
+        named = [(runs, "")]
+        if previous:
+            named.append((previous[runs[0]["spec"]], " (previous: workers after the IPM)"))
+        for these, label in named:
+            med = {k: float(np.median([x[k] for x in these])) for k in keys}
+            it = int(np.median([x["lopf_iterations"] for x in these]))
+            lines.append(f"| {these[0]['spec']} = {these[0]['scenarios']}{label} | "
+                         + " | ".join(f"{med[k]:.1f}" for k in keys) + f" | {it} |")
     with open(path, "w") as fh:
         fh.write("\n".join(lines) + "\n")
 

@@ -259,12 +259,14 @@ def _plan_into(tmp: Path, args, cfg, models, pv_source, note, stages, say) -> No
     import contextlib
 
     from evdispatch.controller.dayahead.evaluate import BessOnlyCase, evaluate
+    from evdispatch.controller.dayahead.lp.scenario import start_worker_server
     from evdispatch.controller.dayahead.plan import make_plan, plan_meta
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.grid.network import build_network
 
     n_ev, n_load, n_pv = args.scenarios or (None, None, None)
     seed = args.seed if args.seed is not None else args.date.toordinal()
+    start_worker_server()  # the LP workers' server imports the solver during the forecast
     stages.lap("inputs")
     say(f"forecast: scenarios of {args.date} ({cfg.site.id})")
     scen = build_scenarios(cfg, args.date, n_ev, n_load, n_pv, models_dir=models,

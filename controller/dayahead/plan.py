@@ -35,6 +35,11 @@ radius is below :data:`SPECULATE_BELOW` of the tolerance), its interior point is
 once and only the certified columns' load flow is run; should it not converge after all, the
 certified point is the next operating point.
 
+An iteration that will be certified at once starts the certificate's scenario workers
+(:class:`~evdispatch.controller.dayahead.lp.ScenarioPool`) before its interior point, so that
+their start and the building of the scenario models overlap the interior point
+(:data:`PRESTART_POOL`; the results are the same either way).
+
 The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
 interior point on this LP is long, and the first iteration, linearized at the idle operating
 point, is rarely the last; from the second on, an interior point is likely to be certified,
@@ -52,6 +57,7 @@ Modules beside this one: :mod:`.sessions` (EV sessions on the slots, uncontrolle
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -86,6 +92,9 @@ IPM_TOL = 1e-4
 #: to the trust radius) is below this fraction of ``lopf_tol_pu`` is certified before its
 #: load flow.
 SPECULATE_BELOW = 0.5
+#: Start the certificate's scenario workers beside the interior point of an iteration that
+#: will be certified at once (False: after it, as :func:`lp.certify` alone does).
+PRESTART_POOL = True
 
 __all__ = ["DispatchPlan", "ev_windows", "make_plan", "plan_meta", "scenario_windows",
            "solve_dispatch", "uncontrolled_ev_kw", "uncontrolled_ev_trajectories"]
@@ -108,6 +117,7 @@ def solve_dispatch(
     method: str = "auto",
     progress: ProgressFn | None = None,
     meta: dict | None = None,
+    prestart_pool: bool | None = None,
 ) -> DispatchPlan:
     """Solve the grid-aware scenario LP with LOPF iterations (see the module docstring).
 
@@ -119,7 +129,10 @@ def solve_dispatch(
         network's bus axis; they include any EV power that is NOT controlled.
     weights : (S,) scenario probabilities
     windows : per scenario the controllable EV windows; None = EVs are not controlled
+    prestart_pool : start the certificate's workers beside the interior point (None =
+        :data:`PRESTART_POOL`); the plan is the same either way, only its wall time differs
     """
+    prestart_pool = PRESTART_POOL if prestart_pool is None else bool(prestart_pool)
     say = progress or (lambda _msg: None)
     net = net or build_network(cfg)
     da = cfg.dayahead
@@ -144,70 +157,80 @@ def solve_dispatch(
     margins = None  # the grid limits' back-off, the LOPF error predicted for the next step
     predicted = np.inf  # the voltage mismatch that the square law predicts for this step
 
-    def certified(data, sol):
+    def certified(data, sol, pool=None):
         t0 = time.perf_counter()
-        data, sol = certify_in_trust_region(data, sol, method)
+        data, sol = certify_in_trust_region(data, sol, method, pool=pool)
         timings["lp_solve"] += time.perf_counter() - t0
         return data, sol
 
-    for it in range(1, da.lopf_max_iter + 1):
-        t0 = time.perf_counter()
-        g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf,
-                       margins=margins)
-        timings["coefficients"] += time.perf_counter() - t0
-        data = lp.ProblemData(
-            dt_s=dt_s, weights=np.asarray(weights, float), alphas=alphas, bess=bess, evcs=evcs,
-            ev=windows if control_ev else [[] for _ in range(S)], grid=g, trust=trust,
-            )
-        t0 = time.perf_counter()
-        # an intermediate iteration's LP only gives the next linearization point and trust
-        # region: its interior point is not certified; the last one is (see the docstring);
-        # the previous plan's multipliers are no warm start (their certificate does not close)
-        data, sol = solve_in_trust_region(data, method, certify=False,
-                                          ipm_tol=IPM_TOL_FIRST if it == 1 else IPM_TOL)
-        interior = sol
-        timings["lp_build"] += sol.stats.build_s
-        timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
-        if (predicted < SPECULATE_BELOW * da.lopf_tol_pu and data.trust is not None
-                and sol.stats.status == "Interior"):
-            # the step is predicted to converge: certify first, and let the load flow of
-            # the certified columns decide (one load flow less; if it does not converge,
-            # the certified point is the next operating point)
-            data, sol = certified(data, sol)
-        lf, mm, op = check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
-        dv, dp = mm["v_pu"], mm["p_kw"]
-        stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
-        stalled = not stop and _stalled([*iterations, _iteration_row(it, data, sol, dv, dp)])
-        if (stop or stalled) and sol.stats.status == "Interior":
-            data, sol = certified(data, sol)
-            # the certified columns differ from the interior point's (inside the same trust
-            # region): their own load flow decides
+    pools = contextlib.ExitStack()  # a pool started beside an interior point (if any)
+    with pools:
+        for it in range(1, da.lopf_max_iter + 1):
+            t0 = time.perf_counter()
+            g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf,
+                           margins=margins)
+            timings["coefficients"] += time.perf_counter() - t0
+            data = lp.ProblemData(
+                dt_s=dt_s, weights=np.asarray(weights, float), alphas=alphas, bess=bess, evcs=evcs,
+                ev=windows if control_ev else [[] for _ in range(S)], grid=g, trust=trust,
+                )
+            t0 = time.perf_counter()
+            # an intermediate iteration's LP only gives the next linearization point and trust
+            # region: its interior point is not certified; the last one is (see the docstring);
+            # the previous plan's multipliers are no warm start (their certificate does not close)
+            speculate = predicted < SPECULATE_BELOW * da.lopf_tol_pu and data.trust is not None
+            blocks, pool = (_prestarted_pool(data, method, pools) if speculate and prestart_pool
+                            else (None, None))
+            build_s = time.perf_counter() - t0
+            pool_data = data
+            data, sol = solve_in_trust_region(data, method, certify=False,
+                                              ipm_tol=IPM_TOL_FIRST if it == 1 else IPM_TOL,
+                                              blocks=blocks)
+            interior = sol
+            if data is not pool_data:
+                pool = None  # solved without the box: the pool's data is not this LP's
+            timings["lp_build"] += build_s + sol.stats.build_s
+            timings["lp_solve"] += time.perf_counter() - t0 - build_s - sol.stats.build_s
+            if speculate and data.trust is not None and sol.stats.status == "Interior":
+                # the step is predicted to converge: certify first, and let the load flow of
+                # the certified columns decide (one load flow less; if it does not converge,
+                # the certified point is the next operating point)
+                data, sol = certified(data, sol, pool)
+            pools.close()  # the workers are done with this iteration's LP
             lf, mm, op = check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
             dv, dp = mm["v_pu"], mm["p_kw"]
             stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
-        iterations.append(_iteration_row(it, data, sol, dv, dp,
-                                         None if sol is interior else interior))
-        say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
-            f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW"
-            + ("" if sol.stats.status != "Interior" else " (interior point)"))
-        if stop:
-            break
-        if stalled:
-            log.info("LOPF iterations stalled at a voltage mismatch of %.2e pu (the LP moves "
-                     "between equivalent optima)", dv)
-            break
-        p_op, q_op = op
-        if da.lopf_trust_frac is not None:
-            radius = trust_radius(sol, prev_x, dv, da.lopf_tol_pu,
-                                  da.lopf_trust_frac / 2 ** (it - 1))
-            trust = lp.TrustRegion([x.copy() for x in sol.x], radius)
-            # the limits' back-off: the LOPF error that the same square law predicts for a
-            # step of at most that radius
-            step = max_step(sol, prev_x)
-            scale = min(1.0, (radius / step) ** 2) if step > 0 else 1.0
-            margins = {k: v * scale for k, v in mm.items()}
-            predicted = dv * scale
-        prev_x = sol.x
+            stalled = not stop and _stalled([*iterations, _iteration_row(it, data, sol, dv, dp)])
+            if (stop or stalled) and sol.stats.status == "Interior":
+                data, sol = certified(data, sol)
+                # the certified columns differ from the interior point's (inside the same trust
+                # region): their own load flow decides
+                lf, mm, op = check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
+                dv, dp = mm["v_pu"], mm["p_kw"]
+                stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
+            iterations.append(_iteration_row(it, data, sol, dv, dp,
+                                             None if sol is interior else interior))
+            say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
+                f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW"
+                + ("" if sol.stats.status != "Interior" else " (interior point)"))
+            if stop:
+                break
+            if stalled:
+                log.info("LOPF iterations stalled at a voltage mismatch of %.2e pu (the LP moves "
+                         "between equivalent optima)", dv)
+                break
+            p_op, q_op = op
+            if da.lopf_trust_frac is not None:
+                radius = trust_radius(sol, prev_x, dv, da.lopf_tol_pu,
+                                      da.lopf_trust_frac / 2 ** (it - 1))
+                trust = lp.TrustRegion([x.copy() for x in sol.x], radius)
+                # the limits' back-off: the LOPF error that the same square law predicts for a
+                # step of at most that radius
+                step = max_step(sol, prev_x)
+                scale = min(1.0, (radius / step) ** 2) if step > 0 else 1.0
+                margins = {k: v * scale for k, v in mm.items()}
+                predicted = dv * scale
+            prev_x = sol.x
     if dv >= da.lopf_tol_pu and not stalled:
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
                     da.lopf_max_iter, dv)
@@ -249,21 +272,39 @@ def max_step(sol: lp.LpSolution, prev_x) -> float:
 
 
 def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True,
-                          ipm_tol: float | None = None):
+                          ipm_tol: float | None = None, blocks=None):
     """Solve the LP; if it is infeasible inside its trust region, solve it once more without.
 
     The previous solution, the center of the box, can violate a grid row of the new
     linearization (a limit that binds); the box is then dropped for that iteration. Returns
     the data actually solved (``trust`` None after a fallback) and the solution; a problem
     infeasible without the box raises the usual :class:`SolverError`. ``ipm_tol``: the
-    interior point's tolerance (interior method; None = its default).
+    interior point's tolerance (interior method; None = its default). ``blocks``: the scenario
+    blocks of ``data`` if already built (the uncertified interior point uses them).
     """
     kw = {} if ipm_tol is None else {"ipm_tol": ipm_tol}
+
+    def first(d):
+        more = {"blocks": blocks} if blocks is not None and not certify else {}
+        return lp.solve(d, method=method, certify=certify, **kw, **more)
 
     def again(d):
         return lp.solve(d, method=method, certify=certify, **kw)
 
-    return _without_box_if_infeasible(data, again, again, "")
+    return _without_box_if_infeasible(data, first, again, "")
+
+
+def _prestarted_pool(data: lp.ProblemData, method: str, stack: contextlib.ExitStack):
+    """(scenario blocks, their ScenarioPool entered on ``stack``) for an interior-point LP
+    that will be certified at once, or (None, None) when the method does not certify.
+
+    The workers start and build their scenario models while this process runs the interior
+    point (the models are the same ones the certificate would build after it)."""
+    S = data.n_scenarios
+    if method == "monolithic" or (method == "auto" and S < lp.AUTO_INTERIOR_FROM):
+        return None, None
+    blocks = [lp.build_block(data, s) for s in range(S)]
+    return blocks, stack.enter_context(lp.ScenarioPool(data, lp.N_WORKERS, None, blocks))
 
 
 def _without_box_if_infeasible(data: lp.ProblemData, first, retry, why: str):
@@ -293,11 +334,14 @@ def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
             "lp_s": sum(st.build_s + st.solve_s for st in [*before, sol.stats])}
 
 
-def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: str = "auto"):
+def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: str = "auto",
+                            pool: lp.ScenarioPool | None = None):
     """Certify an interior-point solution (:func:`evdispatch.controller.dayahead.lp.certify`); if
     the full LP (with the converter polygons that the interior point left out) is infeasible
-    inside the trust region, solve it certified without the box. Returns (data, solution)."""
-    return _without_box_if_infeasible(data, lambda d: lp.certify(d, sol),
+    inside the trust region, solve it certified without the box. Returns (data, solution).
+    ``pool``: the scenario workers of ``data`` already started (:func:`_prestarted_pool`)."""
+    more = {} if pool is None else {"pool": pool}
+    return _without_box_if_infeasible(data, lambda d: lp.certify(d, sol, **more),
                                       lambda d: lp.solve(d, method=method),
                                       " once the converter polygons are in")
 
@@ -320,13 +364,16 @@ def _stalled(iterations: list, window: int = 3) -> bool:
 # From the site config and a day
 # --------------------------------------------------------------------------------------------
 def make_plan(cfg, scen, net: Network | None = None, method: str = "auto",
-              progress: ProgressFn | None = None) -> DispatchPlan:
-    """The BESS + EVCS dispatch plan of a ScenarioSet (the paper's controlled case)."""
+              progress: ProgressFn | None = None, prestart_pool: bool | None = None
+              ) -> DispatchPlan:
+    """The BESS + EVCS dispatch plan of a ScenarioSet (the paper's controlled case);
+    ``prestart_pool`` as in :func:`solve_dispatch`."""
     net = net or build_network(cfg)
     _check_axes(net, scen)
     windows = scenario_windows(cfg, scen)
     return solve_dispatch(cfg, scen.times, scen.p_kw, scen.q_kvar, scen.weights, windows,
-                          net=net, method=method, progress=progress, meta=plan_meta(cfg, scen))
+                          net=net, method=method, progress=progress, meta=plan_meta(cfg, scen),
+                          prestart_pool=prestart_pool)
 
 
 def plan_meta(cfg, scen) -> dict:

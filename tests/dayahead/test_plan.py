@@ -232,6 +232,40 @@ def test_predicted_convergence_certifies_before_the_load_flow(cfg, monkeypatch):
                                atol=1e-6)
 
 
+def test_workers_started_beside_the_interior_point_give_the_same_plan(cfg, monkeypatch):
+    """The certified iteration starts its scenario workers before its interior point and the
+    certificate uses them: the plan, its objective and its certificate are exactly those of
+    workers started after the interior point (PRESTART_POOL off)."""
+    scen = build_scenarios(cfg, DAY, n_ev=2, n_load=2, n_pv=1, rng=3)
+    events = []
+    real_pool, real_ipm = lp.ScenarioPool.__init__, lp.solve.__globals__["ipm"]
+
+    def pool_init(self, *a, **k):
+        events.append("pool")
+        real_pool(self, *a, **k)
+
+    def ipm(*a, **k):
+        events.append("ipm")
+        return real_ipm(*a, **k)
+
+    monkeypatch.setattr(lp.ScenarioPool, "__init__", pool_init)
+    monkeypatch.setitem(lp.solve.__globals__, "ipm", ipm)
+    monkeypatch.setattr(plan_mod, "PRESTART_POOL", False)
+    after = make_plan(cfg, scen)
+    events_after, events[:] = list(events), []
+    monkeypatch.setattr(plan_mod, "PRESTART_POOL", True)
+    beside = make_plan(cfg, scen)
+    # iteration 1 alone, then the certified one: after = ipm, ipm, pool; beside = ipm, pool, ipm
+    assert events_after == ["ipm", "ipm", "pool"]
+    assert events == ["ipm", "pool", "ipm"]
+    assert [r["lp_status"] for r in beside.iterations] == ["Interior", "Optimal"]
+    np.testing.assert_array_equal(beside.p_disp_kw, after.p_disp_kw)
+    assert beside.stats["objective"] == after.stats["objective"]
+    assert beside.stats["lower_bound"] == after.stats["lower_bound"]
+    for b in beside.p_bess_kw:
+        np.testing.assert_array_equal(beside.p_bess_kw[b], after.p_bess_kw[b])
+
+
 def test_a_certified_step_that_does_not_converge_is_the_next_operating_point(tmp_path,
                                                                              monkeypatch):
     """Every iteration from the second certified before its load flow, none converging (a

@@ -27,7 +27,7 @@ from evdispatch.controller.dayahead.lp.block import (
     gcp_vertex_faces,
     q_max_in_polygon,
 )
-from evdispatch.controller.dayahead.lp.certificate import solve_interior_certified
+from evdispatch.controller.dayahead.lp.certificate import N_WORKERS, solve_interior_certified
 from evdispatch.controller.dayahead.lp.data import (
     FEAS_TOL,
     GRID_FAMILIES,
@@ -56,9 +56,9 @@ from evdispatch.controller.dayahead.lp.stacked import StackedLp
 
 __all__ = [
     "AUTO_INTERIOR_FROM", "FEAS_TOL", "GRID_FAMILIES", "HISTORY_FIELDS", "LAZY_FAMILIES",
-    "METHODS", "Alphas", "BessColumns", "BessParams", "Block", "ColumnLayout", "EvColumns",
-    "EvWindow", "EvcsParams", "GridModel", "LpSolution", "ProblemData", "RowBatch",
-    "ScenarioPool", "ScenarioSolver", "SolveStats", "StackedLp", "TrustRegion",
+    "METHODS", "N_WORKERS", "Alphas", "BessColumns", "BessParams", "Block", "ColumnLayout",
+    "EvColumns", "EvWindow", "EvcsParams", "GridModel", "LpSolution", "ProblemData",
+    "RowBatch", "ScenarioPool", "ScenarioSolver", "SolveStats", "StackedLp", "TrustRegion",
     "all_lazy_rows", "build_block", "certify", "diagnose_infeasible", "gcp_vertex_faces",
     "lazy_rows", "max_violation", "p_disp_bounds", "q_max_in_polygon", "solve",
     "solve_interior", "solve_interior_certified", "solve_monolithic",

@@ -8,6 +8,7 @@ stacked LP and certificates until the gap closes.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 
@@ -28,6 +29,9 @@ from evdispatch.controller.dayahead.lp.scenario import ScenarioPool
 from evdispatch.controller.dayahead.lp.solution import LpSolution, SolveStats
 
 log = logging.getLogger(__name__)
+
+#: Worker processes of the scenario LPs (:func:`solve_interior_certified`'s default).
+N_WORKERS = 2
 
 
 def _certificate(data, pool, p, mu, p_lo, p_hi) -> tuple[float, float]:
@@ -51,7 +55,7 @@ def solve_interior_certified(
     data: ProblemData,
     tol_rel: float = 1e-4,
     max_rounds: int = 6,
-    n_workers: int = 2,
+    n_workers: int = N_WORKERS,
     ipm_tol: float = 1e-6,
     ipm_settings: dict | None = None,
     options: dict | None = None,
@@ -59,6 +63,7 @@ def solve_interior_certified(
     warm: tuple | None = None,
     warm_tol_rel: float | None = None,
     blocks: list[Block] | None = None,
+    pool: ScenarioPool | None = None,
 ) -> LpSolution:
     """Interior point on the whole LP, then an exact certificate from the scenario LPs.
 
@@ -90,6 +95,9 @@ def solve_interior_certified(
         the stacked LP is not built).
     blocks : the scenario blocks of ``data`` if already built (e.g. by the interior point
         that gave ``warm``).
+    pool : a :class:`~evdispatch.controller.dayahead.lp.scenario.ScenarioPool` of ``data``
+        (and ``blocks``) already started, e.g. beside the interior point that gave ``warm``;
+        the caller closes it. None: one is started here (``n_workers``) and closed.
 
     Returns
     -------
@@ -103,7 +111,8 @@ def solve_interior_certified(
         blocks = [build_block(data, s) for s in range(S)]
     p_lo, p_hi = plan_box(data, blocks)
     lp = None  # the stacked LP, built for the first interior-point round
-    stats = SolveStats(method=f"ipm+certificate(workers={n_workers})")
+    stats = SolveStats(method=f"ipm+certificate(workers="
+                             f"{n_workers if pool is None else pool.n_workers})")
     lazy_count = {f: 0 for f in LAZY_FAMILIES}
     stats.build_s = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -111,7 +120,9 @@ def solve_interior_certified(
     best_mu = None
     stats.lower_bound = -np.inf
     failed = None
-    with ScenarioPool(data, n_workers, options, blocks) as pool:
+    own = pool is None
+    with (ScenarioPool(data, n_workers, options, blocks) if own
+          else contextlib.nullcontext(pool)) as pool:
         tol = ipm_tol
         if warm is not None:
             p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)

@@ -152,6 +152,16 @@ def worker_context():
     return _context()
 
 
+def start_worker_server() -> None:
+    """Start the fork server of the solver workers now (it imports the solver once), so that
+    its start overlaps the caller's next work (e.g. the forecast) instead of delaying the
+    first worker. Without forkserver (spawn) there is nothing to start."""
+    if _context().get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
+
+
 class ScenarioPool:
     """Scenario solvers, in this process (n_workers=1) or split over worker processes.
 

@@ -23,7 +23,7 @@ AUTO_INTERIOR_FROM = 4
 
 
 def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6,
-                   ipm_settings: dict | None = None) -> LpSolution:
+                   ipm_settings: dict | None = None, blocks=None) -> LpSolution:
     """PIQP's interior point on the stacked LP alone: a near-optimal, UNCERTIFIED solution.
 
     For LOPF iterations whose solution only serves as the next linearization point and
@@ -37,11 +37,12 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
     interior point for an operating point whose active powers, SoC and grid rows are right.
     The columns satisfy the base rows and the grid rows within the interior point's
     tolerance ``ipm_tol``, not exactly. ``stats.status`` is "Interior", ``stats.gap_rel``
-    NaN; ``duals`` are the multipliers of the plan copies.
+    NaN; ``duals`` are the multipliers of the plan copies. ``blocks``: the scenario blocks of
+    ``data`` if already built (e.g. for a :class:`ScenarioPool` started beside this solve).
     """
     T = data.n_slots
     t0 = time.perf_counter()
-    lp, p_lo, p_hi = stacked_problem(data)
+    lp, p_lo, p_hi = stacked_problem(data, blocks)
     stats = SolveStats(method="ipm (uncertified)", status="Interior")
     stats.lazy_rows = {f: 0 for f in LAZY_FAMILIES}
     stats.build_s = time.perf_counter() - t0
@@ -93,7 +94,8 @@ def solve(data: ProblemData, method: str = "auto", certify: bool = True, **kw) -
         raise ValueError(f"unknown method '{method}' (expected one of {', '.join(METHODS)})")
     if not certify:
         return solve_interior(data, **{k: v for k, v in kw.items()
-                                       if k in ("ipm_tol", "max_rounds", "ipm_settings")})
+                                       if k in ("ipm_tol", "max_rounds", "ipm_settings",
+                                                "blocks")})
     return solve_interior_certified(data, **kw)
 
 
@@ -102,7 +104,7 @@ def certify(data: ProblemData, sol: LpSolution, **kw) -> LpSolution:
     the certificate at its plan and multipliers; if that gap does not close, the full
     :func:`solve_interior_certified`. Certified solutions are returned as they are. The
     scenario blocks of ``sol`` are reused when it was solved from this very ``data``
-    object, and rebuilt otherwise."""
+    object, and rebuilt otherwise; so is a ``pool`` (``kw``) only for its own ``data``."""
     if sol.stats.status != "Interior":
         return sol
     blocks = sol.blocks if sol.source is data else None  # built from this very data
