@@ -13,9 +13,10 @@ through cvxpy (the same model written independently in ``tests/support/dayahead_
 every row, HiGHS as solver), against our build + solve of that same LP, in the same run. The cvxpy solve gets a time limit
 (``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
 
-The previous method, ``--compare``: every run is repeated with the certificate's scenario
-workers started after the interior point instead of beside it (``prestart_pool=False``, as
-before), in alternating order, and the ratio of the median totals is printed.
+``--compare``: every run is repeated with the certificate's scenario workers started beside
+the interior point of the certified iteration (``prestart_pool=True``) instead of after it
+(the default), in alternating order, and the ratio of the median totals is printed; the
+objectives of both must be identical.
 
 Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
 [--repeat 3] [--no-evaluate] [--serial] [--compare] [--markdown FILE]`` (wall times on a shared 2-core machine vary
@@ -40,7 +41,7 @@ import numpy as np
 
 
 def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bool = True,
-             beside_: bool = True, prestart: bool = True) -> dict:
+             beside_: bool = True, prestart: bool | None = None) -> dict:
     from evdispatch.controller.config import load_config
     from evdispatch.controller.dayahead import lp
     from evdispatch.controller.dayahead.evaluate import BessOnlyCase, evaluate
@@ -52,8 +53,7 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
     n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
     cfg = load_config(CONFIG_DIR / "ell.yaml")
     t0 = time.perf_counter()
-    if prestart:  # as `evdispatch plan` does: the workers' server starts during the forecast
-        start_worker_server()
+    start_worker_server()  # as `evdispatch plan` does: the server starts during the forecast
     scen = build_scenarios(cfg, dt.date.fromisoformat(day), n_ev, n_load, n_pv)
     t_fc = time.perf_counter() - t0
     t_ev = 0.0
@@ -70,7 +70,7 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
             t2 = time.perf_counter()
             ev = evaluate(cfg, scen, plan, bess_only=beside)
             t_ev = time.perf_counter() - t2
-    out = {"spec": spec, "method": "prestart" if prestart else "previous",
+    out = {"spec": spec, "method": "prestart" if prestart else "default",
            "objective": plan.stats.get("objective"),
            "bess_objective": ev.cases["bess"].plan.stats.get("objective") if evaluate_ else None,
            "scenarios": scen.n_scenarios, "slots": len(scen.times),
@@ -112,9 +112,9 @@ def main(argv=None) -> int:
     ap.add_argument("--serial", action="store_true",
                     help="solve the evaluation's BESS-only case after the plan, not beside it")
     ap.add_argument("--compare", action="store_true",
-                    help="also run the previous method (workers started after the interior "
-                         "point) in alternating order and print the ratio of median totals")
-    ap.add_argument("--previous", action="store_true", help=argparse.SUPPRESS)
+                    help="also run with the certificate's workers started beside the interior "
+                         "point, in alternating order, and print the ratio of median totals")
+    ap.add_argument("--prestart", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--markdown", default=None, metavar="FILE",
                     help="write the table of medians as Markdown to FILE")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
@@ -124,20 +124,21 @@ def main(argv=None) -> int:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")
     if args.one:
         print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s,
-                                  not args.no_evaluate, not args.serial, not args.previous)))
+                                  not args.no_evaluate, not args.serial,
+                                  True if args.prestart else None)))
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
     rows = []  # per size: the runs of the current method
-    previous = {}  # spec -> the runs of the previous method (--compare)
+    beside = {}  # spec -> the runs with the workers started beside the IPM (--compare)
     for spec, k in ((sp, k) for sp in args.sizes.split(",") for k in range(args.repeat)):
         # alternating order, so that neither method always runs on the warmer machine
         order = ([False, True] if k % 2 == 0 else [True, False]) if args.compare else [False]
-        for prev in order:
-            r = _run_one(args, spec, prev, peer=spec in peers and k == 0 and not prev)
+        for prestart in order:
+            r = _run_one(args, spec, prestart, peer=spec in peers and k == 0 and not prestart)
             if r is None:
                 return 1
-            if prev:
-                previous.setdefault(spec, []).append(r)
+            if prestart:
+                beside.setdefault(spec, []).append(r)
             else:
                 if k == 0:
                     rows.append([])
@@ -149,16 +150,16 @@ def main(argv=None) -> int:
                 print(f"{spec:>8} median of {len(tot)} runs: total {np.median(tot):.1f} s (min "
                       f"{min(tot):.1f}, max {max(tot):.1f})", flush=True)
             if args.compare:
-                old = [x["total_s"] for x in previous[spec]]
+                old = [x["total_s"] for x in beside[spec]]
                 same = all(x["objective"] == y["objective"] and x["bess_objective"]
-                           == y["bess_objective"] for x, y in zip(rows[-1], previous[spec],
+                           == y["bess_objective"] for x, y in zip(rows[-1], beside[spec],
                                                                    strict=True))
-                print(f"{spec:>8} previous method (workers after the interior point): median "
-                      f"{np.median(old):.1f} s vs {np.median(tot):.1f} s: ratio "
-                      f"{np.median(old) / np.median(tot):.2f}x; objectives "
+                print(f"{spec:>8} workers beside the interior point: median "
+                      f"{np.median(old):.1f} s vs {np.median(tot):.1f} s (default, after it): "
+                      f"ratio {np.median(tot) / np.median(old):.2f}x; objectives "
                       f"{'identical' if same else 'DIFFER'}", flush=True)
     if args.markdown:
-        write_markdown(args.markdown, rows, args, previous)
+        write_markdown(args.markdown, rows, args, beside)
     targets = {75: 45.0, 125: 30.0}
     for runs in rows:
         n = runs[0]["scenarios"]
@@ -178,13 +179,13 @@ def main(argv=None) -> int:
 N_WORKERS = 2
 
 
-def _run_one(args, spec: str, previous: bool, peer: bool) -> dict | None:
+def _run_one(args, spec: str, prestart: bool, peer: bool) -> dict | None:
     """One size in a fresh process; None (and the error printed) if it failed."""
     cmd = [sys.executable, "-m", "benchmarks.dayahead", "--one", spec, "--day", args.day,
            "--peer-limit-s", str(args.peer_limit_s)]
     cmd += ["--no-evaluate"] if args.no_evaluate else []
     cmd += ["--serial"] if args.serial else []
-    cmd += ["--previous"] if previous else []
+    cmd += ["--prestart"] if prestart else []
     cmd += ["--peer"] if peer else []
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
@@ -214,9 +215,9 @@ def _print_run(r: dict, args) -> None:
               flush=True)
 
 
-def write_markdown(path: str, rows: list, args, previous: dict | None = None) -> None:
+def write_markdown(path: str, rows: list, args, beside: dict | None = None) -> None:
     """The medians of every size as a Markdown table (for docs/benchmarks.md); with
-    ``previous`` (--compare) a row of the previous method under each size's."""
+    ``beside`` (--compare) a row with the workers started beside the IPM under each size's."""
     import os
 
     keys = ("forecast_s", "coefficients_s", "lp_build_s", "lp_solve_s", "loadflow_s",
@@ -228,8 +229,8 @@ def write_markdown(path: str, rows: list, args, previous: dict | None = None) ->
              "(`python -m benchmarks.dayahead`).", "", head, "|" + "---|" * 9]
     for runs in rows:
         named = [(runs, "")]
-        if previous:
-            named.append((previous[runs[0]["spec"]], " (previous: workers after the IPM)"))
+        if beside:
+            named.append((beside[runs[0]["spec"]], " (workers beside the IPM)"))
         for these, label in named:
             med = {k: float(np.median([x[k] for x in these])) for k in keys}
             it = int(np.median([x["lopf_iterations"] for x in these]))

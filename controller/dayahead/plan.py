@@ -35,10 +35,10 @@ radius is below :data:`SPECULATE_BELOW` of the tolerance), its interior point is
 once and only the certified columns' load flow is run; should it not converge after all, the
 certified point is the next operating point.
 
-An iteration that will be certified at once starts the certificate's scenario workers
+An iteration that will be certified at once can start the certificate's scenario workers
 (:class:`~evdispatch.controller.dayahead.lp.ScenarioPool`) before its interior point, so that
 their start and the building of the scenario models overlap the interior point
-(:data:`PRESTART_POOL`; the results are the same either way).
+(:data:`PRESTART_POOL`, off by default; the results are the same either way).
 
 The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
 interior point on this LP is long, and the first iteration, linearized at the idle operating
@@ -93,8 +93,11 @@ IPM_TOL = 1e-4
 #: load flow.
 SPECULATE_BELOW = 0.5
 #: Start the certificate's scenario workers beside the interior point of an iteration that
-#: will be certified at once (False: after it, as :func:`lp.certify` alone does).
-PRESTART_POOL = True
+#: will be certified at once (False: after it, as :func:`lp.certify` alone does). Off: on a
+#: loaded 2-core machine, with the BESS-only case solved beside the plan, the workers'
+#: model building competes with the interior point for the cores and the plan took as long
+#: or longer (``python -m benchmarks.dayahead --compare``).
+PRESTART_POOL = False
 
 __all__ = ["DispatchPlan", "ev_windows", "make_plan", "plan_meta", "scenario_windows",
            "solve_dispatch", "uncontrolled_ev_kw", "uncontrolled_ev_trajectories"]
