@@ -35,7 +35,7 @@ from evdispatch.controller.dayahead.plan import (
     ProgressFn,
     scenario_windows,
     solve_dispatch,
-    uncontrolled_ev_kw,
+    uncontrolled_ev_trajectories,
 )
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import Network, build_network
@@ -160,7 +160,9 @@ class Evaluation:
 def uncontrolled_injections(cfg, net: Network, scen, windows) -> tuple[np.ndarray, dict, list]:
     """Uncontrollable injections plus uncontrolled EV charging (S, T, n_bus).
 
-    Returns (p_kw, per-station EV power {id: (S, T)}, EV records per scenario).
+    Returns (p_kw, per-station EV power {id: (S, T)}, EV records per scenario: dicts as
+    :attr:`~evdispatch.controller.dayahead.plan.DispatchPlan.ev`, without the energy and
+    session fields).
     """
     S, T = scen.n_scenarios, len(scen.times)
     evcs = [lp.EvcsParams(e.id, 0, e.p_max_kw, len(e.plugs), e.max_active_plugs)
@@ -172,32 +174,36 @@ def uncontrolled_injections(cfg, net: Network, scen, windows) -> tuple[np.ndarra
     for s in range(S):
         key = id(windows[s])
         if key not in cache:
-            cache[key] = uncontrolled_ev_kw(windows[s], evcs, T, scen.dt_s)
-        pw, soc_dep = cache[key]
+            cache[key] = uncontrolled_ev_trajectories(windows[s], evcs, T, scen.dt_s)
+        p_ev, pw, soc_dep = cache[key]
         recs = []
         for i, e in enumerate(cfg.resources.evcs):
             p[s, :, net.resource_bus[e.id]] += pw[i]
             p_st[e.id][s] = pw[i]
         for j, w in enumerate(windows[s]):
             recs.append({"station": cfg.resources.evcs[w.station].id, "plug": w.plug,
-                         "k0": w.k0, "k1": w.k1, "soc_target": w.soc_target,
-                         "soc_departure": float(soc_dep[j]), "ev": j})
+                         "k0": w.k0, "k1": w.k1, "e_kwh": w.e_kwh, "soc_arrival": w.soc_arrival,
+                         "soc_target": w.soc_target, "soc_departure": float(soc_dep[j]),
+                         "ev": j, "p_kw": p_ev[j, w.k0:w.k1]})
         records.append(recs)
     return p, p_st, records
 
 
 def bess_only_plan(cfg, scen, meta: dict, net: Network | None = None, method: str = "auto",
-                   progress: ProgressFn | None = None) -> DispatchPlan:
-    """The ``bess`` case's plan: the LP over the batteries alone, EVs charging uncontrolled."""
+                   progress: ProgressFn | None = None, prestart_pool: bool | None = None
+                   ) -> DispatchPlan:
+    """The ``bess`` case's plan: the LP over the batteries alone, EVs charging uncontrolled
+    (``prestart_pool`` as in :func:`~evdispatch.controller.dayahead.plan.solve_dispatch`)."""
     net = net or build_network(cfg)
     p_unc, _p_st, _recs = uncontrolled_injections(cfg, net, scen, scenario_windows(cfg, scen))
     return solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, scen.weights, None, net=net,
-                          method=method, progress=progress, meta={**meta, "control": "bess"})
+                          method=method, progress=progress, meta={**meta, "control": "bess"},
+                          prestart_pool=prestart_pool)
 
 
-def _bess_only_worker(conn, cfg, scen, meta, method) -> None:
+def _bess_only_worker(conn, cfg, scen, meta, method, prestart_pool=None) -> None:
     try:
-        plan = bess_only_plan(cfg, scen, meta, method=method)
+        plan = bess_only_plan(cfg, scen, meta, method=method, prestart_pool=prestart_pool)
         plan.problem = None  # large, and only the benchmarks read it (of the main plan)
         conn.send(plan)
     except BaseException as exc:  # noqa: BLE001 - the caller recomputes to raise it itself
@@ -220,17 +226,20 @@ class BessOnlyCase:
     ended on exit). Should the worker fail, :meth:`result` gives None and :func:`evaluate`
     solves the case in this process, where the error is raised as usual. ``meta``: the
     plan's ``meta`` as :func:`~evdispatch.controller.dayahead.plan.make_plan` gives it
-    (:func:`~evdispatch.controller.dayahead.plan.plan_meta`).
+    (:func:`~evdispatch.controller.dayahead.plan.plan_meta`); ``prestart_pool`` as in
+    :func:`~evdispatch.controller.dayahead.plan.solve_dispatch`.
     """
 
-    def __init__(self, cfg, scen, meta: dict, method: str = "auto"):
+    def __init__(self, cfg, scen, meta: dict, method: str = "auto",
+                 prestart_pool: bool | None = None):
         from evdispatch.controller.dayahead.lp.scenario import worker_context
 
         ctx = worker_context()
         self._conn, child = ctx.Pipe(duplex=False)
         # not a daemon: it starts the LP's own worker processes
         self._proc = ctx.Process(target=_bess_only_worker,
-                                 args=(child, cfg, scen, meta, method), daemon=False)
+                                 args=(child, cfg, scen, meta, method, prestart_pool),
+                                 daemon=False)
         self._proc.start()
         child.close()
         self._done = False
@@ -283,7 +292,7 @@ def evaluate(cfg, scen, plan: DispatchPlan, net: Network | None = None, method: 
     dp0 = w @ lf.p_gcp_kw
     cases = {"no_control": CaseResult("no_control", dp0, lf.p_gcp_kw,
                                       tracking_metrics(lf.p_gcp_kw, dp0, dt_s), ev_unc,
-                                      extra={"p_evcs_kw": p_st})}
+                                      extra={"p_evcs_kw": p_st, "ev": recs_unc})}
 
     timings = {"no_control": time.perf_counter() - t0}
     t0 = time.perf_counter()
