@@ -619,14 +619,21 @@ class Mpc:
         for st, js in self._station_plugs:
             live = [j for j in js if plug_in[j] is not None and u_hi[j, 0] > 0]
             props = {self.plugs[j][1].id: max(float(x[self.i_u[j, 0]]), 0.0) for j in live}
-            lim = station_limits(props, *self._station_bounds[st.id])[0]
+            lim = station_limits(props, *self._bounds(st, live, u_hi))[0]
             for j in live:
                 u0, v = props[self.plugs[j][1].id], lim[self.plugs[j][1].id]
                 if v <= 0.0 and u0 > 1e-6:
                     out[j] = False
-                elif v > 0.0 and u0 < min(self._p_min_kw[j], u_hi[j, 0]) - 1e-6:
+                elif v > 0.0 and u0 < self._p_min_kw[j] - 1e-6:
                     out[j] = True
         return out
+
+    def _bounds(self, st, js, u_hi):
+        """:func:`station_limits`' bounds of station ``st`` with its plugs ``js`` capped at
+        the first step's ``u_hi`` (an EV that takes less than its plug's minimum gets 0)."""
+        p_min, _, p_st, n_on = self._station_bounds[st.id]
+        p_max = {self.plugs[j][1].id: float(u_hi[j, 0]) for j in js}
+        return p_min, p_max, p_st, n_on
 
     def _time_grid(self, t: dt.datetime, plan) -> tuple[int, np.ndarray, np.ndarray]:
         """Current slot index, step lengths [s] and step starts [s after t]."""
@@ -880,7 +887,7 @@ class Mpc:
             lo2, hi2 = lo.copy(), hi.copy()
             for j, on in on_off.items():
                 if on:
-                    lo2[self.i_u[j, 0]] = min(self._p_min_kw[j], u_hi[j, 0])
+                    lo2[self.i_u[j, 0]] = self._p_min_kw[j]
                 else:
                     hi2[self.i_u[j, 0]] = 0.0
             sol2 = self._qp.solve(p_vals, q_lin, a_vals, lo2, hi2, True)
@@ -923,7 +930,7 @@ class Mpc:
             props = {self.plugs[j][1].id: float(np.clip(x[self.i_u[j, 0]], 0.0, u_hi[j, 0]))
                      for j in js if plug_in[j] is not None}
             if props:
-                limits[st.id] = station_limits(props, *self._station_bounds[st.id])[0]
+                limits[st.id] = station_limits(props, *self._bounds(st, js, u_hi))[0]
         e_ev = {}
         for j, key in enumerate(self.plug_keys):
             if plug_in[j] is not None:
