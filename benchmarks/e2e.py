@@ -289,7 +289,8 @@ def write_markdown(path, rows: list[dict], append: bool = False, command: str | 
                 [rows[0]["note"] + ".",
                  "end to end = from the GCP PMU frame's time tag (the newest in the cycle's "
                  "snapshot) until the BESS simulator receives the Modbus write of the cycle's "
-                 "set-point; all processes' clocks are the one wall clock of this process.",
+                 "set-point; both processes tell time by the host's clock (the simulators' "
+                 "real-time clock starts at the wall time and stamps the PMU frames).",
                  "the parts are measured on the same cycles; the peer is a BessSetpoint put on "
                  "the controller's zenoh peer until the simulator receives its write."],
                 append=append)
