@@ -7,12 +7,33 @@ import datetime as _dt
 import re
 
 
-def counts(text: str) -> tuple[int, int, int]:
-    """``N_EVxN_LOADxN_PV`` (e.g. ``5x5x3``) as three integers."""
-    m = re.fullmatch(r"\s*(\d+)\s*x\s*(\d+)\s*x\s*(\d+)\s*", text or "")
-    if not m:
-        raise argparse.ArgumentTypeError(f"expected N_EVxN_LOADxN_PV like 5x5x3, got {text!r}")
-    return int(m.group(1)), int(m.group(2)), int(m.group(3))
+def scenario_counts(text) -> tuple[int, int, int]:
+    """``--scenarios N_EVxN_LOADxN_PV`` as three integers >= 1 (a tuple is checked as it is).
+
+    Raises DataError naming the option, the value and what is expected.
+    """
+    from evdispatch.errors import DataError
+
+    if isinstance(text, str):
+        m = re.fullmatch(r"\s*(\d+)\s*x\s*(\d+)\s*x\s*(\d+)\s*", text)
+        got = text
+        parts = tuple(int(g) for g in m.groups()) if m else None
+    else:
+        got = "x".join(str(n) for n in text)
+        parts = tuple(text) if len(text) == 3 and all(isinstance(n, int) for n in text) else None
+    if parts is None or min(parts) < 1:
+        raise DataError(f"--scenarios: expected N_EVxN_LOADxN_PV, three whole numbers each at "
+                        f"least 1 (e.g. 5x5x3), got {got!r}")
+    return parts
+
+
+def take_dash_values(parser: argparse.ArgumentParser) -> None:
+    """Let ``parser`` read a value starting with "-" and a digit (``-1x5x3``) as a value.
+
+    argparse otherwise takes it for an unknown option ("expected one argument"), and the
+    command could not name the option and the bad value itself.
+    """
+    parser._negative_number_matcher = re.compile(r"^-\d")
 
 
 def date(text: str) -> _dt.date:

@@ -22,7 +22,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from evdispatch.controller.commands._options import counts, date
+from evdispatch.controller.commands._options import date, scenario_counts, take_dash_values
 from evdispatch.errors import DataError
 
 if TYPE_CHECKING:  # the numerical stack is imported when the command runs
@@ -41,7 +41,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--config", required=True, help="site configuration YAML")
     parser.add_argument("--date", required=True, type=date, help="local day YYYY-MM-DD")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--scenarios", type=counts, default=None,
+    parser.add_argument("--scenarios", default=None,
                         help="N_EVxN_LOADxN_PV, e.g. 5x5x3 (default: the config's dayahead)")
     parser.add_argument("--models", default=None, metavar="DIR",
                         help="fitted models folder (default: models/ beside the site YAML)")
@@ -55,6 +55,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="refit the load models without the target day (validation; "
                         "needs the data folder)")
     parser.add_argument("--seed", type=int, default=None, help="seed (default: from the date)")
+    take_dash_values(parser)
     parser.set_defaults(func=run)
     return parser
 
@@ -269,8 +270,9 @@ def run(args) -> int:
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.paths import data_dir as _default_data_dir
 
+    counts = scenario_counts(args.scenarios) if args.scenarios is not None else None
     cfg = load_config(args.config)
-    n_ev, n_load, n_pv = args.scenarios or (None, None, None)
+    n_ev, n_load, n_pv = counts or (None, None, None)
     data = Path(args.data) if args.data else _default_data_dir()
     have_data = data.is_dir()
     if args.loo and not have_data:

@@ -29,12 +29,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import time
 from pathlib import Path
 
-from evdispatch.controller.commands._options import date
+from evdispatch.controller.commands._options import date, scenario_counts, take_dash_values
 from evdispatch.errors import DataError, SolverError
 
 #: ``--method`` values (as :data:`evdispatch.controller.dayahead.lp.METHODS`, which needs numpy)
@@ -91,28 +90,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--no-figures", action="store_true", help="do not write PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress messages")
     parser.set_defaults(func=run)
-    # argparse takes a value starting with "-" and a digit other than a plain number
-    # ("-1x5x3") for an unknown option; read it as a value so check_inputs names it
-    parser._negative_number_matcher = re.compile(r"^-\d")
+    take_dash_values(parser)
     return parser
-
-
-def scenario_counts(text) -> tuple[int, int, int]:
-    """``--scenarios N_EVxN_LOADxN_PV`` as three integers >= 1 (a tuple is checked as it is).
-
-    Raises DataError naming the option, the value and what is expected.
-    """
-    if isinstance(text, str):
-        m = re.fullmatch(r"\s*(\d+)\s*x\s*(\d+)\s*x\s*(\d+)\s*", text)
-        got = text
-        parts = tuple(int(g) for g in m.groups()) if m else None
-    else:
-        got = "x".join(str(n) for n in text)
-        parts = tuple(text) if len(text) == 3 and all(isinstance(n, int) for n in text) else None
-    if parts is None or min(parts) < 1:
-        raise DataError(f"--scenarios: expected N_EVxN_LOADxN_PV, three whole numbers each at "
-                        f"least 1 (e.g. 5x5x3), got {got!r}")
-    return parts
 
 
 class _Progress:

@@ -38,6 +38,15 @@ def test_scenario_counts_that_are_not_three_whole_numbers_from_one_are_refused(
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("counts", ["-1x5x3", "0", "5x5"])
+def test_forecast_refuses_the_same_scenario_counts(counts, tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["forecast", "--config", str(ELL), "--date", "2016-06-16", "--out", str(out),
+                 "--scenarios", counts]) == 2
+    _one_line_error(capsys, "--scenarios", repr(counts), "N_EVxN_LOADxN_PV", "at least 1")
+    assert not out.exists()
+
+
 def test_negative_seed_is_refused(tmp_path, capsys):
     assert _plan("--seed", "-5", "--out", str(tmp_path / "o")) == 2
     _one_line_error(capsys, "--seed", "-5")
