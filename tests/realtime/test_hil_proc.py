@@ -1,8 +1,10 @@
 """``evdispatch hil --speed 60``: the twin, eight drivers and the daemon as separate processes
-on one shared clock, over 20 simulated minutes (09:00-09:20 of 2016-06-16, an EV charging).
+on one shared clock, over 20 simulated minutes (12:50-13:10 of 2016-06-16, an EV charging at EVCS1).
 
-The reference is a scripted plan (no planner run): 0 kW then -20 kW, which the batteries can
-follow. The checks are physical and of the contract between the processes, not of tracking
+The reference is a scripted plan (no planner run): 30 kW then 10 kW of import, which the
+batteries can follow. The window holds an EV that must charge (26 kWh in 18 min at the DC
+station); at the AC station the replayed EVs need little over hours, and an EV whose fair
+share is below half its plug's IEC 61851 minimum is left off for later. The checks are physical and of the contract between the processes, not of tracking
 quality (that depends on machine load at 60x): the plant's GCP power is the sum of its
 injections and losses; each battery's SoC integrates its power and stays in its window; no
 EV draws more than its limit in force; every limit reached the charger with the validity the
@@ -24,7 +26,7 @@ from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import PlanMessage
 
 DAY = dt.date(2016, 6, 16)
-T0 = dt.datetime(2016, 6, 16, 9, 0, tzinfo=dt.timezone(dt.timedelta(hours=2)))
+T0 = dt.datetime(2016, 6, 16, 12, 50, tzinfo=dt.timezone(dt.timedelta(hours=2)))
 MINUTES = 20
 SPEED = 60.0
 
@@ -41,7 +43,7 @@ def run(tmp_path_factory, data_dir):
     t1 = t0 + dt.timedelta(minutes=MINUTES)
     n = MINUTES // 5
     plan = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0,
-                       p_dp_kw=[0.0] * (n // 2) + [-20.0] * (n - n // 2))
+                       p_dp_kw=[30.0] * (n // 2) + [10.0] * (n - n // 2))
     trace = run_case_procs(cfg, "bess_evcs", plan, real, t0, t1, out / "bess_evcs",
                            speed=SPEED, startup_s=120.0)
     meta = {"site": cfg.site.id, "day": DAY.isoformat(), "timezone": str(cfg.tz),
