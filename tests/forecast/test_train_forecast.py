@@ -87,12 +87,16 @@ def test_forecast_command_realizations(data_dir, tmp_path):
     assert "realized" in loads.columns and loads["realized"].max() > 1.0
 
 
-def test_forecast_command_bad_arguments(tmp_path):
+def test_forecast_command_bad_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["forecast", "--config", str(ELL), "--date", "16.06.2016", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit):
-        main(["forecast", "--config", str(ELL), "--date", "2016-06-16", "--out", str(tmp_path),
-              "--scenarios", "5by5"])
+    capsys.readouterr()
+    # the scenario counts are checked by the command (one line naming them, exit 2)
+    assert main(["forecast", "--config", str(ELL), "--date", "2016-06-16", "--out",
+                 str(tmp_path / "o"), "--scenarios", "5by5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--scenarios" in err and "'5by5'" in err
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.slow
