@@ -25,7 +25,7 @@ from evdispatch.drivers.evcs_can import (
 )
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health
 from evdispatch.sim_devices.evcs import EvcsSimulator
-from tests.support.devices import ev_session, until
+from tests.support.devices import driver_process, ev_session, terminate, until
 
 CFG = load_config(CONFIG_DIR / "ell-sim.yaml")
 STATION = CFG.resource("EVCS1")  # CCS1, CCS2 of 150 kW, station 172.5 kW
@@ -216,9 +216,6 @@ def test_socketcand_in_process_and_charger_restart(bus_pair, free_port, arun):
 def test_driver_process_over_socketcand(free_port, tmp_path, arun):
     """``evdispatch driver EVCS1`` in its own process reaches the charger simulated here
     through the socketcand server (TCP) and this process's zenoh peer."""
-    import signal
-    import subprocess
-    import sys
 
     from evdispatch.bus import Bus
     from tests.support.devices import socketcand_site
@@ -238,10 +235,7 @@ def test_driver_process_over_socketcand(free_port, tmp_path, arun):
         meas: list[EvcsMeasurement] = []
         sub = bus.subscribe(keys.meas(prefix, "EVCS1"), lambda k, m: meas.append(m),
                             expected=EvcsMeasurement)
-        log = open(tmp_path / "driver.log", "w")  # noqa: SIM115 - closed in finally
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "evdispatch", "driver", "EVCS1", "--config",
-             str(cfg_file)], stdout=log, stderr=subprocess.STDOUT)
+        proc, log = driver_process("EVCS1", cfg_file, tmp_path / "driver.log")
         try:
             def charging():
                 good = [m for m in meas if m.valid]
@@ -262,12 +256,8 @@ def test_driver_process_over_socketcand(free_port, tmp_path, arun):
                                  and plug(m, "CCS2").p_kw == 33.3], 5, "limited power")
         finally:
             if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                code = await asyncio.to_thread(proc.wait, 15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                code = await asyncio.to_thread(proc.wait, 5)
+                await terminate(proc, 15.0)
+            code = proc.returncode
             log.close()
             sub.close()
             bus.close()

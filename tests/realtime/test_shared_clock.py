@@ -21,7 +21,7 @@ from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint
 from evdispatch.sim_devices.evcs import EvcsSimulator
-from tests.support.devices import socketcand_site, terminate
+from tests.support.devices import driver_process, socketcand_site, terminate
 
 START = dt.datetime(2016, 6, 16, 7, 0, tzinfo=dt.UTC)
 SPEED = 60.0
@@ -110,11 +110,9 @@ async def _drive(sim, clock, site, cfg_file, zenoh_port, prefix, tmp_path):
     meas: list[EvcsMeasurement] = []
     sub = bus.subscribe(keys.meas(prefix, "EVCS1"), lambda k, m: meas.append(m),
                         expected=EvcsMeasurement)
-    log = open(tmp_path / "driver.log", "w")  # noqa: SIM115 - closed in finally
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "evdispatch", "driver", "EVCS1", "--config", str(cfg_file),
-         "--connect", f"tcp/127.0.0.1:{zenoh_port}"], stdout=log, stderr=subprocess.STDOUT,
-        env={**os.environ, CLOCK_ENV: clock.spec()})
+    proc, log = driver_process("EVCS1", cfg_file, tmp_path / "driver.log", "--connect",
+                               f"tcp/127.0.0.1:{zenoh_port}",
+                               env={**os.environ, CLOCK_ENV: clock.spec()})
     try:
         await _until(lambda: any(m.valid for m in meas) or proc.poll() is not None, 30,
                      "measurements")

@@ -7,6 +7,7 @@ import contextlib
 import datetime as dt
 import signal
 import subprocess
+import sys
 
 
 async def terminate(proc: subprocess.Popen, timeout_s: float = 10.0):
@@ -22,6 +23,18 @@ async def terminate(proc: subprocess.Popen, timeout_s: float = 10.0):
         proc.kill()
         out, _ = proc.communicate()
     return out
+
+
+def driver_process(device_id: str, cfg_file, log_path, *extra: str,
+                   env: dict | None = None) -> tuple[subprocess.Popen, object]:
+    """``evdispatch driver DEVICE_ID --config CFG_FILE [EXTRA]`` as a child process writing
+    its output to ``log_path``; returns the process and the open log (close it after
+    :func:`terminate`)."""
+    log = open(log_path, "w")  # noqa: SIM115 - the caller closes it after the child ends
+    proc = subprocess.Popen([sys.executable, "-m", "evdispatch", "driver", device_id,
+                             "--config", str(cfg_file), *extra],
+                            stdout=log, stderr=subprocess.STDOUT, env=env)
+    return proc, log
 
 
 @contextlib.asynccontextmanager
