@@ -266,8 +266,8 @@ def _ev_soc_panel(ax, clock: _Clock, plan, ev, st: str, s: int) -> None:
     for name, _records, ls, lw in styles:
         ax.plot([], [], color=COLORS[name], ls=ls, lw=lw, label=LABELS[name])
     ax.plot([], [], ls="", marker="_", ms=9, mew=2, color="k", label="target SoC at departure")
-    ax.set_title(f"{st}: SoC of each EV ({n_ev} EV{'s' if n_ev != 1 else ''}), scenario {s}, "
-                 f"the most probable (weight {plan.weights[s]:.2f})", fontsize=10)
+    ax.set_title(f"{st}: SoC of each EV ({n_ev}), most probable scenario {s} "
+                 f"(p = {plan.weights[s]:.2f})", fontsize=10)
     ax.set_ylabel("EV SoC [%]")
     ax.set_ylim(0, 105)
     ax.grid(alpha=0.3)
