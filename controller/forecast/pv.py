@@ -188,12 +188,12 @@ def pv_ac_kw(
     ----------
     geometry : DataFrame
         Solar geometry of the instants (:func:`solar_geometry`).
-    ghi_wm2 : array (T,)
-        Global horizontal irradiance [W/m^2].
+    ghi_wm2 : array (T,) or (L, T)
+        Global horizontal irradiance [W/m^2]; several paths over the same instants at once.
     temp_air_c : array (T,) or float
         Air temperature [degC].
     plant : PvPlant
-    dni_wm2, dhi_wm2 : array (T,), optional
+    dni_wm2, dhi_wm2 : arrays shaped like ``ghi_wm2``, optional
         Direct normal and diffuse horizontal irradiance [W/m^2]; decomposed from GHI when
         not given.
     wind_speed_ms : float
@@ -203,7 +203,7 @@ def pv_ac_kw(
 
     Returns
     -------
-    p_ac_kw : array (T,)
+    p_ac_kw : array shaped like ``ghi_wm2``
         AC power delivered, >= 0 [kW] (generation; the caller applies the load sign).
     """
     ghi = np.clip(np.nan_to_num(np.asarray(ghi_wm2, dtype=float)), 0.0, None)
@@ -685,8 +685,8 @@ def forecast_pv(times: pd.DatetimeIndex, dt_s: float, plants: list[PvPlant], lat
     p = {}
     band = {}
     for plant in plants:
-        pa = np.array([pv_ac_kw(geo, g, t50, plant, dni_wm2=dn, dhi_wm2=dh)
-                       for g, dn, dh in zip(all_ghi, all_dni, all_dhi, strict=True)])
+        # every path in one call: the chain is elementwise, so this equals path by path
+        pa = pv_ac_kw(geo, all_ghi, t50, plant, dni_wm2=all_dni, dhi_wm2=all_dhi)
         # rearranged pointwise so that scenario i is the i-th lowest generation (at low sun
         # the GHI order and the PV order can differ, see above)
         p[plant.id] = np.sort(pa[: len(levels)], axis=0)
@@ -719,5 +719,7 @@ def realized_pv_kw(weather: pd.DataFrame, times: pd.DatetimeIndex, dt_s: float,
         return None
     mid = pd.DatetimeIndex(times) + pd.Timedelta(seconds=dt_s / 2.0)
     geo = solar_geometry(mid, latitude, longitude, altitude_m)
-    return {pl.id: pv_ac_kw(geo, g["ghi"].to_numpy(), g["temp_air"].to_numpy(), pl)
+    ghi = g["ghi"].to_numpy()
+    dni, dhi = decompose_ghi(ghi, geo)  # once for all plants: it does not depend on the plant
+    return {pl.id: pv_ac_kw(geo, ghi, g["temp_air"].to_numpy(), pl, dni_wm2=dni, dhi_wm2=dhi)
             for pl in plants}

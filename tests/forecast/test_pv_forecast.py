@@ -84,6 +84,20 @@ def test_chain_is_sensitive_to_orientation():
     assert np.max(np.abs(a - b)) > 0.05 * a.max()
 
 
+def test_chain_on_several_paths_at_once_equals_path_by_path():
+    """The forecast runs all its GHI paths through the chain in one call."""
+    times = _times("2016-06-26")
+    geo = pv.solar_geometry(times, LAT, LON, ALT)
+    rng = np.random.default_rng(3)
+    ghi = geo["ghi_clear"].to_numpy() * rng.uniform(0.1, 1.1, (6, len(times)))
+    temp = 10.0 + 15.0 * rng.random(len(times))
+    dni, dhi = pv.decompose_ghi(ghi, geo)
+    batch = pv.pv_ac_kw(geo, ghi, temp, ELL_PLANTS[0], dni_wm2=dni, dhi_wm2=dhi)
+    one_by_one = [pv.pv_ac_kw(geo, g, temp, ELL_PLANTS[0]) for g in ghi]
+    assert batch.shape == ghi.shape and batch.max() > 0.5 * ELL_PLANTS[0].kwp
+    np.testing.assert_array_equal(batch, one_by_one)
+
+
 def test_scenario_levels_and_weights():
     lv, w = pv.scenario_levels(3)
     np.testing.assert_allclose(lv, [0.05, 0.5, 0.95])

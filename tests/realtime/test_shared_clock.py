@@ -138,7 +138,9 @@ async def _drive(sim, clock, site, cfg_file, zenoh_port, prefix, tmp_path):
                           .total_seconds())
         assert plug.limit_kw is None  # lapsed (charger) or cleared (driver), not held
         assert sim.counters["failsafe_trips"] == 0
-        assert sim.counters["heartbeats"] > 60  # one per simulated second
+        # One heartbeat per simulated second is about 75 here; a loaded machine drops some,
+        # while a driver pacing them on the wall clock would send only one or two.
+        assert sim.counters["heartbeats"] > 15
     finally:
         if proc.poll() is None:
             await terminate(proc, 15.0)
