@@ -54,9 +54,9 @@ from evdispatch.messages import PlanMessage
 log = logging.getLogger(__name__)
 
 #: Wall seconds of delay a loaded machine may add to a message: at ``--speed N`` data count
-#: stale, and a converter's heartbeat watchdog trips, only after ``N`` times this many
-#: simulated seconds (or the configured time when longer).
-STALE_WALL_S = 0.5
+#: stale, and a converter's or charger's heartbeat watchdog trips, only after ``N`` times
+#: this many simulated seconds (or the configured time when longer).
+STALE_WALL_S = 1.5
 #: Wall seconds from the epoch's writing to the start of the clock, so that every child has
 #: read it before simulated time moves.
 EPOCH_LEAD_S = 0.2
@@ -196,18 +196,24 @@ def write_site(cfg, path: Path) -> Path:
 
 
 def speed_config(cfg, step_s: float, speed: float):
-    """:func:`loopback_config` for an accelerated run: data stale, and a converter's
-    heartbeat watchdog tripped, only after ``speed * STALE_WALL_S`` simulated seconds (at
-    least as :func:`loopback_config` sets them): at ``--speed 60`` the 5-s watchdog would be
-    83 ms of wall time, less than a loaded machine may stall a process."""
+    """:func:`loopback_config` for an accelerated run: data stale, and a converter's or
+    charger's heartbeat watchdog tripped, only after ``speed * STALE_WALL_S`` simulated
+    seconds (at least as :func:`loopback_config` sets them): at ``--speed 60`` the 5-s
+    watchdog would be 83 ms of wall time, and a charger's 30-s fail-safe 0.5 s, less than a
+    loaded machine may stall a process."""
     new = loopback_config(cfg, step_s)
     tolerance_s = speed * STALE_WALL_S
     stale = max(new.realtime.stale_after_s, tolerance_s)
     devices = [d.model_copy(update={"heartbeat_timeout_s": max(d.heartbeat_timeout_s,
                                                                tolerance_s)})
                if d.driver == "bess_modbus" else d for d in new.devices]
-    out = new.model_copy(update={"devices": devices, "realtime": new.realtime.model_copy(
-        update={"stale_after_s": stale})})
+    stations = [st.model_copy(update={"failsafe_timeout_s": max(st.failsafe_timeout_s,
+                                                                tolerance_s)})
+                for st in new.resources.evcs]
+    out = new.model_copy(update={
+        "devices": devices,
+        "resources": new.resources.model_copy(update={"evcs": stations}),
+        "realtime": new.realtime.model_copy(update={"stale_after_s": stale})})
     out._path = cfg.path
     return out
 

@@ -166,3 +166,19 @@ def test_lockstep_steps_longer_than_the_watchdog(tmp_path, data_dir):
     # The batteries moved the GCP toward -20 kW: enabled, not held at 0 by the watchdog.
     socs = [np.asarray(s) for s in trace.soc.values()]
     assert any(abs(s[-1] - s[0]) > 1e-4 for s in socs)
+
+
+def test_accelerated_site_gives_every_watchdog_the_wall_time_a_loaded_machine_needs(tmp_path):
+    """At 60x a charger's 30-s fail-safe is half a wall second: the site the children read
+    stretches it, the converters' heartbeat time-outs and the staleness alike."""
+    from evdispatch.controller.commands._hil_proc import STALE_WALL_S, speed_config, write_site
+
+    cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
+    site = load_config(write_site(speed_config(cfg, 5.0, SPEED), tmp_path / "site.yaml"))
+    wall_s = SPEED * STALE_WALL_S
+    assert wall_s >= 60.0  # at least a wall second at 60x
+    assert [st.failsafe_timeout_s for st in site.resources.evcs] == [wall_s] * 2
+    assert {d.heartbeat_timeout_s for d in site.devices if d.driver == "bess_modbus"} == {wall_s}
+    assert site.realtime.stale_after_s == wall_s
+    # the real site keeps its own times
+    assert [st.failsafe_timeout_s for st in cfg.resources.evcs] == [30.0] * 2
