@@ -15,6 +15,10 @@ from evdispatch.errors import DataError
 ELL = str(CONFIG_DIR / "ell.yaml")
 PASSING = ("arrival_h", "departure_h", "stay_h", "e_need_kwh")
 
+# Ten model fits on the real histories in one fixture: several minutes on a busy 2-core
+# machine, beyond the suite's default time-out.
+pytestmark = pytest.mark.timeout(1200)
+
 
 def test_bad_input_exits_2(capsys, data_dir):
     assert main(["validate-forecast", "--config", ELL, "--station", "NOPE",
