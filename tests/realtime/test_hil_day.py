@@ -22,7 +22,8 @@ DAY = dt.date(2016, 6, 16)
 CYCLES = 24 * 3600 // 30
 
 #: The day's budget on a loaded 2-core machine; the suite's per-test timeout is for tests.
-pytestmark = [pytest.mark.day, pytest.mark.timeout(3600)]
+# also slow: `-m "not slow"` replaces the default `-m "not day"` and must still leave it out
+pytestmark = [pytest.mark.day, pytest.mark.slow, pytest.mark.timeout(3600)]
 
 
 @pytest.fixture(scope="module")
