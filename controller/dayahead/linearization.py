@@ -137,16 +137,27 @@ def check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
     lf = _loadflow(net, p_tot, q_tot, lf_prev.v if lf_prev is not None else None,
                    "the LP solution (true load flow)")
     timings["loadflow"] += time.perf_counter() - t0
+    return lf, mismatch(lay, g, inj, lf), (p_tot, q_tot)
+
+
+def mismatch(lay: Layout, g: lp.GridModel, inj: np.ndarray, lf, scenarios=None) -> dict:
+    """The largest |true - LOPF| of the limited bus voltages ``v_pu``, of each branch current
+    ``i_a`` [A] (per branch), of the GCP active power ``p_kw`` and apparent power ``s_kva``
+    for the controllable injections ``inj`` (S, T, n_c, 2) of :func:`_injections`, the load
+    flow ``lf`` at them and the model ``g`` (all of the same S scenarios);
+    ``scenarios``: the indices of ``g``'s and ``inj``'s scenarios in ``lf`` (None: all)."""
+    pick = slice(None) if scenarios is None else scenarios
+    v, i_a = lf.v_pu[pick], lf.i_a[pick]
+    p0, q0 = lf.p_gcp_kw[pick], lf.q_gcp_kvar[pick]
     P, Q = inj[..., 0], inj[..., 1]
     v_lopf = _affine(g.v_c, g.dv_dp, g.dv_dq, P, Q)
     p0_lopf = _affine(g.p0_c, g.dp0_dp, g.dp0_dq, P, Q)
     q0_lopf = _affine(g.q0_c, g.dq0_dp, g.dq0_dq, P, Q)
     i_lopf = _affine(g.i_c, g.di_dp, g.di_dq, P, Q)
-    mm = {
-        "v_pu": float(np.max(np.abs(lf.v_pu[..., lay.v_rows] - v_lopf))) if lay.v_rows.size
+    return {
+        "v_pu": float(np.max(np.abs(v[..., lay.v_rows] - v_lopf))) if lay.v_rows.size
         else 0.0,
-        "i_a": np.abs(lf.i_a - i_lopf).reshape(-1, lf.i_a.shape[-1]).max(0),  # per branch
-        "p_kw": float(np.max(np.abs(lf.p_gcp_kw - p0_lopf))),
-        "s_kva": float(np.max(np.hypot(lf.p_gcp_kw - p0_lopf, lf.q_gcp_kvar - q0_lopf))),
+        "i_a": np.abs(i_a - i_lopf).reshape(-1, i_a.shape[-1]).max(0),  # per branch
+        "p_kw": float(np.max(np.abs(p0 - p0_lopf))),
+        "s_kva": float(np.max(np.hypot(p0 - p0_lopf, q0 - q0_lopf))),
     }
-    return lf, mm, (p_tot, q_tot)

@@ -61,16 +61,17 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
 
-from evdispatch.controller.dayahead import lp
+from evdispatch.controller.dayahead import linearization, lp
 from evdispatch.controller.dayahead.linearization import (
     check,
     grid_model,
     layout,
+    mismatch,
 )
 from evdispatch.controller.dayahead.result import DispatchPlan, assemble
 from evdispatch.controller.dayahead.sessions import (
@@ -98,6 +99,11 @@ SPECULATE_BELOW = 0.5
 #: model building competes with the interior point for the cores and the plan took as long
 #: or longer (``python -m benchmarks.dayahead --compare``).
 PRESTART_POOL = False
+#: Linearize the first LOPF iteration at the solution of a reduced scenario set
+#: (:func:`reduce_scenarios`) instead of solving it on every scenario.
+FIRST_SUBSET = False
+#: Scenarios of the reduced set of the first iteration (about; at least one per EV scenario).
+SUBSET_SCENARIOS = 15
 
 __all__ = ["DispatchPlan", "ev_windows", "make_plan", "plan_meta", "scenario_windows",
            "solve_dispatch", "uncontrolled_ev_kw", "uncontrolled_ev_trajectories"]
@@ -121,6 +127,7 @@ def solve_dispatch(
     progress: ProgressFn | None = None,
     meta: dict | None = None,
     prestart_pool: bool | None = None,
+    first_subset: bool | None = None,
 ) -> DispatchPlan:
     """Solve the grid-aware scenario LP with LOPF iterations (see the module docstring).
 
@@ -136,6 +143,7 @@ def solve_dispatch(
         :data:`PRESTART_POOL`); the plan is the same either way, only its wall time differs
     """
     prestart_pool = PRESTART_POOL if prestart_pool is None else bool(prestart_pool)
+    first_subset = FIRST_SUBSET if first_subset is None else bool(first_subset)
     say = progress or (lambda _msg: None)
     net = net or build_network(cfg)
     da = cfg.dayahead
@@ -159,6 +167,22 @@ def solve_dispatch(
     prev_x = None  # the previous solution's columns (None: the first operating point, idle)
     margins = None  # the grid limits' back-off, the LOPF error predicted for the next step
     predicted = np.inf  # the voltage mismatch that the square law predicts for this step
+    first = 1  # the first iteration on the whole scenario set
+    reduced = reduce_scenarios(weights, windows, p_unc_kw) if first_subset else None
+    if reduced is not None and da.lopf_max_iter > 1:
+        # iteration 1 on the reduced set gives the operating point of every scenario
+        (p_op, q_op), lf, first_sol, mm, row = _first_on_subset(
+            cfg, net, lay, reduced, dt_s, alphas, bess, evcs, windows, p_unc_kw, q_unc_kvar,
+            method, timings)
+        iterations.append(row)
+        if da.lopf_trust_frac is not None:
+            trust, margins, predicted = next_region(first_sol, None, mm, da.lopf_tol_pu,
+                                                    da.lopf_trust_frac)
+        prev_x = first_sol.x
+        say(f"LOPF iteration 1 on {reduced.idx.size} of {S} scenarios: objective "
+            f"{row['objective']:.4f}, max |v_lf - v_lopf| {row['v_mismatch_pu']:.2e} pu "
+            "(interior point)")
+        first = 2
 
     def certified(data, sol, pool=None):
         t0 = time.perf_counter()
@@ -168,7 +192,7 @@ def solve_dispatch(
 
     pools = contextlib.ExitStack()  # a pool started beside an interior point (if any)
     with pools:
-        for it in range(1, da.lopf_max_iter + 1):
+        for it in range(first, da.lopf_max_iter + 1):
             t0 = time.perf_counter()
             g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf,
                            margins=margins)
@@ -224,15 +248,8 @@ def solve_dispatch(
                 break
             p_op, q_op = op
             if da.lopf_trust_frac is not None:
-                radius = trust_radius(sol, prev_x, dv, da.lopf_tol_pu,
-                                      da.lopf_trust_frac / 2 ** (it - 1))
-                trust = lp.TrustRegion([x.copy() for x in sol.x], radius)
-                # the limits' back-off: the LOPF error that the same square law predicts for a
-                # step of at most that radius
-                step = max_step(sol, prev_x)
-                scale = min(1.0, (radius / step) ** 2) if step > 0 else 1.0
-                margins = {k: v * scale for k, v in mm.items()}
-                predicted = dv * scale
+                trust, margins, predicted = next_region(sol, prev_x, mm, da.lopf_tol_pu,
+                                                        da.lopf_trust_frac / 2 ** (it - 1))
             prev_x = sol.x
     if dv >= da.lopf_tol_pu and not stalled:
         log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
@@ -242,6 +259,92 @@ def solve_dispatch(
                      iterations, timings, meta or {})
     plan.problem = data
     return plan
+
+
+@dataclass(frozen=True)
+class ReducedSet:
+    """A reduced scenario set: ``idx`` (M,) the kept scenarios, ``rep`` (S,) the position in
+    ``idx`` of each scenario's representative, ``weights`` (M,) the summed probabilities of
+    the scenarios each one represents."""
+
+    idx: np.ndarray
+    rep: np.ndarray
+    weights: np.ndarray
+
+
+def reduce_scenarios(weights, windows, p_unc_kw, target: int = SUBSET_SCENARIOS
+                     ) -> ReducedSet | None:
+    """The scenario set reduced to about ``target`` representatives, or None when it is not
+    at least twice as large.
+
+    A representative stands for scenarios with the SAME EV windows (the same list object, as
+    :func:`scenario_windows` shares it per EV scenario), so its solution columns fit theirs;
+    within such a group the scenarios are ranked by their uncontrolled energy [kWh] and
+    split into equal runs, each represented by its most probable member.
+    """
+    w = np.asarray(weights, float)
+    S = w.size
+    if S < 2 * target:
+        return None
+    groups: dict[int, list[int]] = {}
+    for s in range(S):
+        groups.setdefault(0 if windows is None else id(windows[s]), []).append(s)
+    per = max(1, round(target / len(groups)))
+    energy = np.asarray(p_unc_kw, float).sum(axis=(1, 2))
+    idx, rep = [], np.empty(S, int)
+    for members in groups.values():
+        ranked = sorted(members, key=lambda s: energy[s])
+        for run in np.array_split(np.asarray(ranked), min(per, len(ranked))):
+            rep[run] = len(idx)
+            idx.append(int(run[np.argmax(w[run])]))
+    rw = np.bincount(rep, weights=w, minlength=len(idx))
+    return ReducedSet(np.asarray(idx), rep, rw / rw.sum())
+
+
+def _first_on_subset(cfg, net, lay, red: ReducedSet, dt_s, alphas, bess, evcs, windows,
+                     p_unc_kw, q_unc_kvar, method, timings):
+    """LOPF iteration 1 on the reduced set ``red``: its interior point at the idle operating
+    point, every scenario's injections taken from its representative, and the true load flow
+    of all scenarios there. Returns ((p, q) operating point, its load flow, the mapped
+    columns per scenario, the iteration's row)."""
+    S, T, _ = p_unc_kw.shape
+    idx = red.idx
+    pu, qu = p_unc_kw[idx], q_unc_kvar[idx]
+    t0 = time.perf_counter()
+    g = grid_model(cfg, net, lay, pu, qu, pu, qu)
+    timings["coefficients"] += time.perf_counter() - t0
+    data = lp.ProblemData(dt_s=dt_s, weights=red.weights, alphas=alphas, bess=bess, evcs=evcs,
+                          ev=[windows[s] for s in idx] if windows is not None
+                          else [[] for _ in idx], grid=g)
+    t0 = time.perf_counter()
+    sol = lp.solve(data, method=method, certify=False, ipm_tol=IPM_TOL_FIRST)
+    timings["lp_build"] += sol.stats.build_s
+    timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
+    x = [sol.x[r] for r in red.rep]
+    blocks = [sol.blocks[r] for r in red.rep]
+    mapped = lp.LpSolution(sol.p_disp_kw, x, blocks, sol.objective, sol.stats)
+    inj = linearization._injections(mapped, S, T, lay.ctrl.size)
+    op = linearization._operating_point(lay, inj, p_unc_kw, q_unc_kvar)
+    t0 = time.perf_counter()
+    lf = linearization._loadflow(net, *op, None, "the reduced set's solution (true load flow)")
+    timings["loadflow"] += time.perf_counter() - t0
+    mm = mismatch(lay, g, inj[idx], lf, idx)
+    return op, lf, mapped, mm, _iteration_row(1, data, sol, mm["v_pu"], mm["p_kw"])
+
+
+def next_region(sol: lp.LpSolution, prev_x, mm: dict, tol_pu: float, cap: float):
+    """(trust region, limit margins, predicted voltage mismatch) of the next LOPF iteration
+    after ``sol`` (a step from ``prev_x``, None = idle) with the mismatches ``mm``
+    (:func:`~evdispatch.controller.dayahead.linearization.mismatch`); ``cap``: the largest
+    radius [fraction of rating]."""
+    dv = mm["v_pu"]
+    radius = trust_radius(sol, prev_x, dv, tol_pu, cap)
+    # the limits' back-off: the LOPF error that the same square law predicts for a step of at
+    # most that radius
+    step = max_step(sol, prev_x)
+    scale = min(1.0, (radius / step) ** 2) if step > 0 else 1.0
+    return (lp.TrustRegion([x.copy() for x in sol.x], radius),
+            {k: v * scale for k, v in mm.items()}, dv * scale)
 
 
 def trust_radius(sol: lp.LpSolution, prev_x, mismatch_pu: float, tol_pu: float,
@@ -329,7 +432,8 @@ def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
     """One row of ``iterations.csv``; ``interior``: the interior point that ``sol``
     certifies (its iterations and time are the iteration's too)."""
     before = [] if interior is None else [interior.stats]
-    return {"iteration": it, "objective": sol.objective, "v_mismatch_pu": dv,
+    return {"iteration": it, "scenarios": data.n_scenarios, "objective": sol.objective,
+            "v_mismatch_pu": dv,
             "trust_frac": data.trust.frac if data.trust is not None else None,
             "p_gcp_mismatch_kw": dp, "lp_status": sol.stats.status,
             "lp_gap_rel": sol.stats.gap_rel, "lp_method": sol.stats.method,
@@ -367,16 +471,16 @@ def _stalled(iterations: list, window: int = 3) -> bool:
 # From the site config and a day
 # --------------------------------------------------------------------------------------------
 def make_plan(cfg, scen, net: Network | None = None, method: str = "auto",
-              progress: ProgressFn | None = None, prestart_pool: bool | None = None
-              ) -> DispatchPlan:
+              progress: ProgressFn | None = None, prestart_pool: bool | None = None,
+              first_subset: bool | None = None) -> DispatchPlan:
     """The BESS + EVCS dispatch plan of a ScenarioSet (the paper's controlled case);
-    ``prestart_pool`` as in :func:`solve_dispatch`."""
+    ``prestart_pool`` and ``first_subset`` as in :func:`solve_dispatch`."""
     net = net or build_network(cfg)
     _check_axes(net, scen)
     windows = scenario_windows(cfg, scen)
     return solve_dispatch(cfg, scen.times, scen.p_kw, scen.q_kvar, scen.weights, windows,
                           net=net, method=method, progress=progress, meta=plan_meta(cfg, scen),
-                          prestart_pool=prestart_pool)
+                          prestart_pool=prestart_pool, first_subset=first_subset)
 
 
 def plan_meta(cfg, scen) -> dict:

@@ -19,6 +19,7 @@ from evdispatch.controller.dayahead.lp.block import Block, build_block
 from evdispatch.controller.dayahead.lp.data import LAZY_FAMILIES, ProblemData
 from evdispatch.controller.dayahead.lp.interior import (
     clip_multipliers,
+    dual_bound,
     ipm,
     plan_and_multipliers,
     plan_box,
@@ -34,21 +35,33 @@ log = logging.getLogger(__name__)
 N_WORKERS = 2
 
 
-def _certificate(data, pool, p, mu, p_lo, p_hi) -> tuple[float, float]:
+def _certificate(data, pool, p, mu, p_lo, p_hi, lb_dual: float = -np.inf,
+                 tol_rel: float = 0.0) -> tuple[float, float]:
     """Exact bounds at plan ``p`` with multipliers ``mu`` (S, T): (upper, lower).
 
-    Upper: the scenario LPs with the plan fixed. Lower: the Lagrangian of the plan copies,
-    ``sum_s min (f_s + mu_s . p_s) + min_p (-sum_s mu_s) . p`` over the box [p_lo, p_hi].
+    Upper: the scenario LPs with the plan fixed. Lower: ``lb_dual`` (a bound already known,
+    e.g. :func:`~evdispatch.controller.dayahead.lp.interior.dual_bound` of the interior
+    point) when it closes the gap to ``tol_rel``; otherwise also the Lagrangian of the plan
+    copies, ``sum_s min (f_s + mu_s . p_s) + min_p (-sum_s mu_s) . p`` over the box
+    [p_lo, p_hi] (a second solve of every scenario LP), and the larger of the two.
     """
-    res = pool.certify(p, mu, p_lo, p_hi)
+    up = pool.upper(p)
+    _raise_if_not_optimal(data, pool, up)
+    ub = float(sum(r[2] for r in up))
+    if ub - lb_dual <= tol_rel * max(abs(ub), 1.0):
+        return ub, lb_dual
+    low = pool.lower(mu, p_lo, p_hi)
+    _raise_if_not_optimal(data, pool, low)
+    r_sum = mu.sum(0)
+    lb = float(sum(r[2] for r in low)) - float(np.sum(np.where(r_sum > 0, r_sum * p_hi,
+                                                               r_sum * p_lo)))
+    return ub, max(lb, lb_dual)
+
+
+def _raise_if_not_optimal(data, pool, res) -> None:
     bad = [r for r in res if not highs.optimal(r[1])]
     if bad:
         raise_scenario_infeasible(data, pool, bad[0][0], bad[0][1])
-    ub = float(sum(r[2] for r in res))
-    r_sum = mu.sum(0)
-    lb = float(sum(r[3] for r in res)) - float(np.sum(np.where(r_sum > 0, r_sum * p_hi,
-                                                               r_sum * p_lo)))
-    return ub, lb
 
 
 def solve_interior_certified(
@@ -62,6 +75,7 @@ def solve_interior_certified(
     progress=None,
     warm: tuple | None = None,
     warm_tol_rel: float | None = None,
+    warm_lb: float = -np.inf,
     blocks: list[Block] | None = None,
     pool: ScenarioPool | None = None,
 ) -> LpSolution:
@@ -77,7 +91,9 @@ def solve_interior_certified(
        ``L = sum_s min_{x_s, p_s} (f_s + mu_s . p_s) + min_p (-sum_s mu_s) . p`` over the
        box of :func:`~evdispatch.controller.dayahead.lp.interior.p_disp_bounds` (it contains
        an optimal plan), each scenario term solved exactly by HiGHS (warm, from step 2's
-       basis).
+       basis). These solves are skipped when the interior point's own dual bound
+       (:func:`~evdispatch.controller.dayahead.lp.interior.dual_bound`, weak duality on the
+       stacked LP, no solve) already closes the gap.
 
     Stop when ``(U - L) <= tol_rel * max(|U|, 1)``; otherwise the lazy rows violated by the
     interior point are added and the tolerance tightened (at most ``max_rounds`` rounds).
@@ -93,6 +109,9 @@ def solve_interior_certified(
         ``LpSolution.p_disp_kw`` and ``.duals``): they are certified first, and when their
         gap is within ``warm_tol_rel`` (default ``tol_rel``) no interior point is run (and
         the stacked LP is not built).
+    warm_lb : a lower bound of this LP already known with ``warm`` (e.g. the
+        :func:`~evdispatch.controller.dayahead.lp.interior.dual_bound` of the interior point
+        that gave it); -inf: none.
     blocks : the scenario blocks of ``data`` if already built (e.g. by the interior point
         that gave ``warm``).
     pool : a :class:`~evdispatch.controller.dayahead.lp.scenario.ScenarioPool` of ``data``
@@ -128,7 +147,8 @@ def solve_interior_certified(
             p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
             mu = clip_multipliers(data, warm[1])
             t_r = time.perf_counter()
-            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
+            wtol = tol_rel if warm_tol_rel is None else warm_tol_rel
+            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi, warm_lb, wtol)
             last_p = p
             stats.history.append((0, ub, lb, 0, 0.0, time.perf_counter() - t_r))
             best, best_mu, stats.lower_bound = (p.copy(), ub), mu, lb
@@ -151,7 +171,7 @@ def solve_interior_certified(
                 failed = status
                 break
             p, mu = plan_and_multipliers(data, lp, x, y, p_lo, p_hi)
-            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi)
+            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi, dual_bound(lp, y), tol_rel)
             last_p = p
             stats.history.append((rnd + 1, ub, lb, n_it, t_ipm, time.perf_counter() - t_r - t_ipm))
             if progress is not None:
@@ -168,7 +188,7 @@ def solve_interior_certified(
         got = None
         if best is not None:
             if not np.array_equal(best[0], last_p):  # the returned columns: the best plan's
-                pool.certify(best[0], np.zeros((S, T)), best[0], best[0])
+                pool.upper(best[0])
             got = pool.results()
     if got is None:
         # the interior point gave up (iteration limit, numerical trouble) before any plan was

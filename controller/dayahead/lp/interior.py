@@ -83,6 +83,30 @@ def ipm(lp: StackedLp, tol, settings=None):
     return status, np.asarray(res.x), y, int(res.info.iter)
 
 
+def dual_bound(lp: StackedLp, y: np.ndarray) -> float:
+    """A lower bound on the LP's optimum from ANY row duals ``y`` (HiGHS signs): the
+    Lagrangian dual function, exact arithmetic on the LP's own data, no solve.
+
+    ``min c.x`` over ``row_lo <= a x <= row_hi`` and the column box is at least
+    ``sum_i y_i (row_lo_i if y_i > 0 else row_hi_i) + sum_j min over the box of d_j x_j``
+    with the reduced costs ``d = c - a^T y`` (weak duality). A dual that prices an infinite
+    row bound is set to zero first; a reduced cost that prices an infinite column bound makes
+    the bound -inf. The stacked LP without some lazy rows is a relaxation of the full LP, so
+    its bound holds for the full LP too; with an interior point's duals the bound is within
+    about its tolerance of the optimum.
+    """
+    y = np.asarray(y, float).copy()
+    lo, hi = lp.row_lo, lp.row_hi
+    y[((y > 0) & ~np.isfinite(lo)) | ((y < 0) & ~np.isfinite(hi))] = 0.0
+    d = np.asarray(lp.c, float) - lp.a.T @ y
+    rows = np.where(y > 0, y * np.where(y > 0, lo, 0.0), y * np.where(y < 0, hi, 0.0))
+    up = d < 0  # the column goes to its upper bound
+    edge = np.where(up, lp.col_hi, lp.col_lo)
+    if not np.all(np.isfinite(edge[d != 0])):
+        return -np.inf
+    return float(rows.sum() + np.dot(d[d != 0], edge[d != 0]))
+
+
 def plan_and_multipliers(data, lp: StackedLp, x, y, p_lo, p_hi):
     """The plan of an interior point (inside its box) and the multipliers (S, T) of the plan
     copies.

@@ -95,17 +95,35 @@ def _certify_part(solvers, p_disp, mu, lo, hi):
     """Upper and Lagrangian lower pieces of the given scenario solvers (a first solve
     starts from the basis of the last scenario of the same structure)."""
     out = []
+    for k, (s, st_u, ub) in enumerate(_upper_part(solvers, p_disp)):
+        if not highs.optimal(st_u):
+            out.append((s, st_u, np.inf, -np.inf))
+            continue
+        st_l, lb = solvers[k].solve_priced(mu[k], lo, hi)
+        out.append((s, st_l, ub, lb))
+    return out
+
+
+def _upper_part(solvers, p_disp):
+    """[(s, status, upper piece)] of the given scenario solvers at the plan ``p_disp``."""
+    out = []
     bases = {}
-    for k, sv in enumerate(solvers):
+    for sv in solvers:
         sv.start_from(bases.get(sv.structure))
         st_u, ub, _g = sv.solve(p_disp)
         if sv.first_basis is not None:
             bases[sv.structure] = sv.first_basis
-        if not highs.optimal(st_u):
-            out.append((sv.s, st_u, np.inf, -np.inf))
-            continue
+        out.append((sv.s, st_u, ub if highs.optimal(st_u) else np.inf))
+    return out
+
+
+def _lower_part(solvers, mu, lo, hi):
+    """[(s, status, lower piece)] of the given scenario solvers priced with ``mu`` (warm from
+    their last solve)."""
+    out = []
+    for k, sv in enumerate(solvers):
         st_l, lb = sv.solve_priced(mu[k], lo, hi)
-        out.append((sv.s, st_l, ub, lb))
+        out.append((sv.s, st_l, lb))
     return out
 
 
@@ -120,6 +138,10 @@ def _worker(conn, data, scen, options, blocks):
             cmd, arg = msg
             if cmd == "certify":
                 conn.send(_certify_part(solvers, *arg))
+            elif cmd == "upper":
+                conn.send(_upper_part(solvers, *arg))
+            elif cmd == "lower":
+                conn.send(_lower_part(solvers, *arg))
             elif cmd == "x":
                 conn.send([(sv.x, sv.lazy_count, sv.n_solves, _peak_rss_mb()) for sv in solvers])
     except (EOFError, KeyboardInterrupt):
@@ -208,6 +230,28 @@ class ScenarioPool:
             return _certify_part(self.local, p_disp, mu, lo, hi)
         for c, part in zip(self.conns, self.parts, strict=True):
             c.send(("certify", (p_disp, mu[part], lo, hi)))
+        out = []
+        for c in self.conns:
+            out.extend(c.recv())
+        return out
+
+    def upper(self, p_disp):
+        """[(s, status, upper piece)] of every scenario at the plan ``p_disp``, in scenario
+        order (the scenario LPs with the plan fixed)."""
+        if self.local is not None:
+            return _upper_part(self.local, p_disp)
+        return self._gather("upper", lambda part: (p_disp,))
+
+    def lower(self, mu, lo, hi):
+        """[(s, status, lower piece)] of every scenario with its plan copy priced by ``mu``
+        (S, T) over [lo, hi], in scenario order."""
+        if self.local is not None:
+            return _lower_part(self.local, mu, lo, hi)
+        return self._gather("lower", lambda part: (mu[part], lo, hi))
+
+    def _gather(self, cmd, args_of):
+        for c, part in zip(self.conns, self.parts, strict=True):
+            c.send((cmd, args_of(part)))
         out = []
         for c in self.conns:
             out.extend(c.recv())

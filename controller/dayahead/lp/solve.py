@@ -10,7 +10,12 @@ import numpy as np
 
 from evdispatch.controller.dayahead.lp.certificate import solve_interior_certified
 from evdispatch.controller.dayahead.lp.data import GRID_FAMILIES, LAZY_FAMILIES, ProblemData
-from evdispatch.controller.dayahead.lp.interior import ipm, plan_and_multipliers, stacked_problem
+from evdispatch.controller.dayahead.lp.interior import (
+    dual_bound,
+    ipm,
+    plan_and_multipliers,
+    stacked_problem,
+)
 from evdispatch.controller.dayahead.lp.monolithic import raise_scenario_infeasible, solve_monolithic
 from evdispatch.controller.dayahead.lp.solution import LpSolution, SolveStats
 
@@ -37,7 +42,8 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
     interior point for an operating point whose active powers, SoC and grid rows are right.
     The columns satisfy the base rows and the grid rows within the interior point's
     tolerance ``ipm_tol``, not exactly. ``stats.status`` is "Interior", ``stats.gap_rel``
-    NaN; ``duals`` are the multipliers of the plan copies. ``blocks``: the scenario blocks of
+    NaN, ``stats.lower_bound`` the point's :func:`dual_bound` (it holds for the full LP too);
+    ``duals`` are the multipliers of the plan copies. ``blocks``: the scenario blocks of
     ``data`` if already built (e.g. for a :class:`ScenarioPool` started beside this solve).
     """
     T = data.n_slots
@@ -70,6 +76,7 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
         stats.lazy_rows = {f: stats.lazy_rows[f] + found[f] for f in LAZY_FAMILIES}
         lp.add_rows(new)
     p, mu = plan_and_multipliers(data, lp, x, y, p_lo, p_hi)
+    stats.lower_bound = dual_bound(lp, y)  # the certificate may need no exact lower bound
     x = x.copy()
     x[:T] = p
     stats.solve_s = time.perf_counter() - t1
@@ -107,5 +114,8 @@ def certify(data: ProblemData, sol: LpSolution, **kw) -> LpSolution:
     object, and rebuilt otherwise; so is a ``pool`` (``kw``) only for its own ``data``."""
     if sol.stats.status != "Interior":
         return sol
-    blocks = sol.blocks if sol.source is data else None  # built from this very data
-    return solve_interior_certified(data, warm=(sol.p_disp_kw, sol.duals), blocks=blocks, **kw)
+    mine = sol.source is data  # solved from this very data: its blocks and bound hold
+    return solve_interior_certified(
+        data, warm=(sol.p_disp_kw, sol.duals), blocks=sol.blocks if mine else None,
+        warm_lb=sol.stats.lower_bound if mine and np.isfinite(sol.stats.lower_bound)
+        else -np.inf, **kw)
