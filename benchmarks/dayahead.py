@@ -13,16 +13,20 @@ through cvxpy (the same model written independently in ``tests/support/dayahead_
 every row, HiGHS as solver), against our build + solve of that same LP, in the same run. The cvxpy solve gets a time limit
 (``--peer-limit-s``); when it is hit the ratio is reported as a lower bound (">").
 
-``--compare``: every run is repeated with the certificate's scenario workers started beside
-the interior point of the certified iteration (``prestart_pool=True``) instead of after it
-(the default), in alternating order, and the ratio of the median totals is printed; the
-objectives of both must be identical.
+``--variants current,before``: every size is run with each named variant of the method, in
+rotating order (so that none always runs on the warmer machine); the ratio of each one's
+median total to the first's and the relative objective difference are printed. Variants:
+``current`` (the defaults), ``before`` (the previous method: the certificate's lower bound
+always from the priced scenario LPs, ``dual_bound=False``), ``first-subset`` (the first LOPF
+iteration on a reduced scenario set), ``prestart`` (the certificate's workers started beside
+the interior point).
 
 Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
-[--repeat 3] [--no-evaluate] [--serial] [--compare] [--markdown FILE]`` (wall times on a shared 2-core machine vary
+[--repeat 3] [--no-evaluate] [--serial] [--variants current,before] [--markdown FILE]`` (wall times on a shared 2-core machine vary
 a lot between runs: ``--repeat`` gives the median; ``--markdown`` writes the table of medians
 for the docs).
-Targets: 125 scenarios x 288 slots under 60 s and 4 GB; >= 3x faster than cvxpy.
+Targets: 75 scenarios under 45 s and 125 under 30 s (with the evaluation), under 4 GB;
+>= 3x faster than cvxpy.
 """
 
 from __future__ import annotations
@@ -39,9 +43,18 @@ from dataclasses import replace
 
 import numpy as np
 
+#: The method variants of ``--variants``: the keyword options of ``make_plan`` and of the
+#: BESS-only case.
+VARIANTS = {
+    "current": {},
+    "before": {"dual_bound": False},
+    "first-subset": {"first_subset": True},
+    "prestart": {"prestart_pool": True},
+}
+
 
 def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bool = True,
-             beside_: bool = True, prestart: bool | None = None) -> dict:
+             beside_: bool = True, variant: str = "current") -> dict:
     from evdispatch.controller.config import load_config
     from evdispatch.controller.dayahead import lp
     from evdispatch.controller.dayahead.evaluate import BessOnlyCase, evaluate
@@ -51,6 +64,7 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
     from evdispatch.controller.paths import CONFIG_DIR
 
     n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
+    options = VARIANTS[variant]
     cfg = load_config(CONFIG_DIR / "ell.yaml")
     t0 = time.perf_counter()
     start_worker_server()  # as `evdispatch plan` does: the server starts during the forecast
@@ -61,22 +75,25 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
         # as `evdispatch plan` does: the BESS-only case is solved beside the plan (its wait
         # is the evaluation's time)
         beside = stack.enter_context(BessOnlyCase(cfg, scen, plan_meta(cfg, scen),
-                                                  prestart_pool=prestart)) if (
+                                                  **options)) if (
             evaluate_ and beside_) else None
         t1 = time.perf_counter()
-        plan = make_plan(cfg, scen, prestart_pool=prestart)
+        plan = make_plan(cfg, scen, **options)
         t_plan = time.perf_counter() - t1
         if evaluate_:
             t2 = time.perf_counter()
             ev = evaluate(cfg, scen, plan, bess_only=beside)
             t_ev = time.perf_counter() - t2
-    out = {"spec": spec, "method": "prestart" if prestart else "default",
+    out = {"spec": spec, "method": variant,
            "objective": plan.stats.get("objective"),
            "bess_objective": ev.cases["bess"].plan.stats.get("objective") if evaluate_ else None,
            "scenarios": scen.n_scenarios, "slots": len(scen.times),
            "forecast_s": t_fc, **{f"{k}_s": v for k, v in plan.timings_s.items()},
-           "plan_s": t_plan, "evaluation_s": t_ev, "total_s": t_fc + t_plan + t_ev,
+           "plan_s": t_plan,
+           # the plan's time outside its stages (scenario windows, the result's assembly)
+           "other_s": t_plan - sum(plan.timings_s.values()), "evaluation_s": t_ev, "total_s": t_fc + t_plan + t_ev,
            "lopf_iterations": len(plan.iterations),
+           "n_subsolves": plan.stats.get("n_subsolves"),
            "lp_method": plan.stats.get("method"), "lp_gap": plan.stats.get("gap_rel"),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
            # the largest scenario-LP worker of the last certified LP (NaN: no workers)
@@ -111,10 +128,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-evaluate", action="store_true", help="time the plan alone")
     ap.add_argument("--serial", action="store_true",
                     help="solve the evaluation's BESS-only case after the plan, not beside it")
-    ap.add_argument("--compare", action="store_true",
-                    help="also run with the certificate's workers started beside the interior "
-                         "point, in alternating order, and print the ratio of median totals")
-    ap.add_argument("--prestart", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--variants", default="current",
+                    help="comma-separated method variants to run each size with, in rotating "
+                         f"order ({', '.join(VARIANTS)}); ratios against the first")
     ap.add_argument("--markdown", default=None, metavar="FILE",
                     help="write the table of medians as Markdown to FILE")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
@@ -122,44 +138,48 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.repeat < 1:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or not variants:
+        ap.error(f"--variants: unknown {', '.join(unknown) or '(none given)'} (expected some "
+                 f"of {', '.join(VARIANTS)})")
     if args.one:
         print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s,
-                                  not args.no_evaluate, not args.serial,
-                                  True if args.prestart else None)))
+                                  not args.no_evaluate, not args.serial, variants[0])))
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
-    rows = []  # per size: the runs of the current method
-    beside = {}  # spec -> the runs with the workers started beside the IPM (--compare)
+    rows = []  # per size: the runs of the first variant
+    others = {}  # (spec, variant) -> the runs of the other variants
     for spec, k in ((sp, k) for sp in args.sizes.split(",") for k in range(args.repeat)):
-        # alternating order, so that neither method always runs on the warmer machine
-        order = ([False, True] if k % 2 == 0 else [True, False]) if args.compare else [False]
-        for prestart in order:
-            r = _run_one(args, spec, prestart, peer=spec in peers and k == 0 and not prestart)
+        # rotating order, so that no variant always runs on the warmer machine
+        order = variants[k % len(variants):] + variants[:k % len(variants)]
+        for variant in order:
+            first = variant == variants[0]
+            r = _run_one(args, spec, variant, peer=spec in peers and k == 0 and first)
             if r is None:
                 return 1
-            if prestart:
-                beside.setdefault(spec, []).append(r)
-            else:
+            if first:
                 if k == 0:
                     rows.append([])
                 rows[-1].append(r)
+            else:
+                others.setdefault((spec, variant), []).append(r)
             _print_run(r, args)
         if k == args.repeat - 1:
             tot = [x["total_s"] for x in rows[-1]]
             if k > 0:
                 print(f"{spec:>8} median of {len(tot)} runs: total {np.median(tot):.1f} s (min "
                       f"{min(tot):.1f}, max {max(tot):.1f})", flush=True)
-            if args.compare:
-                old = [x["total_s"] for x in beside[spec]]
-                same = all(x["objective"] == y["objective"] and x["bess_objective"]
-                           == y["bess_objective"] for x, y in zip(rows[-1], beside[spec],
-                                                                   strict=True))
-                print(f"{spec:>8} workers beside the interior point: median "
-                      f"{np.median(old):.1f} s vs {np.median(tot):.1f} s (default, after it): "
-                      f"ratio {np.median(tot) / np.median(old):.2f}x; objectives "
-                      f"{'identical' if same else 'DIFFER'}", flush=True)
+            for variant in variants[1:]:
+                runs = others[(spec, variant)]
+                old = [x["total_s"] for x in runs]
+                d_obj = max(abs(x["objective"] - y["objective"]) / abs(y["objective"])
+                            for x, y in zip(rows[-1], runs, strict=True))
+                print(f"{spec:>8} {variants[0]} vs {variant}: median {np.median(tot):.1f} s vs "
+                      f"{np.median(old):.1f} s: ratio {np.median(old) / np.median(tot):.2f}x "
+                      f"faster; objective difference {d_obj:.1e} rel", flush=True)
     if args.markdown:
-        write_markdown(args.markdown, rows, args, beside)
+        write_markdown(args.markdown, rows, args, others, variants)
     targets = {75: 45.0, 125: 30.0}
     for runs in rows:
         n = runs[0]["scenarios"]
@@ -179,13 +199,12 @@ def main(argv=None) -> int:
 N_WORKERS = 2
 
 
-def _run_one(args, spec: str, prestart: bool, peer: bool) -> dict | None:
+def _run_one(args, spec: str, variant: str, peer: bool) -> dict | None:
     """One size in a fresh process; None (and the error printed) if it failed."""
     cmd = [sys.executable, "-m", "benchmarks.dayahead", "--one", spec, "--day", args.day,
-           "--peer-limit-s", str(args.peer_limit_s)]
+           "--peer-limit-s", str(args.peer_limit_s), "--variants", variant]
     cmd += ["--no-evaluate"] if args.no_evaluate else []
     cmd += ["--serial"] if args.serial else []
-    cmd += ["--prestart"] if prestart else []
     cmd += ["--peer"] if peer else []
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
@@ -199,9 +218,11 @@ def _print_run(r: dict, args) -> None:
     print(f"{spec:>8} ({r['scenarios']:3d} scen x {r['slots']} slots, {r['method']}): total "
           f"{r['total_s']:6.1f} s = forecast {r['forecast_s']:.1f} + coefficients "
           f"{r['coefficients_s']:.1f} + LP build {r['lp_build_s']:.1f} + LP solve "
-          f"{r['lp_solve_s']:.1f} + load flow {r['loadflow_s']:.1f} + evaluation "
+          f"{r['lp_solve_s']:.1f} + load flow {r['loadflow_s']:.1f} + other {r['other_s']:.1f} "
+          f"+ evaluation "
           f"{r['evaluation_s']:.1f}; LOPF iterations "
-          f"{r['lopf_iterations']}; LP {r['lp_method']}; objective {r['objective']:.6f}; "
+          f"{r['lopf_iterations']}; LP {r['lp_method']}, {r['n_subsolves']} scenario solves in "
+          f"its certificate; objective {r['objective']:.6f}; "
           f"peak RSS {r['peak_rss_mb']:.0f} MB (+ {N_WORKERS} workers of at most "
           f"{r['peak_rss_worker_mb']:.0f} MB)", flush=True)
     if "cvxpy_s" in r:
@@ -215,29 +236,38 @@ def _print_run(r: dict, args) -> None:
               flush=True)
 
 
-def write_markdown(path: str, rows: list, args, beside: dict | None = None) -> None:
-    """The medians of every size as a Markdown table (for docs/benchmarks.md); with
-    ``beside`` (--compare) a row with the workers started beside the IPM under each size's."""
-    import os
+def write_markdown(path: str, rows: list, args, others: dict | None = None,
+                   variants: list | None = None) -> None:
+    """The medians of every size as a Markdown table (for docs/benchmarks/dayahead.md): one
+    row per size and variant (``others``: (spec, variant) -> runs of the variants after the
+    first of ``variants``)."""
+    from benchmarks._markdown import write_table
 
+    variants = variants or ["current"]
     keys = ("forecast_s", "coefficients_s", "lp_build_s", "lp_solve_s", "loadflow_s",
-            "evaluation_s", "total_s")
-    head = ("| scenarios | forecast s | coefficients s | LP build s | LP solve s | load flow s "
-            "| evaluation s | total s | LOPF iterations |")
-    lines = [f"Day {args.day}, ELL, {'plan only' if args.no_evaluate else 'plan and evaluation'}"
-             f", median of {args.repeat} fresh process(es) per size, {os.cpu_count()} cores "
-             "(`python -m benchmarks.dayahead`).", "", head, "|" + "---|" * 9]
+            "other_s", "evaluation_s", "total_s")
+    head = ["scenarios", "method", "forecast s", "coefficients s", "LP build s", "LP solve s",
+            "load flow s", "other s", "evaluation s", "total s", "LOPF iterations",
+            "objective"]
+    body = []
     for runs in rows:
-        named = [(runs, "")]
-        if beside:
-            named.append((beside[runs[0]["spec"]], " (workers beside the IPM)"))
-        for these, label in named:
+        spec = runs[0]["spec"]
+        for variant in variants:
+            these = runs if variant == variants[0] else (others or {})[(spec, variant)]
             med = {k: float(np.median([x[k] for x in these])) for k in keys}
             it = int(np.median([x["lopf_iterations"] for x in these]))
-            lines.append(f"| {these[0]['spec']} = {these[0]['scenarios']}{label} | "
-                         + " | ".join(f"{med[k]:.1f}" for k in keys) + f" | {it} |")
-    with open(path, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+            body.append([f"{spec} = {these[0]['scenarios']}", variant,
+                         *(f"{med[k]:.1f}" for k in keys), str(it),
+                         f"{these[0]['objective']:.4f}"])
+    command = ("python -m benchmarks.dayahead --sizes " + args.sizes + f" --day {args.day}"
+               f" --repeat {args.repeat} --variants {args.variants}"
+               + (" --no-evaluate" if args.no_evaluate else "")
+               + (" --serial" if args.serial else ""))
+    write_table(path, f"The day-ahead plan on ELL, {args.day} "
+                f"({'plan only' if args.no_evaluate else 'plan and evaluation'})", command,
+                head, body, notes=[f"median of {args.repeat} fresh process(es) per size and "
+                                   "method, run in rotating order; the stages add up to the "
+                                   "total wall time"])
 
 
 if __name__ == "__main__":

@@ -190,20 +190,20 @@ def uncontrolled_injections(cfg, net: Network, scen, windows) -> tuple[np.ndarra
 
 
 def bess_only_plan(cfg, scen, meta: dict, net: Network | None = None, method: str = "auto",
-                   progress: ProgressFn | None = None, prestart_pool: bool | None = None
-                   ) -> DispatchPlan:
+                   progress: ProgressFn | None = None, **options) -> DispatchPlan:
     """The ``bess`` case's plan: the LP over the batteries alone, EVs charging uncontrolled
-    (``prestart_pool`` as in :func:`~evdispatch.controller.dayahead.plan.solve_dispatch`)."""
+    (``options``: ``prestart_pool``, ``first_subset``, ``dual_bound`` as in
+    :func:`~evdispatch.controller.dayahead.plan.solve_dispatch`)."""
     net = net or build_network(cfg)
     p_unc, _p_st, _recs = uncontrolled_injections(cfg, net, scen, scenario_windows(cfg, scen))
     return solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, scen.weights, None, net=net,
                           method=method, progress=progress, meta={**meta, "control": "bess"},
-                          prestart_pool=prestart_pool)
+                          **options)
 
 
-def _bess_only_worker(conn, cfg, scen, meta, method, prestart_pool=None) -> None:
+def _bess_only_worker(conn, cfg, scen, meta, method, options) -> None:
     try:
-        plan = bess_only_plan(cfg, scen, meta, method=method, prestart_pool=prestart_pool)
+        plan = bess_only_plan(cfg, scen, meta, method=method, **options)
         plan.problem = None  # large, and only the benchmarks read it (of the main plan)
         conn.send(plan)
     except BaseException as exc:  # noqa: BLE001 - the caller recomputes to raise it itself
@@ -226,19 +226,18 @@ class BessOnlyCase:
     ended on exit). Should the worker fail, :meth:`result` gives None and :func:`evaluate`
     solves the case in this process, where the error is raised as usual. ``meta``: the
     plan's ``meta`` as :func:`~evdispatch.controller.dayahead.plan.make_plan` gives it
-    (:func:`~evdispatch.controller.dayahead.plan.plan_meta`); ``prestart_pool`` as in
-    :func:`~evdispatch.controller.dayahead.plan.solve_dispatch`.
+    (:func:`~evdispatch.controller.dayahead.plan.plan_meta`); ``options`` as in
+    :func:`bess_only_plan`.
     """
 
-    def __init__(self, cfg, scen, meta: dict, method: str = "auto",
-                 prestart_pool: bool | None = None):
+    def __init__(self, cfg, scen, meta: dict, method: str = "auto", **options):
         from evdispatch.controller.dayahead.lp.scenario import worker_context
 
         ctx = worker_context()
         self._conn, child = ctx.Pipe(duplex=False)
         # not a daemon: it starts the LP's own worker processes
         self._proc = ctx.Process(target=_bess_only_worker,
-                                 args=(child, cfg, scen, meta, method, prestart_pool),
+                                 args=(child, cfg, scen, meta, method, options),
                                  daemon=False)
         self._proc.start()
         child.close()

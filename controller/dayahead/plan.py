@@ -128,6 +128,7 @@ def solve_dispatch(
     meta: dict | None = None,
     prestart_pool: bool | None = None,
     first_subset: bool | None = None,
+    dual_bound: bool | None = None,
 ) -> DispatchPlan:
     """Solve the grid-aware scenario LP with LOPF iterations (see the module docstring).
 
@@ -141,6 +142,11 @@ def solve_dispatch(
     windows : per scenario the controllable EV windows; None = EVs are not controlled
     prestart_pool : start the certificate's workers beside the interior point (None =
         :data:`PRESTART_POOL`); the plan is the same either way, only its wall time differs
+    first_subset : solve the first LOPF iteration on a reduced scenario set
+        (:func:`reduce_scenarios`; None = :data:`FIRST_SUBSET`); the plan passes the same
+        convergence test, but its trust regions differ, and so may its objective
+    dual_bound : certify with the interior point's dual bound where it closes the gap
+        (None = :data:`lp.DUAL_BOUND`); the plan is the same either way
     """
     prestart_pool = PRESTART_POOL if prestart_pool is None else bool(prestart_pool)
     first_subset = FIRST_SUBSET if first_subset is None else bool(first_subset)
@@ -186,7 +192,8 @@ def solve_dispatch(
 
     def certified(data, sol, pool=None):
         t0 = time.perf_counter()
-        data, sol = certify_in_trust_region(data, sol, method, pool=pool)
+        data, sol = certify_in_trust_region(data, sol, method, pool=pool,
+                                            use_dual_bound=dual_bound)
         timings["lp_solve"] += time.perf_counter() - t0
         return data, sol
 
@@ -442,14 +449,17 @@ def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
 
 
 def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: str = "auto",
-                            pool: lp.ScenarioPool | None = None):
+                            pool: lp.ScenarioPool | None = None,
+                            use_dual_bound: bool | None = None):
     """Certify an interior-point solution (:func:`evdispatch.controller.dayahead.lp.certify`); if
     the full LP (with the converter polygons that the interior point left out) is infeasible
     inside the trust region, solve it certified without the box. Returns (data, solution).
-    ``pool``: the scenario workers of ``data`` already started (:func:`_prestarted_pool`)."""
+    ``pool``: the scenario workers of ``data`` already started (:func:`_prestarted_pool`);
+    ``use_dual_bound`` as in :func:`lp.solve_interior_certified`."""
     more = {} if pool is None else {"pool": pool}
-    return _without_box_if_infeasible(data, lambda d: lp.certify(d, sol, **more),
-                                      lambda d: lp.solve(d, method=method),
+    return _without_box_if_infeasible(
+        data, lambda d: lp.certify(d, sol, use_dual_bound=use_dual_bound, **more),
+        lambda d: lp.solve(d, method=method, use_dual_bound=use_dual_bound),
                                       " once the converter polygons are in")
 
 
@@ -472,15 +482,17 @@ def _stalled(iterations: list, window: int = 3) -> bool:
 # --------------------------------------------------------------------------------------------
 def make_plan(cfg, scen, net: Network | None = None, method: str = "auto",
               progress: ProgressFn | None = None, prestart_pool: bool | None = None,
-              first_subset: bool | None = None) -> DispatchPlan:
+              first_subset: bool | None = None, dual_bound: bool | None = None
+              ) -> DispatchPlan:
     """The BESS + EVCS dispatch plan of a ScenarioSet (the paper's controlled case);
-    ``prestart_pool`` and ``first_subset`` as in :func:`solve_dispatch`."""
+    ``prestart_pool``, ``first_subset`` and ``dual_bound`` as in :func:`solve_dispatch`."""
     net = net or build_network(cfg)
     _check_axes(net, scen)
     windows = scenario_windows(cfg, scen)
     return solve_dispatch(cfg, scen.times, scen.p_kw, scen.q_kvar, scen.weights, windows,
                           net=net, method=method, progress=progress, meta=plan_meta(cfg, scen),
-                          prestart_pool=prestart_pool, first_subset=first_subset)
+                          prestart_pool=prestart_pool, first_subset=first_subset,
+                          dual_bound=dual_bound)
 
 
 def plan_meta(cfg, scen) -> dict:

@@ -27,7 +27,11 @@ from evdispatch.controller.dayahead.lp.block import (
     gcp_vertex_faces,
     q_max_in_polygon,
 )
-from evdispatch.controller.dayahead.lp.certificate import N_WORKERS, solve_interior_certified
+from evdispatch.controller.dayahead.lp.certificate import (
+    DUAL_BOUND,
+    N_WORKERS,
+    solve_interior_certified,
+)
 from evdispatch.controller.dayahead.lp.data import (
     FEAS_TOL,
     GRID_FAMILIES,
@@ -55,7 +59,7 @@ from evdispatch.controller.dayahead.lp.solve import (
 from evdispatch.controller.dayahead.lp.stacked import StackedLp
 
 __all__ = [
-    "AUTO_INTERIOR_FROM", "FEAS_TOL", "GRID_FAMILIES", "HISTORY_FIELDS", "LAZY_FAMILIES",
+    "AUTO_INTERIOR_FROM", "DUAL_BOUND", "FEAS_TOL", "GRID_FAMILIES", "HISTORY_FIELDS", "LAZY_FAMILIES",
     "METHODS", "N_WORKERS", "Alphas", "BessColumns", "BessParams", "Block", "ColumnLayout",
     "EvColumns", "EvWindow", "EvcsParams", "GridModel", "LpSolution", "ProblemData",
     "RowBatch", "ScenarioPool", "ScenarioSolver", "SolveStats", "StackedLp", "TrustRegion",

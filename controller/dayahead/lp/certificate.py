@@ -33,6 +33,9 @@ log = logging.getLogger(__name__)
 
 #: Worker processes of the scenario LPs (:func:`solve_interior_certified`'s default).
 N_WORKERS = 2
+#: Certify with the interior point's dual bound when it closes the gap (False: always the
+#: priced scenario LPs, the previous method; :func:`solve_interior_certified`'s default).
+DUAL_BOUND = True
 
 
 def _certificate(data, pool, p, mu, p_lo, p_hi, lb_dual: float = -np.inf,
@@ -78,6 +81,7 @@ def solve_interior_certified(
     warm_lb: float = -np.inf,
     blocks: list[Block] | None = None,
     pool: ScenarioPool | None = None,
+    use_dual_bound: bool | None = None,
 ) -> LpSolution:
     """Interior point on the whole LP, then an exact certificate from the scenario LPs.
 
@@ -117,6 +121,9 @@ def solve_interior_certified(
     pool : a :class:`~evdispatch.controller.dayahead.lp.scenario.ScenarioPool` of ``data``
         (and ``blocks``) already started, e.g. beside the interior point that gave ``warm``;
         the caller closes it. None: one is started here (``n_workers``) and closed.
+    use_dual_bound : take the interior point's dual bound (and ``warm_lb``) as the lower
+        bound when it closes the gap (None: :data:`DUAL_BOUND`); the plan is the same
+        either way.
 
     Returns
     -------
@@ -126,6 +133,9 @@ def solve_interior_certified(
     T = data.n_slots
     S = data.n_scenarios
     t0 = time.perf_counter()
+    use_dual_bound = DUAL_BOUND if use_dual_bound is None else bool(use_dual_bound)
+    if not use_dual_bound:
+        warm_lb = -np.inf
     if blocks is None:
         blocks = [build_block(data, s) for s in range(S)]
     p_lo, p_hi = plan_box(data, blocks)
@@ -171,7 +181,8 @@ def solve_interior_certified(
                 failed = status
                 break
             p, mu = plan_and_multipliers(data, lp, x, y, p_lo, p_hi)
-            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi, dual_bound(lp, y), tol_rel)
+            lb_dual = dual_bound(lp, y) if use_dual_bound else -np.inf
+            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi, lb_dual, tol_rel)
             last_p = p
             stats.history.append((rnd + 1, ub, lb, n_it, t_ipm, time.perf_counter() - t_r - t_ipm))
             if progress is not None:
