@@ -40,6 +40,12 @@ An iteration that will be certified at once can start the certificate's scenario
 their start and the building of the scenario models overlap the interior point
 (:data:`PRESTART_POOL`, off by default; the results are the same either way).
 
+The first iteration can be solved on a reduced scenario set instead (:data:`FIRST_SUBSET`,
+:func:`reduce_scenarios`): every scenario's operating point is its representative's solution,
+and the second iteration's trust region is centred there. The plan then passes the same
+convergence test, but its trust regions differ and so does its objective (it came out worse:
+the option is off).
+
 The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
 interior point on this LP is long, and the first iteration, linearized at the idle operating
 point, is rarely the last; from the second on, an interior point is likely to be certified,
@@ -97,7 +103,7 @@ SPECULATE_BELOW = 0.5
 #: will be certified at once (False: after it, as :func:`lp.certify` alone does). Off: on a
 #: loaded 2-core machine, with the BESS-only case solved beside the plan, the workers'
 #: model building competes with the interior point for the cores and the plan took as long
-#: or longer (``python -m benchmarks.dayahead --compare``).
+#: or longer (``python -m benchmarks.dayahead --variants current,prestart``).
 PRESTART_POOL = False
 #: Linearize the first LOPF iteration at the solution of a reduced scenario set
 #: (:func:`reduce_scenarios`) instead of solving it on every scenario.
@@ -279,16 +285,17 @@ class ReducedSet:
     weights: np.ndarray
 
 
-def reduce_scenarios(weights, windows, p_unc_kw, target: int = SUBSET_SCENARIOS
+def reduce_scenarios(weights, windows, p_unc_kw, target: int | None = None
                      ) -> ReducedSet | None:
-    """The scenario set reduced to about ``target`` representatives, or None when it is not
-    at least twice as large.
+    """The scenario set reduced to about ``target`` representatives (None:
+    :data:`SUBSET_SCENARIOS`), or None when it is not at least twice as large.
 
     A representative stands for scenarios with the SAME EV windows (the same list object, as
     :func:`scenario_windows` shares it per EV scenario), so its solution columns fit theirs;
     within such a group the scenarios are ranked by their uncontrolled energy [kWh] and
     split into equal runs, each represented by its most probable member.
     """
+    target = SUBSET_SCENARIOS if target is None else int(target)
     w = np.asarray(weights, float)
     S = w.size
     if S < 2 * target:
