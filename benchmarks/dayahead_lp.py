@@ -6,7 +6,9 @@ Run: ``python -m benchmarks.dayahead_lp [S ...]`` (default 25 75 125 250); the m
 solve is only run where it is affordable (S <= 25). ``--warm-start``: dual simplex iterations
 of a scenario LP started from the basis of a scenario of the same structure against a cold
 start (``ScenarioSolver.start_from``). ``--pool``: the cost of the worker pool's start
-method (forkserver) against fork.
+method (forkserver) against fork. ``--certificate [S]``: the certificate of one interior
+point with its lower bound from the point's own dual bound (the default) against the priced
+scenario LPs (the previous method, ``use_dual_bound=False``), alternated.
 """
 
 from __future__ import annotations
@@ -114,8 +116,45 @@ def pool_start(S: int = 15, T: int = 288, repeat: int = 5) -> None:
           f"(server start included) {first:.2f} s", flush=True)
 
 
+def certificate(S: int = 75, T: int = 288, repeat: int = 3) -> None:
+    """Wall time of ``certify`` of one interior point (tolerance 1e-4, as the plan's certified
+    iteration) with the dual bound and with the priced scenario LPs, alternated, median of
+    ``repeat`` each (the worker pool's start included in both)."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from evdispatch.controller.dayahead.lp import certify
+
+    alphas = Alphas.of(load_config(CONFIG_DIR / "ell.yaml").dayahead.weights)
+    data = synthetic_data(S=S, T=T, seed=0, alphas=alphas)
+    point = solve(data, method="interior", certify=False, ipm_tol=1e-4)
+    walls = {True: [], False: []}
+    out = {}
+    for k in range(repeat):
+        for dual in ((True, False) if k % 2 == 0 else (False, True)):
+            t0 = time.perf_counter()
+            # a fresh copy of the point's stats: certify reads, never writes them
+            sol = certify(data, replace(point, stats=replace(point.stats)),
+                          use_dual_bound=dual)
+            walls[dual].append(time.perf_counter() - t0)
+            out[dual] = sol
+    med = {k: float(np.median(v)) for k, v in walls.items()}
+    same = (out[True].objective == out[False].objective
+            and np.array_equal(out[True].p_disp_kw, out[False].p_disp_kw))
+    print(f"certificate of one interior point, S = {S}, T = {T}, median of {repeat}: dual "
+          f"bound {med[True]:.2f} s ({out[True].stats.n_subsolves} scenario solves, gap "
+          f"{out[True].stats.gap_rel:.1e}) vs priced scenario LPs {med[False]:.2f} s "
+          f"({out[False].stats.n_subsolves} solves, gap {out[False].stats.gap_rel:.1e}): "
+          f"ratio {med[False] / med[True]:.2f}x; plan and objective "
+          f"{'identical' if same else 'DIFFER'}", flush=True)
+
+
 if __name__ == "__main__":
-    if "--pool" in sys.argv[1:]:
+    if "--certificate" in sys.argv[1:]:
+        rest = [int(a) for a in sys.argv[1:] if a.isdigit()]
+        certificate(*rest[:1])
+    elif "--pool" in sys.argv[1:]:
         pool_start()
     elif "--warm-start" in sys.argv[1:]:
         warm_start()
