@@ -1,8 +1,10 @@
 """An exact certificate of an interior point's plan from the scenario LPs alone.
 
 The scenario LPs with the plan fixed sum to the objective of a feasible point (an upper
-bound); the Lagrangian of the plan copies, priced with the interior point's multipliers,
-gives a lower bound. :func:`solve_interior_certified` alternates interior points on the whole
+bound). The lower bound is the interior point's own dual bound
+(:func:`~evdispatch.controller.dayahead.lp.interior.dual_bound`, no solve) when that closes
+the gap, and otherwise the Lagrangian of the plan copies, priced with the interior point's
+multipliers (a second solve of every scenario LP). :func:`solve_interior_certified` alternates interior points on the whole
 stacked LP and certificates until the gap closes.
 """
 
