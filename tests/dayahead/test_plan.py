@@ -177,6 +177,7 @@ def test_trust_radius_follows_the_quadratic_error_model():
     assert trust_radius(sol, half, 4e-4, 1e-4, cap=1.0, target=1.0) == pytest.approx(step / 4)
 
 
+@pytest.mark.slow
 def test_decomposed_plan_certifies_only_its_last_iteration(cfg):
     """With the interior-point LP (4 scenarios) the intermediate LOPF iterations stop at the
     interior point and the last one is certified; the plan's stored GCP power is the true
@@ -214,6 +215,7 @@ def test_iteration_cap_certifies_the_last_iteration(tmp_path, caplog):
     assert "stopped at the cap (2)" in caplog.text
 
 
+@pytest.mark.slow
 def test_predicted_convergence_certifies_before_the_load_flow(cfg, monkeypatch):
     """From the second iteration, when the square law predicts convergence, the interior
     point is certified at once: one load flow per iteration (plus the idle operating
@@ -232,6 +234,7 @@ def test_predicted_convergence_certifies_before_the_load_flow(cfg, monkeypatch):
                                atol=1e-6)
 
 
+@pytest.mark.slow
 def test_workers_started_beside_the_interior_point_give_the_same_plan(cfg, monkeypatch):
     """The certified iteration starts its scenario workers before its interior point and the
     certificate uses them: the plan, its objective and its certificate are exactly those of
@@ -283,6 +286,7 @@ def test_plan_from_a_reduced_first_iteration_passes_the_same_check(cfg, monkeypa
                                atol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_certified_step_that_does_not_converge_is_the_next_operating_point(tmp_path,
                                                                              monkeypatch):
     """Every iteration from the second certified before its load flow, none converging (a
@@ -325,6 +329,7 @@ def test_voltage_limits_bind_and_hold_in_the_true_loadflow(tmp_path):
     assert free.v_max_pu.max() > 1.006 + tol or free.v_min_pu.min() < 0.995 - tol
 
 
+@pytest.mark.slow
 def test_gcp_limit_binds_and_holds_in_the_true_loadflow(tmp_path):
     """An 80 kVA GCP transformer: the plan's true GCP apparent power stays inside the circle
     in every scenario and slot (without the limit the same day draws more)."""
@@ -339,6 +344,7 @@ def test_gcp_limit_binds_and_holds_in_the_true_loadflow(tmp_path):
     assert np.hypot(free.p_gcp_kw, free.q_gcp_kvar).max() > 85.0
 
 
+@pytest.mark.slow
 def test_current_limit_binds_and_holds_in_the_true_loadflow(tmp_path):
     """A 150 A cable to the level-3 station: the plan's true current on it stays within its
     ampacity (without the limit the same day draws more)."""
@@ -431,6 +437,7 @@ def test_plan_length_on_dst_days(cfg, day, n):
 
 
 # ------------------------------------------------------------------------- CLI
+@pytest.mark.slow
 def test_plan_command_writes_outputs(tmp_path, capsys):
     out = tmp_path / "plan"
     rc = main(["plan", "--config", str(ELL), "--date", "2016-06-26", "--scenarios", "1x2x1",

@@ -17,6 +17,7 @@ import sys
 import time
 import uuid
 
+import pytest
 import yaml
 import zenoh
 
@@ -135,6 +136,7 @@ def test_daemon_with_auth_acts_only_on_authorized_commands(tmp_path, free_port, 
     assert result["p_end"] == 25.0  # the commander named in the site is obeyed
 
 
+@pytest.mark.slow
 def test_driver_process_with_auth_acts_only_on_the_controller(tmp_path, free_port, arun):
     cfg = write_site(tmp_path, free_port(), free_port())
     sim = BessSim(cfg.resource("BESS1"), cfg.device("BESS1"), SimClock(), autostep_s=0.05,

@@ -163,6 +163,7 @@ _settings = settings(max_examples=60, deadline=None,
 # --------------------------------------------------------------------------- round trips
 
 
+@pytest.mark.slow
 @_settings
 @given(config_frames())
 def test_config_frame_round_trip(cfg):

@@ -39,7 +39,10 @@ def test_bess_reboot_setpoint_reasserted_and_counted(arun, site, bus_pair, free_
         try:
             await rig.start()
             rig.send(10.0, valid_s=300.0)
-            await until(lambda: rig.sim.p_set_kw == 10.0, what="set-point written")
+            # in force at the driver too: a reboot before its write returns fails that write,
+            # which is then pending, not a set-point the device lost
+            await until(lambda: rig.sim.p_set_kw == 10.0 and rig.driver.active is not None,
+                        what="set-point written")
             await rig.sim.restart(down_s=0.3, reboot=True)
             assert rig.sim.p_set_kw == 0.0 and not rig.sim.enabled
             await until(lambda: rig.sim.p_set_kw == 10.0 and rig.sim.enabled, 5.0,

@@ -330,6 +330,7 @@ def test_assign_plugs_never_violates_constraints(data, n_plugs, max_active):
     n=st.integers(1, 6),
     seed=st.integers(0, 2**31),
 )
+@pytest.mark.slow
 def test_scenarios_never_violate_plug_or_station_constraints(
     model, n_plugs, max_active, plug_kw, station_kw, day, n, seed
 ):
