@@ -3,7 +3,9 @@
 The simulator is an asyncio TCP server (one stream, NUM_PMU = 1, IDCODE from the device
 config) that answers command frames -- turn data off/on, send CFG-1/CFG-2 (both answered with
 the CFG-2 layout), send header -- and, for every client that turned transmission on, streams
-``data_rate`` data frames per second of WALL-CLOCK time. Each frame carries the state set last
+``data_rate`` data frames per second of WALL-CLOCK time (with ``per_step`` on a manual,
+lock-step clock: one frame per clock advance and one at DATA_ON, since the state changes only
+when the plant steps and the frames in between would repeat it). Each frame carries the state set last
 by :meth:`PmuSimulator.set_state` (the plant calls it after each load flow): the bus voltage
 phasor ``V1`` [V, phase-to-neutral RMS, positive sequence] and optionally a current phasor
 ``I1`` [A], the frequency [Hz] and ROCOF [Hz/s]. Time tags (SOC/FRACSEC, TIME_BASE 1e6) come
@@ -56,6 +58,9 @@ class PmuSimulator:
         FORMAT of the stream (default: polar float32 phasors and frequency).
     host, port : optional
         Override the address of the device config (tests use free ports).
+    per_step : bool
+        Lock-step (needs a manual clock): one data frame per clock advance and one at
+        DATA_ON, instead of ``data_rate`` per wall second.
 
     Attributes
     ----------
@@ -90,7 +95,11 @@ class PmuSimulator:
         freq_float: bool = True,
         host: str | None = None,
         port: int | None = None,
+        per_step: bool = False,
     ):
+        if per_step and not clock.manual:
+            raise ValueError("PmuSimulator(per_step=True) needs a manual clock")
+        self.per_step = bool(per_step)
         self.device_id = device_cfg.id
         self.idcode = device_cfg.idcode
         self.bus_id = device_cfg.bus
@@ -310,6 +319,8 @@ class PmuSimulator:
             state["tx"] = False
         elif cmd == c.Command.DATA_ON:
             state["tx"] = True
+            if self.per_step:  # lock-step: the current state at once, not at the next step
+                self._send_data([writer])
         elif cmd in (c.Command.SEND_CFG2, c.Command.SEND_CFG1):
             ftype = c.FrameType.CFG2 if cmd == c.Command.SEND_CFG2 else c.FrameType.CFG1
             writer.write(self._config_bytes(ftype))
@@ -339,32 +350,39 @@ class PmuSimulator:
         period = 1.0 / self.data_rate
         next_t = loop.time()
         while True:
-            next_t += period
-            delay = next_t - loop.time()
-            if delay < -period:  # far behind (loop was busy): do not burst
-                next_t = loop.time()
-                delay = 0.0
-            await asyncio.sleep(max(0.0, delay))
+            if self.per_step:
+                # A manual clock wakes this sleep at its next advance: one frame per step.
+                await self.clock.sleep(period)
+            else:
+                next_t += period
+                delay = next_t - loop.time()
+                if delay < -period:  # far behind (loop was busy): do not burst
+                    next_t = loop.time()
+                    delay = 0.0
+                await asyncio.sleep(max(0.0, delay))
             targets = [w for w, s in self._clients.items() if s["tx"]]
-            if not targets:
+            if targets:
+                self._send_data(targets)
+
+    def _send_data(self, targets: list) -> None:
+        """Encode one data frame of the current state and write it to ``targets``."""
+        try:
+            frame = self.data_frame()
+        except c.EncodeError as exc:
+            if not self._encode_failing:
+                log.warning("PMU %s: cannot encode the state: %s", self.device_id, exc)
+            self._encode_failing = True
+            self.counters["encode_errors"] += 1
+            return
+        self._encode_failing = False
+        if self._faults:
+            frame = self._corrupt(frame, self._faults.popleft())
+            self.counters["faults_sent"] += 1
+        for w in targets:
+            if w.is_closing():
                 continue
-            try:
-                frame = self.data_frame()
-            except c.EncodeError as exc:
-                if not self._encode_failing:
-                    log.warning("PMU %s: cannot encode the state: %s", self.device_id, exc)
-                self._encode_failing = True
-                self.counters["encode_errors"] += 1
+            if w.transport.get_write_buffer_size() > 65536:  # slow client: drop frames
+                self.counters["dropped_slow"] += 1
                 continue
-            self._encode_failing = False
-            if self._faults:
-                frame = self._corrupt(frame, self._faults.popleft())
-                self.counters["faults_sent"] += 1
-            for w in targets:
-                if w.is_closing():
-                    continue
-                if w.transport.get_write_buffer_size() > 65536:  # slow client: drop frames
-                    self.counters["dropped_slow"] += 1
-                    continue
-                w.write(frame)
-            self.counters["frames_sent"] += 1
+            w.write(frame)
+        self.counters["frames_sent"] += 1

@@ -219,6 +219,10 @@ class SiteTwin:
         EV visits per station id (``EvSession``-like).
     step_s : float
         Plant step period [s, wall clock] when the clock runs by itself.
+    lockstep_tx_period_s : float
+        On a manual clock: the PMUs send one frame per clock advance (and at DATA_ON) and
+        the chargers their periodic status every this many wall seconds (besides the frames
+        after each step and accepted limit), since the plant state changes only at a step.
 
     Attributes
     ----------
@@ -236,7 +240,8 @@ class SiteTwin:
     """
 
     def __init__(self, cfg: SiteConfig, clock: SimClock, profiles: Profiles | None = None,
-                 sessions: Mapping[str, Sequence] | None = None, *, step_s: float = 0.1):
+                 sessions: Mapping[str, Sequence] | None = None, *, step_s: float = 0.1,
+                 lockstep_tx_period_s: float = 0.5):
         if not step_s > 0:
             raise ValueError(f"step_s must be > 0, got {step_s}")
         self.cfg = cfg
@@ -251,6 +256,7 @@ class SiteTwin:
         kv = {b.id: b.kv for b in cfg.grid.buses}
         slack = cfg.slack_bus.id
         cans: dict[tuple[str, int], SocketcandServer] = {}
+        evcs_tx = {"tx_period_s": float(lockstep_tx_period_s)} if clock.manual else {}
         for dev in cfg.devices:
             if dev.driver == "bess_modbus":
                 self.bess[dev.id] = BessSim(cfg.resource(dev.id), dev, clock,
@@ -264,7 +270,7 @@ class SiteTwin:
                     server = cans[key]
                 self.evcs[dev.id] = EvcsSimulator(cfg.resource(dev.id), dev, clock,
                                                   self.sessions.get(dev.id, ()), server=server,
-                                                  config_dir=config_dir)
+                                                  config_dir=config_dir, **evcs_tx)
             elif dev.driver == "evcs_ocpp16":
                 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
 
@@ -274,7 +280,8 @@ class SiteTwin:
             elif dev.driver == "pmu_c37118":
                 self.pmus[dev.id] = PmuSimulator(dev, clock, kv=kv[dev.bus],
                                                  f_nom_hz=cfg.grid.f_hz,
-                                                 current_name="I1" if dev.bus == slack else None)
+                                                 current_name="I1" if dev.bus == slack else None,
+                                                 per_step=clock.manual)
         self.servers = list(cans.values())
         self.plant = Plant(cfg, clock, profiles, devices={**self.bess, **self.evcs},
                            pmus=list(self.pmus.values()))

@@ -24,11 +24,15 @@ day, and the plan of D made with them before the run (as the evening before).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import dataclasses
 import datetime as dt
+import functools
 import json
 import logging
+import multiprocessing
+import os
 import shutil
 import socket
 import subprocess
@@ -451,6 +455,59 @@ async def _delivered(res, twin: SiteTwin, bess_marks, ev_marks, trace: CaseTrace
         trace.barrier_timeouts += 1
 
 
+#: The cases' relative cost in lock-step (the daemon's work): the costliest start first, so
+#: that two workers finish the three cases about together.
+_COST = {"bess_evcs": 2, "bess": 1, "no_control": 0}
+
+
+def _case_worker(cfg, case: str, plan: PlanMessage | None, real: Realization,
+                 t0: dt.datetime, t1: dt.datetime, db_path: Path, step_s: float,
+                 verbose: bool) -> CaseTrace:
+    """:func:`run_case` in a worker process (module level: a spawned process imports it)."""
+    progress = functools.partial(print, flush=True) if verbose else None
+    return asyncio.run(run_case(cfg, case, plan, real, t0, t1, db_path, step_s=step_s,
+                                progress=progress))
+
+
+def run_cases(cfg, cases, plan: PlanMessage | None, real: Realization, t0: dt.datetime,
+              t1: dt.datetime, out: Path, *, step_s: float = 5.0, workers: int | None = None,
+              progress=print) -> dict:
+    """Run ``cases`` in lock-step, each into ``out/<case>.db``; returns case -> trace.
+
+    The cases share nothing (each has its own clock, twin, ports, bus and store), so with
+    ``workers`` > 1 they run at once in that many worker processes, one fresh process per
+    case (started by forkserver, never by a fork of a process whose zenoh threads run);
+    lock-step makes each trace the same as in a sequential run. ``workers`` None: one per
+    case, at most one per CPU; 1: one after another in this process.
+    """
+    cases = list(cases)
+    if workers is None:
+        workers = min(len(cases), os.cpu_count() or 1)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    traces: dict[str, CaseTrace] = {}
+    if workers == 1 or len(cases) == 1:
+        for case in cases:
+            traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1,
+                                                out / f"{case}.db", step_s=step_s,
+                                                progress=progress))
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+        return traces
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    verbose = progress is print
+    order = sorted(cases, key=lambda c: -_COST.get(c, 0))
+    with concurrent.futures.ProcessPoolExecutor(min(workers, len(cases)), mp_context=ctx,
+                                                max_tasks_per_child=1) as pool:
+        futs = {pool.submit(_case_worker, cfg, case, plan, real, t0, t1, out / f"{case}.db",
+                            step_s, verbose): case for case in order}
+        for fut in concurrent.futures.as_completed(futs):
+            case = futs[fut]
+            traces[case] = fut.result()
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+    return {case: traces[case] for case in cases}
+
+
 # --------------------------------------------------------------------------- metrics
 
 
@@ -509,34 +566,35 @@ def case_report(trace: CaseTrace, plan: PlanMessage) -> dict:
 def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
             cases=CASES, start: dt.time = dt.time(0, 0), hours: float = 24.0,
             step_s: float = 5.0, speed: float | None = None, startup_s: float = 60.0,
-            progress=print) -> dict:
+            workers: int | None = None, progress=print) -> dict:
     """Prepare day ``day``, run ``cases`` over ``hours`` from local ``start`` and write
     ``report.json``, ``report.md``, ``traces.json`` and the PNG plots into ``out``.
 
-    ``speed`` None: lock-step in this process (:func:`run_case`); a number: accelerated real
-    time, every part its own process (:func:`~evdispatch.controller.commands._hil_proc.
-    run_case_procs`, ``startup_s``: longest wait [s, wall] for the children to be ready)."""
+    ``speed`` None: lock-step (:func:`run_case`), the cases in ``workers`` processes at once
+    (:func:`run_cases`); a number: accelerated real time, every part its own process, one
+    case after another (:func:`~evdispatch.controller.commands._hil_proc.run_case_procs`,
+    ``startup_s``: longest wait [s, wall] for the children to be ready)."""
     out.mkdir(parents=True, exist_ok=True)
     real = prepare(cfg, day, out, data_dir, progress)
     progress(f"planning {day} with the refitted models (child process)")
     plan = make_plan(config_path, cfg, day, real.models_dir, out / "plan")
     t0 = dt.datetime.combine(day, start, tzinfo=cfg.tz).astimezone(dt.UTC)
     t1 = t0 + dt.timedelta(hours=hours)
-    traces = {}
     for case in cases:
-        db = out / f"{case}.db"
         for f in out.glob(f"{case}.db*"):
             f.unlink()
-        if speed is None:
-            traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1, db,
-                                                step_s=step_s, progress=progress))
-        else:
-            from evdispatch.controller.commands._hil_proc import run_case_procs
+    if speed is None:
+        traces = run_cases(cfg, cases, plan, real, t0, t1, out, step_s=step_s,
+                           workers=workers, progress=progress)
+    else:
+        from evdispatch.controller.commands._hil_proc import run_case_procs
 
+        traces = {}
+        for case in cases:
             traces[case] = run_case_procs(cfg, case, plan, real, t0, t1, out / case,
                                           speed=speed, step_s=step_s, startup_s=startup_s,
                                           progress=progress)
-        progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
     meta = {"site": cfg.site.id, "day": day.isoformat(), "timezone": str(cfg.tz),
             "start_local": t0.astimezone(cfg.tz).isoformat(), "hours": hours,
             "step_s": step_s, "period_s": cfg.realtime.period_s,

@@ -67,6 +67,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--hours", type=float, default=24.0, help="duration [h] (default 24)")
     parser.add_argument("--step-s", type=float, default=5.0,
                         help="plant step [s simulated], divides realtime.period_s (default 5)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="lock-step: cases run at once in this many processes (default: "
+                        "one per case, at most one per CPU; 1: one after another)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.set_defaults(func=run)
     return parser
@@ -86,11 +89,13 @@ def run(args) -> int:
                            f"{','.join(CASES)}"])
     if not args.startup_s > 0:
         raise ConfigError([f"--startup-s must be > 0, got {args.startup_s}"])
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError([f"--workers must be >= 1, got {args.workers}"])
     if not 0 < args.hours <= 24:
         raise ConfigError([f"--hours must be in (0, 24], got {args.hours}"])
     report = run_hil(Path(args.config).resolve(), cfg, args.date, Path(args.out), data_dir(),
                      cases=cases, start=args.start, hours=args.hours, step_s=args.step_s,
-                     speed=args.speed, startup_s=args.startup_s)
+                     speed=args.speed, startup_s=args.startup_s, workers=args.workers)
     for case, r in report.items():
         print(f"{case}: MAE {r['mae_kw']:.2f} kW, RMSE {r['rmse_kw']:.2f} kW, "
               f"V {r['v_min_pu']:.4f}..{r['v_max_pu']:.4f} pu, "
