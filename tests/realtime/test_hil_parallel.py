@@ -1,0 +1,59 @@
+"""Lock-step cases in parallel worker processes give the traces of a sequential run.
+
+The three cases of a 10-min window of validation day 2016-06-16 (09:00 local, an EV
+plugged in) run one after another in this process, then at once in two worker processes
+(three cases on two workers: one waits for a free worker). Lock-step makes each case's
+plant trace independent of how fast the machine runs it, so every number of the report
+but the wall-clock ones (solve times, wall time) and the whole plant trace must be equal.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import pytest
+
+from evdispatch.controller.config import load_config
+from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.messages import PlanMessage
+
+DAY = dt.date(2016, 6, 16)
+T0 = dt.datetime(2016, 6, 16, 9, 0, tzinfo=dt.timezone(dt.timedelta(hours=2)))
+MINUTES = 10
+CASES = ("no_control", "bess", "bess_evcs")
+WALL_KEYS = ("solve_ms_p50", "solve_ms_p99", "wall_s")
+
+pytestmark = pytest.mark.slow
+
+
+def test_parallel_cases_equal_sequential(tmp_path, data_dir):
+    from evdispatch.controller.commands._hil_run import case_report, prepare, run_cases
+
+    cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
+    real = prepare(cfg, DAY, tmp_path, data_dir, lambda *_: None, refit=False)
+    t0 = T0.astimezone(dt.UTC)
+    t1 = t0 + dt.timedelta(minutes=MINUTES)
+    # A reference away from the uncontrolled power, so the MPC has work in every slot.
+    plan = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0,
+                       p_dp_kw=[20.0, -10.0, 20.0, -10.0])
+    runs = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        out.mkdir()
+        runs[workers] = run_cases(cfg, CASES, plan, real, t0, t1, out, workers=workers,
+                                  progress=lambda *_: None)
+    seq, par = runs[1], runs[2]
+    assert list(par) == list(CASES)
+    for case in CASES:
+        a, b = seq[case], par[case]
+        assert len(a.t) == MINUTES * 12 + 1, case
+        assert a.t == b.t and a.p_gcp_kw == b.p_gcp_kw, case
+        assert a.v_min_pu == b.v_min_pu and a.loading_pct == b.loading_pct, case
+        assert a.soc == b.soc and a.evs == b.evs, case
+        ra, rb = case_report(a, plan), case_report(b, plan)
+        for k in WALL_KEYS:
+            ra.pop(k), rb.pop(k)
+        assert ra == rb, case
+    assert seq["bess_evcs"].cycles == MINUTES * 2 and seq["bess_evcs"].fallbacks == 0
+    # The controlled cases moved the batteries (else equality would be trivial).
+    assert seq["bess"].soc != seq["no_control"].soc
