@@ -94,6 +94,11 @@ class EvcsSimulator(StationPhysics):
         Folder of the site config (default: the bundled site folder).
     tx_period_s : float
         Cycle of the status frames [s, wall clock].
+    changes_only : bool
+        After a plant step, send only the frames whose content changed since they were last
+        sent (the others would repeat it); the full set still goes out every
+        ``tx_period_s`` and after an accepted limit or a fault (lock-step runs, where the
+        plant steps many times per wall second).
     default_limit_kw : float, optional
         Per-plug limit when no controller limit is in force (default: the plug rating).
     preparing_s : float
@@ -121,7 +126,8 @@ class EvcsSimulator(StationPhysics):
                  sessions=(), *, server: SocketcandServer | None = None,
                  dbc_path: str | Path | None = None, config_dir: str | Path | None = None, tx_period_s: float = 0.1, default_limit_kw=None,
                  preparing_s: float = 2.0, taper_band: float = 0.2,
-                 heartbeat_timeout_s: float = 3.0, autostep_s: float | None = None):
+                 heartbeat_timeout_s: float = 3.0, autostep_s: float | None = None,
+                 changes_only: bool = False):
         super().__init__(station, clock, sessions, preparing_s=preparing_s,
                          taper_band=taper_band)
         self.device = device
@@ -136,6 +142,9 @@ class EvcsSimulator(StationPhysics):
         self.codec = EvcsCodec(dbc_path, node_id=device.node_id)
         self._limit_id = self.codec.frame_id(ChargingLimitFrame)
         self.tx_period_s = float(tx_period_s)
+        self.changes_only = bool(changes_only)
+        self._sent: dict[tuple, object] = {}  # (frame type, plug index) -> last frame sent
+        self._full_next = True  # the next transmit sends every frame
         self.default_limit_kw = default_limit_kw
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.failsafe_limit_kw = float(getattr(station, "failsafe_limit_kw", 0.0))
@@ -265,6 +274,7 @@ class EvcsSimulator(StationPhysics):
         """Inject (or clear) a fault on a plug; it reports ``faulted`` and stops charging."""
         self.plug(plug_id).fault = bool(fault)
         self._refresh_status(self.clock.now())
+        self._full_next = True
         self.kick()
 
     def kick(self) -> None:
@@ -341,6 +351,7 @@ class EvcsSimulator(StationPhysics):
         self.counters["frames_rx"] += 1
         if isinstance(frame, ChargingLimitFrame):
             self.apply_limit(frame)
+            self._full_next = True
             self.kick()
         elif isinstance(frame, HeartbeatFrame):
             self.last_heartbeat_mono = self.clock.elapsed_s()
@@ -375,14 +386,18 @@ class EvcsSimulator(StationPhysics):
                                       None if s is None else round(p.e_delivered_kwh, 3)))
         return out
 
-    def transmit(self) -> None:
-        """Send one cycle of frames."""
+    def transmit(self, changes_only: bool = False) -> None:
+        """Send one cycle of frames (``changes_only``: those that differ from the last sent
+        of their kind and plug)."""
         bus = self._bus
         if bus is None:
             return
         self._alive = (self._alive + 1) & 0xFF
         self._refresh_status(self.clock.now())
         for frame in self.frames():
+            key = (type(frame), getattr(frame, "plug_idx", -1))
+            if changes_only and self._sent.get(key) == frame:
+                continue
             try:
                 arb_id, data = self.codec.encode(frame)
                 bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
@@ -390,13 +405,22 @@ class EvcsSimulator(StationPhysics):
                 self.counters["tx_errors"] += 1
                 log.warning("%s: cannot send %s: %s", self.id, type(frame).__name__, exc)
                 continue
+            self._sent[key] = frame
             self.counters["frames_tx"] += 1
 
     async def _tx_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        last_full = -float("inf")
+        full = True
         while True:
-            self.transmit()
+            now = loop.time()
+            full = full or not self.changes_only or now - last_full >= self.tx_period_s
+            self.transmit(changes_only=not full)
+            if full:
+                last_full = now
             self._wake.clear()
-            await wait_event(self._wake, self.tx_period_s)
+            woke = await wait_event(self._wake, self.tx_period_s)
+            full, self._full_next = not woke or self._full_next, False
 
     async def _step_loop(self) -> None:
         last = self.clock.elapsed_s()

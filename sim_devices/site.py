@@ -221,8 +221,9 @@ class SiteTwin:
         Plant step period [s, wall clock] when the clock runs by itself.
     lockstep_tx_period_s : float
         On a manual clock: the PMUs send one frame per clock advance (and at DATA_ON) and
-        the chargers their periodic status every this many wall seconds (besides the frames
-        after each step and accepted limit), since the plant state changes only at a step.
+        the chargers their full status every this many wall seconds and after an accepted
+        limit, and after each step only the frames that changed, since the plant state
+        changes only at a step.
 
     Attributes
     ----------
@@ -256,7 +257,8 @@ class SiteTwin:
         kv = {b.id: b.kv for b in cfg.grid.buses}
         slack = cfg.slack_bus.id
         cans: dict[tuple[str, int], SocketcandServer] = {}
-        evcs_tx = {"tx_period_s": float(lockstep_tx_period_s)} if clock.manual else {}
+        evcs_tx = ({"tx_period_s": float(lockstep_tx_period_s), "changes_only": True}
+                   if clock.manual else {})
         for dev in cfg.devices:
             if dev.driver == "bess_modbus":
                 self.bess[dev.id] = BessSim(cfg.resource(dev.id), dev, clock,
