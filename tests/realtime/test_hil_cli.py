@@ -16,6 +16,7 @@ from evdispatch.controller.paths import CONFIG_DIR
     (["--speed", "fast"], "--speed"),
     (["--speed", "60", "--startup-s", "0"], "--startup-s"),
     (["--hours", "0"], "--hours"),
+    (["--workers", "0"], "--workers"),
 ])
 def test_bad_arguments_exit_2(tmp_path, extra, says):
     out = subprocess.run(
