@@ -223,7 +223,8 @@ class SiteTwin:
         On a manual clock: the PMUs send one frame per clock advance (and at DATA_ON) and
         the chargers their full status every this many wall seconds and after an accepted
         limit, and after each step only the frames that changed, since the plant state
-        changes only at a step.
+        changes only at a step. Keep it well below the CAN driver's 0.5-s floor of station
+        silence (wall clock), which a slow cycle between two steps must not reach.
 
     Attributes
     ----------
@@ -242,7 +243,7 @@ class SiteTwin:
 
     def __init__(self, cfg: SiteConfig, clock: SimClock, profiles: Profiles | None = None,
                  sessions: Mapping[str, Sequence] | None = None, *, step_s: float = 0.1,
-                 lockstep_tx_period_s: float = 0.5):
+                 lockstep_tx_period_s: float = 0.2):
         if not step_s > 0:
             raise ValueError(f"step_s must be > 0, got {step_s}")
         self.cfg = cfg
