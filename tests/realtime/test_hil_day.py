@@ -4,7 +4,8 @@ case, the three cases, on validation day 2016-06-16 (a cloudy Thursday).
 This is the command's own run (:func:`run_hil`): the plan made before the day with EV models
 refitted without the replayed day, load and PV of the day from the data, EV sessions
 replayed from a held-out day, the simulators, drivers and daemon over their real protocols.
-It takes tens of minutes, so the ``day`` marker keeps it out of the suite's default run
+It takes about 12 minutes on a busy 2-core machine (the cases in two worker processes), so
+the ``day`` marker keeps it out of the suite's default run
 (``addopts``); ``.ci/run`` runs it after the suite with ``pytest -m day``.
 """
 
