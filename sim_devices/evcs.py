@@ -95,10 +95,12 @@ class EvcsSimulator(StationPhysics):
     tx_period_s : float
         Cycle of the status frames [s, wall clock].
     changes_only : bool
-        After a plant step, send only the frames whose content changed since they were last
-        sent (the others would repeat it); the full set still goes out every
-        ``tx_period_s`` and after an accepted limit or a fault (lock-step runs, where the
-        plant steps many times per wall second).
+        Lock-step runs (a manual clock, many plant steps per wall second): a step's frames
+        go out at the next :meth:`kick` (the run's, once the drivers have read the step),
+        and then only those whose content changed since they were last sent; every
+        ``tx_period_s`` the last frames are repeated unchanged, and after an accepted limit
+        or a fault the full set goes out. StationStatus goes last in each transmit, so its
+        alive counter at a receiver says every frame before it arrived.
     default_limit_kw : float, optional
         Per-plug limit when no controller limit is in force (default: the plug rating).
     preparing_s : float
@@ -145,6 +147,7 @@ class EvcsSimulator(StationPhysics):
         self.changes_only = bool(changes_only)
         self._sent: dict[tuple, object] = {}  # (frame type, plug index) -> last frame sent
         self._full_next = True  # the next transmit sends every frame
+        self._defer_kick = False
         self.default_limit_kw = default_limit_kw
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.failsafe_limit_kw = float(getattr(station, "failsafe_limit_kw", 0.0))
@@ -175,6 +178,11 @@ class EvcsSimulator(StationPhysics):
         self._last_step_elapsed: float | None = None
 
     # ------------------------------------------------------------------ properties
+
+    @property
+    def alive_counter(self) -> int:
+        """Alive counter of the last StationStatus frame sent (one per transmit)."""
+        return self._alive
 
     @property
     def heartbeat_ok(self) -> bool:
@@ -279,6 +287,8 @@ class EvcsSimulator(StationPhysics):
 
     def kick(self) -> None:
         """Transmit the status frames now (thread-safe)."""
+        if self._defer_kick:
+            return
         if self._loop is not None and self._wake is not None:
             with contextlib.suppress(RuntimeError):
                 self._loop.call_soon_threadsafe(self._wake.set)
@@ -394,7 +404,12 @@ class EvcsSimulator(StationPhysics):
             return
         self._alive = (self._alive + 1) & 0xFF
         self._refresh_status(self.clock.now())
-        for frame in self.frames():
+        frames = self.frames()
+        if self.changes_only:
+            # StationStatus (its alive counter) last: a receiver that has it has every frame
+            # of this transmit, which lets a lock-step run wait for them.
+            frames = frames[1:] + frames[:1]
+        for frame in frames:
             key = (type(frame), getattr(frame, "plug_idx", -1))
             if changes_only and self._sent.get(key) == frame:
                 continue
@@ -408,19 +423,43 @@ class EvcsSimulator(StationPhysics):
             self._sent[key] = frame
             self.counters["frames_tx"] += 1
 
+    def repeat(self) -> None:
+        """Send again the last frame of each kind and plug, unchanged (lock-step: between two
+        kicks the wire stays alive without carrying a state the run has not released)."""
+        bus = self._bus
+        if bus is None:
+            return
+        for frame in list(self._sent.values()):
+            try:
+                arb_id, data = self.codec.encode(frame)
+                bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+            except Exception:  # a full queue or a closed bus: the next cycle sends them again
+                self.counters["tx_errors"] += 1
+                continue
+            self.counters["frames_tx"] += 1
+
+    def step(self, dt_s: float) -> None:
+        """Advance the station by ``dt_s``; with ``changes_only`` (lock-step) its frames go out
+        at the next :meth:`kick`, which the run calls once the drivers have read the step."""
+        self._defer_kick = self.changes_only
+        try:
+            super().step(dt_s)
+        finally:
+            self._defer_kick = False
+
     async def _tx_loop(self) -> None:
-        loop = asyncio.get_running_loop()
-        last_full = -float("inf")
-        full = True
+        self.transmit()
         while True:
-            now = loop.time()
-            full = full or not self.changes_only or now - last_full >= self.tx_period_s
-            self.transmit(changes_only=not full)
-            if full:
-                last_full = now
             self._wake.clear()
             woke = await wait_event(self._wake, self.tx_period_s)
-            full, self._full_next = not woke or self._full_next, False
+            if not self.changes_only:
+                self.transmit()
+                continue
+            full, self._full_next = self._full_next, False
+            if woke:
+                self.transmit(changes_only=not full)
+            else:
+                self.repeat()
 
     async def _step_loop(self) -> None:
         last = self.clock.elapsed_s()

@@ -376,12 +376,35 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             tasks.append(asyncio.create_task(daemon.run(), name="hil-daemon"))
             want = {d.id for d in devices}
 
+            # Charger driver -> its simulator: frames reach a CAN driver through threads, so
+            # the run also waits until each has the station's last transmit (its alive
+            # counter), else a read could take the frames of the step before.
+            can_pairs = [(drv, twin.evcs[drv.device_id]) for drv in drvs
+                         if drv.device_id in twin.evcs
+                         and hasattr(twin.evcs[drv.device_id], "alive_counter")]
+
+            def can_synced() -> bool:
+                for drv, sim in can_pairs:
+                    st = getattr(drv, "_station", None)
+                    if st is None or st.alive_counter != sim.alive_counter:
+                        return False
+                return True
+
+            async def release_can_frames() -> None:
+                """Let each charger send the state of now and wait until its driver has it."""
+                marks = {id(sim): sim.alive_counter for _, sim in can_pairs}
+                for _, sim in can_pairs:
+                    sim.kick()
+                if not await _until(lambda: can_synced() and all(
+                        sim.alive_counter != marks[id(sim)] for _, sim in can_pairs)):
+                    trace.barrier_timeouts += 1
+
             def fresh() -> bool:
                 if daemon.cycle is None:
                     return False
                 seen = daemon.cycle.cache.latest_ts()
                 now = clock.now()
-                return all(d in seen and seen[d] >= now for d in want)
+                return all(d in seen and seen[d] >= now for d in want) and can_synced()
 
             if not await _until(fresh, 30.0):  # first connections take longer
                 trace.barrier_timeouts += 1
@@ -400,6 +423,8 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                 log.warning("%s: no fresh data at %s from %s", case, clock.now(),
                             ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in drvs
                                       if seen.get(d.device_id, t0) < clock.now()))
+            if can_pairs:  # the drivers read the step before the chargers' frames of it
+                await release_can_frames()
             cycle_done.clear()
             bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
             ev_marks = {e: sim.counters["limits_received"] + sim.counters["limits_cleared"]
@@ -415,6 +440,8 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             if res.fallback_reason is None:
                 trace.solve_ms.append(1e3 * float(res.solve_s))
             await _delivered(res, twin, bess_marks, ev_marks, trace)
+            if can_pairs:  # the chargers' status after the new limits, before the next step
+                await release_can_frames()
     finally:
         if daemon is not None:
             daemon.stop_event.set()
