@@ -12,8 +12,11 @@ steps ``step_s`` at a time; the drivers poll on the clock's grid; after each ste
 waits until the controller's cache holds every device's measurement of that instant; at a
 cycle boundary the daemon's cycle runs, and the clock moves on only once its set-points
 have reached the simulated devices. Results therefore do not depend on machine load.
-The PMU and charger readings a driver takes right after a step carry the frames sent just
-before it, so those measurements lag the plant by at most one step.
+A PMU or BESS reading taken after a step carries that step's state; a charger reading the
+state of the step before: the chargers' frames of a step go out once every driver has read
+the step, and the run waits until each charger driver has them (they pass through the CAN
+threads), so no reading races a frame. The cases share nothing and run in parallel worker
+processes (:func:`run_cases`).
 
 Realizations the forecasts never saw: load and PV of day D from the data
 (:func:`~evdispatch.sim_devices.site.day_profiles`); EV sessions replayed from a held-out
