@@ -94,6 +94,13 @@ class EvcsSimulator(StationPhysics):
         Folder of the site config (default: the bundled site folder).
     tx_period_s : float
         Cycle of the status frames [s, wall clock].
+    changes_only : bool
+        Lock-step runs (a manual clock, many plant steps per wall second): a step's frames
+        go out at the next :meth:`kick` (the run's, once the drivers have read the step),
+        and then only those whose content changed since they were last sent; every
+        ``tx_period_s`` the last frames are repeated unchanged, and after an accepted limit
+        or a fault the full set goes out. StationStatus goes last in each transmit, so its
+        alive counter at a receiver says every frame before it arrived.
     default_limit_kw : float, optional
         Per-plug limit when no controller limit is in force (default: the plug rating).
     preparing_s : float
@@ -121,7 +128,8 @@ class EvcsSimulator(StationPhysics):
                  sessions=(), *, server: SocketcandServer | None = None,
                  dbc_path: str | Path | None = None, config_dir: str | Path | None = None, tx_period_s: float = 0.1, default_limit_kw=None,
                  preparing_s: float = 2.0, taper_band: float = 0.2,
-                 heartbeat_timeout_s: float = 3.0, autostep_s: float | None = None):
+                 heartbeat_timeout_s: float = 3.0, autostep_s: float | None = None,
+                 changes_only: bool = False):
         super().__init__(station, clock, sessions, preparing_s=preparing_s,
                          taper_band=taper_band)
         self.device = device
@@ -136,6 +144,10 @@ class EvcsSimulator(StationPhysics):
         self.codec = EvcsCodec(dbc_path, node_id=device.node_id)
         self._limit_id = self.codec.frame_id(ChargingLimitFrame)
         self.tx_period_s = float(tx_period_s)
+        self.changes_only = bool(changes_only)
+        self._sent: dict[tuple, object] = {}  # (frame type, plug index) -> last frame sent
+        self._full_next = True  # the next transmit sends every frame
+        self._defer_kick = False
         self.default_limit_kw = default_limit_kw
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.failsafe_limit_kw = float(getattr(station, "failsafe_limit_kw", 0.0))
@@ -166,6 +178,11 @@ class EvcsSimulator(StationPhysics):
         self._last_step_elapsed: float | None = None
 
     # ------------------------------------------------------------------ properties
+
+    @property
+    def alive_counter(self) -> int:
+        """Alive counter of the last StationStatus frame sent (one per transmit)."""
+        return self._alive
 
     @property
     def heartbeat_ok(self) -> bool:
@@ -265,10 +282,13 @@ class EvcsSimulator(StationPhysics):
         """Inject (or clear) a fault on a plug; it reports ``faulted`` and stops charging."""
         self.plug(plug_id).fault = bool(fault)
         self._refresh_status(self.clock.now())
+        self._full_next = True
         self.kick()
 
     def kick(self) -> None:
         """Transmit the status frames now (thread-safe)."""
+        if self._defer_kick:
+            return
         if self._loop is not None and self._wake is not None:
             with contextlib.suppress(RuntimeError):
                 self._loop.call_soon_threadsafe(self._wake.set)
@@ -341,6 +361,7 @@ class EvcsSimulator(StationPhysics):
         self.counters["frames_rx"] += 1
         if isinstance(frame, ChargingLimitFrame):
             self.apply_limit(frame)
+            self._full_next = True
             self.kick()
         elif isinstance(frame, HeartbeatFrame):
             self.last_heartbeat_mono = self.clock.elapsed_s()
@@ -375,14 +396,23 @@ class EvcsSimulator(StationPhysics):
                                       None if s is None else round(p.e_delivered_kwh, 3)))
         return out
 
-    def transmit(self) -> None:
-        """Send one cycle of frames."""
+    def transmit(self, changes_only: bool = False) -> None:
+        """Send one cycle of frames (``changes_only``: those that differ from the last sent
+        of their kind and plug)."""
         bus = self._bus
         if bus is None:
             return
         self._alive = (self._alive + 1) & 0xFF
         self._refresh_status(self.clock.now())
-        for frame in self.frames():
+        frames = self.frames()
+        if self.changes_only:
+            # StationStatus (its alive counter) last: a receiver that has it has every frame
+            # of this transmit, which lets a lock-step run wait for them.
+            frames = frames[1:] + frames[:1]
+        for frame in frames:
+            key = (type(frame), getattr(frame, "plug_idx", -1))
+            if changes_only and self._sent.get(key) == frame:
+                continue
             try:
                 arb_id, data = self.codec.encode(frame)
                 bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
@@ -390,13 +420,46 @@ class EvcsSimulator(StationPhysics):
                 self.counters["tx_errors"] += 1
                 log.warning("%s: cannot send %s: %s", self.id, type(frame).__name__, exc)
                 continue
+            self._sent[key] = frame
             self.counters["frames_tx"] += 1
 
+    def repeat(self) -> None:
+        """Send again the last frame of each kind and plug, unchanged (lock-step: between two
+        kicks the wire stays alive without carrying a state the run has not released)."""
+        bus = self._bus
+        if bus is None:
+            return
+        for frame in list(self._sent.values()):
+            try:
+                arb_id, data = self.codec.encode(frame)
+                bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+            except Exception:  # a full queue or a closed bus: the next cycle sends them again
+                self.counters["tx_errors"] += 1
+                continue
+            self.counters["frames_tx"] += 1
+
+    def step(self, dt_s: float) -> None:
+        """Advance the station by ``dt_s``; with ``changes_only`` (lock-step) its frames go out
+        at the next :meth:`kick`, which the run calls once the drivers have read the step."""
+        self._defer_kick = self.changes_only
+        try:
+            super().step(dt_s)
+        finally:
+            self._defer_kick = False
+
     async def _tx_loop(self) -> None:
+        self.transmit()
         while True:
-            self.transmit()
             self._wake.clear()
-            await wait_event(self._wake, self.tx_period_s)
+            woke = await wait_event(self._wake, self.tx_period_s)
+            if not self.changes_only:
+                self.transmit()
+                continue
+            full, self._full_next = self._full_next, False
+            if woke:
+                self.transmit(changes_only=not full)
+            else:
+                self.repeat()
 
     async def _step_loop(self) -> None:
         last = self.clock.elapsed_s()

@@ -12,8 +12,11 @@ steps ``step_s`` at a time; the drivers poll on the clock's grid; after each ste
 waits until the controller's cache holds every device's measurement of that instant; at a
 cycle boundary the daemon's cycle runs, and the clock moves on only once its set-points
 have reached the simulated devices. Results therefore do not depend on machine load.
-The PMU and charger readings a driver takes right after a step carry the frames sent just
-before it, so those measurements lag the plant by at most one step.
+A PMU or BESS reading taken after a step carries that step's state; a charger reading the
+state of the step before: the chargers' frames of a step go out once every driver has read
+the step, and the run waits until each charger driver has them (they pass through the CAN
+threads), so no reading races a frame. The cases share nothing and run in parallel worker
+processes (:func:`run_cases`).
 
 Realizations the forecasts never saw: load and PV of day D from the data
 (:func:`~evdispatch.sim_devices.site.day_profiles`); EV sessions replayed from a held-out
@@ -24,11 +27,15 @@ day, and the plan of D made with them before the run (as the evening before).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import dataclasses
 import datetime as dt
+import functools
 import json
 import logging
+import multiprocessing
+import os
 import shutil
 import socket
 import subprocess
@@ -372,12 +379,35 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             tasks.append(asyncio.create_task(daemon.run(), name="hil-daemon"))
             want = {d.id for d in devices}
 
+            # Charger driver -> its simulator: frames reach a CAN driver through threads, so
+            # the run also waits until each has the station's last transmit (its alive
+            # counter), else a read could take the frames of the step before.
+            can_pairs = [(drv, twin.evcs[drv.device_id]) for drv in drvs
+                         if drv.device_id in twin.evcs
+                         and hasattr(twin.evcs[drv.device_id], "alive_counter")]
+
+            def can_synced() -> bool:
+                for drv, sim in can_pairs:
+                    st = getattr(drv, "_station", None)
+                    if st is None or st.alive_counter != sim.alive_counter:
+                        return False
+                return True
+
+            async def release_can_frames() -> None:
+                """Let each charger send the state of now and wait until its driver has it."""
+                marks = {id(sim): sim.alive_counter for _, sim in can_pairs}
+                for _, sim in can_pairs:
+                    sim.kick()
+                if not await _until(lambda: can_synced() and all(
+                        sim.alive_counter != marks[id(sim)] for _, sim in can_pairs)):
+                    trace.barrier_timeouts += 1
+
             def fresh() -> bool:
                 if daemon.cycle is None:
                     return False
                 seen = daemon.cycle.cache.latest_ts()
                 now = clock.now()
-                return all(d in seen and seen[d] >= now for d in want)
+                return all(d in seen and seen[d] >= now for d in want) and can_synced()
 
             if not await _until(fresh, 30.0):  # first connections take longer
                 trace.barrier_timeouts += 1
@@ -396,6 +426,8 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                 log.warning("%s: no fresh data at %s from %s", case, clock.now(),
                             ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in drvs
                                       if seen.get(d.device_id, t0) < clock.now()))
+            if can_pairs:  # the drivers read the step before the chargers' frames of it
+                await release_can_frames()
             cycle_done.clear()
             bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
             ev_marks = {e: sim.counters["limits_received"] + sim.counters["limits_cleared"]
@@ -411,6 +443,8 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             if res.fallback_reason is None:
                 trace.solve_ms.append(1e3 * float(res.solve_s))
             await _delivered(res, twin, bess_marks, ev_marks, trace)
+            if can_pairs:  # the chargers' status after the new limits, before the next step
+                await release_can_frames()
     finally:
         if daemon is not None:
             daemon.stop_event.set()
@@ -449,6 +483,59 @@ async def _delivered(res, twin: SiteTwin, bess_marks, ev_marks, trace: CaseTrace
 
     if not await _until(done):
         trace.barrier_timeouts += 1
+
+
+#: The cases' relative cost in lock-step (the daemon's work): the costliest start first, so
+#: that two workers finish the three cases about together.
+_COST = {"bess_evcs": 2, "bess": 1, "no_control": 0}
+
+
+def _case_worker(cfg, case: str, plan: PlanMessage | None, real: Realization,
+                 t0: dt.datetime, t1: dt.datetime, db_path: Path, step_s: float,
+                 verbose: bool) -> CaseTrace:
+    """:func:`run_case` in a worker process (module level: a spawned process imports it)."""
+    progress = functools.partial(print, flush=True) if verbose else None
+    return asyncio.run(run_case(cfg, case, plan, real, t0, t1, db_path, step_s=step_s,
+                                progress=progress))
+
+
+def run_cases(cfg, cases, plan: PlanMessage | None, real: Realization, t0: dt.datetime,
+              t1: dt.datetime, out: Path, *, step_s: float = 5.0, workers: int | None = None,
+              progress=print) -> dict:
+    """Run ``cases`` in lock-step, each into ``out/<case>.db``; returns case -> trace.
+
+    The cases share nothing (each has its own clock, twin, ports, bus and store), so with
+    ``workers`` > 1 they run at once in that many worker processes, one fresh process per
+    case (started by forkserver, never by a fork of a process whose zenoh threads run);
+    lock-step makes each trace the same as in a sequential run. ``workers`` None: one per
+    case, at most one per CPU; 1: one after another in this process.
+    """
+    cases = list(cases)
+    if workers is None:
+        workers = min(len(cases), os.cpu_count() or 1)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    traces: dict[str, CaseTrace] = {}
+    if workers == 1 or len(cases) == 1:
+        for case in cases:
+            traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1,
+                                                out / f"{case}.db", step_s=step_s,
+                                                progress=progress))
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+        return traces
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    verbose = progress is print
+    order = sorted(cases, key=lambda c: -_COST.get(c, 0))
+    with concurrent.futures.ProcessPoolExecutor(min(workers, len(cases)), mp_context=ctx,
+                                                max_tasks_per_child=1) as pool:
+        futs = {pool.submit(_case_worker, cfg, case, plan, real, t0, t1, out / f"{case}.db",
+                            step_s, verbose): case for case in order}
+        for fut in concurrent.futures.as_completed(futs):
+            case = futs[fut]
+            traces[case] = fut.result()
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+    return {case: traces[case] for case in cases}
 
 
 # --------------------------------------------------------------------------- metrics
@@ -509,34 +596,35 @@ def case_report(trace: CaseTrace, plan: PlanMessage) -> dict:
 def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
             cases=CASES, start: dt.time = dt.time(0, 0), hours: float = 24.0,
             step_s: float = 5.0, speed: float | None = None, startup_s: float = 60.0,
-            progress=print) -> dict:
+            workers: int | None = None, progress=print) -> dict:
     """Prepare day ``day``, run ``cases`` over ``hours`` from local ``start`` and write
     ``report.json``, ``report.md``, ``traces.json`` and the PNG plots into ``out``.
 
-    ``speed`` None: lock-step in this process (:func:`run_case`); a number: accelerated real
-    time, every part its own process (:func:`~evdispatch.controller.commands._hil_proc.
-    run_case_procs`, ``startup_s``: longest wait [s, wall] for the children to be ready)."""
+    ``speed`` None: lock-step (:func:`run_case`), the cases in ``workers`` processes at once
+    (:func:`run_cases`); a number: accelerated real time, every part its own process, one
+    case after another (:func:`~evdispatch.controller.commands._hil_proc.run_case_procs`,
+    ``startup_s``: longest wait [s, wall] for the children to be ready)."""
     out.mkdir(parents=True, exist_ok=True)
     real = prepare(cfg, day, out, data_dir, progress)
     progress(f"planning {day} with the refitted models (child process)")
     plan = make_plan(config_path, cfg, day, real.models_dir, out / "plan")
     t0 = dt.datetime.combine(day, start, tzinfo=cfg.tz).astimezone(dt.UTC)
     t1 = t0 + dt.timedelta(hours=hours)
-    traces = {}
     for case in cases:
-        db = out / f"{case}.db"
         for f in out.glob(f"{case}.db*"):
             f.unlink()
-        if speed is None:
-            traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1, db,
-                                                step_s=step_s, progress=progress))
-        else:
-            from evdispatch.controller.commands._hil_proc import run_case_procs
+    if speed is None:
+        traces = run_cases(cfg, cases, plan, real, t0, t1, out, step_s=step_s,
+                           workers=workers, progress=progress)
+    else:
+        from evdispatch.controller.commands._hil_proc import run_case_procs
 
+        traces = {}
+        for case in cases:
             traces[case] = run_case_procs(cfg, case, plan, real, t0, t1, out / case,
                                           speed=speed, step_s=step_s, startup_s=startup_s,
                                           progress=progress)
-        progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
     meta = {"site": cfg.site.id, "day": day.isoformat(), "timezone": str(cfg.tz),
             "start_local": t0.astimezone(cfg.tz).isoformat(), "hours": hours,
             "step_s": step_s, "period_s": cfg.realtime.period_s,
