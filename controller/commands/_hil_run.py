@@ -383,12 +383,12 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             # the run also waits until each has the station's last transmit (its alive
             # counter), else a read could take the frames of the step before.
             can_pairs = [(drv, twin.evcs[drv.device_id]) for drv in drvs
-                         if drv.device_id in twin.evcs
+                         if drv.device_id in twin.evcs and hasattr(drv, "station_status")
                          and hasattr(twin.evcs[drv.device_id], "alive_counter")]
 
             def can_synced() -> bool:
                 for drv, sim in can_pairs:
-                    st = getattr(drv, "_station", None)
+                    st = drv.station_status
                     if st is None or st.alive_counter != sim.alive_counter:
                         return False
                 return True

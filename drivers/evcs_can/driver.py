@@ -367,6 +367,12 @@ class EvcsCanDriver(Driver):
             device=self.device_id, valid=True, ts=self.now(), plugs=[v.state() for v in self._plugs]
         )
 
+    @property
+    def station_status(self) -> StationStatusFrame | None:
+        """The station's last StationStatus frame (None before the first, or after a link
+        loss): its alive counter tells which of the station's transmits has arrived."""
+        return self._station
+
     def stale_limit_s(self) -> float:
         """Silence of the station after which a read fails [s]: ``stale_s``, or sooner,
         three times the longest of the last gaps between its StationStatus frames (at
