@@ -17,9 +17,8 @@ every row, HiGHS as solver), against our build + solve of that same LP, in the s
 rotating order (so that none always runs on the warmer machine); the ratio of each one's
 median total to the first's and the relative objective difference are printed. Variants:
 ``current`` (the defaults), ``before`` (the previous method: the certificate's lower bound
-always from the priced scenario LPs, ``dual_bound=False``), ``first-subset`` (the first LOPF
-iteration on a reduced scenario set), ``prestart`` (the certificate's workers started beside
-the interior point).
+always from the priced scenario LPs, ``dual_bound=False``), ``prestart`` (the certificate's
+workers started beside the interior point).
 
 Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
 [--repeat 3] [--no-evaluate] [--serial] [--variants current,before] [--markdown FILE]`` (wall times on a shared 2-core machine vary
@@ -48,7 +47,6 @@ import numpy as np
 VARIANTS = {
     "current": {},
     "before": {"dual_bound": False},
-    "first-subset": {"first_subset": True},
     "prestart": {"prestart_pool": True},
 }
 

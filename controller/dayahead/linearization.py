@@ -140,15 +140,13 @@ def check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf_prev, timings):
     return lf, mismatch(lay, g, inj, lf), (p_tot, q_tot)
 
 
-def mismatch(lay: Layout, g: lp.GridModel, inj: np.ndarray, lf, scenarios=None) -> dict:
+def mismatch(lay: Layout, g: lp.GridModel, inj: np.ndarray, lf) -> dict:
     """The largest |true - LOPF| of the limited bus voltages ``v_pu``, of each branch current
     ``i_a`` [A] (per branch), of the GCP active power ``p_kw`` and apparent power ``s_kva``
     for the controllable injections ``inj`` (S, T, n_c, 2) of :func:`_injections`, the load
-    flow ``lf`` at them and the model ``g`` (all of the same S scenarios);
-    ``scenarios``: the indices of ``g``'s and ``inj``'s scenarios in ``lf`` (None: all)."""
-    pick = slice(None) if scenarios is None else scenarios
-    v, i_a = lf.v_pu[pick], lf.i_a[pick]
-    p0, q0 = lf.p_gcp_kw[pick], lf.q_gcp_kvar[pick]
+    flow ``lf`` at them and the model ``g`` (all of the same S scenarios)."""
+    v, i_a = lf.v_pu, lf.i_a
+    p0, q0 = lf.p_gcp_kw, lf.q_gcp_kvar
     P, Q = inj[..., 0], inj[..., 1]
     v_lopf = _affine(g.v_c, g.dv_dp, g.dv_dq, P, Q)
     p0_lopf = _affine(g.p0_c, g.dp0_dp, g.dp0_dq, P, Q)

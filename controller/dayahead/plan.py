@@ -40,12 +40,6 @@ An iteration that will be certified at once can start the certificate's scenario
 their start and the building of the scenario models overlap the interior point
 (:data:`PRESTART_POOL`, off by default; the results are the same either way).
 
-The first iteration can be solved on a reduced scenario set instead (:data:`FIRST_SUBSET`,
-:func:`reduce_scenarios`): every scenario's operating point is its representative's solution,
-and the second iteration's trust region is centred there. The plan then passes the same
-convergence test, but its trust regions differ and so does its objective (it came out worse:
-the option is off).
-
 The interior points stop early (:data:`IPM_TOL_FIRST`, :data:`IPM_TOL`): the tail of an
 interior point on this LP is long, and the first iteration, linearized at the idle operating
 point, is rarely the last; from the second on, an interior point is likely to be certified,
@@ -67,17 +61,16 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
 
-from evdispatch.controller.dayahead import linearization, lp
+from evdispatch.controller.dayahead import lp
 from evdispatch.controller.dayahead.linearization import (
     check,
     grid_model,
     layout,
-    mismatch,
 )
 from evdispatch.controller.dayahead.result import DispatchPlan, assemble
 from evdispatch.controller.dayahead.sessions import (
@@ -105,11 +98,6 @@ SPECULATE_BELOW = 0.5
 #: model building competes with the interior point for the cores and the plan took as long
 #: or longer (``python -m benchmarks.dayahead --variants current,prestart``).
 PRESTART_POOL = False
-#: Linearize the first LOPF iteration at the solution of a reduced scenario set
-#: (:func:`reduce_scenarios`) instead of solving it on every scenario.
-FIRST_SUBSET = False
-#: Scenarios of the reduced set of the first iteration (about; at least one per EV scenario).
-SUBSET_SCENARIOS = 15
 
 __all__ = ["DispatchPlan", "ev_windows", "make_plan", "plan_meta", "scenario_windows",
            "solve_dispatch", "uncontrolled_ev_kw", "uncontrolled_ev_trajectories"]
@@ -133,7 +121,6 @@ def solve_dispatch(
     progress: ProgressFn | None = None,
     meta: dict | None = None,
     prestart_pool: bool | None = None,
-    first_subset: bool | None = None,
     dual_bound: bool | None = None,
 ) -> DispatchPlan:
     """Solve the grid-aware scenario LP with LOPF iterations (see the module docstring).
@@ -148,14 +135,10 @@ def solve_dispatch(
     windows : per scenario the controllable EV windows; None = EVs are not controlled
     prestart_pool : start the certificate's workers beside the interior point (None =
         :data:`PRESTART_POOL`); the plan is the same either way, only its wall time differs
-    first_subset : solve the first LOPF iteration on a reduced scenario set
-        (:func:`reduce_scenarios`; None = :data:`FIRST_SUBSET`); the plan passes the same
-        convergence test, but its trust regions differ, and so may its objective
     dual_bound : certify with the interior point's dual bound where it closes the gap
         (None = :data:`lp.DUAL_BOUND`); the plan is the same either way
     """
     prestart_pool = PRESTART_POOL if prestart_pool is None else bool(prestart_pool)
-    first_subset = FIRST_SUBSET if first_subset is None else bool(first_subset)
     say = progress or (lambda _msg: None)
     net = net or build_network(cfg)
     da = cfg.dayahead
@@ -179,22 +162,6 @@ def solve_dispatch(
     prev_x = None  # the previous solution's columns (None: the first operating point, idle)
     margins = None  # the grid limits' back-off, the LOPF error predicted for the next step
     predicted = np.inf  # the voltage mismatch that the square law predicts for this step
-    first = 1  # the first iteration on the whole scenario set
-    reduced = reduce_scenarios(weights, windows, p_unc_kw) if first_subset else None
-    if reduced is not None and da.lopf_max_iter > 1:
-        # iteration 1 on the reduced set gives the operating point of every scenario
-        (p_op, q_op), lf, first_sol, mm, row = _first_on_subset(
-            cfg, net, lay, reduced, dt_s, alphas, bess, evcs, windows, p_unc_kw, q_unc_kvar,
-            method, timings)
-        iterations.append(row)
-        if da.lopf_trust_frac is not None:
-            trust, margins, predicted = next_region(first_sol, None, mm, da.lopf_tol_pu,
-                                                    da.lopf_trust_frac)
-        prev_x = first_sol.x
-        say(f"LOPF iteration 1 on {reduced.idx.size} of {S} scenarios: objective "
-            f"{row['objective']:.4f}, max |v_lf - v_lopf| {row['v_mismatch_pu']:.2e} pu "
-            "(interior point)")
-        first = 2
 
     def certified(data, sol, pool=None):
         t0 = time.perf_counter()
@@ -205,7 +172,7 @@ def solve_dispatch(
 
     pools = contextlib.ExitStack()  # a pool started beside an interior point (if any)
     with pools:
-        for it in range(first, da.lopf_max_iter + 1):
+        for it in range(1, da.lopf_max_iter + 1):
             t0 = time.perf_counter()
             g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf,
                            margins=margins)
@@ -272,78 +239,6 @@ def solve_dispatch(
                      iterations, timings, meta or {})
     plan.problem = data
     return plan
-
-
-@dataclass(frozen=True)
-class ReducedSet:
-    """A reduced scenario set: ``idx`` (M,) the kept scenarios, ``rep`` (S,) the position in
-    ``idx`` of each scenario's representative, ``weights`` (M,) the summed probabilities of
-    the scenarios each one represents."""
-
-    idx: np.ndarray
-    rep: np.ndarray
-    weights: np.ndarray
-
-
-def reduce_scenarios(weights, windows, p_unc_kw, target: int | None = None
-                     ) -> ReducedSet | None:
-    """The scenario set reduced to about ``target`` representatives (None:
-    :data:`SUBSET_SCENARIOS`), or None when it is not at least twice as large.
-
-    A representative stands for scenarios with the SAME EV windows (the same list object, as
-    :func:`scenario_windows` shares it per EV scenario), so its solution columns fit theirs;
-    within such a group the scenarios are ranked by their uncontrolled energy [kWh] and
-    split into equal runs, each represented by its most probable member.
-    """
-    target = SUBSET_SCENARIOS if target is None else int(target)
-    w = np.asarray(weights, float)
-    S = w.size
-    if S < 2 * target:
-        return None
-    groups: dict[int, list[int]] = {}
-    for s in range(S):
-        groups.setdefault(0 if windows is None else id(windows[s]), []).append(s)
-    per = max(1, round(target / len(groups)))
-    energy = np.asarray(p_unc_kw, float).sum(axis=(1, 2))
-    idx, rep = [], np.empty(S, int)
-    for members in groups.values():
-        ranked = sorted(members, key=lambda s: energy[s])
-        for run in np.array_split(np.asarray(ranked), min(per, len(ranked))):
-            rep[run] = len(idx)
-            idx.append(int(run[np.argmax(w[run])]))
-    rw = np.bincount(rep, weights=w, minlength=len(idx))
-    return ReducedSet(np.asarray(idx), rep, rw / rw.sum())
-
-
-def _first_on_subset(cfg, net, lay, red: ReducedSet, dt_s, alphas, bess, evcs, windows,
-                     p_unc_kw, q_unc_kvar, method, timings):
-    """LOPF iteration 1 on the reduced set ``red``: its interior point at the idle operating
-    point, every scenario's injections taken from its representative, and the true load flow
-    of all scenarios there. Returns ((p, q) operating point, its load flow, the mapped
-    columns per scenario, the iteration's row)."""
-    S, T, _ = p_unc_kw.shape
-    idx = red.idx
-    pu, qu = p_unc_kw[idx], q_unc_kvar[idx]
-    t0 = time.perf_counter()
-    g = grid_model(cfg, net, lay, pu, qu, pu, qu)
-    timings["coefficients"] += time.perf_counter() - t0
-    data = lp.ProblemData(dt_s=dt_s, weights=red.weights, alphas=alphas, bess=bess, evcs=evcs,
-                          ev=[windows[s] for s in idx] if windows is not None
-                          else [[] for _ in idx], grid=g)
-    t0 = time.perf_counter()
-    sol = lp.solve(data, method=method, certify=False, ipm_tol=IPM_TOL_FIRST)
-    timings["lp_build"] += sol.stats.build_s
-    timings["lp_solve"] += time.perf_counter() - t0 - sol.stats.build_s
-    x = [sol.x[r] for r in red.rep]
-    blocks = [sol.blocks[r] for r in red.rep]
-    mapped = lp.LpSolution(sol.p_disp_kw, x, blocks, sol.objective, sol.stats)
-    inj = linearization._injections(mapped, S, T, lay.ctrl.size)
-    op = linearization._operating_point(lay, inj, p_unc_kw, q_unc_kvar)
-    t0 = time.perf_counter()
-    lf = linearization._loadflow(net, *op, None, "the reduced set's solution (true load flow)")
-    timings["loadflow"] += time.perf_counter() - t0
-    mm = mismatch(lay, g, inj[idx], lf, idx)
-    return op, lf, mapped, mm, _iteration_row(1, data, sol, mm["v_pu"], mm["p_kw"])
 
 
 def next_region(sol: lp.LpSolution, prev_x, mm: dict, tol_pu: float, cap: float):
@@ -489,17 +384,15 @@ def _stalled(iterations: list, window: int = 3) -> bool:
 # --------------------------------------------------------------------------------------------
 def make_plan(cfg, scen, net: Network | None = None, method: str = "auto",
               progress: ProgressFn | None = None, prestart_pool: bool | None = None,
-              first_subset: bool | None = None, dual_bound: bool | None = None
-              ) -> DispatchPlan:
+              dual_bound: bool | None = None) -> DispatchPlan:
     """The BESS + EVCS dispatch plan of a ScenarioSet (the paper's controlled case);
-    ``prestart_pool``, ``first_subset`` and ``dual_bound`` as in :func:`solve_dispatch`."""
+    ``prestart_pool`` and ``dual_bound`` as in :func:`solve_dispatch`."""
     net = net or build_network(cfg)
     _check_axes(net, scen)
     windows = scenario_windows(cfg, scen)
     return solve_dispatch(cfg, scen.times, scen.p_kw, scen.q_kvar, scen.weights, windows,
                           net=net, method=method, progress=progress, meta=plan_meta(cfg, scen),
-                          prestart_pool=prestart_pool, first_subset=first_subset,
-                          dual_bound=dual_bound)
+                          prestart_pool=prestart_pool, dual_bound=dual_bound)
 
 
 def plan_meta(cfg, scen) -> dict:

@@ -270,23 +270,6 @@ def test_workers_started_beside_the_interior_point_give_the_same_plan(cfg, monke
 
 
 @pytest.mark.slow
-def test_plan_from_a_reduced_first_iteration_passes_the_same_check(cfg, monkeypatch):
-    """Iteration 1 on 2 of 4 scenarios (first_subset), then the whole set: certified, within
-    the LOPF tolerance, the stored GCP power the true load flow of every scenario. (Its
-    objective is not the default iterations': the trust region of iteration 2 is centred on
-    the representatives' columns; here it is 16 % higher, which is why the option is off.)"""
-    scen = build_scenarios(cfg, DAY, n_ev=2, n_load=2, n_pv=1, rng=3)
-    monkeypatch.setattr(plan_mod, "SUBSET_SCENARIOS", 2)
-    plan = make_plan(cfg, scen, first_subset=True)
-    it = plan.iterations
-    assert it[0]["scenarios"] == 2 and all(r["scenarios"] == 4 for r in it[1:])
-    assert it[-1]["lp_status"] == "Optimal" and it[-1]["lp_gap_rel"] <= 1e-4
-    assert it[-1]["v_mismatch_pu"] < cfg.dayahead.lopf_tol_pu
-    np.testing.assert_allclose(_true_loadflow(cfg, scen, plan)[1].p_gcp_kw, plan.p_gcp_kw,
-                               atol=1e-6)
-
-
-@pytest.mark.slow
 def test_a_certified_step_that_does_not_converge_is_the_next_operating_point(tmp_path,
                                                                              monkeypatch):
     """Every iteration from the second certified before its load flow, none converging (a
