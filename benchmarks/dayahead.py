@@ -224,14 +224,20 @@ def _print_run(r: dict, args) -> None:
           f"peak RSS {r['peak_rss_mb']:.0f} MB (+ {N_WORKERS} workers of at most "
           f"{r['peak_rss_worker_mb']:.0f} MB)", flush=True)
     if "cvxpy_s" in r:
-        limited = r["cvxpy_s"] >= 0.98 * args.peer_limit_s or r.get("cvxpy_status") not in (
-            "optimal", "")
-        ratio = r["cvxpy_s"] / r["ours_lp_s"]
-        print(f"{'':>8} one LP: ours {r['ours_lp_s']:.1f} s (objective "
-              f"{r['ours_objective']:.6f}) vs cvxpy+HiGHS {r['cvxpy_s']:.1f} s (build "
-              f"{r['cvxpy_build_s']:.1f} s, status {r.get('cvxpy_status')}, objective "
-              f"{r['cvxpy_objective']:.6f}): ratio {'>' if limited else ''}{ratio:.1f}x",
-              flush=True)
+        print(f"{'':>8} {peer_line(r, args)}", flush=True)
+
+
+def peer_line(r: dict, args) -> str:
+    """The peer's figure of a run (``r`` with ``cvxpy_s``): one LP, ours against cvxpy +
+    HiGHS, and the ratio (">" when the peer stopped at its time limit or without an
+    optimum)."""
+    limited = r["cvxpy_s"] >= 0.98 * args.peer_limit_s or r.get("cvxpy_status") not in (
+        "optimal", "")
+    ratio = r["cvxpy_s"] / r["ours_lp_s"]
+    return (f"one LP: ours {r['ours_lp_s']:.1f} s (objective {r['ours_objective']:.6f}) vs "
+            f"cvxpy+HiGHS {r['cvxpy_s']:.1f} s (build {r['cvxpy_build_s']:.1f} s, status "
+            f"{r.get('cvxpy_status')}, objective {r['cvxpy_objective']:.6f}): ratio "
+            f"{'>' if limited else ''}{ratio:.1f}x")
 
 
 def write_markdown(path: str, rows: list, args, others: dict | None = None,
@@ -257,15 +263,21 @@ def write_markdown(path: str, rows: list, args, others: dict | None = None,
             body.append([f"{spec} = {these[0]['scenarios']}", variant,
                          *(f"{med[k]:.1f}" for k in keys), str(it),
                          f"{these[0]['objective']:.4f}"])
+    # the peer's figure (the last LOPF iteration's LP without its trust region), where it ran
+    peers = [f"{runs[0]['spec']}, the peer on the same LP as ours: " + peer_line(runs[0], args)
+             for runs in rows if "cvxpy_s" in runs[0]]
     command = ("python -m benchmarks.dayahead --sizes " + args.sizes + f" --day {args.day}"
                f" --repeat {args.repeat} --variants {args.variants}"
                + (" --no-evaluate" if args.no_evaluate else "")
-               + (" --serial" if args.serial else ""))
+               + (" --serial" if args.serial else "")
+               + (f" --peer-sizes {args.peer_sizes} --peer-limit-s {args.peer_limit_s:g}"
+                  if peers else ""))
     write_table(path, f"The day-ahead plan on ELL, {args.day} "
                 f"({'plan only' if args.no_evaluate else 'plan and evaluation'})", command,
                 head, body, notes=[f"median of {args.repeat} fresh process(es) per size and "
                                    "method, run in rotating order; the stages add up to the "
-                                   "total wall time"])
+                                   "total wall time",
+                                   *peers])
 
 
 if __name__ == "__main__":
