@@ -413,15 +413,8 @@ class EvcsSimulator(StationPhysics):
             key = (type(frame), getattr(frame, "plug_idx", -1))
             if changes_only and self._sent.get(key) == frame:
                 continue
-            try:
-                arb_id, data = self.codec.encode(frame)
-                bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
-            except Exception as exc:  # a value out of range or a full queue: count, go on
-                self.counters["tx_errors"] += 1
-                log.warning("%s: cannot send %s: %s", self.id, type(frame).__name__, exc)
-                continue
-            self._sent[key] = frame
-            self.counters["frames_tx"] += 1
+            if self._send(bus, frame, warn=True):
+                self._sent[key] = frame
 
     def repeat(self) -> None:
         """Send again the last frame of each kind and plug, unchanged (lock-step: between two
@@ -430,13 +423,21 @@ class EvcsSimulator(StationPhysics):
         if bus is None:
             return
         for frame in list(self._sent.values()):
-            try:
-                arb_id, data = self.codec.encode(frame)
-                bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
-            except Exception:  # a full queue or a closed bus: the next cycle sends them again
-                self.counters["tx_errors"] += 1
-                continue
-            self.counters["frames_tx"] += 1
+            self._send(bus, frame, warn=False)
+
+    def _send(self, bus, frame, warn: bool) -> bool:
+        """Encode and send one frame; a value out of range, a full queue or a closed bus is
+        counted (and logged with ``warn``; a repeat is not: the next cycle sends it again)."""
+        try:
+            arb_id, data = self.codec.encode(frame)
+            bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+        except Exception as exc:
+            self.counters["tx_errors"] += 1
+            if warn:
+                log.warning("%s: cannot send %s: %s", self.id, type(frame).__name__, exc)
+            return False
+        self.counters["frames_tx"] += 1
+        return True
 
     def step(self, dt_s: float) -> None:
         """Advance the station by ``dt_s``; with ``changes_only`` (lock-step) its frames go out

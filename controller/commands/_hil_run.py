@@ -34,7 +34,6 @@ import datetime as dt
 import functools
 import json
 import logging
-import multiprocessing
 import os
 import shutil
 import socket
@@ -523,8 +522,9 @@ def run_cases(cfg, cases, plan: PlanMessage | None, real: Realization, t0: dt.da
                                                 progress=progress))
             progress(f"{case}: done in {traces[case].wall_s:.0f} s")
         return traces
-    methods = multiprocessing.get_all_start_methods()
-    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    from evdispatch.controller.dayahead.lp.scenario import worker_context
+
+    ctx = worker_context()  # forkserver where there is one, else spawn
     verbose = progress is print
     order = sorted(cases, key=lambda c: -_COST.get(c, 0))
     with concurrent.futures.ProcessPoolExecutor(min(workers, len(cases)), mp_context=ctx,
