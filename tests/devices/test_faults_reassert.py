@@ -75,7 +75,10 @@ def test_evcs_restart_limit_reasserted_and_counted(bus_pair, free_port, arun):
             await until(lambda: rig.driver.last is not None, 10.0, "first valid read")
             await rig.b.await_subscribers(rig.driver.cmd_key)
             rig.command({"CCS2": 60.0}, valid_s=300.0)
-            await until(lambda: rig.sim.plug("CCS2").limit_kw == 60.0, 5.0, "limit")
+            # confirmed at the driver too: a reboot before the station's confirmation arrives
+            # fails that write, which is then pending, not a limit the station lost
+            await until(lambda: rig.sim.plug("CCS2").limit_kw == 60.0
+                        and rig.driver.active is not None, 5.0, "limit")
             await rig.sim.stop()
             for p in rig.sim.plugs:  # a reboot: the charger forgets its profiles
                 p.limit_kw = p.limit_until = None
