@@ -14,11 +14,13 @@ from evdispatch.controller.dayahead.lp import (
     EvcsParams,
     build_block,
     certify,
+    interior,
     max_violation,
     solve,
     solve_interior_certified,
     solve_monolithic,
 )
+from evdispatch.controller.dayahead.lp.interior import ipm, stacked_problem
 from evdispatch.controller.dayahead.plan import IPM_TOL
 from evdispatch.errors import SolverError
 from tests.support.synth import synthetic_data
@@ -167,6 +169,32 @@ def test_interior_point_failure_falls_back_to_the_exact_simplex(caplog):
     assert "interior point status 'MaxIterations'" in caplog.text
     assert sol.objective == pytest.approx(ref.objective, rel=1e-9)
     _assert_feasible(data, sol)
+    assert not mp.active_children()
+
+
+def test_a_point_stopped_near_the_optimum_is_certified_exactly(monkeypatch, caplog):
+    """An interior point that reaches its iteration limit close to the optimum (the crawl
+    PIQP shows with a binding GCP cap) is not thrown away: the uncertified iteration uses it
+    as it is, and its certificate returns the exact optimum. One stopped far from the optimum
+    (limit 3) stays a failure."""
+    data = _gcp_limited()
+    ref = solve_monolithic(data)
+    lp_, _lo, _hi = stacked_problem(data)
+    status, *_rest, n_full = ipm(lp_, 1e-6)
+    assert status == "Solved" and n_full > 6
+    assert ipm(lp_, 1e-6, max_iter=3)[0] == "MaxIterations"  # the gap is still wide
+    assert ipm(lp_, 1e-6, max_iter=n_full - 2)[0] == "Stopped"
+    monkeypatch.setattr(interior, "IPM_MAX_ITER", n_full - 2)
+    with caplog.at_level("INFO", logger="evdispatch.controller.dayahead.lp"):
+        sol = solve(data, method="interior", certify=False, ipm_tol=1e-6)
+    assert "stopped at its iteration limit" in caplog.text
+    assert sol.stats.status == "Interior" and sol.stats.iterations == n_full - 2
+    assert sol.objective == pytest.approx(ref.objective, rel=1e-2)
+    exact = solve_interior_certified(data, n_workers=2)
+    assert exact.stats.history[0][3] == n_full - 2  # its first round: the stopped point
+    assert exact.stats.status == "Optimal" and exact.stats.gap_rel <= 1e-4
+    assert exact.objective == pytest.approx(ref.objective, rel=1e-4)
+    _assert_feasible(data, exact)
     assert not mp.active_children()
 
 

@@ -20,6 +20,7 @@ from evdispatch.controller.dayahead.lp import highs
 from evdispatch.controller.dayahead.lp.block import Block, build_block
 from evdispatch.controller.dayahead.lp.data import LAZY_FAMILIES, ProblemData
 from evdispatch.controller.dayahead.lp.interior import (
+    IPM_MAX_ITER_RETRY,
     clip_multipliers,
     dual_bound,
     ipm,
@@ -155,6 +156,7 @@ def solve_interior_certified(
     with (ScenarioPool(data, n_workers, options, blocks) if own
           else contextlib.nullcontext(pool)) as pool:
         tol = ipm_tol
+        max_iter = None  # the interior point's own limit (interior.IPM_MAX_ITER)
         if warm is not None:
             p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
             mu = clip_multipliers(data, warm[1])
@@ -174,10 +176,14 @@ def solve_interior_certified(
                 lp, _, _ = stacked_problem(data, blocks)
                 stats.build_s += time.perf_counter() - t_b
             t_r = time.perf_counter()
-            status, x, y, n_it = ipm(lp, tol, ipm_settings)
+            status, x, y, n_it = ipm(lp, tol, ipm_settings, max_iter=max_iter)
             t_ipm = time.perf_counter() - t_r
             stats.iterations += n_it
-            if status != "Solved":
+            if status == "Stopped":
+                # near the optimum at the iteration limit: certified as it is; should the
+                # gap not close, the next round has PIQP's own limit
+                max_iter = IPM_MAX_ITER_RETRY
+            elif status != "Solved":
                 if status == "PrimalInfeasible":
                     raise_scenario_infeasible(data, pool)
                 failed = status

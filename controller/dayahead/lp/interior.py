@@ -53,12 +53,28 @@ _PIQP_STATUS = {
 }
 
 
-def ipm(lp: StackedLp, tol, settings=None):
+#: PIQP's iteration limit (:func:`ipm`'s default). On this LP PIQP converges in 25-50
+#: iterations, or else crawls: with a GCP cap binding in many slots it took 239 iterations
+#: to 1e-4, while after 40 its dual bound was already within 1e-4 of the optimum. A point
+#: stopped at the limit serves as it is: as the next operating point, or certified (the
+#: certificate decides; :func:`~.certificate.solve_interior_certified`).
+IPM_MAX_ITER = 60
+#: The iteration limit of a retry after a stopped point whose certificate did not close
+#: (PIQP's own default).
+IPM_MAX_ITER_RETRY = 250
+#: The largest relative duality gap of a point stopped at the limit that is still certified.
+STOPPED_GAP_REL = 1e-2
+
+
+def ipm(lp: StackedLp, tol, settings=None, max_iter: int | None = None):
     """Solve the LP with PIQP's interior point; return (status, x, row duals of ``a``, iterations).
 
     PIQP takes variable bounds and two-sided rows as they are (no bound rows in its KKT
     system, unlike a conic solver). The duals of every row use HiGHS' sign convention
-    (reduced costs ``c - a^T y``).
+    (reduced costs ``c - a^T y``). ``max_iter``: PIQP's iteration limit (None:
+    :data:`IPM_MAX_ITER`). ``status`` is "Stopped" when PIQP reached that limit
+    with primal and dual residuals within ``tol`` and a relative duality gap within
+    :data:`STOPPED_GAP_REL`: a near-optimal point that a certificate can still close.
     """
     import piqp
 
@@ -71,12 +87,17 @@ def ipm(lp: StackedLp, tol, settings=None):
     st.verbose = False
     st.eps_abs = st.eps_rel = tol
     st.eps_duality_gap_abs = st.eps_duality_gap_rel = tol
+    st.max_iter = int(IPM_MAX_ITER if max_iter is None else max_iter)
     for k, v in (settings or {}).items():
         setattr(st, k, v)
     solver.setup(sp.csc_matrix((n, n)), np.asarray(c, float), a[eq].tocsc(), hi[eq],
                  a[~eq].tocsc(), lo[~eq], hi[~eq], clo, chi)
     status = _PIQP_STATUS.get(str(solver.solve()).split(".")[-1], "Unknown")
     res = solver.result
+    info = res.info
+    if (status == "MaxIterations" and info.primal_res <= tol and info.dual_res <= tol
+            and info.duality_gap_rel <= STOPPED_GAP_REL):
+        status = "Stopped"
     y = np.zeros(a.shape[0])
     y[eq] = -np.asarray(res.y)
     y[~eq] = np.asarray(res.z_l) - np.asarray(res.z_u)

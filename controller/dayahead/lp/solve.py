@@ -60,7 +60,10 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
         stats.history.append((rnd + 1, np.nan, np.nan, n_it, time.perf_counter() - t_r, 0.0))
         if status == "PrimalInfeasible":
             raise_scenario_infeasible(data)
-        if status != "Solved":
+        if status == "Stopped":
+            log.info("day-ahead LP: interior point stopped at its iteration limit (%d) near "
+                     "the optimum; its point is used as it is", n_it)
+        elif status != "Solved":
             log.warning("day-ahead LP: interior point status '%s'; solving the LP with the "
                         "certificate instead", status)
             return solve_interior_certified(data)
