@@ -64,15 +64,20 @@ class _Clock:
         local = plan.times[0].tz_convert(self.tz)
         self.day = f"{local:%Y-%m-%d}"
         self.hours = (edges[-1] - edges[0]).total_seconds() / 3600
+        # the full local hours of the axis, once: fixed ticks (a tz-aware HourLocator
+        # recomputes its rrule at every draw, most of the figures' time)
+        hours = pd.date_range(edges[0].ceil("h"), edges[-1], freq="h").tz_convert(self.tz)
+        self.hour_x = mdates.date2num(hours.tz_convert("UTC").to_pydatetime())
+        major = (hours.hour % 3 == 0) & (hours.minute == 0)
+        self.major_x = self.hour_x[major]
+        self.major_labels = [f"{t:%H:%M}" for t in hours[major]]
 
     def axis(self, ax, label: bool = True) -> None:
-        import matplotlib.dates as mdates
-        from dateutil import tz as dtz
+        from matplotlib.ticker import FixedFormatter, FixedLocator
 
-        zone = dtz.gettz(self.tz)
-        ax.xaxis.set_major_locator(mdates.HourLocator(byhour=range(0, 24, 3), tz=zone))
-        ax.xaxis.set_minor_locator(mdates.HourLocator(tz=zone))
-        ax.xaxis.set_major_formatter(mdates.DateFormatter("%H:%M", tz=zone))
+        ax.xaxis.set_major_locator(FixedLocator(self.major_x))
+        ax.xaxis.set_minor_locator(FixedLocator(self.hour_x))
+        ax.xaxis.set_major_formatter(FixedFormatter(self.major_labels))
         ax.set_xlim(self.x[0], self.x[-1])
         if label:
             dst = "" if abs(self.hours - 24) < 1e-6 else (
