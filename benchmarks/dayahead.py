@@ -18,7 +18,11 @@ rotating order (so that none always runs on the warmer machine); the ratio of ea
 median total to the first's and the relative objective difference are printed. Variants:
 ``current`` (the defaults), ``before`` (the previous method: the certificate's lower bound
 always from the priced scenario LPs, ``dual_bound=False``), ``prestart`` (the certificate's
-workers started beside the interior point).
+workers started beside the interior point), ``no-ipm-limit`` (the interior points with
+PIQP's own iteration limit, 250, instead of 60).
+
+``--gcp-cap-kva KVA`` and ``--weight-evcs W`` change the bundled site's GCP limit and EV
+weight (the validation's GCP-cap runs, where PIQP can crawl).
 
 Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
 [--repeat 3] [--no-evaluate] [--serial] [--variants current,before] [--markdown FILE]`` (wall times on a shared 2-core machine vary
@@ -48,11 +52,13 @@ VARIANTS = {
     "current": {},
     "before": {"dual_bound": False},
     "prestart": {"prestart_pool": True},
+    "no-ipm-limit": {"ipm_max_iter": 250},
 }
 
 
 def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bool = True,
-             beside_: bool = True, variant: str = "current") -> dict:
+             beside_: bool = True, variant: str = "current", gcp_cap_kva: float | None = None,
+             weight_evcs: float | None = None) -> dict:
     from evdispatch.controller.config import load_config
     from evdispatch.controller.dayahead import lp
     from evdispatch.controller.dayahead.evaluate import BessOnlyCase, evaluate
@@ -63,7 +69,7 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
 
     n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
     options = VARIANTS[variant]
-    cfg = load_config(CONFIG_DIR / "ell.yaml")
+    cfg = site_variant(load_config(CONFIG_DIR / "ell.yaml"), gcp_cap_kva, weight_evcs)
     t0 = time.perf_counter()
     start_worker_server()  # as `evdispatch plan` does: the server starts during the forecast
     scen = build_scenarios(cfg, dt.date.fromisoformat(day), n_ev, n_load, n_pv)
@@ -114,6 +120,18 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
     return out
 
 
+def site_variant(cfg, gcp_cap_kva: float | None, weight_evcs: float | None):
+    """The site ``cfg`` with its GCP limit [kVA] and EV weight replaced (None: kept)."""
+    if gcp_cap_kva is not None:
+        limits = cfg.grid.limits.model_copy(update={"gcp_s_max_kva": float(gcp_cap_kva)})
+        cfg = cfg.model_copy(update={"grid": cfg.grid.model_copy(update={"limits": limits})})
+    if weight_evcs is not None:
+        weights = cfg.dayahead.weights.model_copy(update={"evcs": float(weight_evcs)})
+        cfg = cfg.model_copy(update={"dayahead": cfg.dayahead.model_copy(
+            update={"weights": weights})})
+    return cfg
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="5x5x1,5x5x3,5x5x5,10x5x5")
@@ -129,6 +147,10 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="current",
                     help="comma-separated method variants to run each size with, in rotating "
                          f"order ({', '.join(VARIANTS)}); ratios against the first")
+    ap.add_argument("--gcp-cap-kva", type=float, default=None, metavar="KVA",
+                    help="the site's GCP limit (default: the bundled site's, 630 kVA)")
+    ap.add_argument("--weight-evcs", type=float, default=None, metavar="W",
+                    help="the EV weight of the plan's objective (default: the site's, 1.0)")
     ap.add_argument("--markdown", default=None, metavar="FILE",
                     help="write the table of medians as Markdown to FILE")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
@@ -143,7 +165,8 @@ def main(argv=None) -> int:
                  f"of {', '.join(VARIANTS)})")
     if args.one:
         print(json.dumps(one_size(args.one, args.day, args.peer, args.peer_limit_s,
-                                  not args.no_evaluate, not args.serial, variants[0])))
+                                  not args.no_evaluate, not args.serial, variants[0],
+                                  args.gcp_cap_kva, args.weight_evcs)))
         return 0
     peers = set(filter(None, args.peer_sizes.split(",")))
     rows = []  # per size: the runs of the first variant
@@ -204,6 +227,8 @@ def _run_one(args, spec: str, variant: str, peer: bool) -> dict | None:
     cmd += ["--no-evaluate"] if args.no_evaluate else []
     cmd += ["--serial"] if args.serial else []
     cmd += ["--peer"] if peer else []
+    for opt, v in (("--gcp-cap-kva", args.gcp_cap_kva), ("--weight-evcs", args.weight_evcs)):
+        cmd += [opt, str(v)] if v is not None else []
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         print(f"{spec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
@@ -270,9 +295,14 @@ def write_markdown(path: str, rows: list, args, others: dict | None = None,
                f" --repeat {args.repeat} --variants {args.variants}"
                + (" --no-evaluate" if args.no_evaluate else "")
                + (" --serial" if args.serial else "")
+               + (f" --gcp-cap-kva {args.gcp_cap_kva:g}" if args.gcp_cap_kva is not None else "")
+               + (f" --weight-evcs {args.weight_evcs:g}" if args.weight_evcs is not None else "")
                + (f" --peer-sizes {args.peer_sizes} --peer-limit-s {args.peer_limit_s:g}"
                   if peers else ""))
-    write_table(path, f"The day-ahead plan on ELL, {args.day} "
+    site = "".join([f", GCP cap {args.gcp_cap_kva:g} kVA" if args.gcp_cap_kva is not None
+                    else "", f", EV weight {args.weight_evcs:g}" if args.weight_evcs is not None
+                    else ""])
+    write_table(path, f"The day-ahead plan on ELL{site}, {args.day} "
                 f"({'plan only' if args.no_evaluate else 'plan and evaluation'})", command,
                 head, body, notes=[f"median of {args.repeat} fresh process(es) per size and "
                                    "method, run in rotating order; the stages add up to the "

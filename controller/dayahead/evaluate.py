@@ -192,7 +192,7 @@ def uncontrolled_injections(cfg, net: Network, scen, windows) -> tuple[np.ndarra
 def bess_only_plan(cfg, scen, meta: dict, net: Network | None = None, method: str = "auto",
                    progress: ProgressFn | None = None, **options) -> DispatchPlan:
     """The ``bess`` case's plan: the LP over the batteries alone, EVs charging uncontrolled
-    (``options``: ``prestart_pool``, ``dual_bound`` as in
+    (``options``: ``prestart_pool``, ``dual_bound``, ``ipm_max_iter`` as in
     :func:`~evdispatch.controller.dayahead.plan.solve_dispatch`)."""
     net = net or build_network(cfg)
     p_unc, _p_st, _recs = uncontrolled_injections(cfg, net, scen, scenario_windows(cfg, scen))

@@ -122,6 +122,7 @@ def solve_dispatch(
     meta: dict | None = None,
     prestart_pool: bool | None = None,
     dual_bound: bool | None = None,
+    ipm_max_iter: int | None = None,
 ) -> DispatchPlan:
     """Solve the grid-aware scenario LP with LOPF iterations (see the module docstring).
 
@@ -137,6 +138,9 @@ def solve_dispatch(
         :data:`PRESTART_POOL`); the plan is the same either way, only its wall time differs
     dual_bound : certify with the interior point's dual bound where it closes the gap
         (None = :data:`lp.DUAL_BOUND`); the plan is the same either way
+    ipm_max_iter : the interior points' iteration limit (None =
+        :data:`lp.interior.IPM_MAX_ITER`); a point stopped there near the optimum is used
+        as it is (the certificate decides)
     """
     prestart_pool = PRESTART_POOL if prestart_pool is None else bool(prestart_pool)
     say = progress or (lambda _msg: None)
@@ -166,7 +170,8 @@ def solve_dispatch(
     def certified(data, sol, pool=None):
         t0 = time.perf_counter()
         data, sol = certify_in_trust_region(data, sol, method, pool=pool,
-                                            use_dual_bound=dual_bound)
+                                            use_dual_bound=dual_bound,
+                                            ipm_max_iter=ipm_max_iter)
         timings["lp_solve"] += time.perf_counter() - t0
         return data, sol
 
@@ -192,7 +197,7 @@ def solve_dispatch(
             pool_data = data
             data, sol = solve_in_trust_region(data, method, certify=False,
                                               ipm_tol=IPM_TOL_FIRST if it == 1 else IPM_TOL,
-                                              blocks=blocks)
+                                              blocks=blocks, ipm_max_iter=ipm_max_iter)
             interior = sol
             if data is not pool_data:
                 pool = None  # solved without the box: the pool's data is not this LP's
@@ -287,7 +292,8 @@ def max_step(sol: lp.LpSolution, prev_x) -> float:
 
 
 def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True,
-                          ipm_tol: float | None = None, blocks=None):
+                          ipm_tol: float | None = None, blocks=None,
+                          ipm_max_iter: int | None = None):
     """Solve the LP; if it is infeasible inside its trust region, solve it once more without.
 
     The previous solution, the center of the box, can violate a grid row of the new
@@ -296,8 +302,11 @@ def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: b
     infeasible without the box raises the usual :class:`SolverError`. ``ipm_tol``: the
     interior point's tolerance (interior method; None = its default). ``blocks``: the scenario
     blocks of ``data`` if already built (the uncertified interior point uses them).
+    ``ipm_max_iter``: the interior point's iteration limit (None: its default).
     """
     kw = {} if ipm_tol is None else {"ipm_tol": ipm_tol}
+    if ipm_max_iter is not None:
+        kw["ipm_max_iter"] = ipm_max_iter
 
     def first(d):
         more = {"blocks": blocks} if blocks is not None and not certify else {}
@@ -352,16 +361,19 @@ def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
 
 def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: str = "auto",
                             pool: lp.ScenarioPool | None = None,
-                            use_dual_bound: bool | None = None):
+                            use_dual_bound: bool | None = None,
+                            ipm_max_iter: int | None = None):
     """Certify an interior-point solution (:func:`evdispatch.controller.dayahead.lp.certify`); if
     the full LP (with the converter polygons that the interior point left out) is infeasible
     inside the trust region, solve it certified without the box. Returns (data, solution).
     ``pool``: the scenario workers of ``data`` already started (:func:`_prestarted_pool`);
-    ``use_dual_bound`` as in :func:`lp.solve_interior_certified`."""
+    ``use_dual_bound`` and ``ipm_max_iter`` as in :func:`lp.solve_interior_certified`."""
     more = {} if pool is None else {"pool": pool}
     return _without_box_if_infeasible(
-        data, lambda d: lp.certify(d, sol, use_dual_bound=use_dual_bound, **more),
-        lambda d: lp.solve(d, method=method, use_dual_bound=use_dual_bound),
+        data, lambda d: lp.certify(d, sol, use_dual_bound=use_dual_bound,
+                                   ipm_max_iter=ipm_max_iter, **more),
+        lambda d: lp.solve(d, method=method, use_dual_bound=use_dual_bound,
+                           ipm_max_iter=ipm_max_iter),
                                       " once the converter polygons are in")
 
 
@@ -384,15 +396,17 @@ def _stalled(iterations: list, window: int = 3) -> bool:
 # --------------------------------------------------------------------------------------------
 def make_plan(cfg, scen, net: Network | None = None, method: str = "auto",
               progress: ProgressFn | None = None, prestart_pool: bool | None = None,
-              dual_bound: bool | None = None) -> DispatchPlan:
+              dual_bound: bool | None = None, ipm_max_iter: int | None = None
+              ) -> DispatchPlan:
     """The BESS + EVCS dispatch plan of a ScenarioSet (the paper's controlled case);
-    ``prestart_pool`` and ``dual_bound`` as in :func:`solve_dispatch`."""
+    ``prestart_pool``, ``dual_bound`` and ``ipm_max_iter`` as in :func:`solve_dispatch`."""
     net = net or build_network(cfg)
     _check_axes(net, scen)
     windows = scenario_windows(cfg, scen)
     return solve_dispatch(cfg, scen.times, scen.p_kw, scen.q_kvar, scen.weights, windows,
                           net=net, method=method, progress=progress, meta=plan_meta(cfg, scen),
-                          prestart_pool=prestart_pool, dual_bound=dual_bound)
+                          prestart_pool=prestart_pool, dual_bound=dual_bound,
+                          ipm_max_iter=ipm_max_iter)
 
 
 def plan_meta(cfg, scen) -> dict:

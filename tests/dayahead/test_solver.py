@@ -14,7 +14,6 @@ from evdispatch.controller.dayahead.lp import (
     EvcsParams,
     build_block,
     certify,
-    interior,
     max_violation,
     solve,
     solve_interior_certified,
@@ -172,7 +171,7 @@ def test_interior_point_failure_falls_back_to_the_exact_simplex(caplog):
     assert not mp.active_children()
 
 
-def test_a_point_stopped_near_the_optimum_is_certified_exactly(monkeypatch, caplog):
+def test_a_point_stopped_near_the_optimum_is_certified_exactly(caplog):
     """An interior point that reaches its iteration limit close to the optimum (the crawl
     PIQP shows with a binding GCP cap) is not thrown away: the uncertified iteration uses it
     as it is, and its certificate returns the exact optimum. One stopped far from the optimum
@@ -184,13 +183,13 @@ def test_a_point_stopped_near_the_optimum_is_certified_exactly(monkeypatch, capl
     assert status == "Solved" and n_full > 6
     assert ipm(lp_, 1e-6, max_iter=3)[0] == "MaxIterations"  # the gap is still wide
     assert ipm(lp_, 1e-6, max_iter=n_full - 2)[0] == "Stopped"
-    monkeypatch.setattr(interior, "IPM_MAX_ITER", n_full - 2)
     with caplog.at_level("INFO", logger="evdispatch.controller.dayahead.lp"):
-        sol = solve(data, method="interior", certify=False, ipm_tol=1e-6)
+        sol = solve(data, method="interior", certify=False, ipm_tol=1e-6,
+                    ipm_max_iter=n_full - 2)
     assert "stopped at its iteration limit" in caplog.text
     assert sol.stats.status == "Interior" and sol.stats.iterations == n_full - 2
     assert sol.objective == pytest.approx(ref.objective, rel=1e-2)
-    exact = solve_interior_certified(data, n_workers=2)
+    exact = solve_interior_certified(data, n_workers=2, ipm_max_iter=n_full - 2)
     assert exact.stats.history[0][3] == n_full - 2  # its first round: the stopped point
     assert exact.stats.status == "Optimal" and exact.stats.gap_rel <= 1e-4
     assert exact.objective == pytest.approx(ref.objective, rel=1e-4)

@@ -85,6 +85,7 @@ def solve_interior_certified(
     blocks: list[Block] | None = None,
     pool: ScenarioPool | None = None,
     use_dual_bound: bool | None = None,
+    ipm_max_iter: int | None = None,
 ) -> LpSolution:
     """Interior point on the whole LP, then an exact certificate from the scenario LPs.
 
@@ -127,6 +128,10 @@ def solve_interior_certified(
     use_dual_bound : take the interior point's dual bound (and ``warm_lb``) as the lower
         bound when it closes the gap (None: :data:`DUAL_BOUND`); the plan is the same
         either way.
+    ipm_max_iter : the first interior point's iteration limit (None:
+        :data:`~evdispatch.controller.dayahead.lp.interior.IPM_MAX_ITER`); a point stopped
+        there near the optimum is certified as it is, and should its gap not close, the next
+        interior point has :data:`~evdispatch.controller.dayahead.lp.interior.IPM_MAX_ITER_RETRY`.
 
     Returns
     -------
@@ -156,7 +161,7 @@ def solve_interior_certified(
     with (ScenarioPool(data, n_workers, options, blocks) if own
           else contextlib.nullcontext(pool)) as pool:
         tol = ipm_tol
-        max_iter = None  # the interior point's own limit (interior.IPM_MAX_ITER)
+        max_iter = ipm_max_iter
         if warm is not None:
             p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
             mu = clip_multipliers(data, warm[1])

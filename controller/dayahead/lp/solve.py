@@ -28,7 +28,8 @@ AUTO_INTERIOR_FROM = 4
 
 
 def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6,
-                   ipm_settings: dict | None = None, blocks=None) -> LpSolution:
+                   ipm_settings: dict | None = None, blocks=None,
+                   ipm_max_iter: int | None = None) -> LpSolution:
     """PIQP's interior point on the stacked LP alone: a near-optimal, UNCERTIFIED solution.
 
     For LOPF iterations whose solution only serves as the next linearization point and
@@ -45,6 +46,9 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
     NaN, ``stats.lower_bound`` the point's :func:`dual_bound` (it holds for the full LP too);
     ``duals`` are the multipliers of the plan copies. ``blocks``: the scenario blocks of
     ``data`` if already built (e.g. for a :class:`ScenarioPool` started beside this solve).
+    ``ipm_max_iter``: the interior point's iteration limit (None:
+    :data:`~evdispatch.controller.dayahead.lp.interior.IPM_MAX_ITER`); a point stopped there
+    near the optimum is used as it is.
     """
     T = data.n_slots
     t0 = time.perf_counter()
@@ -55,7 +59,7 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
     t1 = time.perf_counter()
     for rnd in range(max_rounds):
         t_r = time.perf_counter()
-        status, x, y, n_it = ipm(lp, ipm_tol, ipm_settings)
+        status, x, y, n_it = ipm(lp, ipm_tol, ipm_settings, max_iter=ipm_max_iter)
         stats.iterations += n_it
         stats.history.append((rnd + 1, np.nan, np.nan, n_it, time.perf_counter() - t_r, 0.0))
         if status == "PrimalInfeasible":
@@ -105,7 +109,7 @@ def solve(data: ProblemData, method: str = "auto", certify: bool = True, **kw) -
     if not certify:
         return solve_interior(data, **{k: v for k, v in kw.items()
                                        if k in ("ipm_tol", "max_rounds", "ipm_settings",
-                                                "blocks")})
+                                                "blocks", "ipm_max_iter")})
     return solve_interior_certified(data, **kw)
 
 
