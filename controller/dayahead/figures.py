@@ -65,10 +65,13 @@ class _Clock:
         self.day = f"{local:%Y-%m-%d}"
         self.hours = (edges[-1] - edges[0]).total_seconds() / 3600
         # the full local hours of the axis, once: fixed ticks (a tz-aware HourLocator
-        # recomputes its rrule at every draw, most of the figures' time)
-        hours = pd.date_range(edges[0].ceil("h"), edges[-1], freq="h").tz_convert(self.tz)
+        # recomputes its rrule at every draw, most of the figures' time); sampled every 15 min
+        # so that zones offset by 30 or 45 min from UTC get their own whole hours
+        quarters = pd.date_range(edges[0].floor("15min"), edges[-1], freq="15min")
+        hours = quarters[quarters >= edges[0]].tz_convert(self.tz)
+        hours = hours[hours.minute == 0]
         self.hour_x = mdates.date2num(hours.tz_convert("UTC").to_pydatetime())
-        major = (hours.hour % 3 == 0) & (hours.minute == 0)
+        major = hours.hour % 3 == 0
         self.major_x = self.hour_x[major]
         self.major_labels = [f"{t:%H:%M}" for t in hours[major]]
 

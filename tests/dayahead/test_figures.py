@@ -14,13 +14,13 @@ from evdispatch.controller.forecast.scenarios import local_day_times
 TZ = "Europe/Zurich"
 
 
-def _plan(day: dt.date, S: int = 3) -> DispatchPlan:
-    times = local_day_times(day, TZ, 300.0)
+def _plan(day: dt.date, S: int = 3, tz: str = TZ) -> DispatchPlan:
+    times = local_day_times(day, tz, 300.0)
     T = len(times)
     rng = np.random.default_rng(0)
     p = rng.normal(50, 10, (S, T))
     return DispatchPlan(
-        times=times, tz=TZ, dt_s=300.0, p_disp_kw=p.mean(0), weights=np.full(S, 1 / S),
+        times=times, tz=tz, dt_s=300.0, p_disp_kw=p.mean(0), weights=np.full(S, 1 / S),
         p_gcp_kw=p, q_gcp_kvar=0 * p, p_bess_kw={"B1": 0 * p}, q_bess_kvar={"B1": 0 * p},
         soc_bess={"B1": 0.5 + 0 * p}, p_evcs_kw={"E1": 0 * p}, ev=[[] for _ in range(S)],
         v_min_pu=1 + 0 * p, v_max_pu=1 + 0 * p, loading_max_pct=0 * p,
@@ -63,6 +63,30 @@ def test_time_axis_is_local_clock_time_on_daylight_saving_days(day, slots, hours
         assert (ticks[1][0] - ticks[0][0]) * 24 == pytest.approx(first_gap_h)
         assert mdates.num2date(lo, tz=zone).date() == day
         assert TZ in ax.get_xlabel() and str(day) in ax.get_xlabel()
+    finally:
+        plt.close(fig)
+
+
+@pytest.mark.parametrize("tz", ["Asia/Kolkata", "America/St_Johns"])
+def test_time_axis_ticks_local_whole_hours_in_zones_off_the_utc_hour(tz):
+    """A zone 30 min off UTC (India; Newfoundland, on its daylight-saving day) gets ticks at
+    its own whole hours, not at UTC's."""
+    import matplotlib.dates as mdates
+    import matplotlib.pyplot as plt
+    from dateutil import tz as dtz
+
+    day = dt.date(2016, 3, 13)
+    fig = figures.make_gcp_figure(_plan(day, tz=tz), None, tz)
+    try:
+        fig.canvas.draw()
+        ax = fig.axes[-1]
+        lo, hi = ax.get_xlim()
+        ticks = [(x, t.get_text()) for x, t in zip(ax.get_xticks(), ax.get_xticklabels(),
+                                                   strict=True) if lo - 1e-9 <= x <= hi + 1e-9]
+        assert [s for _, s in ticks] == ["00:00", "03:00", "06:00", "09:00", "12:00", "15:00",
+                                         "18:00", "21:00", "00:00"]
+        for x, s in ticks:
+            assert f"{mdates.num2date(x, tz=dtz.gettz(tz)):%H:%M}" == s
     finally:
         plt.close(fig)
 
