@@ -158,6 +158,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.repeat < 1:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")
+    if args.gcp_cap_kva is not None and not args.gcp_cap_kva > 0:
+        ap.error(f"--gcp-cap-kva must be > 0 kVA, got {args.gcp_cap_kva:g}")
+    if args.weight_evcs is not None and not args.weight_evcs >= 0:
+        ap.error(f"--weight-evcs must be >= 0, got {args.weight_evcs:g}")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown or not variants:
@@ -299,9 +303,8 @@ def write_markdown(path: str, rows: list, args, others: dict | None = None,
                + (f" --weight-evcs {args.weight_evcs:g}" if args.weight_evcs is not None else "")
                + (f" --peer-sizes {args.peer_sizes} --peer-limit-s {args.peer_limit_s:g}"
                   if peers else ""))
-    site = "".join([f", GCP cap {args.gcp_cap_kva:g} kVA" if args.gcp_cap_kva is not None
-                    else "", f", EV weight {args.weight_evcs:g}" if args.weight_evcs is not None
-                    else ""])
+    site = (f", GCP cap {args.gcp_cap_kva:g} kVA" if args.gcp_cap_kva is not None else "") + (
+        f", EV weight {args.weight_evcs:g}" if args.weight_evcs is not None else "")
     write_table(path, f"The day-ahead plan on ELL{site}, {args.day} "
                 f"({'plan only' if args.no_evaluate else 'plan and evaluation'})", command,
                 head, body, notes=[f"median of {args.repeat} fresh process(es) per size and "

@@ -70,7 +70,7 @@ def solve_interior(data: ProblemData, ipm_tol: float = 1e-6, max_rounds: int = 6
         elif status != "Solved":
             log.warning("day-ahead LP: interior point status '%s'; solving the LP with the "
                         "certificate instead", status)
-            return solve_interior_certified(data)
+            return solve_interior_certified(data, ipm_max_iter=ipm_max_iter)
         found = {f: 0 for f in LAZY_FAMILIES}
         new = lp.lazy_rows(data, lp.split(x), found, only_if_violated=True,
                            families=GRID_FAMILIES)
