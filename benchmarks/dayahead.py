@@ -19,7 +19,8 @@ median total to the first's and the relative objective difference are printed. V
 ``current`` (the defaults), ``before`` (the previous method: the certificate's lower bound
 always from the priced scenario LPs, ``dual_bound=False``), ``prestart`` (the certificate's
 workers started beside the interior point), ``no-ipm-limit`` (the interior points with
-PIQP's own iteration limit, 250, instead of 60).
+PIQP's own iteration limit, 250, instead of 60), ``same-priority`` (the BESS-only case beside
+the plan at the plan's own priority instead of niceness 10).
 
 ``--gcp-cap-kva KVA`` and ``--weight-evcs W`` change the bundled site's GCP limit and EV
 weight (the validation's GCP-cap runs, where PIQP can crawl).
@@ -53,6 +54,7 @@ VARIANTS = {
     "before": {"dual_bound": False},
     "prestart": {"prestart_pool": True},
     "no-ipm-limit": {"ipm_max_iter": 250},
+    "same-priority": {"bess_only_nice": 0},
 }
 
 
@@ -68,7 +70,9 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
     from evdispatch.controller.paths import CONFIG_DIR
 
     n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
-    options = VARIANTS[variant]
+    options = dict(VARIANTS[variant])
+    # the BESS-only case's priority beside the plan (BessOnlyCase's `nice`), not a plan option
+    case_nice = {"nice": options.pop("bess_only_nice")} if "bess_only_nice" in options else {}
     cfg = site_variant(load_config(CONFIG_DIR / "ell.yaml"), gcp_cap_kva, weight_evcs)
     t0 = time.perf_counter()
     start_worker_server()  # as `evdispatch plan` does: the server starts during the forecast
@@ -79,7 +83,7 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
         # as `evdispatch plan` does: the BESS-only case is solved beside the plan (its wait
         # is the evaluation's time)
         beside = stack.enter_context(BessOnlyCase(cfg, scen, plan_meta(cfg, scen),
-                                                  **options)) if (
+                                                  **case_nice, **options)) if (
             evaluate_ and beside_) else None
         t1 = time.perf_counter()
         plan = make_plan(cfg, scen, **options)

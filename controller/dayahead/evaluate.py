@@ -22,7 +22,9 @@ Metrics, with ``e[s, t] = p_gcp[s, t] - p_disp[t]`` and the slot length ``dt_h``
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -201,7 +203,23 @@ def bess_only_plan(cfg, scen, meta: dict, net: Network | None = None, method: st
                           **options)
 
 
-def _bess_only_worker(conn, cfg, scen, meta, method, options) -> None:
+#: Niceness of the BESS-only case's processes beside the plan: where the two compete for a
+#: core (the plan's certificate workers, its sensitivity threads), the plan goes first, and
+#: the case takes the core that the plan's single-threaded interior point leaves idle.
+BESS_ONLY_NICE = 10
+
+
+def _lower_priority(to: int) -> None:
+    """Raise this process's niceness to ``to`` (never lowers it; a no-op where the OS has no
+    niceness). The processes that it starts later inherit it, the LP's worker processes
+    too: they come from a fork server that this process starts."""
+    if hasattr(os, "nice") and to > os.nice(0):
+        with contextlib.suppress(OSError):
+            os.nice(to - os.nice(0))
+
+
+def _bess_only_worker(conn, cfg, scen, meta, method, options, nice) -> None:
+    _lower_priority(nice)
     try:
         plan = bess_only_plan(cfg, scen, meta, method=method, **options)
         plan.problem = None  # large, and only the benchmarks read it (of the main plan)
@@ -222,22 +240,25 @@ class BessOnlyCase:
 
     The two LOPF runs are independent, and each leaves a core idle for much of its time
     (its interior point is single-threaded), so side by side they take little more than the
-    longer one. Pass it to :func:`evaluate`; always use as a context manager (the worker is
+    longer one, the plan, when the case runs at a lower priority. Pass it to :func:`evaluate`; always use as a context manager (the worker is
     ended on exit). Should the worker fail, :meth:`result` gives None and :func:`evaluate`
     solves the case in this process, where the error is raised as usual. ``meta``: the
     plan's ``meta`` as :func:`~evdispatch.controller.dayahead.plan.make_plan` gives it
     (:func:`~evdispatch.controller.dayahead.plan.plan_meta`); ``options`` as in
-    :func:`bess_only_plan`.
+    :func:`bess_only_plan`. ``nice``: the worker's niceness and that of its own LP workers
+    (:data:`BESS_ONLY_NICE`; 0 = the caller's priority): the plan is the longer of the two
+    runs, so where they compete for a core the plan should win.
     """
 
-    def __init__(self, cfg, scen, meta: dict, method: str = "auto", **options):
+    def __init__(self, cfg, scen, meta: dict, method: str = "auto", nice: int = BESS_ONLY_NICE,
+                 **options):
         from evdispatch.controller.dayahead.lp.scenario import worker_context
 
         ctx = worker_context()
         self._conn, child = ctx.Pipe(duplex=False)
         # not a daemon: it starts the LP's own worker processes
         self._proc = ctx.Process(target=_bess_only_worker,
-                                 args=(child, cfg, scen, meta, method, options),
+                                 args=(child, cfg, scen, meta, method, options, nice),
                                  daemon=False)
         self._proc.start()
         child.close()

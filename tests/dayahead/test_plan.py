@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import os
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -17,6 +19,7 @@ from evdispatch.controller.dayahead import linearization as lin_mod
 from evdispatch.controller.dayahead import lp
 from evdispatch.controller.dayahead import plan as plan_mod
 from evdispatch.controller.dayahead.evaluate import (
+    BESS_ONLY_NICE,
     BessOnlyCase,
     evaluate,
     tracking_metrics,
@@ -501,3 +504,49 @@ def test_bess_only_case_whose_worker_fails_is_solved_in_this_process(cfg, small)
         assert beside.result() is None
         got = evaluate(cfg, scen, plan, method="monolithic", bess_only=beside)
     _same_case(got.cases["bess"], ev.cases["bess"])
+
+
+def _descendants(pid: int) -> list[int]:
+    """The processes below ``pid`` (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            children.setdefault(ppid, []).append(int(d.name))
+    out, todo = [], [pid]
+    while todo:
+        kids = children.get(todo.pop(), [])
+        out.extend(kids)
+        todo.extend(kids)
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_bess_only_case_beside_the_plan_runs_below_the_plan_s_priority(cfg, small):
+    """The case's worker and every process it starts (its LP's fork server and scenario
+    workers) run at the case's niceness, so the plan wins the cores where the two compete;
+    the result is the case's all the same."""
+    scen, plan, ev = small
+    assert BESS_ONLY_NICE > 0
+    base = os.nice(0)
+    seen = {}
+    with BessOnlyCase(cfg, scen, plan_meta(cfg, scen), method="interior",
+                      nice=base + 5) as beside:
+        pid = beside._proc.pid
+        while not beside._conn.poll(0.005):  # sample until its plan is sent
+            for p in [pid, *_descendants(pid)]:
+                try:
+                    seen[p] = os.getpriority(os.PRIO_PROCESS, p)
+                except (ProcessLookupError, PermissionError):
+                    pass
+        got = beside.result()
+    assert seen.pop(pid) == base + 5
+    assert len(seen) >= 2, "the case's certificate started no worker processes"
+    assert set(seen.values()) == {base + 5}
+    assert got is not None
+    assert got.stats["objective"] == pytest.approx(ev.cases["bess"].plan.stats["objective"],
+                                                   rel=1e-6)
