@@ -20,7 +20,7 @@ def write_table(path: str | Path, title: str, command: str, header: list[str],
         f"## {title}",
         "",
         f"Written by `{command}` on {dt.date.today().isoformat()} "
-        f"({os.cpu_count()} cores, {platform.python_implementation()} "
+        f"({os.cpu_count()} cores{_cpu_model()}, {platform.python_implementation()} "
         f"{platform.python_version()}, load average {load:.1f} at the end of the run).",
         "",
         "| " + " | ".join(header) + " |",
@@ -34,3 +34,15 @@ def write_table(path: str | Path, title: str, command: str, header: list[str],
         text = path.read_text() + "\n" + text
     path.write_text(text)
     return path
+
+
+def _cpu_model() -> str:
+    """", <CPU model>" from /proc/cpuinfo (Linux), or "" (machines of one kind can differ
+    by a factor of two in speed, so a table says which CPU it was measured on)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return ", " + line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
