@@ -20,7 +20,7 @@ median total to the first's and the relative objective difference are printed. V
 always from the priced scenario LPs, ``dual_bound=False``), ``prestart`` (the certificate's
 workers started beside the interior point), ``no-ipm-limit`` (the interior points with
 PIQP's own iteration limit, 250, instead of 60), ``same-priority`` (the BESS-only case beside
-the plan at the plan's own priority instead of niceness 10).
+the plan at the plan's own priority instead of 10 nicer).
 
 ``--gcp-cap-kva KVA`` and ``--weight-evcs W`` change the bundled site's GCP limit and EV
 weight (the validation's GCP-cap runs, where PIQP can crawl).

@@ -203,10 +203,16 @@ def bess_only_plan(cfg, scen, meta: dict, net: Network | None = None, method: st
                           **options)
 
 
-#: Niceness of the BESS-only case's processes beside the plan: where the two compete for a
-#: core (the plan's certificate workers, its sensitivity threads), the plan goes first, and
-#: the case takes the core that the plan's single-threaded interior point leaves idle.
+#: How much nicer than its caller the BESS-only case beside the plan runs: where the two
+#: compete for a core (the plan's certificate workers, its sensitivity threads), the plan goes
+#: first, and the case takes the core that the plan's single-threaded interior point leaves
+#: idle.
 BESS_ONLY_NICE = 10
+
+
+def _niceness() -> int:
+    """This process's niceness (0 where the OS has none)."""
+    return os.nice(0) if hasattr(os, "nice") else 0
 
 
 def _lower_priority(to: int) -> None:
@@ -240,14 +246,15 @@ class BessOnlyCase:
 
     The two LOPF runs are independent, and each leaves a core idle for much of its time
     (its interior point is single-threaded), so side by side they take little more than the
-    longer one, the plan, when the case runs at a lower priority. Pass it to :func:`evaluate`; always use as a context manager (the worker is
-    ended on exit). Should the worker fail, :meth:`result` gives None and :func:`evaluate`
-    solves the case in this process, where the error is raised as usual. ``meta``: the
+    longer one, the plan, when the case runs at a lower priority. Pass it to
+    :func:`evaluate`; always use as a context manager (the worker is ended on exit). Should
+    the worker fail, :meth:`result` gives None and :func:`evaluate` solves the case in this
+    process, where the error is raised as usual. ``meta``: the
     plan's ``meta`` as :func:`~evdispatch.controller.dayahead.plan.make_plan` gives it
     (:func:`~evdispatch.controller.dayahead.plan.plan_meta`); ``options`` as in
-    :func:`bess_only_plan`. ``nice``: the worker's niceness and that of its own LP workers
-    (:data:`BESS_ONLY_NICE`; 0 = the caller's priority): the plan is the longer of the two
-    runs, so where they compete for a core the plan should win.
+    :func:`bess_only_plan`. ``nice``: how much nicer than the caller the worker and its own
+    LP workers run (:data:`BESS_ONLY_NICE`; 0 = the caller's priority): the plan is the
+    longer of the two runs, so where they compete for a core the plan should win.
     """
 
     def __init__(self, cfg, scen, meta: dict, method: str = "auto", nice: int = BESS_ONLY_NICE,
@@ -258,7 +265,8 @@ class BessOnlyCase:
         self._conn, child = ctx.Pipe(duplex=False)
         # not a daemon: it starts the LP's own worker processes
         self._proc = ctx.Process(target=_bess_only_worker,
-                                 args=(child, cfg, scen, meta, method, options, nice),
+                                 args=(child, cfg, scen, meta, method, options,
+                                       _niceness() + max(int(nice), 0)),
                                  daemon=False)
         self._proc.start()
         child.close()

@@ -528,14 +528,13 @@ def _descendants(pid: int) -> list[int]:
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
 def test_bess_only_case_beside_the_plan_runs_below_the_plan_s_priority(cfg, small):
     """The case's worker and every process it starts (its LP's fork server and scenario
-    workers) run at the case's niceness, so the plan wins the cores where the two compete;
-    the result is the case's all the same."""
+    workers) run ``nice`` above the caller's niceness, so the plan wins the cores where the
+    two compete; the result is the case's all the same."""
     scen, plan, ev = small
     assert BESS_ONLY_NICE > 0
     base = os.nice(0)
     seen = {}
-    with BessOnlyCase(cfg, scen, plan_meta(cfg, scen), method="interior",
-                      nice=base + 5) as beside:
+    with BessOnlyCase(cfg, scen, plan_meta(cfg, scen), method="interior", nice=5) as beside:
         pid = beside._proc.pid
         while not beside._conn.poll(0.005):  # sample until its plan is sent
             for p in [pid, *_descendants(pid)]:
