@@ -9,6 +9,7 @@ files must come from the installed package, not from the checkout.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -44,12 +45,19 @@ def test_every_package_folder_is_listed_and_mapped():
 
 
 @pytest.fixture(scope="module")
-def wheel(tmp_path_factory) -> Path:
+def wheel(tmp_path_factory):
     out = tmp_path_factory.mktemp("dist")
-    subprocess.run([sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir",
-                    str(out), str(REPO_ROOT)], check=True, capture_output=True, timeout=600)
-    (whl,) = out.glob("evdispatch-*.whl")
-    return whl
+    # setuptools stages the wheel in the checkout's build/: removed again unless it was there
+    staging = REPO_ROOT / "build"
+    ours = not staging.exists()
+    try:
+        subprocess.run([sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir",
+                        str(out), str(REPO_ROOT)], check=True, capture_output=True, timeout=600)
+        (whl,) = out.glob("evdispatch-*.whl")
+        yield whl
+    finally:
+        if ours:
+            shutil.rmtree(staging, ignore_errors=True)
 
 
 def test_wheel_has_one_root_and_the_site_files(wheel):
