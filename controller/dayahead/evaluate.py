@@ -219,9 +219,10 @@ def _lower_priority(to: int) -> None:
     """Raise this process's niceness to ``to`` (never lowers it; a no-op where the OS has no
     niceness). The processes that it starts later inherit it, the LP's worker processes
     too: they come from a fork server that this process starts."""
-    if hasattr(os, "nice") and to > os.nice(0):
+    now = _niceness()
+    if hasattr(os, "nice") and to > now:
         with contextlib.suppress(OSError):
-            os.nice(to - os.nice(0))
+            os.nice(to - now)
 
 
 def _bess_only_worker(conn, cfg, scen, meta, method, options, nice) -> None:
