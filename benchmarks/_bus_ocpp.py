@@ -34,7 +34,7 @@ TARGET_SETPOINT_P99_MS = 100.0
 async def ocpp_latency(n: int, poll_s: float = 0.05) -> list[dict]:
     site = load_config(CONFIG_DIR / "ell-sim-ocpp.yaml")
     dev = site.device("EVCS2").model_copy(update={"port": free_port(), "poll_s": poll_s,
-                                                  "timeout_s": 1.0, "failsafe_kw": None})
+                                                  "timeout_s": 1.0})
     clock = SimClock()
     now = clock.now()
     ev = {"arrival": now - dt.timedelta(seconds=1), "departure": now + dt.timedelta(hours=8),

@@ -54,10 +54,10 @@ def _site(folder: Path):
 
     site = load_config(CONFIG_DIR / "ell-sim.yaml")
     doc = site.model_dump(mode="json", by_alias=True, exclude_none=True)
-    can_port = free_port()
-    for d in doc["devices"]:
-        socketcand = d["driver"] == "evcs_can" and d.get("interface") == "socketcand"
-        d["port"] = can_port if socketcand else free_port()
+    ports: dict = {}  # devices sharing an endpoint (socketcand) keep sharing it
+    for dev, d in zip(site.devices, doc["devices"], strict=True):
+        if dev.endpoint is not None:
+            d["port"] = ports.setdefault(dev.endpoint, free_port())
         for rel in ("registers", "dbc"):
             if rel in d:
                 d[rel] = str(site.resolve(d[rel]))
@@ -77,8 +77,7 @@ def _plan(site, t: dt.datetime):
 
 async def _wait_listening(site, sim, timeout_s: float = 30.0) -> None:
     """Until every simulator port of the child process accepts a connection."""
-    ports = {(d.host or "127.0.0.1", int(d.port)) for d in site.devices
-             if d.driver != "evcs_can" or d.interface == "socketcand"}
+    ports = {d.endpoint for d in site.devices if d.endpoint is not None}
     deadline = time.monotonic() + timeout_s
     while ports:
         if sim.poll() is not None:
@@ -136,8 +135,7 @@ async def _run(n_cycles: int, period_s: float, n_peer: int, progress) -> dict:
     prefix = f"e2e{uuid.uuid4().hex[:6]}"
     ctrl_bus, drv_bus = zenoh_peers(prefix)
     writes: list[tuple[float, float]] = []  # (wall time [s], p_kw) of each Modbus set-point
-    gcp_pmu = next(d.id for d in site.devices
-                   if d.driver == "pmu_c37118" and d.bus == site.slack_bus.id)
+    gcp_pmu = site.gcp_pmu.id
     drivers, tasks, sub, cycle = [], [], None, None
     out = {"e2e": [], "age": [], "cycle": [], "delivery": [], "peer": [], "fallbacks": 0,
            "solve_status": {}}

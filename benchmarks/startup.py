@@ -66,11 +66,11 @@ def site_copy(root: Path) -> tuple[Path, list[int]]:
     site = root / "site"
     shutil.copytree(CONFIG_DIR, site, ignore=shutil.ignore_patterns("__pycache__", "*.py"))
     raw = yaml.safe_load((site / "ell-sim.yaml").read_text())
-    can_port = free_port()
-    ports = {can_port}
+    # devices sharing an endpoint (the CAN stations' socketcand) keep sharing it
+    shared: dict = {}
     for dev in raw["devices"]:
-        dev["port"] = can_port if dev["driver"] == "evcs_can" else free_port()
-        ports.add(dev["port"])
+        dev["port"] = shared.setdefault((dev.get("host"), dev["port"]), free_port())
+    ports = set(shared.values())
     raw["bus"]["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
     path = site / "bench.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False))

@@ -21,8 +21,6 @@ devices:
          phases: 3, voltage_v: 230}
     heartbeat_s: 60
     meter_interval_s: 5
-    failsafe_kw: 11.0
-    profile_s: 300
   - {id: PMU-B01, driver: pmu_c37118, host: 127.0.0.1, port: 4712, idcode: 1, bus: B01}
   - {id: PMU-B02, driver: pmu_c37118, host: 127.0.0.1, port: 4713, idcode: 2, bus: B02}
   - {id: PMU-B03, driver: pmu_c37118, host: 127.0.0.1, port: 4714, idcode: 3, bus: B03}

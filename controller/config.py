@@ -21,17 +21,15 @@ import re
 from collections import deque
 from datetime import time as dt_time
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
-from evdispatch.drivers.bess_modbus.config import BessModbusDevice
-from evdispatch.drivers.evcs_can.config import EvcsCanDevice
+from evdispatch.drivers import device_models
+from evdispatch.drivers.config import DeviceKind, raw_entries
 from evdispatch.drivers.evcs_ocpp16.codec import MIN_CURRENT_A
-from evdispatch.drivers.evcs_ocpp16.config import EvcsOcpp16Device
-from evdispatch.drivers.pmu_c37118.config import PmuDevice
 from evdispatch.errors import ConfigError
 
 __all__ = [
@@ -221,13 +219,14 @@ class Resources(_Model):
 # --------------------------------------------------------------------------- devices
 
 
-# Each device family owns its configuration model (pydantic only, no protocol library).
-Device = Annotated[BessModbusDevice | EvcsCanDevice | EvcsOcpp16Device | PmuDevice,
-                   Field(discriminator="driver")]
+# Each device family owns its configuration model (pydantic only, no protocol library); the
+# driver registry lists them.
+_DEVICE_MODELS = device_models()
+Device = Annotated[Union[_DEVICE_MODELS], Field(discriminator="driver")]  # noqa: UP007
 
-#: Driver names of the ``devices`` union (the tags pydantic puts in error locations).
-DRIVER_NAMES = tuple(m.model_fields["driver"].annotation.__args__[0]
-                     for m in (BessModbusDevice, EvcsCanDevice, EvcsOcpp16Device, PmuDevice))
+#: Driver name -> its device model (the tags pydantic puts in error locations).
+DEVICE_MODELS = {m.model_fields["driver"].annotation.__args__[0]: m for m in _DEVICE_MODELS}
+DRIVER_NAMES = tuple(DEVICE_MODELS)
 
 
 # --------------------------------------------------------------------------- bus, stages
@@ -355,6 +354,18 @@ class SiteConfig(_Model):
                 return dev
         known = ", ".join(d.id for d in self.devices) or "none"
         raise KeyError(f"no device {device_id!r} in the configuration (known: {known})")
+
+    def devices_of(self, kind: DeviceKind | str) -> list:
+        """The device entries of one kind (``"bess"``, ``"evcs"``, ``"pmu"``), whatever
+        their protocol, in file order."""
+        kind = DeviceKind(kind)
+        return [d for d in self.devices if d.kind == kind]
+
+    @property
+    def gcp_pmu(self):
+        """The PMU device at the slack bus (the GCP meter), or None."""
+        slack = self.slack_bus.id
+        return next((d for d in self.devices_of(DeviceKind.PMU) if d.bus == slack), None)
 
     def resource(self, resource_id: str):
         """The load, PV, BESS or EVCS with this id; KeyError otherwise."""
@@ -516,17 +527,7 @@ def _dedupe(items: list[str]) -> list[str]:
 # --------------------------------------------------------------------------- semantics
 
 
-def _entries(raw: dict, *keys: str) -> list[tuple[str, dict]]:
-    """(yaml path, mapping) of the list at raw[k0][k1]..., skipping what is not a mapping."""
-    node: Any = raw
-    for key in keys:
-        if not isinstance(node, dict):
-            return []
-        node = node.get(key)
-    if not isinstance(node, list):
-        return []
-    base = ".".join(keys)
-    return [(f"{base}[{i}]", item) for i, item in enumerate(node) if isinstance(item, dict)]
+_entries = raw_entries
 
 
 def _num(value: Any) -> float | None:
@@ -642,25 +643,21 @@ def _semantic_problems(raw: dict) -> list[str]:
             problems.append(f"{path}.max_active_plugs: more active plugs than plugs "
                             f"(got {n_active}, {len(plugs)} plugs)")
 
-    kinds = {"bess_modbus": "bess", "evcs_can": "evcs", "evcs_ocpp16": "evcs"}
     res_ids = {kind: {r.get("id") for _, r in _entries(raw, "resources", kind)}
-               for kind in ("bess", "evcs")}
+               for kind in (DeviceKind.BESS, DeviceKind.EVCS)}
     for path, dev in devices:
         drv = dev.get("driver")
-        if drv in kinds and isinstance(dev.get("id"), str):
-            kind = kinds[drv]
-            if dev["id"] not in res_ids[kind]:
-                choices = ", ".join(sorted(i for i in res_ids[kind] if isinstance(i, str)))
-                problems.append(f"{path}.id: {drv} device {dev['id']!r} has no resources.{kind} "
-                                f"entry of that id (expected one of {choices or 'none'})")
-        if drv == "pmu_c37118":
-            bus_ref(path, "bus", dev.get("bus"))
-        if drv == "evcs_ocpp16":
-            problems.extend(_ocpp_problems(path, dev, raw))
-        if drv == "evcs_can" and dev.get("interface") == "socketcand":
-            for key in ("host", "port"):
-                if dev.get(key) is None:
-                    problems.append(f"{path}.{key}: required for interface socketcand")
+        model = DEVICE_MODELS.get(drv) if isinstance(drv, str) else None
+        if model is None:
+            continue
+        if model.kind in res_ids and isinstance(dev.get("id"), str):
+            ids = res_ids[model.kind]
+            if dev["id"] not in ids:
+                choices = ", ".join(sorted(i for i in ids if isinstance(i, str)))
+                problems.append(f"{path}.id: {drv} device {dev['id']!r} has no "
+                                f"resources.{model.kind} entry of that id (expected one of "
+                                f"{choices or 'none'})")
+        problems.extend(model.site_problems(path, dev, raw))
     bus_cfg = raw.get("bus")
     if isinstance(bus_cfg, dict) and isinstance(bus_cfg.get("zenoh"), dict):
         for key in ("listen", "connect"):
@@ -668,34 +665,4 @@ def _semantic_problems(raw: dict) -> list[str]:
                 if isinstance(ep, str) and not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/", ep):
                     problems.append(f"bus.zenoh.{key}[{i}]: not a zenoh endpoint (got {ep!r}; "
                                     "expected e.g. tcp/127.0.0.1:7447)")
-    return problems
-
-
-def _ocpp_problems(path: str, dev: dict, raw: dict) -> list[str]:
-    """An ``evcs_ocpp16`` device: every connector is a plug of its station, each plug on one
-    connector, passwords for security profiles 1-2 and a certificate for profile 2."""
-    problems: list[str] = []
-    station = next((e for _, e in _entries(raw, "resources", "evcs") if e.get("id") == dev.get("id")),
-                   None)
-    plugs = [p.get("id") for _, p in _entries(station or {}, "plugs")]
-    profile = dev.get("security_profile", 0)
-    if profile == 2:
-        for key in ("tls_cert", "tls_key"):
-            if not dev.get(key):
-                problems.append(f"{path}.{key}: required for security_profile 2 (TLS)")
-    seen: dict[str, str] = {}
-    for cpath, cp in _entries(dev, "charge_points"):
-        where = f"{path}.{cpath}"
-        if profile in (1, 2) and not cp.get("password"):
-            problems.append(f"{where}.password: required for security_profile {profile}")
-        conns = cp.get("connectors")
-        for conn, plug in (conns.items() if isinstance(conns, dict) else ()):
-            if station is not None and plug not in plugs:
-                problems.append(f"{where}.connectors.{conn}: unknown plug {plug!r} "
-                                f"(expected one of {', '.join(map(str, plugs))})")
-            elif plug in seen:
-                problems.append(f"{where}.connectors.{conn}: plug {plug!r} already on "
-                                f"{seen[plug]}")
-            else:
-                seen[plug] = f"{where}.connectors.{conn}"
     return problems

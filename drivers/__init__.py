@@ -24,13 +24,29 @@ if TYPE_CHECKING:
     from evdispatch.drivers.base import Driver
     from evdispatch.drivers.config import DriverConfig, SiteView
 
+#: The device families: each is the package ``evdispatch.drivers.<name>``, whose ``config``
+#: module holds its device model (the module attribute ``DEVICE``) and whose ``driver``
+#: module its driver. A new family is one line here and its own folder.
+FAMILIES = ("bess_modbus", "evcs_can", "evcs_ocpp16", "pmu_c37118")
+
 #: Registry name -> module implementing it.
-DRIVER_MODULES = {
-    "bess_modbus": "evdispatch.drivers.bess_modbus.driver",
-    "evcs_can": "evdispatch.drivers.evcs_can.driver",
-    "evcs_ocpp16": "evdispatch.drivers.evcs_ocpp16.driver",
-    "pmu_c37118": "evdispatch.drivers.pmu_c37118.driver",
-}
+DRIVER_MODULES = {name: f"evdispatch.drivers.{name}.driver" for name in FAMILIES}
+
+
+def device_models() -> tuple[type, ...]:
+    """The device configuration model of every family (pydantic only: no protocol library
+    is imported), in :data:`FAMILIES` order; the site schema's ``devices`` union."""
+    return tuple(importlib.import_module(f"evdispatch.drivers.{name}.config").DEVICE
+                 for name in FAMILIES)
+
+
+def simulator_class(device_cfg) -> type:
+    """The simulator class of a device's family (its model's ``simulator``)."""
+    target = getattr(device_cfg, "simulator", None)
+    if not target:
+        raise DriverError(f"{device_cfg.id}: the {device_cfg.driver} family has no simulator")
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def lazy_exports(package: str, module: str, submodules: Collection[str] = ()) -> Callable:

@@ -13,14 +13,24 @@ resource, the nominal voltage of a bus, files relative to the site file);
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from enum import StrEnum
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Protocol
+from typing import Annotated, Any, ClassVar, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from evdispatch.messages import (
+    BessMeasurement,
+    BessSetpoint,
+    EvcsMeasurement,
+    EvcsSetpoint,
+    PmuMeasurement,
+)
+
 __all__ = [
+    "DeviceKind",
     "DeviceModel",
     "PolledDeviceModel",
     "DriverConfig",
@@ -34,13 +44,80 @@ Ident = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_
 Port = Annotated[int, Field(ge=1, le=65535)]
 
 
+class DeviceKind(StrEnum):
+    """What a device is, whatever protocol reaches it: the site's resources of that kind
+    (``resources.bess``, ``resources.evcs``) and the cycle's snapshot section."""
+
+    BESS = "bess"
+    EVCS = "evcs"
+    PMU = "pmu"
+
+
+#: The bus messages of each kind: measurement on ``meas/<id>``, set-point on ``cmd/<id>``
+#: (None: the kind takes no set-points).
+MESSAGES: dict[DeviceKind, tuple[type, type | None]] = {
+    DeviceKind.BESS: (BessMeasurement, BessSetpoint),
+    DeviceKind.EVCS: (EvcsMeasurement, EvcsSetpoint),
+    DeviceKind.PMU: (PmuMeasurement, None),
+}
+
+
 class DeviceModel(BaseModel):
-    """Base of a device entry: unknown keys are errors, values are not coerced silently."""
+    """Base of a device entry: unknown keys are errors, values are not coerced silently.
+
+    A family's model declares what it is (:attr:`kind`) and which simulator speaks its
+    protocol (:attr:`simulator`); everything else in the project asks these, never the
+    ``driver`` name.
+    """
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True, frozen=True)
 
+    #: What the device is (set by each family's model).
+    kind: ClassVar[DeviceKind]
+    #: ``"module:Class"`` of the family's simulator (``evdispatch sim`` and the HIL build it
+    #: with ``Class.for_device(device, site, clock, context)``); None: no simulator.
+    simulator: ClassVar[str | None] = None
+
     id: Ident
     timeout_s: PositiveFloat = 1.0
+
+    @property
+    def measurement_type(self) -> type:
+        """The measurement message the device's driver publishes."""
+        return MESSAGES[self.kind][0]
+
+    @property
+    def setpoint_type(self) -> type | None:
+        """The set-point message the device's driver takes (None: not controllable)."""
+        return MESSAGES[self.kind][1]
+
+    @property
+    def controllable(self) -> bool:
+        """Whether the controller sends this device set-points."""
+        return self.setpoint_type is not None
+
+    @property
+    def endpoint(self) -> tuple[str, int] | None:
+        """``(host, port)`` the device is reached at over TCP (None: not over TCP). Devices
+        sharing an endpoint share one server (several CAN stations on one socketcand)."""
+        host, port = getattr(self, "host", None), getattr(self, "port", None)
+        return None if port is None else (host or "127.0.0.1", int(port))
+
+    def where(self) -> str:
+        """Where the device is reached, for logs and ``evdispatch sim``."""
+        ep = self.endpoint
+        return "in-process" if ep is None else f"{ep[0]}:{ep[1]}"
+
+    @classmethod
+    def site_problems(cls, path: str, raw_device: dict, raw_site: dict) -> list[str]:
+        """Problems of a device entry against the rest of the site file (raw YAML), each
+        ``<yaml path>: <what is wrong>``; the schema's semantic pass calls it."""
+        return []
+
+    def file_problems(self, resolve: Callable[[str], Path]) -> list[tuple[str, str]]:
+        """Problems of the files the device names (register map, CAN database), as
+        ``(field, message)``, checked with the driver's own loaders (``check-config``)."""
+        return []
 
 
 class PolledDeviceModel(DeviceModel):
@@ -174,6 +251,18 @@ def bess_of(site: SiteView, device_id: str) -> BessView:
 def bus_kv(site: SiteView, bus_id: str) -> float:
     """Nominal line-to-line voltage of a bus [kV]; KeyError for an unknown bus."""
     return _by_id(site.grid.buses, bus_id, "grid.buses").kv
+
+
+def raw_entries(raw: Any, *keys: str) -> list[tuple[str, dict]]:
+    """``(yaml path, entry)`` of the list at ``raw[keys...]`` (the dict entries only), for
+    the semantic checks that run on the raw YAML."""
+    node = raw
+    for k in keys:
+        node = node.get(k) if isinstance(node, dict) else None
+    if not isinstance(node, list):
+        return []
+    base = ".".join(keys)
+    return [(f"{base}[{i}]", e) for i, e in enumerate(node) if isinstance(e, dict)]
 
 
 def _by_id(items, ident: str, where: str):

@@ -144,7 +144,9 @@ class BessMeasurement(_Message):
         return _check_invalid(self, _BESS_VALUES)
 
 
-PlugStatus = Literal["available", "preparing", "charging", "suspended", "faulted"]
+#: ``unknown``: the charger has not told its driver (an OCPP connector that never sent its
+#: StatusNotification); the controller treats such a plug as not connected.
+PlugStatus = Literal["available", "preparing", "charging", "suspended", "faulted", "unknown"]
 
 
 class PlugState(BaseModel):
@@ -154,7 +156,7 @@ class PlugState(BaseModel):
     ----------
     plug : str
         Plug id from the config.
-    status : {"available", "preparing", "charging", "suspended", "faulted"}
+    status : {"available", "preparing", "charging", "suspended", "faulted", "unknown"}
     session_id : str or None
         Current session, None when no EV is connected.
     e_ev_kwh : float or None

@@ -181,6 +181,11 @@ class BessSim:
             "heartbeat": self.heartbeat,
         }
 
+    @classmethod
+    def for_device(cls, device: BessModbusDevice, ctx) -> BessSim:
+        """The converter of a device entry (:class:`~evdispatch.sim_devices.context.SimContext`)."""
+        return cls(ctx.resource(device.id), device, ctx.clock, config_dir=ctx.config_dir)
+
     async def start(self) -> None:
         """Start the Modbus server on ``host:port`` (and the autostep task, if configured)."""
         if self._server is not None:

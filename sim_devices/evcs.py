@@ -226,6 +226,23 @@ class EvcsSimulator(StationPhysics):
 
     # ------------------------------------------------------------------ lifecycle
 
+    @classmethod
+    def for_device(cls, device: EvcsCanDevice, ctx) -> EvcsSimulator:
+        """The station of a device entry; stations on one socketcand host:port share its
+        server (``ctx.shared``); on a manual clock the station sends its full status every
+        ``ctx.lockstep_tx_period_s`` and after a step only what changed."""
+        server = None
+        if device.endpoint is not None:
+            from evdispatch.sim_devices.socketcand import SocketcandServer
+
+            server = ctx.shared.get(device.endpoint)
+            if server is None:
+                server = ctx.shared[device.endpoint] = SocketcandServer(*device.endpoint)
+        tx = ({"tx_period_s": float(ctx.lockstep_tx_period_s), "changes_only": True}
+              if ctx.clock.manual else {})
+        return cls(ctx.resource(device.id), device, ctx.clock, ctx.visits(device.id),
+                   server=server, config_dir=ctx.config_dir, **tx)
+
     async def start(self) -> None:
         """Join the CAN bus (and serve it over socketcand if so configured)."""
         if self._bus is not None:

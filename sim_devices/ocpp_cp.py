@@ -23,7 +23,9 @@ per the security profile). Each charge point behaves as a charger does:
   plug rating) applies. TxProfiles end with their transaction.
 
 Fault injection for tests: ``reject`` (actions answered "Rejected"), ``silent`` (actions
-never answered), ``password`` (a wrong one), :meth:`drop` (close the connections).
+never answered), ``password`` (a wrong one), :meth:`drop` (close the connections),
+``quiet_status`` / ``quiet_meter`` (connector ids whose StatusNotification / MeterValues
+the charger sends only when a TriggerMessage asks for them).
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ class _Conn:
     register_wh: float = 0.0          # energy register at the start of the session [Wh]
     authorized: bool = True
     sent_status: str | None = None
+    triggered: bool = False           # a TriggerMessage asked for its status
     session_key: int | None = None    # physics session id the transaction belongs to
 
 
@@ -110,6 +113,10 @@ class _ChargerSide(_OcppChargePoint):
         known, unknown = self.cp.get_configuration(key)
         return call_result.GetConfiguration(configuration_key=known, unknown_key=unknown or None)
 
+    @on(Action.trigger_message)
+    def on_trigger(self, requested_message, connector_id=None, **_):
+        return call_result.TriggerMessage(status=self.cp.trigger(requested_message, connector_id))
+
 
 
 class _SimChargePoint:
@@ -141,6 +148,7 @@ class _SimChargePoint:
         self.booted = False
         self.outbox: list[tuple[str, int]] = []   # ("start" | "stop", connector id), in order
         self.stop_data: dict[int, tuple[int, float, dt.datetime]] = {}
+        self.meter_now: set[int] = set()  # connectors whose MeterValues a trigger asked for
         self.wake = asyncio.Event()
         self.connection = None
 
@@ -216,6 +224,27 @@ class _SimChargePoint:
     def _to_kw(self, limit: float, unit: str, n_phases: int | None) -> float:
         phases = min(n_phases or self.phases, self.phases)
         return limit_to_kw(limit, unit, phases, self.voltage_v)
+
+    # ------------------------------------------------------------------ triggers
+
+    def trigger(self, requested: str, connector_id: int | None) -> str:
+        """TriggerMessage: StatusNotification and MeterValues of one connector (or all)."""
+        if "TriggerMessage" in self.sim.reject:
+            return "Rejected"
+        if requested not in ("StatusNotification", "MeterValues"):
+            return "NotImplemented"
+        if connector_id is not None and connector_id not in self.conns:
+            return "Rejected"
+        conns = [self.conns[connector_id]] if connector_id is not None else \
+            list(self.conns.values())
+        for conn in conns:
+            if requested == "StatusNotification":
+                conn.triggered, conn.sent_status = True, None
+            else:
+                self.meter_now.add(conn.connector_id)
+        self.sim.counters["triggers"] += 1
+        self.wake.set()
+        return "Accepted"
 
     # ------------------------------------------------------------------ configuration
 
@@ -332,6 +361,8 @@ class _SimChargePoint:
                 await self._meter(cp, conn, "Sample.Periodic")
 
     async def _meter(self, cp: _ChargerSide, conn: _Conn, context: str) -> None:
+        if context != "Trigger" and conn.connector_id in self.sim.quiet_meter:
+            return
         p = conn.plug
         now = self.sim.clock.now()
         i_a = p.p_kw * 1000.0 / (self.phases * self.voltage_v)
@@ -367,7 +398,11 @@ class _SimChargePoint:
                 else:
                     await self._stop(cp, conn)
                 self.outbox.pop(0)
+            while self.meter_now:
+                await self._meter(cp, self.conns[self.meter_now.pop()], "Trigger")
             for conn in self.conns.values():
+                if conn.connector_id in self.sim.quiet_status and not conn.triggered:
+                    continue  # a charger that does not report this connector by itself
                 status = _OCPP_STATUS[conn.plug.status]
                 if conn.plug.session is not None and not conn.authorized:
                     status = "SuspendedEVSE"
@@ -486,12 +521,14 @@ class OcppStationSim(StationPhysics):
         self.autostep_s = autostep_s
         self.reject: set[str] = set()
         self.silent: set[str] = set()
+        self.quiet_status: set[int] = set()
+        self.quiet_meter: set[int] = set()
         self.password: dict[str, str] = {}
         #: Callbacks ``f(charge point id, connector id, profile)`` run when a profile is accepted.
         self.on_profile: list = []
         self.counters.update(dict.fromkeys(
             ("connects", "connect_errors", "transactions", "meter_values", "profiles_installed",
-             "profiles_cleared"), 0))
+             "profiles_cleared", "triggers"), 0))
         self.charge_points = {_get(c, "id"): _SimChargePoint(self, c)
                               for c in _get(device, "charge_points")}
         self._conn_of = {conn.plug.plug_id: (cp, conn) for cp in self.charge_points.values()
@@ -510,6 +547,13 @@ class OcppStationSim(StationPhysics):
         return ctx
 
     # ------------------------------------------------------------------ lifecycle
+
+    @classmethod
+    def for_device(cls, device, ctx) -> OcppStationSim:
+        """The charge points of an ``evcs_ocpp16`` device entry
+        (:class:`~evdispatch.sim_devices.context.SimContext`)."""
+        return cls(ctx.resource(device.id), device, ctx.clock, ctx.visits(device.id),
+                   config_dir=ctx.config_dir)
 
     async def start(self) -> None:
         """Power the charge points up: each connects (and keeps reconnecting)."""

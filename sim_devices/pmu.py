@@ -239,6 +239,16 @@ class PmuSimulator:
 
     # ------------------------------------------------------------------ server
 
+    @classmethod
+    def for_device(cls, device: PmuDevice, ctx) -> PmuSimulator:
+        """The PMU of a device entry; the one at the slack bus also streams the GCP current
+        (:class:`~evdispatch.sim_devices.context.SimContext`)."""
+        site = ctx.site
+        kv = next(b.kv for b in site.grid.buses if b.id == device.bus)
+        return cls(device, ctx.clock, kv=kv, f_nom_hz=site.grid.f_hz,
+                   current_name="I1" if device.bus == site.slack_bus.id else None,
+                   per_step=ctx.clock.manual)
+
     async def start(self) -> None:
         """Listen on ``host:port`` and start streaming."""
         if self._server is not None:

@@ -36,11 +36,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from evdispatch.clock import SimClock
+from evdispatch.drivers import simulator_class
+from evdispatch.drivers.config import DeviceKind
 from evdispatch.errors import DataError
 from evdispatch.sim_devices import day_cache
 from evdispatch.sim_devices.bess import BessSim
-from evdispatch.sim_devices.ev_session import SimSession
-from evdispatch.sim_devices.evcs import EvcsSimulator
+from evdispatch.sim_devices.context import SimContext
+from evdispatch.sim_devices.ev_session import SimSession, StationPhysics
 from evdispatch.sim_devices.plant import (
     _SIMBENCH_LOAD,
     _SIMBENCH_PV,
@@ -49,7 +51,6 @@ from evdispatch.sim_devices.plant import (
     load_profiles,
 )
 from evdispatch.sim_devices.pmu import PmuSimulator
-from evdispatch.sim_devices.socketcand import SocketcandServer
 
 if TYPE_CHECKING:
     from evdispatch.controller.config import SiteConfig
@@ -252,40 +253,16 @@ class SiteTwin:
         self.sessions = dict(sessions or {})
         self.step_s = float(step_s)
         self.bess: dict[str, BessSim] = {}
-        self.evcs: dict[str, EvcsSimulator] = {}
+        self.evcs: dict[str, StationPhysics] = {}
         self.pmus: dict[str, PmuSimulator] = {}
         config_dir = cfg.path.parent if cfg.path is not None else None
-        kv = {b.id: b.kv for b in cfg.grid.buses}
-        slack = cfg.slack_bus.id
-        cans: dict[tuple[str, int], SocketcandServer] = {}
-        evcs_tx = ({"tx_period_s": float(lockstep_tx_period_s), "changes_only": True}
-                   if clock.manual else {})
+        ctx = SimContext(cfg, clock, self.sessions, config_dir, float(lockstep_tx_period_s))
+        groups = {DeviceKind.BESS: self.bess, DeviceKind.EVCS: self.evcs,
+                  DeviceKind.PMU: self.pmus}
         for dev in cfg.devices:
-            if dev.driver == "bess_modbus":
-                self.bess[dev.id] = BessSim(cfg.resource(dev.id), dev, clock,
-                                            config_dir=config_dir)
-            elif dev.driver == "evcs_can":
-                server = None
-                if dev.interface == "socketcand":
-                    key = (dev.host or "127.0.0.1", int(dev.port))
-                    if key not in cans:
-                        cans[key] = SocketcandServer(*key)
-                    server = cans[key]
-                self.evcs[dev.id] = EvcsSimulator(cfg.resource(dev.id), dev, clock,
-                                                  self.sessions.get(dev.id, ()), server=server,
-                                                  config_dir=config_dir, **evcs_tx)
-            elif dev.driver == "evcs_ocpp16":
-                from evdispatch.sim_devices.ocpp_cp import OcppStationSim
-
-                self.evcs[dev.id] = OcppStationSim(cfg.resource(dev.id), dev, clock,
-                                                   self.sessions.get(dev.id, ()),
-                                                   config_dir=config_dir)
-            elif dev.driver == "pmu_c37118":
-                self.pmus[dev.id] = PmuSimulator(dev, clock, kv=kv[dev.bus],
-                                                 f_nom_hz=cfg.grid.f_hz,
-                                                 current_name="I1" if dev.bus == slack else None,
-                                                 per_step=clock.manual)
-        self.servers = list(cans.values())
+            groups[dev.kind][dev.id] = simulator_class(dev).for_device(dev, ctx)
+        #: Servers several devices share (socketcand), started before the simulators.
+        self.servers = list(ctx.shared.values())
         self.plant = Plant(cfg, clock, profiles, devices={**self.bess, **self.evcs},
                            pmus=list(self.pmus.values()))
         self._task: asyncio.Task | None = None
@@ -405,15 +382,7 @@ class SiteTwin:
 
     def endpoints(self) -> list[str]:
         """One line per device: id, protocol and address."""
-        out = []
-        for dev in self.cfg.devices:
-            if dev.driver == "evcs_can":
-                where = (f"socketcand {dev.host}:{dev.port} channel {dev.channel}"
-                         if dev.interface == "socketcand" else f"{dev.interface} {dev.channel}")
-            else:
-                where = f"{dev.host}:{dev.port}"
-            out.append(f"{dev.id} ({dev.driver}) on {where}")
-        return out
+        return [f"{dev.id} ({dev.driver}) on {dev.where()}" for dev in self.cfg.devices]
 
     def status(self) -> str:
         """A one-line summary of the plant state."""

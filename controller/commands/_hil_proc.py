@@ -45,6 +45,7 @@ from evdispatch.controller.commands._hil_run import (
     Realization,
     _record_departures,
     _sample,
+    case_devices,
     loopback_config,
 )
 from evdispatch.controller.store import Store
@@ -206,7 +207,7 @@ def speed_config(cfg, step_s: float, speed: float):
     stale = max(new.realtime.stale_after_s, tolerance_s)
     devices = [d.model_copy(update={"heartbeat_timeout_s": max(d.heartbeat_timeout_s,
                                                                tolerance_s)})
-               if d.driver == "bess_modbus" else d for d in new.devices]
+               if "heartbeat_timeout_s" in type(d).model_fields else d for d in new.devices]
     stations = [st.model_copy(update={"failsafe_timeout_s": max(st.failsafe_timeout_s,
                                                                 tolerance_s)})
                 for st in new.resources.evcs]
@@ -323,7 +324,7 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
     py = [sys.executable, "-m"]
     endpoint = lcfg.bus.zenoh.listen[0]
     host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    devices = [d for d in lcfg.devices if case == "bess_evcs" or d.driver != "evcs_can"]
+    devices = case_devices(lcfg, case)
     wall0 = time.perf_counter()
     trace = CaseTrace(case)
     ready_s = None

@@ -55,6 +55,7 @@ from evdispatch.controller.forecast.ev_model import save_ev_models
 from evdispatch.controller.forecast.ev_sources import history_label, read_history
 from evdispatch.controller.realtime.loop import mpc_controller
 from evdispatch.controller.store import Store
+from evdispatch.drivers.config import DeviceKind
 from evdispatch.errors import DataError, EvDispatchError
 from evdispatch.messages import PlanMessage
 from evdispatch.sim_devices.evcs import SimSession
@@ -196,29 +197,43 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def case_devices(cfg, case: str) -> list:
+    """The devices whose drivers run in a case: all with ``bess_evcs``; without the charging
+    stations (whatever their protocol) with ``bess``, so that every charger is uncontrolled;
+    none with ``no_control``."""
+    if case == "no_control":
+        return []
+    return [d for d in cfg.devices if case == "bess_evcs" or d.kind != DeviceKind.EVCS]
+
+
 def loopback_config(cfg, step_s: float = 5.0):
     """``cfg`` with every device and the bus on free loopback ports (a HIL run must not
     collide with a simulator or controller already running on this host), and data counted
     stale, and a converter's heartbeat watchdog (simulated time) tripped, only after two
     plant steps: a reading taken right after a step may carry the frame of the step before,
     so two readings (and two heartbeat writes) can be up to two steps apart."""
-    can_ports: dict[int, int] = {}
+    ports: dict[tuple[str, int], int] = {}  # devices sharing an endpoint keep sharing it
     devs = []
     for d in cfg.devices:
-        if d.driver == "evcs_can" and d.interface == "socketcand":
-            port = can_ports.setdefault(int(d.port), _free_port())
-        else:
-            port = _free_port()
-        update = {"port": port, "host": "127.0.0.1"}
-        if d.driver == "bess_modbus":
+        if d.endpoint is None:
+            devs.append(d)
+            continue
+        update = {"port": ports.setdefault(d.endpoint, _free_port()), "host": "127.0.0.1"}
+        if "heartbeat_timeout_s" in type(d).model_fields:
             update["heartbeat_timeout_s"] = max(d.heartbeat_timeout_s, 2.0 * step_s + 1.0)
         devs.append(d.model_copy(update=update))
+    # A station's fail-safe must not trip between two cycles of a run that is on time: a
+    # charger's limit is renewed once a cycle, its reading may be a step late.
+    floor_s = cfg.realtime.period_s + 2.0 * step_s + 1.0
+    stations = [st.model_copy(update={"failsafe_timeout_s": max(st.failsafe_timeout_s, floor_s)})
+                for st in cfg.resources.evcs]
     z = cfg.bus.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{_free_port()}"],
                                          "multicast": False})
     rt = cfg.realtime.model_copy(update={"drivers": "attach", "stale_after_s": max(
         cfg.realtime.stale_after_s, 2.0 * step_s + 1.0)})
     new = cfg.model_copy(update={"devices": devs, "bus": cfg.bus.model_copy(
-        update={"zenoh": z}), "realtime": rt})
+        update={"zenoh": z}), "realtime": rt,
+        "resources": cfg.resources.model_copy(update={"evcs": stations})})
     new._path = cfg.path
     return new
 
@@ -354,7 +369,7 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
         if case != "no_control":
             bus_ctl = Bus.open(cfg.bus)
             bus_drv = Bus.open(joining_config(cfg.bus))
-            devices = [d for d in cfg.devices if case == "bess_evcs" or d.driver != "evcs_can"]
+            devices = case_devices(cfg, case)
             for dev in devices:
                 drv = drivers.create(dev, bus_drv, site_cfg=cfg, now=clock.now,
                                      sleep=clock.sleep)
@@ -429,8 +444,7 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                 await release_can_frames()
             cycle_done.clear()
             bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
-            ev_marks = {e: sim.counters["limits_received"] + sim.counters["limits_cleared"]
-                        for e, sim in twin.evcs.items()}
+            ev_marks = {d.device_id: _handled(d) for d in drvs if d.device_id in twin.evcs}
             if gate.release() == 0:  # not a cycle boundary: the daemon still sleeps
                 continue
             if not await _until(cycle_done.is_set, 120.0):
@@ -441,7 +455,7 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             trace.fallbacks += res.fallback_reason is not None
             if res.fallback_reason is None:
                 trace.solve_ms.append(1e3 * float(res.solve_s))
-            await _delivered(res, twin, bess_marks, ev_marks, trace)
+            await _delivered(res, twin, bess_marks, ev_marks, drvs, trace)
             if can_pairs:  # the chargers' status after the new limits, before the next step
                 await release_can_frames()
     finally:
@@ -464,19 +478,29 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
     return trace
 
 
-async def _delivered(res, twin: SiteTwin, bess_marks, ev_marks, trace: CaseTrace) -> None:
-    """Wait until the cycle's set-points have reached the simulated devices."""
+def _handled(drv) -> int:
+    """Set-points a driver is done with (written and confirmed by the device, or dropped)."""
+    c = drv.counters
+    return sum(c[k] for k in ("setpoints_applied", "setpoints_rejected", "setpoints_expired",
+                              "setpoints_stale", "write_errors"))
+
+
+async def _delivered(res, twin: SiteTwin, bess_marks, ev_marks, drvs,
+                     trace: CaseTrace) -> None:
+    """Wait until the cycle's set-points have reached the simulated devices: a converter's
+    register holds it, a station's driver is done with it (the station confirmed the limit,
+    whatever its protocol)."""
     from evdispatch.messages import BessSetpoint, EvcsSetpoint
+
+    by_id = {d.device_id: d for d in drvs}
 
     def done() -> bool:
         for sp in res.setpoints:
             if isinstance(sp, BessSetpoint) and sp.device in twin.bess:
                 if twin.bess[sp.device].setpoint_at == bess_marks[sp.device]:
                     return False
-            elif isinstance(sp, EvcsSetpoint) and sp.device in twin.evcs:
-                sim = twin.evcs[sp.device]
-                got = sim.counters["limits_received"] + sim.counters["limits_cleared"]
-                if got - ev_marks[sp.device] < len(sp.limits_kw):
+            elif isinstance(sp, EvcsSetpoint) and sp.device in ev_marks:
+                if _handled(by_id[sp.device]) == ev_marks[sp.device]:
                     return False
         return True
 

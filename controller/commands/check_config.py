@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from evdispatch.controller.config import load_config
-from evdispatch.errors import ConfigError, EvDispatchError
+from evdispatch.errors import ConfigError
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -25,31 +25,17 @@ def device_file_problems(cfg) -> list[str]:
     """Problems of the files the devices name (register maps, CAN database), each prefixed
     with the device's YAML path, e.g. ``devices[0] (BESS1).registers: ...``.
 
-    The drivers read these files at start; checking them here with the drivers' own loaders
-    turns a driver crash into a configuration error. Neither pymodbus nor python-can is
-    needed; a DBC is checked when cantools is installed (the ``edge`` extra) and skipped
+    The drivers read these files at start; each family's device model checks them here with
+    the driver's own loaders (:meth:`~evdispatch.drivers.config.DeviceModel.file_problems`),
+    which turns a driver crash into a configuration error. Neither pymodbus nor python-can
+    is needed; a DBC is checked when cantools is installed (the ``edge`` extra) and skipped
     with a warning otherwise, so a host without it still validates its site.
     """
-    from evdispatch.drivers.bess_modbus.config import REQUIRED
-    from evdispatch.drivers.modbus_map import RegisterMapError, load_map
-
     problems = []
     for i, dev in enumerate(cfg.devices):
-        where = f"devices[{i}] ({dev.id})"
-        try:
-            if dev.driver == "bess_modbus":
-                load_map(cfg.resolve(dev.registers)).require(REQUIRED)
-            elif dev.driver == "evcs_can":
-                try:
-                    from evdispatch.drivers.evcs_can.codec import EvcsCodec
-                except ImportError as exc:
-                    print(f"warning: {where}.dbc not checked ({exc})", file=sys.stderr)
-                    continue
-                EvcsCodec(cfg.resolve(dev.dbc))
-        except (RegisterMapError, EvDispatchError, KeyError) as exc:  # KeyError: a DBC signal missing
-            field = "registers" if dev.driver == "bess_modbus" else "dbc"
-            text = str(exc).replace("\n", "\n  ")
-            problems.append(f"{where}.{field}: {text}")
+        for field, text in dev.file_problems(cfg.resolve):
+            text = text.replace("\n", "\n  ")
+            problems.append(f"devices[{i}] ({dev.id}).{field}: {text}")
     return problems
 
 

@@ -173,10 +173,10 @@ class MeasurementCache:
         self.now = now
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[Any, dt.datetime]] = {}
-        self._kinds = {d.id: d.driver for d in cfg.devices}
-        slack = cfg.slack_bus.id
-        self.gcp_pmu = next((d.id for d in cfg.devices
-                             if d.driver == "pmu_c37118" and d.bus == slack), None)
+        #: Each configured device and the measurement type its family publishes.
+        self._types = {d.id: d.measurement_type for d in cfg.devices}
+        gcp = cfg.gcp_pmu
+        self.gcp_pmu = None if gcp is None else gcp.id
         self.meter = GcpMeter(dt_s, max_gap_s=max(5.0, cfg.realtime.stale_after_s))
         self.on_measurement = on_measurement
         self._gcp_last: tuple[float, float] | None = None
@@ -184,8 +184,8 @@ class MeasurementCache:
     def put(self, key: str, msg: Any) -> None:
         """Bus callback: keep ``msg`` if it is the newest of its device."""
         dev = getattr(msg, "device", None)
-        if dev not in self._kinds:
-            return
+        if not isinstance(msg, self._types.get(dev, ())):
+            return  # not a configured device, or not the measurement its family sends
         received = self.now()
         with self._lock:
             old = self._latest.get(dev)
@@ -211,7 +211,8 @@ class MeasurementCache:
         with self._lock:
             latest = dict(self._latest)
         bess, evcs, pmu, excluded = {}, {}, {}, {}
-        for dev, kind in self._kinds.items():
+        section = {BessMeasurement: bess, EvcsMeasurement: evcs, PmuMeasurement: pmu}
+        for dev in self._types:
             item = latest.get(dev)
             if item is None:
                 excluded[dev] = "no measurement yet"
@@ -224,7 +225,7 @@ class MeasurementCache:
             if not msg.valid:
                 excluded[dev] = "invalid measurement (device unreachable or read failed)"
                 continue
-            {"bess_modbus": bess, "evcs_can": evcs, "pmu_c37118": pmu}[kind][dev] = msg
+            section[type(msg)][dev] = msg
         p = q = None
         if self.gcp_pmu in pmu:
             pq = gcp_power_kw(pmu[self.gcp_pmu])
@@ -592,7 +593,7 @@ class MpcController:
         self.estimator = estimator
         self.forecaster = ShortTermForecaster(None, horizon_s=cfg.realtime.horizon_s)
         self.publish_state = publish_state
-        self._bus_of_pmu = {d.id: d.bus for d in cfg.devices if d.driver == "pmu_c37118"}
+        self._bus_of_pmu = {d.id: d.bus for d in cfg.devices_of("pmu")}
         self._seq = 0
 
     def _grid(self, snap: Snapshot):

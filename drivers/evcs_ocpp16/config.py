@@ -10,11 +10,19 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-from evdispatch.drivers.config import Ident, PolledDeviceModel, Port, PositiveFloat
+from evdispatch.drivers.config import (
+    DeviceKind,
+    Ident,
+    PolledDeviceModel,
+    Port,
+    PositiveFloat,
+    raw_entries,
+)
 
-NonNegFloat = Annotated[float, Field(ge=0)]
+#: Keys that moved to the station resource: one fail-safe per station, whatever its protocol.
+_MOVED = {"failsafe_kw": "failsafe_limit_kw", "profile_s": "failsafe_timeout_s"}
 
 
 class OcppChargePoint(BaseModel):
@@ -35,6 +43,9 @@ class OcppChargePoint(BaseModel):
 class EvcsOcpp16Device(PolledDeviceModel):
     """A charging station of OCPP 1.6J charge points that connect to this driver."""
 
+    kind = DeviceKind.EVCS
+    simulator = "evdispatch.sim_devices.ocpp_cp:OcppStationSim"
+
     driver: Literal["evcs_ocpp16"]
     host: str = "127.0.0.1"
     port: Port = 9000
@@ -47,9 +58,53 @@ class EvcsOcpp16Device(PolledDeviceModel):
     id_tags: list[Annotated[str, Field(min_length=1, max_length=20)]] | None = None
     heartbeat_s: Annotated[int, Field(ge=1)] = 60
     meter_interval_s: Annotated[int, Field(ge=1)] = 10
-    #: TxDefaultProfile limit per plug sent at boot (fail-safe) [kW]; null = the plug rating
-    failsafe_kw: NonNegFloat | None = None
-    #: longest validity of a TxProfile on a charger; re-sent before it lapses [s]
-    profile_s: Annotated[float, Field(ge=10)] = 300.0
+    #: Moved to the station (``resources.evcs[].failsafe_limit_kw`` is the TxDefaultProfile,
+    #: ``failsafe_timeout_s`` the longest validity of a TxProfile); accepted only as null so
+    #: that an old site file gets a message saying where they went.
+    failsafe_kw: None = None
+    profile_s: None = None
     #: departure assumed for a session (OCPP 1.6 has none): start + dwell; null = unknown [s]
     dwell_assumed_s: PositiveFloat | None = None
+
+    @field_validator("failsafe_kw", "profile_s", mode="before")
+    @classmethod
+    def _moved_to_station(cls, value, info: ValidationInfo):
+        if value is not None:
+            raise ValueError(f"moved to the station: set resources.evcs[]."
+                             f"{_MOVED[info.field_name]} (one fail-safe per station, whatever "
+                             "its protocol)")
+        return value
+
+    @classmethod
+    def site_problems(cls, path: str, raw_device: dict, raw_site: dict) -> list[str]:
+        """Every connector is a plug of the station, each plug on one connector, passwords
+        for security profiles 1-2 and a certificate for profile 2."""
+        problems: list[str] = []
+        dev = raw_device
+        station = next((e for _, e in raw_entries(raw_site, "resources", "evcs")
+                        if e.get("id") == dev.get("id")), None)
+        plugs = [p.get("id") for _, p in raw_entries(station or {}, "plugs")]
+        profile = dev.get("security_profile", 0)
+        if profile == 2:
+            for key in ("tls_cert", "tls_key"):
+                if not dev.get(key):
+                    problems.append(f"{path}.{key}: required for security_profile 2 (TLS)")
+        seen: dict[str, str] = {}
+        for cpath, cp in raw_entries(dev, "charge_points"):
+            where = f"{path}.{cpath}"
+            if profile in (1, 2) and not cp.get("password"):
+                problems.append(f"{where}.password: required for security_profile {profile}")
+            conns = cp.get("connectors")
+            for conn, plug in (conns.items() if isinstance(conns, dict) else ()):
+                if station is not None and plug not in plugs:
+                    problems.append(f"{where}.connectors.{conn}: unknown plug {plug!r} "
+                                    f"(expected one of {', '.join(map(str, plugs))})")
+                elif plug in seen:
+                    problems.append(f"{where}.connectors.{conn}: plug {plug!r} already on "
+                                    f"{seen[plug]}")
+                else:
+                    seen[plug] = f"{where}.connectors.{conn}"
+        return problems
+
+#: The device model of this family (the registry reads it).
+DEVICE = EvcsOcpp16Device

@@ -23,13 +23,20 @@ config sets that dwell.
 Driver -> charger, after every (re)connection: GetConfiguration (learns
 ``ChargingScheduleAllowedChargingRateUnit``, ``ChargeProfileMaxStackLevel``), ChangeConfiguration
 of ``HeartbeatInterval``, ``MeterValueSampleInterval`` and ``MeterValuesSampledData``, a
-TxDefaultProfile on connector 0 at ``failsafe_kw`` (stack level 0: what the charger does
-when nothing else is in force), then the TxProfile of the set-point in force on every
-running transaction. A set-point on ``cmd/<device>`` becomes a SetChargingProfile TxProfile
-per plug with a transaction (W if the charger allows it, else A with the charge point's
-phases), valid until the set-point's ``valid_until`` but at most ``profile_s``; the driver
-re-sends it before the charger's copy lapses while the set-point is in force, sends it when a
-transaction starts, and clears it (ClearChargingProfile) when the set-point lapses.
+TxDefaultProfile on connector 0 at the station's ``failsafe_limit_kw`` (stack level 0: what
+the charger does when nothing else is in force), then the TxProfile of the set-point in
+force on every running transaction. A set-point on ``cmd/<device>`` becomes a
+SetChargingProfile TxProfile per plug with a transaction (W if the charger allows it, else A
+with the charge point's phases), valid until the set-point's ``valid_until`` but at most the
+station's ``failsafe_timeout_s``, so a charger whose controller and driver are gone is at its
+fail-safe within that time, as a CAN station is; the driver re-sends it before the
+charger's copy lapses while the set-point is in force, sends it when a transaction starts,
+and clears it (ClearChargingProfile) when the set-point lapses.
+
+A charge point that reports only some of its connectors is served on those: a connector
+whose status the driver does not know is ``unknown`` in the measurement, the driver asks for
+it (TriggerMessage StatusNotification, and MeterValues for a transaction without readings)
+every ``TRIGGER_EVERY_S``, and the health is ``degraded`` naming it.
 
 A call the charger rejects ("Rejected", "NotSupported", a CallError) or leaves unanswered
 within ``timeout_s`` is counted (``calls_rejected``, ``calls_error``, ``calls_timeout``),
@@ -85,6 +92,8 @@ SUBPROTOCOL = "ocpp1.6"
 TX_PROFILE_ID, FAILSAFE_PROFILE_ID = 1, 2
 #: How long a failed call keeps the health degraded [s].
 DEGRADED_S = 60.0
+#: Least time between two TriggerMessages for the same connector [s, driver clock].
+TRIGGER_EVERY_S = 10.0
 
 
 class OcppCallError(EvDispatchError):
@@ -109,6 +118,9 @@ class _Connector:
     tx_limit_kw: float | None = None       # accepted TxProfile limit in force on the charger
     tx_sent_until: dt.datetime | None = None  # when the charger's copy lapses
     failsafe_kw: float | None = None        # accepted TxDefaultProfile limit
+    triggered_at: dt.datetime | None = None  # last TriggerMessage for this connector
+    tx_seen_at: dt.datetime | None = None    # driver time the transaction started
+    tx_metered: bool = False                 # a meter reading arrived in this transaction
 
     def end_session(self) -> None:
         self.transaction_id = self.tx_start = self.meter_start_kwh = self.soc = None
@@ -133,11 +145,17 @@ class _Link:
         self.max_stack_level = 8
         self.configuration: dict[str, str] = {}
         self.setup_done = asyncio.Event()
+        self.setup_at: dt.datetime | None = None
 
     @property
     def ready(self) -> bool:
-        """Connected and every connector's status known."""
-        return self.connected and all(c.status is not None for c in self.connectors.values())
+        """Connected and at least one connector's status known (the others are unknown)."""
+        return self.connected and any(c.status is not None for c in self.connectors.values())
+
+    def unknown(self) -> list[int]:
+        """Connectors of a connected charge point whose status it has not sent."""
+        return [cid for cid, c in self.connectors.items() if c.status is None] \
+            if self.connected else []
 
     @property
     def unit(self) -> str:
@@ -193,6 +211,7 @@ class _CentralSide(_OcppChargePoint):
             conn.transaction_id = tx_id
             conn.tx_start = parse_time(timestamp)
             conn.meter_start_kwh = meter_start / 1000.0
+            conn.tx_seen_at, conn.tx_metered = self.driver.now(), False
             self.driver.counters["transactions_started"] += 1
         return call_result.StartTransaction(transaction_id=tx_id, id_tag_info={"status": status})
 
@@ -217,6 +236,8 @@ class _CentralSide(_OcppChargePoint):
             values = read_meter_values(wire_keys(meter_value), self.link.voltage_v, self.link.phases)
             for key, value in values.items():
                 setattr(conn, key, value)
+            conn.tx_metered = conn.tx_metered or (conn.transaction_id is not None
+                                                  and "p_kw" in values)
             self.driver.counters["meter_values"] += 1
         return call_result.MeterValues()
 
@@ -230,11 +251,12 @@ class EvcsOcpp16Driver(Driver):
     device_cfg : EvcsOcpp16Device
         ``host``/``port`` to listen on, ``security_profile``, ``tls_cert``/``tls_key``,
         ``charge_points`` (id, password, connectors -> plugs, phases, voltage_v),
-        ``id_tags``, ``heartbeat_s``, ``meter_interval_s``, ``failsafe_kw``, ``profile_s``,
-        ``dwell_assumed_s``, ``poll_s``, ``timeout_s``.
+        ``id_tags``, ``heartbeat_s``, ``meter_interval_s``, ``dwell_assumed_s``, ``poll_s``,
+        ``timeout_s``.
     bus : evdispatch.bus.Bus
     site_cfg : SiteConfig
-        Gives the station (``resources.evcs`` of the same id) and resolves ``tls_*``.
+        Gives the station (``resources.evcs`` of the same id: plugs, ``failsafe_limit_kw``,
+        ``failsafe_timeout_s``) and resolves ``tls_*``.
     station : Evcs, optional
         The station resource, instead of looking it up in ``site_cfg``.
     **kwargs
@@ -268,8 +290,9 @@ class EvcsOcpp16Driver(Driver):
         self.id_tags = None if tags is None else set(tags)
         self.heartbeat_s = int(device_cfg.heartbeat_s)
         self.meter_interval_s = int(device_cfg.meter_interval_s)
-        self.failsafe_kw = device_cfg.failsafe_kw
-        self.profile_s = float(device_cfg.profile_s)
+        #: TxDefaultProfile limit and longest TxProfile validity: the station's fail-safe.
+        self.failsafe_kw = float(getattr(station, "failsafe_limit_kw", 0.0))
+        self.profile_s = float(getattr(station, "failsafe_timeout_s", 30.0))
         dwell = device_cfg.dwell_assumed_s
         self.dwell = None if dwell is None else dt.timedelta(seconds=float(dwell))
         self.call_timeout_s = 0.8 * self.timeout_s
@@ -281,7 +304,8 @@ class EvcsOcpp16Driver(Driver):
         self.counters.update(dict.fromkeys(
             ("handshakes", "handshakes_refused", "disconnects", "boots", "meter_values",
              "transactions_started", "transactions_stopped", "calls", "calls_rejected",
-             "calls_error", "calls_timeout", "profiles_accepted", "profiles_cleared"), 0))
+             "calls_error", "calls_timeout", "profiles_accepted", "profiles_cleared",
+             "triggers_sent"), 0))
         self.last_call_failure: str = ""
         self._failure_mono = -1e9
         self._tx_id = int(time.time()) % 1_000_000 * 1000  # distinct across driver restarts
@@ -352,7 +376,7 @@ class EvcsOcpp16Driver(Driver):
                 for conn in link.connectors.values():
                     conn.status = None
                 self.counters["disconnects"] += 1
-                if not any(lk.ready for lk in self.links.values()):
+                if not any(lk.connected for lk in self.links.values()):
                     self._any_ready.clear()
                 log.warning("%s: charge point %s disconnected", self.device_id, cp_id)
                 self._publish_now()
@@ -436,9 +460,16 @@ class EvcsOcpp16Driver(Driver):
 
     def health(self) -> Health:
         h = super().health()
-        if h.status == "ok" and time.monotonic() - self._failure_mono < DEGRADED_S:
+        if h.status != "ok":
+            return h
+        if time.monotonic() - self._failure_mono < DEGRADED_S:
             return h.model_copy(update={"status": "degraded",
                                         "detail": f"call failed: {self.last_call_failure}"})
+        unknown = [f"{link.id} connector {cid}" for link in self.links.values()
+                   for cid in link.unknown()]
+        if unknown:
+            return h.model_copy(update={"status": "degraded", "detail": (
+                f"status not reported, asked by TriggerMessage: {', '.join(unknown)}")})
         return h
 
     # ------------------------------------------------------------------ set-up, profiles
@@ -459,6 +490,7 @@ class EvcsOcpp16Driver(Driver):
         if link.setup_done.is_set():
             return
         link.setup_done.set()
+        link.setup_at = self.now()
         with contextlib.suppress(OcppCallError):
             conf = await self._call(link, call.GetConfiguration(), accept=())
             link.configuration = {k["key"]: k.get("value", "")
@@ -480,9 +512,8 @@ class EvcsOcpp16Driver(Driver):
         self.wake_sync()
 
     async def _send_failsafe(self, link: _Link) -> None:
-        limits = [c.p_max_kw if self.failsafe_kw is None else min(self.failsafe_kw, c.p_max_kw)
-                  for c in link.connectors.values()]
-        p_kw = min(limits)  # connector 0: one limit for every connector
+        # connector 0: one limit for every connector
+        p_kw = min(min(self.failsafe_kw, c.p_max_kw) for c in link.connectors.values())
         unit = link.unit
         profile = charging_profile(FAILSAFE_PROFILE_ID, "TxDefaultProfile", 0,
                                    kw_to_limit(p_kw, unit, link.phases, link.voltage_v), unit,
@@ -530,7 +561,8 @@ class EvcsOcpp16Driver(Driver):
         for plug, limit_kw in sp.limits_kw.items():
             link, cid = self._by_plug[plug]
             conn = link.connectors[cid]
-            if not (link.ready and link.setup_done.is_set() and conn.transaction_id is not None):
+            if not (link.connected and link.setup_done.is_set()
+                    and conn.transaction_id is not None):
                 continue
             sent = conn.tx_sent_until
             if sent is None or (sent < sp.valid_until and sent - now <= margin):
@@ -544,6 +576,39 @@ class EvcsOcpp16Driver(Driver):
             self._sync_wake.clear()
             if self._due():
                 await self._write_locked(self._resend_due, "TxProfile (re-)send")
+            for link, cid, what in self._triggers_due():
+                self._spawn(self._trigger(link, cid, what), f"{link.id}-trigger-{cid}")
+
+    def _triggers_due(self) -> list[tuple[_Link, int, str]]:
+        """TriggerMessages to send: the status of a connector not reported within
+        TRIGGER_EVERY_S of the set-up, the meter of a transaction without readings for two
+        sample intervals; at most one per connector every TRIGGER_EVERY_S."""
+        now = self.now()
+        every = dt.timedelta(seconds=TRIGGER_EVERY_S)
+        meter_wait = dt.timedelta(seconds=2.0 * self.meter_interval_s)
+        out = []
+        for link in self.links.values():
+            if not (link.connected and link.setup_done.is_set() and link.setup_at is not None
+                    and now - link.setup_at >= every):
+                continue
+            for cid, conn in link.connectors.items():
+                if conn.triggered_at is not None and now - conn.triggered_at < every:
+                    continue
+                if conn.status is None:
+                    out.append((link, cid, "StatusNotification"))
+                elif (conn.transaction_id is not None and not conn.tx_metered
+                      and conn.tx_seen_at is not None and now - conn.tx_seen_at >= meter_wait):
+                    out.append((link, cid, "MeterValues"))
+                else:
+                    continue
+                conn.triggered_at = now
+        return out
+
+    async def _trigger(self, link: _Link, cid: int, what: str) -> None:
+        with contextlib.suppress(OcppCallError):
+            await self._call(link, call.TriggerMessage(requested_message=what,
+                                                       connector_id=cid))
+            self.counters["triggers_sent"] += 1
 
     async def _resend_due(self) -> None:
         # under the I/O lock: what is due is decided after a concurrent write has finished
@@ -567,8 +632,11 @@ class EvcsOcpp16Driver(Driver):
         for p in self.station.plugs:
             link, cid = self._by_plug[p.id]
             conn = link.connectors[cid]
-            if not link.ready:
+            if not link.connected:
                 plugs.append(PlugState(plug=p.id, status="faulted"))
+                continue
+            if conn.status is None:  # asked for by TriggerMessage; served once reported
+                plugs.append(PlugState(plug=p.id, status="unknown"))
                 continue
             tx = conn.transaction_id is not None
             e = (None if not tx or conn.e_register_kwh is None or conn.meter_start_kwh is None
@@ -601,7 +669,7 @@ class EvcsOcpp16Driver(Driver):
         for plug, limit_kw in setpoint.limits_kw.items():
             link, cid = self._by_plug[plug]
             conn = link.connectors[cid]
-            if link.ready and conn.transaction_id is not None:
+            if link.connected and conn.transaction_id is not None:
                 jobs.append(self._send_tx(link, cid, limit_kw, setpoint.valid_until))
         results = await asyncio.gather(*jobs, return_exceptions=True)
         errors = [r for r in results if isinstance(r, BaseException)]
@@ -616,7 +684,7 @@ class EvcsOcpp16Driver(Driver):
             link, cid = self._by_plug[plug]
             conn = link.connectors[cid]
             conn.tx_limit_kw = conn.tx_sent_until = None
-            if link.ready:
+            if link.connected:
                 with contextlib.suppress(OcppCallError):
                     await self._call(link, call.ClearChargingProfile(id=TX_PROFILE_ID,
                                                                      connector_id=cid),

@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import Evcs as EvcsCfg
-from evdispatch.controller.config import EvcsCanDevice
 from evdispatch.drivers.evcs_can import ChargingLimitFrame
+from evdispatch.drivers.evcs_can.config import EvcsCanDevice
 from evdispatch.sim_devices.evcs import EvcsSimulator, share_power, taper_kw
 
 T0 = dt.datetime(2026, 6, 1, 8, 0, tzinfo=dt.UTC)

@@ -18,6 +18,7 @@ from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers import driver_class
 from evdispatch.drivers.evcs_ocpp16 import EvcsOcpp16Driver
+from evdispatch.drivers.evcs_ocpp16.driver import TRIGGER_EVERY_S
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health
 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
 from tests.support.devices import ev_session, until
@@ -39,16 +40,22 @@ def one_ev(clock, plug="T2-2", p_max_kw=22.0, soc=0.3, target=0.9, e_kwh=60.0, h
 class Rig:
     """Simulator + driver (bus ``a``) + a listener and commander on bus ``b``."""
 
-    def __init__(self, bus_pair, dev, sessions=None, **sim_kw):
+    def __init__(self, bus_pair, dev, sessions=None, *, failsafe_limit_kw=11.0,
+                 failsafe_timeout_s=300.0, **sim_kw):
         self.a, self.b = bus_pair
         self.dev = dev
+        # the station's fail-safe: the TxDefaultProfile and the longest TxProfile validity
+        station = STATION.model_copy(update={"failsafe_limit_kw": failsafe_limit_kw,
+                                             "failsafe_timeout_s": failsafe_timeout_s})
+        self.station = station
         self.clock = SimClock(speed=None, start=dt.datetime(2026, 6, 1, 8, tzinfo=dt.UTC))
         sim_kw.setdefault("preparing_s", 0.0)
         sim_kw.setdefault("backoff_initial_s", 0.05)
         sim_kw.setdefault("call_timeout_s", 2.0)
-        self.sim = OcppStationSim(STATION, dev, self.clock,
+        self.sim = OcppStationSim(station, dev, self.clock,
                                   one_ev(self.clock) if sessions is None else sessions, **sim_kw)
-        self.driver = EvcsOcpp16Driver(dev, self.a, site_cfg=CFG, now=self.clock.now)
+        self.driver = EvcsOcpp16Driver(dev, self.a, site_cfg=CFG, station=station,
+                                       now=self.clock.now)
         self.meas: list[EvcsMeasurement] = []
         self.health: list[Health] = []
 
@@ -147,7 +154,8 @@ def test_measurements_follow_the_session(bus_pair, free_port, arun):
 def test_setpoint_becomes_a_tx_profile_the_charger_obeys_then_expires(
         bus_pair, free_port, arun, units):
     async def main():
-        async with Rig(bus_pair, device(free_port(), failsafe_kw=None), rate_units=units) as rig:
+        async with Rig(bus_pair, device(free_port()), rate_units=units,
+                       failsafe_limit_kw=22.0) as rig:
             await rig.sim.wait_connected()
             await rig.charging()
             assert rig.sim.plug("T2-2").p_kw == pytest.approx(22.0, abs=0.1)  # no fail-safe
@@ -195,7 +203,7 @@ def test_setpoint_becomes_a_tx_profile_the_charger_obeys_then_expires(
 def test_charger_obeys_profile_validity_without_the_driver(bus_pair, free_port, arun):
     """The charger itself ends a TxProfile at its validTo (the controller may be gone)."""
     async def main():
-        async with Rig(bus_pair, device(free_port(), failsafe_kw=None)) as rig:
+        async with Rig(bus_pair, device(free_port()), failsafe_limit_kw=22.0) as rig:
             await rig.sim.wait_connected()
             await rig.charging()
             rig.b.publish(rig.driver.cmd_key, rig.setpoint({"T2-2": 8.0}, valid_s=20))
@@ -213,7 +221,7 @@ def test_charger_obeys_profile_validity_without_the_driver(bus_pair, free_port, 
 
 def test_disconnect_goes_invalid_at_once_and_profiles_are_resent(bus_pair, free_port, arun):
     async def main():
-        async with Rig(bus_pair, device(free_port(), failsafe_kw=None, poll_s=5.0)) as rig:
+        async with Rig(bus_pair, device(free_port(), poll_s=5.0), failsafe_limit_kw=22.0) as rig:
             await rig.sim.wait_connected()
             await rig.charging()
             rig.b.publish(rig.driver.cmd_key, rig.setpoint({"T2-2": 9.0}, valid_s=120))
@@ -241,15 +249,15 @@ def test_disconnect_goes_invalid_at_once_and_profiles_are_resent(bus_pair, free_
 
 def test_setpoint_in_force_is_resent_before_the_charger_copy_lapses(bus_pair, free_port, arun):
     async def main():
-        dev = device(free_port(), failsafe_kw=None, profile_s=20.0)
-        async with Rig(bus_pair, dev) as rig:
+        dev = device(free_port())
+        async with Rig(bus_pair, dev, failsafe_limit_kw=22.0, failsafe_timeout_s=20.0) as rig:
             await rig.sim.wait_connected()
             await rig.charging()
             rig.b.publish(rig.driver.cmd_key, rig.setpoint({"T2-2": 10.0}, valid_s=600))
             await until(lambda: rig.driver.counters["setpoints_applied"] == 1, what="applied")
             cp = rig.sim.charge_points["EVCS2-CP1"]
             first = [p for c, p, _ in cp.profiles if p["chargingProfilePurpose"] == "TxProfile"]
-            assert first[0]["chargingSchedule"]["duration"] == 20  # capped at profile_s
+            assert first[0]["chargingSchedule"]["duration"] == 20  # capped at the station's failsafe_timeout_s
             n = rig.sim.counters["profiles_installed"]
             for _ in range(12):  # 60 s of simulated time: three re-sends at least
                 await rig.step(5.0)
@@ -262,7 +270,7 @@ def test_setpoint_in_force_is_resent_before_the_charger_copy_lapses(bus_pair, fr
 
 def test_rejected_and_unanswered_calls_are_counted_and_in_health(bus_pair, free_port, arun):
     async def main():
-        async with Rig(bus_pair, device(free_port(), failsafe_kw=None)) as rig:
+        async with Rig(bus_pair, device(free_port()), failsafe_limit_kw=22.0) as rig:
             await rig.sim.wait_connected()
             await rig.charging()
             rig.sim.reject.add("SetChargingProfile")
@@ -309,5 +317,66 @@ def test_wrong_password_and_unknown_id_are_refused_at_the_handshake(bus_pair, fr
             del rig.sim.password["EVCS2-CP1"]
             await rig.sim.wait_connected()
             await until(lambda: rig.meas and rig.meas[-1].valid, what="valid measurement")
+
+    arun(main(), timeout=60)
+
+
+def test_a_charger_that_reports_one_connector_is_served_and_asked_for_the_other(
+        bus_pair, free_port, arun):
+    """A charge point that never sends connector 1's status by itself: connector 2 is
+    measured and gets its TxProfile at once, connector 1 is ``unknown`` (health degraded,
+    naming it) until the driver's TriggerMessage brings its status."""
+    async def main():
+        async with Rig(bus_pair, device(free_port())) as rig:
+            rig.sim.quiet_status.add(1)
+            await rig.sim.wait_connected()
+            await rig.charging()
+            m = rig.meas[-1]
+            assert rig.plug(m, "T2-1").status == "unknown"
+            assert rig.plug(m).status == "charging"
+            await until(lambda: rig.health and "connector 1" in rig.health[-1].detail,
+                        what="health naming the unreported connector")
+            assert rig.health[-1].status == "degraded"
+            rig.b.publish(rig.driver.cmd_key, rig.setpoint({"T2-2": 9.0}, valid_s=60))
+            await until(lambda: rig.driver.counters["setpoints_applied"] >= 1,
+                        what="TxProfile on the reported connector")
+            cp = rig.sim.charge_points["EVCS2-CP1"]
+            tx = [p for c, p, _ in cp.profiles if c == 2
+                  and p["chargingProfilePurpose"] == "TxProfile"]
+            assert len(tx) == 1
+            await rig.step(1.0)
+            assert rig.sim.plug("T2-2").p_kw == pytest.approx(9.0, abs=0.05)
+            assert rig.sim.counters["triggers"] == 0  # not before TRIGGER_EVERY_S
+            await rig.step(1.0, n=int(TRIGGER_EVERY_S))
+            await until(lambda: rig.sim.counters["triggers"] >= 1, what="TriggerMessage")
+            await rig.step(1.0)
+            await until(lambda: rig.meas and rig.plug(rig.meas[-1], "T2-1").status
+                        == "available", what="connector 1 reported")
+            await until(lambda: rig.health and rig.health[-1].status == "ok",
+                        what="health ok again")
+            assert rig.driver.counters["triggers_sent"] >= 1
+
+    arun(main(), timeout=60)
+
+
+def test_a_transaction_without_readings_gets_its_meter_values_triggered(
+        bus_pair, free_port, arun):
+    async def main():
+        async with Rig(bus_pair, device(free_port())) as rig:
+            rig.sim.quiet_meter.add(2)
+            await rig.sim.wait_connected()
+            await until(lambda: rig.driver.links["EVCS2-CP1"].setup_done.is_set(),
+                        what="charger set up")
+            await rig.step(1.0)
+            await until(lambda: rig.sim.charge_points["EVCS2-CP1"].conns[2].transaction_id,
+                        what="transaction started")
+            await rig.step(1.0, n=3)
+            assert rig.plug(rig.meas[-1]).p_kw is None  # the charger has sent no reading
+            # two sample intervals (2 x 5 s) after the start and 10 s after the set-up
+            await rig.step(1.0, n=12)
+            m = await until(lambda: rig.meas and rig.plug(rig.meas[-1]).p_kw and rig.meas[-1],
+                            what="triggered meter values")
+            assert rig.plug(m).p_kw == pytest.approx(rig.sim.plug("T2-2").p_kw, abs=0.05)
+            assert rig.driver.counters["triggers_sent"] >= 1
 
     arun(main(), timeout=60)

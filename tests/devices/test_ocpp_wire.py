@@ -99,7 +99,7 @@ def auth():
 def test_raw_charge_point_is_understood_and_answers_match_the_schemas(bus_pair, free_port, arun):
     async def main():
         port = free_port()
-        async with Rig(bus_pair, device(port, failsafe_kw=None), sessions=[]) as rig:
+        async with Rig(bus_pair, device(port), sessions=[], failsafe_limit_kw=22.0) as rig:
             await asyncio.sleep(0.2)
             await rig.sim.stop()  # only the raw charge point talks to the driver
             answers = {
