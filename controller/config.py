@@ -28,9 +28,10 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
 from evdispatch.drivers import device_models
-from evdispatch.drivers.config import DeviceKind, raw_entries
+from evdispatch.drivers.config import raw_entries
 from evdispatch.drivers.evcs_ocpp16.codec import MIN_CURRENT_A
 from evdispatch.errors import ConfigError
+from evdispatch.messages import DeviceKind
 
 __all__ = [
     "SiteConfig",
@@ -306,6 +307,9 @@ class RealTime(_Model):
     retention_days: PositiveFloat = 30.0
     #: READY=1 waits this long for every device to answer, then starts degraded [s]
     ready_timeout_s: PositiveFloat = 60.0
+    #: cycles in a row that may raise before the watchdog is no longer kicked (systemd then
+    #: restarts the daemon); each failed cycle takes the fallback
+    max_failed_cycles: Annotated[int, Field(ge=1)] = 3
 
 
 class SiteConfig(_Model):

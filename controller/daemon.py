@@ -15,7 +15,11 @@
   ``READY=1`` once every device has answered (or ``realtime.ready_timeout_s`` passed) and the
   plan is settled, ``WATCHDOG=1`` every cycle, ``STATUS=`` a one-line summary,
   ``STOPPING=1`` on the way out;
-- SIGTERM/SIGINT: safe set-points (BESS 0 kW, EV limits 0 kW), then exit, within 5 s;
+- a cycle that raises is logged with its traceback, recorded as an event, replaced by the
+  fallback, and the next cycle runs; ``WATCHDOG=1`` stops only after
+  ``realtime.max_failed_cycles`` failed cycles in a row (systemd then restarts the daemon);
+- SIGTERM/SIGINT: safe set-points from the configuration alone (every BESS 0 kW, every plug
+  at its station's ``failsafe_limit_kw``), then exit, within 5 s;
   SIGHUP: re-read the config file; an invalid one is refused with its errors and the old one
   kept; the ``realtime`` and ``dayahead`` sections apply at once, other changes need a
   restart (logged).
@@ -193,6 +197,8 @@ class Daemon:
         self._planner: asyncio.Task | None = None
         self._tomorrow_done: dt.date | None = None
         self._day: dt.date | None = None
+        #: Cycles in a row that raised.
+        self.failed_cycles = 0
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -287,6 +293,9 @@ class Daemon:
             st.put_event(ev.ts, ev.kind, ev.component, ev.reason)
 
     def status_line(self, res: CycleResult | None) -> str:
+        if self.failed_cycles:
+            return (f"{self.failed_cycles} cycle(s) failed in a row; "
+                    f"{self.plan_note or 'plan pending'}")
         if res is None:
             return f"starting; {self.plan_note or 'plan pending'}"
         mode = "mpc" if res.fallback_reason is None else f"fallback ({res.fallback_reason})"
@@ -391,13 +400,35 @@ class Daemon:
             wait = period - (now.timestamp() % period)
             if await self._sleep_or_stop(wait):
                 break
+            res = await self._cycle_or_fallback()
+            if res is not None:
+                self._maybe_ready(res, t_start)
+            if self.failed_cycles < self.cfg.realtime.max_failed_cycles:
+                self.notify("WATCHDOG=1")
+            self.notify(f"STATUS={self.status_line(res)}")
+            if self.on_cycle is not None and res is not None:
+                await self.on_cycle(res)
+
+    async def _cycle_or_fallback(self) -> CycleResult | None:
+        """One cycle; a cycle that raises never ends the daemon: it is logged with its
+        traceback and recorded, and the fallback runs in its place (None if that fails
+        too: the devices then keep their last set-points until these lapse)."""
+        try:
             self._plan_schedule()
             res = await self.cycle.run_once()
-            self._maybe_ready(res, t_start)
-            self.notify("WATCHDOG=1")
-            self.notify(f"STATUS={self.status_line(res)}")
-            if self.on_cycle is not None:
-                await self.on_cycle(res)
+        except Exception as exc:
+            self.failed_cycles += 1
+            why = f"cycle failed: {type(exc).__name__}: {exc}"
+            log.exception("%s (%d in a row)", why, self.failed_cycles)
+            with contextlib.suppress(Exception):
+                self._event("error", "controller", why)
+            try:
+                return await self.cycle.run_fallback(why)
+            except Exception:
+                log.exception("the fallback failed too")
+                return None
+        self.failed_cycles = 0
+        return res
 
     def _maybe_ready(self, res: CycleResult, t_start: dt.datetime) -> None:
         if self.ready:
@@ -426,10 +457,10 @@ class Daemon:
         killer.start()
         try:
             if self.cycle is not None:
-                snap = self.cycle.cache.snapshot(self.cfg.realtime.stale_after_s)
-                sent = self.cycle.envelope.safe_state(snap)
+                sent = self.cycle.envelope.safe_state()
                 for sp in sent.setpoints:
-                    self.store.put_setpoint(sp)
+                    with contextlib.suppress(Exception):
+                        self.store.put_setpoint(sp)
                 self._event("daemon", "daemon", f"stopping: safe set-points sent to "
                             f"{', '.join(sp.device for sp in sent.setpoints) or 'no device'}")
                 if self.drivers:  # let the in-process drivers write them before they stop

@@ -14,20 +14,13 @@ resource, the nominal voltage of a bus, files relative to the site file);
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from enum import StrEnum
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from evdispatch.messages import (
-    BessMeasurement,
-    BessSetpoint,
-    EvcsMeasurement,
-    EvcsSetpoint,
-    PmuMeasurement,
-)
+from evdispatch.messages import MESSAGES, DeviceKind
 
 __all__ = [
     "DeviceKind",
@@ -42,24 +35,6 @@ __all__ = [
 PositiveFloat = Annotated[float, Field(gt=0)]
 Ident = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-/]+$")]
 Port = Annotated[int, Field(ge=1, le=65535)]
-
-
-class DeviceKind(StrEnum):
-    """What a device is, whatever protocol reaches it: the site's resources of that kind
-    (``resources.bess``, ``resources.evcs``) and the cycle's snapshot section."""
-
-    BESS = "bess"
-    EVCS = "evcs"
-    PMU = "pmu"
-
-
-#: The bus messages of each kind: measurement on ``meas/<id>``, set-point on ``cmd/<id>``
-#: (None: the kind takes no set-points).
-MESSAGES: dict[DeviceKind, tuple[type, type | None]] = {
-    DeviceKind.BESS: (BessMeasurement, BessSetpoint),
-    DeviceKind.EVCS: (EvcsMeasurement, EvcsSetpoint),
-    DeviceKind.PMU: (PmuMeasurement, None),
-}
 
 
 class DeviceModel(BaseModel):
@@ -102,6 +77,16 @@ class DeviceModel(BaseModel):
         sharing an endpoint share one server (several CAN stations on one socketcand)."""
         host, port = getattr(self, "host", None), getattr(self, "port", None)
         return None if port is None else (host or "127.0.0.1", int(port))
+
+    @property
+    def loopback_key(self) -> tuple | None:
+        """Devices with the same key share one loopback endpoint in a simulation (None: the
+        device has no endpoint to move)."""
+        return self.endpoint
+
+    def on_loopback(self, port: int) -> DeviceModel:
+        """A copy reached at ``127.0.0.1:port`` (a simulation of the site on this host)."""
+        return self.model_copy(update={"host": "127.0.0.1", "port": int(port)})
 
     def where(self) -> str:
         """Where the device is reached, for logs and ``evdispatch sim``."""

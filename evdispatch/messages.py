@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+from enum import StrEnum
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -439,6 +440,24 @@ class SolverStats(_Message):
     n_con: int | None = None
     fallback: bool = False
     detail: str = ""
+
+
+class DeviceKind(StrEnum):
+    """What a device is, whatever protocol reaches it: the site's resources of that kind
+    (``resources.bess``, ``resources.evcs``) and the cycle's snapshot section."""
+
+    BESS = "bess"
+    EVCS = "evcs"
+    PMU = "pmu"
+
+
+#: The bus messages of each kind: measurement on ``meas/<id>``, set-point on ``cmd/<id>``
+#: (None: the kind takes no set-points).
+MESSAGES: dict[DeviceKind, tuple[type, type | None]] = {
+    DeviceKind.BESS: (BessMeasurement, BessSetpoint),
+    DeviceKind.EVCS: (EvcsMeasurement, EvcsSetpoint),
+    DeviceKind.PMU: (PmuMeasurement, None),
+}
 
 
 Measurement = BessMeasurement | EvcsMeasurement | PmuMeasurement

@@ -178,6 +178,8 @@ class _SimChargePoint:
         ]
         self.profiles.append((connector_id, profile, self.sim.clock.now()))
         self.sim.counters["profiles_installed"] += 1
+        if purpose == "TxProfile":
+            self.sim.counters["tx_profiles_installed"] += 1
         for cb in list(self.sim.on_profile):
             cb(self.id, connector_id, profile)
         return "Accepted"
@@ -528,7 +530,7 @@ class OcppStationSim(StationPhysics):
         self.on_profile: list = []
         self.counters.update(dict.fromkeys(
             ("connects", "connect_errors", "transactions", "meter_values", "profiles_installed",
-             "profiles_cleared", "triggers"), 0))
+             "profiles_cleared", "tx_profiles_installed", "triggers"), 0))
         self.charge_points = {_get(c, "id"): _SimChargePoint(self, c)
                               for c in _get(device, "charge_points")}
         self._conn_of = {conn.plug.plug_id: (cp, conn) for cp in self.charge_points.values()

@@ -37,8 +37,8 @@ import numpy as np
 
 from evdispatch.clock import SimClock
 from evdispatch.drivers import simulator_class
-from evdispatch.drivers.config import DeviceKind
 from evdispatch.errors import DataError
+from evdispatch.messages import DeviceKind
 from evdispatch.sim_devices import day_cache
 from evdispatch.sim_devices.bess import BessSim
 from evdispatch.sim_devices.context import SimContext

@@ -55,9 +55,8 @@ from evdispatch.controller.forecast.ev_model import save_ev_models
 from evdispatch.controller.forecast.ev_sources import history_label, read_history
 from evdispatch.controller.realtime.loop import mpc_controller
 from evdispatch.controller.store import Store
-from evdispatch.drivers.config import DeviceKind
 from evdispatch.errors import DataError, EvDispatchError
-from evdispatch.messages import PlanMessage
+from evdispatch.messages import DeviceKind, PlanMessage
 from evdispatch.sim_devices.evcs import SimSession
 from evdispatch.sim_devices.site import SiteTwin, day_profiles
 
@@ -212,16 +211,15 @@ def loopback_config(cfg, step_s: float = 5.0):
     stale, and a converter's heartbeat watchdog (simulated time) tripped, only after two
     plant steps: a reading taken right after a step may carry the frame of the step before,
     so two readings (and two heartbeat writes) can be up to two steps apart."""
-    ports: dict[tuple[str, int], int] = {}  # devices sharing an endpoint keep sharing it
+    ports: dict[tuple, int] = {}  # devices sharing an endpoint keep sharing it
     devs = []
     for d in cfg.devices:
-        if d.endpoint is None:
-            devs.append(d)
-            continue
-        update = {"port": ports.setdefault(d.endpoint, _free_port()), "host": "127.0.0.1"}
+        if d.loopback_key is not None:
+            d = d.on_loopback(ports.setdefault(d.loopback_key, _free_port()))
         if "heartbeat_timeout_s" in type(d).model_fields:
-            update["heartbeat_timeout_s"] = max(d.heartbeat_timeout_s, 2.0 * step_s + 1.0)
-        devs.append(d.model_copy(update=update))
+            d = d.model_copy(update={"heartbeat_timeout_s": max(d.heartbeat_timeout_s,
+                                                                2.0 * step_s + 1.0)})
+        devs.append(d)
     # A station's fail-safe must not trip between two cycles of a run that is on time: a
     # charger's limit is renewed once a cycle, its reading may be a step late.
     floor_s = cfg.realtime.period_s + 2.0 * step_s + 1.0

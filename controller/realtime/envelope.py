@@ -34,7 +34,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from evdispatch.bus import keys
-from evdispatch.messages import BessMeasurement, BessSetpoint, EvcsMeasurement, EvcsSetpoint
+from evdispatch.messages import (
+    BessMeasurement,
+    BessSetpoint,
+    DeviceKind,
+    EvcsMeasurement,
+    EvcsSetpoint,
+)
 
 #: Tolerance below which a clamp is not reported [kW].
 _EPS_KW = 1e-6
@@ -324,11 +330,32 @@ class SafetyEnvelope:
                                             ts=now, seq=self._next()))
         return out
 
-    def safe_state(self, snapshot) -> Sent:
-        """BESS at 0 kW / 0 kvar and every EV limit at 0 kW (shutdown), through the clamps."""
-        bess = {b: (0.0, 0.0) for b in self._bess}
-        evcs = {e.id: {p.id: 0.0 for p in e.plugs} for e in self._evcs.values()}
-        return self.send(bess, evcs, snapshot)
+    def safe_state(self) -> Sent:
+        """Every controllable device at its safe value, from the configuration alone (the
+        shutdown; no measurement is needed, a failed device's driver keeps it pending):
+        a BESS at 0 kW / 0 kvar, each plug of a station at the station's
+        ``failsafe_limit_kw`` (what the charger falls to by itself when its controller is
+        gone), made signalable by the IEC 61851 rules. A station's safe limit stays valid
+        until its own fail-safe takes over (``failsafe_timeout_s`` after this contact), so
+        no gap at the default lies between the two."""
+        out = Sent()
+        now = self.now()
+        until = now + dt.timedelta(seconds=self.validity_s)
+        for dev in self.cfg.devices:
+            if dev.kind == DeviceKind.BESS and dev.id in self._bess:
+                self._put(out, BessSetpoint(device=dev.id, p_kw=0.0, q_kvar=0.0,
+                                            valid_until=until, ts=now, seq=self._next()))
+            elif dev.kind == DeviceKind.EVCS and dev.id in self._evcs:
+                st = self._evcs[dev.id]
+                safe = {p.id: min(float(st.failsafe_limit_kw), float(p.p_max_kw))
+                        for p in st.plugs}
+                limits, _ = station_limits(safe, {p.id: p.p_min_kw for p in st.plugs},
+                                           {p.id: float(p.p_max_kw) for p in st.plugs},
+                                           float(st.p_max_kw), int(st.max_active_plugs))
+                hold = dt.timedelta(seconds=max(self.validity_s, float(st.failsafe_timeout_s)))
+                self._put(out, EvcsSetpoint(device=dev.id, limits_kw=limits,
+                                            valid_until=now + hold, ts=now, seq=self._next()))
+        return out
 
     def _next(self) -> int:
         self._seq += 1

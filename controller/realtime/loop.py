@@ -458,6 +458,13 @@ class Cycle:
 
     async def run_once(self) -> CycleResult:
         """Snapshot, solve (or fall back), clamp, publish, record."""
+        return await self._run(None)
+
+    async def run_fallback(self, reason: str) -> CycleResult:
+        """The cycle with the fallback in the controller's place (after a cycle raised)."""
+        return await self._run(reason)
+
+    async def _run(self, forced_reason: str | None) -> CycleResult:
         snap = self.cache.snapshot(self.cfg.realtime.stale_after_s)
         inputs = self.inputs(snap)
         events: list[Event] = []
@@ -469,7 +476,10 @@ class Cycle:
                 events.append(Event(snap.t, "reinstated", dev, "fresh data again"))
         self._excluded = dict(snap.excluded)
 
-        decision, reason, solve_s = await self._solve(inputs)
+        if forced_reason is None:
+            decision, reason, solve_s = await self._solve(inputs)
+        else:
+            decision, reason, solve_s = Decision(), forced_reason, 0.0
         name = self.controller.name if self.controller is not None else "none"
         if reason is not None:
             self.counters["fallbacks"] += 1

@@ -41,6 +41,20 @@ class EvcsCanDevice(PolledDeviceModel):
             return None
         return (self.host or "127.0.0.1", int(self.port))
 
+    @property
+    def loopback_key(self) -> tuple | None:
+        """Stations on one socketcand server keep sharing one in a simulation, and so do a
+        lab's socketcan stations (each keeps its channel); a virtual bus stays in-process."""
+        if self.interface == "virtual":
+            return None
+        return ("can", *self.endpoint) if self.endpoint is not None else ("can",)
+
+    def on_loopback(self, port: int) -> EvcsCanDevice:
+        """The station through socketcand on ``127.0.0.1:port`` (a lab's socketcan channel
+        becomes a socketcand bus of the same name)."""
+        return self.model_copy(update={"interface": "socketcand", "host": "127.0.0.1",
+                                       "port": int(port)})
+
     def where(self) -> str:
         ep = self.endpoint
         return (f"socketcand {ep[0]}:{ep[1]} channel {self.channel}" if ep is not None

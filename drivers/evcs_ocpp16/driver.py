@@ -33,6 +33,9 @@ fail-safe within that time, as a CAN station is; the driver re-sends it before t
 charger's copy lapses while the set-point is in force, sends it when a transaction starts,
 and clears it (ClearChargingProfile) when the set-point lapses.
 
+A transaction the driver did not see start (it ran before a restart of the driver) is
+adopted from the first MeterValues that name it, so it gets its TxProfile.
+
 A charge point that reports only some of its connectors is served on those: a connector
 whose status the driver does not know is ``unknown`` in the measurement, the driver asks for
 it (TriggerMessage StatusNotification, and MeterValues for a transaction without readings)
@@ -231,6 +234,12 @@ class _CentralSide(_OcppChargePoint):
     @on(Action.meter_values)
     def on_meter_values(self, connector_id, meter_value, transaction_id=None, **_):
         conn = self.link.connector_of(connector_id)
+        if conn is not None and transaction_id is not None and conn.transaction_id is None:
+            # a transaction started before this driver ran (a restart): adopt it, so that it
+            # gets its TxProfile; its meterStart is unknown, so is its delivered energy
+            conn.transaction_id, conn.tx_seen_at = int(transaction_id), self.driver.now()
+            self.driver.counters["transactions_adopted"] += 1
+            self.driver.wake_sync()
         if conn is not None:
             # the library gives snake_case keys; the codec reads the wire's camelCase
             values = read_meter_values(wire_keys(meter_value), self.link.voltage_v, self.link.phases)
@@ -305,7 +314,7 @@ class EvcsOcpp16Driver(Driver):
             ("handshakes", "handshakes_refused", "disconnects", "boots", "meter_values",
              "transactions_started", "transactions_stopped", "calls", "calls_rejected",
              "calls_error", "calls_timeout", "profiles_accepted", "profiles_cleared",
-             "triggers_sent"), 0))
+             "triggers_sent", "transactions_adopted"), 0))
         self.last_call_failure: str = ""
         self._failure_mono = -1e9
         self._tx_id = int(time.time()) % 1_000_000 * 1000  # distinct across driver restarts

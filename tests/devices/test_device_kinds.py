@@ -13,8 +13,7 @@ from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.controller.realtime.loop import MeasurementCache
 from evdispatch.drivers import FAMILIES, device_models, simulator_class
-from evdispatch.drivers.config import MESSAGES, DeviceKind
-from evdispatch.messages import EvcsMeasurement, PlugState
+from evdispatch.messages import MESSAGES, DeviceKind, EvcsMeasurement, PlugState
 
 ROOT = Path(__file__).resolve().parents[2]
 #: Folders whose code must not choose by driver name (the families' own folders may).

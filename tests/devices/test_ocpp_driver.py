@@ -380,3 +380,36 @@ def test_a_transaction_without_readings_gets_its_meter_values_triggered(
             assert rig.driver.counters["triggers_sent"] >= 1
 
     arun(main(), timeout=60)
+
+
+def test_a_restarted_driver_adopts_the_running_transaction(bus_pair, free_port, arun):
+    """OCPP sends no StartTransaction again after a reconnection: the new driver takes the
+    transaction from the MeterValues that name it, and the set-point reaches it."""
+    async def main():
+        async with Rig(bus_pair, device(free_port())) as rig:
+            await rig.sim.wait_connected()
+            await rig.charging()
+            tx = rig.sim.charge_points["EVCS2-CP1"].conns[2].transaction_id
+            rig.driver.stop()
+            await asyncio.wait_for(rig.task, 10)
+            rig.driver = EvcsOcpp16Driver(rig.dev, rig.a, site_cfg=CFG, station=rig.station,
+                                          now=rig.clock.now)
+            rig.task = asyncio.create_task(rig.driver.run())
+            await until(lambda: rig.driver.links["EVCS2-CP1"].setup_done.is_set(),
+                        what="the charger set up by the new driver")
+            assert rig.driver.links["EVCS2-CP1"].connectors[2].transaction_id is None
+            await rig.step(5.0, n=2)  # the charger's periodic MeterValues name the transaction
+            await until(lambda: rig.driver.counters["transactions_adopted"] == 1,
+                        what="transaction adopted")
+            assert rig.driver.links["EVCS2-CP1"].connectors[2].transaction_id == tx
+            rig.b.publish(rig.driver.cmd_key, rig.setpoint({"T2-2": 7.0}, valid_s=60))
+            await until(lambda: rig.driver.counters["setpoints_applied"] >= 1,
+                        what="set-point applied")
+            cp = rig.sim.charge_points["EVCS2-CP1"]
+            prof = next(p for c, p, _ in cp.profiles
+                        if c == 2 and p["chargingProfilePurpose"] == "TxProfile")
+            assert prof["transactionId"] == tx
+            await rig.step(1.0)
+            assert rig.sim.plug("T2-2").p_kw == pytest.approx(7.0, abs=0.05)
+
+    arun(main(), timeout=60)
