@@ -318,8 +318,9 @@ class _PiqpQp:
     def __init__(self, mpc: Mpc):
         self.mpc = mpc
         r, c, _ = mpc._assemble_a(mpc._dummy_data()).arrays()
+        r, c = r[mpc._a_keep], c[mpc._a_keep]
         eq = np.zeros(mpc.n_con, bool)
-        for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk):
+        for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk, mpc.r_w):
             eq[np.asarray(rows, dtype=np.int64).ravel()] = True
         box = np.zeros(mpc.n_con, bool)
         box[mpc.r_box] = True
@@ -419,18 +420,17 @@ class Mpc:
         self._row_scale = 3600.0 / o.slot_s
         self._v_rows = np.array([i for i in range(self.net.n_bus) if i != self.net.slack])
         self._layout()
-        # candidates for "the previous step" of step k (the first coarse step follows the
-        # last USED fine step, which depends on the time in the slot)
-        pk, pj = [], []
-        for k in range(1, self.n_steps):
-            cands = range(self.n_fine) if k == self.n_fine else [k - 1]
-            pk += [k] * len(cands)
-            pj += list(cands)
-        self._prev_k, self._prev_j = np.array(pk, dtype=np.int64), np.array(pj, dtype=np.int64)
+        self._structure = self._lopf_structure()
         data = self._dummy_data()
         entries = self._assemble_a(data)
         self._a_layout = entries.layout()
-        self.a_pattern = _Pattern(*entries.arrays()[:2], (self.n_con, self.n_var))
+        rows, cols, vals = entries.arrays()
+        # Entries that are zero in every step are left out of the pattern: a branch current
+        # depends only on the injections below it, and PIQP's factorization (and OSQP's) pays
+        # for every stored zero (on the 4x ELL: 19,744 stored inequality entries, 6,091 not zero)
+        self._a_keep = vals != 0.0
+        self.a_pattern = _Pattern(rows[self._a_keep], cols[self._a_keep],
+                                  (self.n_con, self.n_var))
         entries = self._assemble_p(data)
         self._p_layout = entries.layout()
         self.p_pattern = _Pattern(*entries.arrays()[:2], (self.n_var, self.n_var))
@@ -471,6 +471,10 @@ class Mpc:
         self.i_d = block(self.n_slots)
         self.i_sm = block(ne)
         self.i_sf = block(ne)
+        # per plug the limit of the last used fine step: the first coarse step's "previous
+        # step", which moves with the time in the slot; one row per plug picks it, so that no
+        # grid or energy row holds every fine step of every plug
+        self.i_w = block(ne)
         self.n_var = next(nxt)
         rows = iter(range(10**9))
         nv, nbr, ns = len(self._v_rows), self.net.n_branch, len(self._cos)
@@ -489,41 +493,70 @@ class Mpc:
         self.r_trk = np.array([next(rows) for _ in range(self.n_slots)])
         self.r_em = np.array([next(rows) for _ in range(ne)])
         self.r_ef = np.array([next(rows) for _ in range(ne)])
+        self.r_w = np.array([next(rows) for _ in range(ne)])
         self.n_con = next(rows)
 
     # ------------------------------------------------------------------ data of one step
 
+    def _lopf_structure(self) -> dict[str, np.ndarray]:
+        """Where the LOPF blocks can be non-zero (1.0) and where they are zero whatever the
+        operating point (0.0): the union of the non-zeros at no load and at a random one.
+
+        In a radial network a branch current does not change with an injection that is not
+        below the branch; numerically such a sensitivity is a rounding residue, so entries
+        below 1e-9 of their block's largest are zeros."""
+        n = self.net.n_bus
+        rng = np.random.default_rng(0)
+        out: dict[str, np.ndarray] = {}
+        for p_kw in (np.zeros(n), rng.uniform(-0.02, 0.02, n) * self.net.base_kva):
+            model = lopf.linearize(self.net, p_kw, 0.3 * p_kw)
+            for name, a in (("a_v", model.a_v), ("a_i", model.a_i), ("a_p", model.a_pgcp),
+                            ("a_q", model.a_qgcp)):
+                a = np.abs(np.asarray(a, float))
+                nz = a > 1e-9 * max(float(a.max(initial=0.0)), 1e-300)
+                out[name] = nz | out[name] if name in out else nz
+        return {k: v.astype(float) for k, v in out.items()}
+
     def _dummy_data(self) -> dict:
+        """Step data whose non-zeros are every entry a step can make non-zero (the pattern)."""
         K, ne, nb = self.n_steps, len(self.plugs), len(self.bess)
-        n2 = 2 * len(self.net.pq)
         return {
-            "dt_s": np.full(K, 1.0), "a_v": np.ones((self.net.n_bus, n2)),
-            "a_i": np.ones((self.net.n_branch, n2)), "a_p": np.ones(n2), "a_q": np.ones(n2),
+            "dt_s": np.full(K, 1.0), **self._structure,
             "alpha": np.ones((ne, K)), "gamma": np.ones((ne, K)), "pres": np.ones((ne, K)),
             "prev_of": np.arange(K) - 1, "e_cap_kwh": np.ones(nb), "e_need_kwh": np.ones(ne),
             "p_ref_kw": np.ones(ne), "slot_w": np.ones(self.n_slots), "term_w": np.ones(nb),
+            "any_prev": True,
         }
 
-    def _mean_weights(self, d, j, w) -> np.ndarray:
-        """Per variable ``u_j,k`` the weight of ``sum_k w_k (mean EV power of step k)``."""
+    def _mean_weights(self, d, j, w) -> tuple[np.ndarray, float]:
+        """The weights of ``sum_k w_k (mean EV power of step k)`` on the variables ``u_j,k``
+        and on the plug's last-fine-step limit ``w_j``."""
         out = d["alpha"][j] * w
-        k = np.arange(1, self.n_steps)
-        np.add.at(out, d["prev_of"][k], d["gamma"][j][k] * w[k])
-        return out
+        nf = self.n_fine
+        k = np.array([k for k in range(1, self.n_steps) if k != nf], dtype=np.int64)
+        np.add.at(out, k - 1, d["gamma"][j][k] * w[k])
+        w_prev = d["gamma"][j][nf] * w[nf] if nf < self.n_steps else 0.0
+        return out, w_prev
 
     def _assemble_a(self, d, values_only: bool = False) -> _Entries:
         """Constraint matrix entries in a fixed order (values from ``d``)."""
         e = _Entries(self._a_layout if values_only else None)
         K, dt_s, alpha, pres = self.n_steps, d["dt_s"], d["alpha"], d["pres"]
         rs = self._row_scale
-        pk, pj = self._prev_k, self._prev_j
-        hit = (pj == d["prev_of"][pk]).astype(float)
+        nf = self.n_fine
+        # the previous step of step k >= 1 is k - 1, except for the first coarse step (w_j)
+        k_on = np.array([k for k in range(1, K) if k != nf], dtype=np.int64)
+        # the pattern holds every fine step as the last used one; a step's data only its own
+        last = (np.ones(nf) if d.get("any_prev")
+                else (np.arange(nf) == d["prev_of"][nf]).astype(float)) if nf < K else None
 
         def u_mean(rows, j, coef):
             """Mean EV power of step k: ``alpha u_k + gamma u_prev(k)`` (the lag)."""
             coef = np.broadcast_to(np.asarray(coef, float), (K,))
             e.add(rows, self.i_u[j], alpha[j] * coef)
-            e.add(rows[pk], self.i_u[j][pj], d["gamma"][j][pk] * hit * coef[pk])
+            e.add(rows[k_on], self.i_u[j][k_on - 1], d["gamma"][j][k_on] * coef[k_on])
+            if last is not None:
+                e.add(rows[nf], self.i_w[j], d["gamma"][j][nf] * coef[nf])
 
         e.add(self.r_box, np.arange(self.n_var), 1.0)
         # controllable columns: coefficient of each decision in an injection row vector a
@@ -561,11 +594,15 @@ class Mpc:
         e.add(self.r_trk[1:], self.i_pg[nf:], dt_s[nf:] / 3600.0 * rs)
         e.add(self.r_trk, self.i_d, -rs)
         for j in range(len(self.plugs)):
-            w = self._mean_weights(d, j, dt_s / 3600.0 * rs)
-            e.add(self.r_em[j], self.i_u[j], w)
-            e.add(self.r_em[j], self.i_sm[j], rs)
-            e.add(self.r_ef[j], self.i_u[j], w)
-            e.add(self.r_ef[j], self.i_sf[j], rs)
+            w, w_prev = self._mean_weights(d, j, dt_s / 3600.0 * rs)
+            for r, slack in ((self.r_em[j], self.i_sm[j]), (self.r_ef[j], self.i_sf[j])):
+                e.add(r, self.i_u[j], w)
+                e.add(r, self.i_w[j], w_prev)
+                e.add(r, slack, rs)
+            # w_j = the limit of the last used fine step
+            e.add(self.r_w[j], self.i_w[j], 1.0)
+            if last is not None:
+                e.add(self.r_w[j], self.i_u[j][:nf], -last)
         return e
 
     def _assemble_p(self, d, values_only: bool = False) -> _Entries:
@@ -799,7 +836,7 @@ class Mpc:
         data = {"dt_s": dt_s, "a_v": a_v, "a_i": a_i, "a_p": model.a_pgcp, "a_q": model.a_qgcp,
                 "alpha": alpha, "gamma": gamma, "pres": pres, "prev_of": prev_of, "e_cap_kwh": e_cap, "e_need_kwh": e_need, "p_ref_kw": p_ref,
                 "slot_w": slot_w, "term_w": term_w}
-        a_vals = self._assemble_a(data, values_only=True).values()
+        a_vals = self._assemble_a(data, values_only=True).values()[self._a_keep]
         p_vals = self._assemble_p(data, values_only=True).values()
 
         # constant part of every LOPF row: y0 + A (dx_unc + C (beta - c_now))
@@ -840,6 +877,7 @@ class Mpc:
             q_lin[self.i_soc[b, -1]] = -2 * o.w_terminal * e_cap[b] * soc_target[b]
         lo[self.i_u] = 0.0
         hi[self.i_u] = u_hi
+        lo[self.r_w] = hi[self.r_w] = 0.0
         lo[self.i_sm] = lo[self.i_sf] = 0.0
         # LOPF rows
         lo[self.r_pg] = hi[self.r_pg] = const_p
