@@ -275,7 +275,7 @@ class _OsqpQp:
         self._solver = None
         self._have_solution = False
 
-    def solve(self, p_vals, q, a_vals, lo, hi, warm: bool) -> _Solution:
+    def solve(self, p_vals, q, a_vals, lo, hi, warm: bool, live=None) -> _Solution:
         m, o = self.mpc, self.mpc.options
         if self._solver is None:
             self._solver = osqp.OSQP()
@@ -311,6 +311,10 @@ class _PiqpQp:
     ``h_l <= G x <= h_u``; each block keeps a fixed pattern so that ``update`` reuses the
     symbolic factorization. An interior point has no warm start; ``warm=False`` sets the
     solver up afresh (the benchmark's cold start).
+
+    The entries of a plug without an EV are zero (its limit is pinned to 0), so they are
+    left out of the factorization: the solver is set up anew when the set of plugs with an
+    EV changes (an arrival or a departure), and updated in every other cycle.
     """
 
     name = "piqp"
@@ -318,7 +322,14 @@ class _PiqpQp:
     def __init__(self, mpc: Mpc):
         self.mpc = mpc
         r, c, _ = mpc._assemble_a(mpc._dummy_data()).arrays()
-        r, c = r[mpc._a_keep], c[mpc._a_keep]
+        self._r, self._c = r[mpc._a_keep], c[mpc._a_keep]
+        self._live: np.ndarray | None = None
+        self._split(np.ones(self._r.size, bool))
+
+    def _split(self, live: np.ndarray) -> None:
+        """The equality and inequality patterns of the live entries."""
+        mpc, r, c = self.mpc, self._r[live], self._c[live]
+        self._live = live
         eq = np.zeros(mpc.n_con, bool)
         for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk, mpc.r_w):
             eq[np.asarray(rows, dtype=np.int64).ravel()] = True
@@ -326,19 +337,26 @@ class _PiqpQp:
         box[mpc.r_box] = True
         self.rows_eq = np.flatnonzero(eq)
         self.rows_in = np.flatnonzero(~eq & ~box)
-        self.sel_eq, self.sel_in = eq[r], ~eq[r] & ~box[r]
+        sel_eq, sel_in = eq[r], ~eq[r] & ~box[r]
+        # selections over all kept entries (the step's a_vals)
+        self.sel_eq = np.zeros(live.size, bool)
+        self.sel_in = np.zeros(live.size, bool)
+        self.sel_eq[np.flatnonzero(live)[sel_eq]] = True
+        self.sel_in[np.flatnonzero(live)[sel_in]] = True
         pos = np.zeros(mpc.n_con, dtype=np.int64)
         pos[self.rows_eq] = np.arange(self.rows_eq.size)
         pos[self.rows_in] = np.arange(self.rows_in.size)
         n = mpc.n_var
-        self.eq_pattern = _Pattern(pos[r[self.sel_eq]], c[self.sel_eq], (self.rows_eq.size, n))
-        self.in_pattern = _Pattern(pos[r[self.sel_in]], c[self.sel_in], (self.rows_in.size, n))
+        self.eq_pattern = _Pattern(pos[r[sel_eq]], c[sel_eq], (self.rows_eq.size, n))
+        self.in_pattern = _Pattern(pos[r[sel_in]], c[sel_in], (self.rows_in.size, n))
         self._solver = None
 
-    def solve(self, p_vals, q, a_vals, lo, hi, warm: bool) -> _Solution:
+    def solve(self, p_vals, q, a_vals, lo, hi, warm: bool, live=None) -> _Solution:
         import piqp
 
         m, o = self.mpc, self.mpc.options
+        if live is not None and not np.array_equal(live, self._live):
+            self._split(live)  # another set of plugs with an EV: a new pattern
         lo, hi = _inf(lo), _inf(hi)
         n = m.n_var
         mats = (m.p_pattern.matrix(p_vals), self.eq_pattern.matrix(a_vals[self.sel_eq]),
@@ -431,6 +449,14 @@ class Mpc:
         self._a_keep = vals != 0.0
         self.a_pattern = _Pattern(rows[self._a_keep], cols[self._a_keep],
                                   (self.n_con, self.n_var))
+        # per plug: the kept entries in its columns (limits and last-fine-step limit) outside
+        # the variable bounds, all zero while the plug has no EV
+        kept_r, kept_c = rows[self._a_keep], cols[self._a_keep]
+        not_box = kept_r >= self.n_var
+        self._plug_entries = np.stack(
+            [np.isin(kept_c, np.append(self.i_u[j], self.i_w[j])) & not_box
+             for j in range(len(self.plugs))]) if self.plugs else \
+            np.zeros((0, kept_r.size), bool)
         entries = self._assemble_p(data)
         self._p_layout = entries.layout()
         self.p_pattern = _Pattern(*entries.arrays()[:2], (self.n_var, self.n_var))
@@ -440,6 +466,13 @@ class Mpc:
             raise ValueError(f"MpcOptions.solver: unknown solver {self.options.solver!r} "
                              f"(expected one of {', '.join(backends)})")
         self._qp = backends[self.options.solver](self)
+
+    def _live_entries(self, pres: np.ndarray) -> np.ndarray:
+        """The kept entries of A that are not those of a plug without an EV this step."""
+        absent = ~(pres > 0).any(axis=1)
+        if not absent.any():
+            return np.ones(self._plug_entries.shape[1], bool)
+        return ~self._plug_entries[absent].any(axis=0)
 
     @property
     def last_problem(self):
@@ -907,7 +940,8 @@ class Mpc:
         lo = np.maximum(lo, -1e20)
         hi = np.minimum(hi, 1e20)
         self._last = (p_vals, q_lin, a_vals, lo, hi)
-        sol = self._qp.solve(p_vals, q_lin, a_vals, lo, hi, warm)
+        live = self._live_entries(pres)
+        sol = self._qp.solve(p_vals, q_lin, a_vals, lo, hi, warm, live)
         status = sol.status
         stats_kw = {"solver": self._qp.name, "status": status, "solve_ms": _ms(t_start),
                     "iterations": sol.iterations, "objective": sol.objective,
@@ -928,7 +962,7 @@ class Mpc:
                     lo2[self.i_u[j, 0]] = self._p_min_kw[j]
                 else:
                     hi2[self.i_u[j, 0]] = 0.0
-            sol2 = self._qp.solve(p_vals, q_lin, a_vals, lo2, hi2, True)
+            sol2 = self._qp.solve(p_vals, q_lin, a_vals, lo2, hi2, True, live)
             stats_kw["iterations"] += sol2.iterations
             stats_kw["solver_ms"] += sol2.run_ms
             if sol2.x is not None:  # else the relaxed point, rounded below like any other

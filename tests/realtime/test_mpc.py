@@ -343,3 +343,42 @@ def test_setpoints_never_exceed_any_limit(bess, plugs, plan_kw, e_slot, offset_s
             assert 0.0 <= u <= cap + 1e-9
             if not x.connected:
                 assert u == 0.0
+
+
+# ----------------------------------------------------------------------------- sparsity
+
+
+def test_the_pattern_stores_no_structural_zero_and_solves_the_whole_problem(ell_cfg, ell_net):
+    """The constraint pattern leaves out the entries that are zero whatever the state
+    (a branch current against an injection not below the branch), PIQP leaves out the
+    columns of plugs without an EV, and the step still solves the whole QP: HiGHS on the
+    exported matrices (every entry, stored zeros included) finds the same optimum."""
+    from benchmarks.mpc import highs_solve
+
+    mpc = Mpc(ell_cfg, ell_net, MpcOptions.from_config(ell_cfg, time_limit_s=60.0))
+    t = T_SLOT  # the start of a slot: every fine step is used
+    plugs = {f"EVCS1/CCS{i}": PlugInput(connected=True, p_kw=20.0, e_need_kwh=30.0,
+                                        departure=t + dt.timedelta(hours=2)) for i in (1, 2)}
+    inp = MpcInputs(t=t, plan=flat_plan(120.0), e_slot_kwh=0.0,
+                    bess={"BESS1": BessInput(soc=0.5), "BESS2": BessInput(soc=0.6)},
+                    plugs=plugs, grid=_ell_inputs(ell_net, t).grid)
+    d = mpc.step(inp)
+    assert d.ok
+    _, _, a_mat, _, _ = mpc.last_problem
+    # the branch-current rows hold only the injections below each branch (B01-B02's the
+    # whole site's, a feeder's its own resources'): far fewer than one per resource
+    n_ctrl = 2 * len(mpc.bess) + len(mpc.plugs)
+    per_step = a_mat.tocsr()[mpc.r_i[0]].nnz
+    assert per_step < 0.6 * mpc.r_i.shape[1] * n_ctrl
+    # one plug's EV leaves: a new pattern for PIQP, the same optimum as the whole QP's
+    inp2 = MpcInputs(**{**inp.__dict__, "plugs": {**plugs, "EVCS1/CCS2": None}})
+    d2 = mpc.step(inp2)
+    assert d2.ok
+    problem = mpc.last_problem
+    _, obj, status = highs_solve(problem, mpc.n_var)
+    assert status == "Optimal"
+    p_mat, q, *_ = problem
+    x = np.asarray(mpc._qp._solver.result.x)  # the production solve of that step
+    assert x.shape == (mpc.n_var,)
+    piqp_obj = 0.5 * x @ (p_mat @ x + p_mat.T @ x - p_mat.diagonal() * x) + q @ x
+    assert piqp_obj == pytest.approx(obj, rel=1e-5, abs=1e-5)
