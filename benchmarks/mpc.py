@@ -1,26 +1,29 @@
-"""Solve time of the real-time MPC per cycle, PIQP and OSQP, against HiGHS on the same QP;
-then the end-to-end latency PMU frame -> set-point at the device (``benchmarks/e2e.py``).
+"""Solve time of the real-time MPC per cycle against the site's size, PIQP and OSQP, against
+HiGHS on the same QP; then the end-to-end latency PMU frame -> set-point at the device
+(``benchmarks/e2e.py``).
 
-A closed sequence of MPC cycles (30 s apart) on the ELL site and on the same network with
-4x the controllable resources (every BESS and EVCS replicated four times on other buses):
-load and PV drift, EVs come and go, the battery SoC integrates the production decisions.
-Each cycle is solved on the SAME problem data by:
+A closed sequence of MPC cycles (30 s apart) on four networks: the ELL, the ELL with 4x the
+controllable resources (every BESS and EVCS replicated on other buses), the bundled campus
+(64 buses, 52 plugs, 4 BESS) and the campus with 2x its resources: load and PV drift, EVs
+come and go, the battery SoC integrates the production decisions. Each cycle is solved on
+the SAME problem data by:
 
 - ``PIQP update (production)``: :meth:`Mpc.step` as the daemon runs it (LOPF linearization
-  at the estimate, values written into the fixed pattern, PIQP ``update`` and solve);
-- ``PIQP set-up each cycle``: the same with a fresh solver (no reuse of the factorization);
+  at the estimate, values written into the fixed pattern, PIQP ``update`` and solve, a new
+  set-up when an EV arrives or leaves);
+- ``PIQP set-up each cycle``: the same with a fresh solver (ELL only);
 - ``OSQP warm`` / ``OSQP cold``: the ADMM back end (``realtime.solver: osqp``), warm-started
-  from the previous cycle's solution or from zero;
+  from the previous cycle's solution or from zero (cold: ELL only);
 - ``HiGHS QP``: HiGHS's QP solver on the matrices the production solver exported in that
   cycle (``Mpc.last_problem``; model passed fresh), the named peer and the reference
   objective.
 
 Times are wall times per cycle; ``step`` includes the linearization and the assembly,
-``solver`` only the solver's own run time. The 4x network runs fewer cycles and only the
-production and OSQP warm back ends: PIQP's sparse factorization there takes ~1.5 s per
-solve, HiGHS ~1.7 s (measured), so 120 cycles of every solver would take half an hour.
+``solver`` only the solver's own run time. The scaling table gives median, p99 and the
+median per plug of every network and solver, and with ``--markdown`` a PNG beside the
+tables. OSQP and HiGHS take seconds per cycle on the campus x2, hence its fewer cycles.
 Progress goes to stderr. Run: ``python -m benchmarks.mpc [--cycles N] [--cycles-x4 N]
-[--skip-e2e] [--markdown FILE]``.
+[--cycles-campus N] [--cycles-campus-x2 N] [--skip-e2e] [--markdown FILE]``.
 """
 
 from __future__ import annotations
@@ -114,9 +117,10 @@ def highs_solve(problem, n_box: int) -> tuple[float, float, str]:
 
 def scenario(cfg, net, n_cycles: int, rng):
     """Inputs of successive cycles, with the battery SoC following the decisions."""
-    plan = PlanView(t0=T0.replace(hour=0), dt_s=300.0,
-                    p_dp_kw=80.0 + 40.0 * np.sin(np.arange(288) / 288 * 2 * np.pi))
     res = cfg.resources
+    level = 0.8 * sum(ld.p_peak_kw for ld in res.loads) + 60.0  # 80 kW on the ELL
+    plan = PlanView(t0=T0.replace(hour=0), dt_s=300.0,
+                    p_dp_kw=level * (1.0 + 0.5 * np.sin(np.arange(288) / 288 * 2 * np.pi)))
     soc = {b.id: 0.5 for b in res.bess}
     plugs = [f"{e.id}/{p.id}" for e in res.evcs for p in e.plugs]
     sessions = {k: None for k in plugs}
@@ -243,10 +247,6 @@ HEADER = ["network", "solver", "cycles", "step median ms", "step p99 ms", "step 
           "solver median ms", "iterations median-max", "max objective gap to HiGHS",
           "HiGHS / this (median)"]
 
-#: Target of the issue: p99 of the production step on ELL [ms].
-TARGET_P99_MS = 100.0
-
-
 def _progress(name: str):
     def show(done: int, total: int) -> None:
         if done == total or done % 10 == 0:
@@ -254,34 +254,131 @@ def _progress(name: str):
     return show
 
 
+#: Targets of the scaling issue: production step p99 per network [ms], and the per-plug
+#: median cost of the largest network at most this many times the ELL's.
+TARGETS_P99_MS = {"ELL": 100.0, "ELL x4": 300.0, "campus": 1000.0}
+PER_PLUG_RATIO_MAX = 3.0
+
+SCALING_HEADER = ["network", "plugs", "BESS", "variables", "constraints", "solver", "cycles",
+                  "median ms", "p99 ms", "median ms per plug", "per plug / ELL's"]
+
+
+def networks(args) -> list[tuple[str, object, int, tuple]]:
+    """(name, site, cycles, solvers) of the scaling runs: the ELL and the campus, each as it
+    is and with its resources replicated."""
+    ell = load_config(CONFIG_DIR / "ell.yaml")
+    campus = load_config(CONFIG_DIR / "campus.yaml")
+    big = (SOLVERS[0], SOLVERS[2])  # production and OSQP warm; HiGHS beside them
+    return [("ELL", ell, args.cycles, SOLVERS),
+            ("ELL x4", scaled_config(ell, 4), args.cycles_x4, big),
+            ("campus", campus, args.cycles_campus, big),
+            ("campus x2", scaled_config(campus, 2), args.cycles_campus_x2, big)]
+
+
+def _n_plugs(cfg) -> int:
+    return sum(len(st.plugs) for st in cfg.resources.evcs)
+
+
+def scaling_rows(results, sites) -> list[list[str]]:
+    """Per network and solver: median and p99 of the step, the median per plug, and that
+    per-plug cost against the same solver's on the ELL."""
+    base: dict[str, float] = {}
+    rows = []
+    for r, cfg in zip(results, sites, strict=True):
+        n = _n_plugs(cfg)
+        for label, x in r["rows"].items():
+            step = x["step"]
+            per = float(np.median(step)) / n
+            base.setdefault(label, per)
+            rows.append([r["name"], str(n), str(len(cfg.resources.bess)), str(r["n_var"]),
+                         str(r["n_con"]), label, str(step.size), f"{np.median(step):.1f}",
+                         f"{np.percentile(step, 99):.1f}", f"{per:.2f}",
+                         f"{per / base[label]:.2f}"])
+    return rows
+
+
+def plot_scaling(results, sites, path) -> None:
+    """Median and p99 step time against the number of plugs, per solver (log-log)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    labels = sorted({lab for r in results for lab in r["rows"]},
+                    key=lambda lab: list(results[0]["rows"]).index(lab)
+                    if lab in results[0]["rows"] else 99)
+    for k, label in enumerate(labels):
+        pts = [(_n_plugs(cfg), np.median(r["rows"][label]["step"]),
+                np.percentile(r["rows"][label]["step"], 99))
+               for r, cfg in zip(results, sites, strict=True) if label in r["rows"]]
+        if not pts:
+            continue
+        n, med, p99 = (np.array(v) for v in zip(*pts, strict=True))
+        color = f"C{k}"
+        ax.plot(n, med, "o-", color=color, label=f"{label}: median")
+        ax.plot(n, p99, "^--", color=color, alpha=0.6, label=f"{label}: p99")
+    for r, cfg in zip(results, sites, strict=True):
+        ax.annotate(r["name"], (_n_plugs(cfg), np.median(r["rows"][SOLVERS[0][0]]["step"])),
+                    textcoords="offset points", xytext=(4, -12), fontsize=8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("charging plugs of the site")
+    ax.set_ylabel("MPC step per 30-s cycle [ms]")
+    ax.set_title("Real-time MPC cost against the site's size")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=120, help="MPC cycles on ELL")
-    ap.add_argument("--cycles-x4", type=int, default=20,
-                    help="MPC cycles on the 4x network (each costs seconds: see the docstring)")
+    ap.add_argument("--cycles-x4", type=int, default=60, help="MPC cycles on ELL x4")
+    ap.add_argument("--cycles-campus", type=int, default=30, help="MPC cycles on the campus")
+    ap.add_argument("--cycles-campus-x2", type=int, default=10,
+                    help="MPC cycles on the campus x2")
     ap.add_argument("--skip-e2e", action="store_true", help="no end-to-end latency section")
     ap.add_argument("--e2e-cycles", type=int, default=60, help="end-to-end cycles")
     ap.add_argument("--markdown", metavar="FILE",
-                    help="also write the tables as markdown (docs/benchmarks/mpc.md)")
+                    help="also write the tables as markdown (docs/benchmarks/mpc.md) and the "
+                    "scaling plot beside it (mpc-scaling.png)")
     args = ap.parse_args(argv)
-    cfg = load_config(CONFIG_DIR / "ell.yaml")
     t0 = time.perf_counter()
-    results = [run("ELL", cfg, args.cycles, progress=_progress("ELL"))]
-    if args.cycles_x4 > 0:
-        # the 4x network: production and OSQP warm only, HiGHS every cycle
-        results.append(run("ELL x4 resources", scaled_config(cfg, 4), args.cycles_x4,
-                           solvers=(SOLVERS[0], SOLVERS[2]), progress=_progress("x4")))
+    runs = [n for n in networks(args) if n[2] > 0]
+    results, sites = [], []
+    for name, cfg, cycles, solvers in runs:
+        results.append(run(name, cfg, cycles, solvers=solvers, progress=_progress(name)))
+        sites.append(cfg)
     rows = [row for r in results for row in _rows(r)]
     for r in results:
         print(f"{r['name']}: {r['n_var']} variables, {r['n_con']} constraints, "
               f"{r['cycles']} cycles; status {r['status']}")
-    widths = [max(len(HEADER[i]), *(len(row[i]) for row in rows)) for i in range(len(HEADER))]
-    for row in [HEADER, *rows]:
-        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
-    ell_p99 = float(np.percentile(results[0]["rows"][SOLVERS[0][0]]["step"], 99))
-    ok = ell_p99 < TARGET_P99_MS
-    print(f"ELL production step p99 {ell_p99:.1f} ms, target < {TARGET_P99_MS:g} ms: "
-          f"{'PASS' if ok else 'FAIL'} ({time.perf_counter() - t0:.0f} s)")
+    _print(HEADER, rows)
+    scaling = scaling_rows(results, sites)
+    print()
+    _print(SCALING_HEADER, scaling)
+    ok = True
+    prod = SOLVERS[0][0]
+    for r in results:
+        target = TARGETS_P99_MS.get(r["name"])
+        if target is None:
+            continue
+        p99 = float(np.percentile(r["rows"][prod]["step"], 99))
+        ok &= p99 < target
+        print(f"{r['name']} production step p99 {p99:.1f} ms, target < {target:g} ms: "
+              f"{'PASS' if p99 < target else 'FAIL'}")
+    if len(results) > 1:
+        per = [float(np.median(r["rows"][prod]["step"])) / _n_plugs(c)
+               for r, c in zip(results, sites, strict=True)]
+        ratio = per[-1] / per[0]
+        ok &= ratio <= PER_PLUG_RATIO_MAX
+        print(f"per-plug median cost, {results[-1]['name']} / {results[0]['name']}: "
+              f"{ratio:.2f}, target <= {PER_PLUG_RATIO_MAX:g}: "
+              f"{'PASS' if ratio <= PER_PLUG_RATIO_MAX else 'FAIL'} "
+              f"({time.perf_counter() - t0:.0f} s)")
     e2e = None
     if not args.skip_e2e:
         from benchmarks import e2e as e2e_bench
@@ -290,10 +387,22 @@ def main(argv=None) -> int:
         e2e_bench.print_rows(e2e)
         ok = ok and e2e_bench.passed(e2e)
     if args.markdown:
+        from pathlib import Path
+
         from benchmarks._markdown import write_table
 
-        cmd = "python -m benchmarks.mpc" + ("" if args.cycles == 120 else
-                                            f" --cycles {args.cycles}")
+        cmd = "python -m benchmarks.mpc" + "".join(
+            f" --{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+            if k.startswith("cycles") and v != ap.get_default(k))
+        png = Path(args.markdown).with_name("mpc-scaling.png")
+        plot_scaling(results, sites, png)
+        write_table(args.markdown, "MPC cost against the site's size", cmd, SCALING_HEADER,
+                    scaling, [
+                        f"![MPC step time against the number of plugs]({png.name})",
+                        "per plug = the median step divided by the site's plugs; the ratio "
+                        "compares it with the same solver's on the ELL.",
+                        "x4 / x2: every BESS and charging station of the site replicated on "
+                        "other LV buses (benchmarks.mpc.scaled_config)."])
         write_table(args.markdown, "MPC solve time per cycle", cmd, HEADER, rows, [
             "step = the whole Mpc.step (LOPF linearization at the estimate, assembly, solve, "
             "set-points); solver = the solver's own run time; HiGHS solves the QP the "
@@ -301,10 +410,16 @@ def main(argv=None) -> int:
             "objective gap = (objective - HiGHS objective) / max(1, |HiGHS objective|), "
             "largest magnitude over the cycles.",
             "the scenario: load and PV drift, EVs arrive and leave at random (seeded), the "
-            "BESS SoC integrates the production decisions, 30 s apart."])
+            "BESS SoC integrates the production decisions, 30 s apart."], append=True)
         if e2e is not None:
             e2e_bench.write_markdown(args.markdown, e2e, append=True)
     return 0 if ok else 1
+
+
+def _print(header, rows) -> None:
+    widths = [max(len(header[i]), *(len(row[i]) for row in rows)) for i in range(len(header))]
+    for row in [header, *rows]:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
 
 
 if __name__ == "__main__":

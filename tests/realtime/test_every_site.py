@@ -123,6 +123,17 @@ def _at_failsafe(twin: SiteTwin) -> bool:
     return True
 
 
+def _not_safe(twin: SiteTwin) -> list[str]:
+    """What is not at its safe value yet (for the failure message)."""
+    out = [f"{b}: p_set {s.p_set_kw} kW" for b, s in twin.bess.items()
+           if s.p_set_kw != 0.0 or s.q_set_kvar != 0.0]
+    for sid, sim in twin.evcs.items():
+        st = twin.cfg.resource(sid)
+        out += [f"{sid}/{p.plug_id}: {sim.limit_in_force(p):g} kW" for p in sim.plugs
+                if abs(sim.limit_in_force(p) - min(st.failsafe_limit_kw, p.p_max_kw)) > 1e-6]
+    return out
+
+
 def _converters_safe(twin: SiteTwin) -> bool:
     return all(isinstance(s, BessSim) and s.p_set_kw == 0.0 and s.q_set_kvar == 0.0
                for s in twin.bess.values())
@@ -186,8 +197,11 @@ def test_the_daemon_runs_every_bundled_site(name, tmp_path, arun):
             out = _output(proc)
             assert "Traceback" not in out, out
             assert "STOPPING=1" in notify.poll()
-            await until(lambda: _converters_safe(twin) and _at_failsafe(twin), 10,
-                        "every device at its safe value")
+            try:
+                await until(lambda: _converters_safe(twin) and _at_failsafe(twin), 10,
+                            "every device at its safe value")
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}: {_not_safe(twin)}") from None
             # 3. SIGKILL: no safe set-points; each charger falls to its fail-safe by itself
             proc = _daemon(cfg, db, notify, clock)
             procs.append(proc)
