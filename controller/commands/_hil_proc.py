@@ -334,8 +334,11 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
                             "--sessions", str(folder / "sessions.json"), "--step-s",
                             str(step_s), "--steps", str(n_steps), "--trace", str(trace_path)])
         if case != "no_control":
-            kids.start("daemon", [*py, "evdispatch", "run", "--config", str(site), "--db",
-                                  str(db), "--attach", "--no-planner"])
+            # the controller knows only the devices of its case: in ``bess`` no charger
+            daemon_site = write_site(lcfg.model_copy(update={"devices": devices}),
+                                     folder / "daemon.yaml")
+            kids.start("daemon", [*py, "evdispatch", "run", "--config", str(daemon_site),
+                                  "--db", str(db), "--attach", "--no-planner"])
         _wait(lambda: "READY" in kids.log_text("twin"), kids, ready_by, "the twin")
         if case != "no_control":
             _wait(lambda: _port_open(host, int(port)), kids, ready_by, "the daemon's bus")

@@ -385,7 +385,10 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                 last["res"] = res
                 cycle_done.set()
 
-            daemon = Daemon(cfg, gate, db_path, compute_plans=False,
+            # the controller knows only the devices of its case: in ``bess`` no charger
+            daemon_cfg = cfg.model_copy(update={"devices": devices})
+            daemon_cfg._path = cfg.path
+            daemon = Daemon(daemon_cfg, gate, db_path, compute_plans=False,
                             controller_factory=mpc_controller, solve_timeout_s=None,
                             on_cycle=on_cycle, bus=bus_ctl)
             tasks.append(asyncio.create_task(daemon.run(), name="hil-daemon"))
