@@ -49,6 +49,7 @@ from websockets.headers import build_authorization_basic
 from evdispatch.drivers.evcs_ocpp16.codec import (
     iso,
     limit_to_kw,
+    parse_time,
     schedule_limit,
     wire_keys,
 )
@@ -176,13 +177,27 @@ class _SimChargePoint:
             and not (c == connector_id and p["stackLevel"] == profile["stackLevel"]
                      and p["chargingProfilePurpose"] == purpose)
         ]
-        self.profiles.append((connector_id, profile, self.sim.clock.now()))
+        now = self.sim.clock.now()
+        self.profiles.append((connector_id, profile, now))
         self.sim.counters["profiles_installed"] += 1
         if purpose == "TxProfile":
             self.sim.counters["tx_profiles_installed"] += 1
+            self._limit_accepted(self.conns[connector_id], profile, now)
         for cb in list(self.sim.on_profile):
             cb(self.id, connector_id, profile)
         return "Accepted"
+
+    def _limit_accepted(self, conn: _Conn, profile: dict, now: dt.datetime) -> None:
+        """A TxProfile is the plug's limit: keep it on the plug (``limit_kw``, ``limit_until``)
+        as the CAN station does, and tell the ``on_limit`` callbacks."""
+        got = schedule_limit(profile, now, conn.tx_start, now)
+        if got is None:
+            return
+        plug = conn.plug
+        plug.limit_kw = min(self._to_kw(*got), plug.p_max_kw)
+        plug.limit_until = parse_time(profile["validTo"]) if "validTo" in profile else None
+        for cb in list(self.sim.on_limit):
+            cb(plug.plug_id, plug.limit_kw)
 
     def clear_profiles(self, pid=None, connector_id=None, purpose=None, stack_level=None) -> int:
         keep = []
@@ -528,6 +543,9 @@ class OcppStationSim(StationPhysics):
         self.password: dict[str, str] = {}
         #: Callbacks ``f(charge point id, connector id, profile)`` run when a profile is accepted.
         self.on_profile: list = []
+        #: Callbacks ``f(plug_id, limit_kw)`` run when a TxProfile (a plug's limit) is accepted,
+        #: as the CAN station's.
+        self.on_limit: list = []
         self.counters.update(dict.fromkeys(
             ("connects", "connect_errors", "transactions", "meter_values", "profiles_installed",
              "profiles_cleared", "tx_profiles_installed", "triggers"), 0))

@@ -379,6 +379,8 @@ class CycleResult:
     setpoints: list
     events: list[Event]
     solve_s: float
+    #: wall time of the whole cycle, snapshot to set-points published [s]
+    cycle_s: float = 0.0
 
 
 class Cycle:
@@ -465,6 +467,7 @@ class Cycle:
         return await self._run(reason)
 
     async def _run(self, forced_reason: str | None) -> CycleResult:
+        wall0 = time.perf_counter()
         snap = self.cache.snapshot(self.cfg.realtime.stale_after_s)
         inputs = self.inputs(snap)
         events: list[Event] = []
@@ -503,7 +506,7 @@ class Cycle:
             log.warning("MPC back in control")
         self._last_reason = reason
         result = CycleResult(snap.t, snap, inputs, name, reason, decision, sent.setpoints,
-                             events, solve_s)
+                             events, solve_s, time.perf_counter() - wall0)
         self.last = result
         if self.record is not None:
             self.record(result)

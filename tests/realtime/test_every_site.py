@@ -187,6 +187,17 @@ def test_the_daemon_runs_every_bundled_site(name, tmp_path, arun):
                         or proc.poll() is not None, 90, "set-points on every device")
             assert proc.poll() is None, _output(proc)
             await until(lambda: notify.poll().count("WATCHDOG=1") >= 2, 60, "two watchdog kicks")
+            # a broken configuration on SIGHUP is refused, the running one kept
+            good = cfg.path.read_text()
+            cfg.path.write_text(good.replace("period_s: 10.0", "period_s: -1"))
+            proc.send_signal(signal.SIGHUP)
+            await until(lambda: any(m.startswith("STATUS=reload refused")
+                                    for m in notify.poll()), 60, "reload refused")
+            cfg.path.write_text(good)
+            n_kicks = notify.poll().count("WATCHDOG=1")
+            await until(lambda: notify.poll().count("WATCHDOG=1") > n_kicks, 60,
+                        "cycling on after the refused reload")
+            assert proc.poll() is None
             # 2. SIGTERM: exit 0 within 5 s, every device at its safe value
             proc.send_signal(signal.SIGTERM)
             t_term = time.monotonic()
