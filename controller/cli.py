@@ -132,6 +132,26 @@ def _main(argv: list[str]) -> int:
     except (FileNotFoundError, PermissionError, NotADirectoryError, IsADirectoryError) as exc:
         print(f"evdispatch {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except ModuleNotFoundError as exc:
+        extra = extra_of(exc.name)
+        if extra is None:
+            raise
+        print(f"evdispatch {args.command}: error: needs {exc.name}, which the '{extra}' extra "
+              f"installs: pip install \"evdispatch[{extra}]\"", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+#: Top-level module -> the extra that installs it (pyproject.toml's optional dependencies).
+EXTRAS = {
+    **dict.fromkeys(("numpy", "scipy", "pandas", "sklearn", "pvlib", "highspy", "piqp", "osqp",
+                     "matplotlib", "tqdm", "threadpoolctl"), "plan"),
+    **dict.fromkeys(("pymodbus", "can", "cantools", "ocpp", "websockets"), "edge"),
+}
+
+
+def extra_of(module: str | None) -> str | None:
+    """The extra that installs ``module`` (a dotted name's top level), or None."""
+    return EXTRAS.get((module or "").split(".")[0])
 
 
 if __name__ == "__main__":

@@ -301,7 +301,8 @@ class RealTime(_Model):
     fallback_gain: Annotated[float, Field(gt=0.0, le=2.0)] = 1.0
     #: drivers run inside the daemon ("in_process") or as their own processes ("attach")
     drivers: Literal["in_process", "attach"] = "in_process"
-    #: the store (SQLite); null: $STATE_DIRECTORY/evdispatch.db, else ./evdispatch.db
+    #: the store (SQLite); null: evdispatch.db in $STATE_DIRECTORY, else in
+    #: $XDG_STATE_HOME/evdispatch (~/.local/state/evdispatch)
     db_path: str | None = None
     #: rows of the store older than this are deleted [days]
     retention_days: PositiveFloat = 30.0

@@ -252,12 +252,18 @@ class Store:
 
 def default_db_path(cfg) -> Path:
     """``realtime.db_path`` (relative to the config file), else ``$STATE_DIRECTORY``
-    (systemd's ``StateDirectory=``), else ``./evdispatch.db``."""
+    (systemd's ``StateDirectory=``), else ``$XDG_STATE_HOME/evdispatch`` (default
+    ``~/.local/state/evdispatch``): where a daemon keeps its state, never the folder it
+    happened to be started from. The folder is made when missing."""
     import os
 
     if cfg.realtime.db_path:
         return cfg.resolve(cfg.realtime.db_path)
     state = os.environ.get("STATE_DIRECTORY")
     if state:
-        return Path(state.split(":")[0]) / "evdispatch.db"
-    return Path("evdispatch.db").resolve()
+        folder = Path(state.split(":")[0])
+    else:
+        xdg = os.environ.get("XDG_STATE_HOME")
+        folder = (Path(xdg) if xdg else Path.home() / ".local" / "state") / "evdispatch"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder / "evdispatch.db"

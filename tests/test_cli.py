@@ -124,3 +124,32 @@ def test_init_writes_a_site_that_loads_and_refuses_to_overwrite(tmp_path):
     unknown = _evdispatch("init", str(tmp_path / "x"), "--site", "nope")
     assert unknown.returncode == 2 and "no bundled site 'nope'" in unknown.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_a_missing_extra_is_named_in_one_line(tmp_path):
+    """On a base install the numerical commands name the extra to install and exit 2, never
+    a ModuleNotFoundError traceback: numpy hidden from a child process by a stub that
+    refuses it."""
+    import subprocess
+    import sys
+
+    hide = tmp_path / "hide"
+    hide.mkdir()
+    (hide / "sitecustomize.py").write_text(
+        "import sys\n"
+        "class _Refuse:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] == 'numpy':\n"
+        "            raise ModuleNotFoundError(f\"No module named '{name}'\", name=name)\n"
+        "sys.meta_path.insert(0, _Refuse())\n")
+    from evdispatch.controller.paths import CONFIG_DIR
+
+    env = {**__import__("os").environ, "PYTHONPATH": str(hide)}
+    out = subprocess.run([sys.executable, "-m", "evdispatch", "plan", "--config",
+                          str(CONFIG_DIR / "ell.yaml"), "--date", "2016-06-16", "--out",
+                          str(tmp_path / "p")], capture_output=True, text=True, env=env,
+                         timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert 'pip install "evdispatch[plan]"' in out.stderr
+    assert "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1

@@ -23,8 +23,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     parser.add_argument("--config", required=True, help="site configuration YAML")
     parser.add_argument("--db", default=None, metavar="FILE",
-                        help="store (default: realtime.db_path, $STATE_DIRECTORY/evdispatch.db "
-                        "or ./evdispatch.db)")
+                        help="store (default: realtime.db_path, else evdispatch.db in "
+                        "$STATE_DIRECTORY, else in ~/.local/state/evdispatch)")
     parser.add_argument("--attach", action="store_true",
                         help="do not start drivers: attach to drivers running as their own "
                         "processes (overrides realtime.drivers)")

@@ -13,7 +13,6 @@ the uncontrolled site misses by exactly that wave.
 
 from __future__ import annotations
 
-import asyncio
 import datetime as dt
 import json
 
@@ -22,7 +21,7 @@ import pytest
 
 from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
-from evdispatch.messages import PlanMessage
+from tests.support.hil import scripted_window
 
 DAY = dt.date(2016, 6, 16)
 T0 = dt.datetime(2016, 6, 16, 9, 0, tzinfo=dt.timezone(dt.timedelta(hours=2)))  # local 09:00
@@ -35,33 +34,11 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def hil(tmp_path_factory, data_dir):
     from evdispatch.controller.commands import _hil_report
-    from evdispatch.controller.commands._hil_run import (
-        case_report,
-        prepare,
-        run_case,
-        slot_means,
-    )
 
     cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
     out = tmp_path_factory.mktemp("hil")
-    real = prepare(cfg, DAY, out, data_dir, lambda *_: None, refit=False)
-    t0 = T0.astimezone(dt.UTC)
-    t1 = t0 + dt.timedelta(hours=HOURS)
-    n = int(HOURS * 12)
-    flat = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0, p_dp_kw=[0.0] * n)
-
-    async def run(case, plan):
-        return await run_case(cfg, case, plan, real, t0, t1, out / f"{case}.db")
-
-    traces = {"no_control": asyncio.run(run("no_control", flat))}
-    _, p_free, _ = slot_means(traces["no_control"], flat)
-    assert p_free.size == n
-    wave = WAVE_KW * np.where(np.arange(n) % 4 < 2, 1.0, -1.0)
-    plan = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0,
-                       p_dp_kw=[float(x) for x in p_free + wave])
-    for case in ("bess", "bess_evcs"):
-        traces[case] = asyncio.run(run(case, plan))
-    report = {c: case_report(tr, plan) for c, tr in traces.items()}
+    real, plan, traces, report = scripted_window(cfg, DAY, T0, int(HOURS * 60), WAVE_KW, 2,
+                                                 out, data_dir)
     meta = {"site": cfg.site.id, "day": DAY.isoformat(), "start_local": T0.isoformat(),
             "hours": HOURS, "step_s": 5.0, "period_s": cfg.realtime.period_s,
             "ev_replay": real.replayed, "ev_sessions": {k: len(v) for k, v in

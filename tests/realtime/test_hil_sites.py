@@ -5,17 +5,15 @@ set-point); ``bess_evcs`` controls both, the OCPP one through TxProfiles it acce
 
 from __future__ import annotations
 
-import asyncio
 import datetime as dt
 import json
 import sqlite3
 
-import numpy as np
 import pytest
 
 from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
-from evdispatch.messages import PlanMessage
+from tests.support.hil import scripted_window
 
 DAY = dt.date(2016, 6, 16)
 T0 = dt.datetime(2016, 6, 16, 9, 0, tzinfo=dt.timezone(dt.timedelta(hours=2)))
@@ -26,34 +24,10 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def ocpp_hil(tmp_path_factory, data_dir):
-    from evdispatch.controller.commands._hil_run import (
-        case_report,
-        prepare,
-        run_case,
-        slot_means,
-    )
-
     cfg = load_config(CONFIG_DIR / "ell-sim-ocpp.yaml")
     out = tmp_path_factory.mktemp("hil-ocpp")
-    real = prepare(cfg, DAY, out, data_dir, lambda *_: None, refit=False)
-    t0 = T0.astimezone(dt.UTC)
-    t1 = t0 + dt.timedelta(minutes=MINUTES)
-    n = MINUTES // 5 + 1  # the window's last cycle, at its end, is in the next slot
-    flat = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0, p_dp_kw=[0.0] * n)
-
-    async def run(case, plan):
-        return await run_case(cfg, case, plan, real, t0, t1, out / f"{case}.db")
-
-    traces = {"no_control": asyncio.run(run("no_control", flat))}
-    _, p_free, _ = slot_means(traces["no_control"], flat)
-    p_free = np.append(p_free, p_free[-1])[:n]
     # a reference the uncontrolled site misses by +-10 kW, which the batteries can deliver
-    plan = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0,
-                       p_dp_kw=[float(x) for x in p_free + 10.0 * np.where(
-                           np.arange(n) % 2 == 0, 1.0, -1.0)])
-    for case in ("bess", "bess_evcs"):
-        traces[case] = asyncio.run(run(case, plan))
-    report = {c: case_report(tr, plan) for c, tr in traces.items()}
+    _, _, traces, report = scripted_window(cfg, DAY, T0, MINUTES, 10.0, 1, out, data_dir)
     (out / "report.json").write_text(json.dumps(report))
     return cfg, out, report, traces
 

@@ -108,3 +108,17 @@ def test_sigkill_leaves_a_consistent_database(tmp_path):
         st.put_event(dt.datetime.now(dt.UTC), "restart", "writer", "again")
         assert st.flush()
         assert len(st.rows("events")) == len(values) + 1
+
+
+def test_default_store_is_where_a_daemon_keeps_state(tmp_path, monkeypatch, site):
+    """systemd's StateDirectory, else the user's state folder; never the working folder."""
+    from evdispatch.controller.store import default_db_path
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path / "unit"))
+    assert default_db_path(site) == tmp_path / "unit" / "evdispatch.db"
+    monkeypatch.delenv("STATE_DIRECTORY")
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "xdg"))
+    path = default_db_path(site)
+    assert path == tmp_path / "xdg" / "evdispatch" / "evdispatch.db"
+    assert path.parent.is_dir() and path.parent != tmp_path
