@@ -49,6 +49,8 @@ from evdispatch.controller.realtime.types import (
 )
 
 T0 = dt.datetime(2016, 6, 16, 8, 0, tzinfo=dt.UTC)
+#: Longest HiGHS QP solve of one cycle [s].
+HIGHS_TIME_LIMIT_S = 30.0
 
 
 def scaled_config(cfg, copies: int):
@@ -82,6 +84,9 @@ def highs_solve(problem, n_box: int) -> tuple[float, float, str]:
     n = a.shape[1]
     h = highspy.Highs()
     h.setOptionValue("output_flag", False)
+    # HiGHS's QP solver crawls on some cycles of the larger sites: a cycle it cannot finish in
+    # this time is reported with its status (and no objective gap), not waited for
+    h.setOptionValue("time_limit", HIGHS_TIME_LIMIT_S)
     lp = highspy.HighsLp()
     lp.num_col_ = n
     lp.num_row_ = a.shape[0] - n_box
@@ -336,9 +341,9 @@ def plot_scaling(results, sites, path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=120, help="MPC cycles on ELL")
-    ap.add_argument("--cycles-x4", type=int, default=60, help="MPC cycles on ELL x4")
-    ap.add_argument("--cycles-campus", type=int, default=30, help="MPC cycles on the campus")
-    ap.add_argument("--cycles-campus-x2", type=int, default=10,
+    ap.add_argument("--cycles-x4", type=int, default=30, help="MPC cycles on ELL x4")
+    ap.add_argument("--cycles-campus", type=int, default=20, help="MPC cycles on the campus")
+    ap.add_argument("--cycles-campus-x2", type=int, default=6,
                     help="MPC cycles on the campus x2")
     ap.add_argument("--skip-e2e", action="store_true", help="no end-to-end latency section")
     ap.add_argument("--e2e-cycles", type=int, default=60, help="end-to-end cycles")

@@ -249,6 +249,47 @@ class _Pattern:
                              shape=self.shape)
 
 
+def _limited_rows(net: Network) -> tuple[np.ndarray, np.ndarray]:
+    """The buses whose voltage and the branches whose current the MPC limits.
+
+    Every non-slack bus's voltage. Of branches in series (joined at a bus with no resource,
+    no shunt and no other branch) the current is one and the same phasor in per unit, so only
+    the one with the smallest ampacity (per unit) of each such chain needs its row: the
+    others can never bind first. On the campus site that leaves 38 of its 63 current rows.
+    """
+    n_bus, n_br = net.n_bus, net.n_branch
+    v_rows = np.array([i for i in range(n_bus) if i != net.slack])
+    deg = np.zeros(n_bus, int)
+    np.add.at(deg, net.branch_from, 1)
+    np.add.at(deg, net.branch_to, 1)
+    with_res = set(int(b) for b in net.resource_bus.values())
+    shunt = np.abs(np.asarray(net.b_shunt_pu)) > 0
+    parent = list(range(n_br))
+
+    def root(b):
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        return b
+
+    at_bus: dict[int, list[int]] = {}
+    for b in range(n_br):
+        at_bus.setdefault(int(net.branch_from[b]), []).append(b)
+        at_bus.setdefault(int(net.branch_to[b]), []).append(b)
+    for bus, brs in at_bus.items():
+        if (bus != net.slack and deg[bus] == 2 and bus not in with_res
+                and not shunt[brs].any()):
+            parent[root(brs[0])] = root(brs[1])
+    # in per unit of each branch's own base: a transformer's amperes are its hv side's
+    amp = np.where(np.isfinite(net.ampacity_a), net.ampacity_a, np.inf) / net.i_base_a
+    keep: dict[int, int] = {}
+    for b in range(n_br):
+        r = root(b)
+        if r not in keep or amp[b] < amp[keep[r]]:
+            keep[r] = b
+    return v_rows, np.array(sorted(keep.values()), dtype=np.int64)
+
+
 @dataclass(frozen=True)
 class _Solution:
     """What a QP back end returns: its status text, the primal point and statistics."""
@@ -436,7 +477,7 @@ class Mpc:
                     float(st.p_max_kw), int(st.max_active_plugs)) for st in self.stations}
         #: energy rows [kWh] are multiplied by this so that their coefficients are ~1
         self._row_scale = 3600.0 / o.slot_s
-        self._v_rows = np.array([i for i in range(self.net.n_bus) if i != self.net.slack])
+        self._v_rows, self._i_rows = _limited_rows(self.net)
         self._layout()
         self._structure = self._lopf_structure()
         data = self._dummy_data()
@@ -510,7 +551,7 @@ class Mpc:
         self.i_w = block(ne)
         self.n_var = next(nxt)
         rows = iter(range(10**9))
-        nv, nbr, ns = len(self._v_rows), self.net.n_branch, len(self._cos)
+        nv, nbr, ns = len(self._v_rows), len(self._i_rows), len(self._cos)
         n_st = len(self.stations)
         self.r_box = np.arange(self.n_var)
         for _ in range(self.n_var):
@@ -602,7 +643,7 @@ class Mpc:
             for j, cp in enumerate(self._plug_cols):
                 u_mean(rows, j, -scale * a[cp])
         for name, rows, sel in (("a_v", self.r_v, self._v_rows),
-                                ("a_i", self.r_i, np.arange(self.net.n_branch))):
+                                ("a_i", self.r_i, self._i_rows)):
             a = d[name][sel]  # (n_rows, 2m), already scaled
             for b, (cp, cq) in enumerate(self._bess_cols):
                 e.add(rows, self.i_pb[b][:, None], np.broadcast_to(a[:, cp], rows.shape))
@@ -917,7 +958,7 @@ class Mpc:
         lo[self.r_qg] = hi[self.r_qg] = const_q
         lo[self.r_v] = self.v_min_pu * 100.0 - const_v[:, self._v_rows]
         hi[self.r_v] = self.v_max_pu * 100.0 - const_v[:, self._v_rows]
-        hi[self.r_i] = 1.0 - const_i
+        hi[self.r_i] = 1.0 - const_i[:, self._i_rows]
         hi[self.r_gpoly] = self.gcp_s_max_kva * self._shrink
         # SoC dynamics: soc_0 - p_0 dt/E = soc_now
         for b in range(nb):

@@ -382,3 +382,27 @@ def test_the_pattern_stores_no_structural_zero_and_solves_the_whole_problem(ell_
     assert x.shape == (mpc.n_var,)
     piqp_obj = 0.5 * x @ (p_mat @ x + p_mat.T @ x - p_mat.diagonal() * x) + q @ x
     assert piqp_obj == pytest.approx(obj, rel=1e-5, abs=1e-5)
+
+
+@pytest.mark.parametrize("site", ["ell.yaml", "campus.yaml"])
+def test_series_branches_keep_one_current_row_whose_limit_binds_first(site):
+    """A branch left out of the current rows carries the very current (per unit) of a kept
+    branch (the true load flow at a random operating point) whose ampacity is not larger."""
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.controller.realtime.mpc import _limited_rows
+
+    net = build_network(load_config(CONFIG_DIR / site))
+    _, kept = _limited_rows(net)
+    assert 0 < kept.size < net.n_branch
+    rng = np.random.default_rng(1)
+    p = np.zeros(net.n_bus)
+    for bus in set(net.resource_bus.values()):  # injections where the site has resources
+        p[bus] = rng.uniform(-30.0, 60.0)
+    lf = loadflow.solve(net, p, 0.2 * p)
+    i_pu = lf.i_a / net.i_base_a  # a transformer's amperes are its hv side's
+    amp_pu = net.ampacity_a / net.i_base_a
+    for b in sorted(set(range(net.n_branch)) - set(kept.tolist())):
+        same = np.flatnonzero(np.isclose(i_pu[kept], i_pu[b], rtol=1e-9, atol=1e-12))
+        assert same.size, net.branch_ids[b]
+        assert min(amp_pu[kept[same]]) <= amp_pu[b]
