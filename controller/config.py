@@ -270,7 +270,50 @@ class Weights(_Model):
     bess_q: NonNegFloat = 0.001
 
 
+#: The day-ahead LP's formulation choices per ``dayahead.profile``: ``paper`` is the paper's
+#: Sec. III-B/C as written, ``evdispatch`` our defaults (docs/dayahead.md, "The formulation
+#: against the paper's", says what each departure is and why).
+FORMULATION_PROFILES = {
+    "evdispatch": {"bess_soc_terminal": "at_least_init", "ev_shortfall_cost": "energy",
+                   "ev_shortfall_per_plug": False, "ev_cost_over_scenarios": False,
+                   "scenario_weights": "probability", "bess_q_cost": True},
+    "paper": {"bess_soc_terminal": "free", "ev_shortfall_cost": "soc",
+              "ev_shortfall_per_plug": True, "ev_cost_over_scenarios": True,
+              "scenario_weights": "uniform", "bess_q_cost": False},
+}
+
+
+class Formulation(_Model):
+    """The resolved formulation choices of the day-ahead LP (profile, then overrides)."""
+
+    #: ``at_least_init``: each battery ends the day at or above max(soc_min, soc_init) (ours);
+    #: ``free``: only the SoC window (the paper's)
+    bess_soc_terminal: Literal["at_least_init", "free"]
+    #: cost of a unit of SoC short at departure: ``energy`` alpha_evcs * E / dt (the kWh short
+    #: per slot, ours), ``soc`` alpha_evcs * 3600 / dt (the paper's factor, no battery energy)
+    ev_shortfall_cost: Literal["energy", "soc"]
+    #: the shortfall term divided by the station's plug count L_i (the paper's)
+    ev_shortfall_per_plug: bool
+    #: the EV terms divided by |Omega| while the grid and BESS terms are summed over the
+    #: scenarios (the paper's scalings as written; ours: one expectation for all terms)
+    ev_cost_over_scenarios: bool
+    #: the scenarios' weight in the objective: their ``probability`` (ours) or ``uniform``
+    #: (the paper's plain sums over Omega)
+    scenario_weights: Literal["probability", "uniform"]
+    #: ``weights.bess_q`` is applied (ours; the paper has no cost on battery reactive power)
+    bess_q_cost: bool
+
+
 class DayAhead(_Model):
+    #: the formulation's defaults (:data:`FORMULATION_PROFILES`); each setting below that is
+    #: given overrides its profile's value
+    profile: Literal["evdispatch", "paper"] = "evdispatch"
+    bess_soc_terminal: Literal["at_least_init", "free"] | None = None
+    ev_shortfall_cost: Literal["energy", "soc"] | None = None
+    ev_shortfall_per_plug: bool | None = None
+    ev_cost_over_scenarios: bool | None = None
+    scenario_weights: Literal["probability", "uniform"] | None = None
+    bess_q_cost: bool | None = None
     scenarios: ScenarioCounts = ScenarioCounts()
     dt_s: Literal[300, 600, 900, 1800, 3600] = 300
     run_at: Annotated[str, Field(pattern=r"^([01]\d|2[0-3]):[0-5]\d$")] = "22:00"
@@ -282,6 +325,13 @@ class DayAhead(_Model):
     #: fraction of their rating of the previous solution, halved at every iteration;
     #: null = no trust region
     lopf_trust_frac: Annotated[float, Field(gt=0.0, le=1.0)] | None = 0.5
+
+    @property
+    def formulation(self) -> Formulation:
+        """The formulation choices: the profile's, overridden by each setting given."""
+        given = {k: getattr(self, k) for k in Formulation.model_fields
+                 if getattr(self, k) is not None}
+        return Formulation(**{**FORMULATION_PROFILES[self.profile], **given})
 
     @property
     def run_at_time(self) -> dt_time:

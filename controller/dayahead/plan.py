@@ -155,7 +155,7 @@ def solve_dispatch(
             for i, b in enumerate(cfg.resources.bess)]
     evcs = [lp.EvcsParams(e.id, lay.evcs_c[i] if control_ev else 0, e.p_max_kw, len(e.plugs),
                           e.max_active_plugs) for i, e in enumerate(cfg.resources.evcs)]
-    alphas = lp.Alphas.of(da.weights)
+    alphas, lp_weights, formulation = lp_formulation(da, weights)
     timings = {"coefficients": 0.0, "lp_build": 0.0, "lp_solve": 0.0, "loadflow": 0.0}
     iterations = []
 
@@ -183,9 +183,9 @@ def solve_dispatch(
                            margins=margins)
             timings["coefficients"] += time.perf_counter() - t0
             data = lp.ProblemData(
-                dt_s=dt_s, weights=np.asarray(weights, float), alphas=alphas, bess=bess, evcs=evcs,
+                dt_s=dt_s, weights=lp_weights, alphas=alphas, bess=bess, evcs=evcs,
                 ev=windows if control_ev else [[] for _ in range(S)], grid=g, trust=trust,
-                )
+                **formulation)
             t0 = time.perf_counter()
             # an intermediate iteration's LP only gives the next linearization point and trust
             # region: its interior point is not certified; the last one is (see the docstring);
@@ -244,6 +244,28 @@ def solve_dispatch(
                      iterations, timings, meta or {})
     plan.problem = data
     return plan
+
+
+def lp_formulation(da, weights) -> tuple[lp.Alphas, np.ndarray, dict]:
+    """(objective weights, the LP's scenario weights, the other ProblemData fields) of the
+    formulation ``da.formulation`` (``da``: ``cfg.dayahead``) for scenario probabilities
+    ``weights``, so that a profile or setting reaches the LP in one place.
+
+    The uniform weights are the paper's plain sums over Omega scaled by 1/S (which moves no
+    optimum); the plan itself keeps the probabilities (its no-control plan, its EV service).
+    """
+    form = da.formulation
+    weights = np.asarray(weights, float)
+    S = weights.size
+    alphas = lp.Alphas.of(da.weights)
+    if not form.bess_q_cost:
+        alphas = replace(alphas, bess_q=0.0)
+    lp_weights = weights if form.scenario_weights == "probability" else np.full(S, 1.0 / S)
+    options = dict(bess_soc_terminal=form.bess_soc_terminal == "at_least_init",
+                   ev_shortfall_cost=form.ev_shortfall_cost,
+                   ev_shortfall_per_plug=form.ev_shortfall_per_plug,
+                   ev_cost_scale=1.0 / S if form.ev_cost_over_scenarios else 1.0)
+    return alphas, lp_weights, options
 
 
 def next_region(sol: lp.LpSolution, prev_x, mm: dict, tol_pu: float, cap: float):
@@ -412,7 +434,10 @@ def make_plan(cfg, scen, net: Network | None = None, method: str = "auto",
 def plan_meta(cfg, scen) -> dict:
     """The ``meta`` that :func:`make_plan` starts its plan's from."""
     return {"site": cfg.site.id, "day": str(scen.day), "scenarios": list(scen.shape),
-            "n_scenarios": scen.n_scenarios, "control": "bess_evcs"}
+            "n_scenarios": scen.n_scenarios, "control": "bess_evcs",
+            # the LP's formulation (run.json says which one a plan was made with)
+            "profile": cfg.dayahead.profile,
+            "formulation": cfg.dayahead.formulation.model_dump()}
 
 
 def _check_axes(net: Network, scen) -> None:

@@ -114,7 +114,14 @@ def build_cvxpy(data: ProblemData) -> tuple[cp.Problem, cp.Variable]:
             energy = sp.csr_matrix((np.full(N, dt_h), (j_of, np.arange(N))), shape=(len(wins), N))
             soc_dep = sp.diags(1.0 / e_ev) @ (energy @ pe) + soc_arr
             cons.append(soc_dep <= np.maximum(1.0, soc_arr))
-            cost += al.evcs * cp.sum(cp.multiply(e_ev / dt_h, cp.pos(soc_tgt - soc_dep)))
+            # the EV terms' scalings: ours (kWh short per slot) or the paper's (3600 / dt per
+            # unit of SoC, per plug, times 1/|Omega|)
+            n_plugs = np.array([max(data.evcs[w.station].n_plugs, 1) for w in wins])
+            per_soc = (e_ev if data.ev_shortfall_cost == "energy" else np.ones(len(wins))) / dt_h
+            if data.ev_shortfall_per_plug:
+                per_soc = per_soc / n_plugs
+            al_ev = al.evcs * data.ev_cost_scale
+            cost += al_ev * cp.sum(cp.multiply(per_soc, cp.pos(soc_tgt - soc_dep)))
             # power steps of each window padded with 0 before arrival and after departure:
             # n_j + 1 rows per window, row r of window j is p_r - p_{r-1}
             rows, cols, vals = [], [], []
@@ -128,9 +135,8 @@ def build_cvxpy(data: ProblemData) -> tuple[cp.Problem, cp.Variable]:
                 (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                 shape=(N + len(wins), N),
             )
-            n_plugs = np.array([max(data.evcs[w.station].n_plugs, 1) for w in wins])
             w_step = np.repeat(1.0 / ((T - 1) * n_plugs), n + 1)
-            cost += al.evcs * cp.sum(cp.multiply(w_step, cp.abs(steps @ pe)))
+            cost += al_ev * cp.sum(cp.multiply(w_step, cp.abs(steps @ pe)))
             bus_of = np.array([data.evcs[k].bus for k in st_of], int)
             place_e = sp.csr_matrix((np.ones(N), (t_of * n_c + bus_of, np.arange(N))),
                                     shape=(T * n_c, N))

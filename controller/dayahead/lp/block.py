@@ -213,6 +213,14 @@ class Block:
     inj_rating: np.ndarray
 
 
+def _shortfall_cost(data: ProblemData, w_ev: float, evw: EvWindow, st) -> float:
+    """The cost of a unit of SoC short at departure (``w_ev``: the EV terms' weight): the kWh
+    short per slot (ours) or the paper's 3600 / dt, per plug if asked (the product in the
+    order of the code before these settings, so that our defaults give the same floats)."""
+    c = w_ev * (evw.e_kwh if data.ev_shortfall_cost == "energy" else 1.0) / data.dt_h
+    return c / max(st.n_plugs, 1) if data.ev_shortfall_per_plug else c
+
+
 def _cat(parts, dtype=None) -> np.ndarray:
     out = np.concatenate(parts) if parts else np.zeros(0, dtype or float)
     return out.astype(dtype) if dtype is not None else out
@@ -265,14 +273,15 @@ def build_block(data: ProblemData, s: int) -> Block:
     for evw in data.ev[s]:
         n = evw.k1 - evw.k0
         st = data.evcs[evw.station]
-        var_cost = w * al.evcs / ((T - 1) * max(st.n_plugs, 1))
+        w_ev = w * al.evcs * data.ev_cost_scale
+        var_cost = w_ev / ((T - 1) * max(st.n_plugs, 1))
         cost = np.zeros(n)
         cost[0] += var_cost  # ramp from 0 at arrival
         cost[-1] += var_cost  # ramp to 0 at departure
         p_sl = cols.add(n, cost, 0.0, np.asarray(evw.p_max_kw, float))
         dp_sl = cols.add(max(n - 1, 0), var_cost, 0.0, np.inf)
         e_short = max(evw.soc_target - evw.soc_arrival, 0.0)
-        short_sl = cols.add(1, w * al.evcs * evw.e_kwh / dt_h, 0.0, e_short)
+        short_sl = cols.add(1, _shortfall_cost(data, w_ev, evw, st), 0.0, e_short)
         ev_cols.append(EvColumns(p_sl, dp_sl, short_sl, evw))
         inj_col.append(_idx(p_sl))
         inj_t.append(np.arange(evw.k0, evw.k1))

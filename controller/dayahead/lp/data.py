@@ -159,7 +159,9 @@ class ProblemData:
     + alpha_bess_q sum_t |q_bess| + alpha_evcs (sum_ev shortfall_kwh / dt_h + 1/((T-1) L) sum |delta p_ev|)``:
     the SoC shortfall at departure is turned into an equivalent power (kWh per slot, the paper's
     "terms of the same nature"), the charging-power variation carries the paper's
-    ``1/((T-1) L_i)`` factor.
+    ``1/((T-1) L_i)`` factor. ``ev_shortfall_cost``, ``ev_shortfall_per_plug`` and
+    ``ev_cost_scale`` give the paper's own scalings of the EV terms instead
+    (``cfg.dayahead.formulation``).
     """
 
     dt_s: float
@@ -172,6 +174,13 @@ class ProblemData:
     p_disp_max_kw: float = 1e4
     polygon_sides: int = 16
     bess_soc_terminal: bool = True
+    #: cost of a unit of EV SoC short at departure, times alpha_evcs: "energy" = E / dt_h (the
+    #: kWh short per slot, ours), "soc" = 1 / dt_h (the paper's 3600 / dt, no battery energy)
+    ev_shortfall_cost: str = "energy"
+    #: the shortfall cost divided by the station's plug count L_i (the paper's)
+    ev_shortfall_per_plug: bool = False
+    #: factor on the EV terms alone (the paper's 1 / |Omega| beside grid and BESS sums)
+    ev_cost_scale: float = 1.0
     #: constraint families switched off (used by the infeasibility diagnosis)
     disabled: frozenset = frozenset()
     #: optional fixed dispatch plan (T,) (e.g. evaluation of the "no control" DP)
