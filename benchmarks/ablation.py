@@ -184,6 +184,69 @@ def run(days, spec, variants, say=print, site: str = "ell.yaml") -> list[dict]:
     return out
 
 
+def table_iv(sites, days, spec, say=print) -> list[dict]:
+    """The paper's three cases (no control, BESS, BESS + EVCS) of each (site, day), as
+    ``evdispatch plan`` evaluates them: one record per case with its metrics and EV shortfall
+    mean and max [pp]."""
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.dayahead.evaluate import evaluate
+    from evdispatch.controller.dayahead.lp.scenario import start_worker_server
+    from evdispatch.controller.dayahead.plan import make_plan
+    from evdispatch.controller.forecast.scenarios import build_scenarios
+    from evdispatch.controller.grid.network import build_network
+    from evdispatch.controller.paths import CONFIG_DIR
+
+    start_worker_server()
+    out = []
+    for site in sites:
+        cfg = load_config(CONFIG_DIR / site if (CONFIG_DIR / site).exists() else site)
+        net = build_network(cfg)
+        for day in days:
+            scen = build_scenarios(cfg, dt.date.fromisoformat(day), *spec)
+            plan = make_plan(cfg, scen, net=net)
+            ev = evaluate(cfg, scen, plan, net=net)
+            for row in ev.table().to_dict("records"):
+                out.append({"site": cfg.path.name, "day": day, "scenarios": scen.n_scenarios,
+                            **row})
+            red = ev.reductions_pct()
+            say(f"{cfg.path.name} {day}: BESS + EVCS reductions UEE- {red['uee_minus_kwh']:.0f} "
+                f"% UEE+ {red['uee_plus_kwh']:.0f} % MAE {red['mae_kw']:.0f} % MPP "
+                f"{red['mpp_kw']:.0f} %")
+    return out
+
+
+CASE_NAMES = {"no_control": "no control", "bess": "BESS", "bess_evcs": "BESS + EVCS"}
+
+
+def table_iv_rows(records: list[dict]) -> list[list[str]]:
+    """Per (site, day): the three cases with the paper's figures beside ours (ours / paper),
+    and the reduction of BESS + EVCS against no control."""
+    rows = []
+    paper_bess = {"2016-06-16": {"uee_minus_kwh": -537, "uee_plus_kwh": 959, "mae_kw": 169,
+                                 "mpp_kw": 226},
+                  "2016-06-26": {"uee_minus_kwh": -502, "uee_plus_kwh": 881, "mae_kw": 163,
+                                 "mpp_kw": 210}}
+    for site, day in dict.fromkeys((r["site"], r["day"]) for r in records):
+        these = {r["case"]: r for r in records if (r["site"], r["day"]) == (site, day)}
+        paper = None
+        if day in PAPER_TABLE_IV:
+            base, ctl = PAPER_TABLE_IV[day]
+            paper = {"no_control": base, "bess": paper_bess[day], "bess_evcs": ctl}
+        for case, r in these.items():
+            cells = []
+            for k in KEYS:
+                ours = f"{r[k]:.0f}" if k.startswith("uee") else f"{r[k]:.1f}"
+                cells.append(ours + (f" / {paper[case][k]:g}" if paper else ""))
+            rows.append([site, day, CASE_NAMES[case], *cells,
+                         f"{r['soc_shortfall_mean_pp']:.2f} / {r['soc_shortfall_max_pp']:.1f}"])
+        red = reductions(these["no_control"], these["bess_evcs"])
+        pred = reductions(*PAPER_TABLE_IV[day]) if paper else None
+        rows.append([site, day, "reduction, BESS + EVCS",
+                     *(_pct(red[k]) + (f" / {_pct(pred[k])}" if pred else "") for k in KEYS),
+                     ""])
+    return rows
+
+
 def _pct(x: float) -> str:
     return "" if not np.isfinite(x) else f"{x:.0f} %"
 
@@ -257,6 +320,32 @@ def write_markdown(path: str, records: list[dict], args, variants) -> None:
                 mean_rows(records, variants), section="ablation-mean" + key, level=3)
 
 
+def _table_iv_main(args, spec) -> int:
+    from benchmarks._markdown import write_table
+
+    sites = [x.strip() for x in args.table_iv.split(",") if x.strip()]
+    if args.from_json:
+        with open(args.from_json) as f:
+            records = json.load(f)
+    else:
+        records = table_iv(sites, args.days, spec, say=lambda m: print(m, flush=True))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(records, f, indent=1, default=float)
+    if args.markdown:
+        n = records[0]["scenarios"] if records else 0
+        command = (f"nice -n 5 python -m benchmarks.ablation --table-iv {args.table_iv} "
+                   f"--days {','.join(args.days)} --scenarios {args.scenarios}")
+        write_table(args.markdown, f"Table IV on the default and the large ELL, {n} scenarios",
+                    command, ["site", "day", "case", "UEE-", "UEE+", "MAE", "MPP",
+                              "EV shortfall mean / max [pp]"],
+                    table_iv_rows(records),
+                    notes=["ours / paper; UEE in kWh, MAE and MPP in kW; our defaults "
+                           "(`dayahead.profile: evdispatch`), evaluated as `evdispatch plan` "
+                           "does"], section="table-iv-sites", level=3)
+    return 0
+
+
 def _spec_of(records: list[dict]) -> tuple:
     """The scenario counts recorded with a run (None, None, None for older records)."""
     spec = records[0].get("spec") if records else None
@@ -274,6 +363,9 @@ def main(argv=None) -> int:
     ap.add_argument("--markdown", default=None, metavar="FILE",
                     help="replace the ablation's sections of FILE (e.g. docs/validation.md)")
     ap.add_argument("--json", default=None, metavar="FILE", help="write the records as JSON")
+    ap.add_argument("--table-iv", default=None, metavar="SITES",
+                    help="instead: the paper's three cases with our defaults on each of these "
+                         "comma-separated sites (e.g. ell.yaml,ell-large.yaml) and --days")
     ap.add_argument("--from-json", default=None, metavar="FILE",
                     help="no run: write --markdown from the records of an earlier --json")
     args = ap.parse_args(argv)
@@ -292,6 +384,8 @@ def main(argv=None) -> int:
     if unknown or not variants:
         ap.error(f"--variants: unknown {', '.join(unknown) or '(none)'} (expected some of "
                  f"{', '.join(VARIANTS)})")
+    if args.table_iv:
+        return _table_iv_main(args, spec)
     if args.from_json:
         with open(args.from_json) as f:
             records = json.load(f)

@@ -102,3 +102,19 @@ def test_large_site_differs_only_in_the_level3_station():
     assert l1.p_max_kw == sum(p.p_max_kw for p in l1.plugs)
     assert l1.model_copy(update={"p_max_kw": e1.p_max_kw}) == e1
     assert large.resources.evcs[1] == ell.resources.evcs[1]
+
+
+def test_table_iv_rows_put_the_paper_beside_ours():
+    def case(name, scale):
+        return {"site": "ell.yaml", "day": "2016-06-16", "scenarios": 4, "case": name,
+                "uee_minus_kwh": -400.0 * scale, "uee_plus_kwh": 1000.0 * scale,
+                "mae_kw": 200.0 * scale, "mpp_kw": 250.0 * scale,
+                "soc_shortfall_mean_pp": 1.5, "soc_shortfall_max_pp": 40.0}
+
+    rows = ablation.table_iv_rows([case("no_control", 1.0), case("bess", 0.8),
+                                   case("bess_evcs", 0.25)])
+    assert rows[0][:7] == ["ell.yaml", "2016-06-16", "no control", "-400 / -400",
+                           "1000 / 1748", "200.0 / 230.7", "250.0 / 287.2"]
+    assert rows[1][3] == "-320 / -537"
+    assert rows[3][2:7] == ["reduction, BESS + EVCS", "75 % / 74 %", "75 % / 92 %",
+                            "75 % / 95 %", "75 % / 71 %"]
