@@ -56,8 +56,8 @@ VARIANTS = {
                       "ours, EV shortfall priced 3600/dt per unit of SoC (no E)"),
     "shortfall / L_i": ({"ev_shortfall_per_plug": True},
                         "ours, EV shortfall divided by the station's plug count"),
-    "EV terms / |Omega|": ({"ev_cost_over_scenarios": True},
-                           "ours, EV terms divided by the scenario count"),
+    "EV terms / S": ({"ev_cost_over_scenarios": True},
+                           "ours, EV terms divided by the scenario count S = |Omega|"),
     "uniform weights": ({"scenario_weights": "uniform"},
                         "ours, scenarios weighted equally (plain sums over Omega)"),
     "no BESS q cost": ({"bess_q_cost": False}, "ours without weights.bess_q"),
@@ -72,7 +72,7 @@ VARIANTS = {
                                  "the paper's, with our EV shortfall scaling (kWh per slot)"),
 }
 DEFAULT_VARIANTS = ("paper", "evdispatch", "free terminal SoC", "SoC shortfall",
-                    "shortfall / L_i", "EV terms / |Omega|", "uniform weights", "no BESS q cost",
+                    "shortfall / L_i", "EV terms / S", "uniform weights", "no BESS q cost",
                     "alpha_bess = 1")
 
 
