@@ -202,3 +202,35 @@ def test_ell_plan_without_terminal_constraint_ends_below_start():
     np.testing.assert_allclose(free.weights, scen.weights)
     assert free.meta["formulation"]["bess_soc_terminal"] == "free"
     assert isinstance(free.problem, lp.ProblemData) and not free.problem.bess_soc_terminal
+
+
+def test_block_costs_follow_each_setting():
+    """The LP's own cost coefficients of one scenario (weight 0.25, 5-min slots): the
+    shortfall column (per unit of SoC), a power-step column, a battery q column."""
+    from evdispatch.controller.dayahead.lp import build_block
+
+    ev = _ev(0, 4, 20.0, e_kwh=60.0, soc_arrival=0.2, soc_target=0.8)
+    data = _copper([[5.0] * 4] * 4, bess=[_bess(e_kwh=50.0, s_kva=20.0)],
+                   evcs=[_station(p_max_kw=50.0, n_plugs=5)], ev=[[ev]] * 4, dt_s=300.0,
+                   alphas=Alphas(disp=1.0, q=0.01, evcs=2.0, bess=0.01, bess_q=0.001))
+
+    def costs(d):
+        blk = build_block(d, 0)
+        e, b = blk.layout.ev[0], blk.layout.bess[0]
+        return blk.c[e.short][0], blk.c[e.dp][0], blk.c[b.q_plus][0]
+
+    w, dt_h, T, L = 0.25, 300.0 / 3600.0, 4, 5
+    short, step, q = costs(data)
+    assert short == pytest.approx(w * 2.0 * 60.0 / dt_h)  # ours: the kWh short per slot
+    assert step == pytest.approx(w * 2.0 / ((T - 1) * L))
+    assert q == pytest.approx(w * 0.001)
+    short, _, _ = costs(replace(data, ev_shortfall_cost="soc"))
+    assert short == pytest.approx(w * 2.0 * 12.0)  # 3600 / dt = 12 per unit of SoC
+    short, _, _ = costs(replace(data, ev_shortfall_cost="soc", ev_shortfall_per_plug=True))
+    assert short == pytest.approx(w * 2.0 * 12.0 / L)
+    short, step, _ = costs(replace(data, ev_cost_scale=0.25))
+    assert short == pytest.approx(w * 2.0 * 60.0 / dt_h / 4)
+    assert step == pytest.approx(w * 2.0 / ((T - 1) * L) / 4)
+    blk = build_block(replace(data, bess_soc_terminal=False), 0)
+    assert blk.col_lo[blk.layout.bess[0].soc][-1] == 0.0  # soc_min, not soc_init 0.5
+    assert build_block(data, 0).col_lo[blk.layout.bess[0].soc][-1] == 0.5
