@@ -71,6 +71,23 @@ VARIANTS = {
                                   "ev_cost_over_scenarios": False},
                                  "the paper's, with our EV shortfall scaling (kWh per slot)"),
 }
+#: The paper's formulation with larger EV weights: its EV terms as written are about
+#: E L_i |Omega| times weaker than ours, so which alpha_evcs would give its figures? As
+#: written, the EV terms' weight falls with the scenario count (1/|Omega|); without that
+#: factor the same alpha means the same at any scenario count.
+VARIANTS.update({
+    f"paper with alpha_evcs = {a:g}": ({"profile": "paper", "weights": {"evcs": float(a)}},
+                                       f"the paper's equations with weights.evcs = {a:g}")
+    for a in (100, 1000, 3000, 10000, 30000)})
+VARIANTS.update({
+    f"paper without 1/S and alpha_evcs = {a:g}": (
+        {"profile": "paper", "ev_cost_over_scenarios": False, "weights": {"evcs": float(a)}},
+        f"the paper's equations without the EV terms' 1/S, weights.evcs = {a:g}")
+    for a in (40, 120, 400)})
+VARIANTS["paper without 1/S and alpha_evcs = 120 + our terminal"] = (
+    {"profile": "paper", "ev_cost_over_scenarios": False, "weights": {"evcs": 120.0},
+     "bess_soc_terminal": "at_least_init"},
+    "the same with our terminal row SoC_T >= SoC_0")
 DEFAULT_VARIANTS = ("paper", "evdispatch", "free terminal SoC", "SoC shortfall",
                     "shortfall / L_i", "EV terms / S", "uniform weights", "no BESS q cost",
                     "alpha_bess = 1")

@@ -234,3 +234,15 @@ def test_block_costs_follow_each_setting():
     blk = build_block(replace(data, bess_soc_terminal=False), 0)
     assert blk.col_lo[blk.layout.bess[0].soc][-1] == 0.0  # soc_min, not soc_init 0.5
     assert build_block(data, 0).col_lo[blk.layout.bess[0].soc][-1] == 0.5
+
+
+def test_paper_ev_weight_over_scenarios_is_a_rescaled_alpha():
+    """As written, the paper's EV terms weigh alpha_evcs / |Omega|: alpha 3000 over 25
+    scenarios is the LP of alpha 120 without the 1/|Omega| (the ablation's two rows agree)."""
+    w = np.full(25, 1 / 25)
+    a1, _, o1 = lp_formulation(_cfg(profile="paper", weights={"evcs": 3000.0}).dayahead, w)
+    a2, _, o2 = lp_formulation(_cfg(profile="paper", ev_cost_over_scenarios=False,
+                                    weights={"evcs": 120.0}).dayahead, w)
+    assert a1.evcs * o1["ev_cost_scale"] == pytest.approx(a2.evcs * o2["ev_cost_scale"])
+    assert {k: v for k, v in o1.items() if k != "ev_cost_scale"} == {
+        k: v for k, v in o2.items() if k != "ev_cost_scale"}
