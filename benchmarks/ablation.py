@@ -84,10 +84,12 @@ VARIANTS.update({
         {"profile": "paper", "ev_cost_over_scenarios": False, "weights": {"evcs": float(a)}},
         f"the paper's equations without the EV terms' 1/S, weights.evcs = {a:g}")
     for a in (40, 120, 400)})
-VARIANTS["paper without 1/S and alpha_evcs = 120 + our terminal"] = (
-    {"profile": "paper", "ev_cost_over_scenarios": False, "weights": {"evcs": 120.0},
-     "bess_soc_terminal": "at_least_init"},
-    "the same with our terminal row SoC_T >= SoC_0")
+VARIANTS.update({
+    f"paper without 1/S and alpha_evcs = {a:g} + our terminal": (
+        {"profile": "paper", "ev_cost_over_scenarios": False, "weights": {"evcs": float(a)},
+         "bess_soc_terminal": "at_least_init"},
+        "the same with our terminal row SoC_T >= SoC_0")
+    for a in (40, 120)})
 DEFAULT_VARIANTS = ("paper", "evdispatch", "free terminal SoC", "SoC shortfall",
                     "shortfall / L_i", "EV terms / S", "uniform weights", "no BESS q cost",
                     "alpha_bess = 1")
@@ -316,11 +318,13 @@ def write_markdown(path: str, records: list[dict], args, variants) -> None:
     site = records[0].get("site", "ell.yaml") if records else "ell.yaml"
     key = "" if site == "ell.yaml" else "-" + site.removesuffix(".yaml")
     command = (f"nice -n 5 python -m benchmarks.ablation --config {site} "
-               f"--days {','.join(args.days)} "
+               + (f"--section {args.section} " if args.section != "ablation" else "")
+               + f"--days {','.join(args.days)} "
                f"--scenarios {args.scenarios} --variants '{','.join(variants)}'")
     legend = [f"`{name}`: {VARIANTS[name][1]} (`dayahead: {json.dumps(VARIANTS[name][0])}`)"
               for name in variants]
-    write_table(path, f"Ablation on {site}: the paper's formulation and each departure, "
+    label = "" if args.section == "ablation" else f" ({args.section})"
+    write_table(path, f"Ablation on {site}{label}: the paper's formulation and each departure, "
                 f"{n} scenarios",
                 command,
                 ["day", "formulation", "UEE- red.", "UEE+ red.", "MAE red.", "MPP red.",
@@ -330,11 +334,11 @@ def write_markdown(path: str, records: list[dict], args, variants) -> None:
                 notes=["reductions of BESS + EVCS against no control on the plan's own "
                        "scenarios (the paper's Table IV); the same scenarios for every "
                        "formulation of a day", *legend],
-                section="ablation" + key, level=3)
-    write_table(path, f"Ablation on {site}: mean over the days", command,
+                section=args.section + key, level=3)
+    write_table(path, f"Ablation on {site}{label}: mean over the days", command,
                 ["formulation", "UEE- red.", "UEE+ red.", "MAE red.", "MPP red.",
                  "EV shortfall mean with / without control [pp]", "days"],
-                mean_rows(records, variants), section="ablation-mean" + key, level=3)
+                mean_rows(records, variants), section=args.section + "-mean" + key, level=3)
 
 
 def _table_iv_main(args, spec) -> int:
@@ -379,6 +383,10 @@ def main(argv=None) -> int:
                     help=f"comma-separated, of: {', '.join(VARIANTS)}")
     ap.add_argument("--markdown", default=None, metavar="FILE",
                     help="replace the ablation's sections of FILE (e.g. docs/validation.md)")
+    ap.add_argument("--section", default="ablation",
+                    help="the key of --markdown's sections (KEY and KEY-mean, the site's name "
+                         "appended unless it is ell.yaml), so that runs with other variants "
+                         "keep their own tables")
     ap.add_argument("--json", default=None, metavar="FILE", help="write the records as JSON")
     ap.add_argument("--table-iv", default=None, metavar="SITES",
                     help="instead: the paper's three cases with our defaults on each of these "
