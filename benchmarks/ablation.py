@@ -95,12 +95,16 @@ DEFAULT_VARIANTS = ("paper", "evdispatch", "free terminal SoC", "SoC shortfall",
                     "alpha_bess = 1")
 
 
-def variant_config(cfg, settings: dict):
+def variant_config(cfg, settings: dict, soc_init: dict | None = None):
     """``cfg`` with its ``dayahead`` section updated by ``settings`` (``weights`` merged),
-    validated again so that a bad variant fails as a config would."""
+    validated again so that a bad variant fails as a config would; ``soc_init``: BESS id ->
+    the SoC each battery starts the day at (the chained days of :func:`chain`)."""
     from evdispatch.controller.config import SiteConfig
 
     raw = cfg.model_dump(by_alias=True)
+    for b in raw["resources"]["bess"]:
+        if soc_init and b["id"] in soc_init:
+            b["soc_init"] = float(soc_init[b["id"]])
     da = raw["dayahead"]
     for k, v in settings.items():
         if isinstance(v, dict):
@@ -201,6 +205,70 @@ def run(days, spec, variants, say=print, site: str = "ell.yaml") -> list[dict]:
                 say(f"{day} {name:>24}: failed ({rec['error']})")
             out.append(rec)
     return out
+
+
+def chain(days, spec, variants, say=print, site: str = "ell.yaml") -> list[dict]:
+    """Consecutive days planned one after the other per variant, each day starting from the
+    SoC that the previous day's plan expects at midnight (the probability-weighted mean of its
+    scenarios' end SoC), so that a day's figures include what the day before left it.
+
+    A day-ahead chain, not the closed loop: the SoC carried over is the plan's expectation,
+    never a realized one. One record per (variant, day) as :func:`run`'s, with ``soc_start``
+    (BESS id -> SoC at the day's first midnight)."""
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.dayahead.lp.scenario import start_worker_server
+    from evdispatch.controller.forecast.scenarios import build_scenarios
+    from evdispatch.controller.grid.network import build_network
+    from evdispatch.controller.paths import CONFIG_DIR
+
+    cfg = load_config(CONFIG_DIR / site if (CONFIG_DIR / site).exists() else site)
+    net = build_network(cfg)
+    start_worker_server()
+    scen_of, base_of = {}, {}
+    for day in days:  # the forecast and the no-control case do not depend on the SoC
+        scen_of[day] = build_scenarios(cfg, dt.date.fromisoformat(day), *spec)
+        base_of[day] = no_control(cfg, scen_of[day], net)
+    window = {b.id: (b.soc_min, b.soc_max) for b in cfg.resources.bess}
+    out = []
+    for name in variants:
+        soc = {b.id: b.soc_init for b in cfg.resources.bess}
+        for day in days:
+            scen = scen_of[day]
+            rec = {"day": day, "variant": name, "site": cfg.path.name,
+                   "scenarios": scen.n_scenarios, "spec": list(spec),
+                   "no_control": base_of[day], "soc_start": dict(soc)}
+            try:
+                rec.update(controlled(variant_config(cfg, VARIANTS[name][0], soc), scen, net))
+            except Exception as exc:  # noqa: BLE001 - the chain stops, the record says why
+                rec["error"] = f"{type(exc).__name__}: {exc}"
+                say(f"{name} {day}: failed ({rec['error']}); the chain stops")
+                out.append(rec)
+                break
+            rec["reductions_pct"] = reductions(base_of[day]["metrics"], rec["metrics"])
+            # the expected end SoC [pp from the start] back to a fraction, in the SoC window
+            soc = {b: float(np.clip(soc[b] + rec["soc_end_pp"][b][0] / 100.0, *window[b]))
+                   for b in soc}
+            r = rec["reductions_pct"]
+            say(f"{name} {day}: start SoC "
+                + " ".join(f"{b} {v:.2f}" for b, v in rec["soc_start"].items())
+                + f"; UEE- {r['uee_minus_kwh']:.0f} % MAE {r['mae_kw']:.0f} % MPP "
+                f"{r['mpp_kw']:.0f} %, EV shortfall {rec['shortfall_mean_pp']:.2f} pp")
+            out.append(rec)
+    return out
+
+
+def chain_rows(records: list[dict]) -> list[list[str]]:
+    """Per (variant, day) of a chain: the SoC it started from, the reductions, EV service."""
+    rows = []
+    for r in records:
+        start = "; ".join(f"{b} {v:.2f}" for b, v in r["soc_start"].items())
+        if "error" in r:
+            rows.append([r["variant"], r["day"], start, "failed", "", "", "", r["error"][:80]])
+            continue
+        red = r["reductions_pct"]
+        rows.append([r["variant"], r["day"], start, *(_pct(red[k]) for k in KEYS),
+                     f"{r['shortfall_mean_pp']:.2f} / {r['no_control']['shortfall_mean_pp']:.2f}"])
+    return rows
 
 
 def table_iv(sites, days, spec, say=print) -> list[dict]:
@@ -367,6 +435,48 @@ def _table_iv_main(args, spec) -> int:
     return 0
 
 
+def _chain_main(args, spec, variants) -> int:
+    from benchmarks._markdown import write_table
+
+    if args.from_json:
+        with open(args.from_json) as f:
+            records = json.load(f)
+        variants = list(dict.fromkeys(r["variant"] for r in records))
+        args.days = list(dict.fromkeys(r["day"] for r in records))
+    else:
+        records = chain(args.days, spec, variants, say=lambda m: print(m, flush=True),
+                        site=args.config)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(records, f, indent=1, default=float)
+    if args.markdown:
+        n = records[0]["scenarios"] if records else 0
+        command = (f"nice -n 5 python -m benchmarks.ablation --chain --config {args.config} "
+                   f"--days {','.join(args.days)} --scenarios {args.scenarios} "
+                   f"--variants '{','.join(variants)}'")
+        write_table(args.markdown, f"Consecutive days, each from the SoC the day before left, "
+                    f"{n} scenarios", command,
+                    ["formulation", "day", "SoC at its first midnight", "UEE- red.", "UEE+ red.",
+                     "MAE red.", "MPP red.", "EV shortfall mean with / without control [pp]"],
+                    chain_rows(records), section="chain", level=3,
+                    notes=["a day-ahead chain, not the closed loop: each day starts from the "
+                           "probability-weighted mean of the previous plan's end SoC",
+                           *mean_rows_notes(records, variants)])
+    return 0
+
+
+def mean_rows_notes(records: list[dict], variants) -> list[str]:
+    """One line per variant: the mean reductions and EV shortfall over the chain's days."""
+    out = []
+    for row in mean_rows(records, variants):
+        if row[1] == "failed":
+            out.append(f"`{row[0]}`: failed")
+            continue
+        out.append(f"`{row[0]}`, mean over {row[6]} days: UEE- {row[1]}, UEE+ {row[2]}, MAE "
+                   f"{row[3]}, MPP {row[4]}, EV shortfall {row[5]} pp")
+    return out
+
+
 def _spec_of(records: list[dict]) -> tuple:
     """The scenario counts recorded with a run (None, None, None for older records)."""
     spec = records[0].get("spec") if records else None
@@ -391,6 +501,9 @@ def main(argv=None) -> int:
     ap.add_argument("--table-iv", default=None, metavar="SITES",
                     help="instead: the paper's three cases with our defaults on each of these "
                          "comma-separated sites (e.g. ell.yaml,ell-large.yaml) and --days")
+    ap.add_argument("--chain", action="store_true",
+                    help="instead: plan --days one after the other per variant, each from the "
+                         "SoC the previous day's plan expects at midnight")
     ap.add_argument("--from-json", default=None, metavar="FILE",
                     help="no run: write --markdown from the records of an earlier --json")
     args = ap.parse_args(argv)
@@ -411,6 +524,8 @@ def main(argv=None) -> int:
                  f"{', '.join(VARIANTS)})")
     if args.table_iv:
         return _table_iv_main(args, spec)
+    if args.chain:
+        return _chain_main(args, spec, variants)
     if args.from_json:
         with open(args.from_json) as f:
             records = json.load(f)
