@@ -118,3 +118,18 @@ def test_table_iv_rows_put_the_paper_beside_ours():
     assert rows[1][3] == "-320 / -537"
     assert rows[3][2:7] == ["reduction, BESS + EVCS", "75 % / 74 %", "75 % / 92 %",
                             "75 % / 95 %", "75 % / 71 %"]
+
+
+def test_chained_day_starts_from_the_given_soc():
+    cfg = load_config(ELL)
+    day2 = ablation.variant_config(cfg, {}, soc_init={"BESS1": 0.73})
+    soc = {b.id: b.soc_init for b in day2.resources.bess}
+    assert soc == {"BESS1": 0.73, "BESS2": 0.5}
+    assert day2.dayahead == cfg.dayahead and day2.grid == cfg.grid
+    rec = _record("2016-06-14", "evdispatch", 40.0, 3.0)
+    rec["soc_start"] = soc
+    failed = dict(_record("2016-06-15", "evdispatch", 0, 0, error="SolverError: x"),
+                  soc_start=soc)
+    rows = ablation.chain_rows([rec, failed])
+    assert rows[0][:4] == ["evdispatch", "2016-06-14", "BESS1 0.73; BESS2 0.50", "50 %"]
+    assert rows[1][3] == "failed" and "SolverError" in rows[1][7]
