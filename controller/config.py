@@ -287,8 +287,9 @@ class Formulation(_Model):
     """The resolved formulation choices of the day-ahead LP (profile, then overrides)."""
 
     #: ``at_least_init``: each battery ends the day at or above max(soc_min, soc_init) (ours);
-    #: ``free``: only the SoC window (the paper's)
-    bess_soc_terminal: Literal["at_least_init", "free"]
+    #: ``free``: only the SoC window (the paper's); ``at_least_reference``: at or above
+    #: ``dayahead.bess_soc_reference`` whatever the day started from (no ratchet over days)
+    bess_soc_terminal: Literal["at_least_init", "at_least_reference", "free"]
     #: cost of a unit of SoC short at departure: ``energy`` alpha_evcs * E / dt (the kWh short
     #: per slot, ours), ``soc`` alpha_evcs * 3600 / dt (the paper's factor, no battery energy)
     ev_shortfall_cost: Literal["energy", "soc"]
@@ -308,7 +309,10 @@ class DayAhead(_Model):
     #: the formulation's defaults (:data:`FORMULATION_PROFILES`); each setting below that is
     #: given overrides its profile's value
     profile: Literal["evdispatch", "paper"] = "evdispatch"
-    bess_soc_terminal: Literal["at_least_init", "free"] | None = None
+    bess_soc_terminal: Literal["at_least_init", "at_least_reference", "free"] | None = None
+    #: the end-of-day SoC floor of ``bess_soc_terminal: at_least_reference`` (each battery's
+    #: SoC window clips it)
+    bess_soc_reference: Fraction = 0.5
     ev_shortfall_cost: Literal["energy", "soc"] | None = None
     ev_shortfall_per_plug: bool | None = None
     ev_cost_over_scenarios: bool | None = None

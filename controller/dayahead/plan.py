@@ -261,7 +261,10 @@ def lp_formulation(da, weights) -> tuple[lp.Alphas, np.ndarray, dict]:
     if not form.bess_q_cost:
         alphas = replace(alphas, bess_q=0.0)
     lp_weights = weights if form.scenario_weights == "probability" else np.full(S, 1.0 / S)
-    options = dict(bess_soc_terminal=form.bess_soc_terminal == "at_least_init",
+    options = dict(bess_soc_terminal=form.bess_soc_terminal != "free",
+                   bess_soc_terminal_ref=(da.bess_soc_reference
+                                          if form.bess_soc_terminal == "at_least_reference"
+                                          else None),
                    ev_shortfall_cost=form.ev_shortfall_cost,
                    ev_shortfall_per_plug=form.ev_shortfall_per_plug,
                    ev_cost_scale=1.0 / S if form.ev_cost_over_scenarios else 1.0)

@@ -85,8 +85,12 @@ def test_lp_formulation_maps_each_setting():
     alphas, lw, opts = lp_formulation(_cfg(profile="paper").dayahead, w)
     assert alphas.bess_q == 0.0 and alphas.bess == 0.01
     np.testing.assert_array_equal(lw, np.full(3, 1 / 3))
-    assert opts == {"bess_soc_terminal": False, "ev_shortfall_cost": "soc",
-                    "ev_shortfall_per_plug": True, "ev_cost_scale": pytest.approx(1 / 3)}
+    assert opts == {"bess_soc_terminal": False, "bess_soc_terminal_ref": None,
+                    "ev_shortfall_cost": "soc", "ev_shortfall_per_plug": True,
+                    "ev_cost_scale": pytest.approx(1 / 3)}
+    _, _, opts = lp_formulation(_cfg(bess_soc_terminal="at_least_reference",
+                                     bess_soc_reference=0.4).dayahead, w)
+    assert opts["bess_soc_terminal"] is True and opts["bess_soc_terminal_ref"] == 0.4
 
 
 # --------------------------------------------------------------------------------------------
@@ -143,6 +147,27 @@ def test_free_terminal_soc_ends_below_the_start():
     assert soc[-1] == pytest.approx(0.3, abs=1e-9)
 
 
+def test_terminal_reference_lets_a_high_start_end_lower():
+    """A 20 kWh battery starting at SoC 0.8 that B wants to discharge by 4 kWh: with the
+    terminal row at its start it must recharge (ends at 0.8); with a reference of 0.5 it
+    ends at 0.6 (the discharge is all it wants); a reference above the start, 0.9, makes it
+    charge to 0.9."""
+    base = _copper([[12.0, 12.0], [16.0, 12.0]], weights=[0.75, 0.25],
+                   bess=[_bess(e_kwh=20.0, s_kva=10.0, soc_init=0.8, soc_max=0.95)])
+    ends = {}
+    for ref in (None, 0.5, 0.9):
+        data = replace(base, bess_soc_terminal_ref=ref)
+        ends[ref] = _quantities(data, solve_monolithic(data), 1)["soc"][0][-1]
+    assert ends[None] == pytest.approx(0.8, abs=1e-9)
+    assert ends[0.5] == pytest.approx(0.6, abs=1e-9)
+    assert ends[0.9] == pytest.approx(0.9, abs=1e-9)
+
+
+def test_terminal_reference_outside_a_fraction_names_its_path():
+    found = _problems(bess_soc_reference=1.5)
+    assert len(found) == 1 and found[0].startswith("dayahead.bess_soc_reference:"), found
+
+
 def test_uniform_weights_change_the_hand_case():
     """The hand case of test_problem (weights 0.75 / 0.25, optimum 6.2) with the paper's
     equal weights: both scenarios cost 6 of EV, and with p_disp = [12 + x, 12 + y] the two
@@ -160,6 +185,7 @@ def test_uniform_weights_change_the_hand_case():
     {"ev_shortfall_cost": "soc", "ev_shortfall_per_plug": True, "ev_cost_scale": 0.5,
      "bess_soc_terminal": False},
     {"ev_shortfall_cost": "soc", "ev_shortfall_per_plug": True},
+    {"bess_soc_terminal_ref": 0.7},
 ])
 def test_cvxpy_peer_agrees_on_the_paper_scalings(options):
     from tests.support.dayahead_cvxpy import solve_cvxpy

@@ -92,7 +92,9 @@ def build_cvxpy(data: ProblemData) -> tuple[cp.Problem, cp.Variable]:
             cons += [soc >= soc_min, soc <= soc_max, pb <= s_kva, pb >= -s_kva,
                      qb <= s_kva, qb >= -s_kva]
             if data.bess_soc_terminal:
-                cons.append(soc[T - 1, :] >= soc_init)
+                ref = data.bess_soc_terminal_ref
+                floor = soc_init if ref is None else np.clip(ref, soc_min[0], soc_max[0])
+                cons.append(soc[T - 1, :] >= floor)
             cons += [_in_polygon(pb[:, b], qb[:, b], n_sides, s_kva[b]) for b in range(n_b)]
             cost += al.bess * cp.sum(cp.abs(pb)) + al.bess_q * cp.sum(cp.abs(qb))
             p_vec = place_b @ cp.vec(pb, order="F") + p_vec

@@ -213,6 +213,13 @@ class Block:
     inj_rating: np.ndarray
 
 
+def terminal_floor(data: ProblemData, bp) -> float:
+    """The SoC a battery must end the day at or above (with the terminal row): its start, or
+    the reference in its window."""
+    ref = data.bess_soc_terminal_ref
+    return bp.soc_init if ref is None else min(max(ref, bp.soc_min), bp.soc_max)
+
+
 def _shortfall_cost(data: ProblemData, w_ev: float, evw: EvWindow, st) -> float:
     """The cost of a unit of SoC short at departure (``w_ev``: the EV terms' weight): the kWh
     short per slot (ours) or the paper's 3600 / dt, per plug if asked (the product in the
@@ -254,7 +261,7 @@ def build_block(data: ProblemData, s: int) -> Block:
         q_minus = cols.add(T, w * al.bess_q, 0.0, bp.s_kva)
         soc_lo = np.full(T, bp.soc_min)
         if data.bess_soc_terminal and "soc_terminal" not in data.disabled:
-            soc_lo[-1] = max(bp.soc_min, bp.soc_init)
+            soc_lo[-1] = max(bp.soc_min, terminal_floor(data, bp))
         if "soc_bounds" in data.disabled:
             soc = cols.add(T, 0.0, -np.inf, np.inf)
         else:

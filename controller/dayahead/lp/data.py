@@ -174,6 +174,9 @@ class ProblemData:
     p_disp_max_kw: float = 1e4
     polygon_sides: int = 16
     bess_soc_terminal: bool = True
+    #: the terminal SoC floor instead of each battery's soc_init (None: soc_init), so that a
+    #: day that starts high may end lower (no ratchet over consecutive days)
+    bess_soc_terminal_ref: float | None = None
     #: cost of a unit of EV SoC short at departure, times alpha_evcs: "energy" = E / dt_h (the
     #: kWh short per slot, ours), "soc" = 1 / dt_h (the paper's 3600 / dt, no battery energy)
     ev_shortfall_cost: str = "energy"
