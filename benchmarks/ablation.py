@@ -52,6 +52,10 @@ VARIANTS = {
     "evdispatch": ({}, "our defaults (the shipped site)"),
     "free terminal SoC": ({"bess_soc_terminal": "free"},
                           "ours without the BESS terminal row SoC_T >= SoC_0"),
+    "terminal SoC >= 0.5": ({"bess_soc_terminal": "at_least_reference",
+                             "bess_soc_reference": 0.5},
+                            "ours with the terminal row at a fixed 0.5, not the day's start "
+                            "(the same as ours on a day that starts at 0.5)"),
     "SoC shortfall": ({"ev_shortfall_cost": "soc"},
                       "ours, EV shortfall priced 3600/dt per unit of SoC (no E)"),
     "shortfall / L_i": ({"ev_shortfall_per_plug": True},
