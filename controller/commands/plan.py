@@ -330,6 +330,9 @@ def run_record(args, cfg, models, scen, plan, ev, seed, note, stages) -> dict:
                       "total": scen.n_scenarios},
         "slots": len(scen.times), "dt_s": scen.dt_s,
         "pv_source": "csv" if args.pv_csv else "analog-ensemble",
+        # the LP's formulation (dayahead.profile and the settings that override it)
+        "formulation": {"profile": plan.meta.get("profile"),
+                        **(plan.meta.get("formulation") or {})},
         "wall_s": {"total": round(total, 3), **{k: round(v, 3) for k, v in stages.s.items()}},
         "plan_wall_s": detail,
         "evaluation_wall_s": {k: round(v, 3) for k, v in ev.timings_s.items()} if ev else None,

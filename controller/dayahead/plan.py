@@ -440,7 +440,8 @@ def plan_meta(cfg, scen) -> dict:
             "n_scenarios": scen.n_scenarios, "control": "bess_evcs",
             # the LP's formulation (run.json says which one a plan was made with)
             "profile": cfg.dayahead.profile,
-            "formulation": cfg.dayahead.formulation.model_dump()}
+            "formulation": {**cfg.dayahead.formulation.model_dump(),
+                            "bess_soc_reference": cfg.dayahead.bess_soc_reference}}
 
 
 def _check_axes(net: Network, scen) -> None:

@@ -139,6 +139,9 @@ def test_a_complete_run_replaces_the_whole_folder_and_records_itself(tmp_path, c
     assert info["seed"] == 736131 and info["seed_source"] == "date ordinal"  # 2016-06-16
     assert info["time_zone"] == "Europe/Zurich" and info["version"]
     assert info["inputs"]["scenarios"] == "1x1x1" and info["inputs"]["method"] == "monolithic"
+    # the formulation it was planned with: the shipped site's, our defaults
+    assert info["formulation"]["profile"] == "evdispatch"
+    assert info["formulation"]["bess_soc_terminal"] == "at_least_init"
     wall = dict(info["wall_s"])
     total = wall.pop("total")
     assert set(wall) == {"inputs", "forecast", "plan", "tables"}
