@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                           "models against the data"),
     "run": ("run", "run the edge controller daemon (drivers, plan, 30-s MPC, store, systemd)"),
     "hil": ("hil", "closed-loop day: simulators, drivers and the controller in lock-step"),
+    "web": ("web", "serve the live and history pages read-only from a store (no daemon)"),
 }
 
 EXIT_OK, EXIT_NO_RESULT, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130

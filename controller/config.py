@@ -312,6 +312,21 @@ class RealTime(_Model):
     max_failed_cycles: Annotated[int, Field(ge=1)] = 3
 
 
+class Web(_Model):
+    """The daemon's page and HTTP API (``controller/web``); ``web: null`` turns it off."""
+
+    #: host:port to serve on (loopback by default: reads are open to whoever reaches it)
+    listen: Annotated[str, Field(pattern=r"^[^\s:]+:\d{1,5}$|^\[[0-9a-fA-F:]+\]:\d{1,5}$")] = \
+        "127.0.0.1:8080"
+    #: no write routes at all (overrides)
+    read_only: bool = False
+    #: file with ``name:token`` lines (mode 0600) for the write routes; null: no writes;
+    #: relative to the site file; ``$CREDENTIALS_DIRECTORY`` (systemd) is searched first
+    token_file: str | None = None
+    #: live-stream events queued per browser tab before a slow tab is dropped
+    client_queue: Annotated[int, Field(ge=4, le=10000)] = 64
+
+
 class SiteConfig(_Model):
     """The whole site: network, resources, devices, bus and the two control stages."""
 
@@ -322,6 +337,7 @@ class SiteConfig(_Model):
     bus: BusConfig = BusConfig()
     dayahead: DayAhead = DayAhead()
     realtime: RealTime = RealTime()
+    web: Web | None = Web()
 
     _path: Path | None = PrivateAttr(default=None)
 

@@ -199,6 +199,7 @@ class Daemon:
         self._day: dt.date | None = None
         #: Cycles in a row that raised.
         self.failed_cycles = 0
+        self.web = None  # controller/web's DaemonWeb while the page is served
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -368,6 +369,9 @@ class Daemon:
                                      expected=(BessMeasurement, EvcsMeasurement,
                                                PmuMeasurement))
             try:
+                from evdispatch.controller.web.server import start_web
+
+                self.web = await start_web(self)
                 self._start_drivers()
                 self._load_today()
                 await self._loop(cache)
@@ -401,6 +405,8 @@ class Daemon:
             if await self._sleep_or_stop(wait):
                 break
             res = await self._cycle_or_fallback()
+            if res is not None and self.web is not None:
+                self.web.after_cycle(res)
             if res is not None:
                 self._maybe_ready(res, t_start)
             if self.failed_cycles < self.cfg.realtime.max_failed_cycles:
@@ -456,6 +462,8 @@ class Daemon:
         killer.daemon = True
         killer.start()
         try:
+            if self.web is not None:  # first, so that no override follows the safe state
+                await self.web.stop()
             if self.cycle is not None:
                 sent = self.cycle.envelope.safe_state()
                 for sp in sent.setpoints:

@@ -60,6 +60,29 @@ _TIMED = ("measurements", "setpoints", "solver_stats", "events")
 
 _STOP = object()
 
+#: SQL expression of each measured quantity the web API serves (over the JSON ``message``).
+#: The GCP power is ``3 |V| |I| cos(angle V - angle I)`` of the slack PMU's first phasors
+#: (import > 0), as :func:`~evdispatch.controller.realtime.loop.gcp_power_kw` computes it.
+SERIES_SQL = {
+    "gcp_p_kw": ("3.0 * json_extract(message, '$.phasors[0].mag') * "
+                 "json_extract(message, '$.phasors[1].mag') * "
+                 "cos(json_extract(message, '$.phasors[0].angle_rad') - "
+                 "json_extract(message, '$.phasors[1].angle_rad')) / 1000.0"),
+    "bess_p_kw": "json_extract(message, '$.p_kw')",
+    "bess_q_kvar": "json_extract(message, '$.q_kvar')",
+    "bess_soc": "json_extract(message, '$.soc')",
+    "pmu_f_hz": "json_extract(message, '$.f_hz')",
+    "pmu_v_pu": "json_extract(message, '$.v_pu')",
+    "evcs_p_kw": ("(SELECT SUM(json_extract(value, '$.p_kw')) FROM "
+                  "json_each(message, '$.plugs'))"),
+    "plug_p_kw": ("(SELECT SUM(json_extract(value, '$.p_kw')) FROM "
+                  "json_each(message, '$.plugs') WHERE json_extract(value, '$.plug') = ?)"),
+}
+
+
+def _iso(t: float) -> str:
+    return dt.datetime.fromtimestamp(float(t), dt.UTC).isoformat()
+
 
 def _connect(path: Path) -> sqlite3.Connection:
     con = sqlite3.connect(str(path), timeout=10.0, check_same_thread=False)
@@ -182,6 +205,137 @@ class Store:
             return con.execute(sql, params).fetchall()
         finally:
             con.close()
+
+    # -- queries of the web pages (own connection; every SQL of the API lives here) ----------
+
+    def _query(self, sql: str, params: tuple = ()) -> list[tuple]:
+        con = _connect(self.path)
+        try:
+            return con.execute(sql, params).fetchall()
+        finally:
+            con.close()
+
+    def plan_days(self) -> list[dt.date]:
+        """The local days that have a stored plan, oldest first."""
+        return [dt.date.fromisoformat(r[0])
+                for r in self._query("SELECT day FROM plans ORDER BY day")]
+
+    def time_range(self) -> tuple[float, float] | None:
+        """First and last measurement time in the store [epoch s], None when empty."""
+        row = self._query("SELECT MIN(t), MAX(t) FROM measurements")[0]
+        return None if row[0] is None else (float(row[0]), float(row[1]))
+
+    def latest_measurements(self) -> dict[str, tuple[float, str]]:
+        """The newest logged measurement of every device: ``{device: (t, message JSON)}``."""
+        rows = self._query("SELECT device, MAX(t), message FROM measurements GROUP BY device")
+        return {r[0]: (float(r[1]), r[2]) for r in rows}
+
+    def last_solver_stats(self) -> tuple[float, str] | None:
+        """The newest solver statistics ``(t, message JSON)``, None when there are none."""
+        rows = self._query("SELECT t, message FROM solver_stats ORDER BY t DESC LIMIT 1")
+        return (float(rows[0][0]), rows[0][1]) if rows else None
+
+    def series(self, quantity: str, device: str, t0: float, t1: float,
+               step_s: float) -> list[tuple[float, float]]:
+        """Mean of one measured quantity of ``device`` per ``step_s`` bin in ``[t0, t1)``.
+
+        Downsampling runs in SQLite (``GROUP BY`` on the bin) so that a day of 1-s rows
+        never crosses into Python row by row.
+
+        Parameters
+        ----------
+        quantity : str
+            One of :data:`SERIES_SQL` (``gcp_p_kw``, ``bess_p_kw``, ``bess_soc``, ...).
+        device : str
+            Device id (a station ``EVCS1`` or one plug ``EVCS1/P1`` for ``plug_p_kw``).
+        t0, t1 : float
+            Range [epoch s].
+        step_s : float
+            Bin width [s]; each point is stamped at its bin's start.
+
+        Returns
+        -------
+        list of (t_epoch_s, value)
+        """
+        expr = SERIES_SQL[quantity]
+        dev, extra = device, ()
+        if quantity == "plug_p_kw":
+            dev, plug = device.split("/", 1)
+            extra = (plug,)
+        sql = (f"SELECT bin, AVG(v) FROM (SELECT CAST(t / ? AS INTEGER) * ? AS bin, {expr} AS v "
+               "FROM measurements WHERE device = ? AND t >= ? AND t < ?) WHERE v IS NOT NULL "
+               "GROUP BY bin ORDER BY bin")
+        rows = self._query(sql, (float(step_s), float(step_s)) + extra
+                           + (dev, float(t0), float(t1)))
+        return [(float(b), float(v)) for b, v in rows]
+
+    def setpoint_series(self, device: str, t0: float, t1: float) -> list[tuple[float, float]]:
+        """Active power of every BESS set-point sent to ``device`` in ``[t0, t1)`` [kW]."""
+        rows = self._query("SELECT t, json_extract(message, '$.p_kw') FROM setpoints "
+                           "WHERE device = ? AND t >= ? AND t < ? ORDER BY t",
+                           (device, float(t0), float(t1)))
+        return [(float(t), float(v)) for t, v in rows if v is not None]
+
+    def solver_stats(self, t0: float, t1: float, limit: int = 5000) -> list[dict]:
+        """Solver statistics in ``[t0, t1)``, oldest first (``ts``, ``status``, ``solve_s``,
+        ``fallback``, ``detail``)."""
+        rows = self._query("SELECT ts, status, solve_s, fallback, "
+                           "json_extract(message, '$.detail') FROM solver_stats "
+                           "WHERE t >= ? AND t < ? ORDER BY t LIMIT ?",
+                           (float(t0), float(t1), int(limit)))
+        return [{"ts": r[0], "status": r[1], "solve_s": float(r[2]), "fallback": bool(r[3]),
+                 "detail": r[4] or ""} for r in rows]
+
+    def events(self, since: float | None = None, until: float | None = None,
+               kind: str | None = None, component: str | None = None,
+               limit: int = 500) -> list[dict]:
+        """Events newest first, optionally after ``since`` / before ``until`` [epoch s] and
+        of one ``kind`` or ``component``."""
+        where, params = [], []
+        for cond, value in (("t > ?", since), ("t < ?", until), ("kind = ?", kind),
+                            ("component = ?", component)):
+            if value is not None:
+                where.append(cond)
+                params.append(value)
+        sql = ("SELECT t, ts, kind, component, reason FROM events"
+               + (" WHERE " + " AND ".join(where) if where else "")
+               + " ORDER BY t DESC, rowid DESC LIMIT ?")
+        rows = self._query(sql, tuple(params) + (int(limit),))
+        return [{"t_s": float(r[0]), "ts": r[1], "kind": r[2], "component": r[3],
+                 "reason": r[4]} for r in rows]
+
+    def ev_sessions(self, devices: list[str], t0: float, t1: float) -> list[dict]:
+        """EV sessions seen in ``[t0, t1)``: one row per (station, plug, session id).
+
+        Built in SQLite from the plug states of the 1-s log (``json_each`` over the plugs),
+        so a day of rows is one query.
+        """
+        if not devices:
+            return []
+        marks = ",".join("?" * len(devices))
+        sql = f"""
+            SELECT m.device, json_extract(p.value, '$.plug') AS plug,
+                   json_extract(p.value, '$.session_id') AS sid,
+                   MIN(m.t), MAX(m.t),
+                   MIN(json_extract(p.value, '$.soc')), MAX(json_extract(p.value, '$.soc')),
+                   MAX(json_extract(p.value, '$.soc_target')),
+                   MAX(json_extract(p.value, '$.e_delivered_kwh')),
+                   MAX(json_extract(p.value, '$.e_ev_kwh')),
+                   MAX(json_extract(p.value, '$.departure')),
+                   MAX(json_extract(p.value, '$.p_kw'))
+            FROM measurements AS m, json_each(m.message, '$.plugs') AS p
+            WHERE m.device IN ({marks}) AND m.t >= ? AND m.t < ?
+                  AND json_extract(p.value, '$.session_id') IS NOT NULL
+            GROUP BY m.device, plug, sid ORDER BY MIN(m.t)"""
+        rows = self._query(sql, tuple(devices) + (float(t0), float(t1)))
+        out = []
+        for r in rows:
+            out.append({"station": r[0], "plug": r[1], "session_id": str(r[2]),
+                        "start": _iso(r[3]), "end": _iso(r[4]),
+                        "soc_first": r[5], "soc_last": r[6], "soc_target": r[7],
+                        "e_delivered_kwh": r[8], "e_ev_kwh": r[9], "departure": r[10],
+                        "p_max_seen_kw": r[11]})
+        return out
 
     # -- writer thread -----------------------------------------------------------------------
 
