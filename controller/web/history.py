@@ -164,12 +164,12 @@ class History:
         last = dt.datetime.fromtimestamp(span[1] + 1.0, dt.UTC)
         if t1 is None:
             t1 = last if t0 is None else min(last, t0 + dt.timedelta(days=1))
-        if t0 is None:
-            t0 = t1 - dt.timedelta(days=1)
-        if t1 <= t0:
-            raise InputError("to", "must be after from")
+        if t0 is None:  # the last day of data, never before the first row
+            t0 = max(t1 - dt.timedelta(days=1), min(first, t1 - dt.timedelta(seconds=1)))
         if t0 >= last:
             raise InputError("from", f"after the last data of the store ({iso(last)})")
+        if t1 <= t0:
+            raise InputError("to", "must be after from")
         if t1 <= first:
             raise InputError("to", f"before the first data of the store ({iso(first)})")
         if (t1 - t0).total_seconds() > 40 * 86400:

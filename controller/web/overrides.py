@@ -60,9 +60,12 @@ class Override:
                 "reason": self.reason}
 
     def describe(self) -> str:
-        what = {"bess": f"{self.device} p_kw={self.p_kw:g}",
-                "plug": f"{self.device}/{self.plug} p_max_kw={self.p_kw:g}",
-                "mode": f"mode {self.mode}"}[self.kind]
+        if self.kind == "bess":
+            what = f"{self.device} p_kw={self.p_kw:g}"
+        elif self.kind == "plug":
+            what = f"{self.device}/{self.plug} p_max_kw={self.p_kw:g}"
+        else:
+            what = f"mode {self.mode}"
         return f"override #{self.id} {what} until {self.until.isoformat()}"
 
 
