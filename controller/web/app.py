@@ -223,7 +223,12 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
 
     async def plan_days(request: Request) -> Response:
         days = await asyncio.to_thread(hub.store.plan_days)
-        return JSONResponse({"v": API_VERSION, "days": [d.isoformat() for d in days]})
+        span = await asyncio.to_thread(hub.store.time_range)
+        return JSONResponse({
+            "v": API_VERSION, "days": [d.isoformat() for d in days],
+            "data_from": None if span is None else iso(dt.datetime.fromtimestamp(span[0], dt.UTC)),
+            "data_to": None if span is None else iso(dt.datetime.fromtimestamp(span[1], dt.UTC)),
+        })
 
     async def timeseries(request: Request) -> Response:
         series = history.parse_series(q(request, "series"))

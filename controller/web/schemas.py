@@ -75,7 +75,8 @@ PLAN = _obj({"v": {"const": 1}, "day": {"type": "string", "format": "date"}, "t0
              "p_bess_plan_kw": {"type": "object", "additionalProperties": {"type": "array"}},
              "p_evcs_plan_kw": {"type": "object", "additionalProperties": {"type": "array"}}})
 
-PLAN_DAYS = _obj({"v": {"const": 1}, "days": {"type": "array", "items": {"type": "string"}}})
+PLAN_DAYS = _obj({"v": {"const": 1}, "days": {"type": "array", "items": {"type": "string"}},
+                  "data_from": TIME, "data_to": TIME})
 
 TIMESERIES = _obj({
     "v": {"const": 1}, "from": TIME, "to": TIME, "step_s": {"type": "number", "minimum": 1},

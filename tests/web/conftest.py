@@ -19,6 +19,7 @@ import httpx
 import pytest
 import yaml
 
+from evdispatch.clock import CLOCK_ENV, SimClock
 from evdispatch.controller.store import Store
 from evdispatch.messages import (
     BessMeasurement,
@@ -35,9 +36,16 @@ TZ = ZoneInfo("Europe/Zurich")
 TOKEN = "op-token-0123456789abcdef"
 
 
-def start(args, env=None, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "evdispatch", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+def start(args, env=None, log: Path | None = None, **kw) -> subprocess.Popen:
+    """``python -m evdispatch ARGS``; its output in a pipe, or appended to ``log`` (a process
+    that logs much must not block on a full pipe)."""
+    out = subprocess.PIPE if log is None else open(log, "a")
+    proc = subprocess.Popen([sys.executable, "-m", "evdispatch", *args], env=env, stdout=out,
+                            stderr=subprocess.STDOUT, text=True, **kw)
+    proc.log = log
+    if log is not None:
+        out.close()  # the child holds its own copy
+    return proc
 
 
 def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> tuple[int, str]:
@@ -49,8 +57,11 @@ def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> tuple[int, str]:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10)
-    out = proc.stdout.read()
-    proc.stdout.close()
+    if proc.stdout is not None:
+        out = proc.stdout.read()
+        proc.stdout.close()
+    else:
+        out = Path(proc.log).read_text(errors="replace")
     return proc.returncode, out
 
 
@@ -82,8 +93,18 @@ def plan_of(day: dt.date, p_kw=5.0, site="t") -> PlanMessage:
 class Site:
     """A running daemon and simulator of the small test site, with its page."""
 
-    def __init__(self, root: Path, speed: float | None = None):
+    def __init__(self, root: Path, speed: float | None = None, attach: bool = False):
         self.root = root
+        self.attach = attach
+        self.env = dict(os.environ)
+        if speed is not None:  # one simulated clock for the simulators, drivers and daemon
+            start_t = dt.datetime.now(dt.UTC).replace(microsecond=0)
+            clock = SimClock(speed=speed, start=start_t, epoch=time.time())
+            self.env[CLOCK_ENV] = clock.spec()
+            self.clock = clock
+        else:
+            self.clock = None
+        self.drivers: dict[str, subprocess.Popen] = {}
         self.port = _free_port()
         d = site_dict(bess_port=_free_port(), pmu_port=_free_port(), bus_port=_free_port(),
                       period_s=1.0)
@@ -100,24 +121,49 @@ class Site:
         self.sim = self.daemon = None
 
     def today(self) -> dt.date:
-        return dt.datetime.now(TZ).date()
+        now = self.clock.now() if self.clock is not None else dt.datetime.now(dt.UTC)
+        return now.astimezone(TZ).date()
 
     def start_sim(self) -> None:
-        self.sim = start(["sim", "--config", str(self.cfg_path), "--no-data"])
+        self.sim = start(["sim", "--config", str(self.cfg_path), "--no-data"], env=self.env)
         line = self.sim.stdout.readline()
         assert "ready" in line, line
 
     def start_daemon(self) -> None:
-        with Store(self.db) as st:
+        with Store(self.db, retention_days=1e6) as st:
             st.put_plan(plan_of(self.today()))
             assert st.flush()
+        log = self.root / "daemon.log"
+        log.write_text("")
         self.daemon = start(["run", "--config", str(self.cfg_path), "--db", str(self.db),
-                             "--no-planner", "--no-mpc"])
+                             "--no-planner", "--no-mpc"] + (["--attach"] if self.attach else []),
+                            env=self.env, log=log)
         wait_for(lambda: httpx.get(self.url + "/healthz", timeout=2).status_code == 200,
                  60.0, "the daemon's first cycle")
+        if self.attach:
+            for dev in ("BESS1", "PMU-B01"):
+                if dev not in self.drivers or self.drivers[dev].poll() is not None:
+                    self.start_driver(dev)
+
+    def start_driver(self, dev: str) -> None:
+        """``evdispatch driver DEV`` as its own process (``attach`` sites)."""
+        self.drivers[dev] = start(["driver", dev, "--config", str(self.cfg_path)],
+                                  env=self.env, log=self.root / f"driver-{dev}.log")
+
+    def stop_driver(self, dev: str) -> None:
+        stop(self.drivers.pop(dev))
+
+    def restart_daemon(self) -> None:
+        """SIGTERM the daemon and start it again on the same port and store."""
+        rc, out = stop(self.daemon)
+        assert rc == 0, out[-2000:]
+        self.daemon = None
+        self.start_daemon()
 
     def close(self) -> tuple[int | None, str]:
         rc, out = (None, "")
+        for dev in list(self.drivers):
+            self.stop_driver(dev)
         if self.daemon is not None:
             rc, out = stop(self.daemon)
         if self.sim is not None:

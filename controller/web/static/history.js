@@ -5,6 +5,7 @@ const $ = (id) => document.getElementById(id);
 const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
 let tz = "UTC";
 let info = null;
+let span = {};
 
 function timeOf(iso) {
   if (!iso) return "-";
@@ -39,7 +40,9 @@ async function show(dayText) {
   const t0 = Date.parse(plan.t0) / 1000, t1 = t0 + plan.slots * plan.dt_s;
   const bess = info.bess.map((b) => `bess_soc:${b.id}`);
   const q = ["gcp_p_kw", "tracking_error_kw", ...bess].join(",");
-  const tr = await getJson(`/api/v1/timeseries?series=${q}&from=${encodeURIComponent(from)}` +
+  const hasData = span.data_from && Date.parse(span.data_from) / 1000 < t1 &&
+    Date.parse(span.data_to) / 1000 >= t0;
+  const tr = !hasData ? { ok: false } : await getJson(`/api/v1/timeseries?series=${q}&from=${encodeURIComponent(from)}` +
     `&to=${encodeURIComponent(to)}&step=60`);
   const series = tr.ok ? tr.body.series : [];
   const get = (n) => series.find((s) => s.name === n);
@@ -66,7 +69,7 @@ async function show(dayText) {
   refresh();
   $("csv-from").onchange = refresh;
   $("csv-to").onchange = refresh;
-  const sr = await getJson(`/api/v1/ev/sessions?from=${encodeURIComponent(from)}&to=${encodeURIComponent(to)}`);
+  const sr = !hasData ? { ok: false } : await getJson(`/api/v1/ev/sessions?from=${encodeURIComponent(from)}&to=${encodeURIComponent(to)}`);
   const rows = sr.ok ? sr.body.sessions : [];
   $("sessions").replaceChildren(...rows.map((r) => {
     const tr = document.createElement("tr");
@@ -89,6 +92,7 @@ async function main() {
   $("tz").textContent = `(local time, ${tz})`;
   const days = await getJson("/api/v1/plan/days");
   const list = days.ok ? days.body.days : [];
+  span = days.ok ? days.body : {};
   const sel = $("day");
   sel.replaceChildren(...list.map((d) => new Option(d, d)));
   const want = new URLSearchParams(location.search).get("day") || list[list.length - 1];

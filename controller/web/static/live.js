@@ -6,7 +6,7 @@ const $ = (id) => document.getElementById(id);
 const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
 const pct = (v) => (v === null || v === undefined ? "-" : (100 * v).toFixed(1) + " %");
 
-const live = {
+window.live = {
   state: null, tz: "UTC", gcp: [], lastGcpTs: null, plan: null, planDay: null,
   historyLoaded: false, historyAt: 0, lastCycle: undefined, events: [], es: null, lastMsg: 0,
   writable: false,
@@ -82,6 +82,7 @@ function render(s) {
   $("source").textContent = s.source === "store" ? "read-only (store)" : "";
   const g = s.gcp;
   $("gcp-p-kw").textContent = fmt(g.p_kw);
+  $("gcp-p-kw").dataset.ts = g.ts || "";
   if (g.ts && g.ts !== live.lastGcpTs && g.p_kw !== null) {
     live.lastGcpTs = g.ts;
     live.gcp.push([Date.parse(g.ts) / 1000, g.p_kw]);
@@ -109,6 +110,7 @@ function render(s) {
     fmt(p.p_kw), fmt(p.limit_kw), `${pct(p.soc)} / ${pct(p.soc_target)}`,
     p.departure ? timeOf(p.departure, false) : "-"], p.stale ? "stale" : "")));
   fill("devices", s.devices.map((d) => {
+    const bad = d.stale || d.valid === false;
     const tr = row([d.id, d.driver,
       d.alive === null || d.alive === undefined ? "?" : d.alive ? "yes" : "no",
       d.age_s === null ? "no data" : fmt(d.age_s, 1) + " s",
@@ -116,9 +118,10 @@ function render(s) {
       badge(d.health || "-", d.health === "ok" ? "ok" : d.health ? "warn" : ""),
       d.restarts === null ? "-" : String(d.restarts),
       d.fail_safe ? badge("fail-safe", "bad") : "no",
-      d.stale ? badge("stale", "bad") : d.health_detail || ""], d.stale ? "stale" : "");
+      d.stale ? badge("stale", "bad") : d.valid === false ? badge("invalid", "bad")
+        : d.health_detail || ""], bad ? "stale" : "");
     tr.dataset.device = d.id;
-    tr.dataset.stale = d.stale ? "1" : "0";
+    tr.dataset.stale = bad ? "1" : "0";
     return tr;
   }));
   renderOverrides(s.overrides);
