@@ -174,7 +174,12 @@ function drawGcp() {
     xMin = t0; xMax = t0 + p.slots * p.dt_s;
   }
   series.push({ name: "GCP (1 s)", cls: "gcp", points: live.gcp });
-  if (!live.plan && live.gcp.length) { xMin = live.gcp[0][0]; xMax = live.gcp[live.gcp.length - 1][0]; }
+  const win = Number($("gcp-window").value);
+  const now = s ? Date.parse(s.ts) / 1000 : Date.now() / 1000;
+  if (win < 86400 || !live.plan) {  // the last part of the window behind now, a sixth ahead
+    xMin = now - (5 * win) / 6;
+    xMax = now + win / 6;
+  }
   svgplot.plot($("chart-gcp"), { series, tz: live.tz, yLabel: "kW", xMin, xMax });
   $("chart-gcp").dataset.planPoints = live.plan ? String(live.plan.slots) : "0";
 }
@@ -284,4 +289,5 @@ async function setup() {
 }
 
 window.addEventListener("resize", () => live.state && drawGcp());
+document.getElementById("gcp-window").addEventListener("change", () => live.state && drawGcp());
 setup();

@@ -42,6 +42,7 @@ function plot(svg, opts) {
   for (const s of series) {
     for (const [t, v] of s.points) {
       if (v === null || !isFinite(v)) continue;
+      if (opts.xMin !== undefined && (t < opts.xMin - 600 || t > opts.xMax)) continue;
       if (xMin === undefined || opts.xMin === undefined) xMin = Math.min(xMin ?? t, t);
       if (xMax === undefined || opts.xMax === undefined) xMax = Math.max(xMax ?? t, t);
       yMin = Math.min(yMin, v);
@@ -82,6 +83,11 @@ function plot(svg, opts) {
   if (yMin < 0 && yMax > 0) {
     el("line", { x1: m.l, x2: W - m.r, y1: Y(0), y2: Y(0), class: "zero" }, svg);
   }
+  // Lines are clipped to the plot area (a window shows part of a day's plan).
+  const clipId = "clip-" + (svg.id || "plot");
+  const defs = el("defs", {}, svg);
+  const clip = el("clipPath", { id: clipId }, defs);
+  el("rect", { x: m.l, y: m.t, width: W - m.l - m.r, height: H - m.t - m.b }, clip);
   for (const s of series) {
     let d = "";
     let prev = null;
@@ -95,6 +101,7 @@ function plot(svg, opts) {
       if (s.step && i === s.points.length - 1 && end !== undefined) d += `H${X(end).toFixed(1)}`;
     });
     el("path", { d, class: `line ${s.cls || ""}`, "data-name": s.name,
+      "clip-path": `url(#${clipId})`,
       "data-points": String(s.points.length) }, svg);
   }
   const legend = el("g", { class: "legend" }, svg);
