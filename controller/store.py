@@ -19,12 +19,18 @@ Tables (times as ISO 8601 UTC text and as epoch seconds for ranges)::
     solver_stats(t REAL, ts TEXT, component TEXT, status TEXT, solve_s REAL, fallback INT,
                  message TEXT)
     events(t REAL, ts TEXT, kind TEXT, component TEXT, reason TEXT)
+    samples(t REAL, device TEXT, quantity TEXT, value REAL)
+
+``samples`` holds the numbers of each logged measurement that the web pages chart (one row
+per quantity: ``pmu_p_kw``, ``bess_soc``, ``plug_p_kw:P1``, ...), indexed by device, quantity
+and time, so that a day of 1-s values is read without parsing a day of JSON messages.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import logging
+import math
 import queue
 import sqlite3
 import threading
@@ -53,10 +59,13 @@ CREATE INDEX IF NOT EXISTS solver_stats_t ON solver_stats(t);
 CREATE TABLE IF NOT EXISTS events(t REAL NOT NULL, ts TEXT NOT NULL, kind TEXT NOT NULL,
                                   component TEXT NOT NULL, reason TEXT NOT NULL);
 CREATE INDEX IF NOT EXISTS events_t ON events(t);
+CREATE TABLE IF NOT EXISTS samples(t REAL NOT NULL, device TEXT NOT NULL,
+                                   quantity TEXT NOT NULL, value REAL NOT NULL);
+CREATE INDEX IF NOT EXISTS samples_dqt ON samples(device, quantity, t);
 """
 
 #: Tables with a time column ``t`` that retention prunes.
-_TIMED = ("measurements", "setpoints", "solver_stats", "events")
+_TIMED = ("measurements", "setpoints", "solver_stats", "events", "samples")
 
 _STOP = object()
 
@@ -78,6 +87,32 @@ SERIES_SQL = {
     "plug_p_kw": ("(SELECT SUM(json_extract(value, '$.p_kw')) FROM "
                   "json_each(message, '$.plugs') WHERE json_extract(value, '$.plug') = ?)"),
 }
+
+
+def samples_of(msg: Any) -> list[tuple[str, float]]:
+    """The charted numbers of one measurement: ``[(quantity, value)]`` (None left out).
+
+    ``pmu_p_kw`` is the active power through a PMU's first voltage and current phasors,
+    ``3 |V| |I| cos(angle V - angle I)`` [kW] (the GCP power at the slack bus, import > 0, as
+    :func:`~evdispatch.controller.realtime.loop.gcp_power_kw` computes it).
+    """
+    out: list[tuple[str, float]] = []
+    if not getattr(msg, "valid", False):
+        return out
+    kind = getattr(msg, "kind", "")
+    if kind == "pmu.meas":
+        if len(msg.phasors) >= 2:
+            v, i = msg.phasors[0], msg.phasors[1]
+            out.append(("pmu_p_kw", 3.0 * v.mag * i.mag * math.cos(v.angle_rad - i.angle_rad)
+                        / 1e3))
+        out += [("pmu_f_hz", msg.f_hz), ("pmu_v_pu", msg.v_pu)]
+    elif kind == "bess.meas":
+        out += [("bess_p_kw", msg.p_kw), ("bess_q_kvar", msg.q_kvar), ("bess_soc", msg.soc)]
+    elif kind == "evcs.meas":
+        plugs = [(p.plug, p.p_kw) for p in msg.plugs if p.p_kw is not None]
+        out.append(("evcs_p_kw", sum(p for _, p in plugs)))
+        out += [(f"plug_p_kw:{plug}", p) for plug, p in plugs]
+    return [(q, float(v)) for q, v in out if v is not None and math.isfinite(float(v))]
 
 
 def _iso(t: float) -> str:
@@ -145,6 +180,9 @@ class Store:
         self._last_meas[msg.device] = t
         self._q.put(("INSERT INTO measurements VALUES (?, ?, ?, ?)",
                      (t, msg.ts.isoformat(), msg.device, encode(msg).decode())))
+        for quantity, value in samples_of(msg):
+            self._q.put(("INSERT INTO samples VALUES (?, ?, ?, ?)",
+                         (t, msg.device, quantity, value)))
 
     def put_setpoint(self, sp: Any) -> None:
         self._q.put(("INSERT INTO setpoints VALUES (?, ?, ?, ?)",
@@ -225,9 +263,13 @@ class Store:
         row = self._query("SELECT MIN(t), MAX(t) FROM measurements")[0]
         return None if row[0] is None else (float(row[0]), float(row[1]))
 
-    def latest_measurements(self) -> dict[str, tuple[float, str]]:
-        """The newest logged measurement of every device: ``{device: (t, message JSON)}``."""
-        rows = self._query("SELECT device, MAX(t), message FROM measurements GROUP BY device")
+    def latest_measurements(self, window_s: float = 3600.0) -> dict[str, tuple[float, str]]:
+        """The newest logged measurement of every device that logged in the last
+        ``window_s`` of the store: ``{device: (t, message JSON)}`` (an index range, not a
+        scan of the whole table)."""
+        rows = self._query("SELECT device, MAX(t), message FROM measurements WHERE t >= "
+                           "(SELECT MAX(t) FROM measurements) - ? GROUP BY device",
+                           (float(window_s),))
         return {r[0]: (float(r[1]), r[2]) for r in rows}
 
     def last_solver_stats(self) -> tuple[float, str] | None:
@@ -257,11 +299,18 @@ class Store:
         -------
         list of (t_epoch_s, value)
         """
-        expr = SERIES_SQL[quantity]
-        dev, extra = device, ()
+        dev, extra, key = device, (), {"gcp_p_kw": "pmu_p_kw"}.get(quantity, quantity)
         if quantity == "plug_p_kw":
             dev, plug = device.split("/", 1)
-            extra = (plug,)
+            extra, key = (plug,), f"plug_p_kw:{plug}"
+        rows = self._query("SELECT CAST(t / ? AS INTEGER) * ? AS bin, AVG(value) FROM samples "
+                           "WHERE device = ? AND quantity = ? AND t >= ? AND t < ? "
+                           "GROUP BY bin ORDER BY bin",
+                           (float(step_s), float(step_s), dev, key, float(t0), float(t1)))
+        if rows:
+            return [(float(b), float(v)) for b, v in rows]
+        # A store written before the samples table: the same means from the JSON messages.
+        expr = SERIES_SQL[quantity]
         sql = (f"SELECT bin, AVG(v) FROM (SELECT CAST(t / ? AS INTEGER) * ? AS bin, {expr} AS v "
                "FROM measurements WHERE device = ? AND t >= ? AND t < ?) WHERE v IS NOT NULL "
                "GROUP BY bin ORDER BY bin")

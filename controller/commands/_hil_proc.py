@@ -184,6 +184,8 @@ def write_site(cfg, path: Path) -> Path:
     """``cfg`` as a self-contained YAML file at ``path`` (device files as absolute paths,
     ``models`` beside it linked to the site's), for the child processes."""
     raw = cfg.model_dump(mode="json", by_alias=True, exclude_none=True)
+    if getattr(cfg, "web", None) is None:
+        raw["web"] = None  # off (an absent section means the default page)
     for dev in raw["devices"]:
         for key in ("registers", "dbc"):
             if key in dev:

@@ -229,8 +229,10 @@ def loopback_config(cfg, step_s: float = 5.0):
                                          "multicast": False})
     rt = cfg.realtime.model_copy(update={"drivers": "attach", "stale_after_s": max(
         cfg.realtime.stale_after_s, 2.0 * step_s + 1.0)})
+    # No page either: the cases run at once, and the page on web.listen is the operator's
+    # (`evdispatch web --db` shows a finished run's store).
     new = cfg.model_copy(update={"devices": devs, "bus": cfg.bus.model_copy(
-        update={"zenoh": z}), "realtime": rt,
+        update={"zenoh": z}), "realtime": rt, "web": None,
         "resources": cfg.resources.model_copy(update={"evcs": stations})})
     new._path = cfg.path
     return new

@@ -125,8 +125,12 @@ function render(s) {
     return tr;
   }));
   renderOverrides(s.overrides);
-  if (s.plan && s.plan.day !== live.planDay) loadPlan(s.plan.day);
-  if (!live.historyLoaded && g.ts && Date.now() - live.historyAt > 10000) loadHistory();
+  if (s.plan && s.plan.day !== live.planDay) {
+    // The day's GCP history from the plan's start, once the plan is known.
+    loadPlan(s.plan.day).then(() => { if (g.ts) loadHistory(); });
+  } else if (!live.historyLoaded && g.ts && Date.now() - live.historyAt > 10000) {
+    loadHistory();
+  }
   const cyc = s.cycle ? s.cycle.ts : null;
   if (cyc !== live.lastCycle) { live.lastCycle = cyc; loadEvents(); }
   drawGcp();
@@ -201,7 +205,11 @@ async function loadHistory() {
   live.historyAt = Date.now();
   const s = live.state;
   const from = live.plan ? live.plan.t0 : new Date(Date.parse(s.ts) - 3600e3).toISOString();
-  const r = await getJson(`/api/v1/timeseries?series=gcp_p_kw&step=10&from=${encodeURIComponent(from)}`);
+  // About 3000 points whatever the span (the server refuses more than 5000).
+  const spanS = Math.max(60, (Date.parse(s.ts) - Date.parse(from)) / 1000);
+  const step = Math.max(5, Math.ceil(spanS / 3000));
+  const r = await getJson(`/api/v1/timeseries?series=gcp_p_kw&step=${step}` +
+    `&from=${encodeURIComponent(from)}`);
   if (!r.ok) return;
   live.historyLoaded = true;
   const ser = r.body.series[0];
