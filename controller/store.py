@@ -23,7 +23,8 @@ Tables (times as ISO 8601 UTC text and as epoch seconds for ranges)::
 
 ``samples`` holds the numbers of each logged measurement that the web pages chart (one row
 per quantity: ``pmu_p_kw``, ``bess_soc``, ``plug_p_kw:P1``, ...), indexed by device, quantity
-and time, so that a day of 1-s values is read without parsing a day of JSON messages.
+and time (a covering index: the means of a day read the index only), so that a day of 1-s
+values is read without parsing a day of JSON messages.
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ CREATE TABLE IF NOT EXISTS events(t REAL NOT NULL, ts TEXT NOT NULL, kind TEXT N
 CREATE INDEX IF NOT EXISTS events_t ON events(t);
 CREATE TABLE IF NOT EXISTS samples(t REAL NOT NULL, device TEXT NOT NULL,
                                    quantity TEXT NOT NULL, value REAL NOT NULL);
-CREATE INDEX IF NOT EXISTS samples_dqt ON samples(device, quantity, t);
+CREATE INDEX IF NOT EXISTS samples_dqtv ON samples(device, quantity, t, value);
 """
 
 #: Tables with a time column ``t`` that retention prunes.

@@ -10,12 +10,16 @@ traceback leaves the host's log).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
+import contextlib
 import datetime as dt
+import functools
 import hmac
 import logging
 import os
 import secrets
 import stat
+import threading
 from importlib import resources
 from pathlib import Path
 
@@ -42,6 +46,17 @@ log = logging.getLogger(__name__)
 COOKIE = "evd_session"
 #: Longest a browser session cookie lives [s].
 COOKIE_MAX_AGE_S = 12 * 3600
+
+
+#: Niceness added to the threads that run history queries: the cycle's thread comes first.
+QUERY_NICE = 10
+
+
+def _nice_thread() -> None:
+    """Lower this thread's priority (Linux: a thread is a task with its own niceness)."""
+    with contextlib.suppress(AttributeError, OSError):
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + QUERY_NICE)
 
 
 def static_dir() -> Path:
@@ -160,6 +175,14 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
 
         metrics = Metrics()
     hub.metrics = metrics
+    # History queries run in one low-priority thread: a client asking for days of data
+    # waits for them, the cycle does not (SQLite releases the GIL while it works).
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="web-query",
+                                                 initializer=_nice_thread)
+
+    async def in_pool(fn, *args):
+        return await asyncio.get_running_loop().run_in_executor(
+            pool, functools.partial(fn, *args))
 
     def q(request: Request, name: str) -> str | None:
         return request.query_params.get(name)
@@ -213,17 +236,17 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
     async def plan(request: Request) -> Response:
         day = parse_day("day", q(request, "day"))
         if day is None:
-            p = await asyncio.to_thread(history.plan_at, hub.now())
+            p = await in_pool(history.plan_at, hub.now())
             day = hub.now().astimezone(history.tz).date()
         else:
-            p = await asyncio.to_thread(hub.store.plan, day)
+            p = await in_pool(hub.store.plan, day)
         if p is None:
             return error(404, f"no plan for {day}", "day")
         return JSONResponse({"v": API_VERSION, **plan_doc(p)})
 
     async def plan_days(request: Request) -> Response:
-        days = await asyncio.to_thread(hub.store.plan_days)
-        span = await asyncio.to_thread(hub.store.time_range)
+        days = await in_pool(hub.store.plan_days)
+        span = await in_pool(hub.store.time_range)
         return JSONResponse({
             "v": API_VERSION, "days": [d.isoformat() for d in days],
             "data_from": None if span is None else iso(dt.datetime.fromtimestamp(span[0], dt.UTC)),
@@ -231,12 +254,17 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
         })
 
     async def timeseries(request: Request) -> Response:
-        series = history.parse_series(q(request, "series"))
-        t0, t1 = history.range_of(parse_time("from", q(request, "from")),
-                                  parse_time("to", q(request, "to")))
+        text = q(request, "series")
+        t0 = parse_time("from", q(request, "from"))
+        t1 = parse_time("to", q(request, "to"))
         step = parse_float("step", q(request, "step"), 1.0, 86400.0)
         fmt = _format(q(request, "format"))
-        doc = await asyncio.to_thread(history.timeseries, series, t0, t1, step)
+
+        def query():  # in the pool: every read of the store, its range too
+            series = history.parse_series(text)
+            return history.timeseries(series, *history.range_of(t0, t1), step)
+
+        doc = await in_pool(query)
         if fmt == "csv":
             return _csv(timeseries_csv(doc), "timeseries")
         return JSONResponse({"v": API_VERSION, **doc})
@@ -246,10 +274,10 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
         t1 = parse_time("to", q(request, "to"))
         fmt = _format(q(request, "format"))
         if t0 is None or t1 is None:
-            t0, t1 = history.range_of(t0, t1)
+            t0, t1 = await in_pool(history.range_of, t0, t1)
         elif t1 <= t0:
             raise InputError("to", "must be after from")
-        rows = await asyncio.to_thread(history.sessions, t0, t1)
+        rows = await in_pool(history.sessions, t0, t1)
         if fmt == "csv":
             return _csv(sessions_csv(rows), "ev-sessions")
         return JSONResponse({"v": API_VERSION, "from": iso(t0), "to": iso(t1),
@@ -262,7 +290,7 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
         for name, v in (("kind", kind), ("component", component)):
             if v is not None and len(v) > 64:
                 raise InputError(name, "at most 64 characters")
-        rows = await asyncio.to_thread(history.events, since, kind or None, component or None,
+        rows = await in_pool(history.events, since, kind or None, component or None,
                                        int(limit or 500))
         return JSONResponse({"v": API_VERSION, "events": rows})
 
@@ -359,8 +387,10 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
                   type(exc).__name__, exc)
         return error(500, "internal error (see the daemon's log)")
 
-    return Starlette(routes=routes, exception_handlers={
+    app = Starlette(routes=routes, exception_handlers={
         InputError: on_input_error, HTTPException: on_http, Exception: on_any})
+    app.state.query_pool = pool
+    return app
 
 
 def _format(text: str | None) -> str:

@@ -210,7 +210,8 @@ class LiveHub:
     def after_cycle(self, res) -> None:
         """Called by the daemon after every cycle: overrides, the cycle's document, clients."""
         try:
-            sent = self.overrides.apply(self.daemon.cycle, res.snapshot, res.inputs)
+            sent = self.overrides.apply(self.daemon.cycle, res.snapshot, res.inputs,
+                                        res.setpoints)
             if sent is not None:
                 self._record_sent(sent)
             d = self.daemon

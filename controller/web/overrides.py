@@ -148,6 +148,9 @@ class OverrideBook:
         self.record_event = record_event
         self._ids = itertools.count(1)
         self.active: dict[int, Override] = {}
+        #: The MPC's last plug limits per station (the base a plug cap lowers; never the
+        #: overrides' own output, so a cap that ends or rises lets the MPC's limit back).
+        self.mpc_limits: dict[str, dict[str, float]] = {}
 
     def add(self, fields: dict, by: str) -> Override:
         now = self.now()
@@ -204,11 +207,11 @@ class OverrideBook:
                 bess[o.device] = (float(o.p_kw), 0.0)
         caps: dict[str, dict[str, float]] = {}
         for o in self.active.values():
-            if o.kind == "plug":
-                caps.setdefault(o.device, {})[o.plug] = float(o.p_kw)
+            if o.kind == "plug":  # the lowest of the caps on one plug
+                cap = caps.setdefault(o.device, {})
+                cap[o.plug] = min(float(o.p_kw), cap.get(o.plug, math.inf))
         for station, cap in caps.items():
-            last = cycle.envelope.last.get(station)
-            base = dict(getattr(last, "limits_kw", {}) or {})
+            base = self.mpc_limits.get(station, {})
             res = self.cfg.resource(station)
             limits = {}
             for p in res.plugs:
@@ -217,8 +220,15 @@ class OverrideBook:
             evcs[station] = limits
         return bess, evcs, False
 
-    def apply(self, cycle, snapshot=None, inputs=None):
-        """Send the active overrides through the envelope; the :class:`Sent` or None."""
+    def apply(self, cycle, snapshot=None, inputs=None, mpc_setpoints=()):
+        """Send the active overrides through the envelope; the :class:`Sent` or None.
+
+        ``mpc_setpoints`` are the set-points the cycle has just sent (their plug limits are
+        the base of the plug caps).
+        """
+        for sp in mpc_setpoints:
+            if hasattr(sp, "limits_kw"):
+                self.mpc_limits[sp.device] = dict(sp.limits_kw)
         self.expire()
         if not self.active:
             return None

@@ -97,6 +97,9 @@ class WebServer:
             await asyncio.gather(self.task, return_exceptions=True)
         if self.sock is not None:
             self.sock.close()
+        pool = getattr(getattr(self.config.app, "state", None), "query_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
 
 
 class DaemonWeb:
