@@ -25,6 +25,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -130,7 +131,10 @@ async def main():
             print(counts, flush=True)
             for t in tasks:
                 t.cancel()
-asyncio.run(main())
+try:
+    asyncio.run(main())
+except KeyboardInterrupt:
+    pass
 """
 
 
@@ -177,9 +181,14 @@ async def run_daemon(cfg, db: Path, cycles: int, web_port: int | None, clients: 
     await task
     counts = None
     if proc is not None:
-        proc.terminate()
-        out, _ = proc.communicate(10)
-        counts = out.strip()
+        proc.send_signal(signal.SIGINT)  # the clients print what they received
+        try:
+            out, _ = proc.communicate(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate(10)
+        counts = (out or "").strip().splitlines()[-1:] or [""]
+        counts = counts[0].replace("'", "").replace("{", "").replace("}", "")
     return times, delays, counts
 
 

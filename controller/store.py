@@ -20,11 +20,14 @@ Tables (times as ISO 8601 UTC text and as epoch seconds for ranges)::
                  message TEXT)
     events(t REAL, ts TEXT, kind TEXT, component TEXT, reason TEXT)
     samples(t REAL, device TEXT, quantity TEXT, value REAL)
+    samples_1m(t REAL, device TEXT, quantity TEXT, sum REAL, n INT)  -- per whole minute
 
 ``samples`` holds the numbers of each logged measurement that the web pages chart (one row
 per quantity: ``pmu_p_kw``, ``bess_soc``, ``plug_p_kw:P1``, ...), indexed by device, quantity
 and time (a covering index: the means of a day read the index only), so that a day of 1-s
-values is read without parsing a day of JSON messages.
+values is read without parsing a day of JSON messages; ``samples_1m`` keeps their sum and
+count per minute, so a day's means in steps of whole minutes read 1440 rows (the partial
+minutes at the ends of a range from ``samples``, so the means stay exact).
 """
 
 from __future__ import annotations
@@ -63,10 +66,14 @@ CREATE INDEX IF NOT EXISTS events_t ON events(t);
 CREATE TABLE IF NOT EXISTS samples(t REAL NOT NULL, device TEXT NOT NULL,
                                    quantity TEXT NOT NULL, value REAL NOT NULL);
 CREATE INDEX IF NOT EXISTS samples_dqtv ON samples(device, quantity, t, value);
+CREATE TABLE IF NOT EXISTS samples_1m(t REAL NOT NULL, device TEXT NOT NULL,
+                                      quantity TEXT NOT NULL, sum REAL NOT NULL,
+                                      n INTEGER NOT NULL, PRIMARY KEY (device, quantity, t))
+                                      WITHOUT ROWID;
 """
 
 #: Tables with a time column ``t`` that retention prunes.
-_TIMED = ("measurements", "setpoints", "solver_stats", "events", "samples")
+_TIMED = ("measurements", "setpoints", "solver_stats", "events", "samples", "samples_1m")
 
 _STOP = object()
 
@@ -181,9 +188,13 @@ class Store:
         self._last_meas[msg.device] = t
         self._q.put(("INSERT INTO measurements VALUES (?, ?, ?, ?)",
                      (t, msg.ts.isoformat(), msg.device, encode(msg).decode())))
+        t_min = math.floor(t / 60.0) * 60.0
         for quantity, value in samples_of(msg):
             self._q.put(("INSERT INTO samples VALUES (?, ?, ?, ?)",
                          (t, msg.device, quantity, value)))
+            self._q.put(("INSERT INTO samples_1m VALUES (?, ?, ?, ?, 1) ON CONFLICT"
+                         "(device, quantity, t) DO UPDATE SET sum = sum + excluded.sum, "
+                         "n = n + 1", (t_min, msg.device, quantity, value)))
 
     def put_setpoint(self, sp: Any) -> None:
         self._q.put(("INSERT INTO setpoints VALUES (?, ?, ?, ?)",
@@ -304,6 +315,10 @@ class Store:
         if quantity == "plug_p_kw":
             dev, plug = device.split("/", 1)
             extra, key = (plug,), f"plug_p_kw:{plug}"
+        if step_s >= 60.0 and step_s % 60.0 == 0.0:
+            rows = self._minute_means(dev, key, float(t0), float(t1), float(step_s))
+            if rows:
+                return rows
         rows = self._query("SELECT CAST(t / ? AS INTEGER) * ? AS bin, AVG(value) FROM samples "
                            "WHERE device = ? AND quantity = ? AND t >= ? AND t < ? "
                            "GROUP BY bin ORDER BY bin",
@@ -318,6 +333,32 @@ class Store:
         rows = self._query(sql, (float(step_s), float(step_s)) + extra
                            + (dev, float(t0), float(t1)))
         return [(float(b), float(v)) for b, v in rows]
+
+    def _minute_means(self, dev: str, key: str, t0: float, t1: float,
+                      step_s: float) -> list[tuple[float, float]]:
+        """Bin means from the per-minute sums, the partial minutes at the ends from
+        ``samples`` (exactly the means of the samples in ``[t0, t1)``)."""
+        a = math.ceil(t0 / 60.0) * 60.0
+        b = max(a, math.floor(t1 / 60.0) * 60.0)
+        con = _connect(self.path)
+        try:
+            mid = con.execute("SELECT CAST(t / ? AS INTEGER) * ? AS bin, SUM(sum), SUM(n) "
+                              "FROM samples_1m WHERE device = ? AND quantity = ? AND t >= ? "
+                              "AND t < ? GROUP BY bin", (step_s, step_s, dev, key, a, b))
+            acc = {float(k): [s, n] for k, s, n in mid}
+            if not acc:
+                return []
+            ends = con.execute("SELECT CAST(t / ? AS INTEGER) * ? AS bin, SUM(value), COUNT(*) "
+                               "FROM samples WHERE device = ? AND quantity = ? AND ((t >= ? "
+                               "AND t < ?) OR (t >= ? AND t < ?)) GROUP BY bin",
+                               (step_s, step_s, dev, key, t0, min(a, t1), max(b, t0), t1))
+            for k, s, n in ends:
+                cell = acc.setdefault(float(k), [0.0, 0])
+                cell[0] += s
+                cell[1] += n
+        finally:
+            con.close()
+        return [(k, s / n) for k, (s, n) in sorted(acc.items()) if n]
 
     def setpoint_series(self, device: str, t0: float, t1: float) -> list[tuple[float, float]]:
         """Active power of every BESS set-point sent to ``device`` in ``[t0, t1)`` [kW]."""

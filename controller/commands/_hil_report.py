@@ -1,4 +1,5 @@
-"""``report.md`` and the PNG plots of an ``evdispatch hil`` run (local clock time, zone named)."""
+"""``report.md``, ``report.html`` and the PNG plots of an ``evdispatch hil`` run (local clock
+time, zone named)."""
 
 from __future__ import annotations
 
@@ -150,3 +151,58 @@ def write(out, cfg, plan, traces, report, meta) -> None:
               "at every step. Plots: gcp_vs_plan.png, tracking_error.png, bess_soc.png, "
               "ev_soc_departure.png, solve_ms.png."]
     (out / "report.md").write_text("\n".join(lines) + "\n")
+    write_html(out, meta, report, lines)
+
+
+PLOTS = (("gcp_vs_plan", "GCP power against the plan"),
+         ("tracking_error", "Tracking error per slot"), ("bess_soc", "BESS state of charge"),
+         ("ev_soc_departure", "EV SoC at departure against target"),
+         ("solve_ms", "Controller solve time"))
+
+
+def write_html(out, meta, report, md_lines) -> None:
+    """``report.html``: one self-contained page (the plots inline as data URIs, the table of
+    ``report.md``, the whole ``report.json``), readable from disk with no server."""
+    import base64
+    import html
+    import json
+
+    def cells(line: str) -> list[str]:
+        return [c.strip() for c in line.strip().strip("|").split("|")]
+
+    table = [ln for ln in md_lines if ln.startswith("|")]
+    head, body = cells(table[0]), [cells(ln) for ln in table[2:]]
+    rows = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
+                   for r in body)
+    text = [html.escape(ln) for ln in md_lines if ln and not ln.startswith(("|", "#"))]
+    figs = []
+    for name, title in PLOTS:
+        png = out / f"{name}.png"
+        if png.exists():
+            data = base64.b64encode(png.read_bytes()).decode()
+            figs.append(f'<figure><img alt="{html.escape(title)}" '
+                        f'src="data:image/png;base64,{data}"><figcaption>'
+                        f"{html.escape(title)}</figcaption></figure>")
+    title = html.escape(f"HIL run: {meta['site']}, {meta['day']}")
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{title}</title>
+<style>
+body {{ font: 14px/1.45 system-ui, sans-serif; margin: 24px; color: #1d2330; }}
+table {{ border-collapse: collapse; font-variant-numeric: tabular-nums; }}
+th, td {{ border: 1px solid #d9dde3; padding: 3px 7px; text-align: right; }}
+th:first-child, td:first-child {{ text-align: left; }}
+th {{ background: #f3f4f6; font-weight: 600; }}
+figure {{ margin: 18px 0; }} img {{ max-width: 100%; }}
+figcaption {{ color: #6b7280; }} pre {{ background: #f6f7f9; padding: 8px; overflow: auto; }}
+</style></head><body>
+<h1>{title}</h1>
+<p>{text[0] if text else ""}</p>
+<table><thead><tr>{"".join(f"<th>{html.escape(h)}</th>" for h in head)}</tr></thead>
+<tbody>{rows}</tbody></table>
+{"".join(f"<p>{t}</p>" for t in text[1:])}
+{"".join(figs)}
+<details><summary>report.json</summary><pre>{html.escape(json.dumps(report, indent=1))}</pre>
+</details>
+</body></html>
+"""
+    (out / "report.html").write_text(page, encoding="utf-8")

@@ -52,11 +52,11 @@ COOKIE_MAX_AGE_S = 12 * 3600
 QUERY_NICE = 10
 
 
-def _nice_thread() -> None:
+def _nice_thread(nice: int) -> None:
     """Lower this thread's priority (Linux: a thread is a task with its own niceness)."""
     with contextlib.suppress(AttributeError, OSError):
         tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + QUERY_NICE)
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
 
 
 def static_dir() -> Path:
@@ -154,7 +154,7 @@ def error(status: int, message: str, field: str | None = None) -> JSONResponse:
 
 
 def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = None,
-               metrics=None) -> Starlette:
+               metrics=None, query_nice: int = 0) -> Starlette:
     """The web application of one hub.
 
     Parameters
@@ -166,6 +166,8 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
         ``name -> token`` of the write routes; none: no write routes.
     metrics : Metrics, optional
         The ``/metrics`` collector (one is made when prometheus_client is there).
+    query_nice : int
+        Niceness added to the history-query thread (the daemon: :data:`QUERY_NICE`).
     """
     history = History(hub.store, hub.cfg)
     writes = (not read_only) and bool(tokens) and hub.overrides is not None
@@ -178,7 +180,8 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
     # History queries run in one low-priority thread: a client asking for days of data
     # waits for them, the cycle does not (SQLite releases the GIL while it works).
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="web-query",
-                                                 initializer=_nice_thread)
+                                                 initializer=_nice_thread,
+                                                 initargs=(query_nice,))
 
     async def in_pool(fn, *args):
         return await asyncio.get_running_loop().run_in_executor(

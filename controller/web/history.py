@@ -179,8 +179,10 @@ class History:
     def timeseries(self, series: list, t0: dt.datetime, t1: dt.datetime,
                    step_s: float | None) -> dict:
         span_s = (t1 - t0).total_seconds()
-        if step_s is None:
+        if step_s is None:  # whole minutes from a minute on (the store's minute sums)
             step_s = max(1.0, math.ceil(span_s / DEFAULT_POINTS))
+            if step_s > 30.0:
+                step_s = 60.0 * math.ceil(step_s / 60.0)
         elif span_s / step_s > MAX_POINTS:
             raise InputError("step", f"at least {math.ceil(span_s / MAX_POINTS)} s for this "
                              f"range (at most {MAX_POINTS} points)")

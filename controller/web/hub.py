@@ -92,6 +92,7 @@ class LiveHub:
         self._subs: list = []
         self._ticker: asyncio.Task | None = None
         self.metrics = None
+        self.closed = False
 
     @property
     def cfg(self):
@@ -119,6 +120,7 @@ class LiveHub:
         self._ticker = asyncio.create_task(self._tick(), name="web-ticker")
 
     async def stop(self) -> None:
+        self.closed = True  # a tab that reconnects now gets an ended stream at once
         if self._ticker is not None:
             self._ticker.cancel()
             await asyncio.gather(self._ticker, return_exceptions=True)
@@ -175,6 +177,9 @@ class LiveHub:
 
     def subscribe(self) -> Client:
         c = Client(self.client_queue)
+        if self.closed:
+            c.close()
+            return c
         self.clients.add(c)
         self.counters["clients"] += 1
         c.offer(self._encode_state())  # the fresh snapshot of a (re)connect

@@ -128,7 +128,7 @@ async def start_web(daemon, listen: str | None = None) -> DaemonWeb | None:
     if web is None:
         return None
     try:
-        from evdispatch.controller.web.app import create_app, read_tokens, token_path
+        from evdispatch.controller.web.app import QUERY_NICE, create_app, read_tokens, token_path
         from evdispatch.controller.web.hub import LiveHub
     except ImportError as exc:
         log.warning("web: no page (%s); install evdispatch[web]", exc)
@@ -141,7 +141,7 @@ async def start_web(daemon, listen: str | None = None) -> DaemonWeb | None:
         except (OSError, ValueError) as exc:
             log.error("web: no write routes: %s", exc)
     hub = LiveHub(daemon, client_queue=web.client_queue)
-    app = create_app(hub, read_only=web.read_only, tokens=tokens)
+    app = create_app(hub, read_only=web.read_only, tokens=tokens, query_nice=QUERY_NICE)
     host, port = parse_listen(listen or web.listen)
     server = WebServer(app, host, port)
     try:

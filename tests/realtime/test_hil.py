@@ -90,6 +90,9 @@ def test_report_keys_and_types(hil):
     for png in ("gcp_vs_plan", "tracking_error", "bess_soc", "ev_soc_departure", "solve_ms"):
         assert (out / f"{png}.png").stat().st_size > 10_000
     assert "| bess_evcs |" in (out / "report.md").read_text()
+    page = (out / "report.html").read_text()  # one file: the plots inline, nothing fetched
+    assert page.count('src="data:image/png;base64,') == 5 and "http" not in page
+    assert "<td>bess_evcs</td>" in page and '"mae_kw"' in page
 
 
 def test_uncontrolled_misses_by_the_wave(hil):

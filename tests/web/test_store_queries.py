@@ -28,9 +28,19 @@ def test_samples_and_the_json_fallback_agree(db, tmp_path, quantity, device):
     st = Store(db, retention_days=1e6)
     try:
         t0, t1 = st.time_range()
-        fast = st.series(quantity, device, t0, t1 + 1, 60.0)
+        fast = st.series(quantity, device, t0, t1 + 1, 60.0)  # minute sums
+        # Ends inside a minute: the partial minutes come from the 1-s samples.
+        a, b = t0 + 17.0, t1 - 5.0
+        edges = st.series(quantity, device, a, b, 120.0)
+        per_s = st.series(quantity, device, a, b, 1.0)
     finally:
         st.close()
+    bins: dict[float, list[float]] = {}
+    for t, v in per_s:
+        bins.setdefault(t // 120.0 * 120.0, []).append(v)
+    assert [t for t, _ in edges] == sorted(bins)
+    assert [v for _, v in edges] == pytest.approx([sum(x) / len(x) for _, x in
+                                                   sorted(bins.items())], rel=1e-9, abs=1e-9)
     old = tmp_path / "old.db"  # the same rows, as a store written before the samples table
     with sqlite3.connect(db) as src, sqlite3.connect(old) as dst:
         src.backup(dst)
