@@ -201,7 +201,7 @@ figcaption {{ color: #6b7280; }} pre {{ background: #f6f7f9; padding: 8px; overf
 <tbody>{rows}</tbody></table>
 {"".join(f"<p>{t}</p>" for t in text[1:])}
 {"".join(figs)}
-<details><summary>report.json</summary><pre>{html.escape(json.dumps(report, indent=1))}</pre>
+<details><summary>report.json</summary><pre>{html.escape(json.dumps(report, indent=1), quote=False)}</pre>
 </details>
 </body></html>
 """
