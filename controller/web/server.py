@@ -60,7 +60,7 @@ class WebServer:
                 pass
 
         self.config = uvicorn.Config(app, log_level="warning", lifespan="off",
-                                     access_log=False, timeout_graceful_shutdown=1,
+                                     access_log=False, timeout_graceful_shutdown=0.5,
                                      timeout_keep_alive=5)
         self.server = QuietServer(self.config)
         self.host, self.port = host, int(port)
@@ -85,7 +85,7 @@ class WebServer:
         if self.task.done():
             self.task.result()  # raises the startup error
 
-    async def stop(self, timeout_s: float = 2.0) -> None:
+    async def stop(self, timeout_s: float = 1.0) -> None:
         if self.task is None:
             return
         self.server.should_exit = True
