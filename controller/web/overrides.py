@@ -188,16 +188,15 @@ class OverrideBook:
         now = self.now()
         return [o.doc(now) for o in sorted(self.active.values(), key=lambda o: o.id)]
 
-    def proposal(self, cycle, snapshot, inputs=None) -> tuple[dict, dict, bool]:
-        """The BESS set-points and plug limits the active overrides ask for.
-
-        Returns ``(bess_kw, evcs_kw, safe)``; ``safe`` asks for the envelope's safe state.
-        """
+    def proposal(self, cycle, snapshot, inputs=None) -> tuple[dict, dict]:
+        """The BESS set-points and plug limits the active overrides ask for (``safe``: every
+        BESS at 0 kW and every plug at 0 kW, through the live clamps like any request)."""
         bess: dict[str, tuple[float, float]] = {}
         evcs: dict[str, dict[str, float]] = {}
         mode = next((o.mode for o in self.active.values() if o.kind == "mode"), None)
         if mode == "safe":
-            return bess, evcs, True
+            return ({b.id: (0.0, 0.0) for b in self.cfg.resources.bess},
+                    {e.id: {p.id: 0.0 for p in e.plugs} for e in self.cfg.resources.evcs})
         if mode == "hold":
             if inputs is None:
                 inputs = cycle.inputs(snapshot)
@@ -218,7 +217,7 @@ class OverrideBook:
                 v = base.get(p.id, float(p.p_max_kw))
                 limits[p.id] = min(v, cap[p.id]) if p.id in cap else v
             evcs[station] = limits
-        return bess, evcs, False
+        return bess, evcs
 
     def apply(self, cycle, snapshot=None, inputs=None, mpc_setpoints=()):
         """Send the active overrides through the envelope; the :class:`Sent` or None.
@@ -234,7 +233,5 @@ class OverrideBook:
             return None
         if snapshot is None:
             snapshot = cycle.cache.snapshot(self.cfg.realtime.stale_after_s)
-        bess, evcs, safe = self.proposal(cycle, snapshot, inputs)
-        if safe:
-            return cycle.envelope.safe_state(snapshot)
+        bess, evcs = self.proposal(cycle, snapshot, inputs)
         return cycle.envelope.send(bess, evcs, snapshot)
