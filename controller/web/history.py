@@ -19,6 +19,7 @@ from evdispatch.controller.web.overrides import InputError
 from evdispatch.controller.web.state import View, build_state, iso
 from evdispatch.messages import (
     BessMeasurement,
+    DeviceKind,
     EvcsMeasurement,
     MessageError,
     PmuMeasurement,
@@ -100,23 +101,24 @@ class History:
         return self.cfg.tz if self.cfg is not None else ZoneInfo("UTC")
 
     def devices(self) -> dict[str, str]:
-        """Device id -> measurement kind (``bess.meas``, ``evcs.meas``, ``pmu.meas``)."""
+        """Device id -> kind (``bess``, ``evcs``, ``pmu``): the site's, else the kind of the
+        device's newest message in the store (``bess.meas`` -> ``bess``)."""
         if self.cfg is not None:
-            kind = {"bess_modbus": "bess.meas", "evcs_can": "evcs.meas",
-                    "evcs_ocpp16": "evcs.meas", "pmu_c37118": "pmu.meas"}
-            return {d.id: kind.get(d.driver, d.driver) for d in self.cfg.devices}
+            return {d.id: str(d.kind) for d in self.cfg.devices}
         out = {}
         for dev, (_, text) in self.store.latest_measurements().items():
             k = text.split('"kind":"', 1)[-1].split('"', 1)[0] if '"kind":"' in text else ""
-            out[dev] = k
+            out[dev] = k.split(".", 1)[0]
         return out
 
     def gcp_device(self) -> str | None:
+        """The PMU at the slack bus (without the site: the first PMU of the store)."""
         if self.cfg is not None:
             slack = self.cfg.slack_bus.id
             return next((d.id for d in self.cfg.devices
-                         if d.driver == "pmu_c37118" and d.bus == slack), None)
-        pmus = sorted(d for d, k in self.devices().items() if k == "pmu.meas")
+                         if d.kind == DeviceKind.PMU and getattr(d, "bus", None) == slack),
+                        None)
+        pmus = sorted(d for d, k in self.devices().items() if k == DeviceKind.PMU)
         return pmus[0] if pmus else None
 
     # -- plan ----------------------------------------------------------------------------------
@@ -257,7 +259,7 @@ class History:
     # -- sessions, events -------------------------------------------------------------------------
 
     def sessions(self, t0: dt.datetime, t1: dt.datetime) -> list[dict]:
-        evcs = [d for d, k in self.devices().items() if k == "evcs.meas"]
+        evcs = [d for d, k in self.devices().items() if k == DeviceKind.EVCS]
         return self.store.ev_sessions(evcs, t0.timestamp(), t1.timestamp())
 
     def events(self, since, kind, component, limit) -> list[dict]:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from evdispatch.controller.realtime.loop import gcp_power_kw, plan_slot
-from evdispatch.messages import BessMeasurement, EvcsMeasurement, PmuMeasurement
+from evdispatch.messages import BessMeasurement, DeviceKind, EvcsMeasurement, PmuMeasurement
 
 API_VERSION = 1
 
@@ -99,19 +99,28 @@ def cycle_doc(res, counters: dict | None = None, stats=None) -> dict:
 
 
 def _gcp_device(cfg) -> str | None:
+    """The PMU at the slack bus (the GCP), chosen by the device's kind."""
     if cfg is None:
         return None
     slack = cfg.slack_bus.id
-    return next((d.id for d in cfg.devices if d.driver == "pmu_c37118" and d.bus == slack), None)
+    return next((d.id for d in cfg.devices
+                 if d.kind == DeviceKind.PMU and getattr(d, "bus", None) == slack), None)
 
 
-def _devices(cfg, view: View) -> list[tuple[str, str]]:
-    """(id, driver) of every configured device, else of every device seen."""
+#: The kind of a device known only by its measurements (a store read without its site).
+_KIND_OF_MESSAGE = {BessMeasurement: DeviceKind.BESS, EvcsMeasurement: DeviceKind.EVCS,
+                    PmuMeasurement: DeviceKind.PMU}
+
+
+def _devices(cfg, view: View) -> list[tuple[str, str, DeviceKind | None]]:
+    """(id, driver, kind) of every configured device, else of every device seen."""
     if cfg is not None:
-        return [(d.id, d.driver) for d in cfg.devices]
-    kinds = {BessMeasurement: "bess_modbus", EvcsMeasurement: "evcs_can",
-             PmuMeasurement: "pmu_c37118"}
-    return [(dev, kinds.get(type(m), "unknown")) for dev, (m, _) in sorted(view.latest.items())]
+        return [(d.id, d.driver, d.kind) for d in cfg.devices]
+    out = []
+    for dev, (m, _) in sorted(view.latest.items()):
+        kind = _KIND_OF_MESSAGE.get(type(m))
+        out.append((dev, str(kind) if kind is not None else "unknown", kind))
+    return out
 
 
 def plan_doc(plan) -> dict | None:
@@ -173,7 +182,7 @@ def build_state(cfg, view: View, seq: int) -> dict:
                     "e_measured_kwh": num(view.e_slot_kwh),
                     "t_left_s": num(plan.dt_s - elapsed)}
     devices, bess_docs, plugs = [], [], []
-    for dev, driver in _devices(cfg, view):
+    for dev, driver, kind in _devices(cfg, view):
         item = view.latest.get(dev)
         msg, received = item if item is not None else (None, None)
         age = None if received is None else (now - received).total_seconds()
@@ -192,7 +201,7 @@ def build_state(cfg, view: View, seq: int) -> dict:
             "fail_safe": sp is not None and sp.valid_until < now,
             "ts": iso(msg.ts) if msg is not None else None,
         })
-        if isinstance(msg, BessMeasurement) or driver == "bess_modbus":
+        if kind == DeviceKind.BESS:
             res = _resource(cfg, dev)
             traj = soc_plan(plan, res) if res is not None else None
             k = slot["index"] if slot else None
@@ -211,7 +220,7 @@ def build_state(cfg, view: View, seq: int) -> dict:
                 "p_setpoint_kw": num(getattr(sp, "p_kw", None)),
                 "stale": devices[-1]["stale"],
             })
-        if isinstance(msg, EvcsMeasurement) or driver in ("evcs_can", "evcs_ocpp16"):
+        if kind == DeviceKind.EVCS:
             res = _resource(cfg, dev)
             rating = {p.id: p.p_max_kw for p in res.plugs} if res is not None else {}
             states = {p.plug: p for p in msg.plugs} if msg is not None else {}
