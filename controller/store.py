@@ -272,7 +272,10 @@ class Store:
 
     def time_range(self) -> tuple[float, float] | None:
         """First and last measurement time in the store [epoch s], None when empty."""
-        row = self._query("SELECT MIN(t), MAX(t) FROM measurements")[0]
+        # Two subqueries: SQLite reads one end of the index for a lone MIN or MAX, but
+        # scans the whole of it for both in one SELECT.
+        row = self._query("SELECT (SELECT MIN(t) FROM measurements), "
+                          "(SELECT MAX(t) FROM measurements)")[0]
         return None if row[0] is None else (float(row[0]), float(row[1]))
 
     def latest_measurements(self, window_s: float = 3600.0) -> dict[str, tuple[float, str]]:
