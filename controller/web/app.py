@@ -15,6 +15,7 @@ import contextlib
 import datetime as dt
 import functools
 import hmac
+import json
 import logging
 import os
 import secrets
@@ -263,14 +264,17 @@ def create_app(hub, *, read_only: bool = True, tokens: dict[str, str] | None = N
         step = parse_float("step", q(request, "step"), 1.0, 86400.0)
         fmt = _format(q(request, "format"))
 
-        def query():  # in the pool: every read of the store, its range too
+        def query() -> bytes:  # in the pool: the reads, their range and the encoding
             series = history.parse_series(text)
-            return history.timeseries(series, *history.range_of(t0, t1), step)
+            doc = history.timeseries(series, *history.range_of(t0, t1), step)
+            if fmt == "csv":
+                return timeseries_csv(doc).encode()
+            return _encode({"v": API_VERSION, **doc})
 
-        doc = await in_pool(query)
+        body = await in_pool(query)
         if fmt == "csv":
-            return _csv(timeseries_csv(doc), "timeseries")
-        return JSONResponse({"v": API_VERSION, **doc})
+            return _csv(body, "timeseries")
+        return Response(body, media_type="application/json")
 
     async def sessions(request: Request) -> Response:
         t0 = parse_time("from", q(request, "from"))
@@ -411,6 +415,12 @@ async def _json(request: Request):
         raise InputError("body", "not valid JSON") from None
 
 
-def _csv(text: str, name: str) -> Response:
+def _encode(doc: dict) -> bytes:
+    """JSON as Starlette's JSONResponse writes it (for bodies encoded off the loop)."""
+    return json.dumps(doc, ensure_ascii=False, allow_nan=False, indent=None,
+                      separators=(",", ":")).encode("utf-8")
+
+
+def _csv(text: str | bytes, name: str) -> Response:
     return Response(text, media_type="text/csv; charset=utf-8",
                     headers={"Content-Disposition": f'attachment; filename="{name}.csv"'})
