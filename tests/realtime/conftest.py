@@ -43,6 +43,9 @@ def site_dict(bess_port: int = 15021, pmu_port: int = 4712, bus_port: int = 1744
         "bus": {"prefix": "t", "zenoh": {"mode": "peer",
                                          "listen": [f"tcp/127.0.0.1:{bus_port}"]}},
         "realtime": {"period_s": period_s, "stale_after_s": 5.0, **realtime},
+        # no page: tests run at once, and the default port is the operator's (the web tests
+        # set their own)
+        "web": None,
     }
 
 
