@@ -91,7 +91,8 @@ def plan_from_outputs(folder: Path, cfg, day: dt.date) -> PlanMessage:
     """The :class:`PlanMessage` of an ``evdispatch plan`` output folder.
 
     ``p_dp_kw`` from ``plan.csv``; ``p_bess_kw`` / ``p_evcs_kw`` are the scenario-weighted
-    mean schedules of ``scenarios.csv`` when it is there.
+    mean schedules of ``scenarios.csv`` when it is there, ``p_lo_kw`` / ``p_hi_kw`` its
+    scenarios' lowest and highest GCP power per slot (the scenario band).
     """
     import pandas as pd
 
@@ -101,9 +102,15 @@ def plan_from_outputs(folder: Path, cfg, day: dt.date) -> PlanMessage:
         float(cfg.dayahead.dt_s)
     p_bess: dict[str, list[float]] = {}
     p_evcs: dict[str, list[float]] = {}
+    p_lo: list[float] = []
+    p_hi: list[float] = []
     scen_path = folder / "scenarios.csv"
     if scen_path.exists():
         sc = pd.read_csv(scen_path)
+        if "p_gcp_kw" in sc:  # the scenario band: the plan's scenarios that can happen
+            g = sc[sc["weight"] > 0].groupby("slot")["p_gcp_kw"]
+            p_lo = [float(x) for x in g.min().reindex(plan["slot"]).ffill().bfill()]
+            p_hi = [float(x) for x in g.max().reindex(plan["slot"]).ffill().bfill()]
         w = sc.groupby("slot")["weight"].sum()
         for group, out in ((cfg.resources.bess, p_bess), (cfg.resources.evcs, p_evcs)):
             for r in group:
@@ -113,7 +120,7 @@ def plan_from_outputs(folder: Path, cfg, day: dt.date) -> PlanMessage:
                     out[r.id] = [float(x) for x in mean.reindex(plan["slot"]).fillna(0.0)]
     return PlanMessage(site=cfg.site.id, day=day, t0=t.iloc[0].to_pydatetime(), dt_s=dt_s,
                        p_dp_kw=[float(x) for x in plan["p_disp_kw"]], p_bess_kw=p_bess,
-                       p_evcs_kw=p_evcs, status="ok")
+                       p_evcs_kw=p_evcs, p_lo_kw=p_lo, p_hi_kw=p_hi, status="ok")
 
 
 async def compute_plan(config_path: Path, cfg, day: dt.date) -> PlanMessage:

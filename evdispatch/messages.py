@@ -386,6 +386,9 @@ class PlanMessage(_Message):
         Dispatch plan: mean GCP power per slot, load convention (import > 0) [kW].
     p_bess_kw, p_evcs_kw : dict of str to list of float
         Optional expected schedule per resource id [kW].
+    p_lo_kw, p_hi_kw : list of float
+        Optional scenario band: the lowest and highest GCP power of the plan's scenarios per
+        slot, by the true load flow at the plan (empty: not known) [kW].
     status : str
         Solver / LOPF status of the plan.
     """
@@ -398,6 +401,8 @@ class PlanMessage(_Message):
     p_dp_kw: list[float]
     p_bess_kw: dict[str, list[float]] = {}
     p_evcs_kw: dict[str, list[float]] = {}
+    p_lo_kw: list[float] = []
+    p_hi_kw: list[float] = []
     status: str = "ok"
 
     @model_validator(mode="after")
@@ -407,6 +412,10 @@ class PlanMessage(_Message):
             for rid, values in getattr(self, name).items():
                 if len(values) != n:
                     raise ValueError(f"{name}[{rid}] has {len(values)} slots, p_dp_kw {n}")
+        for name in ("p_lo_kw", "p_hi_kw"):
+            values = getattr(self, name)
+            if values and len(values) != n:
+                raise ValueError(f"{name} has {len(values)} slots, p_dp_kw {n}")
         return self
 
 

@@ -72,6 +72,8 @@ PLAN = _obj({"v": {"const": 1}, "day": {"type": "string", "format": "date"}, "t0
              "dt_s": {"type": "number", "exclusiveMinimum": 0},
              "slots": {"type": "integer", "enum": [276, 288, 300]}, "status": {"type": "string"},
              "p_plan_kw": {"type": "array", "items": NUM},
+             "p_band_lo_kw": {"type": "array", "items": NUM},
+             "p_band_hi_kw": {"type": "array", "items": NUM},
              "p_bess_plan_kw": {"type": "object", "additionalProperties": {"type": "array"}},
              "p_evcs_plan_kw": {"type": "object", "additionalProperties": {"type": "array"}}})
 

@@ -135,6 +135,9 @@ def plan_doc(plan) -> dict | None:
         "slots": n,
         "status": plan.status,
         "p_plan_kw": [num(x) for x in plan.p_dp_kw],
+        # the scenario band (empty for a plan that does not carry one)
+        "p_band_lo_kw": [num(x) for x in plan.p_lo_kw],
+        "p_band_hi_kw": [num(x) for x in plan.p_hi_kw],
         "p_bess_plan_kw": {k: [num(x) for x in v] for k, v in plan.p_bess_kw.items()},
         "p_evcs_plan_kw": {k: [num(x) for x in v] for k, v in plan.p_evcs_kw.items()},
     }

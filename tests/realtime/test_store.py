@@ -122,3 +122,24 @@ def test_default_store_is_where_a_daemon_keeps_state(tmp_path, monkeypatch, site
     path = default_db_path(site)
     assert path == tmp_path / "xdg" / "evdispatch" / "evdispatch.db"
     assert path.parent.is_dir() and path.parent != tmp_path
+
+
+def test_plan_outputs_give_the_scenario_band(tmp_path, site):
+    """plan_from_outputs takes each slot's lowest and highest GCP power over the scenarios
+    that can happen (weight > 0), in slot order."""
+    import pandas as pd
+
+    from evdispatch.controller.daemon import plan_from_outputs
+
+    t = pd.date_range("2016-06-15T22:00Z", periods=3, freq="300s")
+    pd.DataFrame({"slot": [0, 1, 2], "start_utc": t.strftime("%Y-%m-%dT%H:%M:%SZ"),
+                  "p_disp_kw": [10.0, 11.0, 12.0]}).to_csv(tmp_path / "plan.csv", index=False)
+    rows = [(s, k, w, p) for s, w, ps in ((0, 0.5, (8, 9, 20)), (1, 0.5, (12, 14, 10)),
+                                          (2, 0.0, (-99, 99, -99)))
+            for k, p in enumerate(ps)]
+    pd.DataFrame(rows, columns=["scenario", "slot", "weight", "p_gcp_kw"]).to_csv(
+        tmp_path / "scenarios.csv", index=False)
+    import datetime as dt
+
+    plan = plan_from_outputs(tmp_path, site, dt.date(2016, 6, 16))
+    assert plan.p_lo_kw == [8.0, 9.0, 10.0] and plan.p_hi_kw == [12.0, 14.0, 20.0]

@@ -85,9 +85,10 @@ def plan_of(day: dt.date, p_kw=5.0, site="t") -> PlanMessage:
     t0 = dt.datetime(day.year, day.month, day.day, tzinfo=TZ).astimezone(dt.UTC)
     t1 = (dt.datetime(day.year, day.month, day.day, tzinfo=TZ) + dt.timedelta(days=1))
     n = int(round((t1.astimezone(dt.UTC) - t0).total_seconds() / 300))
-    return PlanMessage(site=site, day=day, t0=t0, dt_s=300,
-                       p_dp_kw=[p_kw + math.sin(k / 12) for k in range(n)],
-                       p_bess_kw={"BESS1": [0.0] * n})
+    p = [p_kw + math.sin(k / 12) for k in range(n)]
+    return PlanMessage(site=site, day=day, t0=t0, dt_s=300, p_dp_kw=p,
+                       p_bess_kw={"BESS1": [0.0] * n}, p_lo_kw=[x - 3.0 for x in p],
+                       p_hi_kw=[x + 4.0 for x in p])
 
 
 class Site:

@@ -12,6 +12,7 @@ import io
 
 import httpx
 import jsonschema
+import numpy as np
 import pytest
 import yaml
 
@@ -72,6 +73,11 @@ def test_state_of_a_store_is_its_last_row(store_site):
 def test_plan_has_one_point_per_slot_also_on_dst_days(store_site, day, slots):
     plan = _json(store_site, f"/api/v1/plan?day={day}", "/api/v1/plan")
     assert plan["slots"] == len(plan["p_plan_kw"]) == slots
+    # the scenario band, slot by slot around the plan
+    lo, hi = np.asarray(plan["p_band_lo_kw"]), np.asarray(plan["p_band_hi_kw"])
+    assert lo.size == hi.size == slots
+    assert np.allclose(hi - np.asarray(plan["p_plan_kw"]), 4.0)
+    assert np.allclose(np.asarray(plan["p_plan_kw"]) - lo, 3.0)
 
 
 def test_timeseries_is_downsampled_in_the_server(store_site):

@@ -47,7 +47,12 @@ async function show(dayText) {
   const series = tr.ok ? tr.body.series : [];
   const get = (n) => series.find((s) => s.name === n);
   const planPts = plan.p_plan_kw.map((v, k) => [t0 + k * plan.dt_s, v]);
+  const band = (vals) => (vals || []).map((v, k) => [t0 + k * plan.dt_s, v]);
   svgplot.plot($("chart-plan"), { tz, yLabel: "kW", xMin: t0, xMax: t1, series: [
+    { name: "scenarios: lowest", cls: "band", step: true, stepEnd: t1,
+      points: band(plan.p_band_lo_kw) },
+    { name: "scenarios: highest", cls: "band", step: true, stepEnd: t1,
+      points: band(plan.p_band_hi_kw) },
     { name: "plan (5 min)", cls: "plan", step: true, stepEnd: t1, points: planPts },
     { name: "GCP (1-min mean)", cls: "gcp", points: get("gcp_p_kw") ? pts(get("gcp_p_kw")) : [] },
   ] });

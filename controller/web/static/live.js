@@ -173,7 +173,15 @@ function drawGcp() {
   let xMin, xMax;
   if (live.plan) {
     const p = live.plan, t0 = Date.parse(p.t0) / 1000;
-    series.push({ name: "plan (5 min)", cls: "plan", step: true, stepEnd: t0 + p.slots * p.dt_s,
+    const stepEnd = t0 + p.slots * p.dt_s;
+    if (p.p_band_lo_kw && p.p_band_lo_kw.length) {  // the plan's scenario band
+      for (const [name, vals] of [["scenarios: lowest", p.p_band_lo_kw],
+                                  ["scenarios: highest", p.p_band_hi_kw]]) {
+        series.push({ name, cls: "band", step: true, stepEnd,
+          points: vals.map((v, k) => [t0 + k * p.dt_s, v]) });
+      }
+    }
+    series.push({ name: "plan (5 min)", cls: "plan", step: true, stepEnd,
       points: p.p_plan_kw.map((v, k) => [t0 + k * p.dt_s, v]) });
     xMin = t0; xMax = t0 + p.slots * p.dt_s;
   }
