@@ -160,8 +160,13 @@ class History:
                  ) -> tuple[dt.datetime, dt.datetime]:
         """The requested range, defaulting to the last day of data; a 400 past the store."""
         span = self.store.time_range()
-        if span is None:
-            raise InputError("from", "the store has no measurements yet")
+        if span is None:  # a daemon just started: the range asked for, with no data in it yet
+            if t0 is None:
+                raise InputError("from", "the store has no measurements yet")
+            t1 = t0 + dt.timedelta(days=1) if t1 is None else t1
+            if t1 <= t0:
+                raise InputError("to", "must be after from")
+            return t0, t1
         first = dt.datetime.fromtimestamp(span[0], dt.UTC)
         last = dt.datetime.fromtimestamp(span[1] + 1.0, dt.UTC)
         if t1 is None:

@@ -13,7 +13,8 @@ from tests.realtime.conftest import site_dict
 
 
 def test_web_section_defaults_off_and_bad_listen():
-    assert parse_config(site_dict()).web.listen == "127.0.0.1:8080"
+    without = {k: v for k, v in site_dict().items() if k != "web"}  # no section: the default
+    assert parse_config(without).web.listen == "127.0.0.1:8080"
     assert parse_config({**site_dict(), "web": None}).web is None
     cfg = parse_config({**site_dict(), "web": {"listen": "[::1]:0", "read_only": True}})
     assert cfg.web.read_only and cfg.web.listen == "[::1]:0"
