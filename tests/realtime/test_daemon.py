@@ -23,6 +23,7 @@ from evdispatch.controller.daemon import sd_notify
 from evdispatch.controller.store import Store
 from evdispatch.messages import BessSetpoint, PlanMessage
 from tests.realtime.conftest import site_dict
+from tests.support.procs import stop
 
 
 class Notify:
@@ -57,16 +58,7 @@ def _start(args, env=None, **kw):
 
 
 def _stop(proc, sig=signal.SIGTERM):
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-    out = proc.stdout.read()
-    proc.stdout.close()
-    return out
+    return stop(proc, sig)[1]
 
 
 @pytest.fixture

@@ -7,7 +7,6 @@ from __future__ import annotations
 import datetime as dt
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -31,6 +30,7 @@ from evdispatch.messages import (
 )
 from tests.devices.conftest import _free_port, _no_socket_leaks, free_port  # noqa: F401
 from tests.realtime.conftest import site_dict
+from tests.support.procs import stop  # noqa: F401 - used by the tests of this folder
 
 TZ = ZoneInfo("Europe/Zurich")
 TOKEN = "op-token-0123456789abcdef"
@@ -48,21 +48,18 @@ def start(args, env=None, log: Path | None = None, **kw) -> subprocess.Popen:
     return proc
 
 
-def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> tuple[int, str]:
-    """Stop ``proc`` (``sig``, then kill after 20 s); its exit code and output."""
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-    if proc.stdout is not None:
-        out = proc.stdout.read()
-        proc.stdout.close()
-    else:
-        out = Path(proc.log).read_text(errors="replace")
-    return proc.returncode, out
+def serve_store(db, folder) -> tuple[subprocess.Popen, str]:
+    """``evdispatch web --db`` on a free port, for the small site with a virtual-CAN
+    station (its file written into ``folder``); the process and its URL."""
+    cfg = folder / "site.yaml"
+    d = site_dict()
+    d["devices"].append({"id": "EVCS1", "driver": "evcs_can", "interface": "virtual",
+                         "channel": "t-evcs1"})
+    cfg.write_text(yaml.safe_dump(d))
+    port = _free_port()
+    proc = start(["web", "--db", str(db), "--config", str(cfg), "--listen",
+                  f"127.0.0.1:{port}"])
+    return proc, f"http://127.0.0.1:{port}"
 
 
 def wait_for(pred, timeout_s: float = 30.0, what: str = "condition"):

@@ -14,12 +14,10 @@ import httpx
 import jsonschema
 import numpy as np
 import pytest
-import yaml
 
 from evdispatch.controller.web.hub import Client, LiveHub
 from evdispatch.controller.web.schemas import ERROR, SCHEMAS
-from tests.realtime.conftest import site_dict
-from tests.web.conftest import _free_port, fill_store, start, stop, wait_for
+from tests.web.conftest import fill_store, serve_store, stop, wait_for
 
 DAY = dt.date(2026, 6, 16)
 SPRING, AUTUMN = dt.date(2026, 3, 29), dt.date(2026, 10, 25)
@@ -31,18 +29,11 @@ def store_site(tmp_path_factory):
     root = tmp_path_factory.mktemp("web-store")
     db = root / "run.db"
     fill_store(db, DAY, HOURS * 3600, extra_plans=(SPRING, AUTUMN))
-    cfg = root / "site.yaml"
-    d = site_dict()
-    d["devices"].append({"id": "EVCS1", "driver": "evcs_can", "interface": "virtual",
-                         "channel": "t-evcs1"})
-    cfg.write_text(yaml.safe_dump(d))
-    port = _free_port()
-    proc = start(["web", "--db", str(db), "--config", str(cfg), "--listen",
-                  f"127.0.0.1:{port}"])
+    proc, url = serve_store(db, root)
     try:
         line = proc.stdout.readline()
         assert "serving" in line, line + (proc.stdout.read() if proc.poll() is not None else "")
-        yield f"http://127.0.0.1:{port}"
+        yield url
     finally:
         rc, out = stop(proc)
         assert "Traceback" not in out, out

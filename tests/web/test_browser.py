@@ -18,10 +18,15 @@ import shutil
 
 import httpx
 import pytest
-import yaml
 
-from tests.realtime.conftest import site_dict
-from tests.web.conftest import TOKEN, Site, _free_port, fill_store, start, stop, wait_for
+from tests.web.conftest import (
+    TOKEN,
+    Site,
+    fill_store,
+    serve_store,
+    stop,
+    wait_for,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -184,33 +189,26 @@ def test_history_page_plan_points_on_normal_and_dst_days(browser, tmp_path):
     db = tmp_path / "run.db"
     day, spring, autumn = dt.date(2026, 6, 16), dt.date(2026, 3, 29), dt.date(2026, 10, 25)
     fill_store(db, day, 1800, extra_plans=(spring, autumn))
-    cfg = tmp_path / "site.yaml"
-    d = site_dict()
-    d["devices"].append({"id": "EVCS1", "driver": "evcs_can", "interface": "virtual",
-                         "channel": "t-evcs1"})
-    cfg.write_text(yaml.safe_dump(d))
-    port = _free_port()
-    proc = start(["web", "--db", str(db), "--config", str(cfg), "--listen",
-                  f"127.0.0.1:{port}"])
+    proc, url = serve_store(db, tmp_path)
     try:
         assert "serving" in proc.stdout.readline()
-        tab = Page(browser, f"http://127.0.0.1:{port}/history?day={day}")
+        tab = Page(browser, f"{url}/history?day={day}")
         try:
             page = tab.page
             for when, slots in ((day, 288), (spring, 276), (autumn, 300)):
-                page.goto(f"http://127.0.0.1:{port}/history?day={when}")
+                page.goto(f"{url}/history?day={when}")
                 page.wait_for_function(
                     f"document.getElementById('chart-plan').dataset.planPoints === '{slots}'",
                     timeout=10000)
                 assert page.get_attribute("#chart-plan path.plan", "data-points") == str(slots)
-            page.goto(f"http://127.0.0.1:{port}/history?day={day}")
+            page.goto(f"{url}/history?day={day}")
             page.wait_for_selector("#sessions tr", timeout=10000)
             assert "S1" in _text(page, "#sessions")
             href = page.get_attribute("#csv-sessions", "href")
-            csv = httpx.get(f"http://127.0.0.1:{port}{href}", timeout=10).text
+            csv = httpx.get(f"{url}{href}", timeout=10).text
             assert csv.splitlines()[0].startswith("station,plug,session_id")
             page.screenshot(path=str(tmp_path / "history.png"), full_page=True)
-            page.goto(f"http://127.0.0.1:{port}/")
+            page.goto(f"{url}/")
             page.wait_for_selector("#devices tr", timeout=10000)
             page.screenshot(path=str(tmp_path / "live-store.png"), full_page=True)
             assert tab.errors == []

@@ -1,0 +1,25 @@
+"""Child processes of the tests: stopped as systemd would stop them, their output kept."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+from pathlib import Path
+
+
+def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> tuple[int, str]:
+    """Stop ``proc`` (``sig``, then kill after 20 s); its exit code and output (its pipe, or
+    the log file named by ``proc.log``)."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    if proc.stdout is not None:
+        out = proc.stdout.read()
+        proc.stdout.close()
+    else:
+        out = Path(proc.log).read_text(errors="replace")
+    return proc.returncode, out
