@@ -1,5 +1,6 @@
 """``evdispatch hil --speed 60``: the twin, eight drivers and the daemon as separate processes
-on one shared clock, over 20 simulated minutes (12:50-13:10 of 2016-06-16, an EV charging at EVCS1).
+on one shared clock, over 20 simulated minutes (12:50-13:10 of 2016-06-16, an EV charging at EVCS1),
+on the ELL with its stations over CAN and with EVCS2 over OCPP 1.6J.
 
 The reference is a scripted plan (no planner run): 30 kW then 10 kW of import, which the
 batteries can follow. The window holds an EV that must charge (26 kWh in 18 min at the DC
@@ -31,12 +32,13 @@ MINUTES = 20
 SPEED = 60.0
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory, data_dir):
+@pytest.fixture(scope="module", params=["ell-sim.yaml", "ell-sim-ocpp.yaml"])
+def run(request, tmp_path_factory, data_dir):
+    """The window on the ELL with both stations over CAN, and with EVCS2 over OCPP 1.6J."""
     from evdispatch.controller.commands._hil_proc import run_case_procs
     from evdispatch.controller.commands._hil_run import prepare, write_outputs
 
-    cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
+    cfg = load_config(CONFIG_DIR / request.param)
     out = tmp_path_factory.mktemp("hilproc")
     real = prepare(cfg, DAY, out, data_dir, lambda *_: None, refit=False)
     t0 = T0.astimezone(dt.UTC)
