@@ -194,6 +194,14 @@ def station_limits(limits_kw: dict[str, float], p_min_kw: dict[str, float],
     return out, changes
 
 
+def station_bounds(station: Any) -> tuple[dict[str, float], dict[str, float], float, int]:
+    """:func:`station_limits`' bounds of a station resource: per plug the smallest limit
+    above 0 and the rating [kW], the station's rating [kW], its ``max_active_plugs``."""
+    return ({p.id: p.p_min_kw for p in station.plugs},
+            {p.id: float(p.p_max_kw) for p in station.plugs},
+            float(station.p_max_kw), int(station.max_active_plugs))
+
+
 def clamp_evcs(limits_kw: dict[str, float], meas: EvcsMeasurement,
                station: Any) -> tuple[dict[str, float], list[Clamp]]:
     """Limit the per-plug charging limits of one station.
@@ -240,8 +248,7 @@ def clamp_evcs(limits_kw: dict[str, float], meas: EvcsMeasurement,
                                     rating[plug]))
             v = rating[plug]
         out[plug] = v
-    out, changes = station_limits(out, {p.id: p.p_min_kw for p in station.plugs}, rating,
-                                  float(station.p_max_kw), int(station.max_active_plugs))
+    out, changes = station_limits(out, *station_bounds(station))
     clamps += [Clamp(f"{station.id}/{plug}", why, before, after)
                for plug, why, before, after in changes]
     return out, clamps
@@ -349,9 +356,7 @@ class SafetyEnvelope:
                 st = self._evcs[dev.id]
                 safe = {p.id: min(float(st.failsafe_limit_kw), float(p.p_max_kw))
                         for p in st.plugs}
-                limits, _ = station_limits(safe, {p.id: p.p_min_kw for p in st.plugs},
-                                           {p.id: float(p.p_max_kw) for p in st.plugs},
-                                           float(st.p_max_kw), int(st.max_active_plugs))
+                limits, _ = station_limits(safe, *station_bounds(st))
                 hold = dt.timedelta(seconds=max(self.validity_s, float(st.failsafe_timeout_s)))
                 self._put(out, EvcsSetpoint(device=dev.id, limits_kw=limits,
                                             valid_until=now + hold, ts=now, seq=self._next()))

@@ -78,7 +78,7 @@ import scipy.sparse as sp
 
 from evdispatch.controller.grid import lopf
 from evdispatch.controller.grid.network import Network, build_network
-from evdispatch.controller.realtime.envelope import station_limits
+from evdispatch.controller.realtime.envelope import station_bounds, station_limits
 from evdispatch.controller.realtime.types import (
     MpcDecision,
     MpcInputs,
@@ -472,9 +472,7 @@ class Mpc:
         self._station_plugs = [(st, [j for j, (s, _) in enumerate(self.plugs) if s is st])
                                for st in self.stations]
         #: station_limits' bounds per station: minimums, ratings, total, max_active_plugs
-        self._station_bounds = {
-            st.id: ({p.id: p.p_min_kw for p in st.plugs}, {p.id: p.p_max_kw for p in st.plugs},
-                    float(st.p_max_kw), int(st.max_active_plugs)) for st in self.stations}
+        self._station_bounds = {st.id: station_bounds(st) for st in self.stations}
         #: energy rows [kWh] are multiplied by this so that their coefficients are ~1
         self._row_scale = 3600.0 / o.slot_s
         self._v_rows, self._i_rows = _limited_rows(self.net)

@@ -25,7 +25,6 @@ from evdispatch.controller.config import load_config
 from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.controller.store import Store
 from evdispatch.messages import PlanMessage
-from evdispatch.sim_devices.bess import BessSim
 from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
 from evdispatch.sim_devices.site import SiteTwin
@@ -113,30 +112,16 @@ def _limits_received(sim) -> int:
     raise AssertionError(f"unknown station simulator {type(sim).__name__}")
 
 
-def _at_failsafe(twin: SiteTwin) -> bool:
-    """Every plug of every station at its station's fail-safe limit now."""
-    for sid, sim in twin.evcs.items():
-        st = twin.cfg.resource(sid)
-        for plug in sim.plugs:
-            if abs(sim.limit_in_force(plug) - min(st.failsafe_limit_kw, plug.p_max_kw)) > 1e-6:
-                return False
-    return True
-
-
-def _not_safe(twin: SiteTwin) -> list[str]:
-    """What is not at its safe value yet (for the failure message)."""
+def _not_safe(twin: SiteTwin, converters: bool = True) -> list[str]:
+    """What is not at its safe value now: a plug above or below its station's fail-safe
+    limit, and (``converters``) a BESS set-point other than 0 kW / 0 kvar."""
     out = [f"{b}: p_set {s.p_set_kw} kW" for b, s in twin.bess.items()
-           if s.p_set_kw != 0.0 or s.q_set_kvar != 0.0]
+           if converters and (s.p_set_kw != 0.0 or s.q_set_kvar != 0.0)]
     for sid, sim in twin.evcs.items():
         st = twin.cfg.resource(sid)
         out += [f"{sid}/{p.plug_id}: {sim.limit_in_force(p):g} kW" for p in sim.plugs
                 if abs(sim.limit_in_force(p) - min(st.failsafe_limit_kw, p.p_max_kw)) > 1e-6]
     return out
-
-
-def _converters_safe(twin: SiteTwin) -> bool:
-    return all(isinstance(s, BessSim) and s.p_set_kw == 0.0 and s.q_set_kvar == 0.0
-               for s in twin.bess.values())
 
 
 def _daemon(cfg, db, notify, clock):
@@ -209,7 +194,7 @@ def test_the_daemon_runs_every_bundled_site(name, tmp_path, arun):
             assert "Traceback" not in out, out
             assert "STOPPING=1" in notify.poll()
             try:
-                await until(lambda: _converters_safe(twin) and _at_failsafe(twin), 10,
+                await until(lambda: not _not_safe(twin), 10,
                             "every device at its safe value")
             except AssertionError as exc:
                 raise AssertionError(f"{exc}: {_not_safe(twin)}") from None
@@ -224,7 +209,8 @@ def test_the_daemon_runs_every_bundled_site(name, tmp_path, arun):
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
             t_kill = clock.elapsed_s()
-            await until(lambda: _at_failsafe(twin), 60, "chargers at their fail-safe")
+            await until(lambda: not _not_safe(twin, converters=False), 60,
+                        "chargers at their fail-safe")
             waited = clock.elapsed_s() - t_kill
             timeout = max(st.failsafe_timeout_s for st in cfg.resources.evcs)
             # slack for the last frames still on their way and the loop's own delays on a
