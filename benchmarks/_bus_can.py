@@ -33,8 +33,8 @@ from benchmarks._latency import (
 )
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.evcs import EvcsSimulator
 
 TARGET_SETPOINT_P99_MS = 50.0

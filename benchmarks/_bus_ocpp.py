@@ -24,8 +24,8 @@ import datetime as dt
 from benchmarks._latency import SetpointArrivals, driver_on_bus, free_port, latency_stats
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
 
 TARGET_SETPOINT_P99_MS = 100.0

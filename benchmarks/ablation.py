@@ -142,7 +142,7 @@ def no_control(cfg, scen, net) -> dict:
         uncontrolled_injections,
     )
     from evdispatch.controller.dayahead.plan import scenario_windows
-    from evdispatch.controller.grid import loadflow
+    from evdispatch.physics import loadflow
 
     p_unc, _p_st, recs = uncontrolled_injections(cfg, net, scen, scenario_windows(cfg, scen))
     lf = loadflow.solve(net, p_unc, scen.q_kvar)
@@ -179,8 +179,8 @@ def run(days, spec, variants, say=print, site: str = "ell.yaml") -> list[dict]:
     from evdispatch.controller.config import load_config
     from evdispatch.controller.dayahead.lp.scenario import start_worker_server
     from evdispatch.controller.forecast.scenarios import build_scenarios
-    from evdispatch.controller.grid.network import build_network
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
+    from evdispatch.physics.network import build_network
 
     cfg = load_config(CONFIG_DIR / site if (CONFIG_DIR / site).exists() else site)
     net = build_network(cfg)
@@ -222,8 +222,8 @@ def chain(days, spec, variants, say=print, site: str = "ell.yaml") -> list[dict]
     from evdispatch.controller.config import load_config
     from evdispatch.controller.dayahead.lp.scenario import start_worker_server
     from evdispatch.controller.forecast.scenarios import build_scenarios
-    from evdispatch.controller.grid.network import build_network
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
+    from evdispatch.physics.network import build_network
 
     cfg = load_config(CONFIG_DIR / site if (CONFIG_DIR / site).exists() else site)
     net = build_network(cfg)
@@ -284,8 +284,8 @@ def table_iv(sites, days, spec, say=print) -> list[dict]:
     from evdispatch.controller.dayahead.lp.scenario import start_worker_server
     from evdispatch.controller.dayahead.plan import make_plan
     from evdispatch.controller.forecast.scenarios import build_scenarios
-    from evdispatch.controller.grid.network import build_network
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
+    from evdispatch.physics.network import build_network
 
     start_worker_server()
     out = []

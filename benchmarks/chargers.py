@@ -33,15 +33,16 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._latency import latency_stats
+from evdispatch import drivers
 from evdispatch.bus import Bus
 from evdispatch.clock import CLOCK_ENV, SimClock
-from evdispatch.controller.commands._hil_proc import speed_config, write_site
 from evdispatch.controller.config import load_config
 from evdispatch.controller.daemon import Daemon
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.controller.hil.processes import speed_config, write_site
 from evdispatch.controller.realtime.loop import mpc_controller
 from evdispatch.controller.store import Store
 from evdispatch.messages import EvcsSetpoint, PlanMessage
+from evdispatch.paths import CONFIG_DIR
 
 START = dt.datetime(2016, 6, 16, 8, 0, 2, tzinfo=dt.UTC)
 TARGET_CYCLE_P99_MS = 1000.0
@@ -86,7 +87,7 @@ async def measure(n_cycles: int, speed: float, progress=None) -> dict:
     clock = SimClock(speed=speed, start=START, epoch_file=folder / "epoch")
     n_steps = int((n_cycles + 4) * cfg.realtime.period_s)
     twin = subprocess.Popen(
-        [sys.executable, "-m", "evdispatch.controller.commands._hil_proc", "--config",
+        [sys.executable, "-m", "evdispatch.controller.hil.processes", "--config",
          str(cfg.path), "--case", "bess_evcs", "--day", day.isoformat(), "--sessions",
          str(folder / "sessions.json"), "--step-s", "1.0", "--steps", str(n_steps),
          "--trace", str(folder / "trace.json")],
@@ -116,7 +117,8 @@ async def measure(n_cycles: int, speed: float, progress=None) -> dict:
 
     bus.publish = timed_publish  # the envelope takes its publish from the bus it is given
     daemon = Daemon(cfg, clock, db, compute_plans=False, controller_factory=mpc_controller,
-                    on_cycle=on_cycle, solve_timeout_s=None, bus=bus)
+                    on_cycle=on_cycle, solve_timeout_s=None, bus=bus,
+                    driver_factory=drivers.create)
     task = None
     try:
         line = await asyncio.to_thread(twin.stdout.readline)

@@ -67,7 +67,7 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
     from evdispatch.controller.dayahead.lp.scenario import start_worker_server
     from evdispatch.controller.dayahead.plan import make_plan, plan_meta
     from evdispatch.controller.forecast.scenarios import build_scenarios
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
 
     n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
     options = dict(VARIANTS[variant])

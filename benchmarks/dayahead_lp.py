@@ -18,7 +18,7 @@ import time
 
 from evdispatch.controller.config import load_config
 from evdispatch.controller.dayahead.lp import Alphas, solve
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 from tests.support.synth import synthetic_data
 
 MONOLITHIC_MAX_S = 25

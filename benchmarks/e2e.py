@@ -50,7 +50,7 @@ def _site(folder: Path):
     written to ``folder/site.yaml`` with absolute register-map and DBC paths; the loaded
     site and the free port of a second simulator of the first BESS."""
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
 
     site = load_config(CONFIG_DIR / "ell-sim.yaml")
     doc = site.model_dump(mode="json", by_alias=True, exclude_none=True)

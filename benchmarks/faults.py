@@ -36,11 +36,11 @@ from pymodbus.client import AsyncModbusTcpClient
 from evdispatch.bus import Bus, keys, site_auth
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers import c37118 as c
 from evdispatch.drivers import create
 from evdispatch.drivers.pmu_c37118 import PmuDevice
 from evdispatch.messages import BessMeasurement, BessSetpoint, EvcsSetpoint
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.bess import BessSim
 from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.pmu import PmuSimulator

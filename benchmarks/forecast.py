@@ -30,7 +30,7 @@ from evdispatch.controller.forecast import load as L
 from evdispatch.controller.forecast import pv
 from evdispatch.controller.forecast.scenarios import build_scenarios
 from evdispatch.controller.forecast.train import format_summary, train_all
-from evdispatch.controller.paths import data_dir
+from evdispatch.paths import data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 

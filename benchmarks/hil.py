@@ -29,7 +29,7 @@ WALL_KEYS = ("solve_ms_p50", "solve_ms_p99", "wall_s")
 
 def run_window(cfg, real, plan, t0, t1, out: Path, workers: int) -> tuple[float, dict]:
     """Wall time [s] of the three cases over ``t0..t1`` and their traces."""
-    from evdispatch.controller.commands._hil_run import run_cases
+    from evdispatch.controller.hil.lockstep import run_cases
 
     out.mkdir(parents=True, exist_ok=True)
     for f in out.glob("*.db*"):
@@ -50,10 +50,11 @@ def main(argv=None) -> int:
 
     import numpy as np
 
-    from evdispatch.controller.commands._hil_run import case_report, prepare
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.paths import CONFIG_DIR, data_dir
+    from evdispatch.controller.hil.metrics import case_report
+    from evdispatch.controller.hil.realization import prepare
     from evdispatch.messages import PlanMessage
+    from evdispatch.paths import CONFIG_DIR, data_dir
 
     cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
     tmp = Path(tempfile.mkdtemp(prefix="bench-hil-"))

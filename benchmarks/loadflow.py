@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.grid import loadflow, sensitivity
-from evdispatch.controller.grid.network import build_network, nominal_injections
+from evdispatch.controller.grid import sensitivity
+from evdispatch.physics import loadflow
+from evdispatch.physics.network import build_network, nominal_injections
 from tests.support.grid import kerber_dorfnetz_cfg, to_pandapower
 
 REPO = Path(__file__).resolve().parents[1]

@@ -36,8 +36,6 @@ import time
 import numpy as np
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.grid.network import build_network
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.controller.realtime.estimator import exact_estimate
 from evdispatch.controller.realtime.mpc import Mpc, MpcOptions
 from evdispatch.controller.realtime.types import (
@@ -47,6 +45,8 @@ from evdispatch.controller.realtime.types import (
     PlanView,
     PlugInput,
 )
+from evdispatch.paths import CONFIG_DIR
+from evdispatch.physics.network import build_network
 
 T0 = dt.datetime(2016, 6, 16, 8, 0, tzinfo=dt.UTC)
 #: Longest HiGHS QP solve of one cycle [s].

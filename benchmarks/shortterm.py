@@ -28,8 +28,8 @@ import pandas as pd
 from evdispatch.controller.config import load_config
 from evdispatch.controller.forecast import load as loadmod
 from evdispatch.controller.forecast import pv as pvmod
-from evdispatch.controller.paths import CONFIG_DIR, data_dir
 from evdispatch.controller.realtime.shortterm import blend
+from evdispatch.paths import CONFIG_DIR, data_dir
 
 TRAIN = [dt.date(2016, 6, d) for d in range(1, 16)]
 HELD_OUT = [dt.date(2016, 6, d) for d in range(16, 31)]

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import yaml
 
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 
 SIM_ARGS = ["--date", "2016-06-16", "--start", "12:00", "--duration", "0.3"]
 

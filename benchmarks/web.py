@@ -36,11 +36,12 @@ from pathlib import Path
 import yaml
 
 from benchmarks._latency import free_port
+from evdispatch import drivers
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.controller.store import Store
 from evdispatch.messages import BessMeasurement, Phasor, PlanMessage, PmuMeasurement
+from evdispatch.paths import CONFIG_DIR
 
 TARGET_ADDED_P99_MS = 5.0
 TARGET_TIMESERIES_MS = 100.0
@@ -158,7 +159,7 @@ async def run_daemon(cfg, db: Path, cycles: int, web_port: int | None, clients: 
             daemon.stop_event.set()
 
     daemon = Daemon(cfg, SimClock(), db, compute_plans=False, controller_factory=None,
-                    on_cycle=on_cycle)
+                    on_cycle=on_cycle, driver_factory=drivers.create)
     task = asyncio.create_task(daemon.run())
     while daemon.cycle is None:
         await asyncio.sleep(0.01)

@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 
 from evdispatch.drivers import device_models
 from evdispatch.drivers.config import raw_entries
-from evdispatch.drivers.evcs_ocpp16.codec import MIN_CURRENT_A
+from evdispatch.drivers.evcs_limits import MIN_CURRENT_A
 from evdispatch.errors import ConfigError
 from evdispatch.messages import DeviceKind
 

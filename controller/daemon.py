@@ -32,11 +32,8 @@ import contextlib
 import datetime as dt
 import logging
 import os
-import shutil
 import signal
 import socket
-import sys
-import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -45,9 +42,10 @@ from typing import Any
 from evdispatch.bus import component_auth, keys, open_site_bus
 from evdispatch.clock import sleep_or_stop
 from evdispatch.controller.config import load_config
+from evdispatch.controller.dayahead.process import run_planner
 from evdispatch.controller.realtime.loop import Cycle, CycleResult, MeasurementCache
 from evdispatch.controller.store import Store
-from evdispatch.errors import ConfigError, EvDispatchError
+from evdispatch.errors import ConfigError
 from evdispatch.messages import (
     BessMeasurement,
     EvcsMeasurement,
@@ -84,74 +82,6 @@ def sd_notify(message: str, sock_path: str | None = None) -> bool:
     return True
 
 
-# --------------------------------------------------------------------------- plans
-
-
-def plan_from_outputs(folder: Path, cfg, day: dt.date) -> PlanMessage:
-    """The :class:`PlanMessage` of an ``evdispatch plan`` output folder.
-
-    ``p_dp_kw`` from ``plan.csv``; ``p_bess_kw`` / ``p_evcs_kw`` are the scenario-weighted
-    mean schedules of ``scenarios.csv`` when it is there, ``p_lo_kw`` / ``p_hi_kw`` its
-    scenarios' lowest and highest GCP power per slot (the scenario band).
-    """
-    import pandas as pd
-
-    plan = pd.read_csv(folder / "plan.csv")
-    t = pd.to_datetime(plan["start_utc"], utc=True)
-    dt_s = float((t.iloc[1] - t.iloc[0]).total_seconds()) if len(t) > 1 else \
-        float(cfg.dayahead.dt_s)
-    p_bess: dict[str, list[float]] = {}
-    p_evcs: dict[str, list[float]] = {}
-    p_lo: list[float] = []
-    p_hi: list[float] = []
-    scen_path = folder / "scenarios.csv"
-    if scen_path.exists():
-        sc = pd.read_csv(scen_path)
-        if "p_gcp_kw" in sc:  # the scenario band: the plan's scenarios that can happen
-            g = sc[sc["weight"] > 0].groupby("slot")["p_gcp_kw"]
-            p_lo = [float(x) for x in g.min().reindex(plan["slot"]).ffill().bfill()]
-            p_hi = [float(x) for x in g.max().reindex(plan["slot"]).ffill().bfill()]
-        w = sc.groupby("slot")["weight"].sum()
-        for group, out in ((cfg.resources.bess, p_bess), (cfg.resources.evcs, p_evcs)):
-            for r in group:
-                col = f"p_{r.id}_kw"
-                if col in sc:
-                    mean = (sc[col] * sc["weight"]).groupby(sc["slot"]).sum() / w
-                    out[r.id] = [float(x) for x in mean.reindex(plan["slot"]).fillna(0.0)]
-    return PlanMessage(site=cfg.site.id, day=day, t0=t.iloc[0].to_pydatetime(), dt_s=dt_s,
-                       p_dp_kw=[float(x) for x in plan["p_disp_kw"]], p_bess_kw=p_bess,
-                       p_evcs_kw=p_evcs, p_lo_kw=p_lo, p_hi_kw=p_hi, status="ok")
-
-
-async def compute_plan(config_path: Path, cfg, day: dt.date) -> PlanMessage:
-    """Run ``evdispatch plan`` for ``day`` in a child process and read its plan.
-
-    Raises
-    ------
-    EvDispatchError
-        The planner failed (its last lines of stderr in the message).
-    """
-    out = Path(tempfile.mkdtemp(prefix=f"evdispatch-plan-{day}-"))
-    try:
-        proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "evdispatch", "plan", "--config", str(config_path),
-            "--date", day.isoformat(), "--out", str(out), "--no-evaluate", "--no-figures",
-            "--quiet", stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-        try:
-            _, err = await proc.communicate()
-        except asyncio.CancelledError:
-            with contextlib.suppress(ProcessLookupError):
-                proc.kill()
-            await proc.wait()
-            raise
-        if proc.returncode != 0:
-            tail = " | ".join(err.decode(errors="replace").strip().splitlines()[-3:])
-            raise EvDispatchError(f"planner exited {proc.returncode}: {tail}")
-        return plan_from_outputs(out, cfg, day)
-    finally:
-        shutil.rmtree(out, ignore_errors=True)
-
-
 # --------------------------------------------------------------------------- daemon
 
 
@@ -177,13 +107,19 @@ class Daemon:
         Awaited after every cycle with its result (lock-step runs).
     notify_socket : str, optional
         Override of ``$NOTIFY_SOCKET``.
+    driver_factory : callable, optional
+        ``factory(device, bus, site_cfg=, now=, [sleep=]) -> Driver``: the drivers' registry
+        (:func:`evdispatch.drivers.create`), handed over by the ``run`` command; needed with
+        ``realtime.drivers: in_process``. The daemon never imports a driver itself.
     """
 
     def __init__(self, cfg, clock, db_path: Path, *, compute_plans: bool = True,
                  controller_factory: Callable[[Any], Any] | None = None,
                  solve_timeout_s: float | None | str = "config",
-                 on_cycle=None, notify_socket: str | None = None, bus=None):
+                 on_cycle=None, notify_socket: str | None = None, bus=None,
+                 driver_factory: Callable[..., Any] | None = None):
         self.cfg = cfg
+        self.driver_factory = driver_factory
         self.clock = clock
         self.db_path = Path(db_path)
         self.compute_plans = compute_plans
@@ -261,7 +197,7 @@ class Daemon:
     async def _plan_job(self, day: dt.date) -> None:
         log.info("computing the plan of %s in a separate process", day)
         try:
-            plan = await compute_plan(self.cfg.path, self.cfg, day)
+            plan = await run_planner(self.cfg.path, self.cfg, day)
         except asyncio.CancelledError:
             raise
         except Exception as exc:
@@ -393,12 +329,13 @@ class Daemon:
         if self.cfg.realtime.drivers != "in_process":
             log.info("attaching to drivers running as their own processes")
             return
-        from evdispatch import drivers
-
+        if self.driver_factory is None:
+            raise ConfigError(["realtime.drivers: in_process needs the drivers' registry; "
+                               "run the daemon with `evdispatch run`, or set `attach`"])
         # An accelerated clock: the drivers poll and heartbeat on it too.
         sim = {} if getattr(self.clock, "speed", 1.0) == 1.0 else {"sleep": self.clock.sleep}
         for dev in self.cfg.devices:
-            drv = drivers.create(dev, self.bus, site_cfg=self.cfg, now=self.clock.now, **sim)
+            drv = self.driver_factory(dev, self.bus, site_cfg=self.cfg, now=self.clock.now, **sim)
             self.drivers.append(drv)
             self.tasks.append(asyncio.create_task(drv.run(), name=f"driver-{dev.id}"))
 

@@ -219,6 +219,12 @@ class Driver(abc.ABC):
 
     # ------------------------------------------------------------------ lifecycle
 
+    def frames_mark(self) -> int | None:
+        """The latest device transmit this driver has received, for a lock-step run whose
+        frames pass through threads (None: nothing to wait for; the CAN driver's is the
+        station's alive counter)."""
+        return None
+
     def stop(self) -> None:
         """Ask :meth:`run` to finish (also before it started; call from the loop's thread,
         e.g. a signal handler registered with ``loop.add_signal_handler``)."""

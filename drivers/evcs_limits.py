@@ -1,5 +1,7 @@
-"""What every EV-charger driver does to a set-point before it reaches the wire, whatever the
-transport (CAN or OCPP): keep the station's own plugs and each limit inside its rating."""
+"""The limits of EV charging that hold whatever the transport (CAN or OCPP): the IEC 61851
+minimum current, and what every charger driver does to a set-point before it reaches the
+wire (keep the station's own plugs and each limit inside its rating). Neutral ground of the
+drivers: the site schema takes the minimum from here, not from a family's codec."""
 
 from __future__ import annotations
 
@@ -8,6 +10,9 @@ import logging
 from evdispatch.messages import EvcsSetpoint
 
 log = logging.getLogger(__name__)
+
+#: Lowest current an AC charger can signal to the EV (IEC 61851 PWM) [A per phase].
+MIN_CURRENT_A = 6.0
 
 
 def clamp_plug_limits(setpoint: EvcsSetpoint, plug_max_kw: dict[str, float],

@@ -113,6 +113,7 @@ class SimSession:
 
     @classmethod
     def from_any(cls, obj: Any) -> SimSession:
+        """From an ``EvSession``-like object or a dict (such as :meth:`to_dict`'s)."""
         if isinstance(obj, dict):
             obj = SimpleNamespace(**{"plug_id": None, **obj})
         s = cls(
@@ -130,6 +131,13 @@ class SimSession:
                 and s.p_max_kw >= 0):
             raise ValueError(f"session values out of range: {s}")
         return s
+
+    def to_dict(self) -> dict:
+        """The session's JSON form (aware ISO times): the one a day cache, a twin child's
+        arguments and a report write; :meth:`from_any` reads it back exactly."""
+        d = dataclasses.asdict(self)
+        d["arrival"], d["departure"] = self.arrival.isoformat(), self.departure.isoformat()
+        return d
 
 
 @dataclasses.dataclass
@@ -225,6 +233,16 @@ class StationPhysics:
     def p_kw(self) -> float:
         """Station power drawn now [kW] (load convention)."""
         return float(sum(p.p_kw for p in self.plugs))
+
+    #: Buffers its frames until :meth:`kick` (a CAN station on a manual clock): a lock-step
+    #: run releases them once the drivers have read the step and waits until each driver's
+    #: ``frames_mark()`` equals :attr:`frames_mark`.
+    buffers_frames = False
+
+    @property
+    def frames_mark(self) -> int | None:
+        """The latest transmit (None: the station does not count them)."""
+        return None
 
     def plug(self, plug_id: str) -> PlugSim:
         for p in self.plugs:

@@ -179,9 +179,15 @@ class EvcsSimulator(StationPhysics):
 
     # ------------------------------------------------------------------ properties
 
+    buffers_frames = True
+
     @property
     def alive_counter(self) -> int:
         """Alive counter of the last StationStatus frame sent (one per transmit)."""
+        return self._alive
+
+    @property
+    def frames_mark(self) -> int:
         return self._alive
 
     @property

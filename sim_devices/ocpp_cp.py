@@ -560,7 +560,7 @@ class OcppStationSim(StationPhysics):
             return None
         cert = Path(_get(self.device, "tls_cert"))
         if not cert.is_absolute():
-            from evdispatch.controller.paths import CONFIG_DIR
+            from evdispatch.paths import CONFIG_DIR
 
             cert = (self.config_dir or CONFIG_DIR) / cert
         ctx = ssl.create_default_context(ssl.Purpose.SERVER_AUTH, cafile=str(cert))

@@ -7,16 +7,14 @@ At every :meth:`Plant.step` the plant
    ``p_node = p_load - p_pv + p_evcs + p_bess`` (and likewise q), from the realization
    profiles of the uncontrollable resources at ``clock.now()`` and the devices' ``p_kw`` /
    ``q_kvar``,
-3. solves our Newton-Raphson load flow (:func:`evdispatch.controller.grid.loadflow.solve`, warm-started
+3. solves our Newton-Raphson load flow (:func:`evdispatch.physics.loadflow.solve`, warm-started
    from the previous step) and keeps the result as :attr:`Plant.state`,
 4. hands every attached PMU simulator the true phasors of its bus (voltage; for a PMU with a
    current channel the GCP current at the slack bus, else the current entering the first
    branch that starts at its bus).
 
-Profiles come from arrays (:class:`Profiles`) or, for a date of the data sets, from
-:func:`load_profiles`: SimBench load profiles (scaled to the loads' ``p_peak_kw``) and PV
-from the Payerne irradiance through the pvlib chain of :mod:`evdispatch.controller.forecast.pv` when the
-date is covered (June 2016), else the SimBench PV profiles (scaled to ``kwp``).
+Profiles come as arrays (:class:`Profiles`); the HIL makes them for a date of the data sets
+(:func:`evdispatch.controller.hil.realization.load_profiles`).
 """
 
 from __future__ import annotations
@@ -27,14 +25,13 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from evdispatch.controller.grid import loadflow
-from evdispatch.controller.grid.network import Network, build_network
 from evdispatch.errors import DataError
+from evdispatch.physics import loadflow
+from evdispatch.physics.network import Network, build_network
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -42,11 +39,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 SQRT3 = math.sqrt(3.0)
-
-#: SimBench 2016 profiles: local wall-clock time with DST (92 rows on 27 March, 100 on 30 Oct).
-_SIMBENCH_LOAD = Path("simbench-profiles") / "load_profiles_2016_15min.csv.gz"
-_SIMBENCH_PV = Path("simbench-profiles") / "pv_profiles_2016_15min.csv.gz"
-
 
 # --------------------------------------------------------------------------- profiles
 
@@ -125,127 +117,6 @@ class Profiles:
             return {k: float(np.interp(x, self._t_s, v)) for k, v in d.items()}
 
         return f(self.p_load_kw), f(self.q_load_kvar), f(self.p_pv_kw)
-
-
-def _local_quarter_hours(day: dt.date, tz) -> pd.DatetimeIndex:
-    import pandas as pd
-
-    start = pd.Timestamp(day).tz_localize(tz)
-    end = pd.Timestamp(day + dt.timedelta(days=1)).tz_localize(tz)
-    return pd.date_range(start, end, freq="15min", inclusive="left")
-
-
-def _simbench_day(path: Path, columns: list[str], day: dt.date, tz) -> tuple[pd.DatetimeIndex,
-                                                                             pd.DataFrame]:
-    """Rows of SimBench columns for one local day, with their UTC instants."""
-    import pandas as pd
-
-    if not path.exists():
-        raise DataError(f"SimBench profiles not found: {path}")
-    df = pd.read_csv(path, usecols=["time", *columns])
-    stamp = pd.to_datetime(df["time"], format="%d.%m.%Y %H:%M")
-    mask = (stamp.dt.date == day).to_numpy()
-    if not mask.any():
-        raise DataError(f"{path}: no rows on {day} (the profiles cover 2016)")
-    local = pd.DatetimeIndex(stamp[mask])
-    expected = len(_local_quarter_hours(day, tz))
-    values = df.loc[mask, columns].to_numpy()
-    if len(local) == expected:
-        utc = local.tz_localize(tz, ambiguous="infer", nonexistent="shift_forward")
-    else:  # not the site's DST rule: map by wall-clock quarter of the local day
-        utc = _local_quarter_hours(day, tz)
-        by_quarter = dict(zip(local.hour * 4 + local.minute // 15, range(len(local)),
-                              strict=True))
-        rows = [by_quarter.get(h * 4 + m // 15, 0) for h, m in zip(utc.hour, utc.minute,
-                                                                   strict=True)]
-        values = values[rows]
-    return utc.tz_convert("UTC"), pd.DataFrame(values, columns=columns)
-
-
-def load_profiles(cfg, day: dt.date, data_dir: str | Path | None = None,
-                  pv_source: str = "auto") -> Profiles:
-    """Realization profiles of the site's loads and PV plants for one local day.
-
-    Parameters
-    ----------
-    cfg : SiteConfig
-    day : datetime.date
-        Local day of the site (SimBench covers 2016).
-    data_dir : path, optional
-        The data folder (default :func:`evdispatch.controller.paths.data_dir`).
-    pv_source : {"auto", "payerne", "simbench"}
-        "payerne": measured Payerne GHI and temperature through the pvlib chain (June 2016
-        only); "simbench": SimBench PV profiles (``history: simbench:PVk`` of the plant, else
-        PV1, PV2, ... in config order) times ``kwp``; "auto": Payerne when it covers the day.
-
-    Returns
-    -------
-    Profiles
-        15-min samples of the local day (UTC index; 92 / 100 on DST days), loads
-        ``p = p_pu * p_peak_kw``, ``q = q_pu * q_peak_kvar / max|q_pu|`` if ``q_peak_kvar``
-        is given else ``q_pu * p_peak_kw``.
-    """
-    import pandas as pd
-
-    from evdispatch.controller.paths import data_dir as _data_dir
-
-    root = Path(data_dir) if data_dir is not None else _data_dir()
-    tz = cfg.tz
-    res = cfg.resources
-    profiles = {}
-    for ld in res.loads:
-        hist = ld.history or ""
-        if not hist.startswith("simbench:"):
-            raise DataError(f"load {ld.id}: history {hist!r} is not 'simbench:<profile>'")
-        profiles[ld.id] = hist.split(":", 1)[1]
-    cols = sorted({f"{p}_{k}" for p in profiles.values() for k in ("pload", "qload")})
-    times, table = _simbench_day(root / _SIMBENCH_LOAD, cols, day, tz) if cols else \
-        (_local_quarter_hours(day, tz).tz_convert("UTC"), pd.DataFrame())
-    p_load, q_load = {}, {}
-    for ld in res.loads:
-        name = profiles[ld.id]
-        p_pu = table[f"{name}_pload"].to_numpy()
-        q_pu = table[f"{name}_qload"].to_numpy()
-        p_load[ld.id] = p_pu * float(ld.p_peak_kw)
-        if ld.q_peak_kvar is not None:
-            peak = float(np.max(np.abs(q_pu))) or 1.0
-            q_load[ld.id] = q_pu / peak * float(ld.q_peak_kvar)
-        else:
-            q_load[ld.id] = q_pu * float(ld.p_peak_kw)
-    p_pv = _pv_profiles(cfg, day, times, root, pv_source)
-    return Profiles(times, p_load, q_load, p_pv)
-
-
-def _pv_profiles(cfg, day, times, root: Path, source: str) -> dict[str, np.ndarray]:
-    plants = list(cfg.resources.pv)
-    if not plants:
-        return {}
-    if source not in ("auto", "payerne", "simbench"):
-        raise ValueError(f"pv_source must be auto, payerne or simbench, got {source!r}")
-    if source in ("auto", "payerne"):
-        try:
-            from evdispatch.controller.forecast import pv as pvmod
-
-            weather = pvmod.read_payerne(root)
-            site = cfg.site
-            got = pvmod.realized_pv_kw(weather, times, 900.0,
-                                       [pvmod.PvPlant.from_config(p) for p in plants],
-                                       site.latitude, site.longitude, site.altitude_m)
-        except (ImportError, DataError, AttributeError, TypeError, KeyError, ValueError) as exc:
-            if source == "payerne":
-                raise DataError(f"PV from Payerne unavailable: {exc}") from exc
-            got = None
-        if got is not None:
-            return {k: np.asarray(v, dtype=float) for k, v in got.items()}
-        if source == "payerne":
-            raise DataError(f"the Payerne weather does not cover {day}")
-    names = []
-    for k, p in enumerate(plants):
-        hist = getattr(p, "history", None) or ""
-        names.append(hist.split(":", 1)[1] if hist.startswith("simbench:") else f"PV{k % 8 + 1}")
-    _, table = _simbench_day(root / _SIMBENCH_PV, sorted(set(names)), day, cfg.tz)
-    return {p.id: np.clip(table[n].to_numpy(), 0.0, None) * float(p.kwp)
-            for p, n in zip(plants, names, strict=True)}
 
 
 # --------------------------------------------------------------------------- plant

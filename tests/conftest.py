@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from evdispatch.controller.paths import data_dir as _data_dir
+from evdispatch.paths import data_dir as _data_dir
 
 
 def _in_ci() -> bool:

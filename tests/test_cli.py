@@ -12,8 +12,8 @@ import yaml
 
 from evdispatch.controller import cli
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.errors import ConfigError, ConvergenceError, DataError, EvDispatchError, SolverError
+from evdispatch.paths import CONFIG_DIR
 
 HEAVY = ("numpy", "pandas", "scipy", "zenoh", "pymodbus", "can", "matplotlib", "highspy")
 
@@ -142,7 +142,7 @@ def test_a_missing_extra_is_named_in_one_line(tmp_path):
         "        if name.split('.')[0] == 'numpy':\n"
         "            raise ModuleNotFoundError(f\"No module named '{name}'\", name=name)\n"
         "sys.meta_path.insert(0, _Refuse())\n")
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
 
     env = {**__import__("os").environ, "PYTHONPATH": str(hide)}
     out = subprocess.run([sys.executable, "-m", "evdispatch", "plan", "--config",

@@ -20,7 +20,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from evdispatch.controller.paths import REPO_ROOT
+from evdispatch.paths import REPO_ROOT
 
 pytestmark = pytest.mark.skipif(REPO_ROOT is None, reason="needs the source checkout")
 

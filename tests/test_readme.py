@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from evdispatch.controller.paths import REPO_ROOT
+from evdispatch.paths import REPO_ROOT
 
 
 def quick_start_lines() -> list[str]:

@@ -268,7 +268,7 @@ def run(args) -> int:
 
     from evdispatch.controller.config import load_config
     from evdispatch.controller.forecast.scenarios import build_scenarios
-    from evdispatch.controller.paths import data_dir as _default_data_dir
+    from evdispatch.paths import data_dir as _default_data_dir
 
     counts = scenario_counts(args.scenarios) if args.scenarios is not None else None
     cfg = load_config(args.config)

@@ -1,9 +1,9 @@
 """``evdispatch hil``: a closed-loop day of the controller against the simulated site.
 
 Argument parsing and file output only; the run is wired in
-:mod:`evdispatch.controller.commands._hil_run` (a composition root: simulators, drivers and
+:mod:`evdispatch.controller.hil.lockstep` (a composition root: simulators, drivers and
 the daemon in lock-step on one simulated clock) and, for ``--speed N``, in
-:mod:`evdispatch.controller.commands._hil_proc` (every part its own process on one shared
+:mod:`evdispatch.controller.hil.processes` (every part its own process on one shared
 clock).
 """
 
@@ -76,10 +76,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from evdispatch.controller.commands._hil_run import CASES, run_hil
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.paths import data_dir
+    from evdispatch.controller.hil.day import CASES, run_hil
     from evdispatch.errors import ConfigError
+    from evdispatch.paths import data_dir
 
     cfg = load_config(args.config)
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]

@@ -34,7 +34,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def site_files(site: str) -> list[Path]:
     """The bundled YAML files of ``site``: its own and those that extend it."""
-    from evdispatch.controller.paths import CONFIG_DIR, bundled_sites
+    from evdispatch.paths import CONFIG_DIR, bundled_sites
 
     main = CONFIG_DIR / f"{site}.yaml"
     if not main.is_file():
@@ -48,7 +48,7 @@ def site_files(site: str) -> list[Path]:
 
 
 def _roots(names: list[str]) -> list[str]:
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
 
     return [n for n in names if _extends(CONFIG_DIR / f"{n}.yaml") is None]
 
@@ -62,7 +62,7 @@ def _extends(path: Path) -> str | None:
 
 def run(args) -> int:
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
 
     dest = Path(args.dir)
     if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):

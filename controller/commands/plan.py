@@ -241,7 +241,7 @@ def _plan_into(tmp: Path, args, cfg, models, pv_source, note, stages, say) -> No
     from evdispatch.controller.dayahead.lp.scenario import start_worker_server
     from evdispatch.controller.dayahead.plan import make_plan, plan_meta
     from evdispatch.controller.forecast.scenarios import build_scenarios
-    from evdispatch.controller.grid.network import build_network
+    from evdispatch.physics.network import build_network
 
     n_ev, n_load, n_pv = args.scenarios or (None, None, None)
     seed = args.seed if args.seed is not None else args.date.toordinal()
@@ -305,7 +305,7 @@ def run_record(args, cfg, models, scen, plan, ev, seed, note, stages) -> dict:
     """The content of ``run.json``: enough to reproduce the run and to see where time went."""
     from evdispatch import __version__
     from evdispatch.controller.dayahead.lp import HISTORY_FIELDS
-    from evdispatch.controller.paths import data_dir
+    from evdispatch.paths import data_dir
 
     total = stages.total_s
     detail = {k: round(v, 3) for k, v in plan.timings_s.items()}

@@ -19,7 +19,7 @@ from evdispatch.errors import DataError
 if TYPE_CHECKING:  # the numerical stack is imported when the command runs
     import numpy as np
 
-    from evdispatch.controller.grid.network import Network
+    from evdispatch.physics.network import Network
 
 NOMINAL_HELP = (
     "Without --injections every resource is at its nominal value: loads at p_peak_kw "
@@ -108,8 +108,9 @@ def read_injections(path: str | Path, net: Network) -> tuple[np.ndarray, np.ndar
 
 def run(args) -> int:
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.grid import loadflow, sensitivity
-    from evdispatch.controller.grid.network import build_network, nominal_injections
+    from evdispatch.controller.grid import sensitivity
+    from evdispatch.physics import loadflow
+    from evdispatch.physics.network import build_network, nominal_injections
 
     cfg = load_config(args.config)
     net = build_network(cfg)

@@ -44,6 +44,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     import asyncio
 
+    from evdispatch import drivers
     from evdispatch.clock import SimClock
     from evdispatch.controller.commands._options import env_clock
     from evdispatch.controller.config import load_config
@@ -74,7 +75,7 @@ def run(args) -> int:
     async def main() -> int:
         clock = shared or SimClock(speed=args.speed, start=start)
         daemon = Daemon(cfg, clock, db, compute_plans=not args.no_planner,
-                        controller_factory=factory)
+                        controller_factory=factory, driver_factory=drivers.create)
         return await daemon.run()
 
     return asyncio.run(main())

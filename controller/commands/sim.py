@@ -84,7 +84,8 @@ def _start_time(cfg, day: dt.date | None, start: str | None) -> dt.datetime:
 async def _serve(args, cfg) -> int:
     from evdispatch.clock import SimClock
     from evdispatch.controller.commands._options import env_clock
-    from evdispatch.sim_devices.site import SiteTwin, load_realizations
+    from evdispatch.controller.hil.realization import load_realizations
+    from evdispatch.sim_devices.site import SiteTwin
 
     shared = env_clock()
     start = shared.start if shared else _start_time(cfg, args.date, args.start)

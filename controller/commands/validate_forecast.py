@@ -76,8 +76,8 @@ def run(args) -> int:
 
     from evdispatch.controller.config import load_config
     from evdispatch.controller.forecast import validate
-    from evdispatch.controller.paths import data_dir as default_data_dir
     from evdispatch.errors import DataError
+    from evdispatch.paths import data_dir as default_data_dir
 
     cfg = load_config(args.config)
     data = Path(args.data) if args.data else default_data_dir()

@@ -39,9 +39,9 @@ from evdispatch.controller.dayahead.plan import (
     solve_dispatch,
     uncontrolled_ev_trajectories,
 )
-from evdispatch.controller.grid import loadflow
-from evdispatch.controller.grid.network import Network, build_network
 from evdispatch.errors import ConvergenceError
+from evdispatch.physics import loadflow
+from evdispatch.physics.network import Network, build_network
 
 log = logging.getLogger(__name__)
 

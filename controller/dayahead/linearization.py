@@ -10,9 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from evdispatch.controller.dayahead import lp
-from evdispatch.controller.grid import loadflow, sensitivity
-from evdispatch.controller.grid.network import Network
+from evdispatch.controller.grid import sensitivity
 from evdispatch.errors import ConvergenceError
+from evdispatch.physics import loadflow
+from evdispatch.physics.network import Network
 
 
 @dataclass(frozen=True)

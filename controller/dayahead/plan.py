@@ -79,8 +79,8 @@ from evdispatch.controller.dayahead.sessions import (
     uncontrolled_ev_kw,
     uncontrolled_ev_trajectories,
 )
-from evdispatch.controller.grid.network import Network, build_network
 from evdispatch.errors import SolverError
+from evdispatch.physics.network import Network, build_network
 
 log = logging.getLogger(__name__)
 

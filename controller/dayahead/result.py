@@ -3,12 +3,15 @@ and the true load flow at it."""
 
 from __future__ import annotations
 
+import datetime as dt
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from evdispatch.controller.dayahead import lp
+from evdispatch.messages import PlanMessage
 
 
 @dataclass
@@ -146,3 +149,37 @@ def assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs, 
         soc_bess=soc_bess, p_evcs_kw=p_evcs, ev=ev_records, v_min_pu=v.min(-1),
         v_max_pu=v.max(-1), loading_max_pct=loading.max(-1), iterations=iterations,
         stats=sol.stats.to_dict(), timings_s=timings, meta=meta)
+
+
+def plan_from_outputs(folder: Path, cfg, day: dt.date) -> PlanMessage:
+    """The :class:`PlanMessage` of an ``evdispatch plan`` output folder.
+
+    ``p_dp_kw`` from ``plan.csv``; ``p_bess_kw`` / ``p_evcs_kw`` are the scenario-weighted
+    mean schedules of ``scenarios.csv`` when it is there, ``p_lo_kw`` / ``p_hi_kw`` its
+    scenarios' lowest and highest GCP power per slot (the scenario band).
+    """
+    plan = pd.read_csv(folder / "plan.csv")
+    t = pd.to_datetime(plan["start_utc"], utc=True)
+    dt_s = float((t.iloc[1] - t.iloc[0]).total_seconds()) if len(t) > 1 else \
+        float(cfg.dayahead.dt_s)
+    p_bess: dict[str, list[float]] = {}
+    p_evcs: dict[str, list[float]] = {}
+    p_lo: list[float] = []
+    p_hi: list[float] = []
+    scen_path = folder / "scenarios.csv"
+    if scen_path.exists():
+        sc = pd.read_csv(scen_path)
+        if "p_gcp_kw" in sc:  # the scenario band: the plan's scenarios that can happen
+            g = sc[sc["weight"] > 0].groupby("slot")["p_gcp_kw"]
+            p_lo = [float(x) for x in g.min().reindex(plan["slot"]).ffill().bfill()]
+            p_hi = [float(x) for x in g.max().reindex(plan["slot"]).ffill().bfill()]
+        w = sc.groupby("slot")["weight"].sum()
+        for group, out in ((cfg.resources.bess, p_bess), (cfg.resources.evcs, p_evcs)):
+            for r in group:
+                col = f"p_{r.id}_kw"
+                if col in sc:
+                    mean = (sc[col] * sc["weight"]).groupby(sc["slot"]).sum() / w
+                    out[r.id] = [float(x) for x in mean.reindex(plan["slot"]).fillna(0.0)]
+    return PlanMessage(site=cfg.site.id, day=day, t0=t.iloc[0].to_pydatetime(), dt_s=dt_s,
+                       p_dp_kw=[float(x) for x in plan["p_disp_kw"]], p_bess_kw=p_bess,
+                       p_evcs_kw=p_evcs, p_lo_kw=p_lo, p_hi_kw=p_hi, status="ok")

@@ -185,7 +185,7 @@ def train_ev_models(cfg, data_dir=None, progress=None, seed: int = 0) -> dict[st
     cfg : SiteConfig
         Site configuration; stations without ``history`` are skipped.
     data_dir : path, optional
-        Data folder (default :func:`evdispatch.controller.paths.data_dir`).
+        Data folder (default :func:`evdispatch.paths.data_dir`).
     progress : callable(str) or tqdm-like, optional
         Called with a message per fitted group (a tqdm bar gets ``set_postfix_str``).
     seed : int
@@ -196,7 +196,7 @@ def train_ev_models(cfg, data_dir=None, progress=None, seed: int = 0) -> dict[st
     dict[str, EvModel]
         Station id -> fitted model.
     """
-    from evdispatch.controller.paths import data_dir as _default_data_dir
+    from evdispatch.paths import data_dir as _default_data_dir
 
     data_dir = Path(data_dir) if data_dir is not None else _default_data_dir()
     if callable(progress):

@@ -21,9 +21,9 @@ from evdispatch.controller.forecast.ev_days import (
     day_features,
 )
 from evdispatch.controller.forecast.ev_variants import VariantModel
-from evdispatch.controller.paths import MODELS_DIR
 from evdispatch.controller.serialize import jsonable
 from evdispatch.errors import DataError
+from evdispatch.paths import MODELS_DIR
 
 MODEL_KIND = "ev-gmm"
 MODEL_VERSION = 1

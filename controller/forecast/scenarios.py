@@ -32,8 +32,8 @@ import pandas as pd
 from evdispatch.controller.forecast import load as _load
 from evdispatch.controller.forecast import pv as _pv
 from evdispatch.controller.forecast.load import local_day_times
-from evdispatch.controller.paths import MODELS_DIR
 from evdispatch.errors import DataError
+from evdispatch.paths import MODELS_DIR
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +108,7 @@ class ScenarioSet:
 def bus_order(cfg) -> list[str]:
     """Bus ids in the grid network's order (``build_network(cfg).bus_ids``)."""
     try:
-        from evdispatch.controller.grid.network import build_network
+        from evdispatch.physics.network import build_network
     except ImportError:  # pragma: no cover - grid package absent
         return [b.id for b in cfg.grid.buses]
     return list(build_network(cfg).bus_ids)

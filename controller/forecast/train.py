@@ -29,8 +29,8 @@ import pandas as pd
 from evdispatch.controller.forecast import load as _load
 from evdispatch.controller.forecast import metrics
 from evdispatch.controller.forecast import pv as _pv
-from evdispatch.controller.paths import MODELS_DIR
 from evdispatch.errors import DataError
+from evdispatch.paths import MODELS_DIR
 
 log = logging.getLogger(__name__)
 
@@ -202,7 +202,7 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
     ----------
     cfg : SiteConfig
     data_dir : path, optional
-        Data folder (default :func:`evdispatch.controller.paths.data_dir`).
+        Data folder (default :func:`evdispatch.paths.data_dir`).
     models_dir : path
         Output folder of the JSON model files.
     progress : bool
@@ -223,7 +223,7 @@ def train_all(cfg, data_dir=None, models_dir=MODELS_DIR, progress=True, seed: in
 
     from tqdm import tqdm
 
-    from evdispatch.controller.paths import data_dir as _default_data_dir
+    from evdispatch.paths import data_dir as _default_data_dir
 
     data_dir = Path(data_dir) if data_dir is not None else _default_data_dir()
     if not data_dir.is_dir():

@@ -64,14 +64,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from evdispatch.controller.grid import sensitivity
-from evdispatch.controller.grid.loadflow import (
+from evdispatch.errors import ConvergenceError
+from evdispatch.physics.loadflow import (
     LoadFlowResult,
     branch_currents_pu,
     single_thread_blas,
     solve,
 )
-from evdispatch.controller.grid.network import Network
-from evdispatch.errors import ConvergenceError
+from evdispatch.physics.network import Network
 
 __all__ = [
     "LopfModel",
@@ -196,7 +196,7 @@ def linearize(
     v0 : array_like of complex, optional
         Warm start of the load flow [pu].
     tol, max_iter
-        Load-flow settings (see :func:`evdispatch.controller.grid.loadflow.solve`).
+        Load-flow settings (see :func:`evdispatch.physics.loadflow.solve`).
     result : LoadFlowResult, optional
         An already solved load flow of exactly these injections (skips the solve).
 

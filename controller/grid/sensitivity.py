@@ -41,7 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from evdispatch.controller.grid.loadflow import (
+from evdispatch.physics.loadflow import (
     DENSE_MAX_BUS,
     _dense_jacobian,
     _jacobian_values,
@@ -49,7 +49,7 @@ from evdispatch.controller.grid.loadflow import (
     branch_currents_pu,
     single_thread_blas,
 )
-from evdispatch.controller.grid.network import Network
+from evdispatch.physics.network import Network
 
 __all__ = ["Sensitivities", "compute", "complex_voltage_sensitivities"]
 

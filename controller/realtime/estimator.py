@@ -28,9 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evdispatch.controller.grid.loadflow import branch_currents_pu
-from evdispatch.controller.grid.network import Network, build_network
 from evdispatch.controller.realtime.types import GridEstimate, PseudoInjection
+from evdispatch.physics.loadflow import branch_currents_pu
+from evdispatch.physics.network import Network, build_network
 
 __all__ = ["GridEstimator", "EstimatorOptions", "GridEstimate", "PseudoInjection",
            "pseudo_injections", "zero_injection_buses", "exact_estimate"]
@@ -78,7 +78,7 @@ def exact_estimate(net: Network, p_kw, q_kvar, t: dt.datetime) -> GridEstimate:
     t : datetime
         Time tag (aware UTC).
     """
-    from evdispatch.controller.grid import loadflow
+    from evdispatch.physics import loadflow
 
     res = loadflow.solve(net, p_kw, q_kvar)
     s = res.v * np.conj(net.ybus @ res.v)

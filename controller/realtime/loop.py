@@ -592,9 +592,9 @@ class MpcController:
     name = "mpc"
 
     def __init__(self, cfg, mpc=None, estimator: Any = "default", publish_state=None):
-        from evdispatch.controller.grid.network import build_network
         from evdispatch.controller.realtime.mpc import Mpc
         from evdispatch.controller.realtime.shortterm import ShortTermForecaster
+        from evdispatch.physics.network import build_network
 
         self.cfg = cfg
         self.net = build_network(cfg)

@@ -77,7 +77,6 @@ import osqp
 import scipy.sparse as sp
 
 from evdispatch.controller.grid import lopf
-from evdispatch.controller.grid.network import Network, build_network
 from evdispatch.controller.realtime.envelope import station_bounds, station_limits
 from evdispatch.controller.realtime.types import (
     MpcDecision,
@@ -87,6 +86,7 @@ from evdispatch.controller.realtime.types import (
     plug_key,
 )
 from evdispatch.errors import ConvergenceError
+from evdispatch.physics.network import Network, build_network
 
 __all__ = ["Mpc", "MpcOptions"]
 

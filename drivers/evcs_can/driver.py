@@ -373,6 +373,10 @@ class EvcsCanDriver(Driver):
         loss): its alive counter tells which of the station's transmits has arrived."""
         return self._station
 
+    def frames_mark(self) -> int | None:
+        st = self._station
+        return None if st is None else st.alive_counter
+
     def stale_limit_s(self) -> float:
         """Silence of the station after which a read fails [s]: ``stale_s``, or sooner,
         three times the longest of the last gaps between its StationStatus frames (at

@@ -17,8 +17,7 @@ import decimal
 import math
 from typing import Any
 
-#: Lowest current an AC charger can signal to the EV (IEC 61851 PWM) [A per phase].
-MIN_CURRENT_A = 6.0
+from evdispatch.drivers.evcs_limits import MIN_CURRENT_A
 
 #: Measurands the driver asks for (``MeterValuesSampledData``).
 MEASURANDS = ("Power.Active.Import", "Energy.Active.Import.Register", "Current.Import", "SoC")

@@ -13,8 +13,8 @@ import pytest
 import yaml
 
 from evdispatch.controller.config import SiteConfig, load_config, parse_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.errors import ConfigError
+from evdispatch.paths import CONFIG_DIR
 
 ELL = CONFIG_DIR / "ell.yaml"
 

@@ -9,7 +9,7 @@ import pytest
 from benchmarks import ablation
 from benchmarks._markdown import write_table
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 
 ELL = CONFIG_DIR / "ell.yaml"
 

@@ -18,8 +18,8 @@ from evdispatch.controller.config import load_config, parse_config
 from evdispatch.controller.dayahead import lp
 from evdispatch.controller.dayahead.lp import Alphas, ProblemData, solve_monolithic
 from evdispatch.controller.dayahead.plan import lp_formulation
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.errors import ConfigError
+from evdispatch.paths import CONFIG_DIR
 from tests.dayahead.test_problem import _bess, _copper, _ev, _hand_case, _quantities, _station
 from tests.support.synth import synthetic_data
 

@@ -35,9 +35,9 @@ from evdispatch.controller.dayahead.plan import (
 )
 from evdispatch.controller.forecast.ev import EvSession
 from evdispatch.controller.forecast.scenarios import build_scenarios
-from evdispatch.controller.grid import loadflow
-from evdispatch.controller.grid.network import build_network
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
+from evdispatch.physics import loadflow
+from evdispatch.physics.network import build_network
 from tests.support.synth import synthetic_data
 
 ELL = CONFIG_DIR / "ell.yaml"

@@ -8,7 +8,7 @@ import pytest
 
 from evdispatch.controller.cli import main
 from evdispatch.controller.commands import plan as plan_cmd
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 
 ELL = CONFIG_DIR / "ell.yaml"
 

@@ -20,11 +20,11 @@ import yaml
 from evdispatch.bus import keys
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers import create, driver_class
 from evdispatch.drivers.bess_modbus import BessModbusDriver, clamp_pq
 from evdispatch.drivers.modbus_map import RegisterMapError, load_map, parse_map
 from evdispatch.messages import BessMeasurement, BessSetpoint, EvcsSetpoint, Health
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.bess import BessSim
 from tests.support.devices import terminate
 

@@ -18,9 +18,9 @@ import pytest
 from evdispatch.bus import Bus, BusError, access_control, keys, site_auth
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers import create
 from evdispatch.messages import BessMeasurement, BessSetpoint
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.bess import BessSim
 
 USERS = {"controller": "c-pw", "monitor": "m-pw", "BESS1": "b1-pw", "BESS2": "b2-pw"}

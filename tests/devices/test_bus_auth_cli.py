@@ -21,6 +21,7 @@ import pytest
 import yaml
 import zenoh
 
+from evdispatch import drivers
 from evdispatch.bus import Bus, BusError, component_auth, keys, router_config, site_auth
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
@@ -110,7 +111,7 @@ def test_daemon_with_auth_acts_only_on_authorized_commands(tmp_path, free_port, 
     # set-point the converter sees comes from the bus
     start = dt.datetime.now(dt.UTC).replace(minute=0, second=5, microsecond=0)
     daemon = Daemon(cfg, SimClock(speed=1.0, start=start), tmp_path / "store.db",
-                    compute_plans=False)
+                    compute_plans=False, driver_factory=drivers.create)
 
     async def main():
         await sim.start()

@@ -9,9 +9,9 @@ import pytest
 from pydantic import ValidationError
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers.config import bundled_file, resolve_file
 from evdispatch.drivers.pmu_c37118.config import PmuDevice
+from evdispatch.paths import CONFIG_DIR
 
 
 def test_site_schema_imports_no_protocol_library():

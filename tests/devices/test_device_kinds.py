@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.controller.realtime.loop import MeasurementCache
 from evdispatch.drivers import FAMILIES, device_models, simulator_class
 from evdispatch.messages import MESSAGES, DeviceKind, EvcsMeasurement, PlugState
+from evdispatch.paths import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[2]
 #: Folders whose code must not choose by driver name (the families' own folders may).

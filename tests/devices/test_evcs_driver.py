@@ -16,7 +16,6 @@ import can
 from evdispatch.bus import keys
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers.evcs_can import (
     EvcsCanDriver,
     EvcsCodec,
@@ -24,6 +23,7 @@ from evdispatch.drivers.evcs_can import (
     PlugStatusFrame,
 )
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.evcs import EvcsSimulator
 from tests.support.devices import driver_process, ev_session, terminate, until
 

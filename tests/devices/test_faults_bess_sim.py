@@ -19,7 +19,7 @@ from pymodbus.client import AsyncModbusTcpClient
 
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.bess import BessSim
 
 UNIT = 1

@@ -12,8 +12,8 @@ import shutil
 import pytest
 
 from evdispatch.controller.cli import main
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers.modbus_map import RegisterMapError, parse_map
+from evdispatch.paths import CONFIG_DIR
 
 
 @pytest.fixture

@@ -24,8 +24,8 @@ from pymodbus.client import ModbusTcpClient
 
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers.evcs_can.codec import ChargingLimitFrame, EvcsCodec, StationStatusFrame
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.bess import BessSim
 from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.socketcand import SocketcandServer

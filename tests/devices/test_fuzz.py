@@ -22,11 +22,11 @@ from pymodbus.client import AsyncModbusTcpClient
 from evdispatch import messages
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers import c37118 as c
 from evdispatch.drivers.evcs_can import CanFrameError, EvcsCodec
 from evdispatch.drivers.modbus_map import RegisterMapError, load_map, parse_map
 from evdispatch.drivers.pmu_c37118 import PmuDevice
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.bess import BessSim
 from evdispatch.sim_devices.pmu import PmuSimulator
 from evdispatch.sim_devices.socketcand import SocketcandServer

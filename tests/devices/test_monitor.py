@@ -13,7 +13,6 @@ import yaml
 
 from evdispatch.bus import Bus, keys
 from evdispatch.controller.commands.monitor import format_table, summarize
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import (
     BessMeasurement,
     EvcsMeasurement,
@@ -21,6 +20,7 @@ from evdispatch.messages import (
     PlugState,
     PmuMeasurement,
 )
+from evdispatch.paths import CONFIG_DIR
 
 NOW = dt.datetime(2026, 6, 1, 12, 0, tzinfo=dt.UTC)
 

@@ -15,11 +15,11 @@ import pytest
 from evdispatch.bus import keys
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.drivers import driver_class
 from evdispatch.drivers.evcs_ocpp16 import EvcsOcpp16Driver
 from evdispatch.drivers.evcs_ocpp16.driver import TRIGGER_EVERY_S
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, Health
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
 from tests.support.devices import ev_session, until
 

@@ -14,14 +14,15 @@ import pytest
 from evdispatch.bus import keys
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.grid import loadflow
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.controller.hil.realization import load_profiles
 from evdispatch.drivers.pmu_c37118 import PmuDriver
 from evdispatch.errors import DataError
 from evdispatch.messages import PmuMeasurement
+from evdispatch.paths import CONFIG_DIR
+from evdispatch.physics import loadflow
 from evdispatch.sim_devices.bess import BessSim
 from evdispatch.sim_devices.evcs import EvcsSimulator
-from evdispatch.sim_devices.plant import Plant, Profiles, load_profiles
+from evdispatch.sim_devices.plant import Plant, Profiles
 from evdispatch.sim_devices.pmu import PmuSimulator
 from tests.support.devices import terminate
 
@@ -323,7 +324,7 @@ def test_sim_command_serves_every_device_and_stops_cleanly(tmp_path, free_port, 
 
 
 def test_sim_profile_day_keeps_date_and_weekday():
-    from evdispatch.sim_devices.site import profile_day
+    from evdispatch.controller.hil.realization import profile_day
 
     for day in (dt.date(2026, 12, 12), dt.date(2025, 1, 1), dt.date(2024, 2, 29),
                 dt.date(2026, 12, 31), dt.date(2016, 6, 16)):

@@ -319,7 +319,7 @@ def test_driver_as_separate_process(arun, tmp_path, free_port):
 
     from evdispatch.bus import Bus
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
 
     pmu_port, z_port = free_port(), free_port()
     prefix = f"pmu{os.getpid()}"

@@ -9,7 +9,7 @@ import pytest
 
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.site import SiteTwin
 
 START = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)

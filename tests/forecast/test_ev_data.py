@@ -9,7 +9,7 @@ import pytest
 
 from evdispatch.controller.forecast import ev
 from evdispatch.controller.forecast.ev_data import read_acn_caltech, read_desl_level3
-from evdispatch.controller.paths import CONFIG_DIR, MODELS_DIR
+from evdispatch.paths import CONFIG_DIR, MODELS_DIR
 
 
 @pytest.fixture(scope="module")

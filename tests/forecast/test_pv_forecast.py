@@ -10,8 +10,8 @@ import pvlib
 import pytest
 
 from evdispatch.controller.forecast import pv
-from evdispatch.controller.paths import MODELS_DIR
 from evdispatch.errors import DataError
+from evdispatch.paths import MODELS_DIR
 
 LAT, LON, ALT = 46.518, 6.565, 400.0
 ELL_PLANTS = [pv.PvPlant("PV1", 13.0, 20, 180), pv.PvPlant("PV2", 16.0, 10, 150),

@@ -11,8 +11,8 @@ import pytest
 
 from evdispatch.controller.config import load_config
 from evdispatch.controller.forecast.scenarios import ScenarioSet, build_scenarios
-from evdispatch.controller.paths import CONFIG_DIR, MODELS_DIR
 from evdispatch.errors import DataError
+from evdispatch.paths import CONFIG_DIR, MODELS_DIR
 
 DAY = dt.date(2016, 6, 16)
 
@@ -28,7 +28,7 @@ def sset(cfg) -> ScenarioSet:
 
 
 def test_shapes_weights_and_bus_order(cfg, sset):
-    from evdispatch.controller.grid.network import build_network
+    from evdispatch.physics.network import build_network
 
     S = cfg.dayahead.scenarios.ev * cfg.dayahead.scenarios.load * cfg.dayahead.scenarios.pv
     assert sset.p_kw.shape == (S, 288, len(cfg.grid.buses)) == sset.q_kvar.shape

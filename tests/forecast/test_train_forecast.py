@@ -11,8 +11,8 @@ import pytest
 from evdispatch.controller.cli import main
 from evdispatch.controller.config import load_config
 from evdispatch.controller.forecast import train as T
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.errors import DataError
+from evdispatch.paths import CONFIG_DIR
 
 ELL = CONFIG_DIR / "ell.yaml"
 

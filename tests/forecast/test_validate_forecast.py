@@ -9,8 +9,8 @@ import pytest
 
 from evdispatch.controller.cli import main
 from evdispatch.controller.forecast import ev, validate
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.errors import DataError
+from evdispatch.paths import CONFIG_DIR
 
 ELL = str(CONFIG_DIR / "ell.yaml")
 PASSING = ("arrival_h", "departure_h", "stay_h", "e_need_kwh")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 
 ELL_YAML = CONFIG_DIR / "ell.yaml"
 
@@ -18,6 +18,6 @@ def ell_cfg():
 
 @pytest.fixture(scope="session")
 def ell_net(ell_cfg):
-    from evdispatch.controller.grid.network import build_network
+    from evdispatch.physics.network import build_network
 
     return build_network(ell_cfg)

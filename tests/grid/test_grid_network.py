@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evdispatch.controller.grid.loadflow import solve
-from evdispatch.controller.grid.network import build_network, nominal_injections, trafo_series_pu
 from evdispatch.errors import ConfigError
+from evdispatch.physics.loadflow import solve
+from evdispatch.physics.network import build_network, nominal_injections, trafo_series_pu
 from tests.support.grid import make_cfg
 
 

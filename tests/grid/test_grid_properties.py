@@ -6,8 +6,8 @@ import numpy as np
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from evdispatch.controller.grid.loadflow import solve
-from evdispatch.controller.grid.network import build_network
+from evdispatch.physics.loadflow import solve
+from evdispatch.physics.network import build_network
 from tests.support.grid import make_cfg
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evdispatch.controller.grid.loadflow import mismatch_kva, solve
-from evdispatch.controller.grid.network import build_network, nominal_injections
+from evdispatch.physics.loadflow import mismatch_kva, solve
+from evdispatch.physics.network import build_network, nominal_injections
 from tests.support.grid import (
     case33bw_cfg,
     kerber_dorfnetz_cfg,
@@ -170,7 +170,7 @@ def test_kerber_dorfnetz_116_buses_equals_pandapower(load_scale):
 
 
 def test_threaded_batch_equals_single_thread(ell_cfg, ell_net, monkeypatch):
-    from evdispatch.controller.grid import loadflow
+    from evdispatch.physics import loadflow
 
     p0, q0 = nominal_injections(ell_cfg, ell_net)
     rng = np.random.default_rng(6)

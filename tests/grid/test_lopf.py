@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from evdispatch.controller.grid import lopf
-from evdispatch.controller.grid.loadflow import solve
-from evdispatch.controller.grid.network import build_network, nominal_injections
 from evdispatch.errors import ConvergenceError
+from evdispatch.physics.loadflow import solve
+from evdispatch.physics.network import build_network, nominal_injections
 from tests.support.grid import case33bw_cfg, meshed_cfg
 
 
@@ -28,7 +28,7 @@ def _cases(ell_cfg):
 @pytest.fixture(scope="module")
 def cases():
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.paths import CONFIG_DIR
+    from evdispatch.paths import CONFIG_DIR
 
     return list(_cases(load_config(CONFIG_DIR / "ell.yaml")))
 

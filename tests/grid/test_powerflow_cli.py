@@ -9,9 +9,9 @@ import pytest
 
 from evdispatch.controller.cli import main
 from evdispatch.controller.grid import sensitivity
-from evdispatch.controller.grid.loadflow import solve
-from evdispatch.controller.grid.network import nominal_injections
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
+from evdispatch.physics.loadflow import solve
+from evdispatch.physics.network import nominal_injections
 
 ELL = str(CONFIG_DIR / "ell.yaml")
 

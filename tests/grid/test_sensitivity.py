@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from evdispatch.controller.grid import sensitivity
-from evdispatch.controller.grid.loadflow import solve
-from evdispatch.controller.grid.network import build_network, nominal_injections
+from evdispatch.physics.loadflow import solve
+from evdispatch.physics.network import build_network, nominal_injections
 from tests.support.grid import case33bw_cfg, kerber_dorfnetz_cfg, meshed_cfg
 
 REL_TOL = 1e-4

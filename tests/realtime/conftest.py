@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from evdispatch.controller.config import parse_config
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 from tests.devices.conftest import (  # noqa: F401 - fixtures re-exported for this folder
     _no_socket_leaks,
     arun,
@@ -64,6 +64,6 @@ def ell_cfg():
 
 @pytest.fixture(scope="session")
 def ell_net(ell_cfg):
-    from evdispatch.controller.grid.network import build_network
+    from evdispatch.physics.network import build_network
 
     return build_network(ell_cfg)

@@ -10,6 +10,7 @@ import datetime as dt
 import socket
 import sqlite3
 
+from evdispatch import drivers
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import parse_config
 from evdispatch.controller.daemon import Daemon
@@ -72,7 +73,7 @@ def test_raising_cycles_take_the_fallback_and_stop_the_watchdog_only_in_a_row(
 
     daemon = Daemon(cfg, clock, db, compute_plans=False,
                     controller_factory=lambda c, bus: flaky, on_cycle=on_cycle,
-                    notify_socket=str(tmp_path / "notify"))
+                    notify_socket=str(tmp_path / "notify"), driver_factory=drivers.create)
 
     async def main():
         twin = SiteTwin(cfg, clock)

@@ -8,7 +8,6 @@ import math
 import numpy as np
 import pytest
 
-from evdispatch.controller.grid import loadflow
 from evdispatch.controller.realtime.estimator import (
     EstimatorOptions,
     GridEstimator,
@@ -16,6 +15,7 @@ from evdispatch.controller.realtime.estimator import (
     zero_injection_buses,
 )
 from evdispatch.messages import GridState, Phasor, PmuMeasurement, decode, encode
+from evdispatch.physics import loadflow
 from evdispatch.sim_devices.plant import Plant, PlantState
 
 T0 = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)

@@ -20,11 +20,11 @@ import pytest
 import yaml
 
 from evdispatch.clock import CLOCK_ENV, SimClock
-from evdispatch.controller.commands._hil_proc import speed_config, write_site
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.controller.hil.processes import speed_config, write_site
 from evdispatch.controller.store import Store
 from evdispatch.messages import PlanMessage
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
 from evdispatch.sim_devices.site import SiteTwin

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 from tests.support.hil import scripted_window
 
 DAY = dt.date(2016, 6, 16)
@@ -33,7 +33,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def hil(tmp_path_factory, data_dir):
-    from evdispatch.controller.commands import _hil_report
+    from evdispatch.controller.hil import report as _hil_report
 
     cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
     out = tmp_path_factory.mktemp("hil")

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 
 
 @pytest.mark.parametrize(("extra", "says"), [

@@ -17,7 +17,7 @@ import json
 import pytest
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 
 DAY = dt.date(2016, 6, 16)
 CYCLES = 24 * 3600 // 30
@@ -29,7 +29,7 @@ pytestmark = [pytest.mark.day, pytest.mark.slow, pytest.mark.timeout(3600)]
 
 @pytest.fixture(scope="module")
 def day(tmp_path_factory, data_dir):
-    from evdispatch.controller.commands._hil_run import run_hil
+    from evdispatch.controller.hil.day import run_hil
 
     path = CONFIG_DIR / "ell-sim.yaml"
     cfg = load_config(path)

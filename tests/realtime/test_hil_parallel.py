@@ -14,8 +14,8 @@ import datetime as dt
 import pytest
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import PlanMessage
+from evdispatch.paths import CONFIG_DIR
 
 DAY = dt.date(2016, 6, 16)
 T0 = dt.datetime(2016, 6, 16, 9, 0, tzinfo=dt.timezone(dt.timedelta(hours=2)))
@@ -27,7 +27,9 @@ pytestmark = pytest.mark.slow
 
 
 def test_parallel_cases_equal_sequential(tmp_path, data_dir):
-    from evdispatch.controller.commands._hil_run import case_report, prepare, run_cases
+    from evdispatch.controller.hil.lockstep import run_cases
+    from evdispatch.controller.hil.metrics import case_report
+    from evdispatch.controller.hil.realization import prepare
 
     cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
     real = prepare(cfg, DAY, tmp_path, data_dir, lambda *_: None, refit=False)

@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import PlanMessage
+from evdispatch.paths import CONFIG_DIR
 
 DAY = dt.date(2016, 6, 16)
 T0 = dt.datetime(2016, 6, 16, 12, 50, tzinfo=dt.timezone(dt.timedelta(hours=2)))
@@ -35,8 +35,9 @@ SPEED = 60.0
 @pytest.fixture(scope="module", params=["ell-sim.yaml", "ell-sim-ocpp.yaml"])
 def run(request, tmp_path_factory, data_dir):
     """The window on the ELL with both stations over CAN, and with EVCS2 over OCPP 1.6J."""
-    from evdispatch.controller.commands._hil_proc import run_case_procs
-    from evdispatch.controller.commands._hil_run import prepare, write_outputs
+    from evdispatch.controller.hil.processes import run_case_procs
+    from evdispatch.controller.hil.realization import prepare
+    from evdispatch.controller.hil.report import write_outputs
 
     cfg = load_config(CONFIG_DIR / request.param)
     out = tmp_path_factory.mktemp("hilproc")
@@ -130,7 +131,7 @@ def test_children_killed_when_they_ignore_sigterm(tmp_path):
     import sys
     import time
 
-    from evdispatch.controller.commands._hil_proc import Children
+    from evdispatch.controller.hil.processes import Children
 
     kids = Children(tmp_path, dict(os.environ), stop_wait_s=0.5)
     stubborn = ("import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
@@ -156,7 +157,8 @@ def test_lockstep_steps_longer_than_the_watchdog(tmp_path, data_dir):
     every step and the batteries never follow the controller."""
     import asyncio
 
-    from evdispatch.controller.commands._hil_run import prepare, run_case
+    from evdispatch.controller.hil.lockstep import run_case
+    from evdispatch.controller.hil.realization import prepare
 
     cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
     real = prepare(cfg, DAY, tmp_path, data_dir, lambda *_: None, refit=False)
@@ -173,7 +175,7 @@ def test_lockstep_steps_longer_than_the_watchdog(tmp_path, data_dir):
 def test_accelerated_site_gives_every_watchdog_the_wall_time_a_loaded_machine_needs(tmp_path):
     """At 60x a charger's 30-s fail-safe is half a wall second: the site the children read
     stretches it, the converters' heartbeat time-outs and the staleness alike."""
-    from evdispatch.controller.commands._hil_proc import STALE_WALL_S, speed_config, write_site
+    from evdispatch.controller.hil.processes import STALE_WALL_S, speed_config, write_site
 
     cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
     site = load_config(write_site(speed_config(cfg, 5.0, SPEED), tmp_path / "site.yaml"))

@@ -12,7 +12,7 @@ import sqlite3
 import pytest
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
+from evdispatch.paths import CONFIG_DIR
 from tests.support.hil import scripted_window
 
 DAY = dt.date(2016, 6, 16)

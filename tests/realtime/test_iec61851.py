@@ -11,13 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from evdispatch.controller.config import SiteConfig
-from evdispatch.controller.grid.network import build_network
 from evdispatch.controller.realtime.envelope import SafetyEnvelope
 from evdispatch.controller.realtime.estimator import exact_estimate
 from evdispatch.controller.realtime.loop import Snapshot
 from evdispatch.controller.realtime.mpc import Mpc, MpcOptions
 from evdispatch.controller.realtime.types import MpcInputs, PlanView, PlugInput
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, PlugState
+from evdispatch.physics.network import build_network
 from tests.realtime.test_mpc import small_cfg
 
 T = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)

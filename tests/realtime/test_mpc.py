@@ -11,8 +11,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from evdispatch.controller.config import SiteConfig
-from evdispatch.controller.grid import loadflow
-from evdispatch.controller.grid.network import build_network
 from evdispatch.controller.realtime.estimator import exact_estimate
 from evdispatch.controller.realtime.mpc import Mpc, MpcOptions
 from evdispatch.controller.realtime.types import (
@@ -24,6 +22,8 @@ from evdispatch.controller.realtime.types import (
     ShortTermForecast,
 )
 from evdispatch.messages import SolverStats, decode, encode
+from evdispatch.physics import loadflow
+from evdispatch.physics.network import build_network
 
 T_SLOT = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)
 DAY0 = dt.datetime(2016, 6, 16, 0, 0, tzinfo=dt.UTC)
@@ -269,7 +269,7 @@ _MPC_CACHE: dict = {}
 def _ell_mpc():
     if "mpc" not in _MPC_CACHE:
         from evdispatch.controller.config import load_config
-        from evdispatch.controller.paths import CONFIG_DIR
+        from evdispatch.paths import CONFIG_DIR
 
         cfg = load_config(CONFIG_DIR / "ell.yaml")
         # speed is the benchmark's business: a generous time limit on a loaded machine
@@ -389,8 +389,8 @@ def test_series_branches_keep_one_current_row_whose_limit_binds_first(site):
     """A branch left out of the current rows carries the very current (per unit) of a kept
     branch (the true load flow at a random operating point) whose ampacity is not larger."""
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.paths import CONFIG_DIR
     from evdispatch.controller.realtime.mpc import _limited_rows
+    from evdispatch.paths import CONFIG_DIR
 
     net = build_network(load_config(CONFIG_DIR / site))
     _, kept = _limited_rows(net)

@@ -18,8 +18,8 @@ import pytest
 from evdispatch.bus import Bus, keys
 from evdispatch.clock import CLOCK_ENV, SimClock, clock_from_env
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint
+from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.evcs import EvcsSimulator
 from tests.support.devices import driver_process, socketcand_site, terminate
 

@@ -129,7 +129,7 @@ def test_plan_outputs_give_the_scenario_band(tmp_path, site):
     that can happen (weight > 0), in slot order."""
     import pandas as pd
 
-    from evdispatch.controller.daemon import plan_from_outputs
+    from evdispatch.controller.dayahead.result import plan_from_outputs
 
     t = pd.date_range("2016-06-15T22:00Z", periods=3, freq="300s")
     pd.DataFrame({"slot": [0, 1, 2], "start_utc": t.strftime("%Y-%m-%dT%H:%M:%SZ"),

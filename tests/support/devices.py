@@ -79,8 +79,8 @@ def socketcand_site(path, can_port: int, zenoh_port: int, poll_s: float) -> tupl
     ``zenoh_port`` under a fresh prefix; returns ``(prefix, channel)``."""
     import uuid
 
-    from evdispatch.controller.paths import CONFIG_DIR
     from evdispatch.drivers.evcs_can import DEFAULT_DBC
+    from evdispatch.paths import CONFIG_DIR
 
     prefix = f"t{uuid.uuid4().hex[:10]}"
     channel = f"vc{uuid.uuid4().hex[:8]}"

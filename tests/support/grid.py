@@ -1,7 +1,7 @@
 """Test helpers of the grid area: config-like networks in code and the pandapower oracle.
 
 ``to_pandapower(cfg, p_kw, q_kvar)`` builds a pandapower net from the SAME configuration
-object that ``evdispatch.controller.grid.network.build_network`` reads (real ``SiteConfig`` or the
+object that ``evdispatch.physics.network.build_network`` reads (real ``SiteConfig`` or the
 ``SimpleNamespace`` stand-ins made by :func:`make_cfg`), with our element models:
 lines as pi-models (``c_nf_per_km`` from ``b_us_per_km``), transformers with
 ``pfe_kw = 0``, ``i0_percent = 0``, no shift, rated voltages = bus voltages.

@@ -20,12 +20,9 @@ def scripted_window(cfg, day: dt.date, t0_local: dt.datetime, minutes: int, wave
 
     Returns ``(real, plan, traces, report)``.
     """
-    from evdispatch.controller.commands._hil_run import (
-        case_report,
-        prepare,
-        run_case,
-        slot_means,
-    )
+    from evdispatch.controller.hil.lockstep import run_case
+    from evdispatch.controller.hil.metrics import case_report, slot_means
+    from evdispatch.controller.hil.realization import prepare
 
     real = prepare(cfg, day, out, data_dir, lambda *_: None, refit=False)
     t0 = t0_local.astimezone(dt.UTC)

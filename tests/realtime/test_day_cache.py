@@ -14,18 +14,18 @@ from pymodbus.client import AsyncModbusTcpClient
 
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import load_config
-from evdispatch.controller.paths import CONFIG_DIR
-from evdispatch.sim_devices import day_cache
-from evdispatch.sim_devices.ev_session import SimSession
-from evdispatch.sim_devices.plant import Profiles
-from evdispatch.sim_devices.site import (
+from evdispatch.controller.hil import day_cache
+from evdispatch.controller.hil.realization import (
     _PROFILE_SOURCES,
-    SiteTwin,
     day_profiles,
     ev_sessions,
     profiles_key,
     sessions_key,
 )
+from evdispatch.paths import CONFIG_DIR
+from evdispatch.sim_devices.ev_session import SimSession
+from evdispatch.sim_devices.plant import Profiles
+from evdispatch.sim_devices.site import SiteTwin
 
 START = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)
 
@@ -56,7 +56,7 @@ def test_cached_profiles_are_the_computed_ones(cfg, data_dir, cache, caplog):
     day = dt.date(2026, 6, 18)  # a Thursday outside the data: the shifted 2016 stand-in
     fresh = day_profiles(cfg, day, data_dir=data_dir)  # computed, then stored
     assert fresh is not None and len(list(cache.glob("profiles-*.npz"))) == 1
-    with caplog.at_level(logging.INFO, logger="evdispatch.sim_devices.site"):
+    with caplog.at_level(logging.INFO, logger="evdispatch.controller.hil.realization"):
         again = day_profiles(cfg, day, data_dir=data_dir)
     assert "from the cache" in caplog.text
     assert_same_profiles(fresh, again)

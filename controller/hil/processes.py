@@ -1,6 +1,6 @@
 """Accelerated HIL runs (``evdispatch hil --speed N``): every part its own process.
 
-A composition root, like :mod:`evdispatch.controller.commands._hil_run`: the site twin (every
+A composition root, like :mod:`evdispatch.controller.hil.lockstep`: the site twin (every
 device simulator and the plant, :func:`twin_main`, run as ``python -m`` of this module), one
 ``evdispatch driver ID`` process per device and the daemon (``evdispatch run --attach
 --no-planner``) are started as child processes on loopback: Modbus TCP, CAN over socketcand
@@ -23,14 +23,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import dataclasses
 import datetime as dt
 import json
 import logging
 import os
 import signal
 import socket
-import sqlite3
 import subprocess
 import sys
 import time
@@ -40,14 +38,9 @@ import yaml
 
 from evdispatch.bus import Bus, joining_config, keys
 from evdispatch.clock import CLOCK_ENV, SimClock, clock_from_env, sleep_or_stop
-from evdispatch.controller.commands._hil_run import (
-    CaseTrace,
-    Realization,
-    _record_departures,
-    _sample,
-    case_devices,
-    loopback_config,
-)
+from evdispatch.controller.hil.lockstep import CASES, case_devices, loopback_config
+from evdispatch.controller.hil.realization import Realization, day_profiles
+from evdispatch.controller.hil.trace import CaseTrace, record_departures, sample
 from evdispatch.controller.store import Store
 from evdispatch.errors import EvDispatchError
 from evdispatch.messages import PlanMessage
@@ -68,29 +61,14 @@ STOP_WAIT_S = 8.0
 # --------------------------------------------------------------------------- the twin child
 
 
-def _session_dicts(sessions) -> list[dict]:
-    return [{k: (v.isoformat() if isinstance(v, dt.datetime) else v)
-             for k, v in dataclasses.asdict(s).items()} for s in sessions]
-
-
-def _sessions_from(rows: list[dict]):
-    from evdispatch.sim_devices.evcs import SimSession
-
-    out = []
-    for r in rows:
-        kw = {k: (dt.datetime.fromisoformat(v) if k in ("arrival", "departure") else v)
-              for k, v in r.items()}
-        out.append(SimSession(**kw))
-    return out
-
-
 async def _twin(args) -> int:
     import numpy as np
 
     from evdispatch.controller.config import load_config
-    from evdispatch.controller.grid.network import build_network
-    from evdispatch.controller.paths import data_dir
-    from evdispatch.sim_devices.site import SiteTwin, day_profiles
+    from evdispatch.paths import data_dir
+    from evdispatch.physics.network import build_network
+    from evdispatch.sim_devices.ev_session import SimSession
+    from evdispatch.sim_devices.site import SiteTwin
 
     clock = clock_from_env()
     if clock is None:
@@ -99,7 +77,7 @@ async def _twin(args) -> int:
     cfg = load_config(args.config)
     day = dt.date.fromisoformat(args.day)
     profiles = day_profiles(cfg, day, data_dir=data_dir())
-    sessions = {k: _sessions_from(v) for k, v in json.loads(Path(args.sessions).read_text())
+    sessions = {k: [SimSession.from_any(r) for r in v] for k, v in json.loads(Path(args.sessions).read_text())
                 .items()}
     twin = SiteTwin(cfg, clock, profiles, sessions)
     ampacity = np.asarray(build_network(cfg).ampacity_a, dtype=float)
@@ -119,8 +97,8 @@ async def _twin(args) -> int:
                                         (until - clock.now()).total_seconds()])
         sim.on_limit.append(on_limit)
 
-    def sample(k: int) -> None:
-        _sample(twin, trace, ampacity)
+    def take(k: int) -> None:
+        sample(twin, trace, ampacity)
         st = twin.plant.state
         extra["p_parts_kw"].append({rid: float(p) for rid, p in st.parts_kw.items()})
         extra["losses_kw"].append(float(st.losses_kw))
@@ -130,7 +108,7 @@ async def _twin(args) -> int:
     try:
         await twin.start(plant=False)  # this loop steps the plant, on the clock's grid
         twin.plant.step(0.0, step_devices=False)
-        sample(0)
+        take(0)
         print("READY", flush=True)
         k = 0
         while k < n_steps and not stop.is_set():
@@ -140,13 +118,11 @@ async def _twin(args) -> int:
             # Late (a loaded machine): catch up step by step, so every step is step_s long.
             while k < n_steps and clock.elapsed_s() >= (k + 1) * step_s - 1e-9:
                 t_next = clock.start + dt.timedelta(seconds=(k + 1) * step_s)
-                _record_departures(twin, t_next, trace)
+                record_departures(twin, t_next, trace)
                 twin.plant.step(step_s, at=t_next)
                 k += 1
-                sample(k)
-        out = {"t": [x.isoformat() for x in trace.t], "p_gcp_kw": trace.p_gcp_kw,
-               "v_min_pu": trace.v_min_pu, "v_max_pu": trace.v_max_pu,
-               "loading_pct": trace.loading_pct, "soc": trace.soc, "evs": trace.evs,
+                take(k)
+        out = {**trace.to_json(),
                "counters": {rid: dict(sim.counters) for group in (twin.evcs, twin.bess)
                             for rid, sim in group.items()},
                "steps": k, **extra}
@@ -163,7 +139,7 @@ async def _twin(args) -> int:
 
 
 def twin_main(argv=None) -> int:
-    """Entry point of the twin child (``python -m evdispatch.controller.commands._hil_proc``)."""
+    """Entry point of the twin child (``python -m evdispatch.controller.hil.processes``)."""
     p = argparse.ArgumentParser(prog="hil-twin")
     p.add_argument("--config", required=True)
     p.add_argument("--case", required=True)
@@ -295,8 +271,6 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
     children's pids and exit codes and the daemon's events; ``trace.extra`` the plant's
     injections, losses, EV plugs, device counters and the limits the chargers received.
     """
-    from evdispatch.controller.commands._hil_run import CASES
-
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
     period_s = float(cfg.realtime.period_s)
@@ -310,7 +284,7 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
     lcfg = speed_config(cfg, step_s, speed)
     site = write_site(lcfg, folder / "site.yaml")
     (folder / "sessions.json").write_text(json.dumps(
-        {k: _session_dicts(v) for k, v in real.sessions.items()}))
+        {k: [x.to_dict() for x in v] for k, v in real.sessions.items()}))
     db = folder / "store.db"
     if plan is not None and case != "no_control":
         store = Store(db, lcfg.realtime.retention_days, now=lambda: t0)
@@ -331,7 +305,7 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
     trace = CaseTrace(case)
     ready_s = None
     try:
-        kids.start("twin", [*py, "evdispatch.controller.commands._hil_proc", "--config",
+        kids.start("twin", [*py, "evdispatch.controller.hil.processes", "--config",
                             str(site), "--case", case, "--day", t0.astimezone(cfg.tz).date().isoformat(),
                             "--sessions", str(folder / "sessions.json"), "--step-s",
                             str(step_s), "--steps", str(n_steps), "--trace", str(trace_path)])
@@ -375,9 +349,7 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
                           + ["daemon", "twin"])
     trace.procs = {"pids": pids, "exit_codes": codes, "ready_s": ready_s}
     data = json.loads(trace_path.read_text())
-    trace.t = [dt.datetime.fromisoformat(x) for x in data["t"]]
-    for k in ("p_gcp_kw", "v_min_pu", "v_max_pu", "loading_pct", "soc", "evs"):
-        setattr(trace, k, data[k])
+    trace.take_json(data)
     trace.extra = {k: data[k] for k in ("p_parts_kw", "losses_kw", "ev_plugs", "counters",
                                         "limits")}
     if case != "no_control":
@@ -399,20 +371,17 @@ def _wait(cond, kids: Children, ready_by: float, what: str) -> None:
 
 
 def _read_store(db: Path, t0: dt.datetime, t1: dt.datetime, trace: CaseTrace) -> None:
-    """Cycles, fallbacks and solve times of the daemon over [t0, t1] from its store."""
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-    try:
-        rows = con.execute("SELECT solve_s, fallback FROM solver_stats WHERE t > ? AND t <= ?"
-                           " ORDER BY t", (t0.timestamp(), t1.timestamp())).fetchall()
-        events = con.execute("SELECT ts, kind, component, reason FROM events WHERE "
-                                   "t >= ? AND t <= ? ORDER BY t",
-                                   (t0.timestamp(), t1.timestamp())).fetchall()
-    finally:
-        con.close()
-    trace.procs["events"] = events
+    """Cycles, fallbacks and solve times of the daemon over ``(t0, t1]`` from its store."""
+    eps = 1e-6  # the store's ranges are half-open the other way round
+    with Store(db, retention_days=1e6) as store:  # a reader: never prune a run's rows
+        rows = store.solver_stats(t0.timestamp() + eps, t1.timestamp() + eps, limit=10**7)
+        events = store.events(since=t0.timestamp() - eps, until=t1.timestamp() + eps,
+                              limit=10**6)
+    trace.procs["events"] = [[e["ts"], e["kind"], e["component"], e["reason"]]
+                             for e in reversed(events)]
     trace.cycles = len(rows)
-    trace.fallbacks = sum(int(f) for _, f in rows)
-    trace.solve_ms = [1e3 * float(s) for s, f in rows if not f]
+    trace.fallbacks = sum(r["fallback"] for r in rows)
+    trace.solve_ms = [1e3 * r["solve_s"] for r in rows if not r["fallback"]]
 
 
 if __name__ == "__main__":

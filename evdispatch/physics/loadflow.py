@@ -27,7 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from evdispatch.controller.grid.network import Network
+from evdispatch.physics.network import Network
 
 __all__ = [
     "LoadFlowResult",

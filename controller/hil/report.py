@@ -3,6 +3,9 @@ time, zone named)."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -11,7 +14,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from evdispatch.controller.commands._hil_run import slot_means  # noqa: E402
+from evdispatch.controller.hil.metrics import case_report, slot_means  # noqa: E402
+from evdispatch.messages import PlanMessage  # noqa: E402
 
 COLORS = {"no_control": "tab:gray", "bess": "tab:blue", "bess_evcs": "tab:green"}
 #: Different shapes, so that cases landing on the same point stay visible.
@@ -206,3 +210,13 @@ figcaption {{ color: #6b7280; }} pre {{ background: #f6f7f9; padding: 8px; overf
 </body></html>
 """
     (out / "report.html").write_text(page, encoding="utf-8")
+
+
+def write_outputs(out: Path, cfg, plan: PlanMessage, traces: dict, meta: dict) -> dict:
+    """``report.json``, ``traces.json``, ``report.md`` and the plots of ``traces`` (case ->
+    :class:`CaseTrace`) into ``out``; returns the report (case -> metrics)."""
+    report = {case: case_report(tr, plan) for case, tr in traces.items()}
+    (out / "report.json").write_text(json.dumps({**report, "meta": meta}, indent=1))
+    (out / "traces.json").write_text(json.dumps({c: tr.to_json() for c, tr in traces.items()}))
+    write(out, cfg, plan, traces, report, meta)
+    return report

@@ -1,0 +1,62 @@
+"""A HIL day: its realizations, its plan made the evening before, the cases, the report."""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+from pathlib import Path
+
+from evdispatch.controller.dayahead.process import run_planner
+from evdispatch.controller.dayahead.result import plan_from_outputs
+from evdispatch.controller.hil.lockstep import CASES, run_cases
+from evdispatch.controller.hil.processes import run_case_procs
+from evdispatch.controller.hil.realization import prepare
+from evdispatch.controller.hil.report import write_outputs
+from evdispatch.messages import PlanMessage
+
+
+def plan_of_day(config_path: Path, cfg, day: dt.date, models_dir: Path, out: Path) -> PlanMessage:
+    """The plan of ``day`` by the daemon's planner process with ``models_dir`` (read back
+    from ``out`` when a run before left it there)."""
+    if (out / "plan.csv").exists():
+        return plan_from_outputs(out, cfg, day)
+    return asyncio.run(run_planner(config_path, cfg, day, out=out, models_dir=models_dir))
+
+
+def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
+            cases=CASES, start: dt.time = dt.time(0, 0), hours: float = 24.0,
+            step_s: float = 5.0, speed: float | None = None, startup_s: float = 60.0,
+            workers: int | None = None, progress=print) -> dict:
+    """Prepare day ``day``, run ``cases`` over ``hours`` from local ``start`` and write
+    ``report.json``, ``report.md``, ``traces.json`` and the PNG plots into ``out``.
+
+    ``speed`` None: lock-step (:func:`run_case`), the cases in ``workers`` processes at once
+    (:func:`run_cases`); a number: accelerated real time, every part its own process, one
+    case after another (:func:`~evdispatch.controller.hil.processes.run_case_procs`,
+    ``startup_s``: longest wait [s, wall] for the children to be ready)."""
+    out.mkdir(parents=True, exist_ok=True)
+    real = prepare(cfg, day, out, data_dir, progress)
+    progress(f"planning {day} with the refitted models (child process)")
+    plan = plan_of_day(config_path, cfg, day, real.models_dir, out / "plan")
+    t0 = dt.datetime.combine(day, start, tzinfo=cfg.tz).astimezone(dt.UTC)
+    t1 = t0 + dt.timedelta(hours=hours)
+    for case in cases:
+        for f in out.glob(f"{case}.db*"):
+            f.unlink()
+    if speed is None:
+        traces = run_cases(cfg, cases, plan, real, t0, t1, out, step_s=step_s,
+                           workers=workers, progress=progress)
+    else:
+        traces = {}
+        for case in cases:
+            traces[case] = run_case_procs(cfg, case, plan, real, t0, t1, out / case,
+                                          speed=speed, step_s=step_s, startup_s=startup_s,
+                                          progress=progress)
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+    meta = {"site": cfg.site.id, "day": day.isoformat(), "timezone": str(cfg.tz),
+            "start_local": t0.astimezone(cfg.tz).isoformat(), "hours": hours,
+            "step_s": step_s, "period_s": cfg.realtime.period_s,
+            "speed": "max" if speed is None else speed,
+            "ev_replay": real.replayed,
+            "ev_sessions": {k: len(v) for k, v in real.sessions.items()}}
+    return write_outputs(out, cfg, plan, traces, meta)

@@ -1,0 +1,376 @@
+"""Lock-step HIL cases (``evdispatch hil``, ``--speed max``): one process, one clock.
+
+It wires the site twin (every simulator and the plant, :mod:`evdispatch.sim_devices.site`),
+the drivers and the controller daemon together, which only a composition root may do: the
+rest of the controller never imports drivers or simulators. Everything runs in one process
+and one asyncio loop, but through the real interfaces: Modbus TCP, CAN over socketcand,
+OCPP-J and C37.118 on loopback sockets, and two zenoh peers (the drivers' and the
+controller's) on a loopback endpoint.
+
+One manual :class:`~evdispatch.clock.SimClock` drives every part: the plant steps ``step_s``
+at a time; the drivers poll on the clock's grid; after each step the run waits until the
+controller's cache holds every device's measurement of that instant; at a cycle boundary
+the daemon's cycle runs, and the clock moves on only once its set-points have reached the
+simulated devices. Results therefore do not depend on machine load. A PMU or BESS reading
+taken after a step carries that step's state; a charger reading the state of the step
+before: the chargers' frames of a step go out once every driver has read the step, and the
+run waits until each charger driver has them (a simulator that buffers its frames says so
+with ``kick``), so no reading races a frame. The cases share nothing and run in parallel
+worker processes (:func:`run_cases`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import datetime as dt
+import functools
+import logging
+import os
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from evdispatch import drivers
+from evdispatch.bus import Bus, joining_config
+from evdispatch.clock import SimClock
+from evdispatch.controller.daemon import Daemon
+from evdispatch.controller.hil.realization import Realization
+from evdispatch.controller.hil.trace import CaseTrace, record_departures, sample
+from evdispatch.controller.realtime.loop import mpc_controller
+from evdispatch.controller.store import Store
+from evdispatch.messages import DeviceKind, PlanMessage
+from evdispatch.physics.network import build_network
+from evdispatch.sim_devices.site import SiteTwin
+
+log = logging.getLogger(__name__)
+
+CASES = ("no_control", "bess", "bess_evcs")
+
+#: Longest wall-clock wait for one lock-step barrier before the run goes on regardless [s].
+BARRIER_TIMEOUT_S = 5.0
+
+
+# --------------------------------------------------------------------------- wiring
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def case_devices(cfg, case: str) -> list:
+    """The devices whose drivers run in a case: all with ``bess_evcs``; without the charging
+    stations (whatever their protocol) with ``bess``, so that every charger is uncontrolled;
+    none with ``no_control``."""
+    if case == "no_control":
+        return []
+    return [d for d in cfg.devices if case == "bess_evcs" or d.kind != DeviceKind.EVCS]
+
+
+def loopback_config(cfg, step_s: float = 5.0):
+    """``cfg`` with every device and the bus on free loopback ports (a HIL run must not
+    collide with a simulator or controller already running on this host), and data counted
+    stale, and a converter's heartbeat watchdog (simulated time) tripped, only after two
+    plant steps: a reading taken right after a step may carry the frame of the step before,
+    so two readings (and two heartbeat writes) can be up to two steps apart."""
+    ports: dict[tuple, int] = {}  # devices sharing an endpoint keep sharing it
+    devs = []
+    for d in cfg.devices:
+        if d.loopback_key is not None:
+            d = d.on_loopback(ports.setdefault(d.loopback_key, _free_port()))
+        if "heartbeat_timeout_s" in type(d).model_fields:
+            d = d.model_copy(update={"heartbeat_timeout_s": max(d.heartbeat_timeout_s,
+                                                                2.0 * step_s + 1.0)})
+        devs.append(d)
+    # A station's fail-safe must not trip between two cycles of a run that is on time: a
+    # charger's limit is renewed once a cycle, its reading may be a step late.
+    floor_s = cfg.realtime.period_s + 2.0 * step_s + 1.0
+    stations = [st.model_copy(update={"failsafe_timeout_s": max(st.failsafe_timeout_s, floor_s)})
+                for st in cfg.resources.evcs]
+    z = cfg.bus.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{_free_port()}"],
+                                         "multicast": False})
+    rt = cfg.realtime.model_copy(update={"drivers": "attach", "stale_after_s": max(
+        cfg.realtime.stale_after_s, 2.0 * step_s + 1.0)})
+    # No page either: the cases run at once, and the page on web.listen is the operator's
+    # (`evdispatch web --db` shows a finished run's store).
+    new = cfg.model_copy(update={"devices": devs, "bus": cfg.bus.model_copy(
+        update={"zenoh": z}), "realtime": rt, "web": None,
+        "resources": cfg.resources.model_copy(update={"evcs": stations})})
+    new._path = cfg.path
+    return new
+
+
+class LockstepGate:
+    """The daemon's view of the one clock: ``now()`` is the clock's; ``sleep`` returns only
+    when the run releases the instant (its measurements are in), not when the clock passes
+    it, so a cycle never runs on data of the previous step."""
+
+    def __init__(self, clock: SimClock):
+        self.clock = clock
+        self._waiters: list[tuple[float, asyncio.Future]] = []
+
+    def now(self) -> dt.datetime:
+        return self.clock.now()
+
+    async def sleep(self, seconds: float) -> None:
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append((self.clock.elapsed_s() + max(0.0, seconds), fut))
+        await fut
+
+    def release(self) -> int:
+        """Wake every sleeper whose instant has come; returns how many."""
+        now = self.clock.elapsed_s() + 1e-9
+        due = [w for w in self._waiters if w[0] <= now]
+        self._waiters = [w for w in self._waiters if w[0] > now]
+        for _, fut in due:
+            if not fut.done():
+                fut.set_result(None)
+        return len(due)
+
+
+# --------------------------------------------------------------------------- one case
+
+
+async def _until(cond, timeout_s: float = BARRIER_TIMEOUT_S) -> bool:
+    """Yield to the loop until ``cond()``; False after ``timeout_s`` of wall time."""
+    t_end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > t_end:
+            return False
+        await asyncio.sleep(0.001)
+    # A driver that has just published has queued its next clock sleep, which registers its
+    # deadline when it first runs: one more turn of the loop lets it run before the clock
+    # moves (else that sleep would count from the next instant and miss a tick).
+    await asyncio.sleep(0)
+    return True
+
+
+async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
+                   t0: dt.datetime, t1: dt.datetime, db_path: Path, *, step_s: float = 5.0,
+                   progress=None) -> CaseTrace:
+    """Run one case from ``t0`` to ``t1`` in lock-step and return its trace.
+
+    ``no_control``: the devices only (BESS idle, chargers at their plug rating);
+    ``bess``: the daemon with the MPC, the charger drivers not started (the MPC sees the
+    EVs only in the GCP power, and the chargers run at their default); ``bess_evcs``: the
+    daemon controls both.
+    """
+    if case not in CASES:
+        raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
+    cfg = loopback_config(cfg, step_s)
+    period_s = float(cfg.realtime.period_s)
+    if period_s % step_s:
+        raise ValueError(f"step_s={step_s} must divide realtime.period_s={period_s}")
+    clock = SimClock(speed=None, start=t0)
+    twin = SiteTwin(cfg, clock, real.profiles, real.sessions)
+    trace = CaseTrace(case)
+    ampacity = np.asarray(build_network(cfg).ampacity_a, dtype=float)
+    n_steps = int(round((t1 - t0).total_seconds() / step_s))
+    wall0 = time.perf_counter()
+    await twin.start()
+    bus_ctl = bus_drv = None
+    tasks: list[asyncio.Task] = []
+    drvs = []
+    daemon = None
+    try:
+        sample(twin, trace, ampacity)
+        if case != "no_control":
+            bus_ctl = Bus.open(cfg.bus)
+            bus_drv = Bus.open(joining_config(cfg.bus))
+            devices = case_devices(cfg, case)
+            for dev in devices:
+                drv = drivers.create(dev, bus_drv, site_cfg=cfg, now=clock.now,
+                                     sleep=clock.sleep)
+                drvs.append(drv)
+                tasks.append(asyncio.create_task(drv.run(), name=f"hil-{dev.id}"))
+            if plan is not None:
+                store = Store(db_path, cfg.realtime.retention_days, now=clock.now)
+                store.put_plan(plan)
+                store.close()
+            gate = LockstepGate(clock)
+            cycle_done = asyncio.Event()
+            last: dict = {}
+
+            async def on_cycle(res):
+                last["res"] = res
+                cycle_done.set()
+
+            # the controller knows only the devices of its case: in ``bess`` no charger
+            daemon_cfg = cfg.model_copy(update={"devices": devices})
+            daemon_cfg._path = cfg.path
+            daemon = Daemon(daemon_cfg, gate, db_path, compute_plans=False,
+                            controller_factory=mpc_controller, solve_timeout_s=None,
+                            on_cycle=on_cycle, bus=bus_ctl)
+            tasks.append(asyncio.create_task(daemon.run(), name="hil-daemon"))
+            want = {d.id for d in devices}
+
+            # Charger driver -> its simulator, where the simulator buffers its frames and
+            # they reach the driver through threads (CAN): the run also waits until each
+            # driver has the station's last transmit, else a read could take the frames of
+            # the step before.
+            can_pairs = [(drv, twin.evcs[drv.device_id]) for drv in drvs
+                         if drv.device_id in twin.evcs and twin.evcs[drv.device_id].buffers_frames]
+
+            def can_synced() -> bool:
+                return all(drv.frames_mark() == sim.frames_mark for drv, sim in can_pairs)
+
+            async def release_can_frames() -> None:
+                """Let each charger send the state of now and wait until its driver has it."""
+                marks = {id(sim): sim.frames_mark for _, sim in can_pairs}
+                for _, sim in can_pairs:
+                    sim.kick()
+                if not await _until(lambda: can_synced() and all(
+                        sim.frames_mark != marks[id(sim)] for _, sim in can_pairs)):
+                    trace.barrier_timeouts += 1
+
+            def fresh() -> bool:
+                if daemon.cycle is None:
+                    return False
+                seen = daemon.cycle.cache.latest_ts()
+                now = clock.now()
+                return all(d in seen and seen[d] >= now for d in want) and can_synced()
+
+            if not await _until(fresh, 30.0):  # first connections take longer
+                trace.barrier_timeouts += 1
+        for k in range(n_steps):
+            record_departures(twin, clock.now() + dt.timedelta(seconds=step_s), trace)
+            twin.advance(step_s)
+            sample(twin, trace, ampacity)
+            if progress is not None and k % int(3600 / step_s) == 0:
+                progress(f"{case}: {clock.now().astimezone(cfg.tz):%H:%M}, "
+                         f"{time.perf_counter() - wall0:.0f} s")
+            if daemon is None:
+                continue
+            if not await _until(fresh):
+                trace.barrier_timeouts += 1
+                seen = daemon.cycle.cache.latest_ts()
+                log.warning("%s: no fresh data at %s from %s", case, clock.now(),
+                            ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in drvs
+                                      if seen.get(d.device_id, t0) < clock.now()))
+            if can_pairs:  # the drivers read the step before the chargers' frames of it
+                await release_can_frames()
+            cycle_done.clear()
+            bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
+            ev_marks = {d.device_id: _handled(d) for d in drvs if d.device_id in twin.evcs}
+            if gate.release() == 0:  # not a cycle boundary: the daemon still sleeps
+                continue
+            if not await _until(cycle_done.is_set, 120.0):
+                trace.barrier_timeouts += 1
+                continue
+            res = last["res"]
+            trace.cycles += 1
+            trace.fallbacks += res.fallback_reason is not None
+            if res.fallback_reason is None:
+                trace.solve_ms.append(1e3 * float(res.solve_s))
+            await _delivered(res, twin, bess_marks, ev_marks, drvs, trace)
+            if can_pairs:  # the chargers' status after the new limits, before the next step
+                await release_can_frames()
+    finally:
+        if daemon is not None:
+            daemon.stop_event.set()
+            gate.release()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.shield(tasks[-1]), 8.0)
+        for drv in drvs:
+            drv.stop()
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        for b in (bus_drv, bus_ctl):
+            if b is not None:
+                with contextlib.suppress(Exception):
+                    b.close()
+        await twin.stop()
+    trace.wall_s = time.perf_counter() - wall0
+    return trace
+
+
+def _handled(drv) -> int:
+    """Set-points a driver is done with (written and confirmed by the device, or dropped)."""
+    c = drv.counters
+    return sum(c[k] for k in ("setpoints_applied", "setpoints_rejected", "setpoints_expired",
+                              "setpoints_stale", "write_errors"))
+
+
+async def _delivered(res, twin: SiteTwin, bess_marks, ev_marks, drvs,
+                     trace: CaseTrace) -> None:
+    """Wait until the cycle's set-points have reached the simulated devices: a converter's
+    register holds it, a station's driver is done with it (the station confirmed the limit,
+    whatever its protocol)."""
+    from evdispatch.messages import BessSetpoint, EvcsSetpoint
+
+    by_id = {d.device_id: d for d in drvs}
+
+    def done() -> bool:
+        for sp in res.setpoints:
+            if isinstance(sp, BessSetpoint) and sp.device in twin.bess:
+                if twin.bess[sp.device].setpoint_at == bess_marks[sp.device]:
+                    return False
+            elif isinstance(sp, EvcsSetpoint) and sp.device in ev_marks:
+                if _handled(by_id[sp.device]) == ev_marks[sp.device]:
+                    return False
+        return True
+
+    if not await _until(done):
+        trace.barrier_timeouts += 1
+
+
+#: The cases' relative cost in lock-step (the daemon's work): the costliest start first, so
+#: that two workers finish the three cases about together.
+_COST = {"bess_evcs": 2, "bess": 1, "no_control": 0}
+
+
+def _case_worker(cfg, case: str, plan: PlanMessage | None, real: Realization,
+                 t0: dt.datetime, t1: dt.datetime, db_path: Path, step_s: float,
+                 verbose: bool) -> CaseTrace:
+    """:func:`run_case` in a worker process (module level: a spawned process imports it)."""
+    progress = functools.partial(print, flush=True) if verbose else None
+    return asyncio.run(run_case(cfg, case, plan, real, t0, t1, db_path, step_s=step_s,
+                                progress=progress))
+
+
+def run_cases(cfg, cases, plan: PlanMessage | None, real: Realization, t0: dt.datetime,
+              t1: dt.datetime, out: Path, *, step_s: float = 5.0, workers: int | None = None,
+              progress=print) -> dict:
+    """Run ``cases`` in lock-step, each into ``out/<case>.db``; returns case -> trace.
+
+    The cases share nothing (each has its own clock, twin, ports, bus and store), so with
+    ``workers`` > 1 they run at once in that many worker processes, one fresh process per
+    case (started by forkserver, never by a fork of a process whose zenoh threads run);
+    lock-step makes each trace the same as in a sequential run. ``workers`` None: one per
+    case, at most one per CPU; 1: one after another in this process.
+    """
+    cases = list(cases)
+    if workers is None:
+        workers = min(len(cases), os.cpu_count() or 1)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    traces: dict[str, CaseTrace] = {}
+    if workers == 1 or len(cases) == 1:
+        for case in cases:
+            traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1,
+                                                out / f"{case}.db", step_s=step_s,
+                                                progress=progress))
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+        return traces
+    from evdispatch.controller.dayahead.lp.scenario import worker_context
+
+    ctx = worker_context()  # forkserver where there is one, else spawn
+    verbose = progress is print
+    order = sorted(cases, key=lambda c: -_COST.get(c, 0))
+    with concurrent.futures.ProcessPoolExecutor(min(workers, len(cases)), mp_context=ctx,
+                                                max_tasks_per_child=1) as pool:
+        futs = {pool.submit(_case_worker, cfg, case, plan, real, t0, t1, out / f"{case}.db",
+                            step_s, verbose): case for case in order}
+        for fut in concurrent.futures.as_completed(futs):
+            case = futs[fut]
+            traces[case] = fut.result()
+            progress(f"{case}: done in {traces[case].wall_s:.0f} s")
+    return {case: traces[case] for case in cases}
+
+
