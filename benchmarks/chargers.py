@@ -39,7 +39,7 @@ from evdispatch.clock import CLOCK_ENV, SimClock
 from evdispatch.controller.config import load_config
 from evdispatch.controller.daemon import Daemon
 from evdispatch.controller.hil.processes import speed_config, write_site
-from evdispatch.controller.realtime.loop import mpc_controller
+from evdispatch.controller.realtime.mpc_adapter import mpc_controller
 from evdispatch.controller.store import Store
 from evdispatch.messages import EvcsSetpoint, PlanMessage
 from evdispatch.paths import CONFIG_DIR

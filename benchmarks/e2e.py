@@ -109,7 +109,9 @@ async def _write_seen(writes: list, n_before: int, want_kw: float) -> float | No
 async def _run(n_cycles: int, period_s: float, n_peer: int, progress) -> dict:
     from evdispatch.bus import keys
     from evdispatch.clock import SimClock
-    from evdispatch.controller.realtime.loop import Cycle, MeasurementCache, mpc_controller
+    from evdispatch.controller.realtime.loop import Cycle, default_observer
+    from evdispatch.controller.realtime.mpc_adapter import mpc_controller
+    from evdispatch.controller.realtime.snapshot import MeasurementCache
     from evdispatch.drivers import create
     from evdispatch.messages import (
         BessMeasurement,
@@ -151,8 +153,8 @@ async def _run(n_cycles: int, period_s: float, n_peer: int, progress) -> dict:
         cache = MeasurementCache(site, clock.now, 300.0)
         sub = ctrl_bus.subscribe(keys.all(prefix, "meas"), cache.put,
                                  expected=(BessMeasurement, EvcsMeasurement, PmuMeasurement))
-        cycle = Cycle(site, ctrl_bus, cache, clock.now, mpc_controller(site, ctrl_bus),
-                      solve_timeout_s=10.0)
+        cycle = Cycle(site, ctrl_bus, cache, clock.now, mpc_controller(site),
+                      observer=default_observer(site), solve_timeout_s=10.0)
         cycle.plan = _plan(site, clock.now())
         deadline = time.monotonic() + 30
         while cache.snapshot(site.realtime.stale_after_s).excluded:

@@ -347,6 +347,9 @@ class RealTime(_Model):
     period_s: PositiveFloat = 30.0
     horizon_s: PositiveFloat = 3600.0
     stale_after_s: PositiveFloat = 5.0
+    #: short-term forecast of the uncontrollable injections over the horizon: the measured
+    #: residual decaying toward the plan's day-ahead baseline ("blend"), or held ("persistence")
+    forecast: Literal["blend", "persistence"] = "blend"
     #: QP solver of the MPC: PIQP (interior point, steady iteration count) or OSQP (ADMM)
     solver: Literal["piqp", "osqp"] = "piqp"
     #: deadline of one MPC solve [s]; a later solve is replaced by the fallback

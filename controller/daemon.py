@@ -43,7 +43,8 @@ from evdispatch.bus import component_auth, keys, open_site_bus
 from evdispatch.clock import sleep_or_stop
 from evdispatch.controller.config import load_config
 from evdispatch.controller.dayahead.process import run_planner
-from evdispatch.controller.realtime.loop import Cycle, CycleResult, MeasurementCache
+from evdispatch.controller.realtime.loop import Cycle, CycleResult, default_observer
+from evdispatch.controller.realtime.snapshot import MeasurementCache
 from evdispatch.controller.store import Store
 from evdispatch.errors import ConfigError
 from evdispatch.messages import (
@@ -100,7 +101,7 @@ class Daemon:
     compute_plans : bool
         Compute a missing plan of today and tomorrow's at ``dayahead.run_at``.
     controller_factory : callable, optional
-        ``factory(cfg, bus) -> Controller`` (the MPC); None: the fallback only.
+        ``factory(cfg) -> Controller`` (the MPC); None: the fallback only.
     solve_timeout_s : float or None
         Override of ``realtime.solve_timeout_s`` (None in lock-step: wait for the solve).
     on_cycle : callable, optional
@@ -232,7 +233,7 @@ class Daemon:
         st = self.store
         for sp in res.setpoints:
             st.put_setpoint(sp)
-        st.put_stats(self.cycle.last_stats)
+        st.put_stats(res.stats)
         for ev in res.events:
             st.put_event(ev.ts, ev.kind, ev.component, ev.reason)
 
@@ -304,10 +305,10 @@ class Daemon:
         try:
             cache = MeasurementCache(cfg, self.clock.now, float(cfg.dayahead.dt_s),
                                      on_measurement=self.store.put_measurement)
-            controller = (self.controller_factory(cfg, self.bus) if self.controller_factory
-                          else None)
+            controller = self.controller_factory(cfg) if self.controller_factory else None
             self.cycle = Cycle(cfg, self.bus, cache, self.clock.now, controller,
-                               solve_timeout_s=self._timeout(), record=self._record)
+                               observer=default_observer(cfg), solve_timeout_s=self._timeout(),
+                               record=self._record)
             sub = self.bus.subscribe(keys.all(self.bus.prefix, "meas"), cache.put,
                                      expected=(BessMeasurement, EvcsMeasurement,
                                                PmuMeasurement))

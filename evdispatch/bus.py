@@ -645,3 +645,145 @@ class Bus:
         with self._lock:
             self._subs.append(sub)
         return sub
+
+
+# --------------------------------------------------------------------------- in memory
+
+
+def key_matches(key_expr: str, key: str) -> bool:
+    """Whether zenoh key expression ``key_expr`` (``*`` one chunk, ``**`` any number of
+    chunks, none included) matches the concrete ``key``."""
+    want, have = key_expr.split("/"), key.split("/")
+
+    def match(i: int, j: int) -> bool:
+        if i == len(want):
+            return j == len(have)
+        if want[i] == "**":
+            return any(match(i + 1, k) for k in range(j, len(have) + 1))
+        return j < len(have) and want[i] in ("*", have[j]) and match(i + 1, j + 1)
+
+    return match(0, 0)
+
+
+class MemoryBus:
+    """The :class:`Bus` interface within one process: every message encoded and decoded by
+    the same codec, delivered at once in the publisher's thread, no network.
+
+    For the controller's own logic where the transport is not under test (the cycle, the
+    envelope, the daemon's bookkeeping): it makes such tests deterministic on a manual
+    clock. Liveliness tokens are kept as a set of keys; :meth:`subscribe_alive` reports
+    the tokens present at subscription and each later declaration.
+    """
+
+    def __init__(self, prefix: str = "site"):
+        self.prefix = keys._check(prefix, "prefix")
+        self.counters = {"published": 0, "received": 0, "malformed": 0, "callback_errors": 0}
+        self._lock = threading.Lock()
+        self._subs: list[tuple[Subscription, Callable[[str, Any], None], Any]] = []
+        self._alive_subs: list[tuple[Subscription, Callable[[str, bool], None]]] = []
+        self._tokens: set[str] = set()
+        self._closed = False
+
+    def __enter__(self) -> MemoryBus:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        self._closed = True
+        with self._lock:
+            self._subs.clear()
+            self._alive_subs.clear()
+
+    def _forget(self, sub: Subscription) -> None:
+        with self._lock:
+            self._subs = [s for s in self._subs if s[0] is not sub]
+            self._alive_subs = [s for s in self._alive_subs if s[0] is not sub]
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError("the bus is closed")
+
+    def publish(self, key: str, msg) -> None:
+        self.publish_raw(key, encode(msg))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        self._check_open()
+        self.counters["published"] += 1
+        with self._lock:
+            targets = [s for s in self._subs if key_matches(s[0].key_expr, key)]
+        for sub, deliver, expected in targets:
+            if sub._closed:
+                continue
+            try:
+                msg = decode(payload, expected)
+            except MessageError as exc:
+                sub.malformed += 1
+                self.counters["malformed"] += 1
+                log.warning("dropped malformed message on %s: %s", key, exc)
+                continue
+            sub.received += 1
+            self.counters["received"] += 1
+            try:
+                deliver(key, msg)
+            except Exception:  # a consumer's bug must not reach the publisher
+                self.counters["callback_errors"] += 1
+                log.exception("subscriber callback for %s failed", key)
+
+    def has_subscribers(self, key: str) -> bool:
+        with self._lock:
+            return any(key_matches(s[0].key_expr, key) for s in self._subs)
+
+    def wait_subscribers(self, key: str, timeout_s: float = 5.0) -> bool:
+        return self.has_subscribers(key)
+
+    async def await_subscribers(self, key: str, timeout_s: float = 5.0) -> bool:
+        return self.has_subscribers(key)
+
+    def subscribe(self, key_expr: str, callback: Callable[[str, Any], None],
+                  expected=None) -> Subscription:
+        self._check_open()
+        sub = Subscription(self, key_expr)  # type: ignore[arg-type]
+        with self._lock:
+            self._subs.append((sub, callback, expected))
+        return sub
+
+    def subscribe_queue(self, key_expr: str, expected=None, maxsize: int = 1000
+                        ) -> QueueSubscription:
+        loop = asyncio.get_running_loop()
+        sub = QueueSubscription(self, key_expr, loop, maxsize)  # type: ignore[arg-type]
+
+        def deliver(key, msg):
+            try:
+                loop.call_soon_threadsafe(sub._put, (key, msg))
+            except RuntimeError:  # loop already closed: the consumer is gone
+                pass
+
+        with self._lock:
+            self._subs.append((sub, deliver, expected))
+        return sub
+
+    def declare_token(self, key: str) -> str:
+        self._check_open()
+        with self._lock:
+            self._tokens.add(key)
+            targets = [s for s in self._alive_subs if key_matches(s[0].key_expr, key)]
+        for _, cb in targets:
+            cb(key, True)
+        return key
+
+    def subscribe_alive(self, key_expr: str, callback: Callable[[str, bool], None],
+                        history: bool = True) -> Subscription:
+        self._check_open()
+        sub = Subscription(self, key_expr)  # type: ignore[arg-type]
+        with self._lock:
+            self._alive_subs.append((sub, callback))
+            present = [k for k in self._tokens if key_matches(key_expr, k)]
+        for k in present if history else ():
+            callback(k, True)
+        return sub

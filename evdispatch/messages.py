@@ -389,6 +389,10 @@ class PlanMessage(_Message):
     p_lo_kw, p_hi_kw : list of float
         Optional scenario band: the lowest and highest GCP power of the plan's scenarios per
         slot, by the true load flow at the plan (empty: not known) [kW].
+    p_base_kw, q_base_kvar : dict of str to list of float
+        Optional day-ahead baseline of the real-time forecast: per bus id, the scenarios'
+        weighted median of the uncontrollable injection (load - PV, load convention) per
+        slot [kW], [kvar]; buses without uncontrollable resources are left out.
     status : str
         Solver / LOPF status of the plan.
     """
@@ -403,12 +407,14 @@ class PlanMessage(_Message):
     p_evcs_kw: dict[str, list[float]] = {}
     p_lo_kw: list[float] = []
     p_hi_kw: list[float] = []
+    p_base_kw: dict[str, list[float]] = {}
+    q_base_kvar: dict[str, list[float]] = {}
     status: str = "ok"
 
     @model_validator(mode="after")
     def _lengths(self):
         n = len(self.p_dp_kw)
-        for name in ("p_bess_kw", "p_evcs_kw"):
+        for name in ("p_bess_kw", "p_evcs_kw", "p_base_kw", "q_base_kvar"):
             for rid, values in getattr(self, name).items():
                 if len(values) != n:
                     raise ValueError(f"{name}[{rid}] has {len(values)} slots, p_dp_kw {n}")

@@ -11,6 +11,8 @@ to ``DIR`` (default ``out/plan-<date>``):
   soc_shortfall_mean_pp, soc_shortfall_max_pp (rows no_control, bess, bess_evcs)
 - ``ev_service.csv``: SoC shortfall per case and 6-h departure period
 - ``iterations.csv``: the LOPF iterations (objective, voltage and GCP-power mismatch)
+- ``baseline.csv``: slot, bus, p_kw, q_kvar: the scenarios' weighted median of the
+  uncontrollable injection per bus (the baseline of the real-time forecast)
 - ``run.json``: ``"complete": true``, version and git commit, the inputs, the effective
   seed, the time zone, what the forecast is based on, stage wall times that add up to the
   total, the LP statistics with a labeled solver history, the LOPF iterations
@@ -364,6 +366,9 @@ def write_outputs(out: Path, cfg, scen, plan, ev) -> list[Path]:
     p = out / "iterations.csv"
     pd.DataFrame(plan.iterations).to_csv(p, index=False)
     paths.append(p)
+    p = out / "baseline.csv"
+    baseline_frame(scen).to_csv(p, index=False)
+    paths.append(p)
     if ev is not None:
         p = out / "evaluation.csv"
         ev.table().round(4).to_csv(p, index=False)
@@ -372,6 +377,25 @@ def write_outputs(out: Path, cfg, scen, plan, ev) -> list[Path]:
         ev.shortfall_by_period().round(4).to_csv(p, index=False)
         paths.append(p)
     return paths
+
+
+def baseline_frame(scen):
+    """``baseline.csv``: per slot and bus with uncontrollable resources, the scenarios'
+    weighted median of their injection (the real-time forecast's day-ahead baseline)."""
+    import numpy as np
+    import pandas as pd
+
+    from evdispatch.controller.realtime.shortterm import baseline_from_scenarios
+
+    base = baseline_from_scenarios(scen)
+    used = [j for j in range(len(scen.bus_ids))
+            if np.any(np.asarray(scen.p_kw)[:, :, j]) or np.any(np.asarray(scen.q_kvar)[:, :, j])]
+    n = base.p_kw.shape[0]
+    return pd.DataFrame({
+        "slot": np.repeat(np.arange(n), len(used)),
+        "bus": [scen.bus_ids[j] for _ in range(n) for j in used],
+        "p_kw": base.p_kw[:, used].reshape(-1).round(4),
+        "q_kvar": base.q_kvar[:, used].reshape(-1).round(4)})
 
 
 def summary_text(plan, ev) -> str:

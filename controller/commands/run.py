@@ -83,6 +83,6 @@ def run(args) -> int:
 
 def _mpc_factory():
     """The MPC with the state estimator (imported here: numpy, scipy, osqp)."""
-    from evdispatch.controller.realtime.loop import mpc_controller
+    from evdispatch.controller.realtime.mpc_adapter import mpc_controller
 
     return mpc_controller

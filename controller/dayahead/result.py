@@ -156,7 +156,8 @@ def plan_from_outputs(folder: Path, cfg, day: dt.date) -> PlanMessage:
 
     ``p_dp_kw`` from ``plan.csv``; ``p_bess_kw`` / ``p_evcs_kw`` are the scenario-weighted
     mean schedules of ``scenarios.csv`` when it is there, ``p_lo_kw`` / ``p_hi_kw`` its
-    scenarios' lowest and highest GCP power per slot (the scenario band).
+    scenarios' lowest and highest GCP power per slot (the scenario band), ``p_base_kw`` /
+    ``q_base_kvar`` the real-time forecast's baseline from ``baseline.csv`` when it is there.
     """
     plan = pd.read_csv(folder / "plan.csv")
     t = pd.to_datetime(plan["start_utc"], utc=True)
@@ -180,6 +181,16 @@ def plan_from_outputs(folder: Path, cfg, day: dt.date) -> PlanMessage:
                 if col in sc:
                     mean = (sc[col] * sc["weight"]).groupby(sc["slot"]).sum() / w
                     out[r.id] = [float(x) for x in mean.reindex(plan["slot"]).fillna(0.0)]
+    p_base: dict[str, list[float]] = {}
+    q_base: dict[str, list[float]] = {}
+    base_path = folder / "baseline.csv"
+    if base_path.exists():
+        base = pd.read_csv(base_path)
+        for bus, rows in base.groupby("bus", sort=False):
+            rows = rows.set_index("slot").reindex(plan["slot"]).ffill().bfill()
+            p_base[str(bus)] = [float(x) for x in rows["p_kw"]]
+            q_base[str(bus)] = [float(x) for x in rows["q_kvar"]]
     return PlanMessage(site=cfg.site.id, day=day, t0=t.iloc[0].to_pydatetime(), dt_s=dt_s,
                        p_dp_kw=[float(x) for x in plan["p_disp_kw"]], p_bess_kw=p_bess,
-                       p_evcs_kw=p_evcs, p_lo_kw=p_lo, p_hi_kw=p_hi, status="ok")
+                       p_evcs_kw=p_evcs, p_lo_kw=p_lo, p_hi_kw=p_hi, p_base_kw=p_base,
+                       q_base_kvar=q_base, status="ok")

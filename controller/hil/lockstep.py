@@ -40,7 +40,7 @@ from evdispatch.clock import SimClock
 from evdispatch.controller.daemon import Daemon
 from evdispatch.controller.hil.realization import Realization
 from evdispatch.controller.hil.trace import CaseTrace, record_departures, sample
-from evdispatch.controller.realtime.loop import mpc_controller
+from evdispatch.controller.realtime.mpc_adapter import mpc_controller
 from evdispatch.controller.store import Store
 from evdispatch.messages import DeviceKind, PlanMessage
 from evdispatch.physics.network import build_network

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from evdispatch.controller.realtime.slots import SlotGrid
 from evdispatch.messages import GridState, SolverStats
 
 __all__ = [
@@ -258,13 +259,18 @@ class PlanView:
     def n_slots(self) -> int:
         return int(np.size(self.p_dp_kw))
 
+    @property
+    def slots(self) -> SlotGrid:
+        """The plan's slots (the one slot arithmetic, :mod:`.slots`)."""
+        return SlotGrid.of_plan(self)
+
     def slot_at(self, t: dt.datetime) -> int:
         """Index of the slot containing ``t`` (may be < 0 or >= T outside the plan)."""
-        return int(np.floor((t - self.t0).total_seconds() / self.dt_s + 1e-9))
+        return self.slots.index(t)
 
     def slot_start(self, k: int) -> dt.datetime:
         """Start of slot ``k`` (aware UTC)."""
-        return self.t0 + dt.timedelta(seconds=k * self.dt_s)
+        return self.slots.start(k)
 
 
 @dataclass(frozen=True)

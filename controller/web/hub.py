@@ -156,7 +156,7 @@ class LiveHub:
         plan = cycle.plan if cycle is not None else None
         if cycle is not None:
             meter = cycle.cache.meter
-            e_slot = meter.energy_kwh(meter.slot_of(now))[0]
+            e_slot = meter.energy_at(now)[0]
         with self._lock:
             latest, health, alive = dict(self.latest), dict(self.health), dict(self.alive)
         return View(now=now, latest=latest, health=health, alive=alive, plan=plan,
@@ -220,7 +220,7 @@ class LiveHub:
             if sent is not None:
                 self._record_sent(sent)
             d = self.daemon
-            self.cycle = cycle_doc(res, d.cycle.counters, getattr(d.cycle, "last_stats", None))
+            self.cycle = cycle_doc(res, d.cycle.counters, res.stats)
             if sent is not None:  # the set-points that reached the bus last
                 self.cycle["override_setpoints"] = cycle_doc(
                     _Sent(res, sent.setpoints))["setpoints"]

@@ -13,7 +13,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from evdispatch.controller.realtime.loop import gcp_power_kw, plan_slot
+from evdispatch.controller.realtime.slots import SlotGrid
+from evdispatch.controller.realtime.snapshot import gcp_power_kw
 from evdispatch.messages import BessMeasurement, DeviceKind, EvcsMeasurement, PmuMeasurement
 
 API_VERSION = 1
@@ -174,9 +175,10 @@ def build_state(cfg, view: View, seq: int) -> dict:
     plan = view.plan
     slot = None
     if plan is not None:
-        k = plan_slot(plan, now)
+        grid = SlotGrid.of_plan(plan)
+        k = grid.slot(now)
         if k is not None:
-            start = plan.t0 + dt.timedelta(seconds=k * plan.dt_s)
+            start = grid.start(k)
             p_plan = float(plan.p_dp_kw[k])
             elapsed = (now - start).total_seconds()
             slot = {"index": k, "start": iso(start), "dt_s": float(plan.dt_s),

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from evdispatch.controller.config import load_config
-from evdispatch.controller.realtime.loop import MeasurementCache
+from evdispatch.controller.realtime.snapshot import MeasurementCache
 from evdispatch.drivers import FAMILIES, device_models, simulator_class
 from evdispatch.messages import MESSAGES, DeviceKind, EvcsMeasurement, PlugState
 from evdispatch.paths import CONFIG_DIR

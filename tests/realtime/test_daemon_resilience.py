@@ -14,7 +14,7 @@ from evdispatch import drivers
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import parse_config
 from evdispatch.controller.daemon import Daemon
-from evdispatch.controller.realtime.loop import Decision
+from evdispatch.controller.realtime.control import Decision, stats
 from evdispatch.controller.store import Store
 from evdispatch.messages import PlanMessage
 from evdispatch.sim_devices.site import SiteTwin
@@ -36,7 +36,7 @@ class FlakyController:
         self.calls += 1
         if self.calls <= self.n_bad:
             return Decision(stats=None)  # type: ignore[arg-type]
-        return Decision({"BESS1": (5.0, 0.0)}, status="ok", stats={"solver": self.name})
+        return Decision({"BESS1": (5.0, 0.0)}, status="ok", stats=stats(self.name))
 
 
 def _drain(sock: socket.socket) -> list[str]:
@@ -72,7 +72,7 @@ def test_raising_cycles_take_the_fallback_and_stop_the_watchdog_only_in_a_row(
         results.append(res)
 
     daemon = Daemon(cfg, clock, db, compute_plans=False,
-                    controller_factory=lambda c, bus: flaky, on_cycle=on_cycle,
+                    controller_factory=lambda c: flaky, on_cycle=on_cycle,
                     notify_socket=str(tmp_path / "notify"), driver_factory=drivers.create)
 
     async def main():

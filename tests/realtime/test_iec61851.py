@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 from evdispatch.controller.config import SiteConfig
 from evdispatch.controller.realtime.envelope import SafetyEnvelope
 from evdispatch.controller.realtime.estimator import exact_estimate
-from evdispatch.controller.realtime.loop import Snapshot
 from evdispatch.controller.realtime.mpc import Mpc, MpcOptions
+from evdispatch.controller.realtime.snapshot import Snapshot
 from evdispatch.controller.realtime.types import MpcInputs, PlanView, PlugInput
 from evdispatch.messages import EvcsMeasurement, EvcsSetpoint, PlugState
 from evdispatch.physics.network import build_network

@@ -1,26 +1,28 @@
-"""The real-time cycle over a real zenoh bus: snapshot freshness, fallback, envelope, events."""
+"""The real-time cycle's logic on an in-memory bus and a manual clock: snapshot freshness,
+fallback, envelope, events, statistics (the transport has its own tests over zenoh)."""
 
 from __future__ import annotations
 
-import asyncio
 import datetime as dt
 import math
 import threading
-import time
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from evdispatch.bus import keys
+from evdispatch.bus import MemoryBus, keys
 from evdispatch.clock import SimClock
 from evdispatch.controller.config import parse_config
-from evdispatch.controller.realtime.envelope import clamp_bess, clamp_evcs
-from evdispatch.controller.realtime.loop import (
-    Cycle,
+from evdispatch.controller.realtime.control import (
     CycleInputs,
     Decision,
     FallbackController,
+    stats,
+)
+from evdispatch.controller.realtime.envelope import clamp_bess, clamp_evcs
+from evdispatch.controller.realtime.loop import Cycle
+from evdispatch.controller.realtime.snapshot import (
     GcpMeter,
     MeasurementCache,
     Snapshot,
@@ -30,6 +32,7 @@ from evdispatch.messages import (
     BessMeasurement,
     BessSetpoint,
     EvcsMeasurement,
+    GridState,
     Phasor,
     PlanMessage,
     PlugState,
@@ -65,63 +68,43 @@ def plan_for(t0, p_kw=100.0, n=12):
 
 
 class Rig:
-    """A cycle on bus ``b``; the test publishes measurements and reads commands on ``a``."""
+    """A cycle on an in-memory bus (the codec, no network) and a manual clock: what the
+    test publishes is in the cycle's cache when ``publish`` returns, and what the cycle
+    publishes is in ``got`` when the cycle returns."""
 
-    def __init__(self, a, b, cfg, clock, controller=None, timeout_s=5.0):
-        self.a, self.b, self.cfg, self.clock = a, b, cfg, clock
+    def __init__(self, cfg, clock, controller=None, timeout_s=5.0, observer=None):
+        self.bus = MemoryBus(cfg.bus.prefix)
+        self.cfg, self.clock = cfg, clock
         self.cache = MeasurementCache(cfg, clock.now, 300.0)
-        self.sub = b.subscribe(keys.all(b.prefix, "meas"), self.cache.put)
+        self.bus.subscribe(keys.all(self.bus.prefix, "meas"), self.cache.put)
         self.got: list = []
-        self.lock = threading.Lock()
-        self.cmd_sub = a.subscribe(keys.all(a.prefix, "cmd"), self._on)
-        self.stats_sub = a.subscribe(keys.mpc_solve(a.prefix), self._on)
-        self.cycle = Cycle(cfg, b, self.cache, clock.now, controller, solve_timeout_s=timeout_s)
+        for family in ("cmd", "mpc", "state"):
+            self.bus.subscribe(keys.all(self.bus.prefix, family), self._on)
+        self.cycle = Cycle(cfg, self.bus, self.cache, clock.now, controller,
+                           observer=observer, solve_timeout_s=timeout_s)
 
     def _on(self, key, msg):
-        with self.lock:
-            self.got.append(msg)
+        self.got.append(msg)
 
     def publish(self, msg):
-        """Put a measurement on the bus and wait until the cycle's cache holds it (put again
-        every 0.5 s: on a loaded machine the peers' link may still be coming up)."""
-        deadline = time.monotonic() + 30
-        while True:
-            self.a.publish(keys.meas(self.a.prefix, msg.device), msg)
-            until = time.monotonic() + 0.5
-            while time.monotonic() < until:
-                item = self.cache._latest.get(msg.device)
-                if item is not None and item[0].ts == msg.ts:
-                    return
-                time.sleep(0.005)
-            assert time.monotonic() < deadline, f"{msg.device} measurement never arrived"
+        self.bus.publish(keys.meas(self.bus.prefix, msg.device), msg)
 
-    def wait_for(self, cls, pred=lambda m: True, n=1):
-        deadline = time.monotonic() + 10
-        while True:
-            with self.lock:
-                hits = [m for m in self.got if isinstance(m, cls) and pred(m)]
-            if len(hits) >= n:
-                return hits
-            assert time.monotonic() < deadline, f"no {cls.__name__} received"
-            time.sleep(0.005)
+    def received(self, cls):
+        return [m for m in self.got if isinstance(m, cls)]
 
     def close(self):
-        for s in (self.sub, self.cmd_sub, self.stats_sub):
-            s.close()
+        self.bus.close()
         self.cycle.close()
 
 
 @pytest.fixture
-def rig(bus_pair):
-    a, b = bus_pair
+def rig():
     made = []
 
-    def make(controller=None, timeout_s=5.0, **rt):
-        d = site_dict(**rt)
-        d["bus"]["prefix"] = a.prefix
-        cfg = parse_config(d)
+    def make(controller=None, timeout_s=5.0, observer=None, **rt):
+        cfg = parse_config(site_dict(**rt))
         clock = SimClock(speed=None, start=T0)
-        r = Rig(a, b, cfg, clock, controller, timeout_s)
+        r = Rig(cfg, clock, controller, timeout_s, observer)
         made.append(r)
         return r
 
@@ -198,8 +181,7 @@ class _Fixed:
         self.p_kw = p_kw
 
     def solve(self, inputs):
-        return Decision({"BESS1": (self.p_kw, 0.0)}, stats={"solver": "fixed",
-                                                           "iterations": 3})
+        return Decision({"BESS1": (self.p_kw, 0.0)}, stats=stats("fixed", iterations=3))
 
 
 def _prime(r, p_gcp_kw=80.0, soc=0.5):
@@ -230,8 +212,9 @@ def test_failed_solve_takes_the_fallback_and_says_so(rig, arun, controller, why)
     p_need = (100.0 * 300 / 3600 - e_slot) * 3600 / 236
     (sp,) = res.setpoints
     assert sp.p_kw == pytest.approx(p_need - 80.0, abs=1e-6)
-    (stats,) = r.wait_for(SolverStats)
-    assert stats.fallback is True and stats.detail == why and stats.status == "fallback"
+    (msg,) = r.received(SolverStats)
+    assert msg.fallback is True and msg.detail == why and msg.status == "fallback"
+    assert res.stats == msg  # the daemon records what was published
 
 
 def test_late_solve_takes_the_fallback_then_the_solver_is_busy(rig, arun):
@@ -257,10 +240,10 @@ def test_mpc_decision_goes_out_clamped_with_validity(rig, arun):
     assert sp.valid_until == r.clock.now() + dt.timedelta(seconds=60)
     clamps = [e for e in res.events if e.kind == "clamp"]
     assert len(clamps) == 1 and clamps[0].reason.startswith("live charge limit")
-    (got,) = r.wait_for(BessSetpoint)
+    (got,) = r.received(BessSetpoint)
     assert got.p_kw == pytest.approx(50.0)
-    (stats,) = r.wait_for(SolverStats)
-    assert stats.fallback is False and stats.solver == "fixed" and stats.iterations == 3
+    (msg,) = r.received(SolverStats)
+    assert msg.fallback is False and msg.solver == "fixed" and msg.iterations == 3
 
 
 def test_no_plan_holds_the_gcp_with_the_bess_only(rig, arun):
@@ -307,7 +290,7 @@ def test_gcp_power_from_phasors_and_meter_across_a_slot_boundary():
     t = T0 + dt.timedelta(seconds=290)
     for k in range(5):  # 290, 294, 298, 302, 306 s at 36 kW
         m.add(t + dt.timedelta(seconds=4 * k), 36.0)
-    slot = m.slot_of(T0)
+    slot = m.grid.index(T0)
     assert m.energy_kwh(slot)[0] == pytest.approx(36.0 * 10 / 3600)
     assert m.energy_kwh(slot + 1) == (pytest.approx(36.0 * 6 / 3600), pytest.approx(6.0))
     m.add(t + dt.timedelta(seconds=40), 36.0)  # a 24-s gap: not integrated
@@ -368,7 +351,6 @@ def test_cycle_is_driven_by_the_manual_clock(rig, arun):
             r.publish(bess_meas(r.clock.now()))
             out.append(await r.cycle.run_once())
             r.clock.advance(30.0)
-            await asyncio.sleep(0)
         return out
 
     results = arun(slot())
@@ -377,21 +359,39 @@ def test_cycle_is_driven_by_the_manual_clock(rig, arun):
 
 
 def test_the_real_mpc_drives_the_cycle(rig, arun):
-    """The cycle with the OSQP MPC and the state estimator: an MPC decision (no fallback)
-    that pulls the GCP toward the plan, within the envelope; statistics on mpc/solve."""
-    from evdispatch.controller.realtime.loop import MpcController
+    """The cycle with the MPC and the state estimator: an MPC decision (no fallback) that
+    pulls the GCP toward the plan, within the envelope; the estimate on state/grid and the
+    statistics on mpc/solve, as the cycle's result holds them."""
+    from evdispatch.controller.realtime.mpc_adapter import MpcController
+    from evdispatch.controller.realtime.observer import Observer
 
     r = rig()
-    states = []
-    r.cycle.controller = MpcController(r.cfg, publish_state=states.append)
+    r.cycle.controller = MpcController(r.cfg)
+    r.cycle.observer = Observer(r.cfg)
     _prime(r, p_gcp_kw=80.0, soc=0.5)  # plan 100 kW, GCP at 80 kW: the BESS should charge
     res = arun(r.cycle.run_once())
     assert res.fallback_reason is None, res.fallback_reason
     assert res.controller == "mpc"
     (sp,) = res.setpoints
     assert 0.0 < sp.p_kw <= 50.0 + 1e-9
-    assert states and states[-1].valid
-    assert states[-1].p_gcp_kw == pytest.approx(80.0, abs=1.0)
-    (stats,) = r.wait_for(SolverStats)
-    assert stats.fallback is False and stats.solver == "piqp"
-    assert stats.n_var and stats.n_con
+    (state,) = r.received(GridState)
+    assert state.valid and state == res.state
+    assert state.p_gcp_kw == pytest.approx(80.0, abs=1.0)
+    (msg,) = r.received(SolverStats)
+    assert msg.fallback is False and msg.solver == "piqp" and msg == res.stats
+    assert msg.n_var and msg.n_con
+
+
+def test_the_estimate_is_made_and_published_without_a_plan(rig, arun):
+    """No plan: the fallback holds the GCP, and the state estimate is still made and
+    published (it used to be skipped with the solve)."""
+    from evdispatch.controller.realtime.observer import Observer
+
+    r = rig(observer=None)
+    r.cycle.observer = Observer(r.cfg)
+    r.publish(pmu_meas(r.clock.now(), 70.0))
+    r.publish(bess_meas(r.clock.now()))
+    res = arun(r.cycle.run_once())
+    assert res.fallback_reason.startswith("no dispatch plan")
+    (state,) = r.received(GridState)
+    assert state.valid and state.p_gcp_kw == pytest.approx(70.0, abs=1.0)

@@ -9,7 +9,8 @@ import datetime as dt
 import pytest
 
 from evdispatch.controller.config import parse_config
-from evdispatch.controller.realtime.loop import Cycle, MeasurementCache
+from evdispatch.controller.realtime.loop import Cycle
+from evdispatch.controller.realtime.snapshot import MeasurementCache
 from evdispatch.controller.web.overrides import InputError, OverrideBook, parse_override
 from evdispatch.messages import BessMeasurement, EvcsMeasurement, PlugState
 from tests.realtime.conftest import site_dict
