@@ -350,6 +350,10 @@ class RealTime(_Model):
     #: short-term forecast of the uncontrollable injections over the horizon: the measured
     #: residual decaying toward the plan's day-ahead baseline ("blend"), or held ("persistence")
     forecast: Literal["blend", "persistence"] = "blend"
+    #: a first-step AC charging limit between 0 and the IEC 61851 minimum goes to the nearer
+    #: of the two ("nearest"), or up to the minimum when the EV still needs energy and the
+    #: batteries can take the difference ("energy")
+    iec_rounding: Literal["energy", "nearest"] = "energy"
     #: QP solver of the MPC: PIQP (interior point, steady iteration count) or OSQP (ADMM)
     solver: Literal["piqp", "osqp"] = "piqp"
     #: deadline of one MPC solve [s]; a later solve is replaced by the fallback

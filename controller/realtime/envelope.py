@@ -27,6 +27,7 @@ Sign convention: load convention (``p_kw > 0`` charges).
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import math
 from collections.abc import Callable
@@ -139,9 +140,33 @@ def clamp_bess(p_kw: float, q_kvar: float, meas: BessMeasurement, res: Any,
     return p, q, clamps
 
 
-def station_limits(limits_kw: dict[str, float], p_min_kw: dict[str, float],
-                   p_max_kw: dict[str, float], station_p_max_kw: float,
-                   max_active: int) -> tuple[dict[str, float], list[tuple[str, str, float, float]]]:
+@dataclass(frozen=True)
+class StationBounds:
+    """What :func:`station_limits` keeps a station's plug limits within.
+
+    Attributes
+    ----------
+    p_min_kw, p_max_kw : dict of str to float
+        Per plug: smallest limit above 0 (the IEC 61851 minimum; 0 for a DC plug) and
+        rating [kW].
+    station_p_max_kw : float
+        The station's total rating [kW].
+    max_active : int
+        Plugs that may charge at once.
+    """
+
+    p_min_kw: dict[str, float]
+    p_max_kw: dict[str, float]
+    station_p_max_kw: float
+    max_active: int
+
+    def capped(self, p_max_kw: dict[str, float]) -> StationBounds:
+        """The same bounds with other plug ratings (an EV that takes less than its plug)."""
+        return StationBounds(self.p_min_kw, p_max_kw, self.station_p_max_kw, self.max_active)
+
+
+def station_limits(limits_kw: dict[str, float],
+                   bounds: StationBounds) -> tuple[dict[str, float], list[Clamp]]:
     """Charging limits of one station's plugs that a charger can signal (IEC 61851).
 
     Every returned limit is 0 or in ``[p_min_kw, p_max_kw]`` of its plug, at most
@@ -151,24 +176,22 @@ def station_limits(limits_kw: dict[str, float], p_min_kw: dict[str, float],
     ----------
     limits_kw : dict of str to float
         Proposed finite limit per plug [kW].
-    p_min_kw, p_max_kw : dict of str to float
-        Per plug: smallest limit above 0 (0 for a DC plug) and rating [kW].
-    station_p_max_kw : float
-        The station's total rating [kW].
-    max_active : int
-        Plugs that may charge at once.
+    bounds : StationBounds
 
     Returns
     -------
     limits_kw : dict of str to float
-    changes : list of (plug, reason, proposed, applied)
+    changes : list of Clamp
+        One per plug whose limit changed (``device`` is the plug id).
     """
+    p_min_kw, p_max_kw = bounds.p_min_kw, bounds.p_max_kw
+    station_p_max_kw, max_active = bounds.station_p_max_kw, bounds.max_active
     out = {k: min(max(float(v), 0.0), p_max_kw[k]) for k, v in limits_kw.items()}
-    changes: list[tuple[str, str, float, float]] = []
+    changes: list[Clamp] = []
 
     def put(plug: str, value: float, why: str) -> None:
         if abs(value - out[plug]) > _EPS_KW:
-            changes.append((plug, why, out[plug], value))
+            changes.append(Clamp(plug, why, out[plug], value))
         out[plug] = value
 
     for plug, v in out.items():
@@ -194,12 +217,11 @@ def station_limits(limits_kw: dict[str, float], p_min_kw: dict[str, float],
     return out, changes
 
 
-def station_bounds(station: Any) -> tuple[dict[str, float], dict[str, float], float, int]:
-    """:func:`station_limits`' bounds of a station resource: per plug the smallest limit
-    above 0 and the rating [kW], the station's rating [kW], its ``max_active_plugs``."""
-    return ({p.id: p.p_min_kw for p in station.plugs},
-            {p.id: float(p.p_max_kw) for p in station.plugs},
-            float(station.p_max_kw), int(station.max_active_plugs))
+def station_bounds(station: Any) -> StationBounds:
+    """:func:`station_limits`' bounds of a station resource."""
+    return StationBounds({p.id: p.p_min_kw for p in station.plugs},
+                         {p.id: float(p.p_max_kw) for p in station.plugs},
+                         float(station.p_max_kw), int(station.max_active_plugs))
 
 
 def clamp_evcs(limits_kw: dict[str, float], meas: EvcsMeasurement,
@@ -248,9 +270,8 @@ def clamp_evcs(limits_kw: dict[str, float], meas: EvcsMeasurement,
                                     rating[plug]))
             v = rating[plug]
         out[plug] = v
-    out, changes = station_limits(out, *station_bounds(station))
-    clamps += [Clamp(f"{station.id}/{plug}", why, before, after)
-               for plug, why, before, after in changes]
+    out, changes = station_limits(out, station_bounds(station))
+    clamps += [dataclasses.replace(c, device=f"{station.id}/{c.device}") for c in changes]
     return out, clamps
 
 
@@ -356,7 +377,7 @@ class SafetyEnvelope:
                 st = self._evcs[dev.id]
                 safe = {p.id: min(float(st.failsafe_limit_kw), float(p.p_max_kw))
                         for p in st.plugs}
-                limits, _ = station_limits(safe, *station_bounds(st))
+                limits, _ = station_limits(safe, station_bounds(st))
                 hold = dt.timedelta(seconds=max(self.validity_s, float(st.failsafe_timeout_s)))
                 self._put(out, EvcsSetpoint(device=dev.id, limits_kw=limits,
                                             valid_until=now + hold, ts=now, seq=self._next()))

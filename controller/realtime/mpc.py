@@ -143,6 +143,11 @@ class MpcOptions:
         keeps its tighter defaults: at 1e-6 it stops short of the optimum of EV shares).
     ipm_max_iter : int
         PIQP iteration limit (reported as ``failed`` when hit).
+    iec_rounding : {"energy", "nearest"}
+        How a first-step AC limit between 0 and the IEC 61851 minimum is rounded
+        (``realtime.iec_rounding``): to the nearer of the two, or (``energy``) up to the
+        minimum for an EV that still needs energy when the batteries can take the
+        difference.
     """
 
     period_s: float = 30.0
@@ -169,15 +174,127 @@ class MpcOptions:
     ipm_eps: float = 1e-6
     ipm_max_iter: int = 200
     ipm_kkt: str = "sparse_ldlt"
+    iec_rounding: str = "energy"
 
     @classmethod
     def from_config(cls, cfg, **overrides) -> MpcOptions:
         """Options from the config's ``realtime`` and ``dayahead`` blocks."""
         base = {"period_s": float(cfg.realtime.period_s),
                 "horizon_s": float(cfg.realtime.horizon_s),
-                "slot_s": float(cfg.dayahead.dt_s), "solver": str(cfg.realtime.solver)}
+                "slot_s": float(cfg.dayahead.dt_s), "solver": str(cfg.realtime.solver),
+                "iec_rounding": str(cfg.realtime.iec_rounding)}
         base.update(overrides)
         return cls(**base)
+
+
+# --------------------------------------------------------------------------- one step's data
+
+
+@dataclass(frozen=True)
+class Devices:
+    """The devices now, in the MPC's order (a stale device as None).
+
+    ``meas_p_kw``, ``meas_q_kvar`` (n_bus,): their metered injections per bus; ``c_now``
+    (2 nb + ne,): BESS p, BESS q and plug powers now; ``p_ev_kw`` (ne,): each connected
+    EV's metered power."""
+
+    bess: list
+    plugs: list
+    meas_p_kw: np.ndarray
+    meas_q_kvar: np.ndarray
+    c_now: np.ndarray
+    p_ev_kw: np.ndarray
+
+
+@dataclass(frozen=True)
+class EvTargets:
+    """Per plug (rows) and step (columns): presence and the actuation lag, and the energy
+    the EVs are to get.
+
+    The mean EV power of step k is ``alpha u_k + gamma u_prev(k) + beta`` (``beta`` in step
+    0: the metered power held during the lag); the settled power (limits) is ``pres u_k``.
+    ``u_hi``: the limit's upper bound [kW]; ``e_must``, ``e_fair``, ``e_need`` [kWh];
+    ``u_prev``: the last limit [kW]; ``p_ref``: the scale of the limit-change penalty [kW].
+    """
+
+    pres: np.ndarray
+    alpha: np.ndarray
+    gamma: np.ndarray
+    beta: np.ndarray
+    prev_of: np.ndarray
+    u_hi: np.ndarray
+    e_must: np.ndarray
+    e_fair: np.ndarray
+    e_need: np.ndarray
+    u_prev: np.ndarray
+    p_ref: np.ndarray
+
+
+@dataclass(frozen=True)
+class PlanTargets:
+    """What the plan asks over the horizon: slot energies ``e_dp`` [kWh] with their weights
+    (0 past the plan's end), and each BESS's capacity, SoC now and SoC target at the horizon
+    end (``term_w`` 0 for a stale BESS)."""
+
+    e_dp: np.ndarray
+    slot_w: np.ndarray
+    e_cap: np.ndarray
+    soc_now: np.ndarray
+    soc_target: np.ndarray
+    term_w: np.ndarray
+
+
+@dataclass(frozen=True)
+class StepData:
+    """The numbers one step writes into the fixed pattern of the QP (``_assemble_a``,
+    ``_assemble_p``): step lengths, the scaled LOPF blocks and the EV and plan weights.
+    ``any_prev`` marks the pattern's data (every fine step may be the last used one)."""
+
+    dt_s: np.ndarray
+    a_v: np.ndarray
+    a_i: np.ndarray
+    a_p: np.ndarray
+    a_q: np.ndarray
+    alpha: np.ndarray
+    gamma: np.ndarray
+    pres: np.ndarray
+    prev_of: np.ndarray
+    e_cap_kwh: np.ndarray
+    e_need_kwh: np.ndarray
+    p_ref_kw: np.ndarray
+    slot_w: np.ndarray
+    term_w: np.ndarray
+    any_prev: bool = False
+
+
+@dataclass(frozen=True)
+class LopfConstants:
+    """The constant part of the LOPF rows per step: voltages [% of nominal], branch
+    currents [per ampacity], GCP power [kW], [kvar]."""
+
+    v_pct: np.ndarray
+    i_pu: np.ndarray
+    p_gcp_kw: np.ndarray
+    q_gcp_kvar: np.ndarray
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """The QP's bounds and linear cost of one step: ``lo <= A x <= hi``, cost ``q'x``."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    q: np.ndarray
+
+    def fixed(self, i_lo: dict, i_hi: dict) -> Bounds:
+        """A copy with the variables ``i_lo`` raised to and ``i_hi`` lowered to the given
+        values (the IEC 61851 rounding)."""
+        lo, hi = self.lo.copy(), self.hi.copy()
+        for i, v in i_lo.items():
+            lo[i] = v
+        for i, v in i_hi.items():
+            hi[i] = v
+        return Bounds(lo, hi, self.q)
 
 
 class _Entries:
@@ -471,7 +588,7 @@ class Mpc:
         self._p_min_kw = np.array([pl.p_min_kw for _, pl in self.plugs])
         self._station_plugs = [(st, [j for j, (s, _) in enumerate(self.plugs) if s is st])
                                for st in self.stations]
-        #: station_limits' bounds per station: minimums, ratings, total, max_active_plugs
+        #: station_limits' bounds per station
         self._station_bounds = {st.id: station_bounds(st) for st in self.stations}
         #: energy rows [kWh] are multiplied by this so that their coefficients are ~1
         self._row_scale = 3600.0 / o.slot_s
@@ -589,51 +706,51 @@ class Mpc:
                 out[name] = nz | out[name] if name in out else nz
         return {k: v.astype(float) for k, v in out.items()}
 
-    def _dummy_data(self) -> dict:
+    def _dummy_data(self) -> StepData:
         """Step data whose non-zeros are every entry a step can make non-zero (the pattern)."""
         K, ne, nb = self.n_steps, len(self.plugs), len(self.bess)
-        return {
-            "dt_s": np.full(K, 1.0), **self._structure,
-            "alpha": np.ones((ne, K)), "gamma": np.ones((ne, K)), "pres": np.ones((ne, K)),
-            "prev_of": np.arange(K) - 1, "e_cap_kwh": np.ones(nb), "e_need_kwh": np.ones(ne),
-            "p_ref_kw": np.ones(ne), "slot_w": np.ones(self.n_slots), "term_w": np.ones(nb),
-            "any_prev": True,
-        }
+        st = self._structure
+        ones = np.ones((ne, K))
+        return StepData(dt_s=np.full(K, 1.0), a_v=st["a_v"], a_i=st["a_i"], a_p=st["a_p"],
+                        a_q=st["a_q"], alpha=ones, gamma=ones, pres=ones,
+                        prev_of=np.arange(K) - 1, e_cap_kwh=np.ones(nb),
+                        e_need_kwh=np.ones(ne), p_ref_kw=np.ones(ne),
+                        slot_w=np.ones(self.n_slots), term_w=np.ones(nb), any_prev=True)
 
-    def _mean_weights(self, d, j, w) -> tuple[np.ndarray, float]:
+    def _mean_weights(self, d: StepData, j, w) -> tuple[np.ndarray, float]:
         """The weights of ``sum_k w_k (mean EV power of step k)`` on the variables ``u_j,k``
         and on the plug's last-fine-step limit ``w_j``."""
-        out = d["alpha"][j] * w
+        out = d.alpha[j] * w
         nf = self.n_fine
         k = np.array([k for k in range(1, self.n_steps) if k != nf], dtype=np.int64)
-        np.add.at(out, k - 1, d["gamma"][j][k] * w[k])
-        w_prev = d["gamma"][j][nf] * w[nf] if nf < self.n_steps else 0.0
+        np.add.at(out, k - 1, d.gamma[j][k] * w[k])
+        w_prev = d.gamma[j][nf] * w[nf] if nf < self.n_steps else 0.0
         return out, w_prev
 
-    def _assemble_a(self, d, values_only: bool = False) -> _Entries:
+    def _assemble_a(self, d: StepData, values_only: bool = False) -> _Entries:
         """Constraint matrix entries in a fixed order (values from ``d``)."""
         e = _Entries(self._a_layout if values_only else None)
-        K, dt_s, alpha, pres = self.n_steps, d["dt_s"], d["alpha"], d["pres"]
+        K, dt_s, alpha, pres = self.n_steps, d.dt_s, d.alpha, d.pres
         rs = self._row_scale
         nf = self.n_fine
         # the previous step of step k >= 1 is k - 1, except for the first coarse step (w_j)
         k_on = np.array([k for k in range(1, K) if k != nf], dtype=np.int64)
         # the pattern holds every fine step as the last used one; a step's data only its own
-        last = (np.ones(nf) if d.get("any_prev")
-                else (np.arange(nf) == d["prev_of"][nf]).astype(float)) if nf < K else None
+        last = (np.ones(nf) if d.any_prev
+                else (np.arange(nf) == d.prev_of[nf]).astype(float)) if nf < K else None
 
         def u_mean(rows, j, coef):
             """Mean EV power of step k: ``alpha u_k + gamma u_prev(k)`` (the lag)."""
             coef = np.broadcast_to(np.asarray(coef, float), (K,))
             e.add(rows, self.i_u[j], alpha[j] * coef)
-            e.add(rows[k_on], self.i_u[j][k_on - 1], d["gamma"][j][k_on] * coef[k_on])
+            e.add(rows[k_on], self.i_u[j][k_on - 1], d.gamma[j][k_on] * coef[k_on])
             if last is not None:
-                e.add(rows[nf], self.i_w[j], d["gamma"][j][nf] * coef[nf])
+                e.add(rows[nf], self.i_w[j], d.gamma[j][nf] * coef[nf])
 
         e.add(self.r_box, np.arange(self.n_var), 1.0)
         # controllable columns: coefficient of each decision in an injection row vector a
         for name, rows, scale in (("a_p", self.r_pg, 1.0), ("a_q", self.r_qg, 1.0)):
-            a = d[name]
+            a = getattr(d, name)
             e.add(rows, self.i_pg if name == "a_p" else self.i_qg, 1.0)
             for b, (cp, cq) in enumerate(self._bess_cols):
                 e.add(rows, self.i_pb[b], -scale * a[cp])
@@ -642,7 +759,7 @@ class Mpc:
                 u_mean(rows, j, -scale * a[cp])
         for name, rows, sel in (("a_v", self.r_v, self._v_rows),
                                 ("a_i", self.r_i, self._i_rows)):
-            a = d[name][sel]  # (n_rows, 2m), already scaled
+            a = getattr(d, name)[sel]  # (n_rows, 2m), already scaled
             for b, (cp, cq) in enumerate(self._bess_cols):
                 e.add(rows, self.i_pb[b][:, None], np.broadcast_to(a[:, cp], rows.shape))
                 e.add(rows, self.i_qb[b][:, None], np.broadcast_to(a[:, cq], rows.shape))
@@ -677,32 +794,32 @@ class Mpc:
                 e.add(self.r_w[j], self.i_u[j][:nf], -last)
         return e
 
-    def _assemble_p(self, d, values_only: bool = False) -> _Entries:
+    def _assemble_p(self, d: StepData, values_only: bool = False) -> _Entries:
         """Upper-triangular Hessian entries (OSQP minimizes 1/2 x'Px + q'x)."""
         o, e = self.options, _Entries(self._p_layout if values_only else None)
-        K, dt_h = self.n_steps, d["dt_s"] / 3600.0
+        K, dt_h = self.n_steps, d.dt_s / 3600.0
         diag = np.full(self.n_var, 1e-9)
         diag[self.i_soc] = 0.0
         # unused fine steps (length 0) carry no energy: pin their free variables (a
         # direction without cost slows ADMM down)
-        idle = (d["dt_s"] <= 0).astype(float)
+        idle = (d.dt_s <= 0).astype(float)
         for blk in (self.i_pb, self.i_qb, self.i_u):
             diag[blk] += idle[None, :]
         diag[self.i_pg] += idle
         diag[self.i_qg] += idle
         diag[self.i_pb] += 2 * o.w_bess_p * dt_h[None, :]
         diag[self.i_qb] += 2 * o.w_bess_q * dt_h[None, :]
-        diag[self.i_d] += 2 * o.w_track * d["slot_w"]
-        diag[self.i_sm] += 2 * o.w_ev_must / d["e_need_kwh"]
-        diag[self.i_sf] += 2 * o.w_ev_fair / d["e_need_kwh"]
-        diag[self.i_soc[:, -1]] += 2 * o.w_terminal * d["term_w"]
-        wv = 2 * o.w_ev_var / d["p_ref_kw"] ** 2  # per plug
+        diag[self.i_d] += 2 * o.w_track * d.slot_w
+        diag[self.i_sm] += 2 * o.w_ev_must / d.e_need_kwh
+        diag[self.i_sf] += 2 * o.w_ev_fair / d.e_need_kwh
+        diag[self.i_soc[:, -1]] += 2 * o.w_terminal * d.term_w
+        wv = 2 * o.w_ev_var / d.p_ref_kw ** 2  # per plug
         n_diff = np.full(K, 2.0)
         n_diff[-1] = 1.0
         diag[self.i_u] += wv[:, None] * n_diff[None, :]
         # BESS power held steady over the rest of the current slot (used fine steps only)
         nf = self.n_fine
-        both = ((d["dt_s"][:nf - 1] > 0) & (d["dt_s"][1:nf] > 0)).astype(float)
+        both = ((d.dt_s[:nf - 1] > 0) & (d.dt_s[1:nf] > 0)).astype(float)
         wb = 2 * o.w_bess_var * both
         for b in range(len(self.bess)):
             diag[self.i_pb[b, :nf - 1]] += wb
@@ -718,31 +835,64 @@ class Mpc:
 
     # ------------------------------------------------------------------ the step
 
-    def _on_off(self, x, plug_in, u_hi) -> dict[int, bool]:
+    def _on_off(self, x, bnd: Bounds, dev: Devices, ev: EvTargets,
+                dt0_s: float) -> dict[int, bool]:
         """Plugs whose first limit the relaxed solution ``x`` leaves where no charger can
-        put it, with the decision (True: on at its minimum or more, False: off): a value
-        strictly between 0 and the IEC 61851 minimum goes to the nearer of the two, and
-        beyond ``max_active_plugs`` (or the station rating's room for the minimums) the
-        smallest limits go to 0, as :func:`station_limits` decides."""
+        put it, with the decision (True: on at its minimum or more, False: off).
+
+        A value strictly between 0 and the IEC 61851 minimum goes to the nearer of the two,
+        and beyond ``max_active_plugs`` (or the station rating's room for the minimums) the
+        smallest limits go to 0, as :func:`station_limits` decides. With
+        ``iec_rounding="energy"`` an EV that would go to 0 although it still needs energy
+        is switched on at its minimum instead, as long as the station has room for it and
+        the batteries can discharge the difference in the first step (greatest need first):
+        it charges now, at the minimum, rather than waiting until its fair share has grown
+        past half the minimum."""
         out = {}
+        room_kw = (self._bess_room_kw(x, bnd, dev, dt0_s)
+                   if self.options.iec_rounding == "energy" else 0.0)
         for st, js in self._station_plugs:
-            live = [j for j in js if plug_in[j] is not None and u_hi[j, 0] > 0]
+            live = [j for j in js if dev.plugs[j] is not None and ev.u_hi[j, 0] > 0]
             props = {self.plugs[j][1].id: max(float(x[self.i_u[j, 0]]), 0.0) for j in live}
-            lim = station_limits(props, *self._bounds(st, live, u_hi))[0]
+            bounds = self._bounds(st, live, ev.u_hi)
+            lim = station_limits(props, bounds)[0]
             for j in live:
                 u0, v = props[self.plugs[j][1].id], lim[self.plugs[j][1].id]
                 if v <= 0.0 and u0 > 1e-6:
                     out[j] = False
                 elif v > 0.0 and u0 < self._p_min_kw[j] - 1e-6:
                     out[j] = True
+            wanting = sorted((j for j in live if out.get(j) is False and ev.e_fair[j] > 1e-3
+                              and self._p_min_kw[j] <= ev.u_hi[j, 0]),
+                             key=lambda j: -ev.e_need[j])
+            for j in wanting:
+                pid = self.plugs[j][1].id
+                extra = self._p_min_kw[j] - props[pid]
+                trial = {**props, pid: float(self._p_min_kw[j])}
+                if extra <= room_kw and station_limits(trial, bounds)[0][pid] > 0.0:
+                    out[j], props, room_kw = True, trial, room_kw - extra
         return out
+
+    def _bess_room_kw(self, x, bnd: Bounds, dev: Devices, dt0_s: float) -> float:
+        """How much more the batteries can discharge in the first step than ``x`` has them
+        do [kW]: their power boxes and the SoC window over the step."""
+        room = 0.0
+        for b, (r, xin) in enumerate(zip(self.bess, dev.bess, strict=True)):
+            if xin is None:
+                continue
+            i = self.i_pb[b, 0]
+            p_lo = float(bnd.lo[i])
+            if dt0_s > 0:
+                e_lo = float(bnd.lo[self.i_soc[b, 0]])
+                p_lo = max(p_lo, (e_lo - xin.soc * r.e_kwh) * 3600.0 / dt0_s)
+            room += max(0.0, float(x[i]) - p_lo)
+        return room
 
     def _bounds(self, st, js, u_hi):
         """:func:`station_limits`' bounds of station ``st`` with its plugs ``js`` capped at
         the first step's ``u_hi`` (an EV that takes less than its plug's minimum gets 0)."""
-        p_min, _, p_st, n_on = self._station_bounds[st.id]
-        p_max = {self.plugs[j][1].id: float(u_hi[j, 0]) for j in js}
-        return p_min, p_max, p_st, n_on
+        return self._station_bounds[st.id].capped(
+            {self.plugs[j][1].id: float(u_hi[j, 0]) for j in js})
 
     def _time_grid(self, t: dt.datetime, plan) -> tuple[int, np.ndarray, np.ndarray]:
         """Current slot index, step lengths [s] and step starts [s after t]."""
@@ -791,16 +941,53 @@ class Mpc:
             ``timeout`` without.
         """
         t_start = time.perf_counter()
-        o, net, inp = self.options, self.net, inputs
-        K, nb, ne = self.n_steps, len(self.bess), len(self.plugs)
-        plan = inp.plan
+        inp, plan = inputs, inputs.plan
         j0 = plan.slot_at(inp.t) if plan is not None else -1
         if plan is None or not 0 <= j0 < plan.n_slots:
             return MpcDecision("no_plan", inp.t, detail="no plan slot covers now",
-                               stats=MpcStats(o.solver, "not run", _ms(t_start)))
+                               stats=MpcStats(self.options.solver, "not run", _ms(t_start)))
         j0, dt_s, start_s = self._time_grid(inp.t, plan)
+        dev = self._devices(inp)
+        op = self._operating_point(inp, dev.meas_p_kw, dev.meas_q_kvar)
+        if op is None:
+            return MpcDecision("no_state", inp.t, detail="no valid grid estimate or forecast",
+                               stats=MpcStats(self.options.solver, "not run", _ms(t_start)))
+        model = op[2]
+        ev = self._ev_targets(inp, dev, dt_s, start_s)
+        tgt = self._plan_targets(plan, j0, dt_s, dev)
+        amp = np.where(np.isfinite(self.net.ampacity_a), self.net.ampacity_a, 1e9)
+        # LOPF blocks, scaled: voltages in percent, currents per ampacity
+        data = StepData(dt_s=dt_s, a_v=model.a_v * 100.0, a_i=model.a_i / amp[:, None],
+                        a_p=model.a_pgcp, a_q=model.a_qgcp, alpha=ev.alpha, gamma=ev.gamma,
+                        pres=ev.pres, prev_of=ev.prev_of, e_cap_kwh=tgt.e_cap,
+                        e_need_kwh=ev.e_need, p_ref_kw=ev.p_ref, slot_w=tgt.slot_w,
+                        term_w=tgt.term_w)
+        a_vals = self._assemble_a(data, values_only=True).values()[self._a_keep]
+        p_vals = self._assemble_p(data, values_only=True).values()
+        dx_unc = self._uncontrollable(inp, dt_s, start_s)
+        bnd = self._step_bounds(inp, model, data, dev, ev, tgt, dx_unc, amp)
+        self._last = (p_vals, bnd.q, a_vals, bnd.lo, bnd.hi)
+        live = self._live_entries(ev.pres)
+        sol = self._qp.solve(p_vals, bnd.q, a_vals, bnd.lo, bnd.hi, warm, live)
+        stats_kw = {"solver": self._qp.name, "status": sol.status, "solve_ms": _ms(t_start),
+                    "iterations": sol.iterations, "objective": sol.objective,
+                    "solver_ms": sol.run_ms, "n_var": self.n_var, "n_con": self.n_con,
+                    "warm": bool(warm)}
+        if sol.x is None:
+            kind = "timeout" if "time limit" in sol.status else "failed"
+            return MpcDecision(kind, inp.t, stats=MpcStats(**stats_kw),
+                               detail=f"{self._qp.name.upper()}: {sol.status}", step_s=dt_s)
+        x, bnd = self._rounded(sol.x, bnd, dev, ev, float(dt_s[0]), p_vals, a_vals, live,
+                               stats_kw)
+        stats_kw["softened"] = self._softened(x, tgt)
+        stats_kw["solve_ms"] = _ms(t_start)
+        return self._decision(inp, x, bnd, dev, ev, tgt, dt_s, sol.status, stats_kw)
 
-        # ---- devices now
+    # ------------------------------------------------------------------ the step's stages
+
+    def _devices(self, inp: MpcInputs) -> Devices:
+        """The devices now and their metered injections per bus."""
+        net, nb, ne = self.net, len(self.bess), len(self.plugs)
         bess_in = [inp.bess.get(b.id) for b in self.bess]
         plug_in: list[PlugInput | None] = [inp.plugs.get(k) for k in self.plug_keys]
         meas_p, meas_q = np.zeros(net.n_bus), np.zeros(net.n_bus)
@@ -811,37 +998,32 @@ class Mpc:
                 meas_p[k] += x.p_kw
                 meas_q[k] += x.q_kvar
                 c_now[b], c_now[nb + b] = x.p_kw, x.q_kvar
-        p_meas_ev = np.zeros(ne)
+        p_ev = np.zeros(ne)
         for j, ((st, _), x) in enumerate(zip(self.plugs, plug_in, strict=True)):
             if x is not None:
                 meas_p[net.resource_bus[st.id]] += x.p_kw
-                p_meas_ev[j] = x.p_kw if x.connected else 0.0
+                p_ev[j] = x.p_kw if x.connected else 0.0
                 c_now[2 * nb + j] = x.p_kw
-        op = self._operating_point(inp, meas_p, meas_q)
-        if op is None:
-            return MpcDecision("no_state", inp.t, detail="no valid grid estimate or forecast",
-                               stats=MpcStats(o.solver, "not run", _ms(t_start)))
-        p0, q0, model = op
+        return Devices(bess_in, plug_in, meas_p, meas_q, c_now, p_ev)
 
-        # ---- uncontrollable change over the steps (forecast deltas on the estimated state)
-        n2 = 2 * len(net.pq)
-        dx_unc = np.zeros((K, n2))
+    def _uncontrollable(self, inp: MpcInputs, dt_s, start_s) -> np.ndarray:
+        """The forecast change of the uncontrollable injections over the steps, (K, 2m)."""
+        net = self.net
+        dx_unc = np.zeros((self.n_steps, 2 * len(net.pq)))
         fc = inp.forecast
         if fc is not None:
             lead0 = max(0.0, (inp.t - fc.t).total_seconds())
             p_f0, q_f0 = fc.mean_over(lead0, lead0)
-            for k in range(K):
+            for k in range(self.n_steps):
                 a = lead0 + start_s[k]
                 pk, qk = fc.mean_over(a, a + dt_s[k])
                 dx_unc[k] = lopf.stack_x(net.pq, pk - p_f0, qk - q_f0)
+        return dx_unc
 
-        # ---- EV presence, lag and targets
-        # mean EV power of step k: alpha u_k + gamma u_prev(k) (+ beta in step 0: the metered
-        # power held during the lag); the settled power (limits) is pres u_k
-        pres = np.zeros((ne, K))
-        alpha = np.zeros((ne, K))
-        gamma = np.zeros((ne, K))
-        beta = np.zeros((ne, K))
+    def _ev_targets(self, inp: MpcInputs, dev: Devices, dt_s, start_s) -> EvTargets:
+        """Presence, actuation lag and energy targets of every plug over the steps."""
+        o, K, ne = self.options, self.n_steps, len(self.plugs)
+        pres, alpha, gamma, beta = (np.zeros((ne, K)) for _ in range(4))
         n_used = int(np.count_nonzero(dt_s[:self.n_fine] > 0))
         prev_of = np.arange(K) - 1
         prev_of[0] = 0
@@ -850,10 +1032,9 @@ class Mpc:
         safe_dt = np.where(dt_s > 0, dt_s, 1.0)
         lag_frac = np.where(dt_s > 0, np.minimum(o.ev_lag_s, dt_s) / safe_dt, 0.0)
         u_hi = np.zeros((ne, K))
-        e_must, e_fair, e_need = np.zeros(ne), np.zeros(ne), np.ones(ne)
-        u_prev = np.zeros(ne)
+        e_must, e_fair, e_need, u_prev = np.zeros(ne), np.zeros(ne), np.ones(ne), np.zeros(ne)
         t_h = start_s[-1] + dt_s[-1]
-        for j, ((st, pl), x) in enumerate(zip(self.plugs, plug_in, strict=True)):
+        for j, ((st, pl), x) in enumerate(zip(self.plugs, dev.plugs, strict=True)):
             if x is None or not x.connected:
                 continue
             p_cap = min(pl.p_max_kw, st.p_max_kw,
@@ -866,7 +1047,7 @@ class Mpc:
             pres[j] = present
             alpha[j] = present * (1.0 - lag_frac)
             gamma[j, 1:] = present[1:] * lag_frac[1:]
-            beta[j, 0] = present[0] * lag_frac[0] * p_meas_ev[j]
+            beta[j, 0] = present[0] * lag_frac[0] * dev.p_ev_kw[j]
             u_hi[j] = np.where(present > 0, max(p_cap, 0.0), 0.0)
             need = x.energy_needed_kwh()
             need = o.default_e_need_kwh if need is None else need
@@ -878,17 +1059,18 @@ class Mpc:
                 e_fair[j] = need * t_h / t_dep
             u_prev[j] = x.limit_kw if x.limit_kw is not None else x.p_kw
         p_ref = np.array([max(pl.p_max_kw, 1.0) for _, pl in self.plugs])
+        return EvTargets(pres, alpha, gamma, beta, prev_of, u_hi, e_must, e_fair, e_need,
+                         u_prev, p_ref)
 
-        # ---- plan energies and terminal SoC targets
+    def _plan_targets(self, plan, j0: int, dt_s, dev: Devices) -> PlanTargets:
+        """The plan's slot energies over the horizon and each BESS's terminal SoC target."""
         slot_idx = j0 + np.arange(self.n_slots)
         in_plan = slot_idx < plan.n_slots
         p_dp = np.where(in_plan, np.asarray(plan.p_dp_kw)[np.minimum(slot_idx, plan.n_slots - 1)],
                         0.0)
-        e_dp = p_dp * plan.dt_s / 3600.0
-        slot_w = in_plan.astype(float)
         e_cap = np.array([b.e_kwh for b in self.bess], float)
-        soc_now = np.array([x.soc if x is not None else 0.5 for x in bess_in])
-        term_w = np.array([1.0 if x is not None else 0.0 for x in bess_in])
+        soc_now = np.array([x.soc if x is not None else 0.5 for x in dev.bess])
+        term_w = np.array([1.0 if x is not None else 0.0 for x in dev.bess])
         soc_target = soc_now.copy()
         j_end = min(j0 + self.n_coarse, plan.n_slots - 1)
         for b, r in enumerate(self.bess):
@@ -900,39 +1082,31 @@ class Mpc:
                     * plan.dt_s
                 soc_target[b] = soc_now[b] + e / 3600.0 / r.e_kwh
             soc_target[b] = float(np.clip(soc_target[b], r.soc_min, r.soc_max))
+        return PlanTargets(p_dp * plan.dt_s / 3600.0, in_plan.astype(float), e_cap, soc_now,
+                           soc_target, term_w)
 
-        # ---- LOPF blocks, scaled: voltages in percent, currents per ampacity
-        a_v = model.a_v * 100.0
-        amp = np.where(np.isfinite(net.ampacity_a), net.ampacity_a, 1e9)
-        a_i = model.a_i / amp[:, None]
-        data = {"dt_s": dt_s, "a_v": a_v, "a_i": a_i, "a_p": model.a_pgcp, "a_q": model.a_qgcp,
-                "alpha": alpha, "gamma": gamma, "pres": pres, "prev_of": prev_of, "e_cap_kwh": e_cap, "e_need_kwh": e_need, "p_ref_kw": p_ref,
-                "slot_w": slot_w, "term_w": term_w}
-        a_vals = self._assemble_a(data, values_only=True).values()[self._a_keep]
-        p_vals = self._assemble_p(data, values_only=True).values()
-
-        # constant part of every LOPF row: y0 + A (dx_unc + C (beta - c_now))
+    def _lopf_constants(self, model, dev: Devices, ev: EvTargets, dx_unc,
+                        amp) -> LopfConstants:
+        """The constant part of every LOPF row, ``y0 + A (dx_unc + C (beta - c_now))``:
+        voltages and currents at the settled powers, the GCP at the step means (energy)."""
+        nb, ne, n2 = len(self.bess), len(self.plugs), 2 * len(self.net.pq)
         c_mat = np.zeros((n2, 2 * nb + ne))
         for b, (cp, cq) in enumerate(self._bess_cols):
             c_mat[cp, b] += 1.0
             c_mat[cq, nb + b] += 1.0
         for j, cp in enumerate(self._plug_cols):
             c_mat[cp, 2 * nb + j] += 1.0
-        # voltages and currents at the settled powers, the GCP at the step means (energy)
-        settled = dx_unc - (c_mat @ c_now)[None, :]
-        mean = settled + (c_mat[:, 2 * nb:] @ beta).T
-        const_v = (model.v0_pu * 100.0)[None, :] + settled @ a_v.T
-        const_i = (model.i0_a / amp)[None, :] + settled @ a_i.T
-        const_p = model.p_gcp0_kw + mean @ model.a_pgcp
-        const_q = model.q_gcp0_kvar + mean @ model.a_qgcp
+        settled = dx_unc - (c_mat @ dev.c_now)[None, :]
+        mean = settled + (c_mat[:, 2 * nb:] @ ev.beta).T
+        const_v = (model.v0_pu * 100.0)[None, :] + settled @ (model.a_v * 100.0).T
+        const_i = (model.i0_a / amp)[None, :] + settled @ (model.a_i / amp[:, None]).T
+        return LopfConstants(const_v, const_i, model.p_gcp0_kw + mean @ model.a_pgcp,
+                             model.q_gcp0_kvar + mean @ model.a_qgcp)
 
-        inf = np.inf
-        rs = self._row_scale
-        lo = np.full(self.n_con, -inf)
-        hi = np.full(self.n_con, inf)
-        q_lin = np.zeros(self.n_var)
-        # variable boxes
-        for b, (r, x) in enumerate(zip(self.bess, bess_in, strict=True)):
+    def _bess_bounds(self, lo, hi, q_lin, dev: Devices, tgt: PlanTargets) -> None:
+        """Each BESS's power box (live limits), SoC window and terminal cost, in place."""
+        o = self.options
+        for b, (r, x) in enumerate(zip(self.bess, dev.bess, strict=True)):
             if x is None:
                 lo[self.i_pb[b]] = hi[self.i_pb[b]] = 0.0
                 lo[self.i_qb[b]] = hi[self.i_qb[b]] = 0.0
@@ -946,83 +1120,82 @@ class Mpc:
             lo[self.i_soc[b]] = min(r.soc_min, x.soc) * r.e_kwh
             hi[self.i_soc[b]] = max(r.soc_max, x.soc) * r.e_kwh
             hi[self.r_bpoly[b]] = s_max * self._shrink
-            q_lin[self.i_soc[b, -1]] = -2 * o.w_terminal * e_cap[b] * soc_target[b]
-        lo[self.i_u] = 0.0
-        hi[self.i_u] = u_hi
+            q_lin[self.i_soc[b, -1]] = -2 * o.w_terminal * tgt.e_cap[b] * tgt.soc_target[b]
+        # SoC dynamics: soc_0 - p_0 dt/E = soc_now
+        for b in range(len(self.bess)):
+            lo[self.r_soc[b]] = hi[self.r_soc[b]] = 0.0
+            lo[self.r_soc[b, 0]] = hi[self.r_soc[b, 0]] = \
+                tgt.soc_now[b] * tgt.e_cap[b] * self._row_scale
+
+    def _step_bounds(self, inp: MpcInputs, model, d: StepData, dev: Devices, ev: EvTargets,
+                     tgt: PlanTargets, dx_unc, amp) -> Bounds:
+        """The step's bounds: variable boxes, grid limits on the LOPF rows, tracking and EV
+        energy rows, and the linear cost."""
+        o, rs = self.options, self._row_scale
+        lo, hi = np.full(self.n_con, -np.inf), np.full(self.n_con, np.inf)
+        q_lin = np.zeros(self.n_var)
+        self._bess_bounds(lo, hi, q_lin, dev, tgt)
+        lo[self.i_u], hi[self.i_u] = 0.0, ev.u_hi
         lo[self.r_w] = hi[self.r_w] = 0.0
         lo[self.i_sm] = lo[self.i_sf] = 0.0
-        # LOPF rows
-        lo[self.r_pg] = hi[self.r_pg] = const_p
-        lo[self.r_qg] = hi[self.r_qg] = const_q
-        lo[self.r_v] = self.v_min_pu * 100.0 - const_v[:, self._v_rows]
-        hi[self.r_v] = self.v_max_pu * 100.0 - const_v[:, self._v_rows]
-        hi[self.r_i] = 1.0 - const_i[:, self._i_rows]
+        c = self._lopf_constants(model, dev, ev, dx_unc, amp)
+        lo[self.r_pg] = hi[self.r_pg] = c.p_gcp_kw
+        lo[self.r_qg] = hi[self.r_qg] = c.q_gcp_kvar
+        lo[self.r_v] = self.v_min_pu * 100.0 - c.v_pct[:, self._v_rows]
+        hi[self.r_v] = self.v_max_pu * 100.0 - c.v_pct[:, self._v_rows]
+        hi[self.r_i] = 1.0 - c.i_pu[:, self._i_rows]
         hi[self.r_gpoly] = self.gcp_s_max_kva * self._shrink
-        # SoC dynamics: soc_0 - p_0 dt/E = soc_now
-        for b in range(nb):
-            lo[self.r_soc[b]] = hi[self.r_soc[b]] = 0.0
-            lo[self.r_soc[b, 0]] = hi[self.r_soc[b, 0]] = soc_now[b] * e_cap[b] * rs
         for s, st in enumerate(self.stations):
             hi[self.r_st[s]] = st.p_max_kw
-        e_slot = float(inp.e_slot_kwh)
-        lo[self.r_trk] = hi[self.r_trk] = e_dp * rs
-        lo[self.r_trk[0]] = hi[self.r_trk[0]] = (e_dp[0] - e_slot) * rs
-        e_beta = (beta * dt_s[None, :]).sum(axis=1) / 3600.0
-        lo[self.r_em] = (e_must - e_beta) * rs
-        lo[self.r_ef] = (e_fair - e_beta) * rs
+        lo[self.r_trk] = hi[self.r_trk] = tgt.e_dp * rs
+        lo[self.r_trk[0]] = hi[self.r_trk[0]] = (tgt.e_dp[0] - float(inp.e_slot_kwh)) * rs
+        e_beta = (ev.beta * d.dt_s[None, :]).sum(axis=1) / 3600.0
+        lo[self.r_em] = (ev.e_must - e_beta) * rs
+        lo[self.r_ef] = (ev.e_fair - e_beta) * rs
         # EV limit variation: w (u_0 - u_prev)^2 -> linear term
-        wv = 2 * o.w_ev_var / p_ref**2
-        q_lin[self.i_u[:, 0]] += -wv * u_prev
+        wv = 2 * o.w_ev_var / ev.p_ref**2
+        q_lin[self.i_u[:, 0]] += -wv * ev.u_prev
         q_lin[self.i_sm] = o.w_ev_must_lin
+        return Bounds(np.maximum(lo, -1e20), np.minimum(hi, 1e20), q_lin)
 
-        # ---- solve
-        lo = np.maximum(lo, -1e20)
-        hi = np.minimum(hi, 1e20)
-        self._last = (p_vals, q_lin, a_vals, lo, hi)
-        live = self._live_entries(pres)
-        sol = self._qp.solve(p_vals, q_lin, a_vals, lo, hi, warm, live)
-        status = sol.status
-        stats_kw = {"solver": self._qp.name, "status": status, "solve_ms": _ms(t_start),
-                    "iterations": sol.iterations, "objective": sol.objective,
-                    "solver_ms": sol.run_ms, "n_var": self.n_var, "n_con": self.n_con,
-                    "warm": bool(warm)}
-        if sol.x is None:
-            kind = "timeout" if "time limit" in status else "failed"
-            return MpcDecision(kind, inp.t, stats=MpcStats(**stats_kw),
-                               detail=f"{self._qp.name.upper()}: {status}", step_s=dt_s)
-        x = sol.x
-        on_off = self._on_off(x, plug_in, u_hi)
-        if on_off:
-            # IEC 61851: the first limit of these EVs is 0 or at least the plug's minimum;
-            # the relaxed solution decided which, the re-solve fixes it and re-plans the rest
-            lo2, hi2 = lo.copy(), hi.copy()
-            for j, on in on_off.items():
-                if on:
-                    lo2[self.i_u[j, 0]] = self._p_min_kw[j]
-                else:
-                    hi2[self.i_u[j, 0]] = 0.0
-            sol2 = self._qp.solve(p_vals, q_lin, a_vals, lo2, hi2, True, live)
-            stats_kw["iterations"] += sol2.iterations
-            stats_kw["solver_ms"] += sol2.run_ms
-            if sol2.x is not None:  # else the relaxed point, rounded below like any other
-                x, lo, hi = sol2.x, lo2, hi2
-                stats_kw["objective"] = sol2.objective
-                self._last = (p_vals, q_lin, a_vals, lo, hi)
-        softened = []
+    def _rounded(self, x, bnd: Bounds, dev: Devices, ev: EvTargets, dt0_s: float, p_vals,
+                 a_vals, live, stats_kw: dict) -> tuple[np.ndarray, Bounds]:
+        """The IEC 61851 rounding of the first limits (:meth:`_on_off`) and the re-solve
+        with them fixed; the relaxed point when the re-solve fails."""
+        on_off = self._on_off(x, bnd, dev, ev, dt0_s)
+        if not on_off:
+            return x, bnd
+        i_lo = {self.i_u[j, 0]: self._p_min_kw[j] for j, on in on_off.items() if on}
+        i_hi = {self.i_u[j, 0]: 0.0 for j, on in on_off.items() if not on}
+        fixed = bnd.fixed(i_lo, i_hi)
+        sol = self._qp.solve(p_vals, fixed.q, a_vals, fixed.lo, fixed.hi, True, live)
+        stats_kw["iterations"] += sol.iterations
+        stats_kw["solver_ms"] += sol.run_ms
+        if sol.x is None:  # the relaxed point, rounded by station_limits like any other
+            return x, bnd
+        stats_kw["objective"] = sol.objective
+        self._last = (p_vals, fixed.q, a_vals, fixed.lo, fixed.hi)
+        return sol.x, fixed
+
+    def _softened(self, x, tgt: PlanTargets) -> tuple[str, ...]:
+        """Which soft targets the solution gave way on, lightest first."""
+        out = []
         if abs(x[self.i_d[0]]) > 0.05:
-            softened.append("tracking")
-        if o.w_terminal > 0 and np.any(np.abs(x[self.i_soc[:, -1]] - soc_target * e_cap)
-                                       * term_w > 1.0):
-            softened.append("bess_terminal")
+            out.append("tracking")
+        if self.options.w_terminal > 0 and np.any(
+                np.abs(x[self.i_soc[:, -1]] - tgt.soc_target * tgt.e_cap) * tgt.term_w > 1.0):
+            out.append("bess_terminal")
         if np.any(x[self.i_sf] > 0.1):
-            softened.append("ev_fair")
+            out.append("ev_fair")
         if np.any(x[self.i_sm] > 0.1):
-            softened.append("ev_service")
-        stats_kw["softened"] = tuple(softened)
-        stats_kw["solve_ms"] = _ms(t_start)
+            out.append("ev_service")
+        return tuple(out)
 
-        bess_sp = {}
-        for b, (r, xin) in enumerate(zip(self.bess, bess_in, strict=True)):
+    def _bess_setpoints(self, x, bnd: Bounds, dev: Devices, dt_s) -> dict:
+        """The first step's BESS set-points, kept inside their boxes and SoC window."""
+        lo, hi = bnd.lo, bnd.hi
+        out = {}
+        for b, (r, xin) in enumerate(zip(self.bess, dev.bess, strict=True)):
             if xin is None:
                 continue
             p = float(np.clip(x[self.i_pb[b, 0]], lo[self.i_pb[b, 0]], hi[self.i_pb[b, 0]]))
@@ -1035,26 +1208,32 @@ class Mpc:
             s = math.hypot(p, qv)
             if s > s_max > 0:
                 p, qv = p * s_max / s, qv * s_max / s
-            bess_sp[r.id] = (p, qv)
+            out[r.id] = (p, qv)
+        return out
+
+    def _decision(self, inp: MpcInputs, x, bnd: Bounds, dev: Devices, ev: EvTargets,
+                  tgt: PlanTargets, dt_s, status: str, stats_kw: dict) -> MpcDecision:
+        """Set-points of the first step and the horizon's predictions."""
         limits: dict[str, dict[str, float]] = {}
         for st, js in self._station_plugs:
-            props = {self.plugs[j][1].id: float(np.clip(x[self.i_u[j, 0]], 0.0, u_hi[j, 0]))
-                     for j in js if plug_in[j] is not None}
+            props = {self.plugs[j][1].id: float(np.clip(x[self.i_u[j, 0]], 0.0, ev.u_hi[j, 0]))
+                     for j in js if dev.plugs[j] is not None}
             if props:
-                limits[st.id] = station_limits(props, *self._bounds(st, js, u_hi))[0]
+                limits[st.id] = station_limits(props, self._bounds(st, js, ev.u_hi))[0]
         e_ev = {}
         for j, key in enumerate(self.plug_keys):
-            if plug_in[j] is not None:
+            if dev.plugs[j] is not None:
                 u = x[self.i_u[j]]
-                mean = alpha[j] * u + gamma[j] * u[prev_of] + beta[j]
+                mean = ev.alpha[j] * u + ev.gamma[j] * u[ev.prev_of] + ev.beta[j]
                 e_ev[key] = float((mean * dt_s).sum() / 3600.0)
         nf = self.n_fine
         pg = x[self.i_pg]
+        e_slot = float(inp.e_slot_kwh)
         return MpcDecision(
-            "ok", inp.t, bess=bess_sp, limits_kw=limits, stats=MpcStats(**stats_kw),
-            detail=status, p_gcp_kw=pg.copy(), step_s=dt_s,
+            "ok", inp.t, bess=self._bess_setpoints(x, bnd, dev, dt_s), limits_kw=limits,
+            stats=MpcStats(**stats_kw), detail=status, p_gcp_kw=pg.copy(), step_s=dt_s,
             e_slot_pred_kwh=e_slot + float(pg[:nf] @ dt_s[:nf]) / 3600.0,
-            e_slot_plan_kwh=float(e_dp[0]), e_ev_pred_kwh=e_ev,
+            e_slot_plan_kwh=float(tgt.e_dp[0]), e_ev_pred_kwh=e_ev,
         )
 
 

@@ -140,3 +140,47 @@ def test_no_limit_between_zero_and_the_minimum_reaches_a_device(values, max_acti
             assert v == 0.0
     assert on <= max_active
     assert sum(sp.limits_kw.values()) <= station_kw + 1e-9
+
+
+def _little_need(rounding: str, soc: float = 0.5):
+    """test_mpc's feeder (load, 100-kWh battery, one 22-kW three-phase AC plug); the plan
+    is the load alone, and an EV that needs 2 kWh over a 6-h stay is plugged in: its fair
+    share over the hour's horizon is 0.33 kWh, far below the 4.14-kW minimum."""
+    from tests.realtime.test_mpc import small_cfg
+
+    site = small_cfg().model_dump(mode="json", by_alias=True, exclude_none=True)
+    site["resources"]["evcs"][0]["plugs"][0]["phases"] = 3
+    cfg = SiteConfig.model_validate(site)
+    assert cfg.resources.evcs[0].plugs[0].p_min_kw == pytest.approx(P_MIN_KW)
+    net = build_network(cfg)
+    mpc = Mpc(cfg, net, MpcOptions.from_config(cfg, iec_rounding=rounding))
+    est = exact_estimate(net, np.array([0.0, 30.0]), np.zeros(2), T)
+    plan = PlanView(t0=T.replace(hour=0), dt_s=300.0, p_dp_kw=np.full(288, 30.0))
+    plugs = {"EV/P1": PlugInput(connected=True, p_kw=0.0, limit_kw=0.0, e_need_kwh=2.0,
+                                departure=T + dt.timedelta(hours=6))}
+    from evdispatch.controller.realtime.types import BessInput
+
+    return mpc.step(MpcInputs(t=T, plan=plan, e_slot_kwh=0.0,
+                              bess={"BESS": BessInput(soc=soc)}, plugs=plugs, grid=est))
+
+
+def test_energy_aware_rounding_charges_a_small_need_at_the_minimum_now():
+    """``nearest`` leaves the EV off (its share rounds to 0); ``energy`` switches it on at
+    the minimum and the battery discharges the difference, so the GCP still tracks."""
+    off = _little_need("nearest")
+    on = _little_need("energy")
+    assert off.ok and on.ok
+    assert off.limits_kw["EV"]["P1"] == 0.0
+    assert on.limits_kw["EV"]["P1"] == pytest.approx(P_MIN_KW, abs=1e-6)
+    # the battery takes the EV's draw (in the first step less than the minimum: for the
+    # charger's lag the EV keeps its metered 0 kW), and the slot still meets the plan
+    d_bess = on.bess["BESS"][0] - off.bess["BESS"][0]
+    assert -P_MIN_KW - 1e-6 <= d_bess < -1.0
+    assert abs(on.e_slot_pred_kwh - on.e_slot_plan_kwh) < 0.05
+    assert not on.stats.softened
+
+
+def test_energy_aware_rounding_waits_when_the_battery_cannot_take_it():
+    """An empty battery (at its SoC floor) cannot discharge the difference: the EV waits."""
+    d = _little_need("energy", soc=0.1)
+    assert d.ok and d.limits_kw["EV"]["P1"] == 0.0
