@@ -3,6 +3,14 @@
 - ``data_dir``: the real data folder. Outside CI a test that needs it is skipped when the
   folder is missing; with ``CI=true`` it fails with a clear message instead.
 - an autouse leak check: a test must not leave threads or child processes behind.
+- ``free_port``: a factory, ``free_port() -> int``, a TCP port on 127.0.0.1 free right now
+  (never the same one twice in a session).
+- ``bus_pair``: two connected zenoh peers ``(a, b)`` on loopback, multicast off, with a
+  unique key prefix per test; both closed after the test.
+- ``arun``: ``arun(coro, timeout=30)`` runs a coroutine in a fresh event loop and FAILS the
+  test if it leaves asyncio tasks behind (the leak check for tasks).
+- autouse ``_no_socket_leaks``: fails a test that leaves TCP sockets of this process open
+  (listening ports of servers, client connections, zenoh links).
 """
 
 from __future__ import annotations
@@ -10,10 +18,12 @@ from __future__ import annotations
 import os
 import threading
 import time
+import uuid
 
 import pytest
 
 from evdispatch.paths import data_dir as _data_dir
+from tests.support import net
 
 
 def _in_ci() -> bool:
@@ -101,3 +111,50 @@ def _no_leaks(request):
         problems.append(f"child processes left running: {sorted(new_children)}")
     if problems:
         pytest.fail(f"{request.node.nodeid} leaked: " + "; ".join(problems), pytrace=False)
+
+
+@pytest.fixture
+def free_port():
+    """Factory of free TCP ports on 127.0.0.1: ``port = free_port()``."""
+    return net.free_port
+
+@pytest.fixture
+def bus_pair(free_port):
+    """Two zenoh peers on loopback: ``a`` listens, ``b`` listens and connects to ``a``."""
+    prefix = f"t{uuid.uuid4().hex[:10]}"
+    pa, pb = free_port(), free_port()
+    a = net.open_bus(prefix, [f"tcp/127.0.0.1:{pa}"], [])
+    try:
+        b = net.open_bus(prefix, [f"tcp/127.0.0.1:{pb}"], [f"tcp/127.0.0.1:{pa}"])
+    except Exception:
+        a.close()
+        raise
+    try:
+        net.wait_connected(a, b)
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+@pytest.fixture
+def arun():
+    """Run a coroutine in a fresh loop; fail on leftover tasks: ``arun(coro, timeout=30)``."""
+    return lambda coro, timeout=30.0: net.run_checked(coro, timeout)
+
+
+@pytest.fixture(autouse=True)
+def _no_socket_leaks(request):
+    before = net.my_tcp_sockets()
+    yield
+    deadline = time.monotonic() + 5.0
+    while True:
+        left = net.my_tcp_sockets() - before
+        if not left or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
+    if left:
+        pytest.fail(
+            f"{request.node.nodeid} left TCP sockets open: {', '.join(sorted(left))}",
+            pytrace=False,
+        )

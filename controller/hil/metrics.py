@@ -47,6 +47,7 @@ def case_report(trace: CaseTrace, plan: PlanMessage) -> dict:
         "cycles": trace.cycles,
         "fallbacks": trace.fallbacks,
         "barrier_timeouts": trace.barrier_timeouts,
+        "ev_start_delay_min": [e.get("start_delay_min") for e in trace.evs],
         "ev_long_enough_miss_pp": [round(e["miss_pp"], 3) for e in trace.evs
                                    if e["long_enough"]],
         "wall_s": round(trace.wall_s, 1),

@@ -39,6 +39,8 @@ class CaseTrace:
     #: Separate-process runs: child pids and exit codes, the daemon's events, plant extras.
     procs: dict = dataclasses.field(default_factory=dict)
     extra: dict = dataclasses.field(default_factory=dict)
+    #: Per plug with an EV on it: when that EV first drew power (``station/plug``).
+    started: dict = dataclasses.field(default_factory=dict)
 
     #: The plant-truth fields of the JSON form, written by a twin child and by the report.
     SERIES = ("p_gcp_kw", "v_min_pu", "v_max_pu", "loading_pct", "soc", "evs", "solve_ms")
@@ -72,11 +74,25 @@ def record_departures(twin: SiteTwin, t_next: dt.datetime, trace: CaseTrace) -> 
                     "soc_departure": float(p.soc),
                     "miss_pp": 100.0 * max(0.0, s.soc_target - float(p.soc)),
                     "long_enough": bool(stay_h >= STAY_MARGIN * need_h + STAY_EXTRA_H),
+                    "start_delay_min": _start_delay_min(trace, sid, p),
                 })
+
+
+def _start_delay_min(trace: CaseTrace, sid: str, plug) -> float | None:
+    """Minutes from the EV's plug-in to its first draw (None: it never drew power)."""
+    first = trace.started.pop(f"{sid}/{plug.plug_id}", None)
+    if first is None or first < plug.connected_at:
+        return None
+    return round((first - plug.connected_at).total_seconds() / 60.0, 2)
 
 
 def sample(twin: SiteTwin, trace: CaseTrace, ampacity_a: np.ndarray) -> None:
     st = twin.plant.state
+    for sid, sim in twin.evcs.items():
+        for p in sim.plugs:
+            key = f"{sid}/{p.plug_id}"
+            if p.session is not None and p.p_kw > 1e-3 and key not in trace.started:
+                trace.started[key] = st.t
     v = np.abs(st.v)
     trace.t.append(st.t)
     trace.p_gcp_kw.append(float(st.p_gcp_kw))

@@ -128,6 +128,8 @@ def test_close_stops_callbacks(free_port):
         closed_at = time.monotonic()
         for _ in range(50):
             b.publish(key, Health(component="x", status="ok"))
+        # a test of absence: no callback within a window far longer than a delivery over
+        # loopback takes (before the close every publish arrived within milliseconds)
         time.sleep(0.3)
         assert all(t <= closed_at for t in calls)
     finally:

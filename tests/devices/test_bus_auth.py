@@ -103,6 +103,8 @@ def test_unauthenticated_cmd_put_is_never_acted_on(tmp_path, free_port, arun):
                                                            valid_until=until))
                         intruder.publish(keys.meas(prefix, "BESS1"), BessMeasurement(
                             device="BESS1", valid=True, p_kw=990.0 + i))
+                # a test of absence: nothing from the intruders within a window far longer
+                # than a delivery over loopback; the controller's set-point then arrives
                 await asyncio.sleep(1.0)
                 assert driver.counters["setpoints_received"] == 0
                 assert sim.counters["setpoint_writes"] == 0

@@ -28,8 +28,8 @@ from evdispatch.controller.config import load_config
 from evdispatch.drivers import create
 from evdispatch.messages import BessMeasurement, BessSetpoint
 from evdispatch.sim_devices.bess import BessSim
-from tests.realtime.conftest import site_dict
 from tests.support.devices import terminate
+from tests.support.sites import site_dict
 
 USERS = {"controller": "c-pw", "planner": "p-pw", "monitor": "m-pw", "BESS1": "b1-pw"}
 
@@ -89,6 +89,9 @@ async def intrude_then_command(cfg, sim: BessSim, endpoint: str, free_port, comm
             for _ in range(5):
                 bus.publish(cmd, BessSetpoint(device="BESS1", p_kw=40.0 + i,
                                               valid_until=until_t))
+        # a test of absence: the intruders' set-points must not act within a window far
+        # longer than a delivery over loopback takes (milliseconds), then the valid tool's
+        # does, which shows that the link itself works
         await asyncio.sleep(1.5)
         result["writes"] = acted()
         assert await boss.await_subscribers(cmd, 15), "the commander never saw the driver"
@@ -207,6 +210,8 @@ def test_drivers_on_other_hosts_through_an_authenticating_router(tmp_path, free_
             until_t = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=60)
             for _ in range(5):
                 mon.publish(cmd, BessSetpoint(device="BESS1", p_kw=40.0, valid_until=until_t))
+            # a test of absence: the monitor's set-points must not be written within a window
+            # far longer than a delivery over loopback takes; the controller's then is
             await asyncio.sleep(1.5)
             writes = sim.counters["setpoint_writes"]
             ctl.publish(cmd, BessSetpoint(device="BESS1", p_kw=25.0, valid_until=until_t))

@@ -131,8 +131,11 @@ def test_polls_publishes_and_reconnects(bus_pair, arun):
                 assert item[1].seq == seq_down  # invalid at the first poll after the loss
                 bad = item[1]
                 assert bad.p_kw is None and bad.soc is None
-                await asyncio.sleep(0.8)
-                assert drv.counters["connect_errors"] >= 3
+                deadline = time.monotonic() + 10  # until the back-off reaches its cap
+                while (drv.counters["connect_errors"] < 3 or len(drv.backoffs_s) < 4
+                       or drv.backoffs_s[-1] < 0.2):
+                    assert time.monotonic() < deadline, (drv.counters, drv.backoffs_s)
+                    await asyncio.sleep(0.02)
                 backoffs = drv.backoffs_s[1:]  # the attempts after the loss
                 assert backoffs[0] < backoffs[1] < backoffs[-1] == 0.2  # exponential, capped
                 hs = await drain(health)

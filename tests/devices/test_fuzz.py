@@ -30,7 +30,7 @@ from evdispatch.paths import CONFIG_DIR
 from evdispatch.sim_devices.bess import BessSim
 from evdispatch.sim_devices.pmu import PmuSimulator
 from evdispatch.sim_devices.socketcand import SocketcandServer
-from tests.devices.conftest import _free_port
+from tests.support.net import free_port as _free_port
 
 SITE = load_config(CONFIG_DIR / "ell-sim.yaml")
 N = 3000

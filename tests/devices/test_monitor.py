@@ -21,6 +21,7 @@ from evdispatch.messages import (
     PmuMeasurement,
 )
 from evdispatch.paths import CONFIG_DIR
+from tests.support.net import port_open
 
 NOW = dt.datetime(2026, 6, 1, 12, 0, tzinfo=dt.UTC)
 
@@ -185,7 +186,13 @@ def test_driver_and_monitor_processes_meet_without_a_daemon(tmp_path, free_port,
             stderr=subprocess.STDOUT,
         )
         try:
-            await asyncio.sleep(1.0)  # the driver takes the endpoint first
+            # the driver takes the site endpoint first (the monitor then joins it)
+            endpoint = site.bus.zenoh.listen[0].removeprefix("tcp/")
+            host, port = endpoint.rsplit(":", 1)
+            deadline = time.monotonic() + 30
+            while not port_open(host, int(port)):
+                assert drv.poll() is None and time.monotonic() < deadline, "no driver endpoint"
+                await asyncio.sleep(0.05)
             mon = await asyncio.to_thread(monitor_once, path, 4)
         finally:
             drv.send_signal(signal.SIGTERM)

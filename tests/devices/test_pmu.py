@@ -61,7 +61,7 @@ def test_driver_publishes_simulator_phasors(bus_pair, free_port, arun):
         async with sim, driving(drv):
             await meas.wait(lambda xs: any(m.valid for m in xs))
             t0, n0 = time.monotonic(), len(meas.items)
-            await asyncio.sleep(1.0)
+            await asyncio.sleep(1.0)  # a window to count the stream's frames over
             rate = (len(meas.items) - n0) / (time.monotonic() - t0)
             m = meas.items[-1]
             sim_now = clock.now()

@@ -22,8 +22,8 @@ from evdispatch.bus import Bus, keys
 from evdispatch.controller.daemon import sd_notify
 from evdispatch.controller.store import Store
 from evdispatch.messages import BessSetpoint, PlanMessage
-from tests.realtime.conftest import site_dict
 from tests.support.procs import stop
+from tests.support.sites import site_dict
 
 
 class Notify:

@@ -18,8 +18,8 @@ from evdispatch.controller.realtime.control import Decision, stats
 from evdispatch.controller.store import Store
 from evdispatch.messages import PlanMessage
 from evdispatch.sim_devices.site import SiteTwin
-from tests.realtime.conftest import site_dict
 from tests.support.devices import until
+from tests.support.sites import site_dict
 
 
 class FlakyController:

@@ -39,7 +39,7 @@ from evdispatch.messages import (
     PmuMeasurement,
     SolverStats,
 )
-from tests.realtime.conftest import site_dict
+from tests.support.sites import site_dict
 
 T0 = dt.datetime(2016, 6, 16, 10, 0, tzinfo=dt.UTC)
 

@@ -28,9 +28,9 @@ from evdispatch.messages import (
     PlugState,
     PmuMeasurement,
 )
-from tests.devices.conftest import _free_port, _no_socket_leaks, free_port  # noqa: F401
-from tests.realtime.conftest import site_dict
+from tests.support.net import free_port as _free_port
 from tests.support.procs import stop  # noqa: F401 - used by the tests of this folder
+from tests.support.sites import site_dict
 
 TZ = ZoneInfo("Europe/Zurich")
 TOKEN = "op-token-0123456789abcdef"

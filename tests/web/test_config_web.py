@@ -9,7 +9,7 @@ import pytest
 from evdispatch.controller.config import parse_config
 from evdispatch.controller.web.app import create_app, read_tokens
 from evdispatch.errors import ConfigError
-from tests.realtime.conftest import site_dict
+from tests.support.sites import site_dict
 
 
 def test_web_section_defaults_off_and_bad_listen():

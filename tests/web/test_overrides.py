@@ -13,7 +13,7 @@ from evdispatch.controller.realtime.loop import Cycle
 from evdispatch.controller.realtime.snapshot import MeasurementCache
 from evdispatch.controller.web.overrides import InputError, OverrideBook, parse_override
 from evdispatch.messages import BessMeasurement, EvcsMeasurement, PlugState
-from tests.realtime.conftest import site_dict
+from tests.support.sites import site_dict
 
 T0 = dt.datetime(2026, 6, 16, 10, tzinfo=dt.UTC)
 

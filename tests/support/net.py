@@ -1,14 +1,5 @@
-"""Fixtures of the device-layer tests (real sockets on 127.0.0.1, no mocks).
-
-- ``free_port``: a factory, ``free_port() -> int``, a TCP port on 127.0.0.1 free right now
-  (never the same one twice in a session).
-- ``bus_pair``: two connected zenoh peers ``(a, b)`` on loopback, multicast off, with a
-  unique key prefix per test; both closed after the test.
-- ``arun``: ``arun(coro, timeout=30)`` runs a coroutine in a fresh event loop and FAILS the
-  test if it leaves asyncio tasks behind (the leak check for tasks).
-- autouse ``_no_socket_leaks``: fails a test that leaves TCP sockets of this process open
-  (listening ports of servers, client connections, zenoh links).
-"""
+"""Network helpers of the tests: free loopback ports, zenoh peer pairs, the asyncio task-leak
+check and the TCP-socket census behind the socket-leak check (fixtures in tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -25,7 +16,7 @@ from evdispatch.bus import Bus
 _handed_out: set[int] = set()
 
 
-def _free_port() -> int:
+def free_port() -> int:
     for _ in range(100):
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             s.bind(("127.0.0.1", 0))
@@ -35,13 +26,6 @@ def _free_port() -> int:
             return port
     raise RuntimeError("no free port found")
 
-
-@pytest.fixture
-def free_port():
-    """Factory of free TCP ports on 127.0.0.1: ``port = free_port()``."""
-    return _free_port
-
-
 def open_bus(prefix: str, listen: list[str], connect: list[str]) -> Bus:
     return Bus.open(
         {
@@ -49,7 +33,6 @@ def open_bus(prefix: str, listen: list[str], connect: list[str]) -> Bus:
             "zenoh": {"mode": "peer", "listen": listen, "connect": connect, "multicast": False},
         }
     )
-
 
 def wait_connected(a: Bus, b: Bus, timeout_s: float = 10.0) -> None:
     """Block until a message published by ``b`` reaches ``a`` and vice versa."""
@@ -69,27 +52,7 @@ def wait_connected(a: Bus, b: Bus, timeout_s: float = 10.0) -> None:
         finally:
             sub.close()
 
-
-@pytest.fixture
-def bus_pair(free_port):
-    """Two zenoh peers on loopback: ``a`` listens, ``b`` listens and connects to ``a``."""
-    prefix = f"t{uuid.uuid4().hex[:10]}"
-    pa, pb = free_port(), free_port()
-    a = open_bus(prefix, [f"tcp/127.0.0.1:{pa}"], [])
-    try:
-        b = open_bus(prefix, [f"tcp/127.0.0.1:{pb}"], [f"tcp/127.0.0.1:{pa}"])
-    except Exception:
-        a.close()
-        raise
-    try:
-        wait_connected(a, b)
-        yield a, b
-    finally:
-        b.close()
-        a.close()
-
-
-def _run_checked(coro, timeout: float):
+def run_checked(coro, timeout: float):
     async def main():
         failed = False
         try:
@@ -112,14 +75,7 @@ def _run_checked(coro, timeout: float):
 
     return asyncio.run(main())
 
-
-@pytest.fixture
-def arun():
-    """Run a coroutine in a fresh loop; fail on leftover tasks: ``arun(coro, timeout=30)``."""
-    return lambda coro, timeout=30.0: _run_checked(coro, timeout)
-
-
-def _my_tcp_sockets() -> set[str]:
+def my_tcp_sockets() -> set[str]:
     """Descriptions of the TCP sockets this process holds (local:remote state)."""
     inodes = set()
     fd_dir = "/proc/self/fd"
@@ -147,18 +103,8 @@ def _my_tcp_sockets() -> set[str]:
     return found
 
 
-@pytest.fixture(autouse=True)
-def _no_socket_leaks(request):
-    before = _my_tcp_sockets()
-    yield
-    deadline = time.monotonic() + 5.0
-    while True:
-        left = _my_tcp_sockets() - before
-        if not left or time.monotonic() > deadline:
-            break
-        time.sleep(0.05)
-    if left:
-        pytest.fail(
-            f"{request.node.nodeid} left TCP sockets open: {', '.join(sorted(left))}",
-            pytrace=False,
-        )
+def port_open(host: str, port: int) -> bool:
+    """Whether something accepts TCP connections on ``host:port`` now."""
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, port)) == 0
