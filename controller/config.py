@@ -616,80 +616,92 @@ def _num(value: Any) -> float | None:
     return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
-def _semantic_problems(raw: dict) -> list[str]:
-    """Cross-reference and topology checks on the raw document (so they run even when the
-    schema check found problems elsewhere: all findings of a file are reported at once)."""
-    problems: list[str] = []
-    buses = _entries(raw, "grid", "buses")
-    bus_ids = list(dict.fromkeys(b.get("id") for _, b in buses if isinstance(b.get("id"), str)))
-    bus_kv = {b.get("id"): _num(b.get("kv")) for _, b in buses}
-    known = ", ".join(bus_ids[:12]) + (", ..." if len(bus_ids) > 12 else "")
+def _duplicates(items: list[tuple[str, dict]], what: str) -> list[str]:
+    """An id used twice among ``items`` ((path, entry) pairs), at its second use."""
+    out, first = [], {}
+    for path, item in items:
+        ident = item.get("id")
+        if not isinstance(ident, str):
+            continue
+        if ident in first:
+            out.append(f"{path}.id: duplicate {what} id {ident!r} (already used at "
+                       f"{first[ident]})")
+        else:
+            first[ident] = path
+    return out
 
-    def dup_check(items: list[tuple[str, dict]], what: str) -> None:
-        first: dict[str, str] = {}
-        for path, item in items:
-            ident = item.get("id")
-            if not isinstance(ident, str):
-                continue
-            if ident in first:
-                problems.append(f"{path}.id: duplicate {what} id {ident!r} "
-                                f"(already used at {first[ident]})")
-            else:
-                first[ident] = path
 
-    dup_check(buses, "bus")
-    branches = _entries(raw, "grid", "lines") + _entries(raw, "grid", "transformers")
-    dup_check(branches, "branch")
-    resources = [e for kind in ("loads", "pv", "bess", "evcs")
-                 for e in _entries(raw, "resources", kind)]
-    dup_check(resources, "resource")
-    devices = _entries(raw, "devices")
-    dup_check(devices, "device")
+class _Topology:
+    """The raw document's buses and branches, and the problems found in them."""
 
-    slack = [(p, b) for p, b in buses if b.get("slack") is True]
-    if buses and len(slack) != 1:
-        where = ", ".join(f"{p} ({b.get('id')})" for p, b in slack) or "none"
-        problems.append(f"grid.buses: exactly one slack bus (the GCP) is required "
-                        f"(got {len(slack)}: {where})")
+    def __init__(self, raw: dict):
+        self.raw = raw
+        self.buses = _entries(raw, "grid", "buses")
+        self.bus_ids = list(dict.fromkeys(b.get("id") for _, b in self.buses
+                                          if isinstance(b.get("id"), str)))
+        self.bus_kv = {b.get("id"): _num(b.get("kv")) for _, b in self.buses}
+        self.known = ", ".join(self.bus_ids[:12]) + (", ..." if len(self.bus_ids) > 12 else "")
+        self.slack = [(p, b) for p, b in self.buses if b.get("slack") is True]
+        self.problems: list[str] = []
+        self.edges: list[tuple[str, str]] = []
 
-    def bus_ref(path: str, key: str, value: Any) -> bool:
-        if isinstance(value, str) and value not in bus_kv:
-            problems.append(f"{path}.{key}: unknown bus {value!r} (expected one of {known})")
+    def bus_ref(self, path: str, key: str, value: Any) -> bool:
+        if isinstance(value, str) and value not in self.bus_kv:
+            self.problems.append(f"{path}.{key}: unknown bus {value!r} "
+                                 f"(expected one of {self.known})")
             return False
         return isinstance(value, str)
 
-    edges: list[tuple[str, str]] = []
-    for path, line in _entries(raw, "grid", "lines"):
-        a, b = line.get("from"), line.get("to")
-        ok = bus_ref(path, "from", a) & bus_ref(path, "to", b)
-        if ok:
-            if a == b:
-                problems.append(f"{path}: line connects bus {a!r} to itself")
-            elif bus_kv.get(a) and bus_kv.get(b) and bus_kv[a] != bus_kv[b]:
-                problems.append(f"{path}: line joins buses of different voltage "
-                                f"({a} {bus_kv[a]} kV, {b} {bus_kv[b]} kV); use a transformer")
-            edges.append((a, b))
-    for path, trafo in _entries(raw, "grid", "transformers"):
-        hv, lv = trafo.get("hv"), trafo.get("lv")
-        ok = bus_ref(path, "hv", hv) & bus_ref(path, "lv", lv)
-        if ok:
-            if hv == lv:
-                problems.append(f"{path}: transformer connects bus {hv!r} to itself")
-            elif bus_kv.get(hv) and bus_kv.get(lv) and bus_kv[hv] < bus_kv[lv]:
-                problems.append(f"{path}: hv bus {hv!r} ({bus_kv[hv]} kV) is below lv bus "
-                                f"{lv!r} ({bus_kv[lv]} kV)")
-            edges.append((hv, lv))
-        vk, vkr = _num(trafo.get("vk_pct")), _num(trafo.get("vkr_pct"))
-        if vk is not None and vkr is not None and vk > 0 and vkr > vk:
-            problems.append(f"{path}.vkr_pct: must not exceed vk_pct (got {vkr} > {vk})")
+    def drain(self) -> list[str]:
+        """The problems found so far (and forget them)."""
+        out, self.problems = self.problems, []
+        return out
 
-    n_branches = len(_entries(raw, "grid", "lines")) + len(_entries(raw, "grid", "transformers"))
-    # A branch with a bad bus reference already has its message; the islands it leaves
-    # would only repeat it.
-    if len(slack) == 1 and bus_ids and len(edges) == n_branches:
-        root = slack[0][1].get("id")
-        adj: dict[str, set[str]] = {b: set() for b in bus_ids}
-        for a, b in edges:
+    def check_slack(self) -> None:
+        if self.buses and len(self.slack) != 1:
+            where = ", ".join(f"{p} ({b.get('id')})" for p, b in self.slack) or "none"
+            self.problems.append(f"grid.buses: exactly one slack bus (the GCP) is required "
+                                 f"(got {len(self.slack)}: {where})")
+
+    def check_lines(self) -> None:
+        kv = self.bus_kv
+        for path, line in _entries(self.raw, "grid", "lines"):
+            a, b = line.get("from"), line.get("to")
+            if not self.bus_ref(path, "from", a) & self.bus_ref(path, "to", b):
+                continue
+            if a == b:
+                self.problems.append(f"{path}: line connects bus {a!r} to itself")
+            elif kv.get(a) and kv.get(b) and kv[a] != kv[b]:
+                self.problems.append(f"{path}: line joins buses of different voltage ({a} "
+                                     f"{kv[a]} kV, {b} {kv[b]} kV); use a transformer")
+            self.edges.append((a, b))
+
+    def check_transformers(self) -> None:
+        kv = self.bus_kv
+        for path, trafo in _entries(self.raw, "grid", "transformers"):
+            hv, lv = trafo.get("hv"), trafo.get("lv")
+            if self.bus_ref(path, "hv", hv) & self.bus_ref(path, "lv", lv):
+                if hv == lv:
+                    self.problems.append(f"{path}: transformer connects bus {hv!r} to itself")
+                elif kv.get(hv) and kv.get(lv) and kv[hv] < kv[lv]:
+                    self.problems.append(f"{path}: hv bus {hv!r} ({kv[hv]} kV) is below lv "
+                                         f"bus {lv!r} ({kv[lv]} kV)")
+                self.edges.append((hv, lv))
+            vk, vkr = _num(trafo.get("vk_pct")), _num(trafo.get("vkr_pct"))
+            if vk is not None and vkr is not None and vk > 0 and vkr > vk:
+                self.problems.append(f"{path}.vkr_pct: must not exceed vk_pct "
+                                     f"(got {vkr} > {vk})")
+
+    def check_connected(self) -> None:
+        n_branches = (len(_entries(self.raw, "grid", "lines"))
+                      + len(_entries(self.raw, "grid", "transformers")))
+        # A branch with a bad bus reference already has its message; the islands it leaves
+        # would only repeat it.
+        if len(self.slack) != 1 or not self.bus_ids or len(self.edges) != n_branches:
+            return
+        root = self.slack[0][1].get("id")
+        adj: dict[str, set[str]] = {b: set() for b in self.bus_ids}
+        for a, b in self.edges:
             adj.setdefault(a, set()).add(b)
             adj.setdefault(b, set()).add(a)
         seen, todo = {root}, deque([root])
@@ -698,36 +710,50 @@ def _semantic_problems(raw: dict) -> list[str]:
                 if nxt not in seen:
                     seen.add(nxt)
                     todo.append(nxt)
-        islands = [b for b in bus_ids if b not in seen]
+        islands = [b for b in self.bus_ids if b not in seen]
         if islands:
-            problems.append(f"grid: network is not connected: no path from the slack bus "
-                            f"{root!r} to {', '.join(islands)}")
+            self.problems.append(f"grid: network is not connected: no path from the slack "
+                                 f"bus {root!r} to {', '.join(islands)}")
 
+
+def _limit_problems(raw: dict) -> list[str]:
     limits = raw.get("grid", {}).get("limits") if isinstance(raw.get("grid"), dict) else None
-    if isinstance(limits, dict):
-        lo, hi = _num(limits.get("v_min_pu")), _num(limits.get("v_max_pu"))
-        if lo is not None and hi is not None and lo >= hi:
-            problems.append(f"grid.limits: v_min_pu must be below v_max_pu (got {lo} >= {hi})")
+    if not isinstance(limits, dict):
+        return []
+    lo, hi = _num(limits.get("v_min_pu")), _num(limits.get("v_max_pu"))
+    if lo is not None and hi is not None and lo >= hi:
+        return [f"grid.limits: v_min_pu must be below v_max_pu (got {lo} >= {hi})"]
+    return []
 
-    for path, res in resources:
-        bus_ref(path, "bus", res.get("bus"))
+
+def _resource_problems(raw: dict, topo: _Topology) -> list[str]:
+    """Resources on known buses, BESS SoC windows (defaults from :class:`Bess`), plugs."""
+    out: list[str] = []
+    for kind in ("loads", "pv", "bess", "evcs"):
+        for path, res in _entries(raw, "resources", kind):
+            topo.bus_ref(path, "bus", res.get("bus"))
+    soc = {k: Bess.model_fields[k].default for k in ("soc_min", "soc_max", "soc_init")}
     for path, bess in _entries(raw, "resources", "bess"):
-        lo, hi = _num(bess.get("soc_min", 0.1)), _num(bess.get("soc_max", 0.9))
-        init = _num(bess.get("soc_init", 0.5))
+        lo, hi, init = (_num(bess.get(k, soc[k])) for k in ("soc_min", "soc_max", "soc_init"))
         if None not in (lo, hi, init) and not (lo <= init <= hi and lo < hi):
-            problems.append(f"{path}: need soc_min <= soc_init <= soc_max and soc_min < soc_max "
-                            f"(got {lo}, {init}, {hi})")
+            out.append(f"{path}: need soc_min <= soc_init <= soc_max and soc_min < soc_max "
+                       f"(got {lo}, {init}, {hi})")
     for path, evcs in _entries(raw, "resources", "evcs"):
         plugs = _entries(evcs, "plugs")
-        dup_check([(f"{path}.{p}", d) for p, d in plugs], "plug")
+        out += _duplicates([(f"{path}.{p}", d) for p, d in plugs], "plug")
         n_active = evcs.get("max_active_plugs")
         if isinstance(n_active, int) and plugs and n_active > len(plugs):
-            problems.append(f"{path}.max_active_plugs: more active plugs than plugs "
-                            f"(got {n_active}, {len(plugs)} plugs)")
+            out.append(f"{path}.max_active_plugs: more active plugs than plugs "
+                       f"(got {n_active}, {len(plugs)} plugs)")
+    return out
 
+
+def _device_problems(raw: dict) -> list[str]:
+    """Each device against its resource and its family's own site checks."""
+    out: list[str] = []
     res_ids = {kind: {r.get("id") for _, r in _entries(raw, "resources", kind)}
                for kind in (DeviceKind.BESS, DeviceKind.EVCS)}
-    for path, dev in devices:
+    for path, dev in _entries(raw, "devices"):
         drv = dev.get("driver")
         model = DEVICE_MODELS.get(drv) if isinstance(drv, str) else None
         if model is None:
@@ -736,15 +762,44 @@ def _semantic_problems(raw: dict) -> list[str]:
             ids = res_ids[model.kind]
             if dev["id"] not in ids:
                 choices = ", ".join(sorted(i for i in ids if isinstance(i, str)))
-                problems.append(f"{path}.id: {drv} device {dev['id']!r} has no "
-                                f"resources.{model.kind} entry of that id (expected one of "
-                                f"{choices or 'none'})")
-        problems.extend(model.site_problems(path, dev, raw))
+                out.append(f"{path}.id: {drv} device {dev['id']!r} has no "
+                           f"resources.{model.kind} entry of that id (expected one of "
+                           f"{choices or 'none'})")
+        out.extend(model.site_problems(path, dev, raw))
+    return out
+
+
+def _bus_problems(raw: dict) -> list[str]:
     bus_cfg = raw.get("bus")
-    if isinstance(bus_cfg, dict) and isinstance(bus_cfg.get("zenoh"), dict):
-        for key in ("listen", "connect"):
-            for i, ep in enumerate(bus_cfg["zenoh"].get(key) or []):
-                if isinstance(ep, str) and not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/", ep):
-                    problems.append(f"bus.zenoh.{key}[{i}]: not a zenoh endpoint (got {ep!r}; "
-                                    "expected e.g. tcp/127.0.0.1:7447)")
+    if not (isinstance(bus_cfg, dict) and isinstance(bus_cfg.get("zenoh"), dict)):
+        return []
+    out = []
+    for key in ("listen", "connect"):
+        for i, ep in enumerate(bus_cfg["zenoh"].get(key) or []):
+            if isinstance(ep, str) and not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/", ep):
+                out.append(f"bus.zenoh.{key}[{i}]: not a zenoh endpoint (got {ep!r}; "
+                           "expected e.g. tcp/127.0.0.1:7447)")
+    return out
+
+
+def _semantic_problems(raw: dict) -> list[str]:
+    """Cross-reference and topology checks on the raw document (so they run even when the
+    schema check found problems elsewhere: all findings of a file are reported at once)."""
+    topo = _Topology(raw)
+    problems = _duplicates(topo.buses, "bus")
+    problems += _duplicates(_entries(raw, "grid", "lines")
+                            + _entries(raw, "grid", "transformers"), "branch")
+    problems += _duplicates([e for kind in ("loads", "pv", "bess", "evcs")
+                             for e in _entries(raw, "resources", kind)], "resource")
+    problems += _duplicates(_entries(raw, "devices"), "device")
+    topo.check_slack()
+    topo.check_lines()
+    topo.check_transformers()
+    topo.check_connected()
+    problems += topo.drain()
+    problems += _limit_problems(raw)
+    resources = _resource_problems(raw, topo)  # its bus references go to topo first
+    problems += topo.drain() + resources
+    problems += _device_problems(raw)
+    problems += _bus_problems(raw)
     return problems

@@ -150,6 +150,109 @@ async def _until(cond, timeout_s: float = BARRIER_TIMEOUT_S) -> bool:
     return True
 
 
+class _Controlled:
+    """The controller side of a controlled case: its drivers, its daemon on the lock-step
+    gate, and the barriers that keep every reading and set-point on the clock's grid."""
+
+    def __init__(self, cfg, case: str, plan: PlanMessage | None, twin: SiteTwin,
+                 db_path: Path, trace: CaseTrace):
+        self.cfg, self.twin, self.trace, self.clock = cfg, twin, trace, twin.clock
+        self.devices = case_devices(cfg, case)
+        self.want = {d.id for d in self.devices}
+        self.bus_ctl = Bus.open(cfg.bus)
+        self.bus_drv = Bus.open(joining_config(cfg.bus))
+        self.drvs = [drivers.create(dev, self.bus_drv, site_cfg=cfg, now=self.clock.now,
+                                    sleep=self.clock.sleep) for dev in self.devices]
+        self.tasks = [asyncio.create_task(d.run(), name=f"hil-{d.device_id}")
+                      for d in self.drvs]
+        if plan is not None:
+            store = Store(db_path, cfg.realtime.retention_days, now=self.clock.now)
+            store.put_plan(plan)
+            store.close()
+        self.gate = LockstepGate(self.clock)
+        self.cycle_done = asyncio.Event()
+        self.last = None
+        # the controller knows only the devices of its case: in ``bess`` no charger
+        daemon_cfg = cfg.model_copy(update={"devices": self.devices})
+        daemon_cfg._path = cfg.path
+        self.daemon = Daemon(daemon_cfg, self.gate, db_path, compute_plans=False,
+                             controller_factory=mpc_controller, solve_timeout_s=None,
+                             on_cycle=self._on_cycle, bus=self.bus_ctl)
+        self.tasks.append(asyncio.create_task(self.daemon.run(), name="hil-daemon"))
+        # Charger driver -> its simulator, where the simulator buffers its frames and they
+        # reach the driver through threads (CAN): the run also waits until each driver has
+        # the station's last transmit, else a read could take the frames of the step before.
+        self.can_pairs = [(d, twin.evcs[d.device_id]) for d in self.drvs
+                          if d.device_id in twin.evcs and twin.evcs[d.device_id].buffers_frames]
+
+    async def _on_cycle(self, res) -> None:
+        self.last = res
+        self.cycle_done.set()
+
+    def can_synced(self) -> bool:
+        return all(drv.frames_mark() == sim.frames_mark for drv, sim in self.can_pairs)
+
+    def fresh(self) -> bool:
+        """Every device's measurement of now is in the daemon's cache."""
+        if self.daemon.cycle is None:
+            return False
+        seen = self.daemon.cycle.cache.latest_ts()
+        now = self.clock.now()
+        return all(d in seen and seen[d] >= now for d in self.want) and self.can_synced()
+
+    async def release_can_frames(self) -> None:
+        """Let each charger send the state of now and wait until its driver has it."""
+        if not self.can_pairs:
+            return
+        marks = {id(sim): sim.frames_mark for _, sim in self.can_pairs}
+        for _, sim in self.can_pairs:
+            sim.kick()
+        if not await _until(lambda: self.can_synced() and all(
+                sim.frames_mark != marks[id(sim)] for _, sim in self.can_pairs)):
+            self.trace.barrier_timeouts += 1
+
+    async def after_step(self, t0: dt.datetime) -> None:
+        """Once the plant has stepped: the readings in, then the cycle if one is due, its
+        set-points delivered, the chargers' new status read."""
+        trace, twin = self.trace, self.twin
+        if not await _until(self.fresh):
+            trace.barrier_timeouts += 1
+            seen = self.daemon.cycle.cache.latest_ts()
+            log.warning("%s: no fresh data at %s from %s", trace.name, self.clock.now(),
+                        ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in self.drvs
+                                  if seen.get(d.device_id, t0) < self.clock.now()))
+        await self.release_can_frames()  # the drivers read the step before its frames
+        self.cycle_done.clear()
+        bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
+        ev_marks = {d.device_id: _handled(d) for d in self.drvs if d.device_id in twin.evcs}
+        if self.gate.release() == 0:  # not a cycle boundary: the daemon still sleeps
+            return
+        if not await _until(self.cycle_done.is_set, 120.0):
+            trace.barrier_timeouts += 1
+            return
+        res = self.last
+        trace.cycles += 1
+        trace.fallbacks += res.fallback_reason is not None
+        if res.fallback_reason is None:
+            trace.solve_ms.append(1e3 * float(res.solve_s))
+        await _delivered(res, twin, bess_marks, ev_marks, self.drvs, trace)
+        await self.release_can_frames()  # the status after the new limits, before the step
+
+    async def stop(self) -> None:
+        self.daemon.stop_event.set()
+        self.gate.release()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(asyncio.shield(self.tasks[-1]), 8.0)
+        for drv in self.drvs:
+            drv.stop()
+        for t in self.tasks:
+            t.cancel()
+        await asyncio.gather(*self.tasks, return_exceptions=True)
+        for b in (self.bus_drv, self.bus_ctl):
+            with contextlib.suppress(Exception):
+                b.close()
+
+
 async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                    t0: dt.datetime, t1: dt.datetime, db_path: Path, *, step_s: float = 5.0,
                    progress=None) -> CaseTrace:
@@ -173,69 +276,12 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
     n_steps = int(round((t1 - t0).total_seconds() / step_s))
     wall0 = time.perf_counter()
     await twin.start()
-    bus_ctl = bus_drv = None
-    tasks: list[asyncio.Task] = []
-    drvs = []
-    daemon = None
+    ctl = None
     try:
         sample(twin, trace, ampacity)
         if case != "no_control":
-            bus_ctl = Bus.open(cfg.bus)
-            bus_drv = Bus.open(joining_config(cfg.bus))
-            devices = case_devices(cfg, case)
-            for dev in devices:
-                drv = drivers.create(dev, bus_drv, site_cfg=cfg, now=clock.now,
-                                     sleep=clock.sleep)
-                drvs.append(drv)
-                tasks.append(asyncio.create_task(drv.run(), name=f"hil-{dev.id}"))
-            if plan is not None:
-                store = Store(db_path, cfg.realtime.retention_days, now=clock.now)
-                store.put_plan(plan)
-                store.close()
-            gate = LockstepGate(clock)
-            cycle_done = asyncio.Event()
-            last: dict = {}
-
-            async def on_cycle(res):
-                last["res"] = res
-                cycle_done.set()
-
-            # the controller knows only the devices of its case: in ``bess`` no charger
-            daemon_cfg = cfg.model_copy(update={"devices": devices})
-            daemon_cfg._path = cfg.path
-            daemon = Daemon(daemon_cfg, gate, db_path, compute_plans=False,
-                            controller_factory=mpc_controller, solve_timeout_s=None,
-                            on_cycle=on_cycle, bus=bus_ctl)
-            tasks.append(asyncio.create_task(daemon.run(), name="hil-daemon"))
-            want = {d.id for d in devices}
-
-            # Charger driver -> its simulator, where the simulator buffers its frames and
-            # they reach the driver through threads (CAN): the run also waits until each
-            # driver has the station's last transmit, else a read could take the frames of
-            # the step before.
-            can_pairs = [(drv, twin.evcs[drv.device_id]) for drv in drvs
-                         if drv.device_id in twin.evcs and twin.evcs[drv.device_id].buffers_frames]
-
-            def can_synced() -> bool:
-                return all(drv.frames_mark() == sim.frames_mark for drv, sim in can_pairs)
-
-            async def release_can_frames() -> None:
-                """Let each charger send the state of now and wait until its driver has it."""
-                marks = {id(sim): sim.frames_mark for _, sim in can_pairs}
-                for _, sim in can_pairs:
-                    sim.kick()
-                if not await _until(lambda: can_synced() and all(
-                        sim.frames_mark != marks[id(sim)] for _, sim in can_pairs)):
-                    trace.barrier_timeouts += 1
-
-            def fresh() -> bool:
-                if daemon.cycle is None:
-                    return False
-                seen = daemon.cycle.cache.latest_ts()
-                now = clock.now()
-                return all(d in seen and seen[d] >= now for d in want) and can_synced()
-
-            if not await _until(fresh, 30.0):  # first connections take longer
+            ctl = _Controlled(cfg, case, plan, twin, db_path, trace)
+            if not await _until(ctl.fresh, 30.0):  # first connections take longer
                 trace.barrier_timeouts += 1
         for k in range(n_steps):
             record_departures(twin, clock.now() + dt.timedelta(seconds=step_s), trace)
@@ -244,47 +290,11 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             if progress is not None and k % int(3600 / step_s) == 0:
                 progress(f"{case}: {clock.now().astimezone(cfg.tz):%H:%M}, "
                          f"{time.perf_counter() - wall0:.0f} s")
-            if daemon is None:
-                continue
-            if not await _until(fresh):
-                trace.barrier_timeouts += 1
-                seen = daemon.cycle.cache.latest_ts()
-                log.warning("%s: no fresh data at %s from %s", case, clock.now(),
-                            ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in drvs
-                                      if seen.get(d.device_id, t0) < clock.now()))
-            if can_pairs:  # the drivers read the step before the chargers' frames of it
-                await release_can_frames()
-            cycle_done.clear()
-            bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
-            ev_marks = {d.device_id: _handled(d) for d in drvs if d.device_id in twin.evcs}
-            if gate.release() == 0:  # not a cycle boundary: the daemon still sleeps
-                continue
-            if not await _until(cycle_done.is_set, 120.0):
-                trace.barrier_timeouts += 1
-                continue
-            res = last["res"]
-            trace.cycles += 1
-            trace.fallbacks += res.fallback_reason is not None
-            if res.fallback_reason is None:
-                trace.solve_ms.append(1e3 * float(res.solve_s))
-            await _delivered(res, twin, bess_marks, ev_marks, drvs, trace)
-            if can_pairs:  # the chargers' status after the new limits, before the next step
-                await release_can_frames()
+            if ctl is not None:
+                await ctl.after_step(t0)
     finally:
-        if daemon is not None:
-            daemon.stop_event.set()
-            gate.release()
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(asyncio.shield(tasks[-1]), 8.0)
-        for drv in drvs:
-            drv.stop()
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        for b in (bus_drv, bus_ctl):
-            if b is not None:
-                with contextlib.suppress(Exception):
-                    b.close()
+        if ctl is not None:
+            await ctl.stop()
         await twin.stop()
     trace.wall_s = time.perf_counter() - wall0
     return trace
