@@ -148,6 +148,9 @@ class Cycle:
         self.observer = observer
         self.solve_timeout_s = solve_timeout_s
         self.record = record
+        #: ``adjust(inputs, decision) -> decision`` between the decision and the envelope
+        #: (the operator's overrides), so that every set-point passes the envelope once
+        self.adjust: Callable[[CycleInputs, Decision], Decision] | None = None
         self.plan: PlanMessage | None = None
         self.fallback = FallbackController(cfg, gain=cfg.realtime.fallback_gain)
         self.envelope = SafetyEnvelope(cfg, bus.publish, now, 2.0 * cfg.realtime.period_s,
@@ -271,12 +274,13 @@ class Cycle:
             self.counters["fallbacks"] += 1
             name = self.controller.name if self.controller is not None else "none"
             events.append(Event(snap.t, "fallback", name, out.reason))
-        sent, clamps = self.apply(out.decision, snap)
+        decision = self._adjusted(inputs, out.decision)
+        sent, clamps = self.apply(decision, snap)
         events += clamps
         self.counters["cycles"] += 1
         stats = self.publish(snap.t, out, None if observation is None else observation.state)
         self._log(events, out.reason)
-        result = CycleResult(snap.t, snap, inputs, out.controller, out.reason, out.decision,
+        result = CycleResult(snap.t, snap, inputs, out.controller, out.reason, decision,
                              sent.setpoints, events, out.solve_s, stats,
                              None if observation is None else observation.state,
                              time.perf_counter() - wall0, dict(self.counters))
@@ -284,6 +288,15 @@ class Cycle:
         if self.record is not None:
             self.record(result)
         return result
+
+    def _adjusted(self, inputs: CycleInputs, decision: Decision) -> Decision:
+        if self.adjust is None:
+            return decision
+        try:
+            return self.adjust(inputs, decision)
+        except Exception:  # an adjustment's bug must not cost the cycle its set-points
+            log.exception("the cycle's adjustment failed: the decision goes out unadjusted")
+            return decision
 
     def _log(self, events: list[Event], reason: str | None) -> None:
         for ev in events:

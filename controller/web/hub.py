@@ -118,6 +118,10 @@ class LiveHub:
         with contextlib.suppress(Exception):  # an older bus without liveliness: unknown
             self._subs.append(bus.subscribe_alive(keys.all(p, "alive"), self._on_alive))
         self._ticker = asyncio.create_task(self._tick(), name="web-ticker")
+        cycle = self.daemon.cycle
+        if cycle is not None:  # the overrides go out with the cycle's own set-points
+            cycle.adjust = lambda inputs, decision: self.overrides.adjust(cycle, inputs,
+                                                                          decision)
 
     async def stop(self) -> None:
         self.closed = True  # a tab that reconnects now gets an ended stream at once
@@ -215,15 +219,8 @@ class LiveHub:
     def after_cycle(self, res) -> None:
         """Called by the daemon after every cycle: overrides, the cycle's document, clients."""
         try:
-            sent = self.overrides.apply(self.daemon.cycle, res.snapshot, res.inputs,
-                                        res.setpoints)
-            if sent is not None:
-                self._record_sent(sent)
             d = self.daemon
             self.cycle = cycle_doc(res, d.cycle.counters, res.stats)
-            if sent is not None:  # the set-points that reached the bus last
-                self.cycle["override_setpoints"] = cycle_doc(
-                    _Sent(res, sent.setpoints))["setpoints"]
             self.last_result = res
             if self.metrics is not None:
                 self.metrics.observe_cycle(res)
@@ -253,17 +250,3 @@ class LiveHub:
     def _record_event(self, kind: str, component: str, reason: str) -> None:
         log.info("%s %s: %s", kind, component, reason)
         self.store.put_event(self.now(), kind, component, reason)
-
-
-class _Sent:
-    """A stand-in cycle result carrying only set-points (for :func:`cycle_doc`)."""
-
-    def __init__(self, res, setpoints):
-        self.t = res.t
-        self.setpoints = setpoints
-        self.controller = "override"
-        self.decision = res.decision
-        self.solve_s = 0.0
-        self.fallback_reason = None
-        self.inputs = res.inputs
-        self.snapshot = res.snapshot

@@ -17,6 +17,7 @@ Every change (posted, ended, lapsed) is recorded as an event with the token's na
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import itertools
 import math
@@ -218,6 +219,18 @@ class OverrideBook:
                 limits[p.id] = min(v, cap[p.id]) if p.id in cap else v
             evcs[station] = limits
         return bess, evcs
+
+    def adjust(self, cycle, inputs, decision):
+        """The cycle's decision with the active overrides in it (the cycle's hook before
+        the envelope): their BESS set-points replace the controller's, a plug cap lowers the
+        controller's limit, ``safe`` and ``hold`` replace what they name."""
+        self.mpc_limits = {st: dict(lim) for st, lim in decision.evcs_kw.items()}
+        self.expire()
+        if not self.active:
+            return decision
+        bess, evcs = self.proposal(cycle, inputs.snapshot, inputs)
+        return dataclasses.replace(decision, bess_kw={**decision.bess_kw, **bess},
+                                   evcs_kw={**decision.evcs_kw, **evcs})
 
     def apply(self, cycle, snapshot=None, inputs=None, mpc_setpoints=()):
         """Send the active overrides through the envelope; the :class:`Sent` or None.

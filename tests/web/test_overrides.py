@@ -125,3 +125,32 @@ def test_bad_fields_are_named(rig, body, field):
     with pytest.raises(InputError) as err:
         parse_override(rig[0], body)
     assert err.value.field == field
+
+
+def test_an_active_override_goes_out_with_the_cycle_through_one_envelope_pass(rig):
+    """With the cycle's hook, an override and the controller's decision are one proposal:
+    one set-point per device per cycle (the override's, clamped), and a plug cap lowers the
+    decision's plug limit."""
+    from evdispatch.controller.realtime.control import Decision
+
+    cfg, clock, bus, cycle, book, events = rig
+    cycle.adjust = lambda inputs, decision: book.adjust(cycle, inputs, decision)
+    book.add(parse_override(cfg, {"kind": "bess", "device": "BESS1", "p_kw": -30.0,
+                                  "ttl_s": 60}), "operator")
+    book.add(parse_override(cfg, {"kind": "plug", "device": "EVCS1", "plug": "P2",
+                                  "p_max_kw": 5.0, "ttl_s": 60}), "operator")
+    snap = cycle.cache.snapshot(cfg.realtime.stale_after_s)
+    decision = cycle._adjusted(cycle.inputs(snap), Decision(
+        {"BESS1": (-20.0, 0.0)}, {"EVCS1": {"P1": 11.0, "P2": 11.0}}))
+    assert decision.bess_kw["BESS1"] == (-30.0, 0.0)
+    assert decision.evcs_kw["EVCS1"] == {"P1": 11.0, "P2": 5.0}
+    sent, _ = cycle.apply(decision, snap)
+    assert [sp.device for sp in sent.setpoints].count("BESS1") == 1
+    (sp,) = _sent(bus, "BESS1")
+    assert sp.p_kw == pytest.approx(-30.0)
+    (ev,) = _sent(bus, "EVCS1")
+    assert ev.limits_kw["P2"] == pytest.approx(5.0) and ev.limits_kw["P1"] == pytest.approx(11.0)
+    # the override lapses: the controller's decision goes out unchanged
+    clock.t += dt.timedelta(seconds=61)
+    back = cycle._adjusted(cycle.inputs(snap), Decision({"BESS1": (-20.0, 0.0)}))
+    assert back.bess_kw["BESS1"] == (-20.0, 0.0)
