@@ -105,20 +105,6 @@ def loopback_config(cfg, step_s: float = 5.0):
     return new
 
 
-#: A device's reply timeout in lock-step at least this long [s, wall clock]: the run waits
-#: for every reply anyway, so how long one takes says nothing about the device, and a
-#: loaded machine must not turn a slow reply into a failed write (and change the results).
-LOCKSTEP_TIMEOUT_S = 10.0
-
-
-def _lockstep_timeouts(cfg):
-    devs = [d.model_copy(update={"timeout_s": max(d.timeout_s, LOCKSTEP_TIMEOUT_S)})
-            for d in cfg.devices]
-    new = cfg.model_copy(update={"devices": devs})
-    new._path = cfg.path
-    return new
-
-
 class LockstepGate:
     """The daemon's view of the one clock: ``now()`` is the clock's; ``sleep`` returns only
     when the run releases the instant (its measurements are in), not when the clock passes
@@ -279,7 +265,7 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
     """
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
-    cfg = _lockstep_timeouts(loopback_config(cfg, step_s))
+    cfg = loopback_config(cfg, step_s)
     period_s = float(cfg.realtime.period_s)
     if period_s % step_s:
         raise ValueError(f"step_s={step_s} must divide realtime.period_s={period_s}")
