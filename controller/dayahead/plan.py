@@ -356,18 +356,42 @@ def _prestarted_pool(data: lp.ProblemData, method: str, stack: contextlib.ExitSt
     return blocks, stack.enter_context(lp.ScenarioPool(data, lp.N_WORKERS, None, blocks))
 
 
+#: How many times an LP infeasible inside its trust region is solved again with the radius
+#: doubled before the box is dropped (:func:`_without_box_if_infeasible`).
+TRUST_WIDENINGS = 2
+
+
 def _without_box_if_infeasible(data: lp.ProblemData, first, retry, why: str):
-    """(data, first(data)); if that raises SolverError inside a trust region, (the data
-    without the box, retry(that data)), logged with ``why``."""
+    """(data, first(data)); if that raises SolverError inside a trust region, the same LP with
+    the radius doubled, at most :data:`TRUST_WIDENINGS` times, and only then without the box:
+    (the data solved, retry(that data)), logged with ``why``.
+
+    The center (the previous solution) can violate a limit of the new linearization by more
+    than the box lets it repair: on the campus the first plan's true voltage was 4e-3 pu
+    below its limit. Dropping the box at once let the LP jump by the whole degenerate range
+    (the mismatch rose from 6.7e-3 to 1.1e-2 pu and stalled there); a wider box repairs
+    the violation and keeps the step, hence the LOPF error, bounded.
+    """
     try:
         return data, first(data)
     except SolverError:
         if data.trust is None:
             raise
-        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating)%s; solved "
-                 "without it", data.trust.frac, why)
-        data = replace(data, trust=None)
-        return data, retry(data)
+    for k in range(1, TRUST_WIDENINGS + 1):
+        frac = data.trust.frac * 2 ** k
+        if frac >= 1.0:
+            break
+        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating)%s; "
+                 "solved with radius %.3g", frac / 2, why, frac)
+        wider = replace(data, trust=replace(data.trust, frac=frac))
+        try:
+            return wider, retry(wider)
+        except SolverError:
+            pass
+    log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating)%s; solved "
+             "without it", data.trust.frac, why)
+    data = replace(data, trust=None)
+    return data, retry(data)
 
 
 def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,

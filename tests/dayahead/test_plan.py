@@ -477,6 +477,30 @@ def test_certification_infeasible_in_the_box_falls_back_to_the_open_lp():
     assert sol.objective == pytest.approx(lp.solve_monolithic(data).objective, rel=1e-4)
 
 
+def test_lp_infeasible_in_its_box_is_solved_in_a_wider_box_before_the_open_lp():
+    """A center that the box cannot repair (batteries charging at full power all day, beyond
+    their SoC window) but a box twice or four times as wide can: the LP is solved in the
+    narrowest such box, not without one (a bounded step keeps the LOPF error bounded)."""
+    data = synthetic_data(S=2, T=24, seed=2)
+    interior = lp.solve(data, method="interior", certify=False)
+    centers = []
+    for blk, x in zip(interior.blocks, interior.x, strict=True):
+        c = x.copy()
+        for b, bp in enumerate(data.bess):
+            c[blk.layout.bess[b].p_plus] = bp.s_kva
+        centers.append(c)
+    # BESS1 (150 kVA, 120 kWh of room) must average at most 5 kW net over 24 h: p+ >= (1 - f)
+    # s and p- <= f s give a net of (1 - 2 f) s, so f = 0.3 fails and f = 0.6 holds
+    boxed = replace(data, trust=lp.TrustRegion(centers, 0.15))
+    used, sol = plan_mod.solve_in_trust_region(boxed, method="monolithic")
+    assert used.trust is not None and used.trust.frac == pytest.approx(0.6)
+    for blk, x, c in zip(sol.blocks, sol.x, centers, strict=True):
+        dev = np.abs(x[blk.inj_col] - np.clip(c[blk.inj_col], blk.col_lo[blk.inj_col],
+                                              blk.col_hi[blk.inj_col]))
+        assert np.all(dev <= 0.6 * blk.inj_rating + 1e-6)
+    assert sol.objective >= lp.solve_monolithic(data).objective - 1e-6
+
+
 # ------------------------------------------------------------------ BESS-only case beside
 def _same_case(a, b):
     np.testing.assert_array_equal(a.p_disp_kw, b.p_disp_kw)
