@@ -25,11 +25,15 @@ the plan at the plan's own priority instead of 10 nicer).
 ``--gcp-cap-kva KVA`` and ``--weight-evcs W`` change the bundled site's GCP limit and EV
 weight (the validation's GCP-cap runs, where PIQP can crawl).
 
-Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5] [--peer-sizes 5x5x3]
+A size can name another bundled site: ``campus:5x5x3`` is the 75-scenario plan of
+``config/campus.yaml`` (the GCP and EV-weight options then change that site).
+
+Run: ``python -m benchmarks.dayahead [--sizes 5x5x3,5x5x5,10x5x5,campus:5x5x3] [--peer-sizes 5x5x3]
 [--repeat 3] [--no-evaluate] [--serial] [--variants current,before] [--markdown FILE]`` (wall times on a shared 2-core machine vary
 a lot between runs: ``--repeat`` gives the median; ``--markdown`` writes the table of medians
 for the docs).
 Targets: 75 scenarios under 45 s and 125 under 30 s (with the evaluation), under 4 GB;
+the campus's 75 under 3 minutes and 8 GB;
 >= 3x faster than cvxpy.
 """
 
@@ -69,11 +73,12 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
     from evdispatch.controller.forecast.scenarios import build_scenarios
     from evdispatch.controller.paths import CONFIG_DIR
 
-    n_ev, n_load, n_pv = (int(x) for x in spec.split("x"))
+    site, counts = split_spec(spec)
+    n_ev, n_load, n_pv = (int(x) for x in counts.split("x"))
     options = dict(VARIANTS[variant])
     # the BESS-only case's priority beside the plan (BessOnlyCase's `nice`), not a plan option
     case_nice = {"nice": options.pop("bess_only_nice")} if "bess_only_nice" in options else {}
-    cfg = site_variant(load_config(CONFIG_DIR / "ell.yaml"), gcp_cap_kva, weight_evcs)
+    cfg = site_variant(load_config(CONFIG_DIR / f"{site}.yaml"), gcp_cap_kva, weight_evcs)
     t0 = time.perf_counter()
     start_worker_server()  # as `evdispatch plan` does: the server starts during the forecast
     scen = build_scenarios(cfg, dt.date.fromisoformat(day), n_ev, n_load, n_pv)
@@ -122,6 +127,13 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
         out["cvxpy_objective"] = res["objective"]
         out["cvxpy_status"] = res.get("status", "")
     return out
+
+
+def split_spec(spec: str) -> tuple[str, str]:
+    """(site, ``NxNxN``) of a size spec: ``5x5x3`` is the ELL's, ``campus:5x5x3`` the
+    bundled site ``config/campus.yaml``'s."""
+    site, _, counts = spec.rpartition(":")
+    return site or "ell", counts
 
 
 def site_variant(cfg, gcp_cap_kva: float | None, weight_evcs: float | None):
@@ -209,15 +221,18 @@ def main(argv=None) -> int:
                       f"faster; objective difference {d_obj:.1e} rel", flush=True)
     if args.markdown:
         write_markdown(args.markdown, rows, args, others, variants)
-    targets = {75: 45.0, 125: 30.0}
+    targets = {("ell", 75): 45.0, ("ell", 125): 30.0, ("campus", 75): 180.0}
     for runs in rows:
         n = runs[0]["scenarios"]
-        if n in targets:
+        where = split_spec(runs[0]["spec"])[0]
+        if (where, n) in targets:
             total = float(np.median([x["total_s"] for x in runs]))
             # an upper bound: the process plus its LP workers, the largest of the runs
             mem = max(x["peak_rss_mb"] + N_WORKERS * x["peak_rss_worker_mb"] for x in runs)
-            ok = total < targets[n] and mem < 4096
-            print(f"target {n} scenarios < {targets[n]:.0f} s and < 4 GB: "
+            limit_mb = 4096 if where == "ell" else 8192
+            ok = total < targets[(where, n)] and mem < limit_mb
+            print(f"target {where} {n} scenarios < {targets[(where, n)]:.0f} s and "
+                  f"< {limit_mb // 1024} GB: "
                   f"{'met' if ok else 'NOT met'} ({'median ' if len(runs) > 1 else ''}"
                   f"{total:.1f} s, at most {mem:.0f} MB)")
     return 0
@@ -283,7 +298,7 @@ def write_markdown(path: str, rows: list, args, others: dict | None = None,
     variants = variants or ["current"]
     keys = ("forecast_s", "coefficients_s", "lp_build_s", "lp_solve_s", "loadflow_s",
             "other_s", "evaluation_s", "total_s")
-    head = ["scenarios", "method", "forecast s", "coefficients s", "LP build s", "LP solve s",
+    head = ["site, scenarios", "method", "forecast s", "coefficients s", "LP build s", "LP solve s",
             "load flow s", "other s", "evaluation s", "total s", "LOPF iterations",
             "objective"]
     body = []
@@ -293,7 +308,8 @@ def write_markdown(path: str, rows: list, args, others: dict | None = None,
             these = runs if variant == variants[0] else (others or {})[(spec, variant)]
             med = {k: float(np.median([x[k] for x in these])) for k in keys}
             it = int(np.median([x["lopf_iterations"] for x in these]))
-            body.append([f"{spec} = {these[0]['scenarios']}", variant,
+            site, counts = split_spec(spec)
+            body.append([f"{site} {counts} = {these[0]['scenarios']}", variant,
                          *(f"{med[k]:.1f}" for k in keys), str(it),
                          f"{these[0]['objective']:.4f}"])
     # the peer's figure (the last LOPF iteration's LP without its trust region), where it ran
@@ -309,7 +325,9 @@ def write_markdown(path: str, rows: list, args, others: dict | None = None,
                   if peers else ""))
     site = (f", GCP cap {args.gcp_cap_kva:g} kVA" if args.gcp_cap_kva is not None else "") + (
         f", EV weight {args.weight_evcs:g}" if args.weight_evcs is not None else "")
-    write_table(path, f"The day-ahead plan on ELL{site}, {args.day} "
+    sites = sorted({split_spec(r[0]["spec"])[0].upper() if split_spec(r[0]["spec"])[0] == "ell"
+                    else split_spec(r[0]["spec"])[0] for r in rows})
+    write_table(path, f"The day-ahead plan on {' and '.join(sites)}{site}, {args.day} "
                 f"({'plan only' if args.no_evaluate else 'plan and evaluation'})", command,
                 head, body, notes=[f"median of {args.repeat} fresh process(es) per size and "
                                    "method, run in rotating order; the stages add up to the "
