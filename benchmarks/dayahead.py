@@ -169,6 +169,9 @@ def main(argv=None) -> int:
                     help="the EV weight of the plan's objective (default: the site's, 1.0)")
     ap.add_argument("--markdown", default=None, metavar="FILE",
                     help="write the table of medians as Markdown to FILE")
+    ap.add_argument("--section", default=None, metavar="KEY",
+                    help="with --markdown: replace (or append) only the section KEY of FILE, "
+                         "keeping the rest of the document")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -322,17 +325,17 @@ def write_markdown(path: str, rows: list, args, others: dict | None = None,
                + (f" --gcp-cap-kva {args.gcp_cap_kva:g}" if args.gcp_cap_kva is not None else "")
                + (f" --weight-evcs {args.weight_evcs:g}" if args.weight_evcs is not None else "")
                + (f" --peer-sizes {args.peer_sizes} --peer-limit-s {args.peer_limit_s:g}"
-                  if peers else ""))
+                  if peers else "")
+               + (f" --markdown {path} --section {args.section}" if args.section else ""))
     site = (f", GCP cap {args.gcp_cap_kva:g} kVA" if args.gcp_cap_kva is not None else "") + (
         f", EV weight {args.weight_evcs:g}" if args.weight_evcs is not None else "")
-    sites = sorted({split_spec(r[0]["spec"])[0].upper() if split_spec(r[0]["spec"])[0] == "ell"
-                    else split_spec(r[0]["spec"])[0] for r in rows})
+    names = {split_spec(r[0]["spec"])[0] for r in rows}
+    sites = sorted("ELL" if n == "ell" else n for n in names)
     write_table(path, f"The day-ahead plan on {' and '.join(sites)}{site}, {args.day} "
                 f"({'plan only' if args.no_evaluate else 'plan and evaluation'})", command,
-                head, body, notes=[f"median of {args.repeat} fresh process(es) per size and "
-                                   "method, run in rotating order; the stages add up to the "
-                                   "total wall time",
-                                   *peers])
+                head, body, section=args.section,
+                notes=[f"median of {args.repeat} fresh process(es) per size and method, run in "
+                       "rotating order; the stages add up to the total wall time", *peers])
 
 
 if __name__ == "__main__":
