@@ -108,6 +108,13 @@ def one_size(spec: str, day: str, peer: bool, peer_limit_s: float, evaluate_: bo
            "lopf_iterations": len(plan.iterations),
            "n_subsolves": plan.stats.get("n_subsolves"),
            "lp_method": plan.stats.get("method"), "lp_gap": plan.stats.get("gap_rel"),
+           # where the LP time goes: the last LP's size and lazy rows, and per LOPF iteration
+           # its interior-point iterations, seconds, mismatch and radius
+           "lp_cols": plan.stats.get("n_cols"), "lp_rows": plan.stats.get("n_rows"),
+           "lp_nnz": plan.stats.get("nnz"), "lazy_rows": plan.stats.get("lazy_rows"),
+           "per_iteration": [{k: r[k] for k in ("lp_ipm_iterations", "lp_s", "v_mismatch_pu",
+                                                "trust_frac", "objective", "lp_status")}
+                             for r in plan.iterations],
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
            # the largest scenario-LP worker of the last certified LP (NaN: no workers)
            "peak_rss_worker_mb": plan.stats.get("worker_peak_rss_mb", float("nan"))}
@@ -274,6 +281,13 @@ def _print_run(r: dict, args) -> None:
           f"its certificate; objective {r['objective']:.6f}; "
           f"peak RSS {r['peak_rss_mb']:.0f} MB (+ {N_WORKERS} workers of at most "
           f"{r['peak_rss_worker_mb']:.0f} MB)", flush=True)
+    if r.get("per_iteration"):
+        print(f"{'':>8} last LP {r['lp_cols']} columns, {r['lp_rows']} rows, {r['lp_nnz']} "
+              f"nonzeros, lazy rows {r['lazy_rows']}; per LOPF iteration (PIQP iterations, "
+              "s, mismatch pu, radius): " + "; ".join(
+                  f"{x['lp_ipm_iterations']}, {x['lp_s']:.1f}, {x['v_mismatch_pu']:.1e}, "
+                  f"{x['trust_frac'] if x['trust_frac'] is None else round(x['trust_frac'], 3)}"
+                  for x in r["per_iteration"]), flush=True)
     if "cvxpy_s" in r:
         print(f"{'':>8} {peer_line(r, args)}", flush=True)
 
