@@ -20,6 +20,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 #: The Table IV metrics, as ``Evaluation.reductions_pct`` names them, and their headings.
 METRICS = {"uee_minus_kwh": "UEE-", "uee_plus_kwh": "UEE+", "mae_kw": "MAE", "mpp_kw": "MPP"}
@@ -91,7 +92,11 @@ def main(argv=None) -> int:
     ap.add_argument("--days", default="2016-06-16,2016-06-26")
     ap.add_argument("--scenarios", default="ell=5x5x3,campus=3x1x1",
                     help="per site-name prefix the scenario counts (the longest prefix wins)")
-    ap.add_argument("--markdown", default=None, metavar="FILE")
+    ap.add_argument("--markdown", default=None, metavar="FILE",
+                    help="write the table (this run's rows and those of earlier runs kept in "
+                         "--rows) into its section of FILE")
+    ap.add_argument("--rows", default="docs/benchmarks/sites.json", metavar="JSON",
+                    help="where the rows behind the table are kept")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
@@ -120,13 +125,21 @@ def main(argv=None) -> int:
     if args.markdown:
         from benchmarks._markdown import write_table
 
+        # the rows of earlier runs (other sites or days) stay in the table: kept beside it
+        store = Path(args.rows)
+        old = json.loads(store.read_text()) if store.exists() else []
+        keep = {(r["site"], r["day"]) for r in rows}
+        rows = [r for r in old if (r["site"], r["day"]) not in keep] + rows
+        store.parent.mkdir(parents=True, exist_ok=True)
+        store.write_text(json.dumps(rows, indent=1) + "\n")
+
         head = ["site", "day", "scenarios", "LOPF iterations (plan / BESS only)",
                 *(f"{v} reduction %, BESS / BESS+EVCS" for v in METRICS.values()),
                 "EV shortfall mean pp, no control / BESS+EVCS", "true-load-flow violations",
                 "s"]
-        command = ("python -m benchmarks.sites" + (f" --sites {args.sites}" if args.sites else "")
-                   + f" --days {args.days} --scenarios {args.scenarios} --markdown "
-                   + args.markdown)
+        command = ("python -m benchmarks.sites [--sites ...] [--days ...] --scenarios "
+                   f"{args.scenarios} --markdown {args.markdown} (one run per site and day, "
+                   "merged)")
         write_table(args.markdown, "Every bundled site: BESS + EVCS against BESS alone", command,
                     head, [row(r) for r in rows], section="sites", notes=[
                         "reductions against no control on the plan's own scenarios "

@@ -26,7 +26,7 @@ import contextlib
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -41,7 +41,7 @@ from evdispatch.controller.dayahead.plan import (
 )
 from evdispatch.controller.grid import loadflow
 from evdispatch.controller.grid.network import Network, build_network
-from evdispatch.errors import ConvergenceError
+from evdispatch.errors import ConvergenceError, SolverError
 
 log = logging.getLogger(__name__)
 
@@ -198,9 +198,76 @@ def bess_only_plan(cfg, scen, meta: dict, net: Network | None = None, method: st
     :func:`~evdispatch.controller.dayahead.plan.solve_dispatch`)."""
     net = net or build_network(cfg)
     p_unc, _p_st, _recs = uncontrolled_injections(cfg, net, scen, scenario_windows(cfg, scen))
-    return solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, scen.weights, None, net=net,
-                          method=method, progress=progress, meta={**meta, "control": "bess"},
-                          **options)
+    return bess_only_dispatch(cfg, scen.times, p_unc, scen.q_kvar, scen.weights, net,
+                              method=method, progress=progress,
+                              meta={**meta, "control": "bess"}, **options)
+
+
+#: The room [relative] that :func:`limits_of_uncontrolled` leaves above the uncontrolled
+#: case's worst current and apparent power, and [pu] beyond its worst voltage: more than the
+#: LOPF iterations' margins, so that the batteries' LP is not infeasible by them.
+UNCONTROLLED_ROOM = 0.05
+UNCONTROLLED_ROOM_PU = 0.01
+
+
+def bess_only_dispatch(cfg, times, p_unc_kw, q_unc_kvar, weights, net: Network,
+                       **kw) -> DispatchPlan:
+    """The BESS-only plan of uncontrollable injections that include the uncontrolled EVs
+    (``kw`` as :func:`~evdispatch.controller.dayahead.plan.solve_dispatch` takes them).
+
+    Where the uncontrolled charging alone breaks a grid limit that the batteries cannot
+    restore (the campus's garage cable, sized below its stations on purpose), the LP is
+    infeasible; it is then solved once more under :func:`limits_of_uncontrolled`, so that the
+    case exists and is compared like any other (logged). A feasible case is unchanged.
+    """
+    try:
+        return solve_dispatch(cfg, times, p_unc_kw, q_unc_kvar, weights, None, net=net, **kw)
+    except SolverError as exc:
+        cfg_w, net_w, what = limits_of_uncontrolled(cfg, net, p_unc_kw, q_unc_kvar)
+        if not what:
+            raise
+        log.warning("BESS-only case infeasible (%s): uncontrolled charging breaks %s; solved "
+                    "with those limits widened to the uncontrolled case's worst values",
+                    exc, ", ".join(what))
+        plan = solve_dispatch(cfg_w, times, p_unc_kw, q_unc_kvar, weights, None, net=net_w,
+                              **kw)
+        plan.meta["limits_widened"] = what
+        return plan
+
+
+def limits_of_uncontrolled(cfg, net: Network, p_unc_kw, q_unc_kvar):
+    """(site, network, names of the limits changed): the voltage band, the branch ampacities
+    and the GCP limit widened to what the uncontrolled injections' true load flow reaches
+    (plus :data:`UNCONTROLLED_ROOM`), each only where that load flow breaks it; the
+    batteries cannot be asked to restore what they cannot reach, and must not go beyond the
+    uncontrolled case's worst."""
+    lf = loadflow.solve(net, p_unc_kw, q_unc_kvar)
+    lim = cfg.grid.limits
+    what = []
+    real = {b.id for b in cfg.grid.buses}
+    rows = [i for i in net.pq if net.bus_ids[i] in real]
+    v = lf.v_pu[..., rows]
+    new = {}
+    if v.size and v.min() < lim.v_min_pu:
+        new["v_min_pu"] = float(v.min() - UNCONTROLLED_ROOM_PU)
+        what.append(f"v_min_pu {lim.v_min_pu:g} (reaches {v.min():.4f})")
+    if v.size and v.max() > lim.v_max_pu:
+        new["v_max_pu"] = float(v.max() + UNCONTROLLED_ROOM_PU)
+        what.append(f"v_max_pu {lim.v_max_pu:g} (reaches {v.max():.4f})")
+    s_gcp = float(np.hypot(lf.p_gcp_kw, lf.q_gcp_kvar).max())
+    if s_gcp > lim.gcp_s_max_kva:
+        new["gcp_s_max_kva"] = s_gcp * (1 + UNCONTROLLED_ROOM)
+        what.append(f"gcp_s_max_kva {lim.gcp_s_max_kva:g} (reaches {s_gcp:.0f})")
+    i_max = lf.i_a.reshape(-1, lf.i_a.shape[-1]).max(0)
+    amp = np.asarray(net.ampacity_a, float)
+    over = i_max > amp
+    what += [f"{net.branch_ids[b]} {amp[b]:.0f} A (reaches {i_max[b]:.0f} A)"
+             for b in np.flatnonzero(over)]
+    net_w = replace(net, ampacity_a=np.where(over, i_max * (1 + UNCONTROLLED_ROOM), amp))
+    if new:
+        limits = lim.model_copy(update=new)
+        cfg = cfg.model_copy(update={"grid": cfg.grid.model_copy(update={"limits": limits})})
+    return cfg, net_w, what
 
 
 #: How much nicer than its caller the BESS-only case beside the plan runs: where the two
@@ -331,9 +398,9 @@ def evaluate(cfg, scen, plan: DispatchPlan, net: Network | None = None, method: 
         plan_b = bess_only.result()
     if plan_b is None:
         say("evaluation: BESS only (EVs uncontrolled)")
-        plan_b = solve_dispatch(cfg, scen.times, p_unc, scen.q_kvar, w, None, net=net,
-                                method=method, progress=progress,
-                                meta={**plan.meta, "control": "bess"})
+        plan_b = bess_only_dispatch(cfg, scen.times, p_unc, scen.q_kvar, w, net,
+                                    method=method, progress=progress,
+                                    meta={**plan.meta, "control": "bess"})
     cases["bess"] = CaseResult("bess", plan_b.p_disp_kw, plan_b.p_gcp_kw,
                                tracking_metrics(plan_b.p_gcp_kw, plan_b.p_disp_kw, dt_s), ev_unc,
                                plan=plan_b, extra={"p_evcs_kw": p_st})

@@ -67,3 +67,39 @@ def test_plan_voltages_hold_in_an_independent_load_flow(tight):
         assert vm[real].min() >= V_MIN - 1e-6 and vm[real].max() <= V_MAX + 1e-6
         assert vm[real].min() == pytest.approx(plan.v_min_pu[s, t], abs=1e-6)
         assert vm[real].max() == pytest.approx(plan.v_max_pu[s, t], abs=1e-6)
+
+
+def test_bess_only_limits_widen_only_what_uncontrolled_charging_breaks(tmp_path):
+    """The BESS-only case's fallback limits: a branch that the uncontrolled injections
+    overload gets their worst current plus the room, the others keep their ampacity; a band
+    they leave is widened beyond their worst voltage; nothing else changes."""
+    from dataclasses import replace
+
+    from evdispatch.controller.dayahead.evaluate import (
+        UNCONTROLLED_ROOM,
+        UNCONTROLLED_ROOM_PU,
+        limits_of_uncontrolled,
+    )
+    from evdispatch.controller.grid import loadflow
+
+    y = tmp_path / "band.yaml"
+    y.write_text(f"extends: {ELL}\ngrid:\n  limits: {{v_min_pu: 0.999}}\n")
+    cfg = load_config(y)
+    net = build_network(cfg)
+    p = np.zeros((1, 2, net.n_bus))
+    q = np.zeros_like(p)
+    p[0, 1, net.resource_bus[cfg.resources.evcs[0].id]] = 150.0
+    lf = loadflow.solve(net, p, q)
+    i_max = lf.i_a.reshape(-1, net.n_branch).max(0)
+    low = np.where(i_max > 1.0, 0.5 * i_max, net.ampacity_a)  # every loaded branch overloaded
+    cfg_w, net_w, what = limits_of_uncontrolled(cfg, replace(net, ampacity_a=low), p, q)
+    over = i_max > low
+    assert over.any() and len([w for w in what if " A (reaches" in w]) == int(over.sum())
+    np.testing.assert_allclose(net_w.ampacity_a[over], i_max[over] * (1 + UNCONTROLLED_ROOM))
+    np.testing.assert_array_equal(net_w.ampacity_a[~over], low[~over])
+    v_min = lf.v_pu[..., [i for i in net.pq if net.bus_ids[i] in
+                          {b.id for b in cfg.grid.buses}]].min()
+    assert v_min < 0.999
+    assert cfg_w.grid.limits.v_min_pu == pytest.approx(v_min - UNCONTROLLED_ROOM_PU)
+    assert cfg_w.grid.limits.v_max_pu == cfg.grid.limits.v_max_pu
+    assert cfg_w.grid.limits.gcp_s_max_kva == cfg.grid.limits.gcp_s_max_kva
