@@ -62,11 +62,14 @@ def one_site(site: str, day: str, counts: str) -> dict:
             "iterations_bess": len(ev.cases["bess"].plan.iterations),
             "v_mismatch_pu": float(plan.iterations[-1]["v_mismatch_pu"]),
             "violations": plan.meta.get("true_loadflow_violations", {}),
+            # the BESS-only case's limits that uncontrolled charging broke (evaluate's fallback)
+            "bess_limits_widened": ev.cases["bess"].plan.meta.get("limits_widened", []),
             "total_s": time.perf_counter() - t0}
 
 
 def verdict(r: dict) -> tuple[list[bool], bool]:
-    """(per metric: BESS + EVCS at least as good as BESS alone, EV shortfall within 1 pp)."""
+    """(per metric: BESS + EVCS at least as good as BESS alone within :data:`SLACK_PP`, EV
+    shortfall within 1 pp)."""
     per = [r["bess_evcs"][k] >= r["bess"][k] - SLACK_PP for k in METRICS]
     ev = r["shortfall_ctl_pp"] <= r["shortfall_none_pp"] + SHORTFALL_PP
     return per, ev
@@ -77,10 +80,15 @@ def row(r: dict) -> list[str]:
     cells = [f"{r['site']}", r["day"], f"{r['counts']} = {r['scenarios']}",
              f"{r['iterations']} / {r['iterations_bess']}"]
     for ok, k in zip(per, METRICS, strict=True):
-        cells.append(f"{r['bess'][k]:.1f} / {r['bess_evcs'][k]:.1f} {'ok' if ok else 'WORSE'}")
+        strict = r["bess_evcs"][k] >= r["bess"][k]
+        mark = "ok" if strict else (f"{r['bess_evcs'][k] - r['bess'][k]:+.2f} pp" if ok
+                                    else "WORSE")
+        cells.append(f"{r['bess'][k]:.2f} / {r['bess_evcs'][k]:.2f} {mark}")
     cells.append(f"{r['shortfall_none_pp']:.2f} / {r['shortfall_ctl_pp']:.2f} "
                  f"{'ok' if ev else 'WORSE'}")
     cells.append(f"{sum(r['violations'].values()) if r['violations'] else 0}")
+    widened = r.get("bess_limits_widened")
+    cells.append("n/a" if widened is None else ("; ".join(widened) or "none"))
     cells.append(f"{r['total_s']:.0f}")
     return cells
 
@@ -136,7 +144,7 @@ def main(argv=None) -> int:
         head = ["site", "day", "scenarios", "LOPF iterations (plan / BESS only)",
                 *(f"{v} reduction %, BESS / BESS+EVCS" for v in METRICS.values()),
                 "EV shortfall mean pp, no control / BESS+EVCS", "true-load-flow violations",
-                "s"]
+                "BESS-only limits widened", "s"]
         command = ("python -m benchmarks.sites [--sites ...] [--days ...] --scenarios "
                    f"{args.scenarios} --markdown {args.markdown} (one run per site and day, "
                    "merged)")
@@ -144,8 +152,12 @@ def main(argv=None) -> int:
                     head, [row(r) for r in rows], section="sites", notes=[
                         "reductions against no control on the plan's own scenarios "
                         "(`Evaluation.reductions_pct`); `ok`: BESS + EVCS at least as good as "
-                        f"BESS alone ({SLACK_PP} pp slack), and its mean EV shortfall within "
-                        f"{SHORTFALL_PP:g} pp of no control's",
+                        "BESS alone; `-0.03 pp`: lower than BESS alone by less than the "
+                        f"{SLACK_PP} pp slack (counted as passing); `WORSE`: beyond it; the EV "
+                        f"column: its mean shortfall within {SHORTFALL_PP:g} pp of no control's",
+                        "BESS-only limits widened: the limits that uncontrolled charging "
+                        "breaks, widened for the BESS-only case "
+                        "(`evaluate.limits_of_uncontrolled`; n/a: not recorded in that run)",
                         "violations: bus-slots and branch-slots outside the limits in the true "
                         "load flow of the plan"])
     bad = [r for r in rows if not (all(verdict(r)[0]) and verdict(r)[1])]
