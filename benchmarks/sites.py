@@ -39,6 +39,28 @@ def bundled_sites() -> list[str]:
             if load_config(p).resources.evcs]
 
 
+#: The sections of a site file that make its plan and evaluation (same sections, same plan).
+PLAN_SECTIONS = ("site", "grid", "resources", "dayahead")
+
+
+def same_plan_as(sites: list[str]) -> dict[str, str]:
+    """Site -> an earlier site of ``sites`` whose :data:`PLAN_SECTIONS` are equal (the
+    simulated-device variants of a site: the same plan, so it is run once)."""
+    from evdispatch.controller.config import load_config
+    from evdispatch.controller.paths import CONFIG_DIR
+
+    keys, out = {}, {}
+    for site in sorted(sites, key=lambda x: (len(x), x)):  # the base site before its variants
+        cfg = load_config(CONFIG_DIR / f"{site}.yaml")
+        key = json.dumps([getattr(cfg, k).model_dump(mode="json") for k in PLAN_SECTIONS],
+                         sort_keys=True)
+        if key in keys:
+            out[site] = keys[key]
+        else:
+            keys[key] = site
+    return out
+
+
 def one_site(site: str, day: str, counts: str) -> dict:
     """Plan and evaluation of one site and day; the row's figures."""
     from evdispatch.controller.config import load_config
@@ -112,6 +134,11 @@ def main(argv=None) -> int:
         print(json.dumps(one_site(site, day, counts)))
         return 0
     sites = args.sites.split(",") if args.sites else bundled_sites()
+    alias = same_plan_as(bundled_sites())
+    for site in [x for x in sites if x in alias]:
+        print(f"{site}: the same plan as {alias[site]} (its {', '.join(PLAN_SECTIONS)} are "
+              "equal); not run", flush=True)
+    sites = [x for x in sites if x not in alias]
     counts = dict(kv.split("=") for kv in args.scenarios.split(","))
     rows, failed = [], 0
     for site in sites:
@@ -159,7 +186,9 @@ def main(argv=None) -> int:
                         "breaks, widened for the BESS-only case "
                         "(`evaluate.limits_of_uncontrolled`; n/a: not recorded in that run)",
                         "violations: bus-slots and branch-slots outside the limits in the true "
-                        "load flow of the plan"])
+                        "load flow of the plan",
+                        *(f"{a}: the same plan as {b} (its {', '.join(PLAN_SECTIONS)} sections "
+                          "are equal), not run" for a, b in alias.items())])
     bad = [r for r in rows if not (all(verdict(r)[0]) and verdict(r)[1])]
     print(f"{len(rows) - len(bad)} of {len(rows)} site-days pass; {failed} failed to run")
     return 1 if bad or failed else 0
