@@ -14,7 +14,8 @@ on, the injections therefore stay in a trust region around the previous solution
 (``cfg.dayahead.lopf_trust_frac`` of each device's rating, halved at every iteration, and
 smaller where the last step's mismatch predicts it: :func:`trust_radius`), so the mismatch
 falls with the step; if the previous point is infeasible for the new
-linearization, that iteration is solved without the box. With the trust region, the voltage
+linearization, that iteration is solved in a box twice, then four times as wide, and only
+then without one (:func:`_without_box_if_infeasible`). With the trust region, the voltage
 band, the ampacities and the GCP circle of each iteration's LP are tightened by the LOPF error
 expected of its step: the previous iteration's error (measured by its true load flow) scaled
 by the same square law, (radius / previous step)^2. So the TRUE load flow of the final
@@ -319,11 +320,12 @@ def max_step(sol: lp.LpSolution, prev_x) -> float:
 def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True,
                           ipm_tol: float | None = None, blocks=None,
                           ipm_max_iter: int | None = None):
-    """Solve the LP; if it is infeasible inside its trust region, solve it once more without.
+    """Solve the LP; if it is infeasible inside its trust region, solve it again in a wider
+    box, and then without one (:func:`_without_box_if_infeasible`).
 
     The previous solution, the center of the box, can violate a grid row of the new
-    linearization (a limit that binds); the box is then dropped for that iteration. Returns
-    the data actually solved (``trust`` None after a fallback) and the solution; a problem
+    linearization (a limit that binds). Returns the data actually solved (its ``trust`` the
+    box used, None after the last fallback) and the solution; a problem
     infeasible without the box raises the usual :class:`SolverError`. ``ipm_tol``: the
     interior point's tolerance (interior method; None = its default). ``blocks``: the scenario
     blocks of ``data`` if already built (the uncertified interior point uses them).
@@ -414,7 +416,8 @@ def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: st
                             ipm_max_iter: int | None = None):
     """Certify an interior-point solution (:func:`evdispatch.controller.dayahead.lp.certify`); if
     the full LP (with the converter polygons that the interior point left out) is infeasible
-    inside the trust region, solve it certified without the box. Returns (data, solution).
+    inside the trust region, solve it certified in a wider box, then without one
+    (:func:`_without_box_if_infeasible`). Returns (data, solution).
     ``pool``: the scenario workers of ``data`` already started (:func:`_prestarted_pool`);
     ``use_dual_bound`` and ``ipm_max_iter`` as in :func:`lp.solve_interior_certified`."""
     more = {} if pool is None else {"pool": pool}
