@@ -46,7 +46,7 @@ EXIT_CODES = ("exit codes: 0 plan written; 1 no plan (LP infeasible, solver or l
               "failed); 2 bad input (options, files, output folder); 130 interrupted")
 
 #: Files of a plan folder (an existing --out holding anything else is not replaced).
-OUTPUT_FILES = ("plan.csv", "scenarios.csv", "iterations.csv", "evaluation.csv",
+OUTPUT_FILES = ("plan.csv", "scenarios.csv", "iterations.csv", "baseline.csv", "evaluation.csv",
                 "ev_service.csv", "run.json", "summary.txt", "gcp.png", "bess.png", "uee.png",
                 "ev.png")
 

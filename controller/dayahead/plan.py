@@ -14,7 +14,8 @@ on, the injections therefore stay in a trust region around the previous solution
 (``cfg.dayahead.lopf_trust_frac`` of each device's rating, halved at every iteration, and
 smaller where the last step's mismatch predicts it: :func:`trust_radius`), so the mismatch
 falls with the step; if the previous point is infeasible for the new
-linearization, that iteration is solved without the box. With the trust region, the voltage
+linearization, that iteration is solved in a box twice, then four times as wide, and only
+then without one (:func:`_without_box_if_infeasible`). With the trust region, the voltage
 band, the ampacities and the GCP circle of each iteration's LP are tightened by the LOPF error
 expected of its step: the previous iteration's error (measured by its true load flow) scaled
 by the same square law, (radius / previous step)^2. So the TRUE load flow of the final
@@ -319,11 +320,12 @@ def max_step(sol: lp.LpSolution, prev_x) -> float:
 def solve_in_trust_region(data: lp.ProblemData, method: str = "auto", certify: bool = True,
                           ipm_tol: float | None = None, blocks=None,
                           ipm_max_iter: int | None = None):
-    """Solve the LP; if it is infeasible inside its trust region, solve it once more without.
+    """Solve the LP; if it is infeasible inside its trust region, solve it again in a wider
+    box, and then without one (:func:`_without_box_if_infeasible`).
 
     The previous solution, the center of the box, can violate a grid row of the new
-    linearization (a limit that binds); the box is then dropped for that iteration. Returns
-    the data actually solved (``trust`` None after a fallback) and the solution; a problem
+    linearization (a limit that binds). Returns the data actually solved (its ``trust`` the
+    box used, None after the last fallback) and the solution; a problem
     infeasible without the box raises the usual :class:`SolverError`. ``ipm_tol``: the
     interior point's tolerance (interior method; None = its default). ``blocks``: the scenario
     blocks of ``data`` if already built (the uncertified interior point uses them).
@@ -356,18 +358,42 @@ def _prestarted_pool(data: lp.ProblemData, method: str, stack: contextlib.ExitSt
     return blocks, stack.enter_context(lp.ScenarioPool(data, lp.N_WORKERS, None, blocks))
 
 
+#: How many times an LP infeasible inside its trust region is solved again with the radius
+#: doubled before the box is dropped (:func:`_without_box_if_infeasible`).
+TRUST_WIDENINGS = 2
+
+
 def _without_box_if_infeasible(data: lp.ProblemData, first, retry, why: str):
-    """(data, first(data)); if that raises SolverError inside a trust region, (the data
-    without the box, retry(that data)), logged with ``why``."""
+    """(data, first(data)); if that raises SolverError inside a trust region, the same LP with
+    the radius doubled, at most :data:`TRUST_WIDENINGS` times, and only then without the box:
+    (the data solved, retry(that data)), logged with ``why``.
+
+    The center (the previous solution) can violate a limit of the new linearization by more
+    than the box lets it repair: on the campus the first plan's true voltage was 4e-3 pu
+    below its limit. Dropping the box at once let the LP jump by the whole degenerate range
+    (the mismatch rose from 6.7e-3 to 1.1e-2 pu and stalled there); a wider box repairs
+    the violation and keeps the step, hence the LOPF error, bounded.
+    """
     try:
         return data, first(data)
     except SolverError:
         if data.trust is None:
             raise
-        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating)%s; solved "
-                 "without it", data.trust.frac, why)
-        data = replace(data, trust=None)
-        return data, retry(data)
+    for k in range(1, TRUST_WIDENINGS + 1):
+        frac = data.trust.frac * 2 ** k
+        if frac >= 1.0:
+            break
+        log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating)%s; "
+                 "solved with radius %.3g", frac / 2, why, frac)
+        wider = replace(data, trust=replace(data.trust, frac=frac))
+        try:
+            return wider, retry(wider)
+        except SolverError:
+            pass
+    log.info("LP infeasible inside the LOPF trust region (radius %.3g of rating)%s; solved "
+             "without it", data.trust.frac, why)
+    data = replace(data, trust=None)
+    return data, retry(data)
 
 
 def _iteration_row(it: int, data: lp.ProblemData, sol: lp.LpSolution, dv: float,
@@ -390,7 +416,8 @@ def certify_in_trust_region(data: lp.ProblemData, sol: lp.LpSolution, method: st
                             ipm_max_iter: int | None = None):
     """Certify an interior-point solution (:func:`evdispatch.controller.dayahead.lp.certify`); if
     the full LP (with the converter polygons that the interior point left out) is infeasible
-    inside the trust region, solve it certified without the box. Returns (data, solution).
+    inside the trust region, solve it certified in a wider box, then without one
+    (:func:`_without_box_if_infeasible`). Returns (data, solution).
     ``pool``: the scenario workers of ``data`` already started (:func:`_prestarted_pool`);
     ``use_dual_bound`` and ``ipm_max_iter`` as in :func:`lp.solve_interior_certified`."""
     more = {} if pool is None else {"pool": pool}

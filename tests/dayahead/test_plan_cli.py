@@ -132,7 +132,7 @@ def test_a_complete_run_replaces_the_whole_folder_and_records_itself(tmp_path, c
     assert _plan("--scenarios", "1x1x1", "--out", str(out), "--method", "monolithic",
                  "--no-evaluate", "--no-figures") == 0
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["iterations.csv", "plan.csv", "run.json", "scenarios.csv", "summary.txt"]
+    assert names == ["baseline.csv", "iterations.csv", "plan.csv", "run.json", "scenarios.csv", "summary.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plan"]
     info = json.loads((out / "run.json").read_text())
     assert info["complete"] is True
