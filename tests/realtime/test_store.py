@@ -143,3 +143,45 @@ def test_plan_outputs_give_the_scenario_band(tmp_path, site):
 
     plan = plan_from_outputs(tmp_path, site, dt.date(2016, 6, 16))
     assert plan.p_lo_kw == [8.0, 9.0, 10.0] and plan.p_hi_kw == [12.0, 14.0, 20.0]
+    assert plan.p_base_kw == {}  # no baseline.csv: the forecast falls back to persistence
+
+
+def test_the_plans_baseline_reaches_the_forecast(tmp_path, site):
+    """baseline.csv -> PlanMessage.p_base_kw (per bus, in slot order) -> the observer's
+    forecaster blends toward it in network bus order; ``realtime.forecast: persistence``
+    and a plan without a baseline give plain persistence."""
+    import datetime as dt
+
+    import numpy as np
+    import pandas as pd
+
+    from evdispatch.controller.dayahead.result import plan_from_outputs
+    from evdispatch.controller.realtime.observer import Observer, baseline_of
+
+    t = pd.date_range("2016-06-15T22:00Z", periods=3, freq="300s")
+    pd.DataFrame({"slot": [0, 1, 2], "start_utc": t.strftime("%Y-%m-%dT%H:%M:%SZ"),
+                  "p_disp_kw": [10.0, 11.0, 12.0]}).to_csv(tmp_path / "plan.csv", index=False)
+    pd.DataFrame({"slot": [2, 0, 1], "bus": ["B02"] * 3, "p_kw": [7.0, 5.0, 6.0],
+                  "q_kvar": [1.0, 0.5, 0.7]}).to_csv(tmp_path / "baseline.csv", index=False)
+    plan = plan_from_outputs(tmp_path, site, dt.date(2016, 6, 16))
+    assert plan.p_base_kw == {"B02": [5.0, 6.0, 7.0]}
+    assert plan.q_base_kvar == {"B02": [0.5, 0.7, 1.0]}
+    obs = Observer(site)
+    base = baseline_of(plan, obs.net)
+    j = obs.net.bus_ids.index("B02")
+    assert np.allclose(base.p_kw[:, j], [5.0, 6.0, 7.0]) and not base.p_kw[:, 1 - j].any()
+    obs.use_plan(plan)
+    now = t[0].to_pydatetime()
+    fc = obs.forecaster.forecast(now, np.array([0.0, 9.0]), np.zeros(2))
+    assert fc.method.startswith("residual-blend")
+    # the measured residual (9 - 5 kW, the baseline now) decays toward the baseline, which
+    # holds its last slot's 7 kW past the plan's end: 7 + 4 exp(-1 h / tau) at the horizon
+    from evdispatch.controller.realtime.shortterm import DEFAULT_TAU_S
+
+    assert fc.p_kw[0, j] == pytest.approx(9.0)
+    assert fc.p_kw[-1, j] == pytest.approx(7.0 + 4.0 * np.exp(-3600.0 / DEFAULT_TAU_S))
+    persist = Observer(site.model_copy(update={"realtime": site.realtime.model_copy(
+        update={"forecast": "persistence"})}))
+    persist.use_plan(plan)
+    assert persist.forecaster.forecast(now, np.array([0.0, 9.0]), np.zeros(2)).method \
+        == "persistence"
