@@ -302,13 +302,25 @@ def select_order(
             stale += 1
             if patience is not None and stale >= patience:
                 break
+    return order_from_table(table, SE_FACTOR if se_factor is None else se_factor), table
+
+
+def order_from_table(table: list[tuple[int, float, float]], se_factor: float) -> int:
+    """The smallest order whose CV MAE is within ``se_factor`` standard errors of the best.
+
+    Parameters
+    ----------
+    table : list of (order, cv_mae, standard_error)
+        The CV table of :func:`select_order`.
+    se_factor : float
+        1 is the one-standard-error rule, 0 the plain minimum.
+    """
     finite = [t for t in table if np.isfinite(t[1])]
     if not finite:
         raise DataError("no GMM order could be cross-validated")
     best = min(finite, key=lambda t: t[1])
-    limit = best[1] + (SE_FACTOR if se_factor is None else se_factor) * best[2]
-    chosen = min(t[0] for t in finite if t[1] <= limit)
-    return chosen, table
+    limit = best[1] + se_factor * best[2]
+    return min(t[0] for t in finite if t[1] <= limit)
 
 
 
