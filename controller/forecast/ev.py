@@ -21,21 +21,22 @@ Steps, per station history (readers in :mod:`evdispatch.controller.forecast.ev_d
    and regenerated data are paired by quantile (sorted values; the MAE of two sorted samples
    is the 1-D Wasserstein-1 distance), on standardized features, along the feature axes
    and, for a multivariate block, along 8 fixed random directions as well (a sliced
-   distance that also sees the dependence between features). For the per-feature
-   (marginal) GMMs the order is the smallest whose CV MAE is within one standard error of
-   the best (one-standard-error rule), which avoids a needlessly large order picked from
-   fold noise and recovers the order of known mixtures; for the joint GMMs of the
-   dependence (see :class:`VariantModel`) it is the order of lowest CV MAE (the paper's
-   rule; see :data:`JOINT_SE_FACTOR`).
-3. Score every variant with the paper's A, B, R and E (Tables II-III; observations and
-   regenerated samples paired by quantile, see :func:`score_samples`) on the features plus
-   the derived energy demand ``(soc_target - soc_arrival) e_kwh`` (a quantity the dispatch
-   depends on and which only a model of the joint distribution gets right), and with the
-   two-sample KS test at 5 % per feature. The dominant variant is the one with the smallest
-   E among those passing KS on every feature; if none passes them all, the one passing the
-   most features, then the smallest E.
-4. The number of sessions per day is the empirical distribution of the day type's observed
-   station-days (a discrete variable: no GMM needed).
+   distance that also sees the dependence between features). The order is the one of
+   lowest CV MAE (the paper's rule) or the smallest within one standard error of it; which
+   rule, for the marginals and for the joint GMMs, is part of the choice of step 3.
+3. Choose, on the station's training days alone
+   (:mod:`~evdispatch.controller.forecast.ev_select`): the variant, the transforms of the
+   stay and the arrival, the order rules and the session-count model are the candidates;
+   each is refitted on inner folds of the training days and generates the held-out fold's
+   sessions; the criterion is the KS distance (scaled by the sample sizes) summed over
+   arrival, departure, stay and energy demand, and the pick is the first candidate within
+   one standard error of the best (the former fixed model first). The paper's A, B, R and
+   E and the KS p-values of every variant against its training sessions are reported
+   (:func:`score_samples`), not used for the choice: a variant scored on the sessions it
+   was fitted on looks better than it forecasts.
+4. The number of sessions per day is the empirical distribution of observed station-days
+   (a discrete variable: no GMM needed): of the day's fine type, of its group or of all
+   days, as chosen in step 3.
 5. ``sample_scenarios``: sample 1000 days, place the sessions on the station's plugs
    (greedy by arrival: at most ``max_active_plugs`` EVs at once, no overlap on a plug;
    what does not fit is dropped), reduce the days by k-means on (sessions, total stay,

@@ -13,12 +13,20 @@ from evdispatch.controller.forecast import metrics
 from evdispatch.controller.forecast.ev_data import DAY_TYPES, FEATURES, EvHistory
 from evdispatch.controller.forecast.ev_model import EvModel, GroupModel
 from evdispatch.controller.forecast.ev_sources import history_label, read_history
+from evdispatch.controller.forecast.ev_select import (
+    COUNT_MODELS,
+    FitChoice,
+    GroupData,
+    choose_count_model,
+    choose_session_model,
+    count_distribution,
+)
 from evdispatch.controller.forecast.ev_variants import (
     SCORE_FEATURES,
-    _choose,
-    _fit_variants,
     _score_columns,
     dequantize,
+    fit_at_orders,
+    plan_orders,
     score_samples,
 )
 from evdispatch.errors import DataError
@@ -83,8 +91,15 @@ def _fit_ev_model(
     max_sessions: int = 5000,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
+    fixed_choice: FitChoice | None = None,
+    fixed_counts: str | None = None,
 ) -> EvModel:
     """Fit the EV model of a station on a history (tool chain steps 1-4).
+
+    The orders of every GMM come from the G-fold CV on the history's sessions; the variant,
+    the transforms, the order rules and the session-count model are chosen on inner folds
+    of the history's days (:mod:`~evdispatch.controller.forecast.ev_select`). Only ``hist``
+    enters: fitted on the training days of a split, the held-out days play no part.
 
     Parameters
     ----------
@@ -95,11 +110,11 @@ def _fit_ev_model(
     orders : iterable of int, default 1..8
         Candidate GMM orders.
     folds : int, default 5
-        Folds G of the cross-validation.
+        Folds G of the cross-validation of the orders.
     corr_tol : float, default 0.5
         Pearson tolerance of the mixed variant.
     weights : (w1, w2, w3), default (1, 1, 1)
-        Weights of E.
+        Weights of E (reported scores).
     min_days, min_sessions : int
         Minimum data of a day-type group before it is merged (step 1).
     max_sessions : int, default 5000
@@ -108,6 +123,11 @@ def _fit_ev_model(
         Seed of subsampling, folds, fits and scoring.
     progress : callable(str), optional
         Called with a short message before each group.
+    fixed_choice : FitChoice, optional
+        Take this session model instead of choosing one on inner folds (comparisons:
+        ``FitChoice()`` is the former fixed model).
+    fixed_counts : str, optional
+        Take this count model of :data:`COUNT_MODELS` instead of choosing one.
 
     Raises
     ------
@@ -118,30 +138,47 @@ def _fit_ev_model(
     orders = list(orders)
     groups_def = _group_day_types(hist, min_days, min_sessions)
     rng = np.random.default_rng(seed)
-    groups: dict[str, GroupModel] = {}
+    data: dict[str, GroupData] = {}
     dtg: dict[str, str] = {}
-    scores: list[dict] = []
     for key, (types, data_types) in groups_def.items():
         if progress is not None:
             progress(f"{station_id}: {key}")
         sel = hist.sessions[hist.sessions["day_type"].isin(data_types)]
         x = sel[list(FEATURES)].to_numpy(dtype=float)
+        days = sel["day"].to_numpy()
         if x.shape[0] > max_sessions:
-            x = x[rng.choice(x.shape[0], size=max_sessions, replace=False)]
+            pick = rng.choice(x.shape[0], size=max_sessions, replace=False)
+            x, days = x[pick], days[pick]
         x = dequantize(x, hist.resolution, rng)
         max_order = max(1, min(max(orders), x.shape[0] // (2 * folds)))
         grp_orders = [k for k in orders if k <= max_order] or [1]
-        variants = _fit_variants(x, grp_orders, folds, corr_tol, seed, hist.derived)
-        vs = []
-        for v in variants:
+        data[key] = GroupData(x, days, plan_orders(x, grp_orders, folds, corr_tol, seed,
+                                                   hist.derived))
+        for t in types:
+            dtg[t] = key
+    group_types = {t: groups_def[k][1] for t, k in dtg.items()}
+    if fixed_choice is None:
+        choice, choice_rows = choose_session_model(data, dtg, hist.sessions, hist.days, seed)
+    else:
+        choice, choice_rows = fixed_choice, []
+    if fixed_counts is None:
+        counts, count_rows = choose_count_model(hist.day_counts, group_types, hist.days, seed)
+    elif fixed_counts in COUNT_MODELS:
+        counts, count_rows = fixed_counts, []
+    else:
+        raise DataError(f"unknown count model {fixed_counts!r} (expected one of {COUNT_MODELS})")
+    groups: dict[str, GroupModel] = {}
+    scores: list[dict] = []
+    for key, (types, data_types) in groups_def.items():
+        x = data[key].x
+        variants = fit_at_orders(x, data[key].plan, choice.transform_map(), choice.marginal_se,
+                                 choice.joint_se, seed)
+        for name, v in variants.items():
             gen = v.sample(max(5 * x.shape[0], 5000), rng)
             s = score_samples(x, gen, weights)
-            vs.append(s)
-        best = _choose(vs)
-        for i, (v, s) in enumerate(zip(variants, vs, strict=True)):
             row = {
                 "day_type": key,
-                "variant": v.name,
+                "variant": name,
                 "order": v.order_label,
                 "A": s["A"],
                 "B": s["B"],
@@ -150,17 +187,19 @@ def _fit_ev_model(
                 "ks_p": s["ks_p_min"],
                 "ks_passed": s["ks_passed"],
                 "ks_of": len(SCORE_FEATURES),
-                "chosen": i == best,
+                "chosen": name == choice.variant,
             }
             row.update({f"ks_p_{f}": p for f, p in s["ks_p"].items()})
             scores.append(row)
         dc = hist.day_counts[hist.day_counts["day_type"].isin(data_types)]["n_sessions"]
-        vals, cnt = np.unique(dc.to_numpy(dtype=int), return_counts=True)
-        groups[key] = GroupModel(
-            key, list(types), variants[best], vals, cnt / cnt.sum(), len(sel), int(dc.size)
-        )
-        for t in types:
-            dtg[t] = key
+        vals, probs = count_distribution(hist.day_counts, "group", types[0], data_types)
+        groups[key] = GroupModel(key, list(types), variants[choice.variant], vals, probs,
+                                 int(np.isin(hist.sessions["day_type"], data_types).sum()),
+                                 int(dc.size))
+    by_type = {}
+    if counts != "group":
+        by_type = {t: count_distribution(hist.day_counts, counts, t, group_types[t])
+                   for t in dtg}
     meta = {
         "n_sessions": int(len(hist.sessions)),
         "n_station_days": int(len(hist.day_counts)),
@@ -172,9 +211,15 @@ def _fit_ev_model(
         "weights": list(weights),
         "max_sessions": max_sessions,
         "seed": seed,
+        "choice": {**choice.to_dict(), "counts": counts},
+        "choice_criteria": [_round_row(r) for r in choice_rows + count_rows],
         "train_s": round(time.perf_counter() - t0, 2),
     }
-    return EvModel(station_id, hist.source, groups, dtg, scores, meta)
+    return EvModel(station_id, hist.source, groups, dtg, scores, meta, by_type)
+
+
+def _round_row(row: dict) -> dict:
+    return {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}
 
 
 def train_ev_models(cfg, data_dir=None, progress=None, seed: int = 0) -> dict[str, EvModel]:

@@ -32,7 +32,7 @@ N_DAYS_SAMPLED = 1000
 
 @dataclass
 class GroupModel:
-    """The dominant variant and the daily session-count distribution of one day-type group."""
+    """The chosen variant and the daily session-count distribution of one day-type group."""
 
     key: str
     day_types: list[str]
@@ -91,7 +91,11 @@ class EvModel:
         One row per (group, variant): ``day_type, variant, order, A, B, R, E, ks_p,
         ks_passed, chosen`` and per-feature KS p-values ``ks_p_<feature>``.
     meta : dict
-        Training facts (sessions, days, dropped rows, seed, settings, time).
+        Training facts (sessions, days, dropped rows, seed, settings, the choice made on
+        inner folds and its criteria, time).
+    count_by_type : dict
+        Fine day type -> (values, probabilities) of the daily session count when the
+        chosen count model is not the group's (empty: every type uses its group's).
     """
 
     station_id: str
@@ -100,6 +104,14 @@ class EvModel:
     day_type_group: dict[str, str]
     scores: list[dict] = field(default_factory=list)
     meta: dict = field(default_factory=dict)
+    count_by_type: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    def count_distribution(self, day_type_: str) -> tuple[np.ndarray, np.ndarray]:
+        """(values, probabilities) of the daily session count of a fine day type."""
+        if day_type_ in self.count_by_type:
+            return self.count_by_type[day_type_]
+        g = self.groups[self.day_type_group[day_type_]]
+        return g.count_values, g.count_probs / g.count_probs.sum()
 
     # -- persistence -------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -113,6 +125,8 @@ class EvModel:
             "groups": {k: g.to_dict() for k, g in self.groups.items()},
             "scores": [jsonable(s) for s in self.scores],
             "meta": jsonable(self.meta),
+            "count_by_type": {t: {"values": v.astype(int).tolist(), "probs": p.tolist()}
+                              for t, (v, p) in self.count_by_type.items()},
         }
 
     @classmethod
@@ -128,6 +142,16 @@ class EvModel:
         missing = [t for t in DAY_TYPES if dtg.get(t) not in groups]
         if missing:
             raise DataError(f"EV model {d.get('station_id')}: no group for day type(s) {missing}")
+        by_type = {}
+        for t, c in d.get("count_by_type", {}).items():
+            vals = np.asarray(c["values"], dtype=int)
+            probs = np.asarray(c["probs"], dtype=float)
+            if (t not in DAY_TYPES or vals.size == 0 or vals.size != probs.size
+                    or np.any(vals < 0) or np.any(probs < 0)
+                    or not np.isclose(probs.sum(), 1.0, atol=1e-6)):
+                raise DataError(f"EV model {d.get('station_id')}: bad session-count "
+                                f"distribution of day type {t!r}")
+            by_type[str(t)] = (vals, probs)
         return cls(
             str(d["station_id"]),
             str(d["history"]),
@@ -135,6 +159,7 @@ class EvModel:
             dtg,
             list(d.get("scores", [])),
             dict(d.get("meta", {})),
+            by_type,
         )
 
     # -- reporting ---------------------------------------------------------------------
@@ -143,7 +168,7 @@ class EvModel:
 
         Columns: ``station, day_type, variant, order, A, B, R, E, ks_p`` (smallest KS p-value
         over the scored features), ``ks_passed`` (features with p >= 0.05, out of
-        ``ks_of``), ``chosen`` (the dominant variant of the group).
+        ``ks_of``), ``chosen`` (the variant chosen on inner folds).
         """
         cols = ["station", "day_type", "variant", "order", "A", "B", "R", "E", "ks_p",
                 "ks_passed", "ks_of", "chosen"]
@@ -167,7 +192,7 @@ class EvModel:
         """Sample ``n_days`` independent realizations of the station's sessions on a day.
 
         Each day: a session count from the day type's distribution, session features from
-        the dominant GMM variant, times placed on the local day (departures cut at the end
+        the chosen GMM variant, times placed on the local day (departures cut at the end
         of the day), plugs assigned greedily (:func:`assign_plugs`).
 
         Parameters
@@ -190,7 +215,8 @@ class EvModel:
         """
         rng = np.random.default_rng(rng)
         grp = self.group_for(day_local)
-        counts = rng.choice(grp.count_values, size=n_days, p=grp.count_probs / grp.count_probs.sum())
+        vals, probs = self.count_distribution(day_type(day_local))
+        counts = rng.choice(vals, size=n_days, p=probs)
         total = int(counts.sum())
         feats = grp.variant.sample(total, rng) if total else np.empty((0, len(FEATURES)))
         arr_s, dep_s, start_utc, end_utc = _place_on_day(feats, day_local, tz)

@@ -1,10 +1,12 @@
 """EV model variants: per-feature marginals, their dependence, physical bounds and scores.
 
-The features are fitted in the model space of :data:`TRANSFORMS`; a :class:`VariantModel`
-holds one 1-D GMM per free feature and GMMs over the normal scores of groups of features
-(the dependence). ``_fit_variants`` fits the three variants of the paper,
-:func:`score_samples` scores generated against observed sessions (A, B, R, E and KS) and
-``_choose`` picks the dominant one.
+The features are fitted in a model space (:data:`TRANSFORMS`, or a transform of
+:data:`TRANSFORM_OPTIONS` chosen by the site's data); a :class:`VariantModel` holds one
+1-D GMM per free feature and GMMs over the normal scores of groups of features (the
+dependence). :func:`plan_orders` cross-validates every order once, :func:`fit_at_orders`
+fits the three variants of the paper at those orders, :func:`score_samples` scores
+generated against observed sessions (A, B, R, E and KS). Which variant, transforms and
+order rules a station gets is chosen in :mod:`~evdispatch.controller.forecast.ev_select`.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from evdispatch.controller.forecast.ev_gmm import (
     _gmm1_grid,
     _quantiles_at,
     fit_gmm,
+    order_from_table,
     select_order,
 )
 from evdispatch.errors import DataError
@@ -30,12 +33,6 @@ VARIANTS = ("multivariate", "univariate", "mixed")
 MIN_STAY_H = 2.0 / 60.0
 MAX_STAY_H = 48.0
 P_MIN_KW = 1.0
-#: The same for the joint (dependence) GMMs on normal scores: 0, the plain minimum (the
-#: paper's rule). The marginals of normal scores are N(0, 1) by construction, so the CV
-#: MAE of joint orders differs only through the dependence, by less than one standard
-#: error; the one-standard-error rule then always fell back to order 1 (a Gaussian copula)
-#: and the DESL held-out energy KS passed in 2 of 5 splits instead of 4 of 5.
-JOINT_SE_FACTOR = 0.0
 
 
 @dataclass
@@ -68,9 +65,11 @@ class VariantModel:
     fixed: dict[str, float] = field(default_factory=dict)
     features: tuple[str, ...] = FEATURES
     derive: str | None = None
+    transforms: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
         self._grids: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.transforms = {f: self.transforms.get(f, TRANSFORMS[f]) for f in self.features}
 
     @property
     def order_label(self) -> str:
@@ -102,7 +101,7 @@ class VariantModel:
                 z = m.sample(n, rng)[:, 0]
             else:
                 z = self._inverse_marginal(f, ndtr(scores[f]))
-            cols[f] = np.exp(np.clip(z, -50.0, 50.0)) if TRANSFORMS[f] == "log" else z
+            cols[f] = inverse_transform(self.transforms[f], z)
         for f, v in self.fixed.items():
             cols[f] = np.full(n, v)
         if self.derive == "acn-fleet":
@@ -131,7 +130,7 @@ class VariantModel:
     def to_dict(self) -> dict:
         return {
             "name": self.name,
-            "transforms": {f: TRANSFORMS[f] for f in self.features},
+            "transforms": dict(self.transforms),
             "marginals": {f: b.to_dict() for f, b in self.marginals.items()},
             "joint": [b.to_dict() for b in self.joint],
             "fixed": dict(self.fixed),
@@ -151,9 +150,12 @@ class VariantModel:
         if feats != DERIVATIONS[derive]:
             raise DataError(f"EV variant {name}: features {list(feats)} with derivation "
                             f"{derive!r} (expected {list(DERIVATIONS[derive])})")
-        want = {f: TRANSFORMS[f] for f in feats}
-        if d.get("transforms", want) != want:
-            raise DataError(f"EV variant {name}: transforms {d.get('transforms')} != {want}")
+        trans = {str(f): str(t) for f, t in d.get("transforms", {}).items()}
+        bad = {f: t for f, t in trans.items()
+               if f not in feats or t not in TRANSFORM_OPTIONS.get(f, (TRANSFORMS[f],))}
+        if bad:
+            raise DataError(f"EV variant {name}: unknown transform(s) {bad} (allowed: "
+                            f"{ {f: TRANSFORM_OPTIONS.get(f, (TRANSFORMS[f],)) for f in feats} })")
         marg = {str(f): GmmBlock.from_dict(b) for f, b in d["marginals"].items()}
         joint = [GmmBlock.from_dict(b) for b in d.get("joint", [])]
         fixed = {str(k): float(v) for k, v in d.get("fixed", {}).items()}
@@ -164,7 +166,7 @@ class VariantModel:
             raise DataError(f"EV variant {name}: bad joint feature groups {in_joint}")
         if any(b.means.shape[1] != 1 for b in marg.values()):
             raise DataError(f"EV variant {name}: marginal GMMs must be 1-D")
-        return cls(name, marg, joint, fixed, feats, derive)
+        return cls(name, marg, joint, fixed, feats, derive, trans)
 
 
 
@@ -184,6 +186,42 @@ TRANSFORMS: dict[str, str] = {
     "p_max_kw": "log",
     "e_need_kwh": "log",
 }
+#: Transforms a site's own data may choose instead of the default (``evdispatch.controller.
+#: forecast.ev_select``): the stay untransformed (a workplace stay of 5-9 h is nearly
+#: symmetric, where the log skews it to the left), the arrival as the logit of the share
+#: of the day (samples stay inside the day, and a peak near midnight keeps its shape).
+TRANSFORM_OPTIONS: dict[str, tuple[str, ...]] = {
+    "arrival_h": ("identity", "logit-day"),
+    "stay_h": ("log", "identity"),
+}
+_DAY_H = 24.0
+
+
+def forward_transform(name: str, x: np.ndarray) -> np.ndarray:
+    """Model-space values of feature values ``x`` under the transform ``name``."""
+    x = np.asarray(x, dtype=float)
+    if name == "log":
+        return np.log(np.maximum(x, 1e-9))
+    if name == "logit-day":
+        share = np.clip(x / _DAY_H, 1e-5, 1.0 - 1e-5)
+        return np.log(share / (1.0 - share))
+    if name == "identity":
+        return x
+    raise DataError(f"unknown EV feature transform {name!r}")
+
+
+def inverse_transform(name: str, z: np.ndarray) -> np.ndarray:
+    """Feature values of model-space values ``z`` (inverse of :func:`forward_transform`)."""
+    z = np.asarray(z, dtype=float)
+    if name == "log":
+        return np.exp(np.clip(z, -50.0, 50.0))
+    if name == "logit-day":
+        return _DAY_H / (1.0 + np.exp(-np.clip(z, -50.0, 50.0)))
+    if name == "identity":
+        return z
+    raise DataError(f"unknown EV feature transform {name!r}")
+
+
 #: Modelled features of a history that measures only arrival, stay and delivered energy.
 DERIVED_MODEL_FEATURES: tuple[str, ...] = ("arrival_h", "stay_h", "e_need_kwh")
 #: Derivation (``EvHistory.derived``) -> modelled features.
@@ -360,10 +398,36 @@ def _split_by_correlation(x: np.ndarray, names: list[str], tol: float) -> list[l
 
 
 
-def _fit_variants(
+@dataclass
+class OrderPlan:
+    """What a day-type group's fit decides once on its training sessions.
+
+    The constants, the CV order table of every free feature's marginal under each of its
+    allowed transforms (:data:`TRANSFORM_OPTIONS`), the feature groups of the joint GMMs
+    (all free features for ``multivariate``; Pearson-linked groups for ``mixed``) and their
+    CV order tables. A choice of transforms and order rules
+    (:mod:`~evdispatch.controller.forecast.ev_select`) then fixes every order without a new
+    cross-validation, so that many candidates can be refitted on inner folds cheaply.
+    """
+
+    features: tuple[str, ...]
+    derive: str | None
+    const: dict[str, float]
+    free: list[str]
+    marg_tables: dict[tuple[str, str], list]
+    mixed: list[tuple[str, ...]]
+    joint_tables: dict[tuple[str, ...], list]
+
+
+def plan_orders(
     x: np.ndarray, orders, folds: int, corr_tol: float, seed: int, derive: str | None = None
-) -> list[VariantModel]:
-    """Fit the three variants on x (n, len(FEATURES)) (see :class:`VariantModel`)."""
+) -> OrderPlan:
+    """CV order tables of one group's sessions x (n, len(FEATURES)) (see :class:`OrderPlan`).
+
+    The joint tables are computed on the normal scores of the default transforms with the
+    one-standard-error marginal orders: the normal scores ``Phi^-1(F(x))`` of a well-fitted
+    marginal do not depend on the transform, so the joint orders carry over.
+    """
     from scipy.special import ndtri
 
     feats = DERIVATIONS[derive]
@@ -375,55 +439,87 @@ def _fit_variants(
         if sd[i] <= 1e-9 * max(1.0, abs(xf[0, i]))
     }
     free = [f for f in feats if f not in const]
-    marg: dict[str, GmmBlock] = {}
+    tables: dict[tuple[str, str], list] = {}
     u = np.empty((x.shape[0], len(free)))
     for j, f in enumerate(free):
-        col = xf[:, [feats.index(f)]]
-        if TRANSFORMS[f] == "log":
-            col = np.log(np.maximum(col, 1e-9))
-        order, _ = select_order(col, orders=orders, folds=folds, seed=seed)
-        marg[f] = fit_gmm(col, order, seed=seed, features=(f,))
-        u[:, j] = ndtri(np.clip(_gmm1_cdf(marg[f], col[:, 0]), 1e-6, 1 - 1e-6))
-    cache: dict[tuple[str, ...], GmmBlock] = {}
+        raw = xf[:, [feats.index(f)]]
+        for tr in TRANSFORM_OPTIONS.get(f, (TRANSFORMS[f],)):
+            _, tables[(f, tr)] = select_order(forward_transform(tr, raw), orders=orders,
+                                              folds=folds, seed=seed)
+        col = forward_transform(TRANSFORMS[f], raw)
+        blk = fit_gmm(col, order_from_table(tables[(f, TRANSFORMS[f])], 1.0), seed=seed,
+                      features=(f,))
+        u[:, j] = ndtri(np.clip(_gmm1_cdf(blk, col[:, 0]), 1e-6, 1 - 1e-6))
+    mixed: list[tuple[str, ...]] = []
+    joint_tables: dict[tuple[str, ...], list] = {}
+    if len(free) >= 2:
+        mixed = [tuple(g) for g in _split_by_correlation(u, free, corr_tol) if len(g) >= 2]
+        for names in [tuple(free), *mixed]:
+            if names not in joint_tables:
+                cols = [free.index(f) for f in names]
+                _, joint_tables[names] = select_order(u[:, cols], orders=orders, folds=folds,
+                                                      seed=seed, se_factor=0.0)
+    return OrderPlan(feats, derive, const, free, tables, mixed, joint_tables)
 
-    def joint(names: list[str]) -> GmmBlock:
-        key = tuple(names)
+
+def fit_at_orders(
+    x: np.ndarray,
+    plan: OrderPlan,
+    transforms: dict[str, str],
+    marginal_se: float,
+    joint_se: float,
+    seed: int,
+    cache: dict | None = None,
+) -> dict[str, VariantModel]:
+    """The three variants fitted on x (n, len(FEATURES)) at the orders of ``plan``.
+
+    Parameters
+    ----------
+    transforms : dict
+        Feature -> transform (default :data:`TRANSFORMS` for a feature not in it).
+    marginal_se, joint_se : float
+        Standard-error factors of the order rule (:func:`order_from_table`) of the
+        marginal and the joint GMMs (1: one-standard-error rule, 0: the plain minimum).
+    cache : dict, optional
+        Blocks already fitted on the same x (shared between candidates).
+
+    Returns
+    -------
+    dict
+        Variant name -> :class:`VariantModel`.
+    """
+    from scipy.special import ndtri
+
+    cache = {} if cache is None else cache
+    n = x.shape[0]
+    feats = plan.features
+    trans = {f: transforms.get(f, TRANSFORMS[f]) for f in feats}
+    xf = model_columns(x, feats)
+    marg: dict[str, GmmBlock] = {}
+    u = np.empty((n, len(plan.free)))
+    for j, f in enumerate(plan.free):
+        col = forward_transform(trans[f], xf[:, [feats.index(f)]])
+        k = min(order_from_table(plan.marg_tables[(f, trans[f])], marginal_se), n)
+        key = ("m", f, trans[f], k)
         if key not in cache:
-            cols = [free.index(f) for f in names]
-            order, _ = select_order(
-                u[:, cols], orders=orders, folds=folds, seed=seed, se_factor=JOINT_SE_FACTOR
-            )
-            cache[key] = fit_gmm(u[:, cols], order, seed=seed, features=key)
+            blk = fit_gmm(col, k, seed=seed, features=(f,))
+            score = ndtri(np.clip(_gmm1_cdf(blk, col[:, 0]), 1e-6, 1 - 1e-6))
+            cache[key] = (blk, score)
+        marg[f], u[:, j] = cache[key]
+    marg_key = tuple((f, trans[f], marg[f].order) for f in plan.free)
+
+    def joint(names: tuple[str, ...]) -> GmmBlock:
+        k = min(order_from_table(plan.joint_tables[names], joint_se), n)
+        key = ("j", marg_key, names, k)
+        if key not in cache:
+            cols = [plan.free.index(f) for f in names]
+            cache[key] = fit_gmm(u[:, cols], k, seed=seed, features=names)
         return cache[key]
 
-    out = [VariantModel("univariate", marg, [], dict(const), feats, derive)]
-    if len(free) >= 2:
-        out.append(VariantModel("multivariate", marg, [joint(free)], dict(const), feats, derive))
-        groups = [g for g in _split_by_correlation(u, free, corr_tol) if len(g) >= 2]
-        out.append(VariantModel("mixed", marg, [joint(g) for g in groups], dict(const), feats,
-                                derive))
-    else:
-        out.append(VariantModel("multivariate", marg, [], dict(const), feats, derive))
-        out.append(VariantModel("mixed", marg, [], dict(const), feats, derive))
+    const, der = dict(plan.const), plan.derive
+    out = {"univariate": VariantModel("univariate", marg, [], const, feats, der, trans)}
+    multi = [joint(tuple(plan.free))] if len(plan.free) >= 2 else []
+    out["multivariate"] = VariantModel("multivariate", marg, multi, const, feats, der, trans)
+    out["mixed"] = VariantModel("mixed", marg, [joint(g) for g in plan.mixed], const, feats,
+                                der, trans)
     return out
-
-
-def _choose(scores: list[dict]) -> int:
-    """Index of the dominant variant (step 3).
-
-    Among the variants passing KS at 5 % on every scored feature, the smallest E; if none
-    passes them all, the variant whose worst feature is least bad (largest smallest KS
-    p-value), then the smallest E. Counting passed features instead would keep a variant
-    that fails one feature by far (e.g. energy at p = 1e-7) over one that fails two
-    features narrowly.
-    """
-
-    def key(i: int):
-        s = scores[i]
-        e = s["E"] if np.isfinite(s["E"]) else np.inf
-        p_min = s["ks_p_min"] if np.isfinite(s["ks_p_min"]) else 0.0
-        if p_min >= 0.05:
-            return (0, 0.0, e)
-        return (1, -p_min, e)
-
-    return min(range(len(scores)), key=key)

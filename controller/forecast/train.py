@@ -173,9 +173,12 @@ def _fit_ev(cfg, data_dir: Path, models_dir: Path, seed: int, station_id: str) -
     tab = m.summary()
     if "chosen" in tab.columns:
         tab = tab[tab["chosen"].astype(bool)]
+    c = m.meta["choice"]
+    chosen = (f"stay {c['transforms'].get('stay_h', 'log')}, arrival "
+              f"{c['transforms'].get('arrival_h', 'identity')}, counts {c['counts']}")
     return [{"kind": "ev", "id": st.id, "variant": f"{r['variant']} {r['day_type']}",
              "order": r["order"], "A": r["A"], "B": r["B"], "R": r["R"], "E": r["E"],
-             "KS p": r["ks_p"], "note": f"KS passed {r['ks_passed']}/{r['ks_of']}",
+             "KS p": r["ks_p"], "note": f"KS passed {r['ks_passed']}/{r['ks_of']}; {chosen}",
              "seconds": dt} for _, r in tab.iterrows()]
 
 

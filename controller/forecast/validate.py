@@ -81,8 +81,8 @@ def ev_generated(model, test: EvHistory, rng: np.random.Generator
         gen.append(model.groups[model.day_type_group[t]].variant.sample(int(n), rng))
     counts = []
     for t, n in test.day_counts.groupby("day_type").size().items():
-        g = model.groups[model.day_type_group[t]]
-        counts.append(rng.choice(g.count_values, size=int(n), p=g.count_probs / g.count_probs.sum()))
+        vals, probs = model.count_distribution(t)
+        counts.append(rng.choice(vals, size=int(n), p=probs))
     x = np.vstack(gen) if gen else np.empty((0, len(FEATURES)))
     return x, np.concatenate(counts) if counts else np.empty(0)
 

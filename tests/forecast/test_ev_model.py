@@ -179,11 +179,10 @@ def test_fit_summary_and_dominant_variant(model):
     assert np.isfinite(s[["A", "B", "R", "E"]].to_numpy(float)).all()
     # E = A + B + R (unit weights)
     assert np.allclose(s["E"], s["A"] + s["B"] + s["R"])
-    # the synthetic energy is tied to stay and power: the univariate variant cannot get it
-    # right, so it must never be the dominant variant where a joint variant passes more KS
-    for key, g in s.groupby("day_type"):
-        chosen = g[g["chosen"]].iloc[0]
-        assert chosen["ks_passed"] == g["ks_passed"].max(), key
+    # the variant chosen on inner folds serves every group; the synthetic energy is tied to
+    # the stay, which the univariate variant cannot reproduce
+    assert set(s[s["chosen"].astype(bool)]["variant"]) == {model.meta["choice"]["variant"]}
+    assert model.meta["choice"]["variant"] != "univariate"
     # every fine day type has a group
     assert set(model.day_type_group) == {"mon-thu", "fri", "sat", "sun"}
 
