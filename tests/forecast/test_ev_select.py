@@ -122,8 +122,18 @@ def test_a_different_site_gets_a_different_choice():
     assert quick.meta["choice"]["transforms"]["stay_h"] == "log"
     for m in (work, quick):
         rows = [r for r in m.meta["choice_criteria"] if "variant" in r]
-        best = min(rows, key=lambda r: r["criterion"])
-        assert best["chosen"] and sum(r["chosen"] for r in rows) == 1
+        assert sum(r["chosen"] for r in rows) == 1
+
+
+def test_one_se_pick_keeps_the_first_candidate_unless_clearly_worse():
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0.0, 0.3, size=12)
+    best = 1.0 + noise
+    near = best + 0.02 + rng.normal(0.0, 0.1, size=12)   # within the noise of the cells
+    far = best + 0.5 + rng.normal(0.0, 0.05, size=12)    # worse in every cell
+    assert ev_select.one_se_pick(np.array([near, best, far])) == 0
+    assert ev_select.one_se_pick(np.array([far, near, best])) == 1
+    assert ev_select.one_se_pick(np.array([far, best])) == 1
 
 
 def test_fixed_choice_skips_the_inner_folds_and_round_trips(tmp_path):
