@@ -19,8 +19,9 @@ features (arrival, departure, stay, energy demand) of the two-sample KS distance
 ``sqrt(n m / (n + m))``, the statistic behind the held-out KS p-value. The choice is the
 first candidate within one standard error of the smallest (:func:`one_se_pick`; the
 former fixed model comes first, so it is kept unless the folds show a better one). The
-count model is chosen the same way on the folds' daily counts. Nothing but the training history enters, so the held-out
-days of a validation cannot change the choice, and the same seed gives the same choice.
+count model is chosen the same way on the folds' daily counts. Nothing but the training
+history enters, so the held-out days of a validation cannot change the choice, and the
+same seed gives the same choice.
 """
 
 from __future__ import annotations
