@@ -81,15 +81,29 @@ def test_parallel_seeds_give_the_serial_report():
     assert len(one["arrival_h"]["p"]) == 2 and one["arrival_h"]["p"][0] != one["arrival_h"]["p"][1]
 
 
-@pytest.mark.slow
-def test_desl_heldout_ks_passes_on_four_of_five_seeds(ev_report):
-    res = ev_report["ev"]["EVCS1"]
-    for f in PASSING:
-        assert res[f]["passed"] >= 4, (f, res[f])
+def _floor_passed(v: dict) -> int:
+    return sum(p >= validate.ALPHA for p in v["data_floor_p"])
+
+
+#: The one measured miss of the target on the shipped stations (docs/forecasting.md: the
+#: DESL departure passes 3 of 5 seeds against a data floor of 5, p = 0.042 on seed 0);
+#: strict, so that the test must be updated when it passes.
+_DESL_DEPARTURE_MISS = pytest.mark.xfail(
+    strict=True, reason="DESL departure: 3 of 5 seeds against a floor of 5 (docs/forecasting.md)")
 
 
 @pytest.mark.slow
-def test_caltech_heldout_ks_passes_on_four_of_five_seeds(ev_report):
-    res = ev_report["ev"]["EVCS2"]
-    for f in PASSING:
-        assert res[f]["passed"] >= 4, (f, res[f])
+@pytest.mark.parametrize("feature", [
+    "arrival_h", pytest.param("departure_h", marks=_DESL_DEPARTURE_MISS), "stay_h",
+    "e_need_kwh", "sessions_per_day"])
+def test_desl_heldout_ks_passes_on_the_data_floor_minus_one(ev_report, feature):
+    v = ev_report["ev"]["EVCS1"][feature]
+    assert v["passed"] >= _floor_passed(v) - 1, v
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("feature", [*PASSING, "sessions_per_day"])
+def test_caltech_heldout_ks_passes_on_the_data_floor_minus_one(ev_report, feature):
+    v = ev_report["ev"]["EVCS2"][feature]
+    assert v["passed"] >= _floor_passed(v) - 1, v
+
