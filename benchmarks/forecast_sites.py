@@ -42,7 +42,7 @@ from evdispatch.controller.forecast import validate
 from evdispatch.controller.forecast.ev import fit_ev_model
 from evdispatch.controller.forecast.ev_select import FitChoice
 from evdispatch.controller.forecast.ev_sources import read_history
-from evdispatch.controller.paths import data_dir as default_data_dir
+from evdispatch.paths import data_dir as default_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 ACN = "data:acn-caltech-sessions"

@@ -12,7 +12,6 @@ import numpy as np
 from evdispatch.controller.forecast import metrics
 from evdispatch.controller.forecast.ev_data import DAY_TYPES, FEATURES, EvHistory
 from evdispatch.controller.forecast.ev_model import EvModel, GroupModel
-from evdispatch.controller.forecast.ev_sources import history_label, read_history
 from evdispatch.controller.forecast.ev_select import (
     COUNT_MODELS,
     FitChoice,
@@ -21,6 +20,7 @@ from evdispatch.controller.forecast.ev_select import (
     choose_session_model,
     count_distribution,
 )
+from evdispatch.controller.forecast.ev_sources import history_label, read_history
 from evdispatch.controller.forecast.ev_variants import (
     SCORE_FEATURES,
     _score_columns,
