@@ -222,6 +222,14 @@ class BessSim:
         await asyncio.sleep(down_s)
         await self.start()
 
+    async def power_off(self, reboot: bool = True) -> None:
+        """Fault injection: close the server (connections drop, new ones are refused) until
+        :meth:`start`; with ``reboot`` the converter also forgets its set-points."""
+        await self.stop()
+        if reboot:
+            self.p_set_kw = self.q_set_kvar = 0.0
+            self.enabled = False
+
     async def __aenter__(self) -> BessSim:
         await self.start()
         return self

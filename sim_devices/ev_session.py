@@ -228,6 +228,8 @@ class StationPhysics:
                               key=lambda s: s.arrival)
         self.counters: dict[str, int] = dict.fromkeys(SESSION_COUNTERS, 0)
         self._next_session_id = 1
+        #: False while the station is powered off (a reboot): no plug draws power.
+        self.powered = True
 
     @property
     def p_kw(self) -> float:
@@ -304,7 +306,7 @@ class StationPhysics:
 
     def _demand(self, p: PlugSim, now: dt.datetime, dt_s: float) -> float:
         s = p.session
-        if s is None or p.fault or now - p.connected_at < dt.timedelta(seconds=self.preparing_s):
+        if s is None or p.fault or not self.powered or now - p.connected_at < dt.timedelta(seconds=self.preparing_s):
             return 0.0
         if p.soc >= s.soc_target:
             return 0.0

@@ -287,6 +287,24 @@ class EvcsSimulator(StationPhysics):
             await server.stop()
             self._server = None
 
+    async def power_off(self, reboot: bool = True) -> None:
+        """Fault injection: leave the CAN bus until :meth:`power_on`; with ``reboot`` the
+        station also stops charging and forgets its limits and its controller."""
+        await self.stop()
+        if reboot:
+            self.powered = False
+            for p in self.plugs:
+                p.limit_kw = p.limit_until = None
+            self.controller_seen_s = None
+            self._in_failsafe = False
+
+    async def power_on(self) -> None:
+        """Back on the bus (and charging) after :meth:`power_off`, sending every frame."""
+        self.powered = True
+        self._full_next = True
+        self._sent.clear()
+        await self.start()
+
     async def __aenter__(self):
         await self.start()
         return self

@@ -597,6 +597,22 @@ class OcppStationSim(StationPhysics):
     async def __aexit__(self, *exc):
         await self.stop()
 
+    async def power_off(self, reboot: bool = True) -> None:
+        """Fault injection: every charge point disconnects and stays away until
+        :meth:`power_on`; with ``reboot`` they stop charging, forget their profiles and
+        boot again (BootNotification) when back."""
+        await self.stop()
+        if reboot:
+            self.powered = False
+            for cp in self.charge_points.values():
+                cp.profiles = []
+                cp.booted = False
+
+    async def power_on(self) -> None:
+        """Back after :meth:`power_off`: charging, and connecting again."""
+        self.powered = True
+        await self.start()
+
     async def drop(self) -> None:
         """Close every connection (the charge points reconnect after their back-off)."""
         for cp in self.charge_points.values():

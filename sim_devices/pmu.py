@@ -121,6 +121,10 @@ class PmuSimulator:
             ("frames_sent", "clients", "commands", "bad_frames", "dropped_slow", "faults_sent",
              "unknown_commands", "encode_errors"), 0)
         self._faults: deque[str] = deque()
+        #: Fault injection: no data frames while True (the connection stays open).
+        self.silent = False
+        #: Fault injection: per channel ("v", "i") the error added to its magnitude [%].
+        self.gross_error_pct: dict[str, float] = {}
         self._slot: int | None = None
         self._encode_failing = False
         self._server: asyncio.AbstractServer | None = None
@@ -224,9 +228,11 @@ class PmuSimulator:
         slot = self.next_slot()
         soc, frac = divmod(slot, self.data_rate)
         frac = frac * self.config.time_base // self.data_rate
-        phasors = [(self.v_pu * self.v_base_v, self.v_angle_rad)]
+        err = self.gross_error_pct
+        phasors = [(self.v_pu * self.v_base_v * (1.0 + err.get("v", 0.0) / 100.0),
+                    self.v_angle_rad)]
         if len(self.config.pmus[0].phasors) > 1:
-            phasors.append((self.i_a, self.i_angle_rad))
+            phasors.append((self.i_a * (1.0 + err.get("i", 0.0) / 100.0), self.i_angle_rad))
         data = c.PmuData(self.stat, tuple(phasors), self.f_hz, self.rocof_hz_s, polar=True)
         return self.codec.encode(c.DataFrame(self.idcode, soc, frac, (data,)))
 
@@ -371,7 +377,7 @@ class PmuSimulator:
                     delay = 0.0
                 await asyncio.sleep(max(0.0, delay))
             targets = [w for w, s in self._clients.items() if s["tx"]]
-            if targets:
+            if targets and not self.silent:
                 self._send_data(targets)
 
     def _send_data(self, targets: list) -> None:
