@@ -119,6 +119,63 @@ class Profiles:
         return f(self.p_load_kw), f(self.q_load_kvar), f(self.p_pv_kw)
 
 
+# --------------------------------------------------------------------------- a plant that is not the model
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """A plant's own grid where it differs from the site file's (``hil --plant-mismatch``).
+
+    Attributes
+    ----------
+    net : Network
+        Built by :func:`evdispatch.physics.network.build_network` from the perturbed lines
+        and transformers.
+    load_q_scale : dict of str to float
+        Per load id, the factor on its reactive power (its power factor moved).
+    factors : dict
+        What was drawn, for the report: ``pct``, ``seed`` and per element its factors.
+    """
+
+    net: Network
+    load_q_scale: dict
+    factors: dict
+
+
+def perturbed_network(cfg, pct: float, seed: int = 0) -> PlantModel:
+    """The site's grid with every line's R and X, every transformer's short-circuit
+    impedance (``vk_pct``, ``vkr_pct``) and every load's reactive power (as ``tan phi``) each
+    scaled by its own factor drawn uniformly within +-``pct`` % (``seed``)."""
+    if not 0 <= pct < 100:
+        raise ValueError(f"pct must be in [0, 100), got {pct}")
+    rng = np.random.default_rng(seed)
+
+    def factor() -> float:
+        return float(1.0 + rng.uniform(-pct, pct) / 100.0)
+
+    grid = cfg.grid
+    lines, trafos, drawn = [], [], {"pct": pct, "seed": seed, "lines": {},
+                                    "transformers": {}, "loads_q": {}}
+    for ln in grid.lines:
+        fr, fx = factor(), factor()
+        lines.append(ln.model_copy(update={"r_ohm_per_km": ln.r_ohm_per_km * fr,
+                                           "x_ohm_per_km": ln.x_ohm_per_km * fx}))
+        drawn["lines"][ln.id] = {"r": round(fr, 4), "x": round(fx, 4)}
+    for tr in grid.transformers or []:
+        fz, fr = factor(), factor()
+        vk = tr.vk_pct * fz
+        vkr = min(tr.vkr_pct * fr, 0.99 * vk)  # the resistance stays below the impedance
+        trafos.append(tr.model_copy(update={"vk_pct": vk, "vkr_pct": vkr}))
+        drawn["transformers"][tr.id] = {"vk": round(fz, 4), "vkr": round(vkr / tr.vkr_pct, 4)}
+    q_scale = {}
+    for ld in cfg.resources.loads:
+        q_scale[ld.id] = factor()
+        drawn["loads_q"][ld.id] = round(q_scale[ld.id], 4)
+    new = cfg.model_copy(update={"grid": grid.model_copy(
+        update={"lines": lines, "transformers": trafos})})
+    return PlantModel(build_network(new), q_scale, drawn)
+
+
 # --------------------------------------------------------------------------- plant
 
 
@@ -172,8 +229,9 @@ class Plant:
         ``q_kvar`` and ``step(dt_s)``.
     pmus : iterable of PmuSimulator, optional
         Simulators fed with the phasors of their bus (``bus_id``).
-    net : Network, optional
-        Default ``build_network(cfg)``.
+    net : Network or PlantModel, optional
+        Default ``build_network(cfg)``; a :class:`PlantModel` also moves the loads' reactive
+        power.
     f_hz : float, optional
         System frequency streamed to the PMUs (default the config's nominal).
 
@@ -191,6 +249,10 @@ class Plant:
         self.cfg = cfg
         self.clock = clock
         self.profiles = profiles
+        self.load_q_scale: dict[str, float] = {}
+        if isinstance(net, PlantModel):
+            self.load_q_scale = dict(net.load_q_scale)
+            net = net.net
         self.net = net if net is not None else build_network(cfg)
         self.f_hz = float(f_hz if f_hz is not None else cfg.grid.f_hz)
         self.rocof_hz_s = 0.0
@@ -238,7 +300,7 @@ class Plant:
             pl, ql, ppv = self.profiles.at(t)
             for rid, i in self._load_bus.items():
                 p[i] += pl.get(rid, 0.0)
-                q[i] += ql.get(rid, 0.0)
+                q[i] += ql.get(rid, 0.0) * self.load_q_scale.get(rid, 1.0)
                 parts[rid] = pl.get(rid, 0.0)
             for rid, i in self._pv_bus.items():
                 p[i] -= ppv.get(rid, 0.0)

@@ -74,6 +74,9 @@ class SiteTwin:
         limit, and after each step only the frames that changed, since the plant state
         changes only at a step. Keep it well below the CAN driver's 0.5-s floor of station
         silence (wall clock), which a slow cycle between two steps must not reach.
+    net : PlantNetwork or Network, optional
+        The plant's own grid (:func:`~evdispatch.sim_devices.plant.perturbed_network`);
+        default the site file's.
 
     Attributes
     ----------
@@ -92,7 +95,7 @@ class SiteTwin:
 
     def __init__(self, cfg: SiteConfig, clock: SimClock, profiles: Profiles | None = None,
                  sessions: Mapping[str, Sequence] | None = None, *, step_s: float = 0.1,
-                 lockstep_tx_period_s: float = 0.2):
+                 lockstep_tx_period_s: float = 0.2, net=None):
         if not step_s > 0:
             raise ValueError(f"step_s must be > 0, got {step_s}")
         self.cfg = cfg
@@ -112,7 +115,7 @@ class SiteTwin:
         #: Servers several devices share (socketcand), started before the simulators.
         self.servers = list(ctx.shared.values())
         self.plant = Plant(cfg, clock, profiles, devices={**self.bess, **self.evcs},
-                           pmus=list(self.pmus.values()))
+                           pmus=list(self.pmus.values()), net=net)
         self._task: asyncio.Task | None = None
 
     @classmethod
