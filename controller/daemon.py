@@ -111,14 +111,20 @@ class Daemon:
         ``factory(device, bus, site_cfg=, now=, [sleep=]) -> Driver``: the drivers' registry
         (:func:`evdispatch.drivers.create`), handed over by the ``run`` command; needed with
         ``realtime.drivers: in_process``. The daemon never imports a driver itself.
+    planner : async callable, optional
+        ``planner(config_path, cfg, day) -> PlanMessage``; default
+        :func:`~evdispatch.controller.dayahead.process.run_planner`.
     """
 
     def __init__(self, cfg, clock, db_path: Path, *, compute_plans: bool = True,
                  controller_factory: Callable[[Any], Any] | None = None,
                  solve_timeout_s: float | None | str = "config",
                  on_cycle=None, notify_socket: str | None = None, bus=None,
-                 driver_factory: Callable[..., Any] | None = None):
+                 driver_factory: Callable[..., Any] | None = None, planner=None):
         self.cfg = cfg
+        #: ``planner(config_path, cfg, day) -> PlanMessage`` (the HIL's fault runner injects
+        #: a crashing one); default the planner process.
+        self.planner = planner or run_planner
         self.driver_factory = driver_factory
         self.clock = clock
         self.db_path = Path(db_path)
@@ -197,7 +203,7 @@ class Daemon:
     async def _plan_job(self, day: dt.date) -> None:
         log.info("computing the plan of %s in a separate process", day)
         try:
-            plan = await run_planner(self.cfg.path, self.cfg, day)
+            plan = await self.planner(self.cfg.path, self.cfg, day)
         except asyncio.CancelledError:
             raise
         except Exception as exc:

@@ -70,6 +70,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=None,
                         help="lock-step: cases run at once in this many processes (default: "
                         "one per case, at most one per CPU; 1: one after another)")
+    parser.add_argument("--faults", default=None,
+                        help="fault schedule YAML (timed device, link, PMU and controller "
+                        "faults; lock-step only), measured per fault in report.json")
+    parser.add_argument("--plant-mismatch", type=float, default=None, metavar="PCT",
+                        help="the plant's line R and X, transformer impedances and loads' "
+                        "reactive power perturbed within +-PCT %% (the controller keeps the "
+                        "site file's model)")
+    parser.add_argument("--mismatch-seed", type=int, default=0,
+                        help="seed of --plant-mismatch (default 0)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.set_defaults(func=run)
     return parser
@@ -93,10 +102,25 @@ def run(args) -> int:
         raise ConfigError([f"--workers must be >= 1, got {args.workers}"])
     if not 0 < args.hours <= 24:
         raise ConfigError([f"--hours must be in (0, 24], got {args.hours}"])
+    faults = None
+    if args.faults is not None:
+        from evdispatch.controller.hil.faults import load_faults
+
+        faults = load_faults(args.faults, cfg)
+    if (faults is not None or args.plant_mismatch) and args.speed is not None:
+        raise ConfigError(["--faults and --plant-mismatch run in lock-step only (--speed max)"])
+    if args.plant_mismatch is not None and not 0 <= args.plant_mismatch < 100:
+        raise ConfigError([f"--plant-mismatch must be in [0, 100), got {args.plant_mismatch}"])
     report = run_hil(Path(args.config).resolve(), cfg, args.date, Path(args.out), data_dir(),
                      cases=cases, start=args.start, hours=args.hours, step_s=args.step_s,
-                     speed=args.speed, startup_s=args.startup_s, workers=args.workers)
+                     speed=args.speed, startup_s=args.startup_s, workers=args.workers,
+                     faults=faults, plant_mismatch_pct=args.plant_mismatch,
+                     mismatch_seed=args.mismatch_seed)
     for case, r in report.items():
+        for f in r.get("faults", []):
+            print(f"  {case}: {f['kind']} {f['target'] or ''}: detected {f['detected_s']} s, "
+                  f"recovered {f['recovered_s']} s, MAE during {f['mae_during_kw']} kW, "
+                  f"limit violations {f['limit_violations']}")
         print(f"{case}: MAE {r['mae_kw']:.2f} kW, RMSE {r['rmse_kw']:.2f} kW, "
               f"V {r['v_min_pu']:.4f}..{r['v_max_pu']:.4f} pu, "
               f"loading {r['max_loading_pct']:.1f} %, EVs {len(r['ev_target_miss_pp'])}")

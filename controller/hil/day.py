@@ -26,14 +26,19 @@ def plan_of_day(config_path: Path, cfg, day: dt.date, models_dir: Path, out: Pat
 def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
             cases=CASES, start: dt.time = dt.time(0, 0), hours: float = 24.0,
             step_s: float = 5.0, speed: float | None = None, startup_s: float = 60.0,
-            workers: int | None = None, progress=print) -> dict:
+            workers: int | None = None, progress=print, faults=None,
+            plant_mismatch_pct: float | None = None, mismatch_seed: int = 0) -> dict:
     """Prepare day ``day``, run ``cases`` over ``hours`` from local ``start`` and write
     ``report.json``, ``report.md``, ``traces.json`` and the PNG plots into ``out``.
 
     ``speed`` None: lock-step (:func:`run_case`), the cases in ``workers`` processes at once
     (:func:`run_cases`); a number: accelerated real time, every part its own process, one
     case after another (:func:`~evdispatch.controller.hil.processes.run_case_procs`,
-    ``startup_s``: longest wait [s, wall] for the children to be ready)."""
+    ``startup_s``: longest wait [s, wall] for the children to be ready).
+
+    ``faults``: a :class:`~evdispatch.controller.hil.faults.FaultSchedule` (lock-step only);
+    ``plant_mismatch_pct``: the plant's lines, transformers and loads' reactive power
+    perturbed within +-PCT % (``mismatch_seed``), the controller keeping the site's model."""
     out.mkdir(parents=True, exist_ok=True)
     real = prepare(cfg, day, out, data_dir, progress)
     progress(f"planning {day} with the refitted models (child process)")
@@ -43,9 +48,17 @@ def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
     for case in cases:
         for f in out.glob(f"{case}.db*"):
             f.unlink()
+    plant_net = None
+    if plant_mismatch_pct:
+        from evdispatch.sim_devices.plant import perturbed_network
+
+        plant_net = perturbed_network(cfg, plant_mismatch_pct, mismatch_seed)
+    if (faults is not None or plant_net is not None) and speed is not None:
+        raise ValueError("--faults and --plant-mismatch run in lock-step only (--speed max)")
     if speed is None:
         traces = run_cases(cfg, cases, plan, real, t0, t1, out, step_s=step_s,
-                           workers=workers, progress=progress)
+                           workers=workers, progress=progress, faults=faults,
+                           plant_net=plant_net)
     else:
         traces = {}
         for case in cases:
@@ -59,4 +72,8 @@ def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
             "speed": "max" if speed is None else speed,
             "ev_replay": real.replayed,
             "ev_sessions": {k: len(v) for k, v in real.sessions.items()}}
+    if plant_net is not None:
+        meta["plant_mismatch"] = plant_net.factors
+    if faults is not None:
+        meta["faults"] = [f.model_dump(mode="json") for f in faults.faults]
     return write_outputs(out, cfg, plan, traces, meta)

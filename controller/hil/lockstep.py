@@ -113,9 +113,11 @@ class LockstepGate:
     def __init__(self, clock: SimClock):
         self.clock = clock
         self._waiters: list[tuple[float, asyncio.Future]] = []
+        #: The daemon's clock minus the run's [s] (a ``clock_step`` fault moves it).
+        self.offset_s = 0.0
 
     def now(self) -> dt.datetime:
-        return self.clock.now()
+        return self.clock.now() + dt.timedelta(seconds=self.offset_s)
 
     async def sleep(self, seconds: float) -> None:
         fut = asyncio.get_running_loop().create_future()
@@ -123,14 +125,17 @@ class LockstepGate:
         await fut
 
     def release(self) -> int:
-        """Wake every sleeper whose instant has come; returns how many."""
+        """Wake every sleeper whose instant has come; returns how many (a sleeper that was
+        cancelled meanwhile, as a killed daemon's, does not count)."""
         now = self.clock.elapsed_s() + 1e-9
         due = [w for w in self._waiters if w[0] <= now]
         self._waiters = [w for w in self._waiters if w[0] > now]
+        woken = 0
         for _, fut in due:
             if not fut.done():
                 fut.set_result(None)
-        return len(due)
+                woken += 1
+        return woken
 
 
 # --------------------------------------------------------------------------- one case
@@ -152,14 +157,20 @@ async def _until(cond, timeout_s: float = BARRIER_TIMEOUT_S) -> bool:
 
 async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                    t0: dt.datetime, t1: dt.datetime, db_path: Path, *, step_s: float = 5.0,
-                   progress=None) -> CaseTrace:
+                   progress=None, faults=None, plant_net=None) -> CaseTrace:
     """Run one case from ``t0`` to ``t1`` in lock-step and return its trace.
 
     ``no_control``: the devices only (BESS idle, chargers at their plug rating);
     ``bess``: the daemon with the MPC, the charger drivers not started (the MPC sees the
     EVs only in the GCP power, and the chargers run at their default); ``bess_evcs``: the
     daemon controls both.
+
+    ``faults``: a :class:`~evdispatch.controller.hil.faults.FaultSchedule` injected into the
+    case (its measurements in ``trace.extra["faults"]``); ``plant_net``: the plant's own
+    network (a plant that is not the controller's model).
     """
+    from evdispatch.controller.hil.faults import FaultRunner, SeverableBus
+
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
     cfg = loopback_config(cfg, step_s)
@@ -167,7 +178,7 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
     if period_s % step_s:
         raise ValueError(f"step_s={step_s} must divide realtime.period_s={period_s}")
     clock = SimClock(speed=None, start=t0)
-    twin = SiteTwin(cfg, clock, real.profiles, real.sessions)
+    twin = SiteTwin(cfg, clock, real.profiles, real.sessions, net=plant_net)
     trace = CaseTrace(case)
     ampacity = np.asarray(build_network(cfg).ampacity_a, dtype=float)
     n_steps = int(round((t1 - t0).total_seconds() / step_s))
@@ -177,6 +188,9 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
     tasks: list[asyncio.Task] = []
     drvs = []
     daemon = None
+    runner = None if faults is None else FaultRunner(
+        faults, cfg, t0.astimezone(cfg.tz).date(), twin, controlled=case != "no_control",
+        devices={d.id for d in case_devices(cfg, case)})
     try:
         sample(twin, trace, ampacity)
         if case != "no_control":
@@ -203,11 +217,17 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             # the controller knows only the devices of its case: in ``bess`` no charger
             daemon_cfg = cfg.model_copy(update={"devices": devices})
             daemon_cfg._path = cfg.path
-            daemon = Daemon(daemon_cfg, gate, db_path, compute_plans=False,
-                            controller_factory=mpc_controller, solve_timeout_s=None,
-                            on_cycle=on_cycle, bus=bus_ctl)
-            tasks.append(asyncio.create_task(daemon.run(), name="hil-daemon"))
+            ctl = _DaemonSlot(lambda bus: Daemon(
+                daemon_cfg, gate, db_path, compute_plans=runner is not None and
+                runner.needs_planner_hook(), controller_factory=(
+                    mpc_controller if runner is None else runner.wrap_controller(mpc_controller)),
+                solve_timeout_s=None, on_cycle=on_cycle, bus=bus,
+                planner=None if runner is None else runner.planner), bus_ctl,
+                None if runner is None else SeverableBus, tasks)
+            daemon = ctl.start()
+            ctl.gate = gate
             want = {d.id for d in devices}
+            by_id = {d.device_id: d for d in drvs}
 
             # Charger driver -> its simulator, where the simulator buffers its frames and
             # they reach the driver through threads (CAN): the run also waits until each
@@ -217,23 +237,40 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                          if drv.device_id in twin.evcs and twin.evcs[drv.device_id].buffers_frames]
 
             def can_synced() -> bool:
-                return all(drv.frames_mark() == sim.frames_mark for drv, sim in can_pairs)
+                gone = runner.absent() if runner is not None else ()
+                return all(drv.frames_mark() == sim.frames_mark for drv, sim in can_pairs
+                           if drv.device_id not in gone)
 
             async def release_can_frames() -> None:
                 """Let each charger send the state of now and wait until its driver has it."""
-                marks = {id(sim): sim.frames_mark for _, sim in can_pairs}
-                for _, sim in can_pairs:
+                gone = runner.absent() if runner is not None else ()
+                pairs = [(d, sim) for d, sim in can_pairs if d.device_id not in gone]
+                marks = {id(sim): sim.frames_mark for _, sim in pairs}
+                for _, sim in pairs:
                     sim.kick()
                 if not await _until(lambda: can_synced() and all(
-                        sim.frames_mark != marks[id(sim)] for _, sim in can_pairs)):
+                        sim.frames_mark != marks[id(sim)] for _, sim in pairs)):
                     trace.barrier_timeouts += 1
 
             def fresh() -> bool:
-                if daemon.cycle is None:
+                if ctl.daemon is None or ctl.daemon.cycle is None:
                     return False
-                seen = daemon.cycle.cache.latest_ts()
+                seen = ctl.daemon.cycle.cache.latest_ts()
                 now = clock.now()
-                return all(d in seen and seen[d] >= now for d in want) and can_synced()
+                gone = runner.absent() if runner is not None else ()
+                return all(d in seen and seen[d] >= now for d in want if d not in gone) \
+                    and can_synced()
+
+            def fresh_one(dev: str) -> bool:
+                """A device's driver reads it again and the daemon has data of now."""
+                d = ctl.daemon
+                if d is None or d.cycle is None or by_id[dev].status != "ok":
+                    return False
+                return d.cycle.cache.latest_ts().get(dev, t0) >= clock.now()
+
+            ctl.fresh = fresh_one
+            if runner is not None:
+                runner.attach(ctl, drvs)
 
             if not await _until(fresh, 30.0):  # first connections take longer
                 trace.barrier_timeouts += 1
@@ -244,14 +281,26 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             if progress is not None and k % int(3600 / step_s) == 0:
                 progress(f"{case}: {clock.now().astimezone(cfg.tz):%H:%M}, "
                          f"{time.perf_counter() - wall0:.0f} s")
+            if runner is not None:
+                await runner.tick()
             if daemon is None:
+                if runner is not None:
+                    runner.observe()
                 continue
-            if not await _until(fresh):
+            if ctl.daemon is None:  # killed: the devices run on by themselves
+                runner.observe()
+                continue
+            daemon = ctl.daemon
+            if ctl.starting:  # restarted at this step: its data come with the next one
+                ctl.starting = False
+            elif not await _until(fresh):
                 trace.barrier_timeouts += 1
-                seen = daemon.cycle.cache.latest_ts()
+                seen = daemon.cycle.cache.latest_ts() if daemon.cycle else {}
                 log.warning("%s: no fresh data at %s from %s", case, clock.now(),
                             ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in drvs
                                       if seen.get(d.device_id, t0) < clock.now()))
+            if runner is not None:
+                runner.observe()
             if can_pairs:  # the drivers read the step before the chargers' frames of it
                 await release_can_frames()
             cycle_done.clear()
@@ -263,6 +312,8 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                 trace.barrier_timeouts += 1
                 continue
             res = last["res"]
+            if runner is not None:
+                runner.on_cycle(res, daemon)
             trace.cycles += 1
             trace.fallbacks += res.fallback_reason is not None
             if res.fallback_reason is None:
@@ -271,11 +322,11 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             if can_pairs:  # the chargers' status after the new limits, before the next step
                 await release_can_frames()
     finally:
-        if daemon is not None:
-            daemon.stop_event.set()
+        if daemon is not None and ctl.daemon is not None:
+            ctl.daemon.stop_event.set()
             gate.release()
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(asyncio.shield(tasks[-1]), 8.0)
+                await asyncio.wait_for(asyncio.shield(ctl.task), 8.0)
         for drv in drvs:
             drv.stop()
         for t in tasks:
@@ -287,7 +338,49 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
                     b.close()
         await twin.stop()
     trace.wall_s = time.perf_counter() - wall0
+    if runner is not None:
+        if case != "no_control" and db_path.exists():
+            runner.read_events(db_path)
+        trace.extra["faults"] = runner.results()
+        if case != "no_control" and db_path.exists():
+            runner.store_checks(db_path, trace.extra["faults"], step_s)
     return trace
+
+
+class _DaemonSlot:
+    """The run's daemon, which a ``controller_kill`` fault ends without its shutdown and
+    starts again (a supervisor's restart)."""
+
+    def __init__(self, make, bus, wrap, tasks: list):
+        self._make, self._bus, self._wrap, self._tasks = make, bus, wrap, tasks
+        self.daemon: Daemon | None = None
+        self.task: asyncio.Task | None = None
+        self._cut = None
+        self.gate = None
+        self.fresh = None
+        self.starting = False
+
+    def start(self) -> Daemon:
+        self._cut = self._wrap(self._bus) if self._wrap is not None else None
+        self.daemon = self._make(self._cut or self._bus)
+        self.task = asyncio.create_task(self.daemon.run(), name="hil-daemon")
+        self._tasks.append(self.task)
+        return self.daemon
+
+    async def kill(self) -> None:
+        """Like SIGKILL: its bus is cut first, so its shutdown reaches no device."""
+        if self._cut is not None:
+            self._cut.severed = True
+        task, daemon, self.daemon = self.task, self.daemon, None
+        if daemon.store is not None:  # nor does anything of it reach the store
+            daemon.store.put_event = daemon.store.put_setpoint = lambda *a, **k: None
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+    async def restart(self) -> None:
+        self.start()
+        self.starting = True
+        await _until(lambda: self.daemon.cycle is not None, 30.0)  # subscribed
 
 
 def _handled(drv) -> int:
@@ -327,16 +420,16 @@ _COST = {"bess_evcs": 2, "bess": 1, "no_control": 0}
 
 def _case_worker(cfg, case: str, plan: PlanMessage | None, real: Realization,
                  t0: dt.datetime, t1: dt.datetime, db_path: Path, step_s: float,
-                 verbose: bool) -> CaseTrace:
+                 verbose: bool, extra: dict) -> CaseTrace:
     """:func:`run_case` in a worker process (module level: a spawned process imports it)."""
     progress = functools.partial(print, flush=True) if verbose else None
     return asyncio.run(run_case(cfg, case, plan, real, t0, t1, db_path, step_s=step_s,
-                                progress=progress))
+                                progress=progress, **extra))
 
 
 def run_cases(cfg, cases, plan: PlanMessage | None, real: Realization, t0: dt.datetime,
               t1: dt.datetime, out: Path, *, step_s: float = 5.0, workers: int | None = None,
-              progress=print) -> dict:
+              progress=print, faults=None, plant_net=None) -> dict:
     """Run ``cases`` in lock-step, each into ``out/<case>.db``; returns case -> trace.
 
     The cases share nothing (each has its own clock, twin, ports, bus and store), so with
@@ -346,6 +439,7 @@ def run_cases(cfg, cases, plan: PlanMessage | None, real: Realization, t0: dt.da
     case, at most one per CPU; 1: one after another in this process.
     """
     cases = list(cases)
+    extra = {"faults": faults, "plant_net": plant_net}
     if workers is None:
         workers = min(len(cases), os.cpu_count() or 1)
     if workers < 1:
@@ -355,7 +449,7 @@ def run_cases(cfg, cases, plan: PlanMessage | None, real: Realization, t0: dt.da
         for case in cases:
             traces[case] = asyncio.run(run_case(cfg, case, plan, real, t0, t1,
                                                 out / f"{case}.db", step_s=step_s,
-                                                progress=progress))
+                                                progress=progress, **extra))
             progress(f"{case}: done in {traces[case].wall_s:.0f} s")
         return traces
     from evdispatch.controller.dayahead.lp.scenario import worker_context
@@ -366,7 +460,7 @@ def run_cases(cfg, cases, plan: PlanMessage | None, real: Realization, t0: dt.da
     with concurrent.futures.ProcessPoolExecutor(min(workers, len(cases)), mp_context=ctx,
                                                 max_tasks_per_child=1) as pool:
         futs = {pool.submit(_case_worker, cfg, case, plan, real, t0, t1, out / f"{case}.db",
-                            step_s, verbose): case for case in order}
+                            step_s, verbose, extra): case for case in order}
         for fut in concurrent.futures.as_completed(futs):
             case = futs[fut]
             traces[case] = fut.result()

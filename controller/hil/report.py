@@ -34,9 +34,22 @@ def _time_axis(ax, tz) -> None:
     ax.grid(alpha=0.3)
 
 
+def _mark_faults(ax, faults) -> None:
+    """Shade each fault's time (start to end, or to recovery) and name it at the top."""
+    for i, f in enumerate(faults or ()):
+        t0 = pd.Timestamp(f["start"])
+        t1 = pd.Timestamp(f.get("recovered_at") or f.get("end") or f["start"])
+        t1 = max(t1, t0 + pd.Timedelta(seconds=60))  # an instant fault stays visible
+        ax.axvspan(t0, t1, color="tab:red", alpha=0.15, lw=0)
+        ax.annotate(f"{f['kind']} {f['target'] or ''}".strip(), (t0, 1.0 - 0.06 * (i % 4)),
+                    xycoords=("data", "axes fraction"), fontsize=6, color="tab:red",
+                    va="top")
+
+
 def write(out, cfg, plan, traces, report, meta) -> None:
     """Write report.md and the plots into ``out``."""
     tz = cfg.tz
+    faults = report.get("faults") if isinstance(report.get("faults"), list) else None
     # GCP power against the plan
     fig, ax = plt.subplots(figsize=(11, 4.5))
     t0 = pd.Timestamp(plan.t0)
@@ -50,6 +63,7 @@ def write(out, cfg, plan, traces, report, meta) -> None:
                 else [], [*meas, meas[-1]] if len(meas) else [], where="post",
                 color=COLORS[case], lw=1.0, label=f"GCP 5-min mean, {case}")
     ax.set_xlim(t_lo, t_hi)
+    _mark_faults(ax, faults)
     ax.set_ylabel("GCP active power, import > 0 [kW]")
     ax.set_title(f"{meta['site']} {meta['day']}: GCP power against the plan")
     _time_axis(ax, tz)
@@ -64,6 +78,7 @@ def write(out, cfg, plan, traces, report, meta) -> None:
         ax.plot(starts, meas - ref, ".-", ms=3, lw=0.8, color=COLORS[case],
                 label=f"{case} (MAE {_fmt(report[case]['mae_kw'])} kW)")
     ax.axhline(0, color="k", lw=0.6)
+    _mark_faults(ax, faults)
     ax.set_ylabel("5-min mean GCP power - plan [kW]")
     ax.set_title("Tracking error of the plan's 5-min energy (as mean power)")
     _time_axis(ax, tz)
@@ -141,7 +156,8 @@ def write(out, cfg, plan, traces, report, meta) -> None:
              "| case | " + " | ".join(KEYS) + " | EVs departed | EVs missing target > 5 pp "
              "(long stays) |",
              "|---" * (len(KEYS) + 3) + "|"]
-    for case, r in report.items():
+    cases = {c: r for c, r in report.items() if c in traces}
+    for case, r in cases.items():
         miss = [m for m in r["ev_long_enough_miss_pp"] if m > 5]
         lines.append(f"| {case} | " + " | ".join(_fmt(r[k]) for k in KEYS)
                      + f" | {len(r['ev_target_miss_pp'])} | {len(miss)} of "
@@ -150,6 +166,21 @@ def write(out, cfg, plan, traces, report, meta) -> None:
         ratio = report["bess_evcs"]["mae_kw"] / report["no_control"]["mae_kw"]
         lines += ["", f"Tracking MAE with BESS + EVCS = {100 * ratio:.1f} % of the "
                   "uncontrolled MAE."]
+    if faults:
+        lines += ["", "Faults (bess_evcs case; detected from the start, recovered from the end "
+                  "of each fault, seconds of simulated time):", "",
+                  "| kind | target | start | detected s | recovered s | fallback | "
+                  "MAE during kW | limit violations |", "|---|---|---|---|---|---|---|---|"]
+        for f in faults:
+            lines.append(f"| {f['kind']} | {f['target'] or ''} | "
+                         f"{pd.Timestamp(f['start']).tz_convert(tz):%H:%M:%S} | "
+                         f"{_fmt(f['detected_s'])} | {_fmt(f['recovered_s'])} | "
+                         f"{'; '.join(f['fallback'])} | {_fmt(f['mae_during_kw'])} | "
+                         f"{f['limit_violations']} |")
+    if meta.get("plant_mismatch"):
+        pm = meta["plant_mismatch"]
+        lines += ["", f"Plant network perturbed within +-{pm['pct']:g} % (seed {pm['seed']}); "
+                  "the controller kept the site file's model (factors in report.json meta)."]
     lines += ["", "Tracking: 5-min mean GCP power of the plant against the plan's slot power "
               "(energy error = sum of |slot energy error|). Voltages and loading: plant truth "
               "at every step. Plots: gcp_vs_plan.png, tracking_error.png, bess_soc.png, "
@@ -215,8 +246,17 @@ figcaption {{ color: #6b7280; }} pre {{ background: #f6f7f9; padding: 8px; overf
 def write_outputs(out: Path, cfg, plan: PlanMessage, traces: dict, meta: dict) -> dict:
     """``report.json``, ``traces.json``, ``report.md`` and the plots of ``traces`` (case ->
     :class:`CaseTrace`) into ``out``; returns the report (case -> metrics)."""
+    from evdispatch.controller.hil.faults import fault_metrics
+
     report = {case: case_report(tr, plan) for case, tr in traces.items()}
-    (out / "report.json").write_text(json.dumps({**report, "meta": meta}, indent=1))
+    for case, tr in traces.items():
+        if "faults" in tr.extra:
+            report[case]["faults"] = [{**f, **fault_metrics(f, tr, plan, cfg.grid.limits)}
+                                      for f in tr.extra["faults"]]
+    controlled = [c for c in ("bess_evcs", "bess") if "faults" in report.get(c, {})]
+    top = {"faults": report[controlled[0]]["faults"]} if controlled else {}
+    (out / "report.json").write_text(json.dumps({**report, **top, "meta": meta}, indent=1,
+                                                default=str))
     (out / "traces.json").write_text(json.dumps({c: tr.to_json() for c, tr in traces.items()}))
-    write(out, cfg, plan, traces, report, meta)
+    write(out, cfg, plan, traces, {**report, **top}, meta)
     return report
