@@ -10,5 +10,5 @@ faults:
   - {kind: link_down, target: BESS2, at: "14:00", duration_s: 60}
   - {kind: device_reboot, target: EVCS2, at: "15:00", duration_s: 120}
   - {kind: controller_kill, at: "16:00", duration_s: 90}
-  - {kind: clock_step, at: "18:00", step_s: -20}
+  - {kind: clock_step, at: "16:30", step_s: -20}
   - {kind: planner_crash, at: "22:00"}

@@ -377,11 +377,13 @@ class PmuSimulator:
                     delay = 0.0
                 await asyncio.sleep(max(0.0, delay))
             targets = [w for w, s in self._clients.items() if s["tx"]]
-            if targets and not self.silent:
+            if targets:
                 self._send_data(targets)
 
     def _send_data(self, targets: list) -> None:
         """Encode one data frame of the current state and write it to ``targets``."""
+        if self.silent:
+            return
         try:
             frame = self.data_frame()
         except c.EncodeError as exc:

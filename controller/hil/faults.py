@@ -478,6 +478,7 @@ class FaultRunner:
         fs = {st.id: float(st.failsafe_timeout_s) for st in self.cfg.resources.evcs}
         seen = a.extra.get("failsafe_after_s", {})
         return {"failsafe_timeout_s": fs,
+                # two plant steps of slack: the fail-safe is seen at the step after it trips
                 "every_charger_at_failsafe_in_time": all(
                     sid in seen and seen[sid] <= fs[sid] + 2 * 5.0
                     for sid in self.twin.evcs if sid in self.devices),

@@ -263,6 +263,8 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
 
             def fresh_one(dev: str) -> bool:
                 """A device's driver reads it again and the daemon has data of now."""
+                if dev not in by_id:  # no driver in this case: nothing to come back
+                    return True
                 d = ctl.daemon
                 if d is None or d.cycle is None or by_id[dev].status != "ok":
                     return False

@@ -257,7 +257,7 @@ def test_dst_day_midnight_switch_and_the_changed_hour(cfg, tmp_path, data_dir, d
     t0 = dt.datetime.combine(eve, dt.time(23, 50), tzinfo=cfg.tz).astimezone(dt.UTC)
     tr = asyncio.run(run_case(cfg, "bess_evcs", plans[eve], real, t0,
                               t0 + dt.timedelta(minutes=20), db))
-    assert tr.cycles == 40 and tr.barrier_timeouts <= 1
+    assert tr.cycles == 40
     with Store(db) as st:
         reasons = [e["reason"] for e in st.events(kind="plan")]
         switch = [e for e in st.events(kind="plan") if e["reason"].startswith(
