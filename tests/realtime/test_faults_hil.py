@@ -192,7 +192,7 @@ def test_window_keeps_tracking_and_every_cycle(device_window):
 def test_controller_kill_and_clock_step(cfg, real, tmp_path):
     trace, found = _window(cfg, real, tmp_path, [
         {"kind": "controller_kill", "at": "16:05", "duration_s": 90},
-        {"kind": "clock_step", "at": "16:15", "step_s": -20}], "16:00", 30)
+        {"kind": "clock_step", "at": "16:20", "step_s": -20}], "16:00", 35)
     k = found[("controller_kill", None)]
     assert k["every_charger_at_failsafe_in_time"] and k["every_converter_at_watchdog"], k
     timeout = k["failsafe_timeout_s"]
@@ -203,7 +203,8 @@ def test_controller_kill_and_clock_step(cfg, real, tmp_path):
     reasons = [e["reason"] for e in k["restart_events"]]
     assert any(r.startswith("plan of 2016-06-16 in force") for r in reasons), reasons
     assert not k.get("events_while_dead")  # nothing of the killed one's shutdown
-    # a step of the daemon's clock: at most one cycle more or less in a slot, none lost
+    # a step of the daemon's clock (the slots within 10 min of it, the kill's not among
+    # them): at most one cycle more or less in a slot, none lost
     per_slot = found[("clock_step", None)]["cycles_per_slot"]
     assert all(9 <= n <= 11 for n in per_slot.values()), per_slot
     assert trace.fallbacks <= 3  # the restarted daemon's first cycle(s) without data
