@@ -85,6 +85,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="LP method: monolithic (HiGHS simplex on the whole LP), interior "
                         "(interior point with an exact per-scenario certificate) or auto "
                         "(monolithic below 4 scenarios; default)")
+    parser.add_argument("--soc-init", default=None, metavar="ID=SOC[,ID=SOC]",
+                        help="each named battery's SoC (0..1, within its SoC window) at the "
+                        "start of the day instead of its resources.bess[].soc_init: the SoC "
+                        "the controller expects at midnight (the HIL's consecutive days)")
+    parser.add_argument("--bess-soc-terminal", default=None,
+                        choices=("at_least_init", "at_least_reference", "free"),
+                        help="override dayahead.bess_soc_terminal for this plan")
     parser.add_argument("--no-evaluate", action="store_true",
                         help="skip the no-control and BESS-only cases (plan only)")
     parser.add_argument("--no-figures", action="store_true", help="do not write PNG figures")
@@ -137,7 +144,7 @@ def check_inputs(args):
         args.scenarios = scenario_counts(args.scenarios)
     if args.seed is not None and args.seed < 0:
         raise DataError(f"--seed: expected an integer >= 0, got {args.seed}")
-    cfg = load_config(args.config)
+    cfg = with_overrides(load_config(args.config), args.soc_init, args.bess_soc_terminal)
     models = Path(args.models) if args.models else cfg.models_dir
     if not models.is_dir():
         raise DataError(f"--models: not a folder: {models}")
@@ -152,6 +159,45 @@ def check_inputs(args):
                             f"(ghi_qXX [W/m^2], temp_air_qXX [degC]): {exc}") from None
     out = _output_folder(Path(args.out or f"out/plan-{args.date}"))
     return cfg, models, out, pv_source
+
+
+def parse_soc_init(text: str, cfg) -> dict[str, float]:
+    """``ID=SOC,ID=SOC`` -> {battery id: SoC}; DataError naming the bad item."""
+    windows = {b.id: (b.soc_min, b.soc_max) for b in cfg.resources.bess}
+    out: dict[str, float] = {}
+    for item in (x.strip() for x in text.split(",") if x.strip()):
+        bid, sep, value = item.partition("=")
+        if not sep or bid not in windows:
+            raise DataError(f"--soc-init {item!r}: expected ID=SOC with ID one of "
+                            f"{', '.join(windows) or 'no battery'}")
+        try:
+            soc = float(value)
+        except ValueError:
+            raise DataError(f"--soc-init {item!r}: SoC is not a number") from None
+        lo, hi = windows[bid]
+        if not lo <= soc <= hi:
+            raise DataError(f"--soc-init {item!r}: SoC outside {bid}'s window {lo}..{hi}")
+        out[bid] = soc
+    if not out:
+        raise DataError("--soc-init: no ID=SOC given")
+    return out
+
+
+def with_overrides(cfg, soc_init: str | None, terminal: str | None):
+    """``cfg`` with the batteries' start SoC and the terminal setting of the options."""
+    if soc_init is None and terminal is None:
+        return cfg
+    update = {}
+    if soc_init is not None:
+        socs = parse_soc_init(soc_init, cfg)
+        bess = [b.model_copy(update={"soc_init": socs[b.id]}) if b.id in socs else b
+                for b in cfg.resources.bess]
+        update["resources"] = cfg.resources.model_copy(update={"bess": bess})
+    if terminal is not None:
+        update["dayahead"] = cfg.dayahead.model_copy(update={"bess_soc_terminal": terminal})
+    new = cfg.model_copy(update=update)
+    new._path = cfg.path  # the site's relative paths stay relative to its file
+    return new
 
 
 def _output_folder(out: Path) -> Path:

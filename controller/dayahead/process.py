@@ -20,18 +20,26 @@ from evdispatch.messages import PlanMessage
 
 
 def planner_argv(config_path: Path, day: dt.date, out: Path,
-                 models_dir: Path | None = None) -> list[str]:
-    """The command line of the planner child (no evaluation, no figures, quiet)."""
+                 models_dir: Path | None = None, *, soc_init: dict[str, float] | None = None,
+                 bess_soc_terminal: str | None = None) -> list[str]:
+    """The command line of the planner child (no evaluation, no figures, quiet); with
+    ``soc_init`` the day starts from those batteries' SoC, with ``bess_soc_terminal`` that
+    terminal setting instead of the site's."""
     argv = [sys.executable, "-m", "evdispatch", "plan", "--config", str(config_path),
             "--date", day.isoformat(), "--out", str(out), "--no-evaluate", "--no-figures",
             "--quiet"]
     if models_dir is not None:
         argv += ["--models", str(models_dir)]
+    if soc_init:
+        argv += ["--soc-init", ",".join(f"{b}={v:.6f}" for b, v in soc_init.items())]
+    if bess_soc_terminal is not None:
+        argv += ["--bess-soc-terminal", bess_soc_terminal]
     return argv
 
 
 async def run_planner(config_path: Path, cfg, day: dt.date, *, out: Path | None = None,
-                      models_dir: Path | None = None) -> PlanMessage:
+                      models_dir: Path | None = None, soc_init: dict[str, float] | None = None,
+                      bess_soc_terminal: str | None = None) -> PlanMessage:
     """Run ``evdispatch plan`` for ``day`` in a child process and read its plan.
 
     With ``out`` the outputs stay there; without, in a temporary folder removed afterwards.
@@ -49,7 +57,8 @@ async def run_planner(config_path: Path, cfg, day: dt.date, *, out: Path | None 
     folder.mkdir(parents=True, exist_ok=True)
     try:
         proc = await asyncio.create_subprocess_exec(
-            *planner_argv(config_path, day, folder, models_dir),
+            *planner_argv(config_path, day, folder, models_dir, soc_init=soc_init,
+                          bess_soc_terminal=bess_soc_terminal),
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
         try:
             _, err = await proc.communicate()
