@@ -15,27 +15,32 @@ from evdispatch.controller.hil.report import write_outputs
 from evdispatch.messages import PlanMessage
 
 
-def plan_of_day(config_path: Path, cfg, day: dt.date, models_dir: Path, out: Path) -> PlanMessage:
+def plan_of_day(config_path: Path, cfg, day: dt.date, models_dir: Path, out: Path, *,
+                soc_init: dict[str, float] | None = None,
+                bess_soc_terminal: str | None = None) -> PlanMessage:
     """The plan of ``day`` by the daemon's planner process with ``models_dir`` (read back
-    from ``out`` when a run before left it there)."""
+    from ``out`` when a run before left it there), from the batteries' ``soc_init`` and
+    with ``bess_soc_terminal`` when given (else the site's)."""
     if (out / "plan.csv").exists():
         return plan_from_outputs(out, cfg, day)
-    return asyncio.run(run_planner(config_path, cfg, day, out=out, models_dir=models_dir))
+    return asyncio.run(run_planner(config_path, cfg, day, out=out, models_dir=models_dir,
+                                   soc_init=soc_init, bess_soc_terminal=bess_soc_terminal))
 
 
 def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
             cases=CASES, start: dt.time = dt.time(0, 0), hours: float = 24.0,
             step_s: float = 5.0, speed: float | None = None, startup_s: float = 60.0,
-            workers: int | None = None, progress=print) -> dict:
+            workers: int | None = None, replay: dict | None = None, progress=print) -> dict:
     """Prepare day ``day``, run ``cases`` over ``hours`` from local ``start`` and write
     ``report.json``, ``report.md``, ``traces.json`` and the PNG plots into ``out``.
 
     ``speed`` None: lock-step (:func:`run_case`), the cases in ``workers`` processes at once
     (:func:`run_cases`); a number: accelerated real time, every part its own process, one
     case after another (:func:`~evdispatch.controller.hil.processes.run_case_procs`,
-    ``startup_s``: longest wait [s, wall] for the children to be ready)."""
+    ``startup_s``: longest wait [s, wall] for the children to be ready). ``replay``: station
+    id -> history day to replay instead of the typical one (:func:`prepare`)."""
     out.mkdir(parents=True, exist_ok=True)
-    real = prepare(cfg, day, out, data_dir, progress)
+    real = prepare(cfg, day, out, data_dir, progress, replay=replay)
     progress(f"planning {day} with the refitted models (child process)")
     plan = plan_of_day(config_path, cfg, day, real.models_dir, out / "plan")
     t0 = dt.datetime.combine(day, start, tzinfo=cfg.tz).astimezone(dt.UTC)

@@ -326,6 +326,28 @@ def replay_day(sessions: pd.DataFrame, day: dt.date) -> dt.date:
     return best
 
 
+def draw_replay_days(sessions: pd.DataFrame, day: dt.date, n: int, seed: int) -> list[dt.date]:
+    """``n`` distinct held-out days of ``day``'s day type (never ``day``), drawn by ``seed``.
+
+    The candidates, sorted by session count (ties by date), are cut into ``n`` runs of about
+    equal length and one day is drawn from each, so the draw spans quiet to busy days rather
+    than clustering at the typical count; the result is in that order (quietest first).
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    counts = sessions.groupby("day").size()
+    kind = day_type(day)
+    cand = sorted((d for d in counts.index if day_type(d) == kind and d != day),
+                  key=lambda d: (int(counts[d]), d))
+    if len(cand) < n:
+        raise DataError(f"only {len(cand)} {kind} days in the EV history besides {day}; "
+                        f"cannot draw {n}")
+    rng = np.random.default_rng(seed)
+    edges = np.linspace(0, len(cand), n + 1).round().astype(int)
+    return [cand[int(rng.integers(lo, hi))] for lo, hi in zip(edges[:-1], edges[1:],
+                                                               strict=True)]
+
+
 def replay_sessions(sessions: pd.DataFrame, src: dt.date, day: dt.date, tz,
                     n_plugs: int | None = None) -> list[SimSession]:
     """The sessions of history day ``src`` placed on local ``day`` (same local clock time of
@@ -362,13 +384,14 @@ class Realization:
 
 
 def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print, *,
-            refit: bool = True) -> Realization:
+            refit: bool = True, replay: dict[str, dt.date] | None = None) -> Realization:
     """Realizations of ``day`` and EV models refitted without the replayed days.
 
     The EV models are refitted (seed 0, as ``evdispatch train``) on each history minus its
     replayed day, into ``out/models`` beside copies of the load and PV models, so the plan
     of ``day`` is made by models that never saw the sessions the chargers will meet.
-    ``refit=False`` only picks and places the sessions.
+    ``refit=False`` only picks and places the sessions. ``replay`` (station id -> history
+    day) replays those days instead of :func:`replay_day`'s typical one.
     """
     profiles = day_profiles(cfg, day, data_dir=data_dir)
     if profiles is None:
@@ -390,7 +413,10 @@ def prepare(cfg, day: dt.date, out: Path, data_dir: Path, progress=print, *,
             histories[key] = read_history(st.history, data_dir, int(st.max_active_plugs),
                                           site_dir=cfg.resolve("."))
         hist = histories[key]
-        src = replay_day(hist.sessions, day)
+        src = (replay or {}).get(st.id) or replay_day(hist.sessions, day)
+        if src == day or src not in set(hist.days):
+            raise DataError(f"{st.id}: cannot replay {src} on {day} (the day itself, or not "
+                            f"in the history {label})")
         # ACN is a garage of many EVSEs: the station is its busiest plugs of the day.
         garage = int(st.max_active_plugs) if "acn" in hist.source else None
         sessions[st.id] = replay_sessions(hist.sessions, src, day, cfg.tz, garage)
