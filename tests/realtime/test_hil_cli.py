@@ -17,6 +17,14 @@ from evdispatch.paths import CONFIG_DIR
     (["--speed", "60", "--startup-s", "0"], "--startup-s"),
     (["--hours", "0"], "--hours"),
     (["--workers", "0"], "--workers"),
+    (["--days", "0"], "--days"),
+    (["--ev-days", "0"], "--ev-days"),
+    (["--days", "2", "--ev-days", "2"], "--days and --ev-days"),
+    (["--days", "2", "--speed", "60"], "lock-step only"),
+    (["--days", "2", "--terminal", "at_least_init,bogus"], "--terminal"),
+    (["--terminal", "free"], "--terminal: only with --days"),
+    (["--ev-days", "3", "--seed", "-1"], "--seed"),
+    (["--ev-days", "3", "--cases", "no_control"], "--cases must include"),
 ])
 def test_bad_arguments_exit_2(tmp_path, extra, says):
     out = subprocess.run(
@@ -26,3 +34,39 @@ def test_bad_arguments_exit_2(tmp_path, extra, says):
     assert out.returncode == 2, out.stderr
     assert says in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(("extra", "says"), [
+    (["--soc-init", "BESS1=0.95"], "window"),
+    (["--soc-init", "NOPE=0.5"], "ID=SOC"),
+    (["--soc-init", "BESS1=half"], "not a number"),
+])
+def test_plan_refuses_a_bad_start_soc(tmp_path, extra, says):
+    out = subprocess.run(
+        [sys.executable, "-m", "evdispatch", "plan", "--config", str(CONFIG_DIR / "ell.yaml"),
+         "--date", "2016-06-16", "--out", str(tmp_path / "o"), *extra],
+        capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert says in out.stderr and "Traceback" not in out.stderr
+
+
+def test_plan_options_reach_the_planner_child():
+    import datetime as dt
+    from pathlib import Path
+
+    from evdispatch.controller.dayahead.process import planner_argv
+
+    argv = planner_argv(Path("s.yaml"), dt.date(2016, 6, 16), Path("o"),
+                        soc_init={"BESS1": 0.25, "BESS2": 0.5}, bess_soc_terminal="free")
+    assert argv[argv.index("--soc-init") + 1] == "BESS1=0.250000,BESS2=0.500000"
+    assert argv[argv.index("--bess-soc-terminal") + 1] == "free"
+
+
+def test_plan_overrides_give_the_start_soc_and_terminal_setting(ell_cfg):
+    from evdispatch.controller.commands.plan import with_overrides
+
+    new = with_overrides(ell_cfg, "BESS1=0.3", "free")
+    assert {b.id: b.soc_init for b in new.resources.bess}["BESS1"] == 0.3
+    assert new.dayahead.formulation.bess_soc_terminal == "free"
+    assert new.path == ell_cfg.path
+    assert with_overrides(ell_cfg, None, None) is ell_cfg
