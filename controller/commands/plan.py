@@ -369,7 +369,10 @@ def run_record(args, cfg, models, scen, plan, ev, seed, note, stages) -> dict:
                    "data": str(Path(args.data).resolve() if args.data else data_dir()),
                    "pv_csv": args.pv_csv and str(Path(args.pv_csv).resolve()),
                    "seed": args.seed, "method": args.method,
-                   "evaluate": not args.no_evaluate, "figures": not args.no_figures},
+                   "evaluate": not args.no_evaluate, "figures": not args.no_figures,
+                   "soc_init": args.soc_init, "bess_soc_terminal": args.bess_soc_terminal},
+        # the batteries' SoC the day starts from (the site's, or --soc-init's)
+        "bess_soc_init": {b.id: b.soc_init for b in cfg.resources.bess},
         "seed": seed, "seed_source": "--seed" if args.seed is not None else "date ordinal",
         "based_on": note,
         "scenarios": {"ev": scen.shape[0], "load": scen.shape[1], "pv": scen.shape[2],
