@@ -29,8 +29,18 @@ def week_records(folder: Path) -> dict[str, list[dict]]:
 
 
 def ev_day_reports(folder: Path) -> list[dict]:
-    """The finished runs' ``report.json`` (case -> metrics, with ``meta``)."""
-    return [json.loads(f.read_text()) for f in sorted(folder.glob("*/report.json"))]
+    """The finished runs' ``report.json`` (case -> metrics, with ``meta``), each with
+    ``plan_wall_s``: its planner child's wall time (``plan/run.json``)."""
+    out = []
+    for f in sorted(folder.glob("*/report.json")):
+        rep = json.loads(f.read_text())
+        try:
+            rep["plan_wall_s"] = json.loads((f.parent / "plan" / "run.json").read_text()
+                                            )["wall_s"]["total"]
+        except (OSError, ValueError, KeyError):
+            rep["plan_wall_s"] = 0.0
+        out.append(rep)
+    return out
 
 
 def _pct(x) -> str:
@@ -64,12 +74,15 @@ def ev_days_row(cfg, day: str, reports: list[dict]) -> list:
     from evdispatch.controller.hil.many import distribution
 
     d = distribution(cfg, [{c: r[c] for c in ("no_control", "bess_evcs")} for r in reports])
-    wall_s = sum(r[c]["wall_s"] for r in reports for c in ("no_control", "bess_evcs"))
+    # the cases run at once: a run's time is its plan's plus its slowest case's
+    wall_s = [r["plan_wall_s"] + max(r[c]["wall_s"] for c in ("no_control", "bess_evcs"))
+              for r in reports]
     return [day, d["runs"], _pct(d["mae_ratio_median"]), _pct(d["mae_ratio_p90"]),
             _pct(d["mae_ratio_worst"]),
             f"{d['ev_misses']} of {d['ev_long_enough']} ({d['ev_miss_worst_pp']:.1f})",
             f"{d['v_min_pu']:.3f}..{d['v_max_pu']:.3f}", f"{d['max_loading_pct']:.1f}",
-            "yes" if d["limits_violated"] else "no", f"{wall_s / 60:.0f}"]
+            "yes" if d["limits_violated"] else "no",
+            f"{sum(wall_s) / 60:.0f} ({max(wall_s) / 60:.0f})"]
 
 
 def main(argv=None) -> int:
@@ -115,7 +128,7 @@ def main(argv=None) -> int:
                 rows.append(ev_days_row(cfg, reps[0]["meta"]["day"], reps))
         head = ["day", "EV days", "MAE ratio median", "p90", "worst",
                 "EV misses > 5 pp of long stays (worst pp)", "V min..max pu", "max loading %",
-                "limit violated", "case CPU-wall min"]
+                "limit violated", "run time min, all (longest EV day)"]
         for row in rows:
             print(" | ".join(str(c) for c in row))
         if args.readme and rows:

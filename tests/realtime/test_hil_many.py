@@ -103,3 +103,19 @@ def test_run_ev_days_runs_each_draw_and_reads_finished_ones_back(ell_cfg, tmp_pa
     assert len(calls) == 3  # nothing run twice
     assert again["distribution"] == res["distribution"]
     assert "median 20.0 %" in (tmp_path / "ev-days.md").read_text()
+
+
+def test_the_documentation_table_is_the_runs_distribution(ell_cfg, tmp_path):
+    from benchmarks.hil_days import ev_day_reports, ev_days_row
+
+    for k, (ctl, unc) in enumerate([(1.0, 20.0), (3.0, 20.0), (2.0, 10.0)]):
+        run = tmp_path / f"run{k}"
+        (run / "plan").mkdir(parents=True)
+        rep = _report(ctl, unc, [2.0])
+        rep["bess_evcs"]["wall_s"] = rep["no_control"]["wall_s"] = 60.0
+        (run / "report.json").write_text(json.dumps({**rep, "meta": {"day": "2016-06-16"}}))
+        (run / "plan" / "run.json").write_text(json.dumps({"wall_s": {"total": 120.0}}))
+    (tmp_path / "unfinished").mkdir()  # a run still going has no report yet
+    row = ev_days_row(ell_cfg, "2016-06-16", ev_day_reports(tmp_path))
+    assert row[:5] == ["2016-06-16", 3, "15.0 %", "19.0 %", "20.0 %"]
+    assert row[5] == "0 of 3 (2.0)" and row[-2] == "no" and row[-1] == "9 (3)"
