@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evdispatch.controller.forecast.ev_data import day_type
 from evdispatch.controller.hil.day import plan_of_day
 from evdispatch.controller.hil.lockstep import run_case
 from evdispatch.controller.hil.metrics import case_report
@@ -212,7 +213,8 @@ def run_week(config_path: Path, cfg, first: dt.date, n_days: int, out: Path, dat
     for day in days:
         shared = out / "days" / day.isoformat()
         shared.mkdir(parents=True, exist_ok=True)
-        real = prepare_fn(cfg, day, shared, data_dir, progress)
+        # days of one day type replay the same held-out EV day: one refit serves them all
+        real = prepare_fn(cfg, day, out / "days" / f"ev-{day_type(day)}", data_dir, progress)
         t0, t1 = day_window(cfg, day, start, hours)
         cached = shared / "no_control.json"
         trace = CaseTrace("no_control")
