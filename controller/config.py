@@ -347,13 +347,14 @@ class RealTime(_Model):
     period_s: PositiveFloat = 30.0
     horizon_s: PositiveFloat = 3600.0
     stale_after_s: PositiveFloat = 5.0
-    #: short-term forecast of the uncontrollable injections over the horizon: the measured
-    #: residual decaying toward the plan's day-ahead baseline ("blend"), or held ("persistence")
-    forecast: Literal["blend", "persistence"] = "blend"
+    #: short-term forecast of the uncontrollable injections over the horizon: held as
+    #: measured ("persistence", tracked best on the validation days closed loop,
+    #: docs/benchmarks/realtime-choices.md), or decaying toward the plan's day-ahead baseline
+    forecast: Literal["blend", "persistence"] = "persistence"
     #: a first-step AC charging limit between 0 and the IEC 61851 minimum goes to the nearer
-    #: of the two ("nearest"), or up to the minimum when the EV still needs energy and the
-    #: batteries can take the difference ("energy")
-    iec_rounding: Literal["energy", "nearest"] = "energy"
+    #: of the two ("nearest", as good or better on the validation days), or up to the minimum
+    #: when the EV still needs energy and the batteries can take the difference ("energy")
+    iec_rounding: Literal["energy", "nearest"] = "nearest"
     #: QP solver of the MPC: PIQP (interior point, steady iteration count) or OSQP (ADMM)
     solver: Literal["piqp", "osqp"] = "piqp"
     #: deadline of one MPC solve [s]; a later solve is replaced by the fallback

@@ -174,7 +174,7 @@ class MpcOptions:
     ipm_eps: float = 1e-6
     ipm_max_iter: int = 200
     ipm_kkt: str = "sparse_ldlt"
-    iec_rounding: str = "energy"
+    iec_rounding: str = "nearest"
 
     @classmethod
     def from_config(cls, cfg, **overrides) -> MpcOptions:

@@ -6,8 +6,9 @@ snapshot's PMUs and device meters (:class:`~evdispatch.controller.realtime.estim
 and, from the estimate, the short-term forecast of the uncontrollable injections
 (:class:`~evdispatch.controller.realtime.shortterm.ShortTermForecaster`). With
 ``realtime.forecast: blend`` the forecaster decays the measured residual toward the
-day-ahead baseline that the running plan carries (``PlanMessage.p_base_kw``); without a
-baseline, or with ``persistence``, it holds what is measured now.
+day-ahead baseline that the running plan carries (``PlanMessage.p_base_kw``); with
+``persistence`` (the default: it tracked as well or better on the validation days), or
+without a baseline, it holds what is measured now.
 """
 
 from __future__ import annotations

@@ -166,7 +166,8 @@ def test_the_plans_baseline_reaches_the_forecast(tmp_path, site):
     plan = plan_from_outputs(tmp_path, site, dt.date(2016, 6, 16))
     assert plan.p_base_kw == {"B02": [5.0, 6.0, 7.0]}
     assert plan.q_base_kvar == {"B02": [0.5, 0.7, 1.0]}
-    obs = Observer(site)
+    obs = Observer(site.model_copy(update={"realtime": site.realtime.model_copy(
+        update={"forecast": "blend"})}))
     base = baseline_of(plan, obs.net)
     j = obs.net.bus_ids.index("B02")
     assert np.allclose(base.p_kw[:, j], [5.0, 6.0, 7.0]) and not base.p_kw[:, 1 - j].any()
