@@ -117,7 +117,8 @@ def plan_cmd_args(out, **kw):
 
     base = dict(config=str(ELL), date=date("2016-06-16"), out=str(out), scenarios=(1, 1, 1),
                 models=None, data=None, pv_csv=None, seed=None, method="monolithic",
-                no_evaluate=True, no_figures=True, quiet=True)
+                no_evaluate=True, no_figures=True, quiet=True, soc_init=None,
+                bess_soc_terminal=None)
     return argparse.Namespace(**{**base, **kw})
 
 
