@@ -244,23 +244,6 @@ class FaultRunner:
         self.ctl = ctl
         self.drivers = {d.device_id: d for d in drivers}
 
-    def wrap_controller(self, factory):
-        """``factory`` whose controller also tells the runner which channels each state
-        estimate removed as bad data."""
-        def make(cfg, bus):
-            ctrl = factory(cfg, bus)
-            publish = ctrl.publish_state
-
-            def spy(msg):
-                self._removed = [str(r) for r in (getattr(msg, "removed", None) or [])]
-                if publish is not None:
-                    publish(msg)
-
-            ctrl.publish_state = spy
-            return ctrl
-
-        return make
-
     async def planner(self, config_path, cfg, day: dt.date):
         """The daemon's planner in a run with a ``planner_crash``: it fails (from the
         fault's time on; no plan is computed in a HIL run before it either)."""
@@ -489,6 +472,8 @@ class FaultRunner:
     def on_cycle(self, res, daemon) -> None:
         """After each cycle: the daemon's events detect faults; its status line is kept."""
         now = self._clock()
+        # the channels the cycle's state estimate removed as bad data
+        self._removed = [str(r) for r in (res.state.removed if res.state is not None else [])]
         self.cycle_times.append((now, res.t))
         line = daemon.status_line(res)
         self.status_lines.append((now, line))

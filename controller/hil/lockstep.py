@@ -219,8 +219,7 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
             daemon_cfg._path = cfg.path
             ctl = _DaemonSlot(lambda bus: Daemon(
                 daemon_cfg, gate, db_path, compute_plans=runner is not None and
-                runner.needs_planner_hook(), controller_factory=(
-                    mpc_controller if runner is None else runner.wrap_controller(mpc_controller)),
+                runner.needs_planner_hook(), controller_factory=mpc_controller,
                 solve_timeout_s=None, on_cycle=on_cycle, bus=bus,
                 planner=None if runner is None else runner.planner), bus_ctl,
                 None if runner is None else SeverableBus, tasks)
