@@ -459,18 +459,25 @@ def test_plan_command_reports_infeasibility_with_its_family(tmp_path, capsys):
     assert not (tmp_path / "x" / "plan.csv").exists()
 
 
-def test_certification_infeasible_in_the_box_falls_back_to_the_open_lp():
-    """When the full LP has no point inside the trust region (here a box of 0.1 % of rating
-    around batteries charging at full power all day, beyond their SoC window), the interior
-    point's LP is certified without the box: the open LP's certified optimum."""
-    data = synthetic_data(S=4, T=24, seed=2)
-    interior = lp.solve(data, method="interior", certify=False)
+def _charging_all_day(data, interior) -> list:
+    """The interior point's blocks with every battery charging at full power in every slot
+    (beyond its SoC window: a center no small box can repair)."""
     centers = []
     for blk, x in zip(interior.blocks, interior.x, strict=True):
         c = x.copy()
         for b, bp in enumerate(data.bess):
             c[blk.layout.bess[b].p_plus] = bp.s_kva
         centers.append(c)
+    return centers
+
+
+def test_certification_infeasible_in_the_box_falls_back_to_the_open_lp():
+    """When the full LP has no point inside the trust region (here a box of 0.1 % of rating
+    around batteries charging at full power all day, beyond their SoC window), the interior
+    point's LP is certified without the box: the open LP's certified optimum."""
+    data = synthetic_data(S=4, T=24, seed=2)
+    interior = lp.solve(data, method="interior", certify=False)
+    centers = _charging_all_day(data, interior)
     boxed = replace(data, trust=lp.TrustRegion(centers, 1e-3))
     used, sol = certify_in_trust_region(boxed, interior, method="interior")
     assert used.trust is None and sol.stats.status == "Optimal"
@@ -483,12 +490,7 @@ def test_lp_infeasible_in_its_box_is_solved_in_a_wider_box_before_the_open_lp():
     narrowest such box, not without one (a bounded step keeps the LOPF error bounded)."""
     data = synthetic_data(S=2, T=24, seed=2)
     interior = lp.solve(data, method="interior", certify=False)
-    centers = []
-    for blk, x in zip(interior.blocks, interior.x, strict=True):
-        c = x.copy()
-        for b, bp in enumerate(data.bess):
-            c[blk.layout.bess[b].p_plus] = bp.s_kva
-        centers.append(c)
+    centers = _charging_all_day(data, interior)
     # BESS1 (150 kVA, 120 kWh of room) must average at most 5 kW net over 24 h: p+ >= (1 - f)
     # s and p- <= f s give a net of (1 - 2 f) s, so f = 0.3 fails and f = 0.6 holds
     boxed = replace(data, trust=lp.TrustRegion(centers, 0.15))
