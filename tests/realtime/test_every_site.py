@@ -202,9 +202,11 @@ def test_the_daemon_runs_every_bundled_site(name, tmp_path, arun):
             proc = _daemon(cfg, db, notify, clock)
             procs.append(proc)
             limits0 = {s: _limits_received(sim) for s, sim in twin.evcs.items()}
+            # a functional deadline: the restarted daemon builds its models and every charge
+            # point reconnects on its own back-off (16 s alone, more beside another module)
             await until(lambda: all(_limits_received(sim) > limits0[s]
                                     for s, sim in twin.evcs.items())
-                        or proc.poll() is not None, 90, "limits again after the restart")
+                        or proc.poll() is not None, 180, "limits again after the restart")
             assert proc.poll() is None, _output(proc)
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)

@@ -1,7 +1,8 @@
 """Two whole consecutive closed-loop days (``evdispatch hil --days 2``): the real planner
 child plans the second day from the SoC expected at midnight, and the twin's batteries start
-it where the first day left them. Each day costs minutes of CPU, so the ``day`` marker keeps
-it out of the default run (``pytest -m day``)."""
+it where the first day left them. Two whole days with their plans cost up to an hour of a
+2-core machine, more than CI's budget beside the rest, so the ``week`` marker keeps it out of
+the default run and out of CI: run it by hand with ``pytest -m week``."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import pytest
 from evdispatch.controller.config import load_config
 from evdispatch.paths import CONFIG_DIR
 
-pytestmark = [pytest.mark.day, pytest.mark.slow, pytest.mark.timeout(5400)]
+pytestmark = [pytest.mark.week, pytest.mark.slow, pytest.mark.timeout(5400)]
 
 
 def test_two_days_carry_the_soc_and_plan_from_the_expected_one(tmp_path, data_dir):
