@@ -63,20 +63,34 @@ STOP_DEADLINE_S = 5.0
 # --------------------------------------------------------------------------- sd_notify
 
 
-def sd_notify(message: str, sock_path: str | None = None) -> bool:
-    """Send one notify datagram to systemd (``$NOTIFY_SOCKET``); False when there is none.
+_notify_full_logged = False
 
-    A path starting with ``@`` is in the abstract namespace. Errors are logged, never raised:
-    a missing supervisor must not stop the controller.
+
+def sd_notify(message: str, sock_path: str | None = None) -> bool:
+    """Send one notify datagram to systemd (``$NOTIFY_SOCKET``); False when there is none or
+    it could not take the message.
+
+    A path starting with ``@`` is in the abstract namespace. The send never blocks (as
+    libsystemd's): a supervisor that does not read its socket fills its queue, and a
+    blocking send would then freeze the control loop. Errors are logged, never raised: a
+    missing supervisor must not stop the controller.
     """
+    global _notify_full_logged
     path = sock_path if sock_path is not None else os.environ.get("NOTIFY_SOCKET")
     if not path:
         return False
     addr = "\0" + path[1:] if path.startswith("@") else path
     try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC
+                           | socket.SOCK_NONBLOCK) as s:
             s.connect(addr)
-            s.sendall(message.encode("utf-8"))
+            s.send(message.encode("utf-8"))
+    except BlockingIOError:
+        if not _notify_full_logged:  # once: the supervisor is not reading, not our failure
+            _notify_full_logged = True
+            log.warning("sd_notify: the notify socket's queue is full (the supervisor is not "
+                        "reading it); messages are dropped until it reads")
+        return False
     except OSError as exc:
         log.warning("sd_notify %r failed: %s", message.split("\n")[0], exc)
         return False

@@ -208,3 +208,24 @@ def test_sd_notify_abstract_and_missing_socket(tmp_path):
         s.close()
     assert sd_notify("READY=1", "") is False
     assert sd_notify("READY=1", str(tmp_path / "absent")) is False
+
+
+def test_sd_notify_never_blocks_on_a_supervisor_that_does_not_read(tmp_path):
+    """A notify socket nobody reads fills up; the daemon's notify then drops the message
+    instead of blocking its control loop (as it once did, freezing a daemon whose test
+    supervisor stopped reading)."""
+    path = str(tmp_path / "notify")
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind(path)
+    results: list[bool] = []
+    sender = threading.Thread(target=lambda: results.extend(
+        sd_notify(f"WATCHDOG=1\nSTATUS=cycle {i}", path) for i in range(5000)), daemon=True)
+    try:
+        sender.start()
+        sender.join(60)  # a functional deadline: a blocking send never returns
+        assert not sender.is_alive(), "sd_notify blocked on a full notify socket"
+        assert len(results) == 5000
+        assert results[0] is True and results.count(False) > 0
+        assert s.recv(100) == b"WATCHDOG=1\nSTATUS=cycle 0"  # what fitted was delivered
+    finally:
+        s.close()

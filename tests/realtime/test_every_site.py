@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import yaml
@@ -29,6 +30,7 @@ from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
 from evdispatch.sim_devices.site import SiteTwin
 from tests.support.devices import ev_session, until
+from tests.support.procs import spawn_logged
 
 SPEED = 10.0
 START = dt.datetime(2016, 6, 16, 9, 0, 2, tzinfo=dt.UTC)
@@ -124,23 +126,19 @@ def _not_safe(twin: SiteTwin, converters: bool = True) -> list[str]:
     return out
 
 
-def _daemon(cfg, db, notify, clock):
+def _daemon(cfg, db, notify, clock, log):
     env = {**os.environ, "NOTIFY_SOCKET": notify.path, CLOCK_ENV: clock.spec(),
            "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "evdispatch", "run", "--config",
-                             str(cfg.path), "--db", str(db), "--no-planner"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return spawn_logged(["run", "--config", str(cfg.path), "--db", str(db), "--no-planner"],
+                        log, env=env)
 
 
 def _output(proc) -> str:
-    """The process's output (killed first if it still runs); read once, then kept."""
+    """The process's output (killed first if it still runs)."""
     if proc.poll() is None:
         proc.kill()
         proc.wait(10)
-    if not proc.stdout.closed:
-        proc.captured = proc.stdout.read()
-        proc.stdout.close()
-    return getattr(proc, "captured", "")
+    return Path(proc.log).read_text(errors="replace")
 
 
 @pytest.mark.slow
@@ -160,10 +158,13 @@ def test_the_daemon_runs_every_bundled_site(name, tmp_path, arun):
         procs = []
         try:
             # 1. as systemd runs it: READY, WATCHDOG every cycle, set-points everywhere
-            proc = _daemon(cfg, db, notify, clock)
+            proc = _daemon(cfg, db, notify, clock, tmp_path / "daemon-1.log")
             procs.append(proc)
-            await until(lambda: "READY=1" in notify.poll() or proc.poll() is not None, 90,
-                        "READY=1")
+            try:
+                await until(lambda: "READY=1" in notify.poll() or proc.poll() is not None, 90,
+                            "READY=1")
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}; daemon output:\n{_output(proc)}") from None
             assert proc.poll() is None, _output(proc)
             writes0 = {b: s.counters["setpoint_writes"] for b, s in twin.bess.items()}
             await until(lambda: all(s.counters["setpoint_writes"] > writes0[b]
@@ -199,14 +200,20 @@ def test_the_daemon_runs_every_bundled_site(name, tmp_path, arun):
             except AssertionError as exc:
                 raise AssertionError(f"{exc}: {_not_safe(twin)}") from None
             # 3. SIGKILL: no safe set-points; each charger falls to its fail-safe by itself
-            proc = _daemon(cfg, db, notify, clock)
+            proc = _daemon(cfg, db, notify, clock, tmp_path / "daemon-2.log")
             procs.append(proc)
             limits0 = {s: _limits_received(sim) for s, sim in twin.evcs.items()}
             # a functional deadline: the restarted daemon builds its models and every charge
-            # point reconnects on its own back-off (16 s alone, more beside another module)
-            await until(lambda: all(_limits_received(sim) > limits0[s]
-                                    for s, sim in twin.evcs.items())
-                        or proc.poll() is not None, 180, "limits again after the restart")
+            # point reconnects on its own back-off (about 16 s on a quiet machine)
+            def waiting() -> list[str]:
+                return [s for s, sim in twin.evcs.items() if _limits_received(sim) <= limits0[s]]
+
+            try:
+                await until(lambda: not waiting() or proc.poll() is not None, 180,
+                            "limits again after the restart")
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}: still waiting {waiting()}; daemon output:\n"
+                                     f"{_output(proc)}") from None
             assert proc.poll() is None, _output(proc)
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)

@@ -4,7 +4,19 @@ from __future__ import annotations
 
 import signal
 import subprocess
+import sys
 from pathlib import Path
+
+
+def spawn_logged(args: list[str], log: Path, env=None) -> subprocess.Popen:
+    """``python -m evdispatch ARGS`` with its output to the file ``log`` (``proc.log``), not
+    a pipe: a long-running child that logs more than a pipe holds (64 KiB) while nobody
+    reads it would block on its next log line and freeze."""
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "evdispatch", *args], env=env,
+                                stdout=fh, stderr=subprocess.STDOUT)
+    proc.log = str(log)
+    return proc
 
 
 def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> tuple[int, str]:
