@@ -144,11 +144,9 @@ def solve_dispatch(
         as it is (the certificate decides)
     """
     prestart_pool = PRESTART_POOL if prestart_pool is None else bool(prestart_pool)
-    say = progress or (lambda _msg: None)
     net = net or build_network(cfg)
-    da = cfg.dayahead
     S, T, _ = p_unc_kw.shape
-    dt_s = float((times[1] - times[0]).total_seconds()) if T > 1 else float(da.dt_s)
+    dt_s = float((times[1] - times[0]).total_seconds()) if T > 1 else float(cfg.dayahead.dt_s)
     control_ev = windows is not None
     lay = layout(cfg, net, control_ev)
     bess = [lp.BessParams(b.id, lay.bess_c[i], b.e_kwh, b.s_kva,
@@ -156,95 +154,135 @@ def solve_dispatch(
             for i, b in enumerate(cfg.resources.bess)]
     evcs = [lp.EvcsParams(e.id, lay.evcs_c[i] if control_ev else 0, e.p_max_kw, len(e.plugs),
                           e.max_active_plugs) for i, e in enumerate(cfg.resources.evcs)]
-    alphas, lp_weights, formulation = lp_formulation(da, weights)
-    timings = {"coefficients": 0.0, "lp_build": 0.0, "lp_solve": 0.0, "loadflow": 0.0}
-    iterations = []
+    alphas, lp_weights, formulation = lp_formulation(cfg.dayahead, weights)
+    base = dict(dt_s=dt_s, weights=lp_weights, alphas=alphas, bess=bess, evcs=evcs,
+                ev=windows if control_ev else [[] for _ in range(S)], **formulation)
+    run = _Lopf(cfg, net, lay, p_unc_kw, q_unc_kvar, base, method, prestart_pool, dual_bound,
+                ipm_max_iter, progress or (lambda _msg: None))
+    run.iterate()
+    plan = assemble(cfg, net, lay, times, dt_s, weights, run.sol, run.lf, windows, bess, evcs,
+                    run.iterations, run.timings, meta or {})
+    plan.problem = run.data
+    return plan
 
-    p_op, q_op = p_unc_kw, q_unc_kvar
-    lf = None
-    sol = None
-    trust = None
-    prev_x = None  # the previous solution's columns (None: the first operating point, idle)
-    margins = None  # the grid limits' back-off, the LOPF error predicted for the next step
-    predicted = np.inf  # the voltage mismatch that the square law predicts for this step
 
-    def certified(data, sol, pool=None):
+class _Lopf:
+    """The LOPF iterations' state from one iteration to the next: the operating point and
+    its load flow, the trust region and the grid limits' back-off, the iteration rows and
+    the time spent per stage."""
+
+    def __init__(self, cfg, net, lay, p_unc_kw, q_unc_kvar, base: dict, method: str,
+                 prestart_pool: bool, dual_bound, ipm_max_iter, say: ProgressFn):
+        self.cfg, self.net, self.lay = cfg, net, lay
+        self.unc = (p_unc_kw, q_unc_kvar)
+        self.base = base  # the ProblemData fields that no iteration changes
+        self.method, self.prestart_pool = method, prestart_pool
+        self.dual_bound, self.ipm_max_iter = dual_bound, ipm_max_iter
+        self.say = say
+        self.timings = {"coefficients": 0.0, "lp_build": 0.0, "lp_solve": 0.0, "loadflow": 0.0}
+        self.iterations: list[dict] = []
+        self.op = (p_unc_kw, q_unc_kvar)  # the linearization point (first: idle resources)
+        self.lf = None
+        self.data = self.sol = None
+        self.trust = None
+        self.prev_x = None  # the previous solution's columns (None: the first point, idle)
+        self.margins = None  # the grid limits' back-off, the LOPF error predicted for the step
+        self.predicted = np.inf  # the voltage mismatch that the square law predicts
+        self.dv = np.inf
+        self.stalled = False
+
+    def iterate(self) -> None:
+        da = self.cfg.dayahead
+        pools = contextlib.ExitStack()  # a pool started beside an interior point (if any)
+        with pools:
+            for it in range(1, da.lopf_max_iter + 1):
+                if self.step(it, pools):
+                    break
+        if self.dv >= da.lopf_tol_pu and not self.stalled:
+            log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of "
+                        "%.2e pu", da.lopf_max_iter, self.dv)
+
+    def step(self, it: int, pools: contextlib.ExitStack) -> bool:
+        """One iteration: linearize, solve, check with the load flow, and move the point
+        and the trust region; True when the iterations end here."""
+        da = self.cfg.dayahead
         t0 = time.perf_counter()
-        data, sol = certify_in_trust_region(data, sol, method, pool=pool,
-                                            use_dual_bound=dual_bound,
-                                            ipm_max_iter=ipm_max_iter)
-        timings["lp_solve"] += time.perf_counter() - t0
+        g = grid_model(self.cfg, self.net, self.lay, *self.unc, *self.op, result=self.lf,
+                       margins=self.margins)
+        self.timings["coefficients"] += time.perf_counter() - t0
+        data = lp.ProblemData(grid=g, trust=self.trust, **self.base)
+        data, sol, interior = self.solve(it, data, pools)
+        pools.close()  # the workers are done with this iteration's LP
+        mm, op = self.load_flow(g, sol)
+        stop = self.dv < da.lopf_tol_pu or it == da.lopf_max_iter
+        self.stalled = not stop and _stalled(
+            [*self.iterations, _iteration_row(it, data, sol, self.dv, mm["p_kw"])])
+        if (stop or self.stalled) and sol.stats.status == "Interior":
+            data, sol = self.certified(data, sol)
+            # the certified columns differ from the interior point's (inside the same trust
+            # region): their own load flow decides
+            mm, op = self.load_flow(g, sol)
+            stop = self.dv < da.lopf_tol_pu or it == da.lopf_max_iter
+        self.data, self.sol = data, sol
+        self.iterations.append(_iteration_row(it, data, sol, self.dv, mm["p_kw"],
+                                              None if sol is interior else interior))
+        self.say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
+                 f"{self.dv:.2e} pu, max |p0_lf - p0_lopf| {mm['p_kw']:.3f} kW"
+                 + ("" if sol.stats.status != "Interior" else " (interior point)"))
+        if stop:
+            return True
+        if self.stalled:
+            log.info("LOPF iterations stalled at a voltage mismatch of %.2e pu (the LP moves "
+                     "between equivalent optima)", self.dv)
+            return True
+        self.op = op
+        if da.lopf_trust_frac is not None:
+            self.trust, self.margins, self.predicted = next_region(
+                sol, self.prev_x, mm, da.lopf_tol_pu, da.lopf_trust_frac / 2 ** (it - 1))
+        self.prev_x = sol.x
+        return False
+
+    def solve(self, it: int, data, pools: contextlib.ExitStack):
+        """(data, solution, the interior point) of this iteration's LP. An intermediate
+        iteration's LP only gives the next linearization point and trust region: its interior
+        point is not certified, unless the step is predicted to converge (the previous plan's
+        multipliers are no warm start: their certificate does not close)."""
+        t0 = time.perf_counter()
+        speculate = (self.predicted < SPECULATE_BELOW * self.cfg.dayahead.lopf_tol_pu
+                     and data.trust is not None)
+        blocks, pool = (_prestarted_pool(data, self.method, pools)
+                        if speculate and self.prestart_pool else (None, None))
+        build_s = time.perf_counter() - t0
+        pool_data = data
+        data, sol = solve_in_trust_region(data, self.method, certify=False,
+                                          ipm_tol=IPM_TOL_FIRST if it == 1 else IPM_TOL,
+                                          blocks=blocks, ipm_max_iter=self.ipm_max_iter)
+        interior = sol
+        if data is not pool_data:
+            pool = None  # solved without the box: the pool's data is not this LP's
+        self.timings["lp_build"] += build_s + sol.stats.build_s
+        self.timings["lp_solve"] += time.perf_counter() - t0 - build_s - sol.stats.build_s
+        if speculate and data.trust is not None and sol.stats.status == "Interior":
+            # predicted to converge: certify first, and let the load flow of the certified
+            # columns decide (one load flow less; if it does not converge, the certified point
+            # is the next operating point)
+            data, sol = self.certified(data, sol, pool)
+        return data, sol, interior
+
+    def certified(self, data, sol, pool=None):
+        t0 = time.perf_counter()
+        data, sol = certify_in_trust_region(data, sol, self.method, pool=pool,
+                                            use_dual_bound=self.dual_bound,
+                                            ipm_max_iter=self.ipm_max_iter)
+        self.timings["lp_solve"] += time.perf_counter() - t0
         return data, sol
 
-    pools = contextlib.ExitStack()  # a pool started beside an interior point (if any)
-    with pools:
-        for it in range(1, da.lopf_max_iter + 1):
-            t0 = time.perf_counter()
-            g = grid_model(cfg, net, lay, p_unc_kw, q_unc_kvar, p_op, q_op, result=lf,
-                           margins=margins)
-            timings["coefficients"] += time.perf_counter() - t0
-            data = lp.ProblemData(
-                dt_s=dt_s, weights=lp_weights, alphas=alphas, bess=bess, evcs=evcs,
-                ev=windows if control_ev else [[] for _ in range(S)], grid=g, trust=trust,
-                **formulation)
-            t0 = time.perf_counter()
-            # an intermediate iteration's LP only gives the next linearization point and trust
-            # region: its interior point is not certified; the last one is (see the docstring);
-            # the previous plan's multipliers are no warm start (their certificate does not close)
-            speculate = predicted < SPECULATE_BELOW * da.lopf_tol_pu and data.trust is not None
-            blocks, pool = (_prestarted_pool(data, method, pools) if speculate and prestart_pool
-                            else (None, None))
-            build_s = time.perf_counter() - t0
-            pool_data = data
-            data, sol = solve_in_trust_region(data, method, certify=False,
-                                              ipm_tol=IPM_TOL_FIRST if it == 1 else IPM_TOL,
-                                              blocks=blocks, ipm_max_iter=ipm_max_iter)
-            interior = sol
-            if data is not pool_data:
-                pool = None  # solved without the box: the pool's data is not this LP's
-            timings["lp_build"] += build_s + sol.stats.build_s
-            timings["lp_solve"] += time.perf_counter() - t0 - build_s - sol.stats.build_s
-            if speculate and data.trust is not None and sol.stats.status == "Interior":
-                # the step is predicted to converge: certify first, and let the load flow of
-                # the certified columns decide (one load flow less; if it does not converge,
-                # the certified point is the next operating point)
-                data, sol = certified(data, sol, pool)
-            pools.close()  # the workers are done with this iteration's LP
-            lf, mm, op = check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
-            dv, dp = mm["v_pu"], mm["p_kw"]
-            stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
-            stalled = not stop and _stalled([*iterations, _iteration_row(it, data, sol, dv, dp)])
-            if (stop or stalled) and sol.stats.status == "Interior":
-                data, sol = certified(data, sol)
-                # the certified columns differ from the interior point's (inside the same trust
-                # region): their own load flow decides
-                lf, mm, op = check(net, lay, g, sol, p_unc_kw, q_unc_kvar, lf, timings)
-                dv, dp = mm["v_pu"], mm["p_kw"]
-                stop = dv < da.lopf_tol_pu or it == da.lopf_max_iter
-            iterations.append(_iteration_row(it, data, sol, dv, dp,
-                                             None if sol is interior else interior))
-            say(f"LOPF iteration {it}: objective {sol.objective:.4f}, max |v_lf - v_lopf| "
-                f"{dv:.2e} pu, max |p0_lf - p0_lopf| {dp:.3f} kW"
-                + ("" if sol.stats.status != "Interior" else " (interior point)"))
-            if stop:
-                break
-            if stalled:
-                log.info("LOPF iterations stalled at a voltage mismatch of %.2e pu (the LP moves "
-                         "between equivalent optima)", dv)
-                break
-            p_op, q_op = op
-            if da.lopf_trust_frac is not None:
-                trust, margins, predicted = next_region(sol, prev_x, mm, da.lopf_tol_pu,
-                                                        da.lopf_trust_frac / 2 ** (it - 1))
-            prev_x = sol.x
-    if dv >= da.lopf_tol_pu and not stalled:
-        log.warning("LOPF iterations stopped at the cap (%d) with a voltage mismatch of %.2e pu",
-                    da.lopf_max_iter, dv)
-
-    plan = assemble(cfg, net, lay, times, dt_s, weights, sol, lf, windows, bess, evcs,
-                     iterations, timings, meta or {})
-    plan.problem = data
-    return plan
+    def load_flow(self, g, sol):
+        """The true load flow at ``sol``'s set-points: sets the mismatch ``dv`` and returns
+        (the mismatches, the next operating point)."""
+        self.lf, mm, op = check(self.net, self.lay, g, sol, *self.unc, self.lf, self.timings)
+        self.dv = mm["v_pu"]
+        return mm, op
 
 
 def lp_formulation(da, weights) -> tuple[lp.Alphas, np.ndarray, dict]:

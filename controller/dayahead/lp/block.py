@@ -233,26 +233,40 @@ def _cat(parts, dtype=None) -> np.ndarray:
     return out.astype(dtype) if dtype is not None else out
 
 
-def build_block(data: ProblemData, s: int) -> Block:
-    """Assemble the base (always present) rows of scenario ``s`` as a sparse block."""
+class _Injections:
+    """One entry per injection column: its slot, bus, kind (0 = P, 1 = Q), sign in the
+    bus injection and rating, gathered family by family and concatenated once."""
+
+    def __init__(self):
+        self.parts: list[tuple] = []
+
+    def add(self, cols: np.ndarray, t: np.ndarray, bus: int, kind: int, sign: float,
+            rating) -> None:
+        n = len(cols)
+        self.parts.append((cols, t, np.full(n, bus), np.full(n, kind), np.full(n, sign),
+                           np.broadcast_to(np.asarray(rating, float), (n,))))
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(col, t, bus, kind, sign, rating), each one array."""
+        dtypes = (int, int, int, int, None, None)
+        return tuple(_cat([p[i] for p in self.parts], dt) for i, dt in enumerate(dtypes))
+
+
+def _add_columns(data: ProblemData, s: int, cols: _Columns,
+                 inj: _Injections) -> ColumnLayout:
+    """The columns of scenario ``s``: the first-stage dispatch and its tracking errors, each
+    battery's P/Q halves and SoC, each EV window's power, ramp and shortfall."""
     T = data.n_slots
-    dt_h = data.dt_h
     w = float(data.weights[s])
     al = data.alphas
-    g = data.grid
     t_idx = np.arange(T)
-    cols = _Columns()
-
-    # first-stage columns (shared)
     pm = data.p_disp_max_kw
     pd_sl = cols.add(T, 0.0, -pm, pm)
     ep_sl = cols.add(T, w * al.disp, 0.0, np.inf)
     em_sl = cols.add(T, w * al.disp, 0.0, np.inf)
     fp_sl = cols.add(T, w * al.q, 0.0, np.inf)
     fm_sl = cols.add(T, w * al.q, 0.0, np.inf)
-    pd_cols, ep, em, fp, fm = (_idx(x) for x in (pd_sl, ep_sl, em_sl, fp_sl, fm_sl))
 
-    inj_col, inj_t, inj_bus, inj_kind, inj_sign, inj_rating = [], [], [], [], [], []
     bess_cols = []
     for bp in data.bess:
         p_plus = cols.add(T, w * al.bess, 0.0, bp.s_kva)
@@ -268,12 +282,7 @@ def build_block(data: ProblemData, s: int) -> Block:
             soc = cols.add(T, 0.0, soc_lo, bp.soc_max)
         for sl, kind, sign in ((p_plus, 0, 1.0), (p_minus, 0, -1.0), (q_plus, 1, 1.0),
                                (q_minus, 1, -1.0)):
-            inj_col.append(_idx(sl))
-            inj_t.append(t_idx)
-            inj_bus.append(np.full(T, bp.bus))
-            inj_kind.append(np.full(T, kind))
-            inj_sign.append(np.full(T, sign))
-            inj_rating.append(np.full(T, bp.s_kva))
+            inj.add(_idx(sl), t_idx, bp.bus, kind, sign, bp.s_kva)
         bess_cols.append(BessColumns(p_plus, p_minus, q_plus, q_minus, soc))
 
     ev_cols = []
@@ -290,42 +299,44 @@ def build_block(data: ProblemData, s: int) -> Block:
         e_short = max(evw.soc_target - evw.soc_arrival, 0.0)
         short_sl = cols.add(1, _shortfall_cost(data, w_ev, evw, st), 0.0, e_short)
         ev_cols.append(EvColumns(p_sl, dp_sl, short_sl, evw))
-        inj_col.append(_idx(p_sl))
-        inj_t.append(np.arange(evw.k0, evw.k1))
-        inj_bus.append(np.full(n, st.bus))
-        inj_kind.append(np.zeros(n, int))
-        inj_sign.append(np.ones(n))
-        inj_rating.append(np.broadcast_to(np.asarray(evw.p_max_kw, float), (n,)))
+        inj.add(_idx(p_sl), np.arange(evw.k0, evw.k1), st.bus, 0, 1.0, evw.p_max_kw)
+    return ColumnLayout(pd_sl, ep_sl, em_sl, fp_sl, fm_sl, tuple(bess_cols), tuple(ev_cols),
+                        cols.n)
 
-    layout = ColumnLayout(pd_sl, ep_sl, em_sl, fp_sl, fm_sl, tuple(bess_cols), tuple(ev_cols),
-                          cols.n)
-    inj_col, inj_t = _cat(inj_col, int), _cat(inj_t, int)
-    inj_bus, inj_kind = _cat(inj_bus, int), _cat(inj_kind, int)
-    inj_sign, inj_rating = _cat(inj_sign), _cat(inj_rating)
 
-    rows = _Rows()
-    # tracking rows: p_disp - e+ + e- - (dp0 @ x) = p0_c   (so p_disp - p0 = e+ - e-)
-    # q rows:        f+ - f- - (dq0 @ x) = q0_c           (so q0 = f+ - f-)
+def _tracking_rows(data: ProblemData, s: int, lay: ColumnLayout, inj: tuple,
+                   rows: _Rows) -> None:
+    """p_disp - e+ + e- - (dp0 @ x) = p0_c (so p_disp - p0 = e+ - e-), and
+    f+ - f- - (dq0 @ x) = q0_c (so q0 = f+ - f-)."""
+    T = data.n_slots
+    g = data.grid
+    t_idx = np.arange(T)
+    inj_col, inj_t, inj_bus, inj_kind, inj_sign, _ = inj
     kp = np.where(inj_kind == 0, g.dp0_dp[s, inj_t, inj_bus], g.dp0_dq[s, inj_t, inj_bus])
     kq = np.where(inj_kind == 0, g.dq0_dp[s, inj_t, inj_bus], g.dq0_dq[s, inj_t, inj_bus])
     rows.add(
         np.concatenate([t_idx, t_idx, t_idx, inj_t]),
-        np.concatenate([pd_cols, ep, em, inj_col]),
+        np.concatenate([_idx(lay.p_disp), _idx(lay.e_plus), _idx(lay.e_minus), inj_col]),
         np.concatenate([np.ones(T), -np.ones(T), np.ones(T), -kp * inj_sign]),
         g.p0_c[s],
         g.p0_c[s],
     )
     rows.add(
         np.concatenate([t_idx, t_idx, inj_t]),
-        np.concatenate([fp, fm, inj_col]),
+        np.concatenate([_idx(lay.q_plus), _idx(lay.q_minus), inj_col]),
         np.concatenate([np.ones(T), -np.ones(T), -kq * inj_sign]),
         g.q0_c[s],
         g.q0_c[s],
     )
-    # BESS SoC dynamics: soc_t - soc_{t-1} - dt/E (p+ - p-) = 0 (soc_{-1} = soc_init)
-    for bc, bp in zip(bess_cols, data.bess, strict=True):
+
+
+def _bess_rows(data: ProblemData, lay: ColumnLayout, rows: _Rows) -> None:
+    """SoC dynamics: soc_t - soc_{t-1} - dt/E (p+ - p-) = 0, with soc_{-1} = soc_init."""
+    T = data.n_slots
+    t_idx = np.arange(T)
+    for bc, bp in zip(lay.bess, data.bess, strict=True):
         pp, pn, soc = _idx(bc.p_plus), _idx(bc.p_minus), _idx(bc.soc)
-        k = dt_h / bp.e_kwh
+        k = data.dt_h / bp.e_kwh
         rhs = np.zeros(T)
         rhs[0] = bp.soc_init
         rows.add(
@@ -335,12 +346,16 @@ def build_block(data: ProblemData, s: int) -> Block:
             rhs,
             rhs,
         )
-    # EV: departure SoC (shortfall) and SoC <= 1, charging-power variation epigraph
-    for evc in ev_cols:
+
+
+def _ev_rows(data: ProblemData, lay: ColumnLayout, rows: _Rows) -> None:
+    """Per EV window: the departure SoC (with its shortfall) and SoC <= 1, and the epigraph
+    of the charging power's variation."""
+    for evc in lay.ev:
         evw = evc.window
         pc, uc, sc = _idx(evc.p), _idx(evc.dp), _idx(evc.short)
         n = len(pc)
-        k = dt_h / evw.e_kwh
+        k = data.dt_h / evw.e_kwh
         need = max(evw.soc_target - evw.soc_arrival, 0.0)
         rows.add(
             np.concatenate([np.zeros(n, int), [0], np.ones(n, int)]),
@@ -361,46 +376,59 @@ def build_block(data: ProblemData, s: int) -> Block:
                 np.zeros(2 * m),
                 np.full(2 * m, np.inf),
             )
-    # GCP polygon: the two faces at its import (+p) and export (-p) vertices in every slot
-    # where the GCP active power can reach them; the other faces stay lazy
+
+
+def _gcp_vertex_rows(data: ProblemData, s: int, lay: ColumnLayout, rows: _Rows) -> None:
+    """The GCP polygon's two faces at its import (+p) and export (-p) vertices in every slot
+    where the GCP active power can reach them; the other faces stay lazy."""
     faces = gcp_vertex_faces(data, s)
-    if faces:
-        cos_, sin_, off_ = _polygon(data.polygon_sides)
+    if not faces:
+        return
+    cos_, sin_, off_ = _polygon(data.polygon_sides)
+    fam = [_idx(sl) for sl in (lay.p_disp, lay.e_plus, lay.e_minus, lay.q_plus, lay.q_minus)]
     for k, tt in faces:
         n = tt.size
         rows.add(
             np.tile(np.arange(n), 5),
-            np.concatenate([pd_cols[tt], ep[tt], em[tt], fp[tt], fm[tt]]),
+            np.concatenate([c[tt] for c in fam]),
             np.repeat([cos_[k], -cos_[k], cos_[k], sin_[k], -sin_[k]], n),
             np.full(n, -np.inf),
-            np.full(n, g.gcp_s_max_kva * off_),
+            np.full(n, data.grid.gcp_s_max_kva * off_),
         )
-    # station power limit: sum of plug powers <= p_max (only slots where it can bind)
-    if "station_limit" not in data.disabled:
-        plug_caps = _plug_caps_kw(data, s)
-        for si, st in enumerate(data.evcs):
-            tt = np.flatnonzero(plug_caps[si] > st.p_max_kw + 1e-9)
-            if tt.size == 0:
-                continue
-            rmap = -np.ones(T, int)
-            rmap[tt] = np.arange(tt.size)
-            rr, cc_ = [], []
-            for evc in ev_cols:
-                evw = evc.window
-                if evw.station != si:
-                    continue
-                ts = np.arange(evw.k0, evw.k1)
-                sel = rmap[ts] >= 0
-                rr.append(rmap[ts[sel]])
-                cc_.append(_idx(evc.p)[sel])
-            rr = np.concatenate(rr)
-            rows.add(rr, np.concatenate(cc_), np.ones(rr.size), np.full(tt.size, -np.inf),
-                     np.full(tt.size, st.p_max_kw))
 
-    a = sp.csr_matrix(
-        (np.concatenate(rows.vals), (np.concatenate(rows.rows), np.concatenate(rows.cols))),
-        shape=(rows.n, cols.n),
-    )
+
+def _station_rows(data: ProblemData, s: int, lay: ColumnLayout, rows: _Rows) -> None:
+    """Sum of a station's plug powers <= its p_max, only in the slots where it can bind."""
+    if "station_limit" in data.disabled:
+        return
+    T = data.n_slots
+    plug_caps = _plug_caps_kw(data, s)
+    for si, st in enumerate(data.evcs):
+        tt = np.flatnonzero(plug_caps[si] > st.p_max_kw + 1e-9)
+        if tt.size == 0:
+            continue
+        rmap = -np.ones(T, int)
+        rmap[tt] = np.arange(tt.size)
+        rr, cc_ = [], []
+        for evc in lay.ev:
+            evw = evc.window
+            if evw.station != si:
+                continue
+            ts = np.arange(evw.k0, evw.k1)
+            sel = rmap[ts] >= 0
+            rr.append(rmap[ts[sel]])
+            cc_.append(_idx(evc.p)[sel])
+        rr = np.concatenate(rr)
+        rows.add(rr, np.concatenate(cc_), np.ones(rr.size), np.full(tt.size, -np.inf),
+                 np.full(tt.size, st.p_max_kw))
+
+
+def _column_bounds(data: ProblemData, s: int, lay: ColumnLayout, cols: _Columns,
+                   inj: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The columns' bounds, with a fixed dispatch and the trust region around the
+    linearization's point applied."""
+    T = data.n_slots
+    inj_col, rating = inj[0], inj[5]
     col_lo = np.concatenate(cols.lo)
     col_hi = np.concatenate(cols.hi)
     if data.p_disp_fixed is not None:
@@ -411,11 +439,29 @@ def build_block(data: ProblemData, s: int) -> Block:
         if x0.shape != col_lo.shape:
             raise ValueError(f"trust region center of scenario {s} has {x0.size} columns, "
                              f"the block {col_lo.size}")
-        x0 = _center_in_polygons(data, layout, x0)
+        x0 = _center_in_polygons(data, lay, x0)
         ctr = np.clip(x0[inj_col], col_lo[inj_col], col_hi[inj_col])
-        r = data.trust.frac * inj_rating
+        r = data.trust.frac * rating
         col_lo[inj_col] = np.maximum(col_lo[inj_col], ctr - r)
         col_hi[inj_col] = np.minimum(col_hi[inj_col], ctr + r)
+    return col_lo, col_hi
+
+
+def build_block(data: ProblemData, s: int) -> Block:
+    """Assemble the base (always present) rows of scenario ``s`` as a sparse block."""
+    cols, gathered = _Columns(), _Injections()
+    layout = _add_columns(data, s, cols, gathered)
+    inj = gathered.arrays()
+    rows = _Rows()
+    _tracking_rows(data, s, layout, inj, rows)
+    _bess_rows(data, layout, rows)
+    _ev_rows(data, layout, rows)
+    _gcp_vertex_rows(data, s, layout, rows)
+    _station_rows(data, s, layout, rows)
+    a = sp.csr_matrix(
+        (np.concatenate(rows.vals), (np.concatenate(rows.rows), np.concatenate(rows.cols))),
+        shape=(rows.n, cols.n),
+    )
+    col_lo, col_hi = _column_bounds(data, s, layout, cols, inj)
     return Block(a, np.concatenate(rows.lo), np.concatenate(rows.hi), np.concatenate(cols.c),
-                 col_lo, col_hi, layout, inj_col, inj_t, inj_bus, inj_kind, inj_sign,
-                 inj_rating)
+                 col_lo, col_hi, layout, *inj)

@@ -138,48 +138,108 @@ def solve_interior_certified(
     LpSolution at the plan ``p``; its columns satisfy every row of the full LP;
     ``stats.gap_rel`` is the certified gap.
     """
-    T = data.n_slots
-    S = data.n_scenarios
     t0 = time.perf_counter()
     use_dual_bound = DUAL_BOUND if use_dual_bound is None else bool(use_dual_bound)
     if not use_dual_bound:
         warm_lb = -np.inf
     if blocks is None:
-        blocks = [build_block(data, s) for s in range(S)]
-    p_lo, p_hi = plan_box(data, blocks)
-    lp = None  # the stacked LP, built for the first interior-point round
-    stats = SolveStats(method=f"ipm+certificate(workers="
-                             f"{n_workers if pool is None else pool.n_workers})")
-    lazy_count = {f: 0 for f in LAZY_FAMILIES}
-    stats.build_s = time.perf_counter() - t0
+        blocks = [build_block(data, s) for s in range(data.n_scenarios)]
+    box = plan_box(data, blocks)
+    run = _Rounds(data, box, SolveStats(method=f"ipm+certificate(workers="
+                                              f"{n_workers if pool is None else pool.n_workers})"),
+                  tol_rel, progress)
+    run.stats.build_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    best = None
-    best_mu = None
-    stats.lower_bound = -np.inf
-    failed = None
     own = pool is None
+    got = None
     with (ScenarioPool(data, n_workers, options, blocks) if own
           else contextlib.nullcontext(pool)) as pool:
-        tol = ipm_tol
-        max_iter = ipm_max_iter
-        if warm is not None:
-            p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
-            mu = clip_multipliers(data, warm[1])
-            t_r = time.perf_counter()
-            wtol = tol_rel if warm_tol_rel is None else warm_tol_rel
-            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi, warm_lb, wtol)
-            last_p = p
-            stats.history.append((0, ub, lb, 0, 0.0, time.perf_counter() - t_r))
-            best, best_mu, stats.lower_bound = (p.copy(), ub), mu, lb
-            if progress is not None:
-                progress(0, ub, lb)
         wtol = tol_rel if warm_tol_rel is None else warm_tol_rel
-        warm_ok = best is not None and best[1] - stats.lower_bound <= wtol * max(abs(best[1]), 1)
-        for rnd in range(0 if warm_ok else max_rounds):
-            if lp is None:
+        if warm is not None:
+            run.warm_round(pool, warm, warm_lb, wtol)
+        if not run.closed(wtol):
+            run.interior_rounds(pool, blocks, max_rounds, ipm_tol, ipm_settings, ipm_max_iter,
+                                use_dual_bound)
+        if run.best is not None:
+            if not np.array_equal(run.best[0], run.last_p):  # the returned columns: the best's
+                pool.upper(run.best[0])
+            got = pool.results()
+    if got is None:
+        # the interior point gave up (iteration limit, numerical trouble) before any plan was
+        # certified: the exact simplex on the whole LP, slower but never approximate
+        log.warning("day-ahead LP: interior point status '%s'; solving the whole LP with HiGHS "
+                    "simplex instead", run.failed)
+        sol = solve_monolithic(data, options=options)
+        sol.stats.method += f" (interior point: {run.failed})"
+        return sol
+    stats = run.stats
+    stats.solve_s = time.perf_counter() - t1
+    ub = run.best[1]
+    stats.objective = ub
+    stats.gap_rel = (ub - stats.lower_bound) / max(abs(ub), 1.0)
+    stats.status = "Optimal" if stats.gap_rel <= max(tol_rel, warm_tol_rel or 0.0) else "gap"
+    stats.lazy_rows = {f: run.lazy_count[f] + sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
+    stats.n_subsolves = int(sum(r[2] for r in got))
+    stats.worker_peak_rss_mb = float(max(r[3] for r in got))
+    _count_size(stats, run.lp, blocks, data.n_slots)
+    return LpSolution(run.best[0].copy(), [r[0] for r in got], blocks, ub, stats,
+                      duals=run.best_mu, source=data)
+
+
+def _count_size(stats: SolveStats, lp, blocks: list[Block], T: int) -> None:
+    """The LP's columns, rows and nonzeros: the stacked LP's as solved, else (no interior
+    point ran) the stacked base rows counted from the blocks."""
+    if lp is not None:
+        stats.n_cols, stats.n_rows, stats.nnz = lp.n_cols, int(lp.a.shape[0]), int(lp.a.nnz)
+    else:
+        stats.n_cols = T + sum(b.c.size - T for b in blocks)
+        stats.n_rows = sum(b.a.shape[0] for b in blocks)
+        stats.nnz = sum(b.a.nnz for b in blocks)
+
+
+class _Rounds:
+    """The certificate rounds' state: the best certified plan (plan, upper bound) and its
+    multipliers, the lower bound (in ``stats``), the stacked LP once built and its lazy
+    rows."""
+
+    def __init__(self, data: ProblemData, box: tuple, stats: SolveStats, tol_rel: float,
+                 progress):
+        self.data, self.box, self.stats = data, box, stats
+        self.tol_rel, self.progress = tol_rel, progress
+        self.best = self.best_mu = self.last_p = None
+        self.failed = None  # the interior point's status when it gave up
+        self.lp = None  # the stacked LP, built for the first interior-point round
+        self.lazy_count = {f: 0 for f in LAZY_FAMILIES}
+        stats.lower_bound = -np.inf
+
+    def closed(self, tol: float) -> bool:
+        return (self.best is not None
+                and self.best[1] - self.stats.lower_bound <= tol * max(abs(self.best[1]), 1.0))
+
+    def warm_round(self, pool, warm: tuple, warm_lb: float, wtol: float) -> None:
+        """Round 0: certify the plan and multipliers of a nearby LP."""
+        p_lo, p_hi = self.box
+        p = np.clip(np.asarray(warm[0], float), p_lo, p_hi)
+        mu = clip_multipliers(self.data, warm[1])
+        t_r = time.perf_counter()
+        ub, lb = _certificate(self.data, pool, p, mu, p_lo, p_hi, warm_lb, wtol)
+        self.last_p = p
+        self.stats.history.append((0, ub, lb, 0, 0.0, time.perf_counter() - t_r))
+        self.best, self.best_mu, self.stats.lower_bound = (p.copy(), ub), mu, lb
+        if self.progress is not None:
+            self.progress(0, ub, lb)
+
+    def interior_rounds(self, pool, blocks, max_rounds: int, ipm_tol: float, ipm_settings,
+                        max_iter, use_dual_bound: bool) -> None:
+        """Interior point, certificate, lazy rows, until the gap closes or ``max_rounds``."""
+        data, stats, (p_lo, p_hi) = self.data, self.stats, self.box
+        tol = ipm_tol
+        for rnd in range(max_rounds):
+            if self.lp is None:
                 t_b = time.perf_counter()
-                lp, _, _ = stacked_problem(data, blocks)
+                self.lp, _, _ = stacked_problem(data, blocks)
                 stats.build_s += time.perf_counter() - t_b
+            lp = self.lp
             t_r = time.perf_counter()
             status, x, y, n_it = ipm(lp, tol, ipm_settings, max_iter=max_iter)
             t_ipm = time.perf_counter() - t_r
@@ -191,50 +251,22 @@ def solve_interior_certified(
             elif status != "Solved":
                 if status == "PrimalInfeasible":
                     raise_scenario_infeasible(data, pool)
-                failed = status
-                break
+                self.failed = status
+                return
             p, mu = plan_and_multipliers(data, lp, x, y, p_lo, p_hi)
             lb_dual = dual_bound(lp, y) if use_dual_bound else -np.inf
-            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi, lb_dual, tol_rel)
-            last_p = p
-            stats.history.append((rnd + 1, ub, lb, n_it, t_ipm, time.perf_counter() - t_r - t_ipm))
-            if progress is not None:
-                progress(rnd + 1, ub, lb)
-            if best is None or ub < best[1]:
-                best, best_mu = (p.copy(), ub), mu
+            ub, lb = _certificate(data, pool, p, mu, p_lo, p_hi, lb_dual, self.tol_rel)
+            self.last_p = p
+            stats.history.append((rnd + 1, ub, lb, n_it, t_ipm,
+                                  time.perf_counter() - t_r - t_ipm))
+            if self.progress is not None:
+                self.progress(rnd + 1, ub, lb)
+            if self.best is None or ub < self.best[1]:
+                self.best, self.best_mu = (p.copy(), ub), mu
             stats.lower_bound = max(stats.lower_bound, lb)
-            if best[1] - stats.lower_bound <= tol_rel * max(abs(best[1]), 1.0):
-                break
-            new = lp.lazy_rows(data, lp.split(x), lazy_count)
+            if self.closed(self.tol_rel):
+                return
+            new = lp.lazy_rows(data, lp.split(x), self.lazy_count)
             lp.add_rows(new)
             if not new:
                 tol = max(tol * 0.01, 1e-12)
-        got = None
-        if best is not None:
-            if not np.array_equal(best[0], last_p):  # the returned columns: the best plan's
-                pool.upper(best[0])
-            got = pool.results()
-    if got is None:
-        # the interior point gave up (iteration limit, numerical trouble) before any plan was
-        # certified: the exact simplex on the whole LP, slower but never approximate
-        log.warning("day-ahead LP: interior point status '%s'; solving the whole LP with HiGHS "
-                    "simplex instead", failed)
-        sol = solve_monolithic(data, options=options)
-        sol.stats.method += f" (interior point: {failed})"
-        return sol
-    stats.solve_s = time.perf_counter() - t1
-    ub = best[1]
-    stats.objective = ub
-    stats.gap_rel = (ub - stats.lower_bound) / max(abs(ub), 1.0)
-    stats.status = "Optimal" if stats.gap_rel <= max(tol_rel, warm_tol_rel or 0.0) else "gap"
-    stats.lazy_rows = {f: lazy_count[f] + sum(r[1][f] for r in got) for f in LAZY_FAMILIES}
-    stats.n_subsolves = int(sum(r[2] for r in got))
-    stats.worker_peak_rss_mb = float(max(r[3] for r in got))
-    if lp is not None:
-        stats.n_cols, stats.n_rows, stats.nnz = lp.n_cols, int(lp.a.shape[0]), int(lp.a.nnz)
-    else:  # the stacked LP of the base rows, counted from its blocks
-        stats.n_cols = T + sum(b.c.size - T for b in blocks)
-        stats.n_rows = sum(b.a.shape[0] for b in blocks)
-        stats.nnz = sum(b.a.nnz for b in blocks)
-    return LpSolution(best[0].copy(), [r[0] for r in got], blocks, ub, stats, duals=best_mu,
-                      source=data)
