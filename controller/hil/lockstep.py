@@ -169,183 +169,232 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
     case (its measurements in ``trace.extra["faults"]``); ``plant_net``: the plant's own
     network (a plant that is not the controller's model).
     """
-    from evdispatch.controller.hil.faults import FaultRunner, SeverableBus
-
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
-    cfg = loopback_config(cfg, step_s)
-    period_s = float(cfg.realtime.period_s)
-    if period_s % step_s:
-        raise ValueError(f"step_s={step_s} must divide realtime.period_s={period_s}")
-    clock = SimClock(speed=None, start=t0)
-    twin = SiteTwin(cfg, clock, real.profiles, real.sessions, net=plant_net)
-    trace = CaseTrace(case)
-    ampacity = np.asarray(build_network(cfg).ampacity_a, dtype=float)
+    run = _Lockstep(cfg, case, real, t0, db_path, step_s, faults, plant_net)
     n_steps = int(round((t1 - t0).total_seconds() / step_s))
-    wall0 = time.perf_counter()
-    await twin.start()
-    bus_ctl = bus_drv = None
-    tasks: list[asyncio.Task] = []
-    drvs = []
-    daemon = None
-    runner = None if faults is None else FaultRunner(
-        faults, cfg, t0.astimezone(cfg.tz).date(), twin, controlled=case != "no_control",
-        devices={d.id for d in case_devices(cfg, case)})
+    await run.twin.start()
     try:
-        sample(twin, trace, ampacity)
+        sample(run.twin, run.trace, run.ampacity)
         if case != "no_control":
-            bus_ctl = Bus.open(cfg.bus)
-            bus_drv = Bus.open(joining_config(cfg.bus))
-            devices = case_devices(cfg, case)
-            for dev in devices:
-                drv = drivers.create(dev, bus_drv, site_cfg=cfg, now=clock.now,
-                                     sleep=clock.sleep)
-                drvs.append(drv)
-                tasks.append(asyncio.create_task(drv.run(), name=f"hil-{dev.id}"))
-            if plan is not None:
-                store = Store(db_path, cfg.realtime.retention_days, now=clock.now)
-                store.put_plan(plan)
-                store.close()
-            gate = LockstepGate(clock)
-            cycle_done = asyncio.Event()
-            last: dict = {}
-
-            async def on_cycle(res):
-                last["res"] = res
-                cycle_done.set()
-
-            # the controller knows only the devices of its case: in ``bess`` no charger
-            daemon_cfg = cfg.model_copy(update={"devices": devices})
-            daemon_cfg._path = cfg.path
-            ctl = _DaemonSlot(lambda bus: Daemon(
-                daemon_cfg, gate, db_path, compute_plans=runner is not None and
-                runner.needs_planner_hook(), controller_factory=mpc_controller,
-                solve_timeout_s=None, on_cycle=on_cycle, bus=bus,
-                planner=None if runner is None else runner.planner), bus_ctl,
-                None if runner is None else SeverableBus, tasks)
-            daemon = ctl.start()
-            ctl.gate = gate
-            want = {d.id for d in devices}
-            by_id = {d.device_id: d for d in drvs}
-
-            # Charger driver -> its simulator, where the simulator buffers its frames and
-            # they reach the driver through threads (CAN): the run also waits until each
-            # driver has the station's last transmit, else a read could take the frames of
-            # the step before.
-            can_pairs = [(drv, twin.evcs[drv.device_id]) for drv in drvs
-                         if drv.device_id in twin.evcs and twin.evcs[drv.device_id].buffers_frames]
-
-            def can_synced() -> bool:
-                gone = runner.absent() if runner is not None else ()
-                return all(drv.frames_mark() == sim.frames_mark for drv, sim in can_pairs
-                           if drv.device_id not in gone)
-
-            async def release_can_frames() -> None:
-                """Let each charger send the state of now and wait until its driver has it."""
-                gone = runner.absent() if runner is not None else ()
-                pairs = [(d, sim) for d, sim in can_pairs if d.device_id not in gone]
-                marks = {id(sim): sim.frames_mark for _, sim in pairs}
-                for _, sim in pairs:
-                    sim.kick()
-                if not await _until(lambda: can_synced() and all(
-                        sim.frames_mark != marks[id(sim)] for _, sim in pairs)):
-                    trace.barrier_timeouts += 1
-
-            def fresh() -> bool:
-                if ctl.daemon is None or ctl.daemon.cycle is None:
-                    return False
-                seen = ctl.daemon.cycle.cache.latest_ts()
-                now = clock.now()
-                gone = runner.absent() if runner is not None else ()
-                return all(d in seen and seen[d] >= now for d in want if d not in gone) \
-                    and can_synced()
-
-            def fresh_one(dev: str) -> bool:
-                """A device's driver reads it again and the daemon has data of now."""
-                if dev not in by_id:  # no driver in this case: nothing to come back
-                    return True
-                d = ctl.daemon
-                if d is None or d.cycle is None or by_id[dev].status != "ok":
-                    return False
-                return d.cycle.cache.latest_ts().get(dev, t0) >= clock.now()
-
-            ctl.fresh = fresh_one
-            if runner is not None:
-                runner.attach(ctl, drvs)
-
-            if not await _until(fresh, 30.0):  # first connections take longer
-                trace.barrier_timeouts += 1
+            await run.start_controller(plan)
         for k in range(n_steps):
-            record_departures(twin, clock.now() + dt.timedelta(seconds=step_s), trace)
-            twin.advance(step_s)
-            sample(twin, trace, ampacity)
+            run.advance()
             if progress is not None and k % int(3600 / step_s) == 0:
-                progress(f"{case}: {clock.now().astimezone(cfg.tz):%H:%M}, "
-                         f"{time.perf_counter() - wall0:.0f} s")
-            if runner is not None:
-                await runner.tick()
-            if daemon is None:
-                if runner is not None:
-                    runner.observe()
-                continue
-            if ctl.daemon is None:  # killed: the devices run on by themselves
-                runner.observe()
-                continue
-            daemon = ctl.daemon
-            if ctl.starting:  # restarted at this step: its data come with the next one
-                ctl.starting = False
-            elif not await _until(fresh):
-                trace.barrier_timeouts += 1
-                seen = daemon.cycle.cache.latest_ts() if daemon.cycle else {}
-                log.warning("%s: no fresh data at %s from %s", case, clock.now(),
-                            ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in drvs
-                                      if seen.get(d.device_id, t0) < clock.now()))
-            if runner is not None:
-                runner.observe()
-            if can_pairs:  # the drivers read the step before the chargers' frames of it
-                await release_can_frames()
-            cycle_done.clear()
-            bess_marks = {b: sim.setpoint_at for b, sim in twin.bess.items()}
-            ev_marks = {d.device_id: _handled(d) for d in drvs if d.device_id in twin.evcs}
-            if gate.release() == 0:  # not a cycle boundary: the daemon still sleeps
-                continue
-            if not await _until(cycle_done.is_set, 120.0):
-                trace.barrier_timeouts += 1
-                continue
-            res = last["res"]
-            if runner is not None:
-                runner.on_cycle(res, daemon)
-            trace.cycles += 1
-            trace.fallbacks += res.fallback_reason is not None
-            if res.fallback_reason is None:
-                trace.solve_ms.append(1e3 * float(res.solve_s))
-            await _delivered(res, twin, bess_marks, ev_marks, drvs, trace)
-            if can_pairs:  # the chargers' status after the new limits, before the next step
-                await release_can_frames()
+                progress(f"{case}: {run.clock.now().astimezone(run.cfg.tz):%H:%M}, "
+                         f"{time.perf_counter() - run.wall0:.0f} s")
+            await run.step()
     finally:
-        if daemon is not None and ctl.daemon is not None:
+        await run.close()
+    return run.finish()
+
+
+class _Lockstep:
+    """One case's lock-step run: the twin on a manual clock, the case's drivers and daemon
+    on their own buses, and the barriers that keep every cycle on the data of its own
+    step (see the module docstring)."""
+
+    def __init__(self, cfg, case: str, real: Realization, t0: dt.datetime, db_path: Path,
+                 step_s: float, faults, plant_net):
+        from evdispatch.controller.hil.faults import FaultRunner
+
+        cfg = loopback_config(cfg, step_s)
+        if float(cfg.realtime.period_s) % step_s:
+            raise ValueError(f"step_s={step_s} must divide realtime.period_s="
+                             f"{float(cfg.realtime.period_s)}")
+        self.cfg, self.case, self.t0, self.db_path, self.step_s = cfg, case, t0, db_path, step_s
+        self.clock = SimClock(speed=None, start=t0)
+        self.twin = SiteTwin(cfg, self.clock, real.profiles, real.sessions, net=plant_net)
+        self.trace = CaseTrace(case)
+        self.ampacity = np.asarray(build_network(cfg).ampacity_a, dtype=float)
+        self.wall0 = time.perf_counter()
+        self.bus_ctl = self.bus_drv = None
+        self.tasks: list[asyncio.Task] = []
+        self.drvs: list = []
+        self.ctl: _DaemonSlot | None = None
+        self.gate: LockstepGate | None = None
+        self.cycle_done = asyncio.Event()
+        self.last: dict = {}
+        self.want: set[str] = set()
+        self.can_pairs: list = []
+        self.runner = None if faults is None else FaultRunner(
+            faults, cfg, t0.astimezone(cfg.tz).date(), self.twin,
+            controlled=case != "no_control", devices={d.id for d in case_devices(cfg, case)})
+
+    # ------------------------------------------------------------------ set-up
+
+    async def start_controller(self, plan: PlanMessage | None) -> None:
+        """The case's drivers on their bus, the plan in the store, the daemon on the gate."""
+        from evdispatch.controller.hil.faults import SeverableBus
+
+        cfg, clock, runner = self.cfg, self.clock, self.runner
+        self.bus_ctl = Bus.open(cfg.bus)
+        self.bus_drv = Bus.open(joining_config(cfg.bus))
+        devices = case_devices(cfg, self.case)
+        for dev in devices:
+            drv = drivers.create(dev, self.bus_drv, site_cfg=cfg, now=clock.now,
+                                 sleep=clock.sleep)
+            self.drvs.append(drv)
+            self.tasks.append(asyncio.create_task(drv.run(), name=f"hil-{dev.id}"))
+        if plan is not None:
+            store = Store(self.db_path, cfg.realtime.retention_days, now=clock.now)
+            store.put_plan(plan)
+            store.close()
+        self.gate = LockstepGate(clock)
+
+        async def on_cycle(res):
+            self.last["res"] = res
+            self.cycle_done.set()
+
+        # the controller knows only the devices of its case: in ``bess`` no charger
+        daemon_cfg = cfg.model_copy(update={"devices": devices})
+        daemon_cfg._path = cfg.path
+        self.ctl = _DaemonSlot(lambda bus: Daemon(
+            daemon_cfg, self.gate, self.db_path, compute_plans=runner is not None and
+            runner.needs_planner_hook(), controller_factory=mpc_controller,
+            solve_timeout_s=None, on_cycle=on_cycle, bus=bus,
+            planner=None if runner is None else runner.planner), self.bus_ctl,
+            None if runner is None else SeverableBus, self.tasks)
+        self.ctl.start()
+        self.ctl.gate = self.gate
+        self.want = {d.id for d in devices}
+        # Charger driver -> its simulator, where the simulator buffers its frames and they
+        # reach the driver through threads (CAN): the run also waits until each driver has
+        # the station's last transmit, else a read could take the frames of the step before.
+        self.can_pairs = [(drv, self.twin.evcs[drv.device_id]) for drv in self.drvs
+                          if drv.device_id in self.twin.evcs
+                          and self.twin.evcs[drv.device_id].buffers_frames]
+        self.ctl.fresh = self.fresh_one
+        if runner is not None:
+            runner.attach(self.ctl, self.drvs)
+        if not await _until(self.fresh, 30.0):  # first connections take longer
+            self.trace.barrier_timeouts += 1
+
+    # ------------------------------------------------------------------ barriers
+
+    def _gone(self):
+        return self.runner.absent() if self.runner is not None else ()
+
+    def can_synced(self) -> bool:
+        gone = self._gone()
+        return all(drv.frames_mark() == sim.frames_mark for drv, sim in self.can_pairs
+                   if drv.device_id not in gone)
+
+    async def release_can_frames(self) -> None:
+        """Let each charger send the state of now and wait until its driver has it."""
+        gone = self._gone()
+        pairs = [(d, sim) for d, sim in self.can_pairs if d.device_id not in gone]
+        marks = {id(sim): sim.frames_mark for _, sim in pairs}
+        for _, sim in pairs:
+            sim.kick()
+        if not await _until(lambda: self.can_synced() and all(
+                sim.frames_mark != marks[id(sim)] for _, sim in pairs)):
+            self.trace.barrier_timeouts += 1
+
+    def fresh(self) -> bool:
+        """The daemon has data of now from every device of the case that is not down."""
+        if self.ctl.daemon is None or self.ctl.daemon.cycle is None:
+            return False
+        seen = self.ctl.daemon.cycle.cache.latest_ts()
+        now = self.clock.now()
+        gone = self._gone()
+        return all(d in seen and seen[d] >= now for d in self.want if d not in gone) \
+            and self.can_synced()
+
+    def fresh_one(self, dev: str) -> bool:
+        """A device's driver reads it again and the daemon has data of now."""
+        by_id = {d.device_id: d for d in self.drvs}
+        if dev not in by_id:  # no driver in this case: nothing to come back
+            return True
+        d = self.ctl.daemon
+        if d is None or d.cycle is None or by_id[dev].status != "ok":
+            return False
+        return d.cycle.cache.latest_ts().get(dev, self.t0) >= self.clock.now()
+
+    # ------------------------------------------------------------------ one step
+
+    def advance(self) -> None:
+        """The plant one step on, and its state sampled."""
+        record_departures(self.twin, self.clock.now() + dt.timedelta(seconds=self.step_s),
+                          self.trace)
+        self.twin.advance(self.step_s)
+        sample(self.twin, self.trace, self.ampacity)
+
+    async def step(self) -> None:
+        """After the plant's step: faults, the data barrier, and at a cycle boundary the
+        daemon's cycle and the delivery of its set-points."""
+        runner, ctl, trace = self.runner, self.ctl, self.trace
+        if runner is not None:
+            await runner.tick()
+        if ctl is None or ctl.daemon is None:  # no controller, or killed: devices run alone
+            if runner is not None:
+                runner.observe()
+            return
+        daemon = ctl.daemon
+        if ctl.starting:  # restarted at this step: its data come with the next one
+            ctl.starting = False
+        elif not await _until(self.fresh):
+            trace.barrier_timeouts += 1
+            seen = daemon.cycle.cache.latest_ts() if daemon.cycle else {}
+            log.warning("%s: no fresh data at %s from %s", self.case, self.clock.now(),
+                        ", ".join(f"{d.device_id} ({d.status}: {d.detail})" for d in self.drvs
+                                  if seen.get(d.device_id, self.t0) < self.clock.now()))
+        if runner is not None:
+            runner.observe()
+        if self.can_pairs:  # the drivers read the step before the chargers' frames of it
+            await self.release_can_frames()
+        self.cycle_done.clear()
+        bess_marks = {b: sim.setpoint_at for b, sim in self.twin.bess.items()}
+        ev_marks = {d.device_id: _handled(d) for d in self.drvs if d.device_id in self.twin.evcs}
+        if self.gate.release() == 0:  # not a cycle boundary: the daemon still sleeps
+            return
+        if not await _until(self.cycle_done.is_set, 120.0):
+            trace.barrier_timeouts += 1
+            return
+        res = self.last["res"]
+        if runner is not None:
+            runner.on_cycle(res, daemon)
+        trace.cycles += 1
+        trace.fallbacks += res.fallback_reason is not None
+        if res.fallback_reason is None:
+            trace.solve_ms.append(1e3 * float(res.solve_s))
+        await _delivered(res, self.twin, bess_marks, ev_marks, self.drvs, trace)
+        if self.can_pairs:  # the chargers' status after the new limits, before the next step
+            await self.release_can_frames()
+
+    # ------------------------------------------------------------------ the end
+
+    async def close(self) -> None:
+        """The daemon stopped (its shutdown reaches the devices), drivers, buses, twin."""
+        ctl = self.ctl
+        if ctl is not None and ctl.daemon is not None:
             ctl.daemon.stop_event.set()
-            gate.release()
+            self.gate.release()
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(asyncio.shield(ctl.task), 8.0)
-        for drv in drvs:
+        for drv in self.drvs:
             drv.stop()
-        for t in tasks:
+        for t in self.tasks:
             t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        for b in (bus_drv, bus_ctl):
+        await asyncio.gather(*self.tasks, return_exceptions=True)
+        for b in (self.bus_drv, self.bus_ctl):
             if b is not None:
                 with contextlib.suppress(Exception):
                     b.close()
-        await twin.stop()
-    trace.wall_s = time.perf_counter() - wall0
-    if runner is not None:
-        if case != "no_control" and db_path.exists():
-            runner.read_events(db_path)
-        trace.extra["faults"] = runner.results()
-        if case != "no_control" and db_path.exists():
-            runner.store_checks(db_path, trace.extra["faults"], step_s)
-    return trace
+        await self.twin.stop()
+
+    def finish(self) -> CaseTrace:
+        """The trace, with the faults' measurements read back from the store."""
+        trace, runner = self.trace, self.runner
+        trace.wall_s = time.perf_counter() - self.wall0
+        if runner is not None:
+            stored = self.case != "no_control" and self.db_path.exists()
+            if stored:
+                runner.read_events(self.db_path)
+            trace.extra["faults"] = runner.results()
+            if stored:
+                runner.store_checks(self.db_path, trace.extra["faults"], self.step_s)
+        return trace
 
 
 class _DaemonSlot:
