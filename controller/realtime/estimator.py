@@ -37,6 +37,34 @@ __all__ = ["GridEstimator", "EstimatorOptions", "GridEstimate", "PseudoInjection
 
 
 @dataclass(frozen=True)
+class _Fit:
+    """One weighted least-squares fit: the voltages, the weighted rows (real form), their
+    weighted residuals and the gain ``G^-1 H'`` that the residual test needs."""
+
+    v: np.ndarray
+    hw: np.ndarray
+    r_w: np.ndarray
+    gain: np.ndarray
+
+
+def _largest_normalized_residual(fit: _Fit, keep: np.ndarray, cand: np.ndarray,
+                                 threshold: float) -> int | None:
+    """The kept PMU measurement (index into the fixed rows) whose normalized residual is the
+    largest above ``threshold``, or None (rows come in re/im pairs)."""
+    omega = 1.0 - np.einsum("ij,ji->i", fit.hw, fit.gain)
+    best, best_lnr = None, threshold
+    for j, c in enumerate(np.flatnonzero(keep)):
+        if not cand[c]:
+            continue
+        for row in (2 * j, 2 * j + 1):
+            if omega[row] > 1e-8:
+                lnr = abs(fit.r_w[row]) / np.sqrt(omega[row])
+                if lnr > best_lnr:
+                    best, best_lnr = c, lnr
+    return best
+
+
+@dataclass(frozen=True)
 class EstimatorOptions:
     """Noise model and bad-data settings.
 
@@ -304,21 +332,10 @@ class GridEstimator:
             if res is None:
                 return self._invalid(t, removed, "not observable: measurement matrix rank "
                                      "below 2 x buses", f_hz)
-            v, hw, r_w, g_inv_ht, m_fixed = res
+            v = res.v
             if len(removed) >= o.max_removals:
                 break
-            # normalized residuals of the kept PMU rows (rows come in re/im pairs)
-            omega = 1.0 - np.einsum("ij,ji->i", hw, g_inv_ht)
-            idx = np.flatnonzero(keep)
-            best, best_lnr = None, o.lnr_threshold
-            for j, c in enumerate(idx):
-                if not cand[c]:
-                    continue
-                for row in (2 * j, 2 * j + 1):
-                    if omega[row] > 1e-8:
-                        lnr = abs(r_w[row]) / np.sqrt(omega[row])
-                        if lnr > best_lnr:
-                            best, best_lnr = c, lnr
+            best = _largest_normalized_residual(res, keep, cand, o.lnr_threshold)
             if best is None:
                 break
             keep[best] = False
@@ -328,13 +345,13 @@ class GridEstimator:
         s_inj = v * np.conj(self._y @ v)
         p_kw = -s_inj.real * net.base_kva
         q_kvar = -s_inj.imag * net.base_kva
-        m_rows = hw.shape[0]
+        m_rows = res.hw.shape[0]
         return GridEstimate(
             t=t, bus_ids=list(net.bus_ids), v=v, p_kw=p_kw, q_kvar=q_kvar,
             p_gcp_kw=float(s_inj[net.slack].real * net.base_kva),
             q_gcp_kvar=float(s_inj[net.slack].imag * net.base_kva),
             i_a=np.abs(branch_currents_pu(net, v)) * net.i_base_a,
-            residual=float(r_w @ r_w), dof=int(m_rows - 2 * n), removed=tuple(removed),
+            residual=float(res.r_w @ res.r_w), dof=int(m_rows - 2 * n), removed=tuple(removed),
             observable=True, valid=True, n_meas=int(m_rows), f_hz=f_hz,
         )
 
@@ -346,7 +363,8 @@ class GridEstimator:
         v0 = complex(np.mean(volts)) if volts else complex(self.net.v_slack_pu)
         return np.full(n, v0 if abs(v0) > 0.5 else 1.0, complex)
 
-    def _solve(self, fixed_h, fixed_z, fixed_s, keep, pk, s_pu, sig_s, v_guess):
+    def _solve(self, fixed_h, fixed_z, fixed_s, keep, pk, s_pu, sig_s,
+               v_guess) -> _Fit | None:
         """WLS with the pseudo rows linearized at ``v_guess``; None if not observable."""
         n = self.net.n_bus
         kept = np.flatnonzero(keep)
@@ -376,8 +394,7 @@ class GridEstimator:
             x, *_ = np.linalg.lstsq(hw, zw, rcond=None)
             v = x[:n] + 1j * x[n:]
         g_inv = np.linalg.inv(hw.T @ hw)
-        r_w = zw - hw @ x
-        return v, hw, r_w, g_inv @ hw.T, len(kept)
+        return _Fit(v, hw, zw - hw @ x, g_inv @ hw.T)
 
     def _invalid(self, t, removed, why, f_hz) -> GridEstimate:
         n, nb = self.net.n_bus, self.net.n_branch
