@@ -452,10 +452,19 @@ class Driver(abc.ABC):
 
     async def _expire_active(self) -> None:
         active = self.active
-        if active is not None and active.valid_until <= self.now():
+        if active is None or active.valid_until > self.now():
+            return
+
+        async def expire() -> None:
+            # Decided under the I/O lock: a newer set-point written while this waited for the
+            # lock is in force, and the safe state must not overwrite it.
+            if self.active is not active:
+                return
             self.active = None
             self.counters["setpoints_expired_active"] += 1
-            await self._write_locked(lambda: self.on_expired(active), "safe state on expiry")
+            await self.on_expired(active)
+
+        await self._write_locked(expire, "safe state on expiry")
 
     async def _write_locked(self, write, what: str) -> bool:
         """Run ``write()`` (a coroutine function) under the I/O lock within ``timeout_s``.

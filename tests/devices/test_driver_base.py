@@ -271,3 +271,60 @@ def test_polls_on_a_manual_clock_once_per_advance(bus_pair, arun):
                 assert drv.last.ts == clock.now()
 
     arun(main())
+
+
+class SlowDevice(Device):
+    """A device whose set-point writes wait until released (a slow link)."""
+
+    def __init__(self):
+        super().__init__()
+        self.started = asyncio.Event()
+        self.release = asyncio.Event()
+
+
+class SlowWriteDriver(MemDriver):
+    async def write(self, sp):
+        self.device.started.set()
+        await self.device.release.wait()
+        await super().write(sp)
+
+
+def test_an_expired_setpoint_never_overwrites_a_newer_one(arun):
+    """A set-point whose write holds the I/O lock when the previous one expires: the expiry's
+    safe state, which waited for the lock, must not overwrite it (it did: the device was left
+    at its safe state while the driver believed the new set-point in force)."""
+    from evdispatch.bus import MemoryBus
+
+    t0 = dt.datetime(2016, 6, 16, 12, tzinfo=dt.UTC)
+    clock = SimClock(speed=None, start=t0)
+    dev = SlowDevice()
+
+    def sp(p_kw: float, at: dt.datetime) -> BessSetpoint:
+        return BessSetpoint(device="M1", p_kw=p_kw, q_kvar=0.0, ts=at,
+                            valid_until=at + dt.timedelta(seconds=30))
+
+    async def main():
+        with MemoryBus("t") as bus:
+            drv = SlowWriteDriver(dev, PolledDeviceModel(id="M1", poll_s=1.0, timeout_s=5.0),
+                                  bus, now=clock.now)
+            drv.last = await drv.read()
+            dev.release.set()
+            first = sp(2.0, t0)
+            await drv._apply(first)
+            assert drv.active == first and dev.written == [(2.0, 0.0)]
+            dev.release.clear()
+            dev.started.clear()
+            clock.advance(30.0)  # the first set-point's validity ends now
+            newer = sp(3.0, clock.now())
+            writing = asyncio.create_task(drv._apply(newer))
+            await dev.started.wait()  # the newer set-point's write holds the lock
+            expiring = asyncio.create_task(drv._expire_active())
+            for _ in range(5):
+                await asyncio.sleep(0)  # the expiry now waits for the lock
+            dev.release.set()
+            await asyncio.gather(writing, expiring)
+            assert drv.active == newer
+            assert dev.written == [(2.0, 0.0), (3.0, 0.0)], dev.written
+            assert drv.counters["setpoints_expired_active"] == 0
+
+    arun(main(), timeout=30)
