@@ -70,8 +70,8 @@ def sd_notify(message: str, sock_path: str | None = None) -> bool:
     """Send one notify datagram to systemd (``$NOTIFY_SOCKET``); False when there is none or
     it could not take the message.
 
-    A path starting with ``@`` is in the abstract namespace. The send never blocks (as
-    libsystemd's): a supervisor that does not read its socket fills its queue, and a
+    A path starting with ``@`` is in the abstract namespace. The send never blocks: a
+    supervisor that does not read its socket fills its queue, and a
     blocking send would then freeze the control loop. Errors are logged, never raised: a
     missing supervisor must not stop the controller.
     """
