@@ -39,7 +39,6 @@ plant limit violations while it lasted (:func:`fault_metrics`).
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import datetime as dt
 import logging
@@ -635,13 +634,3 @@ def fault_metrics(fault: dict, trace, plan, limits) -> dict:
                or trace.v_max_pu[i] > limits.v_max_pu + 1e-9 or trace.loading_pct[i] > 100.0)
     return {"mae_during_kw": round(float(err.mean()), 3) if err.size else None,
             "slots_during": int(err.size), "limit_violations": int(viol)}
-
-
-async def wait_until(cond, timeout_s: float) -> bool:
-    """Yield to the loop until ``cond()`` (False after ``timeout_s`` of wall time)."""
-    t_end = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > t_end:
-            return False
-        await asyncio.sleep(0.001)
-    return True

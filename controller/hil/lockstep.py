@@ -216,6 +216,7 @@ class _Lockstep:
         self.cycle_done = asyncio.Event()
         self.last: dict = {}
         self.want: set[str] = set()
+        self.by_id: dict = {}  # device id -> its driver
         self.can_pairs: list = []
         self.runner = None if faults is None else FaultRunner(
             faults, cfg, t0.astimezone(cfg.tz).date(), self.twin,
@@ -258,6 +259,7 @@ class _Lockstep:
         self.ctl.start()
         self.ctl.gate = self.gate
         self.want = {d.id for d in devices}
+        self.by_id = {d.device_id: d for d in self.drvs}
         # Charger driver -> its simulator, where the simulator buffers its frames and they
         # reach the driver through threads (CAN): the run also waits until each driver has
         # the station's last transmit, else a read could take the frames of the step before.
@@ -303,11 +305,11 @@ class _Lockstep:
 
     def fresh_one(self, dev: str) -> bool:
         """A device's driver reads it again and the daemon has data of now."""
-        by_id = {d.device_id: d for d in self.drvs}
-        if dev not in by_id:  # no driver in this case: nothing to come back
+        drv = self.by_id.get(dev)
+        if drv is None:  # no driver in this case: nothing to come back
             return True
         d = self.ctl.daemon
-        if d is None or d.cycle is None or by_id[dev].status != "ok":
+        if d is None or d.cycle is None or drv.status != "ok":
             return False
         return d.cycle.cache.latest_ts().get(dev, self.t0) >= self.clock.now()
 

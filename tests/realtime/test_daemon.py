@@ -8,8 +8,6 @@ import os
 import signal
 import socket
 import sqlite3
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -22,6 +20,7 @@ from evdispatch.bus import Bus, keys
 from evdispatch.controller.daemon import sd_notify
 from evdispatch.controller.store import Store
 from evdispatch.messages import BessSetpoint, PlanMessage
+from tests.support.procs import start as _start
 from tests.support.procs import stop
 from tests.support.sites import site_dict
 
@@ -50,11 +49,6 @@ class Notify:
 
     def close(self):
         self.sock.close()
-
-
-def _start(args, env=None, **kw):
-    return subprocess.Popen([sys.executable, "-m", "evdispatch", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
 
 
 def _stop(proc, sig=signal.SIGTERM):

@@ -30,7 +30,7 @@ from evdispatch.sim_devices.evcs import EvcsSimulator
 from evdispatch.sim_devices.ocpp_cp import OcppStationSim
 from evdispatch.sim_devices.site import SiteTwin
 from tests.support.devices import ev_session, until
-from tests.support.procs import spawn_logged
+from tests.support.procs import start
 
 SPEED = 10.0
 START = dt.datetime(2016, 6, 16, 9, 0, 2, tzinfo=dt.UTC)
@@ -129,8 +129,8 @@ def _not_safe(twin: SiteTwin, converters: bool = True) -> list[str]:
 def _daemon(cfg, db, notify, clock, log):
     env = {**os.environ, "NOTIFY_SOCKET": notify.path, CLOCK_ENV: clock.spec(),
            "PYTHONUNBUFFERED": "1"}
-    return spawn_logged(["run", "--config", str(cfg.path), "--db", str(db), "--no-planner"],
-                        log, env=env)
+    return start(["run", "--config", str(cfg.path), "--db", str(db), "--no-planner"],
+                 env=env, log=log)
 
 
 def _output(proc) -> str:

@@ -10,6 +10,16 @@ import pytest
 from evdispatch.paths import CONFIG_DIR
 
 
+def _refused(command: str, site: str, out_dir, extra: list[str], says: str) -> None:
+    """``evdispatch COMMAND`` on a bundled site exits 2 with ``says`` and no traceback."""
+    out = subprocess.run(
+        [sys.executable, "-m", "evdispatch", command, "--config", str(CONFIG_DIR / site),
+         "--date", "2016-06-16", "--out", str(out_dir), *extra],
+        capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert says in out.stderr and "Traceback" not in out.stderr
+
+
 @pytest.mark.parametrize(("extra", "says"), [
     (["--cases", "no_control,bogus"], "--cases"),
     (["--speed", "0"], "--speed"),
@@ -27,12 +37,7 @@ from evdispatch.paths import CONFIG_DIR
     (["--ev-days", "3", "--cases", "no_control"], "--cases must include"),
 ])
 def test_bad_arguments_exit_2(tmp_path, extra, says):
-    out = subprocess.run(
-        [sys.executable, "-m", "evdispatch", "hil", "--config", str(CONFIG_DIR / "ell-sim.yaml"),
-         "--date", "2016-06-16", "--out", str(tmp_path / "o"), *extra],
-        capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2, out.stderr
-    assert says in out.stderr and "Traceback" not in out.stderr
+    _refused("hil", "ell-sim.yaml", tmp_path / "o", extra, says)
     assert not (tmp_path / "o").exists()
 
 
@@ -42,12 +47,7 @@ def test_bad_arguments_exit_2(tmp_path, extra, says):
     (["--soc-init", "BESS1=half"], "not a number"),
 ])
 def test_plan_refuses_a_bad_start_soc(tmp_path, extra, says):
-    out = subprocess.run(
-        [sys.executable, "-m", "evdispatch", "plan", "--config", str(CONFIG_DIR / "ell.yaml"),
-         "--date", "2016-06-16", "--out", str(tmp_path / "o"), *extra],
-        capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2, out.stderr
-    assert says in out.stderr and "Traceback" not in out.stderr
+    _refused("plan", "ell.yaml", tmp_path / "o", extra, says)
 
 
 def test_plan_options_reach_the_planner_child():

@@ -8,14 +8,15 @@ import sys
 from pathlib import Path
 
 
-def spawn_logged(args: list[str], log: Path, env=None) -> subprocess.Popen:
-    """``python -m evdispatch ARGS`` with its output to the file ``log`` (``proc.log``), not
-    a pipe: a long-running child that logs more than a pipe holds (64 KiB) while nobody
-    reads it would block on its next log line and freeze."""
-    with open(log, "wb") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "evdispatch", *args], env=env,
-                                stdout=fh, stderr=subprocess.STDOUT)
-    proc.log = str(log)
+def start(args, env=None, log: Path | None = None, **kw) -> subprocess.Popen:
+    """``python -m evdispatch ARGS``; its output in a pipe, or appended to ``log`` (a process
+    that logs much must not block on a full pipe)."""
+    out = subprocess.PIPE if log is None else open(log, "a")
+    proc = subprocess.Popen([sys.executable, "-m", "evdispatch", *args], env=env, stdout=out,
+                            stderr=subprocess.STDOUT, text=True, **kw)
+    proc.log = log
+    if log is not None:
+        out.close()  # the child holds its own copy
     return proc
 
 

@@ -8,7 +8,6 @@ import datetime as dt
 import math
 import os
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -29,23 +28,11 @@ from evdispatch.messages import (
     PmuMeasurement,
 )
 from tests.support.net import free_port as _free_port
-from tests.support.procs import stop  # noqa: F401 - used by the tests of this folder
+from tests.support.procs import start, stop  # noqa: F401 - stop: used by the tests of this folder
 from tests.support.sites import site_dict
 
 TZ = ZoneInfo("Europe/Zurich")
 TOKEN = "op-token-0123456789abcdef"
-
-
-def start(args, env=None, log: Path | None = None, **kw) -> subprocess.Popen:
-    """``python -m evdispatch ARGS``; its output in a pipe, or appended to ``log`` (a process
-    that logs much must not block on a full pipe)."""
-    out = subprocess.PIPE if log is None else open(log, "a")
-    proc = subprocess.Popen([sys.executable, "-m", "evdispatch", *args], env=env, stdout=out,
-                            stderr=subprocess.STDOUT, text=True, **kw)
-    proc.log = log
-    if log is not None:
-        out.close()  # the child holds its own copy
-    return proc
 
 
 def serve_store(db, folder) -> tuple[subprocess.Popen, str]:
