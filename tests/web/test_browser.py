@@ -71,6 +71,9 @@ class Page:
         self.errors: list[str] = []
         self.page.on("console", lambda m: m.type == "error" and self.errors.append(m.text))
         self.page.on("pageerror", lambda e: self.errors.append(f"pageerror: {e}"))
+        # A console 'Failed to load resource' line does not name the request; this does.
+        self.page.on("response", lambda r: r.status >= 400 and self.errors.append(
+            f"HTTP {r.status} {r.request.method} {r.url}"))
         self.page.goto(url)
 
     def close(self):

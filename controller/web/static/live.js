@@ -216,8 +216,9 @@ async function loadHistory() {
   // About 3000 points whatever the span (the server refuses more than 5000).
   const spanS = Math.max(60, (Date.parse(s.ts) - Date.parse(from)) / 1000);
   const step = Math.max(5, Math.ceil(spanS / 3000));
+  // The span the step was chosen for: without `to` an empty store reads a whole day.
   const r = await getJson(`/api/v1/timeseries?series=gcp_p_kw&step=${step}` +
-    `&from=${encodeURIComponent(from)}`);
+    `&from=${encodeURIComponent(from)}&to=${encodeURIComponent(s.ts)}`);
   if (!r.ok) return;
   live.historyLoaded = true;
   const ser = r.body.series[0];
