@@ -126,6 +126,10 @@ class MpcOptions:
         Weight of the squared change of an EV limit between steps, per plug rating^2 [-].
     w_bess_p, w_bess_q : float
         Regularization of the BESS active / reactive energy [1/(kW^2 h)].
+    w_station_p : float
+        Regularization of each station's settled power, as the BESS's [1/(kW^2 h)]: without
+        it the station columns have no curvature and PIQP took more iterations and at times
+        stopped on a false "primal infeasible".
     w_bess_var : float
         Weight of the squared change of the BESS power between the fine steps of the
         current slot [1/kW^2] (a steady set-point over the slot's remainder).
@@ -166,6 +170,7 @@ class MpcOptions:
     w_bess_p: float = 1e-4
     w_bess_var: float = 1e-2
     w_bess_q: float = 1e-4
+    w_station_p: float = 1e-4
     polygon_sides: int = 8
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
@@ -489,7 +494,7 @@ class _PiqpQp:
         mpc, r, c = self.mpc, self._r[live], self._c[live]
         self._live = live
         eq = np.zeros(mpc.n_con, bool)
-        for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk, mpc.r_w):
+        for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk, mpc.r_w, mpc.r_y):
             eq[np.asarray(rows, dtype=np.int64).ravel()] = True
         box = np.zeros(mpc.n_con, bool)
         box[mpc.r_box] = True
@@ -585,6 +590,7 @@ class Mpc:
 
         self._bess_cols = [cols(b.id) for b in self.bess]
         self._plug_cols = [cols(st.id)[0] for st, _ in self.plugs]
+        self._station_cols = [cols(st.id)[0] for st in self.stations]
         self._p_min_kw = np.array([pl.p_min_kw for _, pl in self.plugs])
         self._station_plugs = [(st, [j for j, (s, _) in enumerate(self.plugs) if s is st])
                                for st in self.stations]
@@ -644,7 +650,7 @@ class Mpc:
     # ------------------------------------------------------------------ layout
 
     def _layout(self):
-        K, nb, ne = self.n_steps, len(self.bess), len(self.plugs)
+        K, nb, ne, n_st = self.n_steps, len(self.bess), len(self.plugs), len(self.stations)
         nxt = iter(range(10**9))
 
         def block(*shape):
@@ -664,10 +670,13 @@ class Mpc:
         # step", which moves with the time in the slot; one row per plug picks it, so that no
         # grid or energy row holds every fine step of every plug
         self.i_w = block(ne)
+        # per station and step its plugs' settled power: the voltage and current rows hold a
+        # station's one column instead of each plug's, so that the KKT system stays sparse
+        # when every plug has an EV (plug x step otherwise fills in as one dense block)
+        self.i_y = block(n_st, K)
         self.n_var = next(nxt)
         rows = iter(range(10**9))
         nv, nbr, ns = len(self._v_rows), len(self._i_rows), len(self._cos)
-        n_st = len(self.stations)
         self.r_box = np.arange(self.n_var)
         for _ in range(self.n_var):
             next(rows)
@@ -678,7 +687,7 @@ class Mpc:
         self.r_gpoly = np.array([next(rows) for _ in range(K * ns)]).reshape(K, ns)
         self.r_bpoly = np.array([next(rows) for _ in range(nb * K * ns)]).reshape(nb, K, ns)
         self.r_soc = np.array([next(rows) for _ in range(nb * K)]).reshape(nb, K)
-        self.r_st = np.array([next(rows) for _ in range(n_st * K)]).reshape(n_st, K)
+        self.r_y = np.array([next(rows) for _ in range(n_st * K)]).reshape(n_st, K)
         self.r_trk = np.array([next(rows) for _ in range(self.n_slots)])
         self.r_em = np.array([next(rows) for _ in range(ne)])
         self.r_ef = np.array([next(rows) for _ in range(ne)])
@@ -763,8 +772,8 @@ class Mpc:
             for b, (cp, cq) in enumerate(self._bess_cols):
                 e.add(rows, self.i_pb[b][:, None], np.broadcast_to(a[:, cp], rows.shape))
                 e.add(rows, self.i_qb[b][:, None], np.broadcast_to(a[:, cq], rows.shape))
-            for j, cp in enumerate(self._plug_cols):  # settled power (after the lag)
-                e.add(rows, self.i_u[j][:, None], a[None, :, cp] * pres[j][:, None])
+            for s, cp in enumerate(self._station_cols):  # settled power (after the lag)
+                e.add(rows, self.i_y[s][:, None], np.broadcast_to(a[:, cp], rows.shape))
         e.add(self.r_gpoly, self.i_pg[:, None], np.broadcast_to(self._cos, self.r_gpoly.shape))
         e.add(self.r_gpoly, self.i_qg[:, None], np.broadcast_to(self._sin, self.r_gpoly.shape))
         for b in range(len(self.bess)):
@@ -774,10 +783,10 @@ class Mpc:
             e.add(self.r_soc[b], self.i_soc[b], rs)
             e.add(self.r_soc[b][1:], self.i_soc[b][:-1], -rs)
             e.add(self.r_soc[b], self.i_pb[b], -dt_s / 3600.0 * rs)
-        for s, st in enumerate(self.stations):
-            for j, (st_j, _) in enumerate(self.plugs):
-                if st_j is st:
-                    e.add(self.r_st[s], self.i_u[j], pres[j])
+        for s, (_, plugs) in enumerate(self._station_plugs):  # y = sum of pres u
+            e.add(self.r_y[s], self.i_y[s], 1.0)
+            for j in plugs:
+                e.add(self.r_y[s], self.i_u[j], -pres[j])
         nf = self.n_fine
         e.add(self.r_trk[0], self.i_pg[:nf], dt_s[:nf] / 3600.0 * rs)
         e.add(self.r_trk[1:], self.i_pg[nf:], dt_s[nf:] / 3600.0 * rs)
@@ -809,6 +818,7 @@ class Mpc:
         diag[self.i_qg] += idle
         diag[self.i_pb] += 2 * o.w_bess_p * dt_h[None, :]
         diag[self.i_qb] += 2 * o.w_bess_q * dt_h[None, :]
+        diag[self.i_y] += 2 * o.w_station_p * dt_h[None, :]
         diag[self.i_d] += 2 * o.w_track * d.slot_w
         diag[self.i_sm] += 2 * o.w_ev_must / d.e_need_kwh
         diag[self.i_sf] += 2 * o.w_ev_fair / d.e_need_kwh
@@ -1145,8 +1155,9 @@ class Mpc:
         hi[self.r_v] = self.v_max_pu * 100.0 - c.v_pct[:, self._v_rows]
         hi[self.r_i] = 1.0 - c.i_pu[:, self._i_rows]
         hi[self.r_gpoly] = self.gcp_s_max_kva * self._shrink
+        lo[self.r_y] = hi[self.r_y] = 0.0
         for s, st in enumerate(self.stations):
-            hi[self.r_st[s]] = st.p_max_kw
+            hi[self.i_y[s]] = st.p_max_kw
         lo[self.r_trk] = hi[self.r_trk] = tgt.e_dp * rs
         lo[self.r_trk[0]] = hi[self.r_trk[0]] = (tgt.e_dp[0] - float(inp.e_slot_kwh)) * rs
         e_beta = (ev.beta * d.dt_s[None, :]).sum(axis=1) / 3600.0

@@ -406,3 +406,51 @@ def test_series_branches_keep_one_current_row_whose_limit_binds_first(site):
         same = np.flatnonzero(np.isclose(i_pu[kept], i_pu[b], rtol=1e-9, atol=1e-12))
         assert same.size, net.branch_ids[b]
         assert min(amp_pu[kept[same]]) <= amp_pu[b]
+
+
+def test_grid_rows_hold_a_station_column_not_each_plug_and_every_plug_full_solves():
+    """On the campus with an EV at every plug, a voltage or current row holds only station
+    and battery columns, none of a plug (plug x step would fill the KKT system in as one dense
+    block), each station column is its plugs' settled power within the station's rating, and
+    the production solve is HiGHS's optimum of the same QP."""
+    from benchmarks.mpc import highs_solve
+    from evdispatch.controller.config import load_config
+    from evdispatch.paths import CONFIG_DIR
+
+    cfg = load_config(CONFIG_DIR / "campus.yaml")
+    net = build_network(cfg)
+    mpc = Mpc(cfg, net, MpcOptions.from_config(cfg, time_limit_s=60.0))
+    t = T_SLOT
+    res = cfg.resources
+    p = np.zeros(net.n_bus)
+    for ld in res.loads:
+        p[net.resource_bus[ld.id]] += 0.6 * ld.p_peak_kw
+    plugs = {f"{e.id}/{pl.id}": PlugInput(connected=True, p_kw=0.0, e_need_kwh=40.0,
+                                          departure=t + dt.timedelta(hours=6))
+             for e in res.evcs for pl in e.plugs}
+    inp = MpcInputs(t=t, plan=flat_plan(400.0), e_slot_kwh=0.0,
+                    bess={b.id: BessInput(soc=0.5) for b in res.bess}, plugs=plugs,
+                    grid=estimate_at(net, p, 0.1 * p, t))
+    d = mpc.step(inp)
+    assert d.ok, d.detail
+    problem = mpc.last_problem
+    a_mat = problem[2].tocsr()
+    allowed = set(np.concatenate([mpc.i_y.ravel(), mpc.i_pb.ravel(), mpc.i_qb.ravel()]))
+    assert len(mpc.plugs) > 3 * len(mpc.stations)
+    for rows in (mpc.r_v, mpc.r_i):
+        for k in range(mpc.n_steps):
+            row = a_mat[rows[k]]
+            assert set(row.indices) <= allowed
+            # per step at most one column per station and two per battery
+            assert max(np.diff(row.indptr)) <= len(mpc.stations) + 2 * len(mpc.bess)
+    x = np.asarray(mpc._qp._solver.result.x)
+    for s, (st_cfg, js) in enumerate(mpc._station_plugs):
+        assert np.all(x[mpc.i_y[s]] <= st_cfg.p_max_kw + 1e-6)
+        settled = sum(x[mpc.i_u[j]] for j in js)  # every plug's EV settled: pres = 1
+        np.testing.assert_allclose(x[mpc.i_y[s]], settled, atol=1e-5)
+    _, obj, status = highs_solve(problem, mpc.n_var)
+    assert status == "Optimal"
+    p_mat, q, *_ = problem
+    x = np.asarray(mpc._qp._solver.result.x)
+    piqp_obj = 0.5 * x @ (p_mat @ x + p_mat.T @ x - p_mat.diagonal() * x) + q @ x
+    assert piqp_obj == pytest.approx(obj, rel=1e-5, abs=1e-5)
