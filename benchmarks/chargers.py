@@ -1,7 +1,7 @@
 """Many chargers on one daemon: the campus site's 48 OCPP wallboxes (12 central systems of 4
-charge points) and 2 CAN stations, an EV at every plug, the daemon with its MPC and every
-driver in one process, against the site's simulators (a process of their own, as devices
-are) over their real protocols on loopback.
+charge points) and 2 CAN stations, an EV at every plug, the daemon and every driver in one
+process (its MPC in the daemon's solver process), against the site's simulators (a process
+of their own, as devices are) over their real protocols on loopback.
 
 Per cycle (a shared clock at ``--speed``; the cycle period is the site's 30 s):
 
@@ -104,14 +104,14 @@ async def measure(n_cycles: int, speed: float, progress=None) -> dict:
         cycles.append({"cycle_s": res.cycle_s, "fallback": res.fallback_reason})
         if progress is not None:
             progress(len(cycles), n_cycles)
-        if len(cycles) >= n_cycles + 1:
+        if len(cycles) >= n_cycles + 2:
             done.set()
 
     bus = Bus.open(cfg.bus)
     publish = bus.publish
 
     def timed_publish(key, msg):
-        if isinstance(msg, EvcsSetpoint) and msg.device in ocpp:
+        if isinstance(msg, EvcsSetpoint) and msg.device in ocpp and not done.is_set():
             marks.append((time.perf_counter(), msg.device))
         return publish(key, msg)
 
@@ -140,16 +140,17 @@ async def measure(n_cycles: int, speed: float, progress=None) -> dict:
         twin.wait(15)
         bus.close()
     # per cycle and station: the set-point's publish time, then each charge point's first
-    # accepted TxProfile after it (and before that station's next set-point)
+    # accepted TxProfile after it and before that station's next cycle's set-point (the
+    # last cycle only bounds the one before it: the shutdown's safe set-points follow it)
     by_station: dict[str, list[float]] = {}
     for t_pub, sid in marks:
         by_station.setdefault(sid, []).append(t_pub)
     n_seen = min((len(v) for v in by_station.values()), default=0)
     lat, complete = [], []
-    for k in range(1, n_seen):  # the first cycle meets chargers still setting up
+    for k in range(1, n_seen - 1):  # the first cycle meets chargers still setting up
         got_all = True
         for sid, pubs in by_station.items():
-            t_pub, t_next = pubs[k], pubs[k + 1] if k + 1 < len(pubs) else float("inf")
+            t_pub, t_next = pubs[k], pubs[k + 1]
             cps = {cp.id for cp in ocpp[sid].charge_points}
             firsts = {}
             for t, s, cp in accepted:
@@ -158,7 +159,7 @@ async def measure(n_cycles: int, speed: float, progress=None) -> dict:
             lat += list(firsts.values())
             got_all &= set(firsts) == cps
         complete.append(got_all)
-    cyc = np.array([c["cycle_s"] for c in cycles[1:]]) * 1000.0
+    cyc = np.array([c["cycle_s"] for c in cycles[1:n_cycles + 1]]) * 1000.0
     return {"charge_points": n_cp, "stations": len(cfg.resources.evcs), "cycles": len(cyc),
             "cycle_median_ms": float(np.median(cyc)),
             "cycle_p99_ms": float(np.percentile(cyc, 99)), "cycle_max_ms": float(cyc.max()),
@@ -215,7 +216,8 @@ def main(argv=None) -> int:
                     f"{args.speed:g}", header, rows, [
                         f"the campus site: {r['stations']} stations, {r['charge_points']} OCPP "
                         "1.6J charge points (4 per central system, basic auth), an EV at every "
-                        "plug; the daemon, its MPC and every driver in one process.",
+                        "plug; the daemon and every driver in one process, the MPC in the daemon's "
+                        "solver process.",
                         f"cycles with every charge point's TxProfile accepted: "
                         f"{r['cycles_all_accepted']}/{r['cycles_checked']}; the first cycle "
                         "(chargers still setting up) is left out.",

@@ -357,6 +357,9 @@ class RealTime(_Model):
     iec_rounding: Literal["energy", "nearest"] = "nearest"
     #: QP solver of the MPC: PIQP (interior point, steady iteration count) or OSQP (ADMM)
     solver: Literal["piqp", "osqp"] = "piqp"
+    #: the MPC solves in a process of its own ("process"): the solvers hold Python's GIL for
+    #: the whole solve, which in the daemon's thread ("thread") stalls every driver meanwhile
+    solve_in: Literal["process", "thread"] = "process"
     #: deadline of one MPC solve [s]; a later solve is replaced by the fallback
     solve_timeout_s: PositiveFloat = 10.0
     #: proportional gain of the fallback (BESS follows the residual tracking error) [-]

@@ -45,6 +45,7 @@ from evdispatch.controller.config import load_config
 from evdispatch.controller.dayahead.process import run_planner
 from evdispatch.controller.realtime.loop import Cycle, CycleResult, default_observer
 from evdispatch.controller.realtime.snapshot import MeasurementCache
+from evdispatch.controller.realtime.solver_process import SolverProcess
 from evdispatch.controller.store import Store
 from evdispatch.errors import ConfigError
 from evdispatch.messages import (
@@ -325,14 +326,17 @@ class Daemon:
         try:
             cache = MeasurementCache(cfg, self.clock.now, float(cfg.dayahead.dt_s),
                                      on_measurement=self.store.put_measurement)
-            controller = self.controller_factory(cfg) if self.controller_factory else None
-            self.cycle = Cycle(cfg, self.bus, cache, self.clock.now, controller,
-                               observer=default_observer(cfg), solve_timeout_s=self._timeout(),
-                               record=self._record)
+            # subscribed first: devices that publish meanwhile are not missed
             sub = self.bus.subscribe(keys.all(self.bus.prefix, "meas"), cache.put,
                                      expected=(BessMeasurement, EvcsMeasurement,
                                                PmuMeasurement))
             try:
+                # in a thread: a solver process takes a while to start, and the loop may
+                # already serve others (the HIL's simulators share it)
+                controller = await asyncio.to_thread(self._controller, cfg)
+                self.cycle = Cycle(cfg, self.bus, cache, self.clock.now, controller,
+                                   observer=default_observer(cfg),
+                                   solve_timeout_s=self._timeout(), record=self._record)
                 from evdispatch.controller.web.server import start_web
 
                 self.web = await start_web(self)
@@ -345,6 +349,15 @@ class Daemon:
             if self._bus_given is None:
                 self.bus.close()
             self.store.close()
+
+    def _controller(self, cfg):
+        """The cycle's controller: the factory's, in a solver process unless
+        ``realtime.solve_in: thread``."""
+        if self.controller_factory is None:
+            return None
+        if cfg.realtime.solve_in == "process":
+            return SolverProcess(self.controller_factory, cfg)
+        return self.controller_factory(cfg)
 
     def _start_drivers(self) -> None:
         if self.cfg.realtime.drivers != "in_process":

@@ -177,9 +177,13 @@ class Cycle:
             self.observer.use_plan(self.plan)
 
     def close(self) -> None:
-        """Stop the worker threads (a running solve finishes in the background)."""
+        """Stop the worker threads (a running solve finishes in the background) and the
+        controller's own workers, if it has any."""
         self._pool.shutdown(wait=False, cancel_futures=True)
         self._observe_pool.shutdown(wait=False, cancel_futures=True)
+        close = getattr(self.controller, "close", None)
+        if close is not None:
+            close()
 
     # -- stages ------------------------------------------------------------------------------
 

@@ -53,6 +53,7 @@ def test_raising_cycles_take_the_fallback_and_stop_the_watchdog_only_in_a_row(
     d = site_dict(bess_port=free_port(), pmu_port=free_port(), bus_port=free_port(),
                   period_s=10.0, max_failed_cycles=2)
     d["bus"]["prefix"] = "tflaky"
+    d["realtime"]["solve_in"] = "thread"  # the test counts the calls of its own controller
     cfg = parse_config(d)
     start = dt.datetime(2016, 6, 16, 10, 0, 1, tzinfo=dt.UTC)
     clock = SimClock(speed=10.0, start=start)
