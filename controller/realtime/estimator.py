@@ -372,7 +372,7 @@ class GridEstimator:
         z_fix = np.array([fixed_z[i] for i in kept], complex)
         s_fix = np.array([fixed_s[i] for i in kept], float)
         v = v_guess.copy()
-        for _ in range(max(1, self.options.pseudo_passes if pk else 1)):
+        for k in range(max(1, self.options.pseudo_passes if pk else 1)):
             if pk:
                 vk = np.where(np.abs(v[pk]) > 0.5, v[pk], 1.0)
                 h_ps = self._y[pk].astype(complex)
@@ -388,8 +388,9 @@ class GridEstimator:
             sr = np.repeat(s_all, 2)
             hw = hr / sr[:, None]
             zw = zr / sr
-            if hw.shape[0] < 2 * n or np.linalg.matrix_rank(hw, tol=1e-9 * np.abs(hw).max()) \
-                    < 2 * n:
+            # the passes only re-weight rows (by a nonzero factor): the rank is the first's
+            if k == 0 and (hw.shape[0] < 2 * n or np.linalg.matrix_rank(
+                    hw, tol=1e-9 * np.abs(hw).max()) < 2 * n):
                 return None
             x, *_ = np.linalg.lstsq(hw, zw, rcond=None)
             v = x[:n] + 1j * x[n:]
