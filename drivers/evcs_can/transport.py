@@ -2,13 +2,15 @@
 
 A bus is python-can's, opened by interface name (``can.Bus(interface=...)`` resolves
 ``virtual``, ``socketcand``, ``socketcan``); frames reach the asyncio loop through python-can's
-:class:`can.Notifier` given that loop, which also reports a failing bus once and then ends.
+:class:`can.Notifier` given that loop; a failing bus is reported once and then reads as
+silence until the notifier is stopped.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from collections.abc import Callable
 
 import can
@@ -64,16 +66,46 @@ class _LoopListener(can.Listener):
             self._on_error(exc)
 
 
+class _EndsQuietly:
+    """The bus as a notifier's reader sees it: the first failing ``recv`` is handed to the
+    loop's ``on_error`` and every later one reads as silence. python-can's reader thread
+    re-raises a bus error after reporting it, so a dropped link (a socketcand server gone)
+    printed an unhandled-thread traceback; the driver reconnects on the report alone."""
+
+    def __init__(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop,
+                 on_error: Callable[[Exception], None] | None):
+        self._bus, self._loop, self._on_error = bus, loop, on_error
+        self._failed = False
+        self.channel_info = bus.channel_info
+
+    def fileno(self) -> int:
+        # a reader thread for every interface: a failed socket's descriptor would stay
+        # readable and spin the loop
+        raise NotImplementedError
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self._failed:  # until the notifier is stopped
+            time.sleep(timeout or 0.0)
+            return None
+        try:
+            return self._bus.recv(timeout)
+        except Exception as exc:
+            self._failed = True
+            if self._on_error is not None and not self._loop.is_closed():
+                self._loop.call_soon_threadsafe(self._on_error, exc)
+            return None
+
+
 def notify(bus: can.BusABC, on_frame: Callable[[can.Message], None],
            on_error: Callable[[Exception], None] | None = None) -> can.Notifier:
     """Deliver every frame of ``bus`` to ``on_frame(msg)`` in the running loop.
 
-    ``on_error(exc)`` runs in the loop once if the bus fails; the notifier then stops
-    receiving. Stop it with :func:`stop_notifier` before shutting the bus down.
+    ``on_error(exc)`` runs in the loop once if the bus fails; the notifier then receives
+    nothing more. Stop it with :func:`stop_notifier` before shutting the bus down.
     """
-    listener = _LoopListener(on_frame, on_error)
-    return can.Notifier(bus, [listener], timeout=RECV_TIMEOUT_S,
-                        loop=asyncio.get_running_loop())
+    loop = asyncio.get_running_loop()
+    return can.Notifier(_EndsQuietly(bus, loop, on_error), [_LoopListener(on_frame, None)],
+                        timeout=RECV_TIMEOUT_S, loop=loop)
 
 
 def stop_notifier(notifier: can.Notifier | None) -> None:

@@ -154,3 +154,47 @@ def test_refused_channel_and_stop_disconnects(arun):
         assert not srv.running
 
     arun(main())
+
+
+class _ResetBus(can.BusABC):
+    """A bus whose connection is reset on the first read, as socketcand's client raises
+    ``ConnectionResetError`` when its server aborts (a link_down fault)."""
+
+    def __init__(self):
+        super().__init__(channel="reset")
+        self.channel_info = "reset test bus"
+
+    def _recv_internal(self, timeout):
+        raise can.CanOperationError("connection lost") from ConnectionResetError(104, "reset")
+
+    def send(self, msg, timeout=None):
+        pass
+
+
+def test_a_dropped_link_is_reported_once_and_no_reader_thread_dies(arun, monkeypatch):
+    """A bus whose link resets: the notifier's ``on_error`` runs once in the loop and the
+    reader thread ends when stopped, not with an unhandled exception (python-can's own
+    reader re-raises, which printed a traceback in the daemon's log at every link loss)."""
+    import threading
+
+    from evdispatch.drivers.evcs_can.transport import notify, stop_notifier
+
+    died = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: died.append(args.exc_value))
+
+    async def main():
+        bus = _ResetBus()
+        errors, frames = [], []
+        notifier = notify(bus, frames.append, errors.append)
+        try:
+            await until(lambda: errors, 5.0)
+            await asyncio.sleep(0.3)  # a reader that re-raised would have died by now
+            assert len(errors) == 1 and isinstance(errors[0], can.CanOperationError)
+            assert frames == []
+        finally:
+            stop_notifier(notifier)
+            bus.shutdown()
+        assert died == []
+        assert not any(t.is_alive() for t in notifier._readers)
+
+    arun(main())
