@@ -83,13 +83,10 @@ class SolverProcess:
         conn = Connection(ours.detach())
         try:
             conn.send((self._factory, self._cfg))
-            if not conn.poll(self._start_timeout_s):
-                raise RuntimeError(f"no answer within {self._start_timeout_s:g} s")
-            kind, value = conn.recv()
+            kind, value = conn.recv() if conn.poll(self._start_timeout_s) else (
+                "error", f"no answer within {self._start_timeout_s:g} s")
         except (EOFError, OSError) as exc:
             kind, value = "error", f"it exited ({exc or 'pipe closed'})"
-        except RuntimeError as exc:
-            kind, value = "error", str(exc)
         if kind != "ready":
             _end(proc, conn)
             raise RuntimeError(f"the solver process could not start: {value}")
@@ -112,7 +109,7 @@ class SolverProcess:
             try:
                 self._conn.send(inputs)
                 kind, value = self._conn.recv()
-            except (EOFError, OSError, BrokenPipeError) as exc:
+            except (EOFError, OSError) as exc:
                 log.error("the solver process died (%s): a new one starts for the next solve",
                           exc or "pipe closed")
                 self._stop()
@@ -128,16 +125,14 @@ class SolverProcess:
 
     def close(self) -> None:
         """Stop the worker (a solve in progress is abandoned)."""
-        proc, conn = self._proc, self._conn
-        if proc is None:
+        if self._proc is None:
             return
         try:  # a worker that is waiting exits on its own; one that is solving is stopped
-            conn.send(None)
-            proc.wait(1.0)
+            self._conn.send(None)
+            self._proc.wait(1.0)
         except (OSError, subprocess.TimeoutExpired):
             pass
-        _end(proc, conn)
-        self._proc = self._conn = None
+        self._stop()
 
 
 def _end(proc: subprocess.Popen, conn: Connection) -> None:

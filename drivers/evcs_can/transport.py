@@ -49,23 +49,6 @@ def open_can_bus(interface: str, channel: str, host: str | None = None,
     return can.Bus(interface=interface, channel=channel, can_filters=can_filters, **extra)
 
 
-class _LoopListener(can.Listener):
-    """Hands each frame to ``on_frame`` and a bus failure to ``on_error`` (both already in
-    the loop, where the notifier schedules them)."""
-
-    def __init__(self, on_frame: Callable[[can.Message], None],
-                 on_error: Callable[[Exception], None] | None):
-        self._on_frame = on_frame
-        self._on_error = on_error
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._on_frame(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        if self._on_error is not None:
-            self._on_error(exc)
-
-
 class _EndsQuietly:
     """The bus as a notifier's reader sees it: the first failing ``recv`` is handed to the
     loop's ``on_error`` and every later one reads as silence. python-can's reader thread
@@ -104,8 +87,8 @@ def notify(bus: can.BusABC, on_frame: Callable[[can.Message], None],
     nothing more. Stop it with :func:`stop_notifier` before shutting the bus down.
     """
     loop = asyncio.get_running_loop()
-    return can.Notifier(_EndsQuietly(bus, loop, on_error), [_LoopListener(on_frame, None)],
-                        timeout=RECV_TIMEOUT_S, loop=loop)
+    return can.Notifier(_EndsQuietly(bus, loop, on_error), [on_frame], timeout=RECV_TIMEOUT_S,
+                        loop=loop)
 
 
 def stop_notifier(notifier: can.Notifier | None) -> None:

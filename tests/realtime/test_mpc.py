@@ -348,12 +348,24 @@ def test_setpoints_never_exceed_any_limit(bess, plugs, plan_kw, e_slot, offset_s
 # ----------------------------------------------------------------------------- sparsity
 
 
+def _assert_production_solve_is_highs_optimum(mpc, problem):
+    """PIQP's last production solve has HiGHS's optimal objective on the exported QP."""
+    from benchmarks.mpc import highs_solve
+
+    _, obj, status = highs_solve(problem, mpc.n_var)
+    assert status == "Optimal"
+    p_mat, q, *_ = problem
+    x = np.asarray(mpc._qp._solver.result.x)  # the production solve of that step
+    assert x.shape == (mpc.n_var,)
+    piqp_obj = 0.5 * x @ (p_mat @ x + p_mat.T @ x - p_mat.diagonal() * x) + q @ x
+    assert piqp_obj == pytest.approx(obj, rel=1e-5, abs=1e-5)
+
+
 def test_the_pattern_stores_no_structural_zero_and_solves_the_whole_problem(ell_cfg, ell_net):
     """The constraint pattern leaves out the entries that are zero whatever the state
     (a branch current against an injection not below the branch), PIQP leaves out the
     columns of plugs without an EV, and the step still solves the whole QP: HiGHS on the
     exported matrices (every entry, stored zeros included) finds the same optimum."""
-    from benchmarks.mpc import highs_solve
 
     mpc = Mpc(ell_cfg, ell_net, MpcOptions.from_config(ell_cfg, time_limit_s=60.0))
     t = T_SLOT  # the start of a slot: every fine step is used
@@ -375,13 +387,7 @@ def test_the_pattern_stores_no_structural_zero_and_solves_the_whole_problem(ell_
     d2 = mpc.step(inp2)
     assert d2.ok
     problem = mpc.last_problem
-    _, obj, status = highs_solve(problem, mpc.n_var)
-    assert status == "Optimal"
-    p_mat, q, *_ = problem
-    x = np.asarray(mpc._qp._solver.result.x)  # the production solve of that step
-    assert x.shape == (mpc.n_var,)
-    piqp_obj = 0.5 * x @ (p_mat @ x + p_mat.T @ x - p_mat.diagonal() * x) + q @ x
-    assert piqp_obj == pytest.approx(obj, rel=1e-5, abs=1e-5)
+    _assert_production_solve_is_highs_optimum(mpc, problem)
 
 
 @pytest.mark.parametrize("site", ["ell.yaml", "campus.yaml"])
@@ -413,7 +419,6 @@ def test_grid_rows_hold_a_station_column_not_each_plug_and_every_plug_full_solve
     and battery columns, none of a plug (plug x step would fill the KKT system in as one dense
     block), each station column is its plugs' settled power within the station's rating, and
     the production solve is HiGHS's optimum of the same QP."""
-    from benchmarks.mpc import highs_solve
     from evdispatch.controller.config import load_config
     from evdispatch.paths import CONFIG_DIR
 
@@ -448,9 +453,4 @@ def test_grid_rows_hold_a_station_column_not_each_plug_and_every_plug_full_solve
         assert np.all(x[mpc.i_y[s]] <= st_cfg.p_max_kw + 1e-6)
         settled = sum(x[mpc.i_u[j]] for j in js)  # every plug's EV settled: pres = 1
         np.testing.assert_allclose(x[mpc.i_y[s]], settled, atol=1e-5)
-    _, obj, status = highs_solve(problem, mpc.n_var)
-    assert status == "Optimal"
-    p_mat, q, *_ = problem
-    x = np.asarray(mpc._qp._solver.result.x)
-    piqp_obj = 0.5 * x @ (p_mat @ x + p_mat.T @ x - p_mat.diagonal() * x) + q @ x
-    assert piqp_obj == pytest.approx(obj, rel=1e-5, abs=1e-5)
+    _assert_production_solve_is_highs_optimum(mpc, problem)
