@@ -50,7 +50,8 @@ log = logging.getLogger(__name__)
 
 CASES = ("no_control", "bess", "bess_evcs")
 
-#: Longest wall-clock wait for one lock-step barrier before the run goes on regardless [s].
+#: Longest wait for one lock-step barrier before the run goes on regardless [s of wall time
+#: on an unloaded machine, see :func:`_until`].
 BARRIER_TIMEOUT_S = 5.0
 
 
@@ -141,13 +142,32 @@ class LockstepGate:
 # --------------------------------------------------------------------------- one case
 
 
+def _cpu_share() -> float:
+    """The share of a core a runnable process gets now: 1 on a machine with no more runnable
+    processes than cores, cores / load above that (the 1-min load average)."""
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # no load average on this platform
+        return 1.0
+    return min(1.0, (os.cpu_count() or 1) / max(load, 1e-9))
+
+
 async def _until(cond, timeout_s: float = BARRIER_TIMEOUT_S) -> bool:
-    """Yield to the loop until ``cond()``; False after ``timeout_s`` of wall time."""
-    t_end = time.monotonic() + timeout_s
+    """Yield to the loop until ``cond()``; False after ``timeout_s`` of wall time counted at
+    the machine's CPU share (on a machine loaded to twice its cores the wait is twice as
+    long), so that other jobs on the host slow a lock-step run but do not change it."""
+    left_s = timeout_s
+    t = time.monotonic()
+    share, share_at = _cpu_share(), t
     while not cond():
-        if time.monotonic() > t_end:
+        if left_s <= 0.0:
             return False
         await asyncio.sleep(0.001)
+        now = time.monotonic()
+        if now - share_at > 0.5:
+            share, share_at = _cpu_share(), now
+        left_s -= (now - t) * share
+        t = now
     # A driver that has just published has queued its next clock sleep, which registers its
     # deadline when it first runs: one more turn of the loop lets it run before the clock
     # moves (else that sleep would count from the next instant and miss a tick).

@@ -59,3 +59,23 @@ def test_parallel_cases_equal_sequential(tmp_path, data_dir):
     assert seq["bess_evcs"].cycles == MINUTES * 2 and seq["bess_evcs"].fallbacks == 0
     # The controlled cases moved the batteries (else equality would be trivial).
     assert seq["bess"].soc != seq["no_control"].soc
+
+
+def test_a_barrier_waits_longer_on_a_machine_loaded_beyond_its_cores(monkeypatch):
+    """A barrier's budget is wall time at the CPU share the host gives: at a load of four
+    times the cores a 0.2-s barrier lasts at least 0.8 s; a condition that holds returns at
+    once with True."""
+    import asyncio
+    import os
+    import time
+
+    from evdispatch.controller.hil import lockstep
+
+    monkeypatch.setattr(os, "getloadavg", lambda: (4.0 * (os.cpu_count() or 1), 0.0, 0.0))
+    assert lockstep._cpu_share() == pytest.approx(0.25)
+    t = time.monotonic()
+    assert asyncio.run(lockstep._until(lambda: False, 0.2)) is False
+    assert time.monotonic() - t >= 0.8
+    assert asyncio.run(lockstep._until(lambda: True, 0.2)) is True
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.0, 0.0))
+    assert lockstep._cpu_share() == 1.0
