@@ -59,10 +59,21 @@ set-point, whatever proposed it.
 
 Softening order
 ---------------
-Grid limits are never softened (if they cannot be met the solve is infeasible and
-reported as failed). Everything else is a penalty, lightest first: the terminal SoC
-preference, the tracking error (``w_track``), the EVs' fair share (``w_ev_fair``), the
-EVs' must-have energy (``w_ev_must``), so tracking gives way first and EV service last.
+Everything but the grid limits is a penalty, lightest first: the terminal SoC preference,
+the tracking error (``w_track``), the EVs' fair share (``w_ev_fair``), the EVs' must-have
+energy (``w_ev_must``), so tracking gives way first and EV service last. The grid limits
+are hard. Where no decision can keep them (uncontrolled charging or a PV peak beyond what
+the batteries and chargers can offset, a limit set below the grid's state) the solve is
+primal infeasible, and the step is solved once more with the limits elastic: each bus's
+undervoltage and overvoltage and each branch's overload, per step and in percent, a column
+of its own with a linear and a quadratic penalty (``w_grid_lin``, ``w_grid``) far above
+every other term, summed over the rows, so that a violation that no decision can reduce at
+one bus does not leave the others unattended. The step then takes the decisions that break
+the limits least, instead of failing to a fallback that knows nothing of the grid, and
+``stats.softened`` names ``grid``. The elastic columns are in the layout always, pinned to
+zero and out of the solver's pattern in the first solve, so a feasible step solves the QP
+it solved without them (PIQP, with them always live, took up to its iteration limit on
+hard steps of the 4x ELL, or stopped on a false "primal infeasible" at lighter weights).
 """
 
 from __future__ import annotations
@@ -89,6 +100,11 @@ from evdispatch.errors import ConvergenceError
 from evdispatch.physics.network import Network, build_network
 
 __all__ = ["Mpc", "MpcOptions"]
+
+#: Largest violation an elastic row can take: a voltage's [%] and a branch current's [% of
+#: its ampacity], far beyond any state the load flow converges for (bounded, so that PIQP
+#: never takes the recession of a voltage row's two columns for infeasibility).
+GRID_SLACK_MAX_PCT = (50.0, 1000.0)
 
 
 @dataclass(frozen=True)
@@ -133,6 +149,10 @@ class MpcOptions:
     w_bess_var : float
         Weight of the squared change of the BESS power between the fine steps of the
         current slot [1/kW^2] (a steady set-point over the slot's remainder).
+    w_grid_lin, w_grid : float
+        Linear and quadratic weights of a bus's or branch's grid-limit violation in one step,
+        per percent of voltage or of ampacity [1/%, 1/%^2], in the elastic re-solve of a
+        step whose limits no decision can keep.
     polygon_sides : int
         Sides of the inscribed polygons of the apparent-power circles.
     eps_abs, eps_rel : float
@@ -171,6 +191,8 @@ class MpcOptions:
     w_bess_var: float = 1e-2
     w_bess_q: float = 1e-4
     w_station_p: float = 1e-4
+    w_grid_lin: float = 1e3
+    w_grid: float = 1.0
     polygon_sides: int = 8
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
@@ -477,22 +499,39 @@ class _PiqpQp:
 
     The entries of a plug without an EV are zero (its limit is pinned to 0), so they are
     left out of the factorization: the solver is set up anew when the set of plugs with an
-    EV changes (an arrival or a departure), and updated in every other cycle.
+    EV changes (an arrival or a departure), and updated in every other cycle. The elastic
+    grid columns are left out of the problem altogether unless their entries are live (the
+    re-solve of a step whose limits no decision keeps): as bounded variables they cost the
+    interior point iterations even at zero. ``x_last`` is the last solution over every
+    column (the left-out ones at 0).
     """
 
     name = "piqp"
 
     def __init__(self, mpc: Mpc):
         self.mpc = mpc
-        r, c, _ = mpc._assemble_a(mpc._dummy_data()).arrays()
+        data = mpc._dummy_data()
+        r, c, _ = mpc._assemble_a(data).arrays()
         self._r, self._c = r[mpc._a_keep], c[mpc._a_keep]
+        self._pr, self._pc, _ = mpc._assemble_p(data).arrays()
+        self._elastic_cols = np.zeros(mpc.n_var, bool)
+        self._elastic_cols[mpc.i_gv.ravel()] = self._elastic_cols[mpc.i_gi.ravel()] = True
         self._live: np.ndarray | None = None
+        self.x_last: np.ndarray | None = None
         self._split(np.ones(self._r.size, bool))
 
     def _split(self, live: np.ndarray) -> None:
-        """The equality and inequality patterns of the live entries."""
-        mpc, r, c = self.mpc, self._r[live], self._c[live]
+        """The columns, and the equality and inequality patterns, of the live entries."""
+        mpc = self.mpc
         self._live = live
+        self.cols = np.ones(mpc.n_var, bool)
+        if not live[mpc._elastic_entries].any():
+            self.cols &= ~self._elastic_cols
+        new = np.cumsum(self.cols) - 1  # a kept column's index in the solver's problem
+        n = int(self.cols.sum())
+        self.p_sel = self.cols[self._pr] & self.cols[self._pc]
+        self.p_pattern = _Pattern(new[self._pr[self.p_sel]], new[self._pc[self.p_sel]], (n, n))
+        r, c = self._r[live], new[self._c[live]]
         eq = np.zeros(mpc.n_con, bool)
         for rows in (mpc.r_pg, mpc.r_qg, mpc.r_soc, mpc.r_trk, mpc.r_w, mpc.r_y):
             eq[np.asarray(rows, dtype=np.int64).ravel()] = True
@@ -509,7 +548,6 @@ class _PiqpQp:
         pos = np.zeros(mpc.n_con, dtype=np.int64)
         pos[self.rows_eq] = np.arange(self.rows_eq.size)
         pos[self.rows_in] = np.arange(self.rows_in.size)
-        n = mpc.n_var
         self.eq_pattern = _Pattern(pos[r[sel_eq]], c[sel_eq], (self.rows_eq.size, n))
         self.in_pattern = _Pattern(pos[r[sel_in]], c[sel_in], (self.rows_in.size, n))
         self._solver = None
@@ -521,10 +559,13 @@ class _PiqpQp:
         if live is not None and not np.array_equal(live, self._live):
             self._split(live)  # another set of plugs with an EV: a new pattern
         lo, hi = _inf(lo), _inf(hi)
-        n = m.n_var
-        mats = (m.p_pattern.matrix(p_vals), self.eq_pattern.matrix(a_vals[self.sel_eq]),
+        n, cols = m.n_var, self.cols
+        mats = (self.p_pattern.matrix(p_vals[self.p_sel]),
+                self.eq_pattern.matrix(a_vals[self.sel_eq]),
                 self.in_pattern.matrix(a_vals[self.sel_in]))
-        vecs = (hi[self.rows_eq], lo[self.rows_in], hi[self.rows_in], lo[:n], hi[:n])
+        vecs = (hi[self.rows_eq], lo[self.rows_in], hi[self.rows_in], lo[:n][cols],
+                hi[:n][cols])
+        q = q[cols]
         if self._solver is None or not warm:
             self._solver = piqp.SparseSolver()
             st = self._solver.settings
@@ -543,7 +584,9 @@ class _PiqpQp:
         status = _PIQP_STATUS.get(code, code.lower())
         if status == "solved" and run_ms > o.time_limit_s * 1000.0:
             status = "run time exceeded the time limit"  # solved, but too late to use
-        x = np.asarray(res.x) if status == "solved" else None
+        self.x_last = np.zeros(n)
+        self.x_last[cols] = res.x
+        x = self.x_last.copy() if status == "solved" else None
         return _Solution(status, x, int(res.info.iter), float(res.info.primal_obj), run_ms)
 
 
@@ -619,6 +662,9 @@ class Mpc:
             [np.isin(kept_c, np.append(self.i_u[j], self.i_w[j])) & not_box
              for j in range(len(self.plugs))]) if self.plugs else \
             np.zeros((0, kept_r.size), bool)
+        # the elastic grid columns' entries: out of the pattern unless the limits give way
+        self._elastic_entries = np.isin(kept_c, np.concatenate([self.i_gv.ravel(),
+                                                                self.i_gi.ravel()]))
         entries = self._assemble_p(data)
         self._p_layout = entries.layout()
         self.p_pattern = _Pattern(*entries.arrays()[:2], (self.n_var, self.n_var))
@@ -630,11 +676,21 @@ class Mpc:
         self._qp = backends[self.options.solver](self)
 
     def _live_entries(self, pres: np.ndarray) -> np.ndarray:
-        """The kept entries of A that are not those of a plug without an EV this step."""
+        """The kept entries of A that are not those of a plug without an EV this step, nor
+        of the elastic grid columns."""
         absent = ~(pres > 0).any(axis=1)
-        if not absent.any():
-            return np.ones(self._plug_entries.shape[1], bool)
-        return ~self._plug_entries[absent].any(axis=0)
+        live = ~self._elastic_entries
+        if absent.any():
+            live &= ~self._plug_entries[absent].any(axis=0)
+        return live
+
+    def _elastic(self, bnd: Bounds, live: np.ndarray) -> tuple[Bounds, np.ndarray]:
+        """The step's bounds and live entries with the grid limits elastic."""
+        o = self.options
+        lo, hi, q = bnd.lo.copy(), bnd.hi.copy(), bnd.q.copy()
+        hi[self.i_gv], hi[self.i_gi] = GRID_SLACK_MAX_PCT
+        q[self.i_gv] = q[self.i_gi] = o.w_grid_lin
+        return Bounds(lo, hi, q), live | self._elastic_entries
 
     @property
     def last_problem(self):
@@ -674,6 +730,11 @@ class Mpc:
         # station's one column instead of each plug's, so that the KKT system stays sparse
         # when every plug has an EV (plug x step otherwise fills in as one dense block)
         self.i_y = block(n_st, K)
+        # per limited row and step its undervoltage and overvoltage [%] or overload [% of
+        # ampacity]: each in one row only, so the KKT system stays as sparse as before
+        nv, nbr = len(self._v_rows), len(self._i_rows)
+        self.i_gv = block(2, K, nv)
+        self.i_gi = block(K, nbr)
         self.n_var = next(nxt)
         rows = iter(range(10**9))
         nv, nbr, ns = len(self._v_rows), len(self._i_rows), len(self._cos)
@@ -774,6 +835,10 @@ class Mpc:
                 e.add(rows, self.i_qb[b][:, None], np.broadcast_to(a[:, cq], rows.shape))
             for s, cp in enumerate(self._station_cols):  # settled power (after the lag)
                 e.add(rows, self.i_y[s][:, None], np.broadcast_to(a[:, cp], rows.shape))
+        # elastic grid rows: v + s_under - s_over in [v_min, v_max], i - s_overload <= 1
+        e.add(self.r_v, self.i_gv[0], 1.0)
+        e.add(self.r_v, self.i_gv[1], -1.0)
+        e.add(self.r_i, self.i_gi, -0.01)
         e.add(self.r_gpoly, self.i_pg[:, None], np.broadcast_to(self._cos, self.r_gpoly.shape))
         e.add(self.r_gpoly, self.i_qg[:, None], np.broadcast_to(self._sin, self.r_gpoly.shape))
         for b in range(len(self.bess)):
@@ -819,6 +884,8 @@ class Mpc:
         diag[self.i_pb] += 2 * o.w_bess_p * dt_h[None, :]
         diag[self.i_qb] += 2 * o.w_bess_q * dt_h[None, :]
         diag[self.i_y] += 2 * o.w_station_p * dt_h[None, :]
+        diag[self.i_gv] += 2 * o.w_grid
+        diag[self.i_gi] += 2 * o.w_grid
         diag[self.i_d] += 2 * o.w_track * d.slot_w
         diag[self.i_sm] += 2 * o.w_ev_must / d.e_need_kwh
         diag[self.i_sf] += 2 * o.w_ev_fair / d.e_need_kwh
@@ -979,9 +1046,15 @@ class Mpc:
         self._last = (p_vals, bnd.q, a_vals, bnd.lo, bnd.hi)
         live = self._live_entries(ev.pres)
         sol = self._qp.solve(p_vals, bnd.q, a_vals, bnd.lo, bnd.hi, warm, live)
+        iterations, run_ms = sol.iterations, sol.run_ms
+        if sol.status == "primal infeasible":  # no decision keeps the grid limits
+            bnd, live = self._elastic(bnd, live)
+            self._last = (p_vals, bnd.q, a_vals, bnd.lo, bnd.hi)
+            sol = self._qp.solve(p_vals, bnd.q, a_vals, bnd.lo, bnd.hi, warm, live)
+            iterations, run_ms = iterations + sol.iterations, run_ms + sol.run_ms
         stats_kw = {"solver": self._qp.name, "status": sol.status, "solve_ms": _ms(t_start),
-                    "iterations": sol.iterations, "objective": sol.objective,
-                    "solver_ms": sol.run_ms, "n_var": self.n_var, "n_con": self.n_con,
+                    "iterations": iterations, "objective": sol.objective,
+                    "solver_ms": run_ms, "n_var": self.n_var, "n_con": self.n_con,
                     "warm": bool(warm)}
         if sol.x is None:
             kind = "timeout" if "time limit" in sol.status else "failed"
@@ -1156,6 +1229,10 @@ class Mpc:
         hi[self.r_i] = 1.0 - c.i_pu[:, self._i_rows]
         hi[self.r_gpoly] = self.gcp_s_max_kva * self._shrink
         lo[self.r_y] = hi[self.r_y] = 0.0
+        # out of the pattern until the limits give way (_elastic): a lower bound and their
+        # curvature keep them at 0 (a zero-width box, as an upper bound of 0, is what an
+        # interior point handles worst)
+        lo[self.i_gv] = lo[self.i_gi] = 0.0
         for s, st in enumerate(self.stations):
             hi[self.i_y[s]] = st.p_max_kw
         lo[self.r_trk] = hi[self.r_trk] = tgt.e_dp * rs
@@ -1200,6 +1277,8 @@ class Mpc:
             out.append("ev_fair")
         if np.any(x[self.i_sm] > 0.1):
             out.append("ev_service")
+        if max(float(x[self.i_gv].max(initial=0.0)), float(x[self.i_gi].max(initial=0.0))) > 1e-3:
+            out.append("grid")
         return tuple(out)
 
     def _bess_setpoints(self, x, bnd: Bounds, dev: Devices, dt_s) -> dict:

@@ -241,12 +241,37 @@ def test_timeout_is_reported_for_the_fallback(ell_cfg, ell_net):
     assert msg.fallback is True and msg.status.startswith("timeout")
 
 
-def test_infeasible_grid_limit_fails_instead_of_softening(ell_cfg, ell_net):
+def test_a_grid_limit_no_decision_can_keep_gives_way_least(ell_cfg, ell_net):
+    """A v_max below every bus's voltage: the step still solves (no fallback that knows
+    nothing of the grid), says it softened the grid, and its set-points lower the true
+    load flow's highest voltage as far as the devices can (the EV at its limit, the battery
+    charging, absorbing reactive power), which is the optimum of the elastic QP (HiGHS on
+    the exported problem)."""
     bad = ell_cfg.model_copy(update={"grid": ell_cfg.grid.model_copy(update={
         "limits": ell_cfg.grid.limits.model_copy(update={"v_max_pu": 0.97})})})
-    d = Mpc(bad, ell_net).step(_ell_inputs(ell_net, T_SLOT))
-    assert d.status == "failed" and not d.ok and d.bess == {}
-    assert "infeasible" in d.detail
+    mpc = Mpc(bad, ell_net, MpcOptions.from_config(bad, time_limit_s=60.0))
+    inp = _ell_inputs(ell_net, T_SLOT, plan_kw=0.0)  # the plan asks for no import at all
+    d = mpc.step(inp)
+    assert d.ok and "grid" in d.stats.softened
+    _assert_production_solve_is_highs_optimum(mpc, mpc.last_problem)
+    p_b, _ = d.bess["BESS1"]
+    assert p_b > 0.0  # against the plan of 0 kW: the limit outweighs tracking
+    assert sum(d.limits_kw["EVCS1"].values()) > 10.0
+
+    def overvoltage_pu(bess_kw, bess_kvar, ev_kw):
+        """The true load flow's overvoltage summed over the buses."""
+        p, q = np.array(inp.grid.p_kw, float), np.array(inp.grid.q_kvar, float)
+        p[ell_net.resource_bus["BESS1"]] += bess_kw
+        q[ell_net.resource_bus["BESS1"]] += bess_kvar
+        p[ell_net.resource_bus["EVCS1"]] += ev_kw
+        v = np.abs(loadflow.solve(ell_net, p, q).v)
+        return float(np.clip(np.delete(v, ell_net.slack) - 0.97, 0.0, None).sum())
+
+    assert overvoltage_pu(*d.bess["BESS1"], sum(d.limits_kw["EVCS1"].values())) < \
+        overvoltage_pu(0.0, 0.0, 0.0) - 0.01
+    # a limit the devices can keep is kept without softening (the same inputs, v_max 1.05)
+    ok = Mpc(ell_cfg, ell_net).step(inp)
+    assert ok.ok and "grid" not in ok.stats.softened
 
 
 def test_no_plan_and_no_state_are_reported(ell_cfg, ell_net):
@@ -355,7 +380,7 @@ def _assert_production_solve_is_highs_optimum(mpc, problem):
     _, obj, status = highs_solve(problem, mpc.n_var)
     assert status == "Optimal"
     p_mat, q, *_ = problem
-    x = np.asarray(mpc._qp._solver.result.x)  # the production solve of that step
+    x = mpc._qp.x_last  # the production solve of that step
     assert x.shape == (mpc.n_var,)
     piqp_obj = 0.5 * x @ (p_mat @ x + p_mat.T @ x - p_mat.diagonal() * x) + q @ x
     assert piqp_obj == pytest.approx(obj, rel=1e-5, abs=1e-5)
@@ -440,15 +465,17 @@ def test_grid_rows_hold_a_station_column_not_each_plug_and_every_plug_full_solve
     assert d.ok, d.detail
     problem = mpc.last_problem
     a_mat = problem[2].tocsr()
-    allowed = set(np.concatenate([mpc.i_y.ravel(), mpc.i_pb.ravel(), mpc.i_qb.ravel()]))
+    allowed = set(np.concatenate([mpc.i_y.ravel(), mpc.i_pb.ravel(), mpc.i_qb.ravel(),
+                                  mpc.i_gv.ravel(), mpc.i_gi.ravel()]))
     assert len(mpc.plugs) > 3 * len(mpc.stations)
     for rows in (mpc.r_v, mpc.r_i):
         for k in range(mpc.n_steps):
             row = a_mat[rows[k]]
             assert set(row.indices) <= allowed
-            # per step at most one column per station and two per battery
-            assert max(np.diff(row.indptr)) <= len(mpc.stations) + 2 * len(mpc.bess)
-    x = np.asarray(mpc._qp._solver.result.x)
+            # per step at most one column per station, two per battery and the row's own
+            # elastic columns (a voltage row's under- and overvoltage, a current row's one)
+            assert max(np.diff(row.indptr)) <= len(mpc.stations) + 2 * len(mpc.bess) + 2
+    x = mpc._qp.x_last
     for s, (st_cfg, js) in enumerate(mpc._station_plugs):
         assert np.all(x[mpc.i_y[s]] <= st_cfg.p_max_kw + 1e-6)
         settled = sum(x[mpc.i_u[j]] for j in js)  # every plug's EV settled: pres = 1
