@@ -165,6 +165,7 @@ class Daemon:
         #: Cycles in a row that raised.
         self.failed_cycles = 0
         self.web = None  # controller/web's DaemonWeb while the page is served
+        self._token = None  # the controller's liveliness token while the cycle runs
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -337,6 +338,9 @@ class Daemon:
                 self.cycle = Cycle(cfg, self.bus, cache, self.clock.now, controller,
                                    observer=default_observer(cfg),
                                    solve_timeout_s=self._timeout(), record=self._record)
+                # the drivers follow it: when it goes (this process killed, or stopped),
+                # their heartbeats stop and each device falls to its own fail-safe
+                self._token = self.bus.declare_token(keys.controller_alive(self.bus.prefix))
                 from evdispatch.controller.web.server import start_web
 
                 self.web = await start_web(self)
@@ -346,6 +350,10 @@ class Daemon:
             finally:
                 await self._shutdown(sub)
         finally:
+            token, self._token = self._token, None
+            if token is not None:  # a shared bus outlives this daemon: say it is gone
+                with contextlib.suppress(Exception):
+                    token.undeclare()
             if self._bus_given is None:
                 self.bus.close()
             self.store.close()

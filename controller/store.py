@@ -150,7 +150,10 @@ class Store:
         a simulated day is not pruned as old.
     """
 
-    def __init__(self, path: str | Path, retention_days: float = 30.0, commit_s: float = 1.0,
+    #: Default longest wait of a written row for its commit [s, wall clock].
+    COMMIT_S = 1.0
+
+    def __init__(self, path: str | Path, retention_days: float = 30.0, commit_s: float = COMMIT_S,
                  now=None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)

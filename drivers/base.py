@@ -18,6 +18,14 @@ rest, once for all protocols:
   (:meth:`clamp`) and written. A set-point that arrives while the device is unreachable is
   kept and written after the first valid read on reconnection, if still valid. When the set-point in force expires,
   :meth:`on_expired` puts the device in its safe state;
+- follows the controller's liveliness token (``<prefix>/alive/controller``, declared by the
+  daemon while it runs): once it has seen the token, its going (the daemon killed, hung up
+  on the bus, or stopped) sets :attr:`Driver.controller_alive` False, and the families'
+  heartbeats to their devices stop (a converter's watchdog register, a CAN station's
+  controller heartbeat), so that each device falls to its own fail-safe after its own
+  timeout, as it would if the controller were wired to it; :meth:`on_controller_lost` is
+  the family's hook for anything more (the OCPP driver clears its TxProfiles). A driver that
+  never saw a controller (tests, commissioning) heartbeats as before;
 - re-asserts the set-point in force after every reconnect (a device that restarted has
   forgotten it) and whenever a read shows the device no longer holds it (:meth:`holds`); the
   write verifies it by read-back, and a device found without it counts in ``restarts``.
@@ -63,6 +71,7 @@ COUNTERS = (
     "write_errors",
     "setpoints_reasserted",
     "restarts",
+    "controller_lost",
 )
 
 
@@ -150,6 +159,9 @@ class Driver(abc.ABC):
         self.cmd_key = keys.cmd(self.prefix, self.device_id)
         self.health_key = keys.health(self.prefix, self.device_id)
         self.alive_key = keys.alive(self.prefix, self.device_id)
+        #: None until the controller's liveliness token is first seen, then whether it is
+        #: present: a device heartbeat speaks for the controller only while it is
+        self.controller_alive: bool | None = None
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self.last = None
         self.active = None
@@ -157,6 +169,7 @@ class Driver(abc.ABC):
         self.status = "down"
         self.detail = "not started"
         self._pending = None
+        self._lost_task: asyncio.Task | None = None
         self._seq = 0
         self._health_seq = 0
         self._health_sent_at = -1e9
@@ -194,6 +207,33 @@ class Driver(abc.ABC):
         The default accepts the set-point unchanged.
         """
         return setpoint
+
+    def _controller_changed(self, alive: bool) -> None:
+        was, self.controller_alive = self.controller_alive, bool(alive)
+        if alive or not was:
+            return
+        self.counters["controller_lost"] += 1
+        log.warning("%s: the controller is gone (its liveliness token went)", self.device_id)
+        if self._lost_task is None or self._lost_task.done():
+            self._lost_task = asyncio.create_task(self.on_controller_lost(),
+                                                  name=f"{self.device_id}-controller-lost")
+
+    async def on_controller_lost(self) -> None:
+        """The controller's liveliness token went (default: nothing more than the stopped
+        heartbeat)."""
+        return None
+
+    async def expire_now(self) -> None:
+        """Take the set-point in force out of force at once (:meth:`on_expired`)."""
+        active = self.active
+
+        async def expire() -> None:
+            if self.active is not active or active is None:
+                return
+            self.active = None
+            await self.on_expired(active)
+
+        await self._write_locked(expire, "safe state, controller gone")
 
     async def on_expired(self, setpoint) -> None:
         """Put the device in its safe state when the set-point in force expires (default:
@@ -239,6 +279,9 @@ class Driver(abc.ABC):
         sub = self.bus.subscribe_queue(self.cmd_key, expected=self.setpoint_type)
         sp_task = asyncio.create_task(self._setpoint_loop(sub), name=f"{self.device_id}-cmd")
         loop = asyncio.get_running_loop()
+        alive_sub = self.bus.subscribe_alive(
+            keys.controller_alive(self.prefix),
+            lambda _key, alive: loop.call_soon_threadsafe(self._controller_changed, alive))
         try:
             next_tick = loop.time()
             while not self._stop.is_set():
@@ -256,7 +299,10 @@ class Driver(abc.ABC):
                 except TimeoutError:
                     pass
         finally:
+            alive_sub.close()
             await cancel_and_wait(sp_task)
+            if self._lost_task is not None:
+                await cancel_and_wait(self._lost_task)
             sub.close()
             try:
                 token.undeclare()

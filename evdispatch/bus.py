@@ -75,6 +75,12 @@ class keys:  # noqa: N801 - a namespace of key builders, used as ``keys.meas(...
         return f"{cls._check(prefix, 'prefix')}/alive/{cls._check(component, 'component')}"
 
     @classmethod
+    def controller_alive(cls, prefix: str) -> str:
+        """The daemon's liveliness token, which the drivers follow (their device heartbeats
+        speak for the controller only while it is there)."""
+        return cls.alive(prefix, "controller")
+
+    @classmethod
     def plan(cls, prefix: str, day: dt.date | str) -> str:
         text = day.isoformat() if isinstance(day, dt.date) else str(day)
         if not re.match(r"^\d{4}-\d{2}-\d{2}$", text):

@@ -73,7 +73,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "one per case, at most one per CPU; 1: one after another)")
     parser.add_argument("--faults", default=None,
                         help="fault schedule YAML (timed device, link, PMU and controller "
-                        "faults; lock-step only), measured per fault in report.json")
+                        "faults; with --speed N only controller_kill: a real SIGKILL of the "
+                        "daemon, restarted by a supervisor), measured per fault in report.json")
     parser.add_argument("--plant-mismatch", type=float, default=None, metavar="PCT",
                         help="the plant's line R and X, transformer impedances and loads' "
                         "reactive power perturbed within +-PCT %% (the controller keeps the "
@@ -125,8 +126,18 @@ def run(args) -> int:
         from evdispatch.controller.hil.faults import load_faults
 
         faults = load_faults(args.faults, cfg)
-    if (faults is not None or args.plant_mismatch) and args.speed is not None:
-        raise ConfigError(["--faults and --plant-mismatch run in lock-step only (--speed max)"])
+    if args.speed is not None:
+        from evdispatch.controller.hil.processes import SPEED_FAULT_KINDS
+
+        problems = ["--plant-mismatch runs in lock-step only (--speed max)"] \
+            if args.plant_mismatch else []
+        for i, f in enumerate(faults.faults if faults is not None else []):
+            if f.kind not in SPEED_FAULT_KINDS:
+                problems.append(f"faults[{i}].kind: {f.kind} is injected in lock-step only "
+                                f"(--speed max); at --speed N: "
+                                f"{', '.join(SPEED_FAULT_KINDS)}")
+        if problems:
+            raise ConfigError(problems, args.faults if faults is not None else None)
     if args.plant_mismatch is not None and not 0 <= args.plant_mismatch < 100:
         raise ConfigError([f"--plant-mismatch must be in [0, 100), got {args.plant_mismatch}"])
     if (args.days is not None or args.ev_days is not None) and (

@@ -42,7 +42,8 @@ def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
     ``startup_s``: longest wait [s, wall] for the children to be ready). ``replay``: station
     id -> history day to replay instead of the typical one (:func:`prepare`).
 
-    ``faults``: a :class:`~evdispatch.controller.hil.faults.FaultSchedule` (lock-step only);
+    ``faults``: a :class:`~evdispatch.controller.hil.faults.FaultSchedule` (at ``speed`` N
+    only ``controller_kill``: a real SIGKILL of the daemon process and its restart);
     ``plant_mismatch_pct``: the plant's lines, transformers and loads' reactive power
     perturbed within +-PCT % (``mismatch_seed``), the controller keeping the site's model."""
     out.mkdir(parents=True, exist_ok=True)
@@ -59,8 +60,8 @@ def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
         from evdispatch.sim_devices.plant import perturbed_network
 
         plant_net = perturbed_network(cfg, plant_mismatch_pct, mismatch_seed)
-    if (faults is not None or plant_net is not None) and speed is not None:
-        raise ValueError("--faults and --plant-mismatch run in lock-step only (--speed max)")
+    if plant_net is not None and speed is not None:
+        raise ValueError("--plant-mismatch runs in lock-step only (--speed max)")
     if speed is None:
         traces = run_cases(cfg, cases, plan, real, t0, t1, out, step_s=step_s,
                            workers=workers, progress=progress, faults=faults,
@@ -70,7 +71,8 @@ def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
         for case in cases:
             traces[case] = run_case_procs(cfg, case, plan, real, t0, t1, out / case,
                                           speed=speed, step_s=step_s, startup_s=startup_s,
-                                          progress=progress)
+                                          progress=progress,
+                                          faults=faults if case != "no_control" else None)
             progress(f"{case}: done in {traces[case].wall_s:.0f} s")
     meta = {"site": cfg.site.id, "day": day.isoformat(), "timezone": str(cfg.tz),
             "start_local": t0.astimezone(cfg.tz).isoformat(), "hours": hours,

@@ -150,6 +150,22 @@ def load_faults(path, cfg) -> FaultSchedule:
 # --------------------------------------------------------------------------- the kill
 
 
+def station_at_failsafe(sim) -> bool:
+    """Whether a station simulator runs on its own fail-safe (a CAN station's flag; an OCPP
+    charge point's limit in force no higher than its TxDefaultProfile, or the plug rating)."""
+    at_failsafe = getattr(sim, "failsafe", None)
+    if at_failsafe is not None:
+        return bool(at_failsafe)
+    return all(sim.limit_in_force(p) <= min(
+        float(sim.failsafe_kw if sim.failsafe_kw is not None else p.p_max_kw),
+        p.p_max_kw) + 1e-9 for p in sim.plugs)
+
+
+def fault_start(f: Fault, day: dt.date, tz) -> dt.datetime:
+    """A fault's ``at`` on the run's local day, in UTC."""
+    return dt.datetime.combine(day, f.at, tzinfo=tz).astimezone(dt.UTC)
+
+
 class SeverableBus:
     """The daemon's bus that a ``controller_kill`` can cut: afterwards it neither sends nor
     receives, as the bus of a killed process (the shared session itself stays open)."""
@@ -224,8 +240,7 @@ class FaultRunner:
         for f in schedule.faults:
             if f.kind in CONTROLLER_KINDS and not controlled:
                 continue
-            start = dt.datetime.combine(day, f.at, tzinfo=cfg.tz).astimezone(dt.UTC)
-            self.faults.append(_Active(f, start))
+            self.faults.append(_Active(f, fault_start(f, day, cfg.tz)))
         self.faults.sort(key=lambda a: a.start)
         #: Set by :meth:`attach`: the lock-step run's hooks.
         self.ctl = None
@@ -442,12 +457,7 @@ class FaultRunner:
         for sid, sim in self.twin.evcs.items():
             if sid in seen or sid not in self.devices:
                 continue
-            at_failsafe = getattr(sim, "failsafe", None)
-            if at_failsafe is None:  # OCPP: no TxProfile in force any more
-                at_failsafe = all(sim.limit_in_force(p) <= min(
-                    float(sim.failsafe_kw if sim.failsafe_kw is not None else p.p_max_kw),
-                    p.p_max_kw) + 1e-9 for p in sim.plugs)
-            if at_failsafe:
+            if station_at_failsafe(sim):
                 seen[sid] = (now - a.start).total_seconds()
         wd = a.extra.setdefault("watchdog_after_s", {})
         for bid, sim in self.twin.bess.items():

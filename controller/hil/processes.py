@@ -56,6 +56,10 @@ STALE_WALL_S = 1.5
 EPOCH_LEAD_S = 0.2
 #: Longest wait for a child to stop after SIGTERM before it is killed [s, wall clock].
 STOP_WAIT_S = 8.0
+#: The fault kinds a ``--speed N`` run injects: a real SIGKILL of the daemon's process group,
+#: restarted by :class:`DaemonSupervisor`. The others go through the simulators' own
+#: interfaces, which only the lock-step run (one process) reaches.
+SPEED_FAULT_KINDS = ("controller_kill",)
 
 
 # --------------------------------------------------------------------------- the twin child
@@ -97,8 +101,15 @@ async def _twin(args) -> int:
                                         (until - clock.now()).total_seconds()])
         sim.on_limit.append(on_limit)
 
+    from evdispatch.controller.hil.faults import station_at_failsafe
+
+    extra["at_failsafe"] = []  # per step: the stations on their fail-safe, converters disabled
+
     def take(k: int) -> None:
         sample(twin, trace, ampacity)
+        extra["at_failsafe"].append(
+            [sid for sid, sim in twin.evcs.items() if station_at_failsafe(sim)]
+            + [bid for bid, sim in twin.bess.items() if not sim.enabled])
         st = twin.plant.state
         extra["p_parts_kw"].append({rid: float(p) for rid, p in st.parts_kw.items()})
         extra["losses_kw"].append(float(st.losses_kw))
@@ -215,11 +226,12 @@ class Children:
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs = []
 
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log_f = open(self.folder / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop()
+    def start(self, name: str, argv: list[str], env: dict | None = None) -> subprocess.Popen:
+        """Start ``name`` (a restart of the same name appends to its log)."""
+        log_f = open(self.folder / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop()
         self._logs.append(log_f)
-        proc = subprocess.Popen(argv, stdout=log_f, stderr=subprocess.STDOUT, env=self.env,
-                                start_new_session=True)
+        proc = subprocess.Popen(argv, stdout=log_f, stderr=subprocess.STDOUT,
+                                env=env or self.env, start_new_session=True)
         self.procs[name] = proc
         return proc
 
@@ -260,9 +272,169 @@ class Children:
         return codes
 
 
+class NotifySocket:
+    """systemd's ``$NOTIFY_SOCKET`` for the daemon: a datagram socket in the run's folder,
+    each message kept with its arrival on the shared clock (``READY=1``, ``WATCHDOG=1``,
+    ``STATUS=...``)."""
+
+    def __init__(self, path: Path, clock: SimClock):
+        path.unlink(missing_ok=True)
+        self.path = path
+        self.clock = clock
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.setblocking(False)
+        self.messages: list[tuple[dt.datetime, str]] = []
+
+    def drain(self) -> None:
+        while True:
+            try:
+                data = self.sock.recv(65536)
+            except BlockingIOError:
+                return
+            self.messages.append((self.clock.now(), data.decode(errors="replace")))
+
+    def first(self, line: str, after: dt.datetime) -> dt.datetime | None:
+        """When a message holding ``line`` (``READY=1``) first came at or after ``after``."""
+        return next((t for t, m in self.messages if t >= after and line in m.split("\n")),
+                    None)
+
+    def close(self) -> None:
+        self.sock.close()
+        self.path.unlink(missing_ok=True)
+
+
+class DaemonSupervisor:
+    """The scheduled ``controller_kill`` faults of a ``--speed N`` run, as a systemd unit with
+    ``Restart=on-failure``, ``RestartSec=`` the fault's duration and the default
+    ``KillMode=control-group`` would see them: SIGKILL of the daemon's process group (the
+    daemon and its solver process, no shutdown path), the exit seen, and the same command
+    started again after ``duration_s`` simulated seconds on the same store. The daemon
+    speaks to the supervisor's :class:`NotifySocket`, so READY is its datagram.
+
+    :meth:`poll` runs in the runner's wait loop; :meth:`results` measures each kill from the
+    twin's trace (each station's fail-safe, each converter's watchdog state) and the store,
+    as :class:`~evdispatch.controller.hil.faults.FaultRunner` does in lock-step."""
+
+    def __init__(self, schedule, cfg, day: dt.date, kids: Children, argv: list[str],
+                 clock: SimClock, notify: NotifySocket, devices: set[str], speed: float):
+        from evdispatch.controller.hil.faults import fault_start
+
+        self.kids, self.argv, self.clock, self.notify = kids, argv, clock, notify
+        self.cfg, self.devices, self.speed = cfg, devices, float(speed)
+        self.env = {**kids.env, "NOTIFY_SOCKET": str(notify.path)}
+        self.kills = sorted(({"start": fault_start(f, day, cfg.tz), "duration_s":
+                              float(f.duration_s), "state": "pending"}
+                             for f in schedule.faults if f.kind == "controller_kill"),
+                            key=lambda k: k["start"])
+        #: per kill: the killed daemon's pid and exit code
+        self.killed: list[dict] = []
+
+    def start(self) -> subprocess.Popen:
+        return self.kids.start("daemon", self.argv, env=self.env)
+
+    @property
+    def down(self) -> bool:
+        """Whether the daemon is dead and its restart pending (its exit is no failure)."""
+        return any(k["state"] == "dead" for k in self.kills)
+
+    def poll(self) -> None:
+        self.notify.drain()
+        now = self.clock.now()
+        for k in self.kills:
+            if k["state"] == "pending" and now >= k["start"]:
+                proc = self.kids.procs.pop("daemon")
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                code = proc.wait()
+                k.update(state="dead", killed_at=now, wall_killed=time.monotonic())
+                self.killed.append({"pid": proc.pid, "exit_code": code})
+                log.warning("fault: controller_kill, daemon pid %d killed at %s", proc.pid, now)
+            elif k["state"] == "dead" and (now - k["start"]).total_seconds() >= k["duration_s"]:
+                self.start()
+                k.update(state="restarted", restarted_at=self.clock.now(),
+                         wall_restarted=time.monotonic(),
+                         wall_down_s=time.monotonic() - k["wall_killed"])
+
+    def results(self, twin_trace: dict, db: Path) -> list[dict]:
+        from evdispatch.controller.hil.faults import _FALLBACK, corrupt_rows, store_gap_s
+
+        t = [dt.datetime.fromisoformat(x) for x in twin_trace["t"]]
+        at_failsafe = twin_trace["at_failsafe"]
+        stations = [st.id for st in self.cfg.resources.evcs if st.id in self.devices]
+        converters = [b.id for b in self.cfg.resources.bess if b.id in self.devices]
+        events = _store_events(db)
+        out = []
+        for k in self.kills:
+            start = k["start"]
+            end = start + dt.timedelta(seconds=k["duration_s"])
+            restart = k.get("restarted_at")
+            seen: dict[str, float] = {}
+            for ti, ids in zip(t, at_failsafe, strict=True):
+                if start <= ti <= (restart or t[-1]):
+                    for dev in ids:
+                        seen.setdefault(dev, (ti - start).total_seconds())
+            ready = self.notify.first("READY=1", restart) if restart else None
+            first = min(seen.values(), default=None)
+            timeouts = {st.id: float(st.failsafe_timeout_s) for st in self.cfg.resources.evcs
+                        if st.id in stations}
+            r = {"kind": "controller_kill", "target": None, "start": start.isoformat(),
+                 "end": end.isoformat() if restart else None, "duration_s": k["duration_s"],
+                 "detected_s": first, "detected_by": "devices at their fail-safe"
+                 if first is not None else "",
+                 "recovered_s": None if ready is None else
+                 round((ready - end).total_seconds(), 1),
+                 "recovered_at": None if ready is None else ready.isoformat(),
+                 "recovered_by": "new daemon READY=1 on $NOTIFY_SOCKET" if ready else "",
+                 "fallback": [_FALLBACK["controller_kill"]],
+                 "failsafe_after_s": {s_: seen[s_] for s_ in stations if s_ in seen},
+                 "watchdog_after_s": {b: seen[b] for b in converters if b in seen},
+                 "failsafe_timeout_s": timeouts,
+                 # slack: the plant step that sees it, and the wall time the drivers take to
+                 # see the token go (zenoh), which the clock's speed stretches
+                 "every_charger_at_failsafe_in_time": all(
+                     s_ in seen and seen[s_] <= timeouts[s_] + 2 * _step_s(t)
+                     + self.speed * STALE_WALL_S for s_ in stations),
+                 "every_converter_at_watchdog": all(b in seen for b in converters),
+                 "ready_s": None if ready is None or restart is None else
+                 round((ready - restart).total_seconds(), 1),
+                 # the new process's start-up, imports included, in wall seconds (the READY
+                 # of a daemon restarted by systemd at real time)
+                 "ready_wall_s": None if ready is None or restart is None else
+                 round((ready - restart).total_seconds() / self.speed, 2),
+                 "wall_down_s": round(k.get("wall_down_s", float("nan")), 2),
+                 "restart_events": [{"t": e[0].isoformat(), "kind": e[1], "reason": e[3]}
+                                    for e in events if restart is not None and e[0] >= restart
+                                    and e[1] in ("daemon", "plan")][:10]}
+            gap = store_gap_s(db, start - dt.timedelta(seconds=60),
+                              (ready or end) + dt.timedelta(seconds=60))
+            r["store_gap_s"] = gap
+            # the new process's start-up (imports, bus, first reads) runs at the clock's
+            # speed and is part of the gap, as are the rows the kill took before their
+            # commit (at most the store's commit period, in wall seconds)
+            r["store_gap_ok"] = gap is not None and ready is not None and \
+                gap <= k["duration_s"] + (ready - end).total_seconds() + _step_s(t) \
+                + self.speed * (Store.COMMIT_S + 1.0)
+            r["corrupt_rows"] = corrupt_rows(db)
+            out.append(r)
+        return out
+
+
+def _step_s(t: list[dt.datetime]) -> float:
+    return (t[1] - t[0]).total_seconds() if len(t) > 1 else 0.0
+
+
+def _store_events(db: Path) -> list[tuple[dt.datetime, str, str, str]]:
+    with Store(db, retention_days=1e6) as store:  # a reader: never prune a run's rows
+        rows = store.events(since=0.0, until=1e12, limit=10**6)
+    return sorted((dt.datetime.fromtimestamp(e["t_s"], dt.UTC), e["kind"], e["component"],
+                   e["reason"]) for e in rows)
+
+
 def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
                    t0: dt.datetime, t1: dt.datetime, folder: Path, *, speed: float,
-                   step_s: float = 5.0, startup_s: float = 60.0, progress=None) -> CaseTrace:
+                   step_s: float = 5.0, startup_s: float = 60.0, progress=None,
+                   faults=None) -> CaseTrace:
     """Run one case from ``t0`` to ``t1`` at ``speed`` with every part its own process.
 
     ``no_control``: the twin only; ``bess``: the daemon and every driver but the chargers';
@@ -270,14 +442,23 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
     child fails or is not ready within ``startup_s`` wall seconds. ``trace.procs`` holds the
     children's pids and exit codes and the daemon's events; ``trace.extra`` the plant's
     injections, losses, EV plugs, device counters and the limits the chargers received.
+
+    ``faults``: a schedule of ``controller_kill`` faults only (:data:`SPEED_FAULT_KINDS`),
+    applied by a :class:`DaemonSupervisor` in a controlled case; measured in
+    ``trace.extra["faults"]``.
     """
+    if faults is not None:
+        other = sorted({f.kind for f in faults.faults} - set(SPEED_FAULT_KINDS))
+        if other:
+            raise ValueError(f"at --speed N only {', '.join(SPEED_FAULT_KINDS)} is injected; "
+                             f"{', '.join(other)} run in lock-step (--speed max)")
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
     period_s = float(cfg.realtime.period_s)
     if period_s % step_s:
         raise ValueError(f"step_s={step_s} must divide realtime.period_s={period_s}")
     folder.mkdir(parents=True, exist_ok=True)
-    for f in folder.glob("store.db*"):
+    for f in [*folder.glob("store.db*"), *folder.glob("*.log")]:
         f.unlink()
     trace_path = folder / "trace.json"
     trace_path.unlink(missing_ok=True)
@@ -304,6 +485,7 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
     wall0 = time.perf_counter()
     trace = CaseTrace(case)
     ready_s = None
+    kills = notify = None
     try:
         kids.start("twin", [*py, "evdispatch.controller.hil.processes", "--config",
                             str(site), "--case", case, "--day", t0.astimezone(cfg.tz).date().isoformat(),
@@ -313,8 +495,15 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
             # the controller knows only the devices of its case: in ``bess`` no charger
             daemon_site = write_site(lcfg.model_copy(update={"devices": devices}),
                                      folder / "daemon.yaml")
-            kids.start("daemon", [*py, "evdispatch", "run", "--config", str(daemon_site),
-                                  "--db", str(db), "--attach", "--no-planner"])
+            argv = [*py, "evdispatch", "run", "--config", str(daemon_site), "--db", str(db),
+                    "--attach", "--no-planner"]
+            if faults is not None:
+                notify = NotifySocket(folder / "notify.sock", clock)
+                kills = DaemonSupervisor(faults, lcfg, t0.astimezone(cfg.tz).date(), kids,
+                                         argv, clock, notify, {d.id for d in devices}, speed)
+                kills.start()
+            else:
+                kids.start("daemon", argv)
         _wait(lambda: "READY" in kids.log_text("twin"), kids, ready_by, "the twin")
         if case != "no_control":
             _wait(lambda: _port_open(host, int(port)), kids, ready_by, "the daemon's bus")
@@ -337,6 +526,8 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
                 progress(f"{case}: {clock.now().astimezone(cfg.tz):%H:%M}, "
                          f"{time.perf_counter() - wall0:.0f} s")
                 next_report_s += 3600.0
+            if kills is not None:
+                kills.poll()
             bad = kids.failed()
             if bad:
                 raise EvDispatchError(f"HIL {case}: {bad}")
@@ -347,11 +538,17 @@ def run_case_procs(cfg, case: str, plan: PlanMessage | None, real: Realization,
         pids = {n: p.pid for n, p in kids.procs.items()}
         codes = kids.stop(order=[n for n in kids.procs if n.startswith("driver")]
                           + ["daemon", "twin"])
+        if notify is not None:
+            notify.drain()
+            notify.close()
     trace.procs = {"pids": pids, "exit_codes": codes, "ready_s": ready_s}
     data = json.loads(trace_path.read_text())
     trace.take_json(data)
     trace.extra = {k: data[k] for k in ("p_parts_kw", "losses_kw", "ev_plugs", "counters",
                                         "limits")}
+    if kills is not None:
+        trace.procs["killed"] = kills.killed
+        trace.extra["faults"] = kills.results(data, db)
     if case != "no_control":
         _read_store(db, t0, t1, trace)
     trace.wall_s = time.perf_counter() - wall0

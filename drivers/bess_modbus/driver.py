@@ -124,8 +124,9 @@ class BessModbusDriver(Driver):
             raise ModbusIOError(f"cannot connect to {self.host}:{self.port}")
 
     async def read(self) -> BessMeasurement:
-        self.heartbeat = (self.heartbeat + 1) & 0xFFFF
-        await self._write({"heartbeat": self.heartbeat})
+        if self.controller_alive is not False:  # the watchdog trips once the controller is gone
+            self.heartbeat = (self.heartbeat + 1) & 0xFFFF
+            await self._write({"heartbeat": self.heartbeat})
         values: dict[str, float] = {}
         for start, count in self._blocks:
             values.update(self.map.decode_block(start, await self._read(start, count)))

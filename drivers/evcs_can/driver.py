@@ -236,7 +236,8 @@ class EvcsCanDriver(Driver):
             open_can_bus, self.interface, self.channel, self.host, self.port, self._filters()
         )
         self._notifier = notify(self._can, self._on_frame, self._on_link_error)
-        self._send(HeartbeatFrame(self._hb_counter, self._hb_time()))
+        if self.controller_alive is not False:
+            self._send(HeartbeatFrame(self._hb_counter, self._hb_time()))
         self._hb_task = asyncio.create_task(
             self._heartbeat_loop(), name=f"{self.device_id}-heartbeat"
         )
@@ -289,6 +290,8 @@ class EvcsCanDriver(Driver):
         sleep = self.sleep or asyncio.sleep
         while True:
             await sleep(self.heartbeat_s)
+            if self.controller_alive is False:  # the station's fail-safe counts from here
+                continue
             self._hb_counter = (self._hb_counter + 1) & 0xFF
             try:
                 self._send(HeartbeatFrame(self._hb_counter, self._hb_time()))
@@ -430,7 +433,10 @@ class EvcsCanDriver(Driver):
         return True
 
     async def on_expired(self, setpoint) -> None:
-        """Clear the expired limits (the station also expires them by itself)."""
+        """Clear the expired limits (the station also expires them by itself); nothing once
+        the controller is gone, whose silence the station's fail-safe counts."""
+        if self.controller_alive is False:
+            return
         self._request_id = (self._request_id + 1) & 0xFF
         for plug in setpoint.limits_kw:
             if plug in self.plug_ids:

@@ -685,6 +685,11 @@ class EvcsOcpp16Driver(Driver):
         if errors:
             raise errors[0]
 
+    async def on_controller_lost(self) -> None:
+        """The controller is gone: its TxProfiles out at once, so that every charge point is
+        on its TxDefaultProfile (the station's fail-safe) without waiting for their end."""
+        await self.expire_now()
+
     async def on_expired(self, setpoint) -> None:
         """Clear the lapsed TxProfiles: the chargers fall back to the fail-safe default."""
         for plug in setpoint.limits_kw:

@@ -41,6 +41,17 @@ def test_bad_arguments_exit_2(tmp_path, extra, says):
     assert not (tmp_path / "o").exists()
 
 
+def test_faults_the_separate_processes_cannot_inject_are_refused_at_speed_n(tmp_path):
+    """At ``--speed N`` only the kill of the daemon process is injected; a schedule with a
+    device fault is refused with the fault's YAML path, before anything runs."""
+    sched = tmp_path / "f.yaml"
+    sched.write_text('faults:\n  - {kind: controller_kill, at: "10:00", duration_s: 60}\n'
+                     '  - {kind: link_down, target: BESS1, at: "11:00", duration_s: 60}\n')
+    _refused("hil", "ell-sim.yaml", tmp_path / "o", ["--speed", "10", "--faults", str(sched)],
+             "faults[1].kind: link_down is injected in lock-step only")
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize(("extra", "says"), [
     (["--soc-init", "BESS1=0.95"], "window"),
     (["--soc-init", "NOPE=0.5"], "ID=SOC"),

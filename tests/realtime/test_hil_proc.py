@@ -186,3 +186,44 @@ def test_accelerated_site_gives_every_watchdog_the_wall_time_a_loaded_machine_ne
     assert site.realtime.stale_after_s == wall_s
     # the real site keeps its own times
     assert [st.failsafe_timeout_s for st in cfg.resources.evcs] == [30.0] * 2
+
+
+@pytest.mark.slow
+def test_controller_kill_is_a_sigkill_and_systemd_style_restart(tmp_path, data_dir):
+    """``controller_kill`` at ``--speed 10`` on the ELL with EVCS2 over OCPP: the daemon's
+    process group gets SIGKILL (no shutdown path); the drivers, separate processes, see its
+    liveliness token go and stop speaking for it, so every converter reaches its watchdog
+    state and every station (CAN and OCPP) its fail-safe within its timeout; after
+    ``duration_s`` the supervisor starts the same command on the same store, which takes the
+    plan of the day from the store and sends READY=1 on the supervisor's $NOTIFY_SOCKET
+    within 30 wall seconds; no row of the store is corrupt, no process is left."""
+    from evdispatch.controller.hil.faults import parse_faults
+    from evdispatch.controller.hil.processes import run_case_procs
+    from evdispatch.controller.hil.realization import prepare
+
+    cfg = load_config(CONFIG_DIR / "ell-sim-ocpp.yaml")
+    real = prepare(cfg, DAY, tmp_path, data_dir, lambda *_: None, refit=False)
+    t0 = T0.astimezone(dt.UTC)
+    t1 = t0 + dt.timedelta(minutes=10)
+    plan = PlanMessage(site=cfg.site.id, day=DAY, t0=t0, dt_s=300.0, p_dp_kw=[20.0, 20.0])
+    faults = parse_faults({"faults": [{"kind": "controller_kill", "at": "12:52",
+                                       "duration_s": 120}]}, cfg)
+    trace = run_case_procs(cfg, "bess_evcs", plan, real, t0, t1, tmp_path / "bess_evcs",
+                           speed=10.0, startup_s=120.0, faults=faults)
+    (killed,) = trace.procs["killed"]
+    assert killed["exit_code"] == -9  # SIGKILL, not a stop
+    with pytest.raises(ProcessLookupError):
+        os.killpg(killed["pid"], 0)  # its solver process went with it
+    (f,) = trace.extra["faults"]
+    assert set(f["watchdog_after_s"]) == {"BESS1", "BESS2"}
+    assert set(f["failsafe_after_s"]) == {"EVCS1", "EVCS2"}
+    assert f["every_charger_at_failsafe_in_time"] and f["every_converter_at_watchdog"]
+    assert f["ready_wall_s"] is not None and f["ready_wall_s"] < 30.0
+    assert any("plan of 2016-06-16 in force" in e["reason"] for e in f["restart_events"])
+    assert not any("stopping" in e["reason"] for e in f["restart_events"]
+                   if e["t"] < f["recovered_at"])  # the killed daemon said nothing
+    assert f["corrupt_rows"] == 0 and f["store_gap_ok"]
+    assert trace.procs["exit_codes"]["daemon"] == 0  # the restarted one, stopped by SIGTERM
+    for pid in trace.procs["pids"].values():
+        with pytest.raises(ProcessLookupError):
+            os.killpg(pid, 0)
