@@ -25,6 +25,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import datetime as dt
+import errno
 import functools
 import logging
 import os
@@ -50,6 +51,8 @@ log = logging.getLogger(__name__)
 
 CASES = ("no_control", "bess", "bess_evcs")
 
+#: Set-ups of a case's simulators on fresh loopback ports before a taken port is an error.
+PORT_ATTEMPTS = 3
 #: Longest wait for one lock-step barrier before the run goes on regardless [s of wall time
 #: on an unloaded machine, see :func:`_until`].
 BARRIER_TIMEOUT_S = 5.0
@@ -191,9 +194,18 @@ async def run_case(cfg, case: str, plan: PlanMessage | None, real: Realization,
     """
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; expected one of {CASES}")
-    run = _Lockstep(cfg, case, real, t0, db_path, step_s, faults, plant_net)
     n_steps = int(round((t1 - t0).total_seconds() / step_s))
-    await run.twin.start()
+    for attempt in range(PORT_ATTEMPTS):
+        run = _Lockstep(cfg, case, real, t0, db_path, step_s, faults, plant_net)
+        try:
+            await run.twin.start()
+            break
+        except OSError as exc:
+            await run.twin.stop()
+            # a port found free was taken (another run on the host) before the twin bound it
+            if exc.errno != errno.EADDRINUSE or attempt == PORT_ATTEMPTS - 1:
+                raise
+            log.warning("%s: %s; again on other ports", case, exc)
     try:
         sample(run.twin, run.trace, run.ampacity)
         if case != "no_control":

@@ -79,3 +79,30 @@ def test_a_barrier_waits_longer_on_a_machine_loaded_beyond_its_cores(monkeypatch
     assert asyncio.run(lockstep._until(lambda: True, 0.2)) is True
     monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.0, 0.0))
     assert lockstep._cpu_share() == 1.0
+
+
+def test_a_port_taken_before_the_twin_binds_it_gives_new_ports(monkeypatch, data_dir,
+                                                               tmp_path):
+    """Another run on the host may take a port between its choice and its bind: the case
+    sets its simulators up again on fresh ports instead of failing the run."""
+    import asyncio
+    import socket
+
+    from evdispatch.controller.hil import lockstep
+    from evdispatch.controller.hil.realization import prepare
+
+    cfg = load_config(CONFIG_DIR / "ell-sim.yaml")
+    real = prepare(cfg, DAY, tmp_path, data_dir, lambda *_: None, refit=False)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        free = lockstep._free_port
+        calls = iter(range(10**6))
+        # the first set-up's first port is the taken one, every other one free
+        monkeypatch.setattr(lockstep, "_free_port",
+                            lambda: port if next(calls) == 0 else free())
+        t0 = T0.astimezone(dt.UTC)
+        trace = asyncio.run(lockstep.run_case(cfg, "no_control", None, real, t0,
+                                              t0 + dt.timedelta(minutes=1), tmp_path / "x.db"))
+    assert len(trace.t) == 13  # the start and 12 steps of 5 s
