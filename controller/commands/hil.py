@@ -65,7 +65,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "no_control,bess_evcs; --days runs those two)")
     parser.add_argument("--start", type=_hhmm, default=dt.time(0, 0),
                         help="local start time HH:MM (default 00:00)")
-    parser.add_argument("--hours", type=float, default=24.0, help="duration [h] (default 24)")
+    parser.add_argument("--hours", type=float, default=None,
+                        help="duration [h] (default: to the end of the local day, 23 or 25 h "
+                        "on a daylight-saving day)")
     parser.add_argument("--step-s", type=float, default=5.0,
                         help="plant step [s simulated], divides realtime.period_s (default 5)")
     parser.add_argument("--workers", type=int, default=None,
@@ -119,8 +121,12 @@ def run(args) -> int:
         raise ConfigError([f"--startup-s must be > 0, got {args.startup_s}"])
     if args.workers is not None and args.workers < 1:
         raise ConfigError([f"--workers must be >= 1, got {args.workers}"])
-    if not 0 < args.hours <= 24:
-        raise ConfigError([f"--hours must be in (0, 24], got {args.hours}"])
+    if args.hours is None:
+        from evdispatch.controller.hil.day import hours_left_of_day
+
+        args.hours = hours_left_of_day(cfg.tz, args.date, args.start)
+    elif not 0 < args.hours <= 25:
+        raise ConfigError([f"--hours must be in (0, 25], got {args.hours}"])
     faults = None
     if args.faults is not None:
         from evdispatch.controller.hil.faults import load_faults

@@ -27,6 +27,15 @@ def plan_of_day(config_path: Path, cfg, day: dt.date, models_dir: Path, out: Pat
                                    soc_init=soc_init, bess_soc_terminal=bess_soc_terminal))
 
 
+def hours_left_of_day(tz, day: dt.date, start: dt.time = dt.time(0, 0)) -> float:
+    """Hours from local ``start`` of ``day`` to the next local midnight (23 or 25 on the
+    daylight-saving days, when the whole day is run)."""
+    t0 = dt.datetime.combine(day, start, tzinfo=tz).astimezone(dt.UTC)
+    t1 = dt.datetime.combine(day + dt.timedelta(days=1), dt.time(0, 0),
+                             tzinfo=tz).astimezone(dt.UTC)
+    return (t1 - t0).total_seconds() / 3600.0
+
+
 def run_hil(config_path: Path, cfg, day: dt.date, out: Path, data_dir: Path, *,
             cases=CASES, start: dt.time = dt.time(0, 0), hours: float = 24.0,
             step_s: float = 5.0, speed: float | None = None, startup_s: float = 60.0,

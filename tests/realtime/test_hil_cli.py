@@ -81,3 +81,16 @@ def test_plan_overrides_give_the_start_soc_and_terminal_setting(ell_cfg):
     assert new.dayahead.formulation.bess_soc_terminal == "free"
     assert new.path == ell_cfg.path
     assert with_overrides(ell_cfg, None, None) is ell_cfg
+
+
+def test_a_whole_day_is_the_local_day_also_across_a_clock_change(ell_cfg):
+    """Without ``--hours`` a run covers its local day to the next local midnight: 23 h on
+    2016-03-27 and 25 h on 2016-10-30 in Zurich (a fixed 24 h ran an hour into the next
+    day, whose plan the run does not make: 120 fallback cycles), 12 h from noon."""
+    import datetime as dt
+
+    from evdispatch.controller.hil.day import hours_left_of_day
+
+    assert hours_left_of_day(ell_cfg.tz, dt.date(2016, 3, 27)) == 23.0
+    assert hours_left_of_day(ell_cfg.tz, dt.date(2016, 10, 30)) == 25.0
+    assert hours_left_of_day(ell_cfg.tz, dt.date(2016, 6, 16), dt.time(12, 0)) == 12.0
