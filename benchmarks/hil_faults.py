@@ -144,7 +144,7 @@ def dst_table(folders: list[Path], markdown: str, command: str,
 
 
 def mismatch_table(matched: Path, perturbed: Path, markdown: str, command: str,
-                   config: Path | None = None) -> float:
+                   config: Path | None = None, section: str = "faults-mismatch") -> float:
     rm, rp = _report(matched), _report(perturbed)
     lim = _limits(config)
     step_s = float(rm["meta"]["step_s"])
@@ -159,7 +159,8 @@ def mismatch_table(matched: Path, perturbed: Path, markdown: str, command: str,
                      f"{r['bess_evcs']['max_loading_pct']:.1f}", v["steps"],
                      f"{1000 * v['v_under_pu']:.1f}", f"{v['longest_s']:g}"])
     ratio = rp["bess_evcs"]["mae_kw"] / rm["bess_evcs"]["mae_kw"]
-    write_table(markdown, "A plant that is not the model, where the limits bind", command,
+    write_table(markdown, f"A plant that is not the model, band {lim.v_min_pu}..{lim.v_max_pu} pu",
+                command,
                 ["plant", "MAE kW", "uncontrolled MAE kW", "V min..max pu (plant)",
                  "max loading %", "plant steps outside the limits",
                  "worst undervoltage [1e-3 pu]", "longest excursion s"],
@@ -167,7 +168,7 @@ def mismatch_table(matched: Path, perturbed: Path, markdown: str, command: str,
                              "plant's (bound 1.2)",
                              f"voltage band {lim.v_min_pu}..{lim.v_max_pu} pu; the same plan "
                              "for both runs"],
-                section="faults-mismatch", level=3)
+                section=section, level=3)
     return ratio
 
 
@@ -181,6 +182,8 @@ def main(argv=None) -> int:
                     help="site of the chaos and DST runs (default config/ell-sim.yaml)")
     ap.add_argument("--mismatch-config", type=Path, default=None,
                     help="site of the mismatch runs (default --config)")
+    ap.add_argument("--mismatch-section", default="faults-mismatch",
+                    help="the section of --markdown the mismatch table goes into")
     ap.add_argument("--markdown", default="docs/faults.md")
     args = ap.parse_args(argv)
     if (args.chaos is None) != (args.clean is None):
@@ -194,7 +197,7 @@ def main(argv=None) -> int:
         dst_table(args.dst, args.markdown, command, args.config)
     if args.mismatch:
         ratio = mismatch_table(*args.mismatch, args.markdown, command,
-                               args.mismatch_config or args.config)
+                               args.mismatch_config or args.config, args.mismatch_section)
         print(f"perturbed / matched MAE: {ratio:.2f}")
     print(f"wrote {args.markdown}")
     return 0
