@@ -75,8 +75,10 @@ def estimate_at(net, p_kw, q_kvar, t) -> GridEstimate:
     return exact_estimate(net, p_kw, q_kvar, t)
 
 
-def highs_solve(problem, n_box: int) -> tuple[float, float, str]:
-    """Solve the exported QP with HiGHS: (wall s, objective, status)."""
+def highs_solve(problem, n_box: int, time_limit_s: float | None = None
+                ) -> tuple[float, float, str]:
+    """Solve the exported QP with HiGHS: (wall s, objective, status); ``time_limit_s``
+    default :data:`HIGHS_TIME_LIMIT_S`."""
     import highspy
 
     p_mat, q, a_mat, lo, hi = problem
@@ -86,7 +88,8 @@ def highs_solve(problem, n_box: int) -> tuple[float, float, str]:
     h.setOptionValue("output_flag", False)
     # HiGHS's QP solver crawls on some cycles of the larger sites: a cycle it cannot finish in
     # this time is reported with its status (and no objective gap), not waited for
-    h.setOptionValue("time_limit", HIGHS_TIME_LIMIT_S)
+    h.setOptionValue("time_limit", HIGHS_TIME_LIMIT_S if time_limit_s is None
+                     else float(time_limit_s))
     lp = highspy.HighsLp()
     lp.num_col_ = n
     lp.num_row_ = a.shape[0] - n_box

@@ -1229,10 +1229,9 @@ class Mpc:
         hi[self.r_i] = 1.0 - c.i_pu[:, self._i_rows]
         hi[self.r_gpoly] = self.gcp_s_max_kva * self._shrink
         lo[self.r_y] = hi[self.r_y] = 0.0
-        # out of the pattern until the limits give way (_elastic): a lower bound and their
-        # curvature keep them at 0 (a zero-width box, as an upper bound of 0, is what an
-        # interior point handles worst)
-        lo[self.i_gv] = lo[self.i_gi] = 0.0
+        # pinned to 0 until the limits give way (_elastic); PIQP leaves them out of its
+        # problem then, OSQP and the exported QP (last_problem) see them pinned
+        lo[self.i_gv] = hi[self.i_gv] = lo[self.i_gi] = hi[self.i_gi] = 0.0
         for s, st in enumerate(self.stations):
             hi[self.i_y[s]] = st.p_max_kw
         lo[self.r_trk] = hi[self.r_trk] = tgt.e_dp * rs

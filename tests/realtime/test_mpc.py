@@ -377,7 +377,8 @@ def _assert_production_solve_is_highs_optimum(mpc, problem):
     """PIQP's last production solve has HiGHS's optimal objective on the exported QP."""
     from benchmarks.mpc import highs_solve
 
-    _, obj, status = highs_solve(problem, mpc.n_var)
+    # the oracle's time is not under test: a loaded machine may need minutes
+    _, obj, status = highs_solve(problem, mpc.n_var, time_limit_s=3600.0)
     assert status == "Optimal"
     p_mat, q, *_ = problem
     x = mpc._qp.x_last  # the production solve of that step
